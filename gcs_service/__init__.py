@@ -1,0 +1,1 @@
+"""Ground-station service: observer residual monitor, FTC corrections, Zenoh alarms."""
