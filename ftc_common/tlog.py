@@ -1,0 +1,191 @@
+"""Record MAVLink sessions as standard ``.tlog`` files and read them back.
+
+A ``.tlog`` is a sequence of records, each an 8-byte big-endian unix timestamp in microseconds
+followed by one raw MAVLink frame. Readers (pymavlink ``mavlogfile``, QGroundControl, MAVExplorer)
+find the frame length from the frame's own header.
+
+Invariants
+----------
+* Records are only appended, and each is flushed as soon as it is written, so a crash loses at
+  most the record being written; :func:`read_tlog` tolerates such a truncated tail.
+* Only whole, length-consistent MAVLink frames are written, so every file this module writes can
+  be parsed record by record.
+* Time is passed in by the caller: there is no clock here.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import struct
+from collections.abc import Iterator
+from pathlib import Path
+from types import TracebackType
+from typing import BinaryIO
+
+from ftc_common.errors import LinkError
+
+__all__ = ["TlogWriter", "frame_length", "read_tlog"]
+
+logger = logging.getLogger(__name__)
+
+_TS = struct.Struct(">Q")
+_MAGIC_V2 = 0xFD
+_MAGIC_V1 = 0xFE
+_IFLAG_SIGNED = 0x01
+_SIGNATURE_LEN = 13
+
+
+def frame_length(header: bytes) -> int:
+    """Total length of a MAVLink frame from its first bytes.
+
+    Parameters
+    ----------
+    header : bytes
+        At least 3 bytes for MAVLink 2 (magic, payload length, incompat flags) or 2 for MAVLink 1.
+
+    Returns
+    -------
+    int
+        MAVLink 2: ``12 + payload_len + (13 if incompat_flags & 1 else 0)``;
+        MAVLink 1: ``8 + payload_len``.
+
+    Raises
+    ------
+    LinkError
+        If the magic byte is neither 0xFD nor 0xFE, or the header is too short.
+    """
+    if len(header) >= 2 and header[0] == _MAGIC_V1:
+        return 8 + header[1]
+    if len(header) >= 3 and header[0] == _MAGIC_V2:
+        return 12 + header[1] + (_SIGNATURE_LEN if header[2] & _IFLAG_SIGNED else 0)
+    if header and header[0] not in (_MAGIC_V1, _MAGIC_V2):
+        raise LinkError(f"not a MAVLink frame: magic byte 0x{header[0]:02X}")
+    raise LinkError(f"MAVLink header too short: {len(header)} bytes")
+
+
+class TlogWriter:
+    """Append raw MAVLink frames to a ``.tlog`` file.
+
+    Parameters
+    ----------
+    path : path-like
+        The file; created if missing, appended to otherwise.
+    fsync : bool
+        Also ``os.fsync`` after each record (durable against power loss, slower).
+
+    Raises
+    ------
+    LinkError
+        If the file cannot be opened.
+    """
+
+    def __init__(self, path: str | os.PathLike[str], *, fsync: bool = False) -> None:
+        self.path = Path(path)
+        self._fsync = fsync
+        self._f: BinaryIO | None = None
+        self.records = 0
+
+    def open(self) -> None:
+        """Open the file for appending (done by ``with``)."""
+        if self._f is not None:
+            return
+        try:
+            self._f = open(self.path, "ab")  # noqa: SIM115 - lifetime managed by close()
+        except OSError as exc:
+            raise LinkError(f"{self.path}: cannot open tlog for appending ({exc.strerror or exc})") from None
+
+    def write(self, frame: bytes, *, t_us: int) -> None:
+        """Append one record.
+
+        Parameters
+        ----------
+        frame : bytes
+            Exactly one raw MAVLink frame, incoming or outgoing.
+        t_us : int
+            Unix time in microseconds, from the caller's clock.
+
+        Raises
+        ------
+        LinkError
+            If ``frame`` is not one whole MAVLink frame, ``t_us`` does not fit 64 bits, the
+            writer is closed, or the write fails.
+        """
+        if self._f is None:
+            raise LinkError(f"{self.path}: tlog writer is not open")
+        if not 0 <= t_us < 1 << 64:
+            raise LinkError(f"tlog timestamp out of range: {t_us}")
+        frame = bytes(frame)
+        if frame_length(frame[:3]) != len(frame):
+            raise LinkError(f"tlog: frame length {len(frame)} does not match its header")
+        try:
+            # One write call per record keeps the record contiguous in the append stream.
+            self._f.write(_TS.pack(t_us) + frame)
+            self._f.flush()
+            if self._fsync:
+                os.fsync(self._f.fileno())
+        except OSError as exc:
+            raise LinkError(f"{self.path}: tlog write failed ({exc.strerror or exc})") from None
+        self.records += 1
+
+    def close(self) -> None:
+        """Close the file; further writes raise."""
+        f, self._f = self._f, None
+        if f is not None:
+            f.close()
+
+    def __enter__(self) -> TlogWriter:
+        self.open()
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+
+def read_tlog(path: str | os.PathLike[str]) -> Iterator[tuple[int, bytes]]:
+    """Yield ``(t_us, frame)`` for every record of a ``.tlog`` file.
+
+    Parameters
+    ----------
+    path : path-like
+        The file to read.
+
+    Yields
+    ------
+    (int, bytes)
+        Unix time in microseconds and the raw frame.
+
+    Raises
+    ------
+    LinkError
+        If a record does not start with a MAVLink magic byte (the file is not a tlog or is
+        corrupt). A truncated last record, as left by a crash, ends the iteration with a warning.
+    """
+    p = Path(path)
+    with open(p, "rb") as f:
+        offset = 0
+        while True:
+            head = f.read(_TS.size + 3)
+            if not head:
+                return
+            if len(head) < _TS.size + 2:
+                logger.warning("%s: truncated tlog record at offset %d ignored", p, offset)
+                return
+            (t_us,) = _TS.unpack_from(head)
+            start = head[_TS.size :]
+            try:
+                n = frame_length(start)
+            except LinkError as exc:
+                if len(start) < 3 and start[0] == _MAGIC_V2:
+                    logger.warning("%s: truncated tlog record at offset %d ignored", p, offset)
+                    return
+                raise LinkError(f"{p}: offset {offset}: {exc}") from None
+            # Every frame is at least 8 bytes, so the 3 bytes read ahead never overshoot.
+            frame = start + f.read(n - len(start))
+            if len(frame) < n:
+                logger.warning("%s: truncated tlog record at offset %d ignored", p, offset)
+                return
+            yield t_us, frame
+            offset += _TS.size + n

@@ -1,0 +1,122 @@
+"""Tests of ftc_common.tlog: record format, round trip, pymavlink compatibility, crash tails."""
+
+from __future__ import annotations
+
+import os
+
+os.environ["MAVLINK20"] = "1"  # before mavutil is imported (trap P1); tests only
+
+from pathlib import Path  # noqa: E402
+
+import pytest  # noqa: E402
+from pymavlink import mavutil  # noqa: E402
+from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+
+from ftc_common.errors import LinkError  # noqa: E402
+from ftc_common.mavlink_codec import MavCodec  # noqa: E402
+from ftc_common.signing import SigningConfig  # noqa: E402
+from ftc_common.tlog import TlogWriter, frame_length, read_tlog  # noqa: E402
+
+T0_US = 1_700_000_000_000_000
+
+
+def session_frames() -> list[bytes]:
+    """A signed vehicle side and an unsigned GCS side, as one recorded session would see."""
+    clock = lambda: T0_US  # noqa: E731
+    vehicle = MavCodec(system_id=1, component_id=1, signing=SigningConfig(key=bytes(range(32))), now_us=clock)
+    gcs = MavCodec(system_id=255, component_id=190, now_us=clock)
+    return [
+        vehicle.encode(vehicle.mav.heartbeat_encode(2, 12, 0, 0, 4)),
+        vehicle.encode(vehicle.mav.attitude_encode(10, 0.5, -0.25, 1.5, 0, 0, 0)),
+        gcs.encode(gcs.mav.set_actuator_control_target_encode(1, 0, 1, 1, [0.5] * 8)),
+        gcs.encode(gcs.mav.command_long_encode(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)),
+        gcs.encode(gcs.mav.param_set_encode(1, 1, b"FTC_GAIN", 0.75, 9)),
+    ]
+
+
+def write_session(path: Path) -> list[tuple[int, bytes]]:
+    records = [(T0_US + 20_000 * i, f) for i, f in enumerate(session_frames())]
+    with TlogWriter(path) as w:
+        for t_us, frame in records:
+            w.write(frame, t_us=t_us)
+        assert w.records == len(records)
+    return records
+
+
+def test_record_layout(tmp_path: Path) -> None:
+    path = tmp_path / "s.tlog"
+    frame = session_frames()[0]
+    with TlogWriter(path) as w:
+        w.write(frame, t_us=0x0102030405060708)
+    assert path.read_bytes() == bytes.fromhex("0102030405060708") + frame
+
+
+def test_round_trip_and_append(tmp_path: Path) -> None:
+    path = tmp_path / "s.tlog"
+    first = write_session(path)
+    second = write_session(path)  # a second session appends, it does not truncate
+    assert list(read_tlog(path)) == first + second
+
+
+def test_mavlink1_frames_are_read(tmp_path: Path) -> None:
+    sender = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    v1 = sender.heartbeat_encode(2, 12, 0, 0, 4).pack(sender, force_mavlink1=True)
+    assert frame_length(v1) == len(v1) == 17
+    path = tmp_path / "v1.tlog"
+    with TlogWriter(path) as w:
+        w.write(v1, t_us=5)
+        w.write(session_frames()[1], t_us=6)
+    assert [t for t, _ in read_tlog(path)] == [5, 6]
+
+
+def test_pymavlink_reads_what_we_write(tmp_path: Path) -> None:
+    path = tmp_path / "session.tlog"
+    records = write_session(path)
+    conn = mavutil.mavlink_connection(str(path))
+    got = []
+    try:
+        while (m := conn.recv_match(blocking=False)) is not None:
+            if m.get_type() != "BAD_DATA":
+                got.append((round(m._timestamp * 1e6), m.get_type()))
+    finally:
+        conn.close()
+    names = ["HEARTBEAT", "ATTITUDE", "SET_ACTUATOR_CONTROL_TARGET", "COMMAND_LONG", "PARAM_SET"]
+    assert got == [(t, n) for (t, _), n in zip(records, names, strict=True)]
+
+
+def test_truncated_tail_is_ignored(tmp_path: Path) -> None:
+    path = tmp_path / "crash.tlog"
+    records = write_session(path)
+    data = path.read_bytes()
+    for cut in (1, 5, 8 + 2, 8 + 20):  # inside the timestamp, inside the header, inside the frame
+        path.write_bytes(data[: len(data) - len(records[-1][1]) - 8 + cut])
+        assert list(read_tlog(path)) == records[:-1]
+
+
+def test_not_a_tlog(tmp_path: Path) -> None:
+    path = tmp_path / "junk.tlog"
+    path.write_bytes(bytes(8) + b"\x00" * 30)
+    with pytest.raises(LinkError, match="offset 0"):
+        list(read_tlog(path))
+
+
+def test_writer_refuses_bad_input(tmp_path: Path) -> None:
+    path = tmp_path / "s.tlog"
+    frame = session_frames()[0]
+    with TlogWriter(path) as w:
+        with pytest.raises(LinkError):
+            w.write(frame[:-1], t_us=1)  # not a whole frame
+        with pytest.raises(LinkError):
+            w.write(frame + frame, t_us=1)  # two frames: write them one by one
+        with pytest.raises(LinkError):
+            w.write(b"garbage", t_us=1)
+        with pytest.raises(LinkError):
+            w.write(frame, t_us=-1)
+    with pytest.raises(LinkError, match="not open"):
+        w.write(frame, t_us=1)
+    assert path.read_bytes() == b""
+
+
+def test_unwritable_path_is_link_error(tmp_path: Path) -> None:
+    with pytest.raises(LinkError, match="cannot open"), TlogWriter(tmp_path / "missing-dir" / "s.tlog"):
+        pass

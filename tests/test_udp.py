@@ -1,0 +1,186 @@
+"""Tests of ftc_common.udp: URL parsing, peer policy (P5), callback isolation, real sockets."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+
+import pytest
+
+from ftc_common.errors import ConfigError, LinkError
+from ftc_common.mavlink_codec import MavCodec
+from ftc_common.signing import SigningConfig
+from ftc_common.udp import MavUrl, UdpLink, parse_mavlink_url
+
+TIMEOUT_S = 5.0
+KEY = bytes(range(32))
+
+
+class Inbox:
+    """Collects datagrams and lets a test await the n-th one."""
+
+    def __init__(self) -> None:
+        self.items: list[tuple[bytes, tuple[str, int]]] = []
+        self._event = asyncio.Event()
+
+    def __call__(self, data: bytes, addr: tuple[str, int]) -> None:
+        self.items.append((data, addr))
+        self._event.set()
+
+    async def wait(self, n: int = 1) -> None:
+        while len(self.items) < n:
+            self._event.clear()
+            await asyncio.wait_for(self._event.wait(), TIMEOUT_S)
+
+
+# -- URLs ----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("url", "expected"),
+    [
+        ("udpin://127.0.0.1:14550", MavUrl("udpin", "127.0.0.1", 14550)),
+        ("udpout://127.0.0.1:14550", MavUrl("udpout", "127.0.0.1", 14550)),
+        ("udpin://:14540", MavUrl("udpin", "127.0.0.1", 14540)),
+        ("udpin://0.0.0.0:0", MavUrl("udpin", "0.0.0.0", 0)),
+        ("udpout://localhost:5760", MavUrl("udpout", "127.0.0.1", 5760)),
+        ("udpout://10.0.0.7:14555", MavUrl("udpout", "10.0.0.7", 14555)),
+    ],
+)
+def test_parse_url(url: str, expected: MavUrl) -> None:
+    assert parse_mavlink_url(url) == expected
+    assert parse_mavlink_url(url).address == (expected.host, expected.port)
+
+
+@pytest.mark.parametrize(
+    "url",
+    [
+        "udp://127.0.0.1:14550",
+        "tcp://127.0.0.1:5760",
+        "udpin:127.0.0.1:14550",
+        "udpin://127.0.0.1",
+        "udpin://127.0.0.1:99999",
+        "udpin://127.0.0.1:port",
+        "udpout://127.0.0.1:0",
+        "udpout://[::1]:14550",
+        "udpout://example.com:14550",
+        "udpin://127.0.0.1:14550/path",
+        "udpin://user@127.0.0.1:14550",
+        "serial:///dev/ttyUSB0",
+        "",
+    ],
+)
+def test_parse_url_rejects(url: str) -> None:
+    with pytest.raises(ConfigError) as err:
+        parse_mavlink_url(url)
+    assert "\n" not in str(err.value)
+
+
+def test_bad_configuration() -> None:
+    with pytest.raises(ConfigError):
+        UdpLink(on_datagram=lambda d, a: None, peers=[("127.0.0.1", 0)])
+    with pytest.raises(ConfigError):
+        UdpLink(on_datagram=lambda d, a: None, local=("::1", 0))
+
+
+# -- real sockets on 127.0.0.1, port 0 -----------------------------------------------------
+
+
+def test_exchange_and_peer_policy() -> None:
+    async def main() -> None:
+        inbox_a, inbox_b = Inbox(), Inbox()
+        async with UdpLink(on_datagram=inbox_a) as a:
+            assert a.local_address[0] == "127.0.0.1" and a.local_address[1] != 0
+            async with UdpLink(on_datagram=inbox_b, peers=[a.local_address]) as b:
+                assert b.send(b"ping") == 1
+                await inbox_a.wait()
+                assert inbox_a.items == [(b"ping", b.local_address)]
+                # Receiving from b does not make it a peer of a (unlike pymavlink udpin, P5).
+                with pytest.raises(LinkError, match="not a configured or authenticated peer"):
+                    a.send(b"pong", b.local_address)
+                assert a.send(b"pong") == 0
+                assert a.learn_peer(b.local_address) is False  # learn_peers is off
+                assert a.authenticate_peer(b.local_address)
+                assert a.send(b"pong", b.local_address) == 1
+                await inbox_b.wait()
+                assert inbox_b.items == [(b"pong", a.local_address)]
+                a.revoke_peer(b.local_address)
+                with pytest.raises(LinkError):
+                    a.send(b"again", b.local_address)
+                with pytest.raises(LinkError):
+                    b.send(b"x", ("127.0.0.1", 9))  # never configured
+        with pytest.raises(LinkError, match="not open"):
+            a.send(b"closed")
+
+    asyncio.run(main())
+
+
+def test_learn_peers_and_peer_table_bound() -> None:
+    async def main() -> None:
+        async with UdpLink(on_datagram=lambda d, a: None, learn_peers=True, max_peers=2) as link:
+            assert link.learn_peer(("127.0.0.1", 40001))
+            assert link.learn_peer(("localhost", 40002))
+            assert not link.learn_peer(("127.0.0.1", 40003))
+            assert link.counters.peers_refused == 1
+            assert link.allowed_peers == {("127.0.0.1", 40001), ("127.0.0.1", 40002)}
+
+    asyncio.run(main())
+
+
+def test_callback_exception_is_caught_logged_and_counted(caplog: pytest.LogCaptureFixture) -> None:
+    async def main() -> None:
+        inbox = Inbox()
+
+        def callback(data: bytes, addr: tuple[str, int]) -> None:
+            inbox(data, addr)
+            if data == b"boom":
+                raise RuntimeError("handler bug")
+
+        async with UdpLink(on_datagram=callback) as a, UdpLink(on_datagram=Inbox(), peers=[a.local_address]) as b:
+            b.send(b"boom")
+            b.send(b"fine")
+            await inbox.wait(2)
+            assert [d for d, _ in inbox.items] == [b"boom", b"fine"]
+            assert a.counters.callback_errors == 1 and a.counters.received == 2
+
+    with caplog.at_level(logging.ERROR, logger="ftc_common.udp"):
+        asyncio.run(main())
+    assert "on_datagram raised" in caplog.text and "handler bug" in caplog.text
+
+
+def test_signed_frame_authenticates_sender() -> None:
+    """The intended use: a peer becomes a send target only after a verified signed frame."""
+
+    async def main() -> None:
+        rx_codec = MavCodec(system_id=255, component_id=190, signing=SigningConfig(key=KEY))
+        tx_codec = MavCodec(system_id=1, component_id=1, signing=SigningConfig(key=KEY))
+        forger = MavCodec(system_id=1, component_id=1, signing=SigningConfig(key=bytes(32)))
+        inbox = Inbox()
+
+        def on_datagram(data: bytes, addr: tuple[str, int]) -> None:
+            for frame in rx_codec.decode(data):
+                if frame.signed:
+                    link.authenticate_peer(addr)
+            inbox(data, addr)
+
+        link = UdpLink(on_datagram=on_datagram)
+        async with link, UdpLink(on_datagram=Inbox(), peers=[link.local_address]) as vehicle:
+            vehicle.send(forger.encode(forger.mav.heartbeat_encode(2, 12, 0, 0, 4)))
+            await inbox.wait(1)
+            assert link.allowed_peers == frozenset()
+            vehicle.send(tx_codec.encode(tx_codec.mav.heartbeat_encode(2, 12, 0, 0, 4)))
+            await inbox.wait(2)
+            assert link.allowed_peers == {vehicle.local_address}
+        assert rx_codec.counters.bad_signature == 1 and rx_codec.counters.accepted == 1
+
+    asyncio.run(main())
+
+
+def test_bind_failure_is_link_error() -> None:
+    async def main() -> None:
+        async with UdpLink(on_datagram=lambda d, a: None) as a:
+            with pytest.raises(LinkError, match="cannot bind"):
+                async with UdpLink(on_datagram=lambda d, a: None, local=a.local_address):
+                    pass
+
+    asyncio.run(main())
