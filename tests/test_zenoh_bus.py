@@ -1,0 +1,371 @@
+"""ZenohBus and ZenohConfig against real zenoh sessions on 127.0.0.1.
+
+Ports: every listener uses port 0 and the admin space, so zenoh reports the port it bound
+(``local_endpoints`` / ``session_locators``). Synchronisation waits on events with timeouts:
+``wait_for_subscriber`` (a matching listener) before publishing, ``threading.Event`` on receipt.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+import zenoh
+
+from ftc_common.errors import ConfigError
+from gcs_service.alarm_log import AlarmLog
+from gcs_service.zenoh_bus import ZenohBus, ZenohBusError, ZenohConfig, session_locators
+
+TIMEOUT_S = 5.0
+GAINS = {"Kx": [[-1.0, 0.5, 0.0, 2.0], [0.1, -0.2, 0.3, 0.0]], "certificate": {"stable": True}}
+FAULT = {"event": "raise", "kind": "fault", "t_s": 12.5, "statistic": 31.2, "threshold": 20.0,
+         "channels": ["e_y0", "e_y2"]}
+
+
+class Inbox:
+    """Collects samples from a zenoh callback; ``wait(n)`` blocks until n have arrived."""
+
+    def __init__(self) -> None:
+        self.samples: list[tuple[str, str, Any]] = []
+        self._lock = threading.Lock()
+        self._cond = threading.Condition(self._lock)
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        with self._cond:
+            self.samples.append((str(sample.key_expr), str(sample.encoding),
+                                 json.loads(sample.payload.to_bytes())))
+            self._cond.notify_all()
+
+    def wait(self, n: int) -> list[tuple[str, str, Any]]:
+        with self._cond:
+            assert self._cond.wait_for(lambda: len(self.samples) >= n, TIMEOUT_S), self.samples
+            return list(self.samples)
+
+
+def gains_provider(vehicle: str) -> dict[str, Any] | None:
+    return GAINS if vehicle.startswith("uav") else None
+
+
+@pytest.fixture
+def bus(tmp_path: Path) -> Iterator[ZenohBus]:
+    with AlarmLog(tmp_path / "alarms.jsonl") as log, \
+            ZenohBus.open(ZenohConfig(adminspace=True, decimation=2), alarm_log=log,
+                          gains_provider=gains_provider, vehicles=["uav1"]) as b:
+        yield b
+
+
+@pytest.fixture
+def peer(bus: ZenohBus) -> Iterator[zenoh.Session]:
+    """A second session that connects to the bus and listens nowhere."""
+    cfg = ZenohConfig(listen=(), connect=tuple(bus.local_endpoints()))
+    with zenoh.open(cfg.to_zenoh_config()) as session:
+        yield session
+
+
+def replies(session: zenoh.Session, selector: str) -> list[Any]:
+    out = []
+    for reply in session.get(selector, timeout=TIMEOUT_S):
+        if reply.ok is not None:
+            out.append((str(reply.ok.key_expr), json.loads(reply.ok.payload.to_bytes())))
+        elif reply.err is not None:
+            out.append(("error", reply.err.payload.to_string()))
+    return out
+
+
+# -- configuration -------------------------------------------------------------------------------
+
+def test_defaults_listen_on_loopback_only_with_scouting_off() -> None:
+    generated = json.loads(str(ZenohConfig().to_zenoh_config()))
+    assert generated["mode"] == "peer"
+    assert generated["listen"]["endpoints"] == ["tcp/127.0.0.1:0"]
+    assert generated["connect"]["endpoints"] == []
+    assert generated["scouting"]["multicast"]["enabled"] is False
+    assert generated["scouting"]["gossip"]["enabled"] is False
+    assert generated["adminspace"]["enabled"] is False
+    assert generated["transport"]["auth"]["usrpwd"]["user"] is None
+
+
+@pytest.mark.parametrize("key, value", [
+    ("mode", "bogus"), ("listen", "tcp/127.0.0.1:0"), ("listen", [7447]), ("connect", ["tcp"]),
+    ("multicast_scouting", "no"), ("gossip", 1), ("key_prefix", "ftc/*"), ("key_prefix", ""),
+    ("decimation", 0), ("decimation", True), ("decimation", 2.5), ("tls_root_ca", "/nonexistent"),
+    ("acl_file", 3), ("user", ""), ("colour", "blue"),
+])
+def test_bad_value_names_source_and_key(key: str, value: Any) -> None:
+    with pytest.raises(ConfigError) as err:
+        ZenohConfig.from_mapping({key: value}, source="gcs.toml")
+    assert str(err.value).startswith(f"gcs.toml: key 'zenoh.{key}':")
+
+
+def test_inconsistent_settings_name_the_missing_key(tmp_path: Path) -> None:
+    pem = tmp_path / "cert.pem"
+    pem.write_text("-")
+    cases: list[tuple[dict[str, Any], str]] = [
+        ({"mode": "client"}, "connect"), ({"user": "gcs"}, "password_file"),
+        ({"tls_cert": str(pem)}, "tls_key"), ({"listen": ["tls/127.0.0.1:0"]}, "tls_cert")]
+    for table, key in cases:
+        with pytest.raises(ConfigError, match=f"^x.toml: key 'zenoh.{key}':"):
+            ZenohConfig.from_mapping(table, source="x.toml")
+
+
+def test_password_is_read_from_file_and_kept_out_of_the_dataclass(tmp_path: Path) -> None:
+    pw = tmp_path / "pw"
+    pw.write_text("s3cret\n")
+    pw.chmod(0o600)
+    cfg = ZenohConfig.from_mapping({"user": "gcs", "password_file": str(pw)}, source="x.toml")
+    assert "s3cret" not in repr(cfg)
+    # get_json returns JSON text, not an object.
+    usrpwd = json.loads(cfg.to_zenoh_config().get_json("transport/auth/usrpwd"))
+    assert (usrpwd["user"], usrpwd["password"]) == ("gcs", "s3cret")
+    pw.write_text("\n")
+    with pytest.raises(ConfigError, match="'zenoh.password_file': .* is empty"):
+        cfg.to_zenoh_config()
+
+
+def test_tls_and_acl_keys(tmp_path: Path) -> None:
+    files = {}
+    for name in ("ca", "cert", "key"):
+        files[name] = tmp_path / f"{name}.pem"
+        files[name].write_text("-")  # zenoh reads them only when a tls link is opened
+    acl = tmp_path / "acl.json5"
+    acl.write_text('{ enabled: true, default_permission: "deny", // comments are fine\n'
+                   '  rules: [], subjects: [], policies: [] }')
+    cfg = ZenohConfig(tls_root_ca=str(files["ca"]), tls_cert=str(files["cert"]),
+                      tls_key=str(files["key"]), mtls=True, acl_file=str(acl),
+                      listen=("tls/127.0.0.1:0",))
+    generated = json.loads(str(cfg.to_zenoh_config()))
+    tls = generated["transport"]["link"]["tls"]
+    assert tls["root_ca_certificate"] == str(files["ca"])
+    assert tls["listen_certificate"] == tls["connect_certificate"] == str(files["cert"])
+    assert tls["listen_private_key"] == tls["connect_private_key"] == str(files["key"])
+    assert tls["enable_mtls"] is True
+    assert generated["access_control"]["enabled"] is True
+    acl.write_text("{ enabled: true, nonsense: 1 }")
+    with pytest.raises(ConfigError, match="'zenoh.acl_file': rejected by zenoh"):
+        cfg.to_zenoh_config()
+
+
+# -- publication and queries on a peer-to-peer pair ----------------------------------------------
+
+def test_alarm_reaches_a_second_session_as_json_with_schema(bus: ZenohBus,
+                                                             peer: zenoh.Session) -> None:
+    inbox = Inbox()
+    with peer.declare_subscriber("ftc/*/alarm", inbox):
+        assert bus.wait_for_subscriber("uav1", "alarm", TIMEOUT_S)
+        sent = bus.publish_alarm("uav1", FAULT)
+        [(key, encoding, doc)] = inbox.wait(1)
+    assert (key, encoding) == ("ftc/uav1/alarm", "application/json")
+    assert doc == sent
+    assert doc["schema"] == "ftc.alarm/1" and doc["seq"] == 1 and doc["event"] == "raise"
+    assert doc["units"] == {"t_s": "s", "statistic": "1", "threshold": "1"}
+    assert doc["channels"] == ["e_y0", "e_y2"] and doc["vehicle"] == "uav1"
+
+
+def test_alarm_is_logged_before_it_is_sent(bus: ZenohBus) -> None:
+    log = bus._alarm_log
+    assert log is not None
+    sent = bus.publish_alarm("uav1", FAULT)  # nobody subscribes: the put is lost, not the alarm
+    assert list(log.replay()) == [sent]
+    with pytest.raises(ValueError, match="event must be"):
+        bus.publish_alarm("uav1", {**FAULT, "event": "maybe"})
+    with pytest.raises(ConfigError, match="vehicle name"):
+        bus.publish_alarm("service", FAULT)
+
+
+def test_streams_are_decimated_and_non_finite_becomes_null(bus: ZenohBus,
+                                                           peer: zenoh.Session) -> None:
+    inbox = Inbox()
+    with peer.declare_subscriber("ftc/uav1/*", inbox):
+        assert bus.wait_for_subscriber("uav1", "residual", TIMEOUT_S)
+        published = [bus.publish_u_add("uav1", 0.004 * k, [0.1 * k, float("nan")])
+                     for k in range(4)]
+        assert published == [True, False, True, False]  # decimation = 2
+        assert bus.publish_residual("uav1", 0.016, [0.01, -0.02, 0.03], statistic=4.5)
+        samples = inbox.wait(3)
+    docs = {(d["schema"], d["t_s"]): d for _, _, d in samples}
+    assert docs[("ftc.u_add/1", 0.008)]["values"] == [0.2, None]
+    assert docs[("ftc.u_add/1", 0.0)]["units"] == {"t_s": "s", "values": ["1", "1"]}
+    residual = docs[("ftc.residual/1", 0.016)]
+    assert residual["statistic"] == 4.5 and residual["channels"] == ["e_y0", "e_y1", "e_y2"]
+
+
+def test_gains_queryable_answers_concrete_and_wildcard(bus: ZenohBus,
+                                                       peer: zenoh.Session) -> None:
+    [(key, doc)] = replies(peer, "ftc/uav1/gains")
+    assert key == "ftc/uav1/gains"
+    assert doc["schema"] == "ftc.gains/1" and doc["vehicle"] == "uav1"
+    assert doc["Kx"] == GAINS["Kx"] and doc["units"] == {"t_s": "s"}
+    assert replies(peer, "ftc/uav7/gains")[0][1]["vehicle"] == "uav7"  # not yet published
+    bus.publish_u_add("uav2", 1.0, [0.0, 0.0])
+    assert sorted(k for k, _ in replies(peer, "ftc/*/gains")) == ["ftc/uav1/gains",
+                                                                 "ftc/uav2/gains"]
+    assert replies(peer, "ftc/ugv1/gains") == []  # the provider has none
+
+
+def test_history_queryable_returns_alarms_after_since_seq(bus: ZenohBus,
+                                                          peer: zenoh.Session) -> None:
+    for event in ("raise", "clear", "raise"):
+        bus.publish_alarm("uav1", {**FAULT, "event": event})
+    [(key, doc)] = replies(peer, "ftc/uav1/alarm/history?since_seq=1")
+    assert key == "ftc/uav1/alarm/history" and doc["schema"] == "ftc.alarm_history/1"
+    assert [(a["seq"], a["event"]) for a in doc["alarms"]] == [(2, "clear"), (3, "raise")]
+    assert len(replies(peer, "ftc/uav1/alarm/history")[0][1]["alarms"]) == 3
+    [(kind, message)] = replies(peer, "ftc/uav1/alarm/history?since_seq=abc")
+    assert kind == "error" and "since_seq" in message
+
+
+def test_without_a_log_history_comes_from_memory_and_numpy_gains_become_lists() -> None:
+    np = pytest.importorskip("numpy")
+    with ZenohBus.open(ZenohConfig(listen=()),
+                       gains_provider=lambda v: {"L": np.eye(2), "gamma": np.float64(10)}) as bus:
+        bus.publish_alarm("uav1", FAULT)
+        bus.publish_alarm("uav1", {**FAULT, "event": "clear"})
+        # The bus's own session reaches its queryables: no second session needed.
+        [(_, doc)] = replies(bus.session, "ftc/uav1/alarm/history?since_seq=1")
+        assert [a["event"] for a in doc["alarms"]] == ["clear"]
+        [(_, gains)] = replies(bus.session, "ftc/uav1/gains")
+        assert gains["L"] == [[1.0, 0.0], [0.0, 1.0]] and gains["gamma"] == 10.0
+
+
+def test_liveliness_token_is_visible_to_another_session(bus: ZenohBus,
+                                                         peer: zenoh.Session) -> None:
+    keys = [str(r.ok.key_expr) for r in peer.liveliness().get("ftc/service/*", timeout=TIMEOUT_S)
+            if r.ok is not None]
+    assert keys == ["ftc/service/gcs"]
+
+
+def test_status_carries_zenoh_block(bus: ZenohBus, peer: zenoh.Session) -> None:
+    inbox = Inbox()
+    with peer.declare_subscriber("ftc/uav1/status", inbox):
+        assert bus.wait_for_subscriber("uav1", "status", TIMEOUT_S)
+        bus.publish_status("uav1", {"t_s": 3.0, "link": "ok", "drops": {"stale": 2},
+                                    "units": {"age_s": "s"}, "age_s": 0.01})
+        [(_, _, doc)] = inbox.wait(1)
+    assert doc["schema"] == "ftc.status/1" and doc["link"] == "ok"
+    assert doc["zenoh"] == {"mode": "peer", "router_connected": False, "routers": 0, "peers": 1}
+    assert doc["units"] == {"t_s": "s", "age_s": "s"}
+    assert bus.router_connected() is False
+    with pytest.raises(ValueError, match="t_s"):
+        bus.publish_status("uav1", {"link": "ok"})
+
+
+def test_seq_continues_across_restarts_with_the_log(tmp_path: Path) -> None:
+    cfg = ZenohConfig(listen=())
+    with AlarmLog(tmp_path / "a.jsonl") as log, ZenohBus.open(cfg, alarm_log=log) as bus:
+        assert [bus.publish_alarm("uav1", FAULT)["seq"] for _ in range(2)] == [1, 2]
+    with AlarmLog(tmp_path / "a.jsonl") as log, ZenohBus.open(cfg, alarm_log=log) as bus:
+        assert bus.publish_alarm("uav1", FAULT)["seq"] == 3
+
+
+def test_port_zero_needs_the_admin_space_to_be_reported() -> None:
+    with ZenohBus.open(ZenohConfig()) as bus:
+        with pytest.raises(ConfigError, match="'zenoh.adminspace'"):
+            bus.local_endpoints()
+    with ZenohBus.open(ZenohConfig(adminspace=True)) as bus:
+        [endpoint] = bus.local_endpoints()
+        assert endpoint.startswith("tcp/127.0.0.1:") and not endpoint.endswith(":0")
+
+
+# -- router, client, user/password and ACL -------------------------------------------------------
+
+ACL = """{
+  enabled: true,
+  default_permission: "deny",
+  rules: [
+    { id: "service", permission: "allow", flows: ["ingress", "egress"], key_exprs: ["ftc/**"],
+      messages: ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
+                 "liveliness_token", "liveliness_query", "declare_liveliness_subscriber"] },
+    { id: "read", permission: "allow", flows: ["ingress", "egress"], key_exprs: ["ftc/**"],
+      messages: ["declare_subscriber", "query", "liveliness_query",
+                 "declare_liveliness_subscriber"] },
+    { id: "deliver", permission: "allow", flows: ["egress"], key_exprs: ["ftc/**"],
+      messages: ["put", "reply", "liveliness_token", "declare_queryable"] },
+  ],
+  subjects: [ { id: "gcs", usernames: ["gcs"] }, { id: "viewer", usernames: ["viewer"] } ],
+  policies: [ { rules: ["service"], subjects: ["gcs"] },
+              { rules: ["read", "deliver"], subjects: ["viewer"] } ],
+}"""
+
+
+class Router:
+    """A zenoh-python session in router mode with a password dictionary and the ACL above."""
+
+    def __init__(self, tmp: Path) -> None:
+        (tmp / "users").write_text("gcs:gcs-pw\nviewer:viewer-pw\n")
+        (tmp / "acl.json5").write_text(ACL)
+        self.tmp = tmp
+        cfg = ZenohConfig(mode="router", adminspace=True, auth_dictionary_file=str(tmp / "users"),
+                          acl_file=str(tmp / "acl.json5"))
+        self.session = zenoh.open(cfg.to_zenoh_config())
+        self.endpoints = tuple(session_locators(self.session, "router"))
+
+    def client(self, user: str, password: str, **kw: Any) -> ZenohConfig:
+        pw = self.tmp / f"{user}-{password}.pw"
+        pw.write_text(password)
+        pw.chmod(0o600)
+        return ZenohConfig(mode="client", listen=(), connect=self.endpoints, user=user,
+                           password_file=str(pw), **kw)
+
+
+@pytest.fixture(scope="module")
+def router(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Router]:
+    r = Router(tmp_path_factory.mktemp("router"))
+    with r.session:
+        yield r
+
+
+def test_client_with_the_right_password_publishes_through_the_router(router: Router) -> None:
+    inbox = Inbox()
+    with ZenohBus.open(router.client("gcs", "gcs-pw"), gains_provider=gains_provider) as bus, \
+            zenoh.open(router.client("viewer", "viewer-pw").to_zenoh_config()) as viewer, \
+            viewer.declare_subscriber("ftc/*/alarm", inbox):
+        assert bus.router_connected()
+        assert bus.wait_for_subscriber("uav1", "alarm", TIMEOUT_S)
+        sent = bus.publish_alarm("uav1", FAULT)
+        [(_, encoding, doc)] = inbox.wait(1)
+        assert doc == sent and encoding == "application/json"
+        assert bus.publish_status("uav1", {"t_s": 1.0})["zenoh"]["router_connected"] is True
+
+
+def test_wrong_or_missing_password_is_refused(router: Router) -> None:
+    with pytest.raises(ZenohBusError, match="cannot open zenoh session"):
+        ZenohBus.open(router.client("gcs", "wrong-pw"))
+    anonymous = ZenohConfig(mode="client", listen=(), connect=router.endpoints)
+    with pytest.raises(ZenohBusError):
+        ZenohBus.open(anonymous)
+
+
+def test_forged_alarm_from_an_unauthorised_user_is_dropped(router: Router) -> None:
+    inbox = Inbox()
+    with ZenohBus.open(router.client("gcs", "gcs-pw"), gains_provider=gains_provider) as bus, \
+            zenoh.open(router.client("viewer", "viewer-pw").to_zenoh_config()) as viewer, \
+            zenoh.open(router.client("viewer", "viewer-pw").to_zenoh_config()) as forger, \
+            viewer.declare_subscriber("ftc/*/alarm", inbox):
+        assert bus.wait_for_subscriber("uav1", "alarm", TIMEOUT_S)
+        forger.put("ftc/uav1/alarm", json.dumps({**FAULT, "schema": "ftc.alarm/1", "seq": 99}))
+        # The router handles the forger's messages in order: once this query has been answered,
+        # the put before it was either forwarded to the viewer or dropped.
+        assert replies(forger, "ftc/uav1/gains")[0][0] == "ftc/uav1/gains"
+        sent = bus.publish_alarm("uav1", FAULT)
+        [(_, _, first)] = inbox.wait(1)
+        assert first == sent
+
+
+def test_router_loss_is_seen_and_alarms_stay_in_the_log(tmp_path: Path) -> None:
+    router = Router(tmp_path)
+    lost = threading.Event()
+    with AlarmLog(tmp_path / "alarms.jsonl") as log, \
+            ZenohBus.open(router.client("gcs", "gcs-pw"), alarm_log=log) as bus:
+        listener = bus.session.info.declare_transport_events_listener(
+            lambda ev: lost.set() if ev.kind == zenoh.SampleKind.DELETE else None)
+        assert bus.router_connected()
+        router.session.close()
+        assert lost.wait(TIMEOUT_S)
+        assert not bus.router_connected()
+        sent = bus.publish_alarm("uav1", FAULT)  # put() raises nothing; the log keeps it
+        assert list(log.replay()) == [sent]
+        listener.undeclare()
