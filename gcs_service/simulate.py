@@ -1,0 +1,157 @@
+"""Offline simulation: the vehicle's dynamics and the service's core wired together without sockets.
+
+Invariants
+----------
+* The same step functions as the live processes: ``VehicleDynamics.advance`` and
+  ``FtcCore.step``, plus the vehicle's amplitude and slew limits on u_add.
+* Batch mode runs N scenarios at once through the same code with state arrays of shape (N, .).
+  A scenario gives the same numbers alone or inside a batch (its noise comes from its own
+  seeded generator, drawn in the same chunks).
+* No I/O: results come back as arrays.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ftc_common.config import DetectorSettings, FtcSettings, Plant, Rates, Scenario
+from ftc_common.faults import FaultSchedule, disturbance
+from ftc_common.gains import GainSet
+from ftc_common.model import reference
+from sim_vehicle.dynamics import VehicleDynamics
+from sim_vehicle.safety import limit_step
+
+from .detector import ResidualDetector
+from .ftc import FtcCore
+
+FloatArray = NDArray[np.float64]
+
+#: Time steps evaluated at once for faults, disturbance and noise.
+CHUNK = 512
+
+
+@dataclass(frozen=True, slots=True)
+class SimResult:
+    """Traces of N scenarios over T samples (time axis first)."""
+
+    t_s: FloatArray          # (T,)
+    r: FloatArray            # (N, p)
+    y: FloatArray            # (T, N, p) measured outputs
+    u_add: FloatArray        # (T, N, m) correction applied over the interval after each sample
+    u_mean: FloatArray       # (T, N, m) mean applied input reported with each sample
+    e_y: FloatArray          # (T, N, p) residual
+    statistic: FloatArray    # (T, N) detector statistic
+    alarm: NDArray[np.bool_]  # (T, N) detector state after each sample
+    f: FloatArray            # (T, N, m) actuator fault at the sample times
+    f3: FloatArray           # (T, N) parameter fault at the sample times
+
+    @property
+    def error(self) -> FloatArray:
+        """Tracking error e = r - y, (T, N, p)."""
+        return self.r[None] - self.y
+
+
+def rms_error(res: SimResult, t0_s: float, t1_s: float) -> FloatArray:
+    """RMS of e = r - y over the samples in [t0, t1] and the outputs, per scenario (N,)."""
+    sel = (res.t_s >= t0_s) & (res.t_s <= t1_s)
+    e = res.error[sel]
+    return np.sqrt(np.mean(e**2, axis=(0, 2)))
+
+
+def simulate(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequence[Scenario],
+             ftc: FtcSettings, *, gamma: float | FloatArray | None = None, enabled: bool = True,
+             detector: DetectorSettings | None = None, disturbance_phase: FloatArray | None = None,
+             ) -> SimResult:
+    """Run N scenarios of equal duration through the closed loop, in lockstep.
+
+    Parameters
+    ----------
+    gamma : Gamma of (39); default ``ftc.gamma`` (per input).
+    enabled : False runs the observer and detector but applies no correction ("no FTC").
+    detector : settings of the residual detector; None skips it (statistic stays 0).
+    disturbance_phase : (N, k) extra phase of each disturbance term per scenario.
+    """
+    N = len(scenarios)
+    dt = rates.dt_s
+    durations = {s.duration_s for s in scenarios}
+    if len(durations) != 1:
+        raise ValueError("batch scenarios must share one duration")
+    T = int(round(durations.pop() / dt)) + 1
+    n, m, p = plant.n, plant.m, plant.p
+    t = np.arange(T) * dt
+    r = np.stack([reference(plant, s.u_ref) for s in scenarios])
+    x0 = np.stack([s.x0 for s in scenarios])
+    veh = VehicleDynamics(plant, gains.Kx, gains.Kr, r, rates, gains.autopilot, x0)
+    core = FtcCore(plant, gains, ftc.gamma if gamma is None else gamma, dt, ftc.u_add_limit,
+                   enabled=enabled, batch=N)
+    det = None
+    if detector is not None:
+        sig = detector.sigma_inv if detector.sigma_inv is not None else np.eye(p)
+        det = ResidualDetector(sig, int(round(detector.window_s / dt)), detector.threshold,
+                               clear_ratio=detector.clear_ratio,
+                               raise_hold=max(1, int(round(detector.raise_hold_s / dt))),
+                               clear_hold=max(1, int(round(detector.clear_hold_s / dt))),
+                               batch=N)
+    schedule = FaultSchedule([s.faults for s in scenarios], m)
+    dist_terms = scenarios[0].disturbance
+    if any(s.disturbance != dist_terms for s in scenarios):
+        raise ValueError("batch scenarios must share one disturbance model "
+                         "(vary it with disturbance_phase)")
+    rngs = [np.random.default_rng(s.seed) for s in scenarios]
+    noise_std = np.stack([s.sensor_noise_std for s in scenarios])     # (N, p)
+    noisy = bool(np.any(noise_std > 0))
+    limit = ftc.u_add_limit
+    max_step = ftc.u_add_rate_limit_per_s * dt
+
+    out_y = np.empty((T, N, p))
+    out_u = np.zeros((T, N, m))
+    out_um = np.empty((T, N, m))
+    out_e = np.empty((T, N, p))
+    out_s = np.zeros((T, N))
+    out_a = np.zeros((T, N), dtype=bool)
+    f_s, f3_s = schedule.evaluate(t)
+
+    n_sub = veh.n_sub
+    d = plant.D.shape[1]
+    applied = np.zeros((N, m))
+    for c0 in range(0, T, CHUNK):
+        c1 = min(T, c0 + CHUNK)
+        # Faults and disturbance of the intervals ending at samples c0..c1-1 (interval k runs
+        # from t[k-1] to t[k]); interval 0 does not exist and is never used.
+        ks = np.arange(c0, c1)
+        starts = (ks - 1) * dt
+        sub_t = starts[:, None] + (np.arange(n_sub) + 0.5) * (dt / n_sub)      # (C, n_sub)
+        f_sub, _ = schedule.evaluate(sub_t.ravel())                            # (C*n_sub, N, m)
+        w_sub = disturbance(dist_terms, sub_t.ravel(), disturbance_phase)  # (M,) or (M, N)
+        w_sub = np.broadcast_to(w_sub.reshape(sub_t.size, -1, 1), (sub_t.size, N, d))
+        fw = np.concatenate([f_sub.reshape(c1 - c0, n_sub, N, m),
+                             w_sub.reshape(c1 - c0, n_sub, N, d)], axis=3)
+        fw = np.ascontiguousarray(fw.transpose(0, 2, 1, 3).reshape(c1 - c0, N, n_sub * (m + d)))
+        _, f3_mid = schedule.evaluate(starts + 0.5 * dt)                       # (C, N)
+        if noisy:
+            noise = np.stack([g.standard_normal((c1 - c0, p)) for g in rngs], axis=1) * noise_std
+        for i, k in enumerate(ks):
+            if k > 0:
+                applied = limit_step(applied, core.u_add, limit, max_step)
+                out_u[k - 1] = applied
+                veh.advance(applied, fw[i], f3_mid[i])
+            y = veh.output()
+            if noisy:
+                y = y + noise[i]
+            out_y[k] = y
+            out_um[k] = veh.u_mean
+            if k == 0:
+                core.reset(0.0, y)
+            else:
+                core.step(k * dt, y, veh.u_mean)
+            out_e[k] = core.e_y
+            if det is not None:
+                out_s[k] = det.step(core.e_y)
+                out_a[k] = det.alarm
+    out_u[T - 1] = limit_step(applied, core.u_add, limit, max_step)
+    return SimResult(t_s=t, r=r, y=out_y, u_add=out_u, u_mean=out_um, e_y=out_e, statistic=out_s,
+                     alarm=out_a, f=f_s, f3=f3_s)
