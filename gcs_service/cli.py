@@ -12,7 +12,7 @@ import json
 import logging
 import sys
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Sequence
 
 from ftc_common.errors import FtcError
 
@@ -147,32 +147,38 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--write", action="store_true", help="store the result in the gain file")
     p.set_defaults(func=_cmd_calibrate)
 
-    for name, module in (("run", "service"), ("demo", "demo"), ("monitor", "monitor"),
-                         ("campaign", "campaign")):
-        _register_optional(sub, name, module)
+    from . import demo, service
+
+    p = sub.add_parser("run", help="run the service: MAVLink telemetry in, corrections out, "
+                                   "alarms on Zenoh")
+    service.add_arguments(p)
+    p.set_defaults(func=service.command)
+
+    p = sub.add_parser("demo", help="the paper scenario live: vehicle and service processes, "
+                                    "MAVLink and Zenoh")
+    demo.add_arguments(p)
+    p.set_defaults(func=demo.command)
+
+    p = sub.add_parser("monitor", add_help=False,
+                       help="live view of alarms, status and u_add on Zenoh (--help for options)")
+    p.add_argument("rest", nargs=argparse.REMAINDER)
+    p.set_defaults(func=_cmd_monitor)
     return parser
 
 
-def _register_optional(sub: argparse._SubParsersAction, name: str, module: str) -> None:  # type: ignore[type-arg]
-    """Subcommands whose modules add their own arguments (``add_arguments`` and ``command``)."""
-    import importlib
+def _cmd_monitor(args: argparse.Namespace) -> int:
+    from .monitor import main_monitor
 
-    try:
-        mod = importlib.import_module(f"gcs_service.{module}")
-    except ModuleNotFoundError as exc:
-        if exc.name != f"gcs_service.{module}":
-            raise
-        return
-    add: Callable[[argparse.ArgumentParser], None] | None = getattr(mod, "add_arguments", None)
-    cmd = getattr(mod, "command", None)
-    if add is None or cmd is None:
-        return
-    p = sub.add_parser(name, help=(mod.__doc__ or name).strip().splitlines()[0])
-    add(p)
-    p.set_defaults(func=cmd)
+    return main_monitor(args.rest)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["monitor"]:
+        # The monitor owns its whole argument list (argparse would claim its --help).
+        from .monitor import main_monitor
+
+        return main_monitor(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING - 10 * min(args.verbose, 2),

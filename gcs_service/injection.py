@@ -1,0 +1,61 @@
+"""How a scenario's faults are put on a vehicle over MAVLink (docs/mavlink.md).
+
+Each actuator has one fault profile (parameters FLT1_* for delta_c, FLT2_* for delta_l) and
+the plant has one parameter-fault profile (FLT3_*). A profile is written with PARAM_SET and
+armed with MAV_CMD_INJECT_FAILURE; its START/STOP parameters put the onset and the end on
+exact sample times of the vehicle's clock, so a lockstep run is deterministic.
+
+Invariant: pure mapping, no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+from ftc_common.config import FaultSpec
+from ftc_common.errors import ConfigError
+
+PROFILE_TYPE = {"bias": 1, "step": 1, "sinusoid": 2, "ramp": 3, "intermittent": 4}
+
+
+@dataclass(frozen=True, slots=True)
+class Injection:
+    params: tuple[tuple[str, float], ...]
+    command: tuple[float, float, float]
+    """MAV_CMD_INJECT_FAILURE (unit, type, instance)."""
+
+
+def injection_for(spec: FaultSpec) -> Injection:
+    stop = -1.0 if math.isinf(spec.t1_s) else spec.t1_s
+    if spec.kind == "parameter":
+        return Injection(
+            params=(("FLT3_GAIN", spec.offset), ("FLT3_START", spec.t0_s), ("FLT3_STOP", stop)),
+            command=(mavlink2.FAILURE_UNIT_SYSTEM_MOTOR, mavlink2.FAILURE_TYPE_WRONG, 1))
+    slot = spec.actuator + 1
+    ftype = (mavlink2.FAILURE_TYPE_INTERMITTENT if spec.kind == "intermittent"
+             else mavlink2.FAILURE_TYPE_WRONG)
+    p = f"FLT{slot}_"
+    return Injection(
+        params=((p + "TYPE", PROFILE_TYPE[spec.kind]), (p + "OFFSET", spec.offset),
+                (p + "AMP", spec.amplitude), (p + "OMEGA", spec.omega_rad_s),
+                (p + "RAMP_S", spec.ramp_s), (p + "PERIOD_S", spec.period_s),
+                (p + "DUTY", spec.duty), (p + "START", spec.t0_s), (p + "STOP", stop)),
+        command=(mavlink2.FAILURE_UNIT_SYSTEM_SERVO, ftype, slot))
+
+
+def injections_for(faults: Sequence[FaultSpec]) -> list[Injection]:
+    """One injection per fault; at most one fault per profile slot."""
+    used: dict[int, str] = {}
+    out = []
+    for f in faults:
+        slot = 3 if f.kind == "parameter" else f.actuator + 1
+        if slot in used:
+            raise ConfigError(f"fault '{f.name}': profile FLT{slot} is already used by "
+                              f"'{used[slot]}' (one fault per actuator and one parameter fault)")
+        used[slot] = f.name
+        out.append(injection_for(f))
+    return out

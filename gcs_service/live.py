@@ -1,0 +1,224 @@
+"""Run one scenario through the live loop: a vehicle process and a service process in lockstep.
+
+This is the scenario runner shared by ``demo`` and ``campaign``. It depends on nothing but
+the two console programs, UDP on 127.0.0.1 with ports the OS picks, and Zenoh, so it can be
+handed to any process pool or distributed engine as ``run_live(LiveSpec) -> LiveResult``.
+
+Steps: start ``sim-vehicle --lockstep --hold`` and ``gcs-service run`` (each prints one JSON
+line with its ports), subscribe to the service's alarms on Zenoh, write the fault profiles
+with PARAM_SET (echo checked) and arm them with MAV_CMD_INJECT_FAILURE (ACK checked), set
+SIM_RUN = 1, wait for the vehicle to finish, stop the service, and read the vehicle's .tlog.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ftc_common.config import Scenario
+from ftc_common.tlog import read_tlog
+
+from .injection import injections_for
+from .mavclient import InjectionError, MavClient
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class LiveSpec:
+    """Everything one live run needs; picklable."""
+
+    config: str
+    gains: str
+    scenario: Scenario
+    out_dir: str
+    gamma: float | None = None
+    """None: monitor only (no FTC)."""
+    timeout_s: float = 600.0
+    sensor_noise: tuple[float, float, float] | None = None
+
+
+@dataclass
+class LiveResult:
+    t_s: FloatArray
+    y: FloatArray
+    u_add: FloatArray
+    u_mean: FloatArray
+    alarms: list[dict[str, Any]]
+    wall_s: float
+    samples: int
+    error: str | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+async def _start(cmd: list[str], log_path: Path, timeout_s: float) -> tuple[asyncio.subprocess.Process, dict[str, Any]]:
+    err = open(log_path, "wb")  # noqa: SIM115 - closed when the process ends
+    proc = await asyncio.create_subprocess_exec(*cmd, stdout=asyncio.subprocess.PIPE, stderr=err,
+                                                env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    err.close()
+    assert proc.stdout is not None
+    try:
+        line = await asyncio.wait_for(proc.stdout.readline(), timeout_s)
+    except TimeoutError:
+        proc.kill()
+        raise InjectionError(f"{cmd[2]} did not report its port within {timeout_s:g} s "
+                             f"(see {log_path})") from None
+    if not line:
+        await proc.wait()
+        tail = log_path.read_text(errors="replace").strip().splitlines()[-1:] or ["no output"]
+        raise InjectionError(f"{cmd[2]} exited with {proc.returncode}: {tail[0]}")
+    return proc, json.loads(line)
+
+
+async def _stop(proc: asyncio.subprocess.Process, timeout_s: float = 10.0) -> int:
+    if proc.returncode is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            await asyncio.wait_for(proc.wait(), timeout_s)
+        except TimeoutError:
+            proc.kill()
+            await proc.wait()
+    return proc.returncode or 0
+
+
+def read_vehicle_tlog(path: Path, sysid: int = 1) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Samples sent by the vehicle: t (s), y (T, 3), u_mean (T, 2), u_add applied (T, 2)."""
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    mav = mavlink2.MAVLink(None)
+    mav.robust_parsing = True
+    att: dict[int, float] = {}
+    pos: dict[int, tuple[float, float]] = {}
+    rows = []
+    for _t, frame in read_tlog(path):
+        for msg in mav.parse_buffer(frame) or []:
+            if msg.get_srcSystem() != sysid:
+                continue
+            name = msg.get_type()
+            if name == "ATTITUDE":
+                att[msg.time_boot_ms] = msg.pitch
+            elif name == "LOCAL_POSITION_NED":
+                pos[msg.time_boot_ms] = (msg.vx, msg.vz)
+            elif name == "ACTUATOR_CONTROL_TARGET":
+                ms = msg.time_usec // 1000
+                if ms in att and ms in pos:
+                    c = msg.controls
+                    rows.append((msg.time_usec * 1e-6, pos[ms][0], pos[ms][1], att.pop(ms),
+                                 c[0], c[1], c[2], c[3]))
+                    pos.pop(ms)
+    if not rows:
+        return np.zeros(0), np.zeros((0, 3)), np.zeros((0, 2)), np.zeros((0, 2))
+    a = np.array(sorted(rows))
+    return a[:, 0], a[:, 1:4], a[:, 4:6], a[:, 6:8]
+
+
+async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | None = None
+                         ) -> LiveResult:
+    out = Path(spec.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.monotonic()
+    py = sys.executable
+    veh_cmd = [py, "-m", "sim_vehicle.cli", "--config", spec.config, "--gains", spec.gains,
+               "--listen", "udpin://127.0.0.1:0", "--lockstep", "--hold", "--exit-at-end",
+               "--tlog", str(out / "vehicle.tlog")]
+    vehicle, vinfo = await _start(veh_cmd, out / "vehicle.log", 30.0)
+    service = None
+    alarms: list[dict[str, Any]] = []
+    try:
+        svc_cmd = [py, "-m", "gcs_service.cli", "run", "--config", spec.config,
+                   "--gains", spec.gains, "--listen", "udpin://127.0.0.1:0",
+                   "--vehicle", f"udpout://127.0.0.1:{vinfo['port']}",
+                   "--zenoh-listen", "tcp/127.0.0.1:0",
+                   "--alarm-log", str(out / "alarms_service.jsonl"),
+                   "--tlog", str(out / "service.tlog")]
+        svc_cmd += ["--no-ftc"] if spec.gamma is None else ["--gamma", f"{spec.gamma:g}"]
+        service, sinfo = await _start(svc_cmd, out / "service.log", 60.0)
+        sub = _subscribe_alarms(sinfo.get("zenoh", []), alarms, out / "alarms.jsonl")
+        try:
+            last_t = [0.0]
+
+            def on_frame(frame: Any) -> None:
+                if frame.name == "ACTUATOR_CONTROL_TARGET":
+                    last_t[0] = frame.msg.time_usec * 1e-6
+                    if progress is not None:
+                        progress(last_t[0])
+
+            async with MavClient(("127.0.0.1", int(vinfo["port"])), on_frame=on_frame) as cli:
+                await cli.connect()
+                await cli.set_param("SIM_DURATION", spec.scenario.duration_s)
+                if spec.sensor_noise is not None:
+                    for name, v in zip(("SIM_NOISE_VH", "SIM_NOISE_VV", "SIM_NOISE_TH"),
+                                       spec.sensor_noise):
+                        await cli.set_param(name, v)
+                from pymavlink.dialects.v20 import common as mavlink2
+                for inj in injections_for(spec.scenario.faults):
+                    for name, value in inj.params:
+                        await cli.set_param(name, float(value))
+                    await cli.command_long(mavlink2.MAV_CMD_INJECT_FAILURE, *inj.command)
+                await cli.set_param("SIM_RUN", 1.0)
+                try:
+                    await asyncio.wait_for(vehicle.wait(), spec.timeout_s)
+                except TimeoutError:
+                    raise InjectionError(f"vehicle did not finish within {spec.timeout_s:g} s "
+                                         f"(reached t = {last_t[0]:.2f} s)") from None
+        finally:
+            if sub is not None:
+                sub.close()
+    finally:
+        if service is not None:
+            await _stop(service)
+        await _stop(vehicle)
+    t, y, u_mean, u_applied = read_vehicle_tlog(out / "vehicle.tlog")
+    # u_add applied over (t_k, t_k+1] is reported with sample k+1.
+    u_add = np.vstack([u_applied[1:], u_applied[-1:]]) if len(t) else u_applied
+    return LiveResult(t_s=t, y=y, u_add=u_add, u_mean=u_mean, alarms=alarms,
+                      wall_s=time.monotonic() - t_start, samples=len(t))
+
+
+class _AlarmSubscription:
+    """A plain Zenoh subscriber on the service's alarms, appending each to a JSONL file."""
+
+    def __init__(self, endpoints: list[str], sink: list[dict[str, Any]], path: Path) -> None:
+        import zenoh
+
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"peer"')
+        conf.insert_json5("listen/endpoints", "[]")
+        conf.insert_json5("connect/endpoints", json.dumps(endpoints))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        self._fh = open(path, "a", buffering=1)  # noqa: SIM115 - closed in close()
+        self._sink = sink
+        self.session = zenoh.open(conf)
+        self.sub = self.session.declare_subscriber("ftc/*/alarm", self._on_sample)
+
+    def _on_sample(self, sample: Any) -> None:
+        doc = json.loads(sample.payload.to_string())
+        self._sink.append(doc)
+        self._fh.write(json.dumps(doc) + "\n")
+        self._fh.flush()
+        os.fsync(self._fh.fileno())
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        self.session.close()
+        self._fh.close()
+
+
+def _subscribe_alarms(endpoints: list[str], sink: list[dict[str, Any]], path: Path
+                      ) -> _AlarmSubscription | None:
+    return _AlarmSubscription(endpoints, sink, path) if endpoints else None
+
+
+def run_live(spec: LiveSpec) -> LiveResult:
+    """Blocking entry point (one event loop per call), suitable for a process pool."""
+    return asyncio.run(run_live_async(spec))

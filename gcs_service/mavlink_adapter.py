@@ -1,0 +1,90 @@
+"""The service's MAVLink boundary: frames in, TelemetrySample out; Correction in, bytes out.
+
+Invariants
+----------
+* No pymavlink message travels past this module.
+* A sample is complete only when ATTITUDE, LOCAL_POSITION_NED and ACTUATOR_CONTROL_TARGET of
+  the same vehicle and the same time have arrived (ATTITUDE/LOCAL_POSITION_NED time_boot_ms
+  equals ACTUATOR_CONTROL_TARGET time_usec // 1000). Incomplete samples are bounded in number.
+* Frames with non-finite fields are dropped and counted here.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
+from ftc_common.mavlink_codec import Frame, MavCodec, all_finite
+
+from .channel import Correction, TelemetrySample
+
+GCS_SYSID = 255
+GCS_COMPID = mavlink2.MAV_COMP_ID_MISSIONPLANNER
+VEHICLE_COMPID = mavlink2.MAV_COMP_ID_AUTOPILOT1
+
+_PARTS = ("ATTITUDE", "LOCAL_POSITION_NED", "ACTUATOR_CONTROL_TARGET")
+
+
+@dataclass
+class AssemblerCounters:
+    non_finite: int = 0
+    incomplete_dropped: int = 0
+    samples: int = 0
+
+
+@dataclass
+class SampleAssembler:
+    """Groups the three telemetry messages of one sample."""
+
+    max_pending: int = 16
+    counters: AssemblerCounters = field(default_factory=AssemblerCounters)
+    _pending: "OrderedDict[tuple[int, int], dict[str, Any]]" = field(default_factory=OrderedDict)
+
+    def feed(self, frame: Frame) -> TelemetrySample | None:
+        if frame.name not in _PARTS:
+            return None
+        msg = frame.msg
+        if not all_finite(msg):
+            self.counters.non_finite += 1
+            return None
+        if frame.name == "ACTUATOR_CONTROL_TARGET":
+            t_ms = int(msg.time_usec) // 1000
+        else:
+            t_ms = int(msg.time_boot_ms)
+        key = (frame.sys_id, t_ms)
+        parts = self._pending.get(key)
+        if parts is None:
+            parts = self._pending[key] = {}
+            while len(self._pending) > self.max_pending:
+                self._pending.popitem(last=False)
+                self.counters.incomplete_dropped += 1
+        parts[frame.name] = msg
+        if len(parts) < len(_PARTS):
+            return None
+        del self._pending[key]
+        att, pos, act = (parts[k] for k in _PARTS)
+        self.counters.samples += 1
+        c = act.controls
+        return TelemetrySample(
+            sys_id=frame.sys_id, t_us=int(act.time_usec),
+            y=np.array([pos.vx, pos.vz, att.pitch], dtype=float),
+            u_mean=np.array([c[0], c[1]], dtype=float),
+            u_add_applied=np.array([c[2], c[3]], dtype=float))
+
+
+def encode_correction(codec: MavCodec, corr: Correction) -> bytes:
+    """SET_ACTUATOR_CONTROL_TARGET: time_usec echoes the sample, controls[0:2] = u_add."""
+    controls = list(corr.u_add) + [0.0] * (8 - len(corr.u_add))
+    msg = codec.mav.set_actuator_control_target_encode(corr.t_us, 0, corr.sys_id,
+                                                       VEHICLE_COMPID, controls)
+    return codec.encode(msg)
+
+
+def encode_heartbeat(codec: MavCodec) -> bytes:
+    msg = codec.mav.heartbeat_encode(mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0,
+                                     mavlink2.MAV_STATE_ACTIVE)
+    return codec.encode(msg)
