@@ -150,8 +150,6 @@ class VehicleChannel:
             self.counters.rejected["out_of_order"] += 1
             return None
         try:
-            if not (np.all(np.isfinite(sample.y)) and np.all(np.isfinite(sample.u_mean))):
-                raise LinkError("non-finite sample")
             gap = 0 if self._last_t_us is None else \
                 int(round((sample.t_us - self._last_t_us) * 1e-6 / self.dt_s))
             if self._last_t_us is None or not self.link_up or gap > self.max_gap:
@@ -192,7 +190,7 @@ class VehicleChannel:
             self.fault_alarm = False
             events.append(AlarmEvent("clear", "fault", t_s, stat, self.threshold))
         u = self.core.u_add[0]
-        corr = Correction(self.sys_id, sample.t_us, tuple(float(v) for v in u))
+        corr = Correction(self.sys_id, sample.t_us, tuple(u.tolist()))
         self.counters.corrections += 1
         return StepOutcome(corr, tuple(events), t_s, u, e_y, stat)
 

@@ -73,13 +73,19 @@ class ResidualDetector:
 
     def step(self, e_y: FloatArray) -> FloatArray:
         """Add one residual per detector (N, p); update ``statistic``, ``alarm``, ``raised``, ``cleared``."""
-        np.matmul(e_y, self.sigma_inv, out=self._tmp)
-        self._tmp *= e_y
-        self._tmp.sum(axis=1, out=self._q)
         slot = self._k % self.window
-        self._sum -= self._ring[slot]
-        self._sum += self._q
-        self._ring[slot] = self._q
+        if self.N == 1:
+            e = e_y[0]
+            q = float(e @ (self.sigma_inv @ e))
+            self._sum[0] += q - self._ring[slot, 0]
+            self._ring[slot, 0] = q
+        else:
+            np.matmul(e_y, self.sigma_inv, out=self._tmp)
+            self._tmp *= e_y
+            self._tmp.sum(axis=1, out=self._q)
+            self._sum -= self._ring[slot]
+            self._sum += self._q
+            self._ring[slot] = self._q
         self._k += 1
         if slot == self.window - 1:
             # Re-sum once per window so that rounding in the running sum cannot drift.
@@ -88,6 +94,16 @@ class ResidualDetector:
         if self.threshold <= 0.0:
             self.raised[:] = False
             self.cleared[:] = False
+            return self.statistic
+        if self.N == 1:
+            # Scalar fast path for the live service: same rules, no temporaries.
+            stat = float(self.statistic[0])
+            self._above[0] = self._above[0] + 1 if stat > self.threshold else 0
+            self._below[0] = self._below[0] + 1 if stat < self.clear_level else 0
+            alarm = bool(self.alarm[0])
+            self.raised[0] = (not alarm) and self._above[0] >= self.raise_hold
+            self.cleared[0] = alarm and self._below[0] >= self.clear_hold
+            self.alarm[0] = alarm ^ (self.raised[0] or self.cleared[0])
             return self.statistic
         hi = self.statistic > self.threshold
         lo = self.statistic < self.clear_level

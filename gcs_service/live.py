@@ -91,6 +91,12 @@ async def _stop(proc: asyncio.subprocess.Process, timeout_s: float = 10.0) -> in
     return proc.returncode or 0
 
 
+def cfg_rate_hz(config: str) -> float:
+    from ftc_common.config import load_vehicle_config
+
+    return load_vehicle_config(config).rates.telemetry_rate_hz
+
+
 def read_vehicle_tlog(path: Path, sysid: int = 1) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
     """Samples sent by the vehicle: t (s), y (T, 3), u_mean (T, 2), u_add applied (T, 2)."""
     from pymavlink.dialects.v20 import common as mavlink2
@@ -126,6 +132,9 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
                          ) -> LiveResult:
     out = Path(spec.out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    for stale in ("vehicle.tlog", "service.tlog", "alarms.jsonl", "alarms_service.jsonl"):
+        # A run directory holds one run: recordings of an earlier attempt are replaced.
+        (out / stale).unlink(missing_ok=True)
     t_start = time.monotonic()
     py = sys.executable
     veh_cmd = [py, "-m", "sim_vehicle.cli", "--config", spec.config, "--gains", spec.gains,
@@ -145,15 +154,7 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
         service, sinfo = await _start(svc_cmd, out / "service.log", 60.0)
         sub = _subscribe_alarms(sinfo.get("zenoh", []), alarms, out / "alarms.jsonl")
         try:
-            last_t = [0.0]
-
-            def on_frame(frame: Any) -> None:
-                if frame.name == "ACTUATOR_CONTROL_TARGET":
-                    last_t[0] = frame.msg.time_usec * 1e-6
-                    if progress is not None:
-                        progress(last_t[0])
-
-            async with MavClient(("127.0.0.1", int(vinfo["port"])), on_frame=on_frame) as cli:
+            async with MavClient(("127.0.0.1", int(vinfo["port"]))) as cli:
                 await cli.connect()
                 await cli.set_param("SIM_DURATION", spec.scenario.duration_s)
                 if spec.sensor_noise is not None:
@@ -166,11 +167,23 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
                         await cli.set_param(name, float(value))
                     await cli.command_long(mavlink2.MAV_CMD_INJECT_FAILURE, *inj.command)
                 await cli.set_param("SIM_RUN", 1.0)
+                cli.passive = True
+                dt = 1.0 / cfg_rate_hz(spec.config)
+                waiter = asyncio.ensure_future(vehicle.wait())
                 try:
-                    await asyncio.wait_for(vehicle.wait(), spec.timeout_s)
-                except TimeoutError:
-                    raise InjectionError(f"vehicle did not finish within {spec.timeout_s:g} s "
-                                         f"(reached t = {last_t[0]:.2f} s)") from None
+                    deadline = time.monotonic() + spec.timeout_s
+                    while not waiter.done():
+                        # One datagram per sample (plus a heartbeat a second): progress only.
+                        if progress is not None:
+                            progress(min(cli.datagrams * dt, spec.scenario.duration_s))
+                        if time.monotonic() > deadline:
+                            raise InjectionError(
+                                f"vehicle did not finish within {spec.timeout_s:g} s "
+                                f"(about t = {cli.datagrams * dt:.1f} s)")
+                        await asyncio.wait([waiter], timeout=0.25)
+                finally:
+                    if not waiter.done():
+                        waiter.cancel()
         finally:
             if sub is not None:
                 sub.close()

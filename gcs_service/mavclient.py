@@ -57,6 +57,10 @@ class MavClient:
         self.codec = MavCodec(system_id=self.system_id, component_id=self.component_id)
         self.link: UdpLink | None = None
         self._waiters: list[tuple[Callable[[Frame], bool], asyncio.Future[Frame]]] = []
+        self.passive = False
+        """When True, datagrams are only counted: a scripted client that has nothing left to
+        ask must not compete for the CPU with the processes it is measuring."""
+        self.datagrams = 0
 
     async def __aenter__(self) -> "MavClient":
         self.link = UdpLink(on_datagram=self._on_datagram, peers=[self.vehicle])
@@ -70,6 +74,9 @@ class MavClient:
 
     def _on_datagram(self, data: bytes, addr: Address) -> None:
         if addr != self.vehicle:
+            return
+        self.datagrams += 1
+        if self.passive:
             return
         for frame in self.codec.decode(data):
             if self.on_frame is not None:

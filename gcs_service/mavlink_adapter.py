@@ -6,11 +6,13 @@ Invariants
 * A sample is complete only when ATTITUDE, LOCAL_POSITION_NED and ACTUATOR_CONTROL_TARGET of
   the same vehicle and the same time have arrived (ATTITUDE/LOCAL_POSITION_NED time_boot_ms
   equals ACTUATOR_CONTROL_TARGET time_usec // 1000). Incomplete samples are bounded in number.
-* Frames with non-finite fields are dropped and counted here.
+* Only the fields the service uses are converted; a sample with a non-finite one is dropped
+  and counted here, so it never reaches the observer.
 """
 
 from __future__ import annotations
 
+import math
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any
@@ -18,7 +20,7 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from ftc_common.mavlink_codec import Frame, MavCodec, all_finite
+from ftc_common.mavlink_codec import Frame, MavCodec
 
 from .channel import Correction, TelemetrySample
 
@@ -48,9 +50,6 @@ class SampleAssembler:
         if frame.name not in _PARTS:
             return None
         msg = frame.msg
-        if not all_finite(msg):
-            self.counters.non_finite += 1
-            return None
         if frame.name == "ACTUATOR_CONTROL_TARGET":
             t_ms = int(msg.time_usec) // 1000
         else:
@@ -67,8 +66,12 @@ class SampleAssembler:
             return None
         del self._pending[key]
         att, pos, act = (parts[k] for k in _PARTS)
-        self.counters.samples += 1
         c = act.controls
+        # A sum of floats is finite iff every term is (an overflow is out of range anyway).
+        if not math.isfinite(pos.vx + pos.vz + att.pitch + c[0] + c[1] + c[2] + c[3]):
+            self.counters.non_finite += 1
+            return None
+        self.counters.samples += 1
         return TelemetrySample(
             sys_id=frame.sys_id, t_us=int(act.time_usec),
             y=np.array([pos.vx, pos.vz, att.pitch], dtype=float),

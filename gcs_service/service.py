@@ -164,7 +164,7 @@ class Service:
                        "mavlink_drops": self.codec.counters.as_dict(),
                        "foreign_datagrams": self.foreign_datagrams,
                        "incomplete_samples": self.assembler.counters.incomplete_dropped,
-                       "non_finite_frames": self.assembler.counters.non_finite,
+                       "non_finite_samples": self.assembler.counters.non_finite,
                        "signing": self.codec.signing_active,
                        "gamma": self.gamma.tolist(), "ftc_enabled": self.opts.enabled,
                        "gain_set": self.gains.name, "units": {"uptime_s": "s"}})
