@@ -147,7 +147,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--write", action="store_true", help="store the result in the gain file")
     p.set_defaults(func=_cmd_calibrate)
 
-    from . import demo, service
+    from . import campaign, demo, service
 
     p = sub.add_parser("run", help="run the service: MAVLink telemetry in, corrections out, "
                                    "alarms on Zenoh")
@@ -158,6 +158,10 @@ def build_parser() -> argparse.ArgumentParser:
                                     "MAVLink and Zenoh")
     demo.add_arguments(p)
     p.set_defaults(func=demo.command)
+
+    p = sub.add_parser("campaign", help="scripted MAVLink fault campaign: score, report, resume")
+    campaign.add_arguments(p)
+    p.set_defaults(func=campaign.command)
 
     p = sub.add_parser("monitor", add_help=False,
                        help="live view of alarms, status and u_add on Zenoh (--help for options)")

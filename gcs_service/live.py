@@ -46,6 +46,11 @@ class LiveSpec:
     """None: monitor only (no FTC)."""
     timeout_s: float = 600.0
     sensor_noise: tuple[float, float, float] | None = None
+    """Sensor noise std per output (SIM_NOISE_*); None keeps the vehicle's configuration."""
+    seed: int | None = None
+    """Sensor-noise seed of the vehicle (its --seed)."""
+    disturbance_scale: float = 1.0
+    """Scale of the configured disturbance (SIM_DIST_SCALE)."""
 
 
 @dataclass
@@ -140,6 +145,8 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
     veh_cmd = [py, "-m", "sim_vehicle.cli", "--config", spec.config, "--gains", spec.gains,
                "--listen", "udpin://127.0.0.1:0", "--lockstep", "--hold", "--exit-at-end",
                "--tlog", str(out / "vehicle.tlog")]
+    if spec.seed is not None:
+        veh_cmd += ["--seed", str(spec.seed)]
     vehicle, vinfo = await _start(veh_cmd, out / "vehicle.log", 30.0)
     service = None
     alarms: list[dict[str, Any]] = []
@@ -157,6 +164,8 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
             async with MavClient(("127.0.0.1", int(vinfo["port"]))) as cli:
                 await cli.connect()
                 await cli.set_param("SIM_DURATION", spec.scenario.duration_s)
+                if spec.disturbance_scale != 1.0:
+                    await cli.set_param("SIM_DIST_SCALE", spec.disturbance_scale)
                 if spec.sensor_noise is not None:
                     for name, v in zip(("SIM_NOISE_VH", "SIM_NOISE_VV", "SIM_NOISE_TH"),
                                        spec.sensor_noise):
