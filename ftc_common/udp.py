@@ -26,6 +26,7 @@ from typing import Literal
 from urllib.parse import urlsplit
 
 from ftc_common.errors import ConfigError, LinkError
+from ftc_common.netem import Netem
 
 __all__ = ["Address", "LinkCounters", "MavUrl", "UdpLink", "parse_mavlink_url"]
 
@@ -181,6 +182,8 @@ class UdpLink:
         self._transport: asyncio.DatagramTransport | None = None
         self._closed: asyncio.Future[None] | None = None
         self.counters = LinkCounters()
+        self.netem: Netem | None = None
+        """Optional emulation of a bad network on the send path (tests and benchmarks)."""
 
     # -- lifecycle -------------------------------------------------------------------------
 
@@ -298,10 +301,21 @@ class UdpLink:
             if peer not in self.allowed_peers:
                 raise LinkError(f"UdpLink: {peer[0]}:{peer[1]} is not a configured or authenticated peer")
             targets = [peer]
+        netem = self.netem
         for peer in targets:
-            transport.sendto(data, peer)
+            if netem is None:
+                transport.sendto(data, peer)
+            else:
+                netem.send(asyncio.get_running_loop(), self._deferred(data, peer))
         self.counters.sent += len(targets)
         return len(targets)
+
+    def _deferred(self, data: bytes, peer: Address) -> Callable[[], None]:
+        def deliver() -> None:
+            transport = self._transport
+            if transport is not None and not transport.is_closing():
+                transport.sendto(data, peer)
+        return deliver
 
     # -- protocol callbacks ----------------------------------------------------------------
 

@@ -29,6 +29,7 @@ from ftc_common.config import VehicleConfig, load_vehicle_config
 from ftc_common.errors import ConfigError
 from ftc_common.gains import GainSet, load_gains
 from ftc_common.mavlink_codec import MavCodec
+from ftc_common.netem import Netem, NetemSpec
 from ftc_common.signing import SigningConfig, load_key_file
 from ftc_common.tlog import TlogWriter
 from ftc_common.udp import Address, UdpLink, parse_mavlink_url
@@ -58,6 +59,8 @@ class ServiceOptions:
     service_name: str = "gcs"
     sys_id: int = GCS_SYSID
     vehicle_names: dict[int, str] = field(default_factory=dict)
+    netem: NetemSpec | None = None
+    """Emulated loss/delay/reordering on everything the service sends (tests, benchmarks)."""
 
 
 def vehicle_name(opts: ServiceOptions, sys_id: int) -> str:
@@ -181,6 +184,8 @@ class Service:
     async def run(self, stop: asyncio.Event, ready: Any = None) -> None:
         link = UdpLink(on_datagram=self.handle_datagram, local=self.opts.listen,
                        peers=self.opts.vehicles)
+        if self.opts.netem is not None:
+            link.netem = Netem(self.opts.netem)
         async with link:
             self.link = link
             if ready is not None:
@@ -225,6 +230,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-zenoh", action="store_true")
     p.add_argument("--alarm-log", type=Path, default=Path("ftc_alarms.jsonl"))
     p.add_argument("--name", default="gcs", help="service name (liveliness token)")
+    p.add_argument("--netem", default=None, metavar="SPEC",
+                   help="emulate a bad link on what the service sends, e.g. "
+                        "loss=0.1,delay=20ms,jitter=10ms,seed=1")
 
 
 def _parse_gamma(text: str | None) -> tuple[float, ...] | None:
@@ -281,7 +289,8 @@ def options_from_args(args: argparse.Namespace) -> ServiceOptions:
         enabled=not args.no_ftc, telemetry_timeout_s=args.telemetry_timeout_ms / 1000.0,
         key_file=args.key_file, tlog=args.tlog,
         zenoh=None if args.no_zenoh else zenoh_config_from_args(args),
-        alarm_log=args.alarm_log, service_name=args.name)
+        alarm_log=args.alarm_log, service_name=args.name,
+        netem=None if args.netem is None else NetemSpec.parse(args.netem))
 
 
 def run(opts: ServiceOptions, cfg: VehicleConfig, gains: GainSet) -> int:
