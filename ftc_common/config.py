@@ -155,12 +155,10 @@ def as_matrix(value: Any, shape: tuple[int | None, int | None], where: str) -> F
     widths = {len(r) for r in value}
     if len(widths) != 1:
         raise ConfigError(f"{where}: expected rows of equal length, got lengths {sorted(widths)}")
-    try:
-        mat = np.array(value, dtype=float)
-    except (TypeError, ValueError):
-        raise ConfigError(f"{where}: expected numbers only") from None
-    if any(isinstance(x, bool) for r in value for x in r):
+    if any(isinstance(x, bool) or not isinstance(x, (int, float)) for r in value for x in r):
+        # Checked before converting: numpy would turn "0.44" into 0.44 and True into 1.0.
         raise ConfigError(f"{where}: expected numbers only")
+    mat = np.array(value, dtype=float)
     rows, cols = shape
     if (rows is not None and mat.shape[0] != rows) or (cols is not None and mat.shape[1] != cols):
         raise ConfigError(
@@ -361,11 +359,11 @@ def parse_fault(r: _Reader, m: int, duration_s: float | None) -> FaultSpec:
     kind = r.string("kind", choices=FAULT_KINDS)
     actuator = -1 if kind == "parameter" else r.integer("actuator", lo=0, hi=m - 1)
     t0 = r.number("t0_s", lo=0.0)
+    if duration_s is not None and t0 >= duration_s:
+        raise r.fail("t0_s", f"an onset before the end of the scenario ({duration_s} s)")
     t1 = r.number("t1_s", default=math.inf if duration_s is None else duration_s, lo=0.0)
     if t1 <= t0:
         raise r.fail("t1_s", f"a time after t0_s = {t0}")
-    if duration_s is not None and t0 >= duration_s:
-        raise r.fail("t0_s", f"an onset before the end of the scenario ({duration_s} s)")
     offset = r.number("offset", default=r.number("magnitude", 0.0))
     return FaultSpec(
         name=r.string("name", default=f"{kind}{actuator if actuator >= 0 else ''}@{t0:g}"),

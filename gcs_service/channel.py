@@ -6,7 +6,9 @@ Invariants
   integrates); ``now_s`` is the service's local clock (what staleness is judged by).
 * A rejected sample changes nothing but a counter; the observer state is never corrupted.
 * While the link is stale no correction is produced; when telemetry returns, the observer is
-  re-initialised from the new sample and fault alarms wait out ``warmup_s``.
+  re-initialised from the new sample. Its pitch-rate estimate then starts at 0, so fault
+  alarms are held until the statistic has fallen below the clear level once (the observer has
+  converged), at least ``warmup_s`` and at most ``warmup_max_s`` after the start.
 * Non-finite values never leave this module: a correction is finite and within its limits.
 """
 
@@ -96,13 +98,15 @@ class VehicleChannel:
     telemetry_timeout_s : no sample for this long (local clock) raises a link alarm.
     max_gap : up to this many missing intervals are bridged (y interpolated, input held);
         a longer gap re-initialises the observer.
-    warmup_s : after a (re)start, fault alarms are held back this long (sample time).
+    warmup_s, warmup_max_s : after a (re)start fault alarms are held at least ``warmup_s``
+        and then until the statistic is below the clear level, but no longer than
+        ``warmup_max_s`` (sample time).
     """
 
     def __init__(self, sys_id: int, plant: Plant, gains: GainSet, detector: DetectorSettings,
                  gamma: FloatArray, dt_s: float, u_add_limit: FloatArray, *, enabled: bool = True,
                  telemetry_timeout_s: float = 0.5, max_gap: int = 25, warmup_s: float = 2.0,
-                 y_abs_max: float = 1e3) -> None:
+                 warmup_max_s: float = 10.0, y_abs_max: float = 1e3) -> None:
         self.sys_id = sys_id
         self.dt_s = dt_s
         self.core = FtcCore(plant, gains, gamma, dt_s, u_add_limit, enabled=enabled,
@@ -118,6 +122,8 @@ class VehicleChannel:
         self.telemetry_timeout_s = telemetry_timeout_s
         self.max_gap = max_gap
         self.warmup_s = warmup_s
+        self.warmup_max_s = warmup_max_s
+        self._warm = True
         self.counters = ChannelCounters()
         self.link_up = False
         self.link_alarm = False
@@ -133,6 +139,7 @@ class VehicleChannel:
         self.core.reset(sample.t_us * 1e-6, sample.y)
         self.detector.reset()
         self._started_t_s = sample.t_us * 1e-6
+        self._warm = True
         self.counters.resets += 1
 
     def _fault_channels(self, e_y: FloatArray) -> tuple[str, ...]:
@@ -179,7 +186,12 @@ class VehicleChannel:
                 events.append(AlarmEvent("clear", "link", t_s, None, self.telemetry_timeout_s))
         stat = float(self.detector.step(self.core.e_y)[0])
         e_y = self.core.e_y[0]
-        warm = self._started_t_s is not None and t_s - self._started_t_s < self.warmup_s
+        if self._warm and self._started_t_s is not None:
+            age = t_s - self._started_t_s
+            converged = stat < self.detector.clear_level or self.threshold <= 0
+            if age >= self.warmup_max_s or (age >= self.warmup_s and converged):
+                self._warm = False
+        warm = self._warm
         if self.detector.raised[0] and not warm:
             self.fault_alarm = True
             events.append(AlarmEvent("raise", "fault", t_s, stat, self.threshold,
@@ -215,4 +227,5 @@ class VehicleChannel:
                 "corrections": self.counters.corrections,
                 "rejected": dict(self.counters.rejected), "resets": self.counters.resets,
                 "gaps_bridged": self.counters.gaps_bridged,
-                "threshold": self.threshold, "calibrated": self.threshold > 0}
+                "threshold": self.threshold, "calibrated": self.threshold > 0,
+                "warming_up": self._warm}

@@ -68,6 +68,8 @@ class ResidualDetector:
         self._k = 0
         self.statistic[:] = 0.0
         self.alarm[:] = False
+        self.raised[:] = False
+        self.cleared[:] = False
         self._above[:] = 0
         self._below[:] = 0
 

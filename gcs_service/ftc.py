@@ -152,6 +152,10 @@ class FtcCore:
         return self.u_add
 
     def _validate(self, y: FloatArray, u: FloatArray) -> None:
+        if np.shape(y) not in ((self.p,), (self.N, self.p)) or \
+                np.shape(u) not in ((self.m,), (self.N, self.m)):
+            raise LinkError(f"sample rejected: y has shape {np.shape(y)} and u {np.shape(u)}, "
+                            f"expected ({self.p},) and ({self.m},) per vehicle")
         if not (np.isfinite(y).all() and np.isfinite(u).all()):
             raise LinkError("sample rejected: non-finite y or applied input")
         if np.abs(y).max(initial=0.0) > self.y_abs_max or np.abs(u).max(initial=0.0) > self.y_abs_max:
