@@ -1,0 +1,105 @@
+"""``sim-vehicle``: the simulated VTOL as a MAVLink 2 process (console script).
+
+Exit status: 0 on a clean stop (SIGINT, SIGTERM, end of scenario with ``--exit-at-end``), 2 for
+bad options or configuration (one line on stderr), 1 for a runtime failure such as a port that
+cannot be bound or signing that failed closed. Logging is configured here and nowhere else;
+stdout carries only the ``{"event":"listening",...}`` line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from pathlib import Path
+from typing import Sequence
+
+from ftc_common.errors import ConfigError, FtcError
+
+from .process import ProcessOptions, run
+
+__all__ = ["main", "parse_args"]
+
+PROG = "sim-vehicle"
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog=PROG,
+        description="Simulated VTOL (plant (40) of Allous & Zanzouri under its nominal autopilot) "
+                    "speaking MAVLink 2 over UDP. Contract: docs/mavlink.md.")
+    p.add_argument("--config", type=Path, default=Path("config/vtol.toml"),
+                   help="vehicle configuration (default: %(default)s, relative to the CWD)")
+    p.add_argument("--gains", type=Path, default=Path("config/gains/paper.toml"),
+                   help="gain set; the autopilot uses Kx, Kr and its mode (default: %(default)s)")
+    p.add_argument("--sysid", type=int, default=1, help="MAVLink system id, 1..255 (default: 1)")
+    p.add_argument("--listen", default="udpin://127.0.0.1:14560", metavar="URL",
+                   help="udpin://host:port to bind; port 0 lets the OS pick (default: %(default)s)")
+    p.add_argument("--peer", action="append", default=[], metavar="URL",
+                   help="udpout://host:port to send to (repeatable); others must authenticate")
+    p.add_argument("--lockstep", action="store_true",
+                   help="advance one interval per answered sample (default: real time)")
+    p.add_argument("--lockstep-timeout-ms", type=float, default=1000.0, metavar="MS",
+                   help="wall-clock wait for a correction before advancing without it (default: 1000)")
+    p.add_argument("--hold", action="store_true", help="start holding (SIM_RUN = 0) at t = 0")
+    p.add_argument("--exit-at-end", action="store_true",
+                   help="exit 0 when the simulated time reaches SIM_DURATION")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="SIM_DURATION at start in s, 0 = forever (default: 0, or the scenario's "
+                        "duration with --scenario)")
+    p.add_argument("--scenario", action="store_true",
+                   help="arm the configuration's [[scenario.faults]] (e.g. the paper's (41)-(43))")
+    p.add_argument("--seed", type=int, default=None, help="sensor-noise seed (default: scenario.seed)")
+    p.add_argument("--key-file", type=Path, default=None, metavar="PATH",
+                   help="MAVLink 2 signing key (64 hex characters or 32 raw bytes): signs "
+                        "everything sent and requires signed commands, parameters, corrections")
+    p.add_argument("--signing-ts-file", type=Path, default=None, metavar="PATH",
+                   help="persisted signing timestamp (default: <key-file>.ts)")
+    p.add_argument("--allow-unsigned-read", action="store_true",
+                   help="with --key-file, accept unsigned PARAM_REQUEST_LIST/READ")
+    p.add_argument("--tlog", type=Path, default=None, metavar="PATH",
+                   help="record every frame received and sent as a .tlog")
+    p.add_argument("--log-level", default="WARNING",
+                   choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="stderr log level")
+    return p
+
+
+def parse_args(argv: Sequence[str] | None = None) -> tuple[ProcessOptions, str]:
+    """Parse the command line into typed options and the log level."""
+    a = _build_parser().parse_args(argv)
+    opts = ProcessOptions(
+        config_path=a.config, gains_path=a.gains, sysid=a.sysid, listen=a.listen,
+        peers=tuple(a.peer), lockstep=a.lockstep, lockstep_timeout_ms=a.lockstep_timeout_ms,
+        hold=a.hold, exit_at_end=a.exit_at_end, duration_s=a.duration, scenario=a.scenario,
+        seed=a.seed, key_file=a.key_file, signing_ts_file=a.signing_ts_file,
+        allow_unsigned_read=a.allow_unsigned_read, tlog=a.tlog)
+    return opts, a.log_level
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt   # SIGTERM before the event loop owns the signals: stop cleanly
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Console-script entry point; returns the exit status."""
+    opts, level = parse_args(argv)
+    logging.basicConfig(level=level, stream=sys.stderr,
+                        format=f"{PROG}: %(levelname)s %(name)s: %(message)s")
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        return run(opts)
+    except ConfigError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    except FtcError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,398 @@
+"""The ``sim-vehicle`` process: the pure :class:`~sim_vehicle.vehicle.Vehicle` behind UDP, a codec
+and a clock.
+
+Invariants
+----------
+* One ``asyncio.run``; the stepper and the 1 Hz ticker run under one ``TaskGroup``; the socket,
+  the codec (signing timestamp) and the tlog are context-managed and closed on every exit path.
+* Datagrams go only to configured peers, peers authenticated by a verified signed frame, or
+  (signing off) peers learned from a valid HEARTBEAT (trap P5). Replies go to their sender
+  only if it is such a peer.
+* Lockstep: sample k is sent once, then the vehicle waits for its correction or for the
+  lockstep timeout, then advances. Real time: interval k ends at ``anchor + (k+1) dt`` on the
+  loop clock; a late tick is caught up by stepping and counted as an overrun. Sleeping until
+  the next tick is the only sleep.
+* The first line on stdout is ``{"event":"listening",...}``; logs go to stderr.
+* A codec whose signing was switched off (``SigningError``, trap P1) stops the process with
+  exit status 1: it fails closed.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import signal
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, TextIO
+
+from ftc_common.config import load_vehicle_config
+from ftc_common.errors import ConfigError, LinkError, SigningError
+from ftc_common.gains import load_gains
+from ftc_common.mavlink_codec import MavCodec
+from ftc_common.signing import SigningConfig, load_key_file
+from ftc_common.tlog import TlogWriter
+from ftc_common.udp import Address, UdpLink, parse_mavlink_url
+
+from .vehicle import Vehicle, VehicleSettings
+
+__all__ = ["ProcessOptions", "run", "serve"]
+
+logger = logging.getLogger(__name__)
+
+_TICK_S = 1.0            # heartbeat (real time / holding) and drop-report period, wall clock
+_MAX_BEHIND_S = 1.0      # real time: further behind than this, re-anchor instead of bursting
+
+
+@dataclass(frozen=True, slots=True)
+class ProcessOptions:
+    """Everything ``sim-vehicle`` is started with (the CLI flags, typed)."""
+
+    config_path: Path = Path("config/vtol.toml")
+    gains_path: Path = Path("config/gains/paper.toml")
+    sysid: int = 1
+    listen: str = "udpin://127.0.0.1:14560"
+    peers: tuple[str, ...] = ()
+    lockstep: bool = False
+    lockstep_timeout_ms: float = 1000.0
+    """Wall-clock wait for the correction of a sample before advancing without it (ms)."""
+    hold: bool = False
+    exit_at_end: bool = False
+    duration_s: float | None = None
+    """SIM_DURATION at start (s, 0 = forever); None = 0, or the scenario's with ``scenario``."""
+    scenario: bool = False
+    """Arm the configuration's [[scenario.faults]] and default SIM_DURATION to its duration_s."""
+    seed: int | None = None
+    key_file: Path | None = None
+    signing_ts_file: Path | None = None
+    allow_unsigned_read: bool = False
+    tlog: Path | None = None
+
+
+def _now_us() -> int:
+    return time.time_ns() // 1000
+
+
+class _Runner:
+    """The live vehicle: callbacks from the socket and the two timed loops."""
+
+    def __init__(self, opts: ProcessOptions, vehicle: Vehicle, codec: MavCodec,
+                 tlog: TlogWriter | None, local: Address, peers: list[Address], signing: bool
+                 ) -> None:
+        self.opts = opts
+        self.v = vehicle
+        self.codec = codec
+        self.tlog = tlog
+        self.signing = signing
+        # Without signing a valid HEARTBEAT is the only credential; with it, a verified signature.
+        self.link = UdpLink(on_datagram=self._on_datagram, local=local, peers=peers,
+                            learn_peers=not signing)
+        self.loop = asyncio.get_running_loop()
+        self.stop = asyncio.Event()
+        self._state = asyncio.Event()       # SIM_RUN or SIM_DURATION changed what is due
+        self._wake = asyncio.Event()        # ... or the correction for the current sample arrived
+        self._anchor = self.loop.time()     # real time: loop time of simulated t = 0
+        self._last_beat = -1e9              # loop time of the last heartbeat sent
+        self.exit_status = 0
+        self.overruns = 0
+        self.lockstep_timeouts = 0
+        self.encode_errors = 0
+        self.replies_refused = 0
+        self.tlog_errors = 0
+
+    # -- sending ----------------------------------------------------------------------------
+
+    def _fail_closed(self, exc: SigningError) -> None:
+        logger.critical("%s", exc)
+        self.exit_status = 1
+        self.stop.set()
+
+    def _encode(self, msgs: list[Any]) -> list[bytes]:
+        frames = []
+        for m in msgs:
+            try:
+                frames.append(self.codec.encode(m))
+            except SigningError as exc:
+                self._fail_closed(exc)
+                return []
+            except LinkError as exc:     # a field that does not fit (e.g. |y| > float32 max)
+                self.encode_errors += 1
+                if self.encode_errors <= 10:
+                    logger.warning("cannot encode %s: %s", m.get_type(), exc)
+        return frames
+
+    def _record(self, frames: list[bytes]) -> None:
+        if self.tlog is None:
+            return
+        t_us = _now_us()
+        for f in frames:
+            try:
+                self.tlog.write(f, t_us=t_us)
+            except LinkError as exc:
+                self.tlog_errors += 1
+                if self.tlog_errors == 1:
+                    logger.error("%s", exc)
+
+    def _send(self, frames: list[bytes], addr: Address | None) -> None:
+        if not frames:
+            return
+        try:
+            sent = self.link.send(b"".join(frames), addr)
+        except LinkError:
+            self.replies_refused += 1    # sender is not an allowed peer, or the link closed
+            return
+        if sent:
+            self._record(frames)
+
+    def broadcast(self, msgs: list[Any], *, one_datagram: bool = False) -> None:
+        """Send to every allowed peer; telemetry is one datagram, anything else one per message."""
+        frames = self._encode(msgs)
+        if one_datagram:
+            self._send(frames, None)
+        else:
+            for f in frames:
+                self._send([f], None)
+
+    def _heartbeat(self, addr: Address | None = None) -> None:
+        self._last_beat = self.loop.time()
+        for f in self._encode([self.v.heartbeat()]):
+            self._send([f], addr)
+
+    # -- receiving --------------------------------------------------------------------------
+
+    def sim_now(self) -> float:
+        """Current simulated time: the sample time, or the clock while stepping in real time."""
+        if self.opts.lockstep or not self.v.stepping:
+            return self.v.t_s
+        return max(self.v.t_s, self.loop.time() - self._anchor)
+
+    def _on_datagram(self, data: bytes, addr: Address) -> None:
+        try:
+            frames = self.codec.decode(data)
+        except SigningError as exc:
+            self._fail_closed(exc)
+            return
+        before = (self.v.running, self.v.at_end)
+        was_stepping = self.v.stepping
+        for frame in frames:
+            self._record([frame.raw])
+            allowed = addr in self.link.allowed_peers
+            if frame.signed:
+                self.link.authenticate_peer(addr)
+            elif not self.signing and frame.name == "HEARTBEAT":
+                self.link.learn_peer(addr)
+            if not allowed and addr in self.link.allowed_peers:
+                self._heartbeat(addr)     # a new peer need not wait a second to find us
+            for f in self._encode(self.v.handle(frame, self.sim_now())):
+                self._send([f], addr)
+        if self.v.stepping and not was_stepping:
+            self._anchor = self.loop.time() - self.v.t_s    # real time resumes from here
+        if (self.v.running, self.v.at_end) != before:
+            self._state.set()
+            self._wake.set()
+        if self.v.answered:
+            self._wake.set()
+        self.broadcast(self.v.take_notices())
+
+    # -- loops ------------------------------------------------------------------------------
+
+    async def _wait_state(self) -> None:
+        self._state.clear()
+        await self._state.wait()
+
+    async def _wait_interval(self) -> None:
+        """Lockstep: until the correction arrives or the timeout. Real time: until the tick."""
+        v = self.v
+        if self.opts.lockstep:
+            deadline = self.loop.time() + self.opts.lockstep_timeout_ms / 1e3
+            while v.stepping and not v.answered:
+                remaining = deadline - self.loop.time()
+                if remaining <= 0:
+                    self.lockstep_timeouts += 1
+                    break
+                self._wake.clear()
+                try:
+                    await asyncio.wait_for(self._wake.wait(), remaining)
+                except TimeoutError:
+                    pass
+            return
+        deadline = self._anchor + (self.v.k + 1) * self.v.dt_s
+        late = self.loop.time() - deadline
+        if late > _MAX_BEHIND_S:
+            self.overruns += 1
+            self._anchor += late          # give up on the backlog rather than burst through it
+            logger.warning("real time: %.3f s behind, re-anchored (%d overruns)", late, self.overruns)
+        elif late > self.v.dt_s:
+            self.overruns += 1            # caught up by stepping at once
+        # Always yield, also when late: datagrams must be served while catching up.
+        await asyncio.sleep(max(0.0, -late))
+
+    async def stepper(self) -> None:
+        """Send each sample once, wait for its answer (lockstep) or its tick, then advance."""
+        v, sent_k = self.v, -1
+        while not self.stop.is_set():
+            if not v.running:
+                await self._wait_state()
+                continue
+            if sent_k != v.k:
+                if self.opts.lockstep and v.t_us % 1_000_000 < round(v.dt_s * 1e6):
+                    self._heartbeat()     # 1 Hz of simulated time
+                self.broadcast(v.sample(), one_datagram=True)
+                sent_k = v.k
+            self.broadcast(v.take_notices())
+            if v.at_end:
+                if self.opts.exit_at_end:
+                    logger.info("scenario complete at t=%.3f s, exiting", v.t_s)
+                    self.stop.set()
+                    return
+                await self._wait_state()
+                continue
+            await self._wait_interval()
+            if v.stepping:                # SIM_RUN may have dropped to 0 while waiting
+                v.advance()
+
+    async def ticker(self) -> None:
+        """Wall-clock 1 Hz: heartbeat when the stepper sent none, drop report when changed."""
+        next_tick = self.loop.time()
+        while True:
+            if self.loop.time() - self._last_beat >= 0.9 * _TICK_S:
+                self._heartbeat()
+            drops = self.codec.counters.as_dict()
+            drops.pop("accepted", None)
+            self.broadcast(self.v.drop_report(drops))
+            next_tick += _TICK_S
+            await asyncio.sleep(max(0.0, next_tick - self.loop.time()))
+
+    async def _relay(self, external: asyncio.Event) -> None:
+        await external.wait()
+        self.stop.set()
+
+    async def main(self, announce: Callable[[Address], None], external_stop: asyncio.Event | None
+                   ) -> None:
+        async with self.link:
+            announce(self.link.local_address)
+            async with asyncio.TaskGroup() as tg:
+                tasks = [tg.create_task(self.stepper()), tg.create_task(self.ticker())]
+                if external_stop is not None:
+                    tasks.append(tg.create_task(self._relay(external_stop)))
+                await self.stop.wait()
+                for t in tasks:
+                    t.cancel()
+        logger.info("stopped at t=%.3f s: drops %s, overruns %d, lockstep timeouts %d",
+                    self.v.t_s, self.v.drop_counts(), self.overruns, self.lockstep_timeouts)
+
+
+def _signing(opts: ProcessOptions) -> SigningConfig | None:
+    if opts.key_file is None:
+        return None
+    key = load_key_file(opts.key_file)
+    ts = opts.signing_ts_file or opts.key_file.with_name(opts.key_file.name + ".ts")
+    # With unsigned reads allowed the codec must let unsigned frames through; the vehicle
+    # then requires frame.signed for every write itself.
+    return SigningConfig(key=key, link_id=0, sign_outgoing=True,
+                         require_signed=not opts.allow_unsigned_read, timestamp_file=ts)
+
+
+def build_vehicle(opts: ProcessOptions) -> Vehicle:
+    """Load configuration and gains and build the vehicle (raises ConfigError)."""
+    config = load_vehicle_config(opts.config_path)
+    gains = load_gains(opts.gains_path, config.plant)
+    duration = opts.duration_s
+    if duration is None:
+        duration = config.scenario.duration_s if opts.scenario else 0.0
+    settings = VehicleSettings(
+        sysid=opts.sysid, lockstep=opts.lockstep, hold=opts.hold,
+        signing_required=opts.key_file is not None, allow_unsigned_read=opts.allow_unsigned_read,
+        seed=opts.seed, duration_s=duration, scenario_faults=opts.scenario)
+    return Vehicle(config, gains, settings)
+
+
+def _check(opts: ProcessOptions) -> tuple[Address, list[Address]]:
+    if not 1 <= opts.sysid <= 255:
+        raise ConfigError(f"--sysid: expected 1..255, got {opts.sysid}")
+    if not 0 < opts.lockstep_timeout_ms <= 60_000:
+        raise ConfigError("--lockstep-timeout-ms: expected 0 < ms <= 60000, "
+                          f"got {opts.lockstep_timeout_ms:g}")
+    if opts.duration_s is not None and not 0 <= opts.duration_s <= 1e6:
+        raise ConfigError(f"--duration: expected 0..1e6 s (0 = forever), got {opts.duration_s:g}")
+    if opts.seed is not None and not 0 <= opts.seed <= 1 << 24:
+        raise ConfigError(f"--seed: expected 0..{1 << 24} (SIM_SEED is an exact float32), got {opts.seed}")
+    listen = parse_mavlink_url(opts.listen)
+    if listen.mode != "udpin":
+        raise ConfigError(f"--listen {opts.listen}: expected udpin://host:port")
+    peers = []
+    for p in opts.peers:
+        url = parse_mavlink_url(p)
+        if url.mode != "udpout":
+            raise ConfigError(f"--peer {p}: expected udpout://host:port")
+        peers.append(url.address)
+    return listen.address, peers
+
+
+def print_listening(stream: TextIO, addr: Address, sysid: int) -> None:
+    """Write the single JSON line a parent process reads to learn the bound port."""
+    line = {"event": "listening", "host": addr[0], "port": addr[1], "sysid": sysid}
+    stream.write(json.dumps(line, separators=(",", ":")) + "\n")
+    stream.flush()
+
+
+async def serve(opts: ProcessOptions, *, announce: Callable[[Address], None] | None = None,
+                stop: asyncio.Event | None = None) -> int:
+    """Run the vehicle until SIGINT/SIGTERM, ``stop``, or the end with ``exit_at_end``.
+
+    Parameters
+    ----------
+    opts : the options.
+    announce : called with the bound address once listening; default prints the JSON line.
+    stop : optional event that stops the vehicle when set (for embedding and tests).
+
+    Returns
+    -------
+    int
+        0 on a clean stop, 1 if signing failed closed.
+
+    Raises
+    ------
+    ConfigError
+        For bad options, configuration, gains or key file (before anything is bound).
+    LinkError
+        If the socket cannot be bound or the tlog cannot be opened.
+    """
+    local, peers = _check(opts)
+    vehicle = build_vehicle(opts)
+    signing = _signing(opts)
+    if announce is None:
+        def announce(addr: Address) -> None:
+            print_listening(sys.stdout, addr, opts.sysid)
+
+    tlog = TlogWriter(opts.tlog) if opts.tlog is not None else None
+    loop = asyncio.get_running_loop()
+    with MavCodec(system_id=opts.sysid, component_id=vehicle.settings.compid, signing=signing) as codec:
+        if tlog is not None:
+            tlog.open()
+        try:
+            runner = _Runner(opts, vehicle, codec, tlog, local, peers, signing is not None)
+            installed = []
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                try:
+                    loop.add_signal_handler(sig, runner.stop.set)
+                    installed.append(sig)
+                except (NotImplementedError, RuntimeError, ValueError):
+                    pass                  # not the main thread: the caller stops us via ``stop``
+            try:
+                await runner.main(announce, stop)
+            finally:
+                for sig in installed:
+                    loop.remove_signal_handler(sig)
+        finally:
+            if tlog is not None:
+                tlog.close()
+    return runner.exit_status
+
+
+def run(opts: ProcessOptions) -> int:
+    """Blocking entry point: ``asyncio.run(serve(opts))``; see :func:`serve`."""
+    return asyncio.run(serve(opts))
