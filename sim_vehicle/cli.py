@@ -32,7 +32,7 @@ def _build_parser() -> argparse.ArgumentParser:
                     "speaking MAVLink 2 over UDP. Contract: docs/mavlink.md.")
     p.add_argument("--config", type=Path, default=Path("config/vtol.toml"),
                    help="vehicle configuration (default: %(default)s, relative to the CWD)")
-    p.add_argument("--gains", type=Path, default=Path("config/gains/paper.toml"),
+    p.add_argument("--gains", type=Path, default=Path("config/gains/synth.toml"),
                    help="gain set; the autopilot uses Kx, Kr and its mode (default: %(default)s)")
     p.add_argument("--sysid", type=int, default=1, help="MAVLink system id, 1..255 (default: 1)")
     p.add_argument("--listen", default="udpin://127.0.0.1:14560", metavar="URL",
@@ -61,6 +61,9 @@ def _build_parser() -> argparse.ArgumentParser:
                    help="with --key-file, accept unsigned PARAM_REQUEST_LIST/READ")
     p.add_argument("--tlog", type=Path, default=None, metavar="PATH",
                    help="record every frame received and sent as a .tlog")
+    p.add_argument("--netem", default=None, metavar="SPEC",
+                   help="emulate a bad link on what the vehicle sends, e.g. "
+                        "loss=0.1,delay=20ms,jitter=10ms,seed=1")
     p.add_argument("--log-level", default="WARNING",
                    choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="stderr log level")
     return p
@@ -74,7 +77,7 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[ProcessOptions, str]:
         peers=tuple(a.peer), lockstep=a.lockstep, lockstep_timeout_ms=a.lockstep_timeout_ms,
         hold=a.hold, exit_at_end=a.exit_at_end, duration_s=a.duration, scenario=a.scenario,
         seed=a.seed, key_file=a.key_file, signing_ts_file=a.signing_ts_file,
-        allow_unsigned_read=a.allow_unsigned_read, tlog=a.tlog)
+        allow_unsigned_read=a.allow_unsigned_read, tlog=a.tlog, netem=a.netem)
     return opts, a.log_level
 
 

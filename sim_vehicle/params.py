@@ -185,6 +185,7 @@ def default_params(*, rate_hz: float, lockstep: bool, hold: bool, duration_s: fl
           read_only=True, integer=True),
         P("SIM_WDOG_MS", max(1.0, 5000.0 / rate_hz), 1, 10000, "ms",
           "correction timeout: stale after this, nominal autopilot after this without one"),
+        P("SIM_DIST_SCALE", 1.0, 0, 100, "", "scale of the configured disturbance w(t)"),
         P("SIM_NOISE_VH", nv, 0, 1, "m/s", "sensor noise std on Vh"),
         P("SIM_NOISE_VV", nw, 0, 1, "m/s", "sensor noise std on Vv"),
         P("SIM_NOISE_TH", nt, 0, 1, "rad", "sensor noise std on theta"),

@@ -35,6 +35,7 @@ from ftc_common.gains import load_gains
 from ftc_common.mavlink_codec import MavCodec
 from ftc_common.signing import SigningConfig, load_key_file
 from ftc_common.tlog import TlogWriter
+from ftc_common.netem import Netem, NetemSpec
 from ftc_common.udp import Address, UdpLink, parse_mavlink_url
 
 from .vehicle import Vehicle, VehicleSettings
@@ -52,7 +53,7 @@ class ProcessOptions:
     """Everything ``sim-vehicle`` is started with (the CLI flags, typed)."""
 
     config_path: Path = Path("config/vtol.toml")
-    gains_path: Path = Path("config/gains/paper.toml")
+    gains_path: Path = Path("config/gains/synth.toml")
     sysid: int = 1
     listen: str = "udpin://127.0.0.1:14560"
     peers: tuple[str, ...] = ()
@@ -70,6 +71,8 @@ class ProcessOptions:
     signing_ts_file: Path | None = None
     allow_unsigned_read: bool = False
     tlog: Path | None = None
+    netem: str | None = None
+    """Emulated loss/delay/reordering on what the vehicle sends, e.g. loss=0.1,delay=20ms."""
 
 
 def _now_us() -> int:
@@ -90,6 +93,8 @@ class _Runner:
         # Without signing a valid HEARTBEAT is the only credential; with it, a verified signature.
         self.link = UdpLink(on_datagram=self._on_datagram, local=local, peers=peers,
                             learn_peers=not signing)
+        if opts.netem is not None:
+            self.link.netem = Netem(NetemSpec.parse(opts.netem))
         self.loop = asyncio.get_running_loop()
         self.stop = asyncio.Event()
         self._state = asyncio.Event()       # SIM_RUN or SIM_DURATION changed what is due
@@ -320,6 +325,8 @@ def _check(opts: ProcessOptions) -> tuple[Address, list[Address]]:
         raise ConfigError(f"--duration: expected 0..1e6 s (0 = forever), got {opts.duration_s:g}")
     if opts.seed is not None and not 0 <= opts.seed <= 1 << 24:
         raise ConfigError(f"--seed: expected 0..{1 << 24} (SIM_SEED is an exact float32), got {opts.seed}")
+    if opts.netem is not None:
+        NetemSpec.parse(opts.netem)          # refuse a bad spec before anything starts
     listen = parse_mavlink_url(opts.listen)
     if listen.mode != "udpin":
         raise ConfigError(f"--listen {opts.listen}: expected udpin://host:port")

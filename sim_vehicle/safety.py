@@ -47,6 +47,7 @@ class CorrectionGuard:
     last_accept_s: float = field(default=-np.inf, init=False)
     drops: dict[str, int] = field(default_factory=lambda: {"stale": 0, "out_of_order": 0,
                                                            "non_finite": 0, "wrong_size": 0})
+    """Corrections dropped by the guard, by reason (the vehicle adds its own reasons)."""
     accepted: int = field(default=0, init=False)
     watchdog_trips: int = field(default=0, init=False)
 
@@ -88,5 +89,13 @@ class CorrectionGuard:
         if not self.fresh(now_s) and np.any(self.target != 0.0):
             self.target = np.zeros_like(self.target)
             self.watchdog_trips += 1
-        self.applied = limit_step(self.applied, self.target, self.limit, self.rate_limit_per_s * dt_s)
+        # Same arithmetic as limit_step, element by element: for the two inputs of one vehicle
+        # this is several times cheaper than numpy's clip on tiny arrays.
+        out = self.applied.copy()
+        for i in range(out.shape[0]):
+            lim = float(self.limit[i])
+            step = float(self.rate_limit_per_s[i]) * dt_s
+            tgt = min(max(float(self.target[i]), -lim), lim)
+            out[i] = float(out[i]) + min(max(tgt - float(out[i]), -step), step)
+        self.applied = out
         return self.applied

@@ -228,7 +228,8 @@ class Vehicle:
                 fw[:, :, :m] = self._schedule.evaluate(tau)[0][:, 0, :].reshape(_BLOCK, dyn.n_sub, m)
                 f3 = self._schedule.evaluate(starts + 0.5 * self.dt_s)[1][:, 0]
             if self._dist:
-                fw[:, :, m:] = disturbance(self._dist, tau).reshape(_BLOCK, dyn.n_sub, 1)
+                fw[:, :, m:] = self.params["SIM_DIST_SCALE"] * disturbance(
+                    self._dist, tau).reshape(_BLOCK, dyn.n_sub, 1)
             b = self._block = (k, fw.reshape(_BLOCK, 1, -1), f3)
         i = k - b[0]
         return b[1][i], b[2][i:i + 1]
@@ -398,6 +399,8 @@ class Vehicle:
             self.guard.rate_limit_per_s = np.array([p["UADD_RATE_C"], p["UADD_RATE_L"]])
         elif name == "SIM_DURATION":
             self._check_end()
+        elif name == "SIM_DIST_SCALE":
+            self._block = None          # the disturbance of the coming intervals changed
 
     # -- fault injection --------------------------------------------------------------------
 

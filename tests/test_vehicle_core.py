@@ -104,9 +104,9 @@ def f32(x: float) -> float:
 def test_param_list_is_complete_and_indexed(make: Any, wire: Wire) -> None:
     v = make()
     out = v.handle(wire.frame(mav.MAVLink_param_request_list_message(1, 1)), 0.0)
-    assert len(out) == len(v.params) == 34
-    assert [m.param_index for m in out] == list(range(34))
-    assert {m.param_count for m in out} == {34} and {m.param_type for m in out} == {REAL32}
+    assert len(out) == len(v.params) == 35
+    assert [m.param_index for m in out] == list(range(35))
+    assert {m.param_count for m in out} == {35} and {m.param_type for m in out} == {REAL32}
     names = [m.param_id for m in out]
     assert names[:5] == ["SIM_RUN", "SIM_DURATION", "SIM_RATE_HZ", "SIM_LOCKSTEP", "SIM_WDOG_MS"]
     assert "FLT3_GAIN" in names and "UADD_RATE_L" in names
@@ -180,7 +180,7 @@ def test_param_set_for_other_system_is_ignored(make: Any, wire: Wire) -> None:
 def test_param_table_rejects_bad_defaults() -> None:
     kw = dict(rate_hz=250.0, lockstep=False, hold=False, duration_s=0.0, seed=0,
               noise_std=[0, 0, 0], u_add_limit=[3, 3], u_add_rate_limit_per_s=[200, 200])
-    assert len(ParamTable(default_params(**kw))) == 34  # type: ignore[arg-type]
+    assert len(ParamTable(default_params(**kw))) == 35  # type: ignore[arg-type]
     for bad in (dict(u_add_limit=[300, 3]), dict(noise_std=[0, 2, 0]), dict(duration_s=-1.0),
                 dict(seed=1 << 30)):
         with pytest.raises(ConfigError):
@@ -208,7 +208,7 @@ def test_unsigned_writes_dropped_silently_when_signing_required(make: Any, wire:
     assert v.drops["unsigned"] == 3 and v.params["SIM_NOISE_VH"] == 0.0
     assert types(param_set(v, wire, "SIM_NOISE_VH", 0.5, signed=True)) == ["PARAM_VALUE"]
     lenient = make(signing_required=True, allow_unsigned_read=True)
-    assert len(lenient.handle(read, 0.0)) == 34
+    assert len(lenient.handle(read, 0.0)) == 35
     assert param_set(lenient, wire, "SIM_NOISE_VH", 0.5) == []
 
 
