@@ -26,7 +26,7 @@ FloatArray = NDArray[np.float64]
 FAULT_KINDS = ("bias", "step", "sinusoid", "ramp", "intermittent", "parameter")
 
 
-class _Reader:
+class TableReader:
     """Typed access to one TOML table, with errors that name file and key."""
 
     def __init__(self, data: Mapping[str, Any], source: str, prefix: str = "") -> None:
@@ -43,7 +43,7 @@ class _Reader:
     def has(self, name: str) -> bool:
         return name in self.data
 
-    def table(self, name: str, *, required: bool = True) -> "_Reader":
+    def table(self, name: str, *, required: bool = True) -> "TableReader":
         value = self.data.get(name)
         if value is None:
             if required:
@@ -51,13 +51,13 @@ class _Reader:
             value = {}
         if not isinstance(value, Mapping):
             raise self.fail(name, "a table")
-        return _Reader(value, self.source, f"{self.key(name)}.")
+        return TableReader(value, self.source, f"{self.key(name)}.")
 
-    def tables(self, name: str) -> list["_Reader"]:
+    def tables(self, name: str) -> list["TableReader"]:
         value = self.data.get(name, [])
         if not isinstance(value, list) or not all(isinstance(v, Mapping) for v in value):
             raise self.fail(name, "an array of tables")
-        return [_Reader(v, self.source, f"{self.key(name)}[{i}].") for i, v in enumerate(value)]
+        return [TableReader(v, self.source, f"{self.key(name)}[{i}].") for i, v in enumerate(value)]
 
     def number(self, name: str, default: float | None = None, *, lo: float | None = None,
                hi: float | None = None, lo_open: bool = False) -> float:
@@ -341,7 +341,7 @@ class VehicleConfig:
     raw: Mapping[str, Any] = field(repr=False, default_factory=dict)
 
 
-def _plant(r: _Reader) -> Plant:
+def _plant(r: TableReader) -> Plant:
     A = r.matrix("A", (None, None))
     n = A.shape[0]
     if A.shape != (n, n):
@@ -355,7 +355,7 @@ def _plant(r: _Reader) -> Plant:
     return Plant(A=A, B=B, C=C, D=D, E=E)
 
 
-def parse_fault(r: _Reader, m: int, duration_s: float | None) -> FaultSpec:
+def parse_fault(r: TableReader, m: int, duration_s: float | None) -> FaultSpec:
     kind = r.string("kind", choices=FAULT_KINDS)
     actuator = -1 if kind == "parameter" else r.integer("actuator", lo=0, hi=m - 1)
     t0 = r.number("t0_s", lo=0.0)
@@ -380,7 +380,7 @@ def parse_fault(r: _Reader, m: int, duration_s: float | None) -> FaultSpec:
     )
 
 
-def parse_scenario(r: _Reader, plant: Plant) -> Scenario:
+def parse_scenario(r: TableReader, plant: Plant) -> Scenario:
     duration = r.number("duration_s", lo=0.0, lo_open=True)
     dist = tuple(Sinusoid(d.number("amplitude"), d.number("omega_rad_s"), d.number("phase_rad", 0.0))
                  for d in r.tables("disturbance"))
@@ -398,7 +398,7 @@ def parse_scenario(r: _Reader, plant: Plant) -> Scenario:
     )
 
 
-def _rates(r: _Reader) -> Rates:
+def _rates(r: TableReader) -> Rates:
     tel = r.number("telemetry_rate_hz", 250.0, lo=1.0, hi=10000.0)
     ap = r.number("autopilot_rate_hz", tel, lo=1.0, hi=100000.0)
     ratio = ap / tel
@@ -407,7 +407,7 @@ def _rates(r: _Reader) -> Rates:
     return Rates(tel, ap, r.integer("plant_substeps", 4, lo=1, hi=1000))
 
 
-def _ftc(r: _Reader, m: int) -> FtcSettings:
+def _ftc(r: TableReader, m: int) -> FtcSettings:
     gammas = r.vector("gammas", None, default=[1.0, 10.0], lo=1.0)
     return FtcSettings(
         gammas=tuple(float(g) for g in gammas),
@@ -417,7 +417,7 @@ def _ftc(r: _Reader, m: int) -> FtcSettings:
     )
 
 
-def _synthesis(r: _Reader, plant: Plant) -> SynthesisSettings:
+def _synthesis(r: TableReader, plant: Plant) -> SynthesisSettings:
     return SynthesisSettings(
         Q=r.weight("Q", plant.n) if r.has("Q") else 0.01 * np.eye(plant.n),
         R=r.weight("R", plant.p) if r.has("R") else 10.0 * np.eye(plant.p),
@@ -433,7 +433,7 @@ def _synthesis(r: _Reader, plant: Plant) -> SynthesisSettings:
     )
 
 
-def detector_from_reader(r: _Reader, p: int) -> DetectorSettings:
+def detector_from_reader(r: TableReader, p: int) -> DetectorSettings:
     sigma_inv = r.matrix("sigma_inv", (p, p)) if r.has("sigma_inv") else None
     return DetectorSettings(
         window_s=r.number("window_s", 0.2, lo=0.0, lo_open=True),
@@ -459,7 +459,7 @@ def load_vehicle_config(path: str | Path) -> VehicleConfig:
 
 
 def vehicle_config_from_mapping(data: Mapping[str, Any], source: str) -> VehicleConfig:
-    root = _Reader(data, source)
+    root = TableReader(data, source)
     plant = _plant(root.table("plant"))
     return VehicleConfig(
         source=source,

@@ -20,7 +20,7 @@ from typing import Any, Mapping
 import numpy as np
 from numpy.typing import NDArray
 
-from .config import Plant, _Reader, read_toml
+from .config import Plant, TableReader, read_toml
 from .errors import ConfigError
 
 FloatArray = NDArray[np.float64]
@@ -57,7 +57,7 @@ class GainSet:
 
 
 def gains_from_mapping(data: Mapping[str, Any], plant: Plant, source: str) -> GainSet:
-    r = _Reader(data, source).table("gains")
+    r = TableReader(data, source).table("gains")
     n, m, p = plant.n, plant.m, plant.p
     cert = data.get("certificate")
     if cert is not None and not isinstance(cert, Mapping):

@@ -16,7 +16,7 @@ from typing import Any, Callable
 import numpy as np
 from numpy.typing import NDArray
 
-from ftc_common.config import DetectorSettings, VehicleConfig, _Reader, detector_from_reader
+from ftc_common.config import DetectorSettings, VehicleConfig, TableReader, detector_from_reader
 from ftc_common.gains import GainSet
 
 from .detector import Calibration, calibrate_threshold, residual_covariance_inverse
@@ -31,7 +31,7 @@ def detector_for(cfg: VehicleConfig, gains: GainSet) -> DetectorSettings:
         return cfg.detector
     merged = dict(cfg.raw.get("detector", {})) | dict(gains.detector)
     merged.pop("calibration", None)
-    return detector_from_reader(_Reader(merged, f"{gains.name} [detector]"), cfg.plant.p)
+    return detector_from_reader(TableReader(merged, f"{gains.name} [detector]"), cfg.plant.p)
 
 
 def windowed_statistic(e_y: FloatArray, sigma_inv: FloatArray, window: int) -> FloatArray:

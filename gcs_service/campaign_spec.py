@@ -19,7 +19,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from ftc_common.config import (FAULT_KINDS, FaultSpec, Scenario, VehicleConfig, _Reader,
+from ftc_common.config import (FAULT_KINDS, FaultSpec, Scenario, VehicleConfig, TableReader,
                                load_vehicle_config, parse_fault, read_toml)
 from ftc_common.errors import ConfigError
 
@@ -61,7 +61,7 @@ def run_id(scenario: CampaignScenario, gamma: float | None) -> str:
     return f"{scenario.name}/{'none' if gamma is None else f'gamma_{gamma:g}'}"
 
 
-def _gammas(r: _Reader, default: tuple[float | None, ...]) -> tuple[float | None, ...]:
+def _gammas(r: TableReader, default: tuple[float | None, ...]) -> tuple[float | None, ...]:
     if not r.has("gamma") and not r.has("compare_no_ftc"):
         return default
     g = r.vector("gamma", None, default=[10.0], lo=1.0)
@@ -71,7 +71,7 @@ def _gammas(r: _Reader, default: tuple[float | None, ...]) -> tuple[float | None
     return out
 
 
-def _uniform(r: _Reader, name: str, rng: np.random.Generator, default: tuple[float, float]
+def _uniform(r: TableReader, name: str, rng: np.random.Generator, default: tuple[float, float]
              ) -> float:
     lo, hi = r.vector(name, 2, default=list(default)) if r.has(name) else default
     if hi < lo:
@@ -79,7 +79,7 @@ def _uniform(r: _Reader, name: str, rng: np.random.Generator, default: tuple[flo
     return float(rng.uniform(lo, hi))
 
 
-def _random_scenarios(r: _Reader, base: Scenario, m: int, defaults: dict[str, Any]
+def _random_scenarios(r: TableReader, base: Scenario, m: int, defaults: dict[str, Any]
                       ) -> list[dict[str, Any]]:
     count = r.integer("count", lo=1, hi=100000)
     rng = np.random.default_rng(r.integer("seed", 0, lo=0))
@@ -124,7 +124,7 @@ def _random_scenarios(r: _Reader, base: Scenario, m: int, defaults: dict[str, An
     return out
 
 
-def _grid_scenarios(r: _Reader) -> list[dict[str, Any]]:
+def _grid_scenarios(r: TableReader) -> list[dict[str, Any]]:
     keys = [k for k, v in r.data.items() if isinstance(v, list) and k != "gamma"]
     fixed = {k: v for k, v in r.data.items() if k not in keys and k != "name"}
     pattern = r.string("name", "grid_" + "_".join("{%s}" % k for k in keys))
@@ -146,7 +146,7 @@ def _grid_scenarios(r: _Reader) -> list[dict[str, Any]]:
 def load_campaign(path: str | Path) -> Campaign:
     data = read_toml(path)
     source = str(path)
-    root = _Reader(data, source)
+    root = TableReader(data, source)
     c = root.table("campaign")
     cfg_path = c.string("config", "config/vtol.toml")
     gains_path = c.string("gains", "config/gains/synth.toml")
@@ -161,7 +161,7 @@ def load_campaign(path: str | Path) -> Campaign:
     seed0 = c.integer("seed", 1, lo=0)
     dist0 = c.number("disturbance_scale", 1.0, lo=0.0, hi=100.0)
 
-    raw: list[tuple[_Reader, dict[str, Any]]] = []
+    raw: list[tuple[TableReader, dict[str, Any]]] = []
     for s in root.tables("scenario"):
         raw.append((s, dict(s.data)))
     if root.has("grid"):
@@ -176,7 +176,7 @@ def load_campaign(path: str | Path) -> Campaign:
     scenarios: list[CampaignScenario] = []
     names: set[str] = set()
     for i, (where, d) in enumerate(raw):
-        r = _Reader(d, source, f"{where.prefix}{d.get('name', i)}.")
+        r = TableReader(d, source, f"{where.prefix}{d.get('name', i)}.")
         name = r.string("name", f"s{i:04d}")
         if name in names:
             raise r.fail("name", f"a unique scenario name, '{name}' is used twice")
@@ -185,7 +185,7 @@ def load_campaign(path: str | Path) -> Campaign:
         faults_raw = d.get("faults", [])
         if not isinstance(faults_raw, list):
             raise r.fail("faults", "an array of fault tables")
-        faults = tuple(parse_fault(_Reader(f, source, f"{r.prefix}faults[{j}]."), cfg.plant.m, dur)
+        faults = tuple(parse_fault(TableReader(f, source, f"{r.prefix}faults[{j}]."), cfg.plant.m, dur)
                        for j, f in enumerate(faults_raw))
         try:
             injections_for(faults)
