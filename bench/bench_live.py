@@ -1,0 +1,244 @@
+"""Live-loop benchmarks: lockstep speed, real-time latency, vehicles per service.
+
+    python bench/bench_live.py [--quick] [--json PATH] [--only lockstep,latency,vehicles]
+
+* lockstep: wall time of the paper scenario (60 s, synthesized gains, Gamma = 10) in lockstep,
+  as a multiple of real time; median of --runs runs.
+* latency: real-time mode; from the vehicle's tlog, the time from sending sample k to
+  receiving the correction that echoes it (p50, p99), against a bare pymavlink UDP echo of
+  the same datagram measured in the same run (the floor that Python, UDP and pymavlink set).
+* vehicles: N real-time vehicles at 250 Hz against one service; a sample is served when its
+  correction arrives before the next sample is sent. The largest N with every sample served.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import socket
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from ftc_common.config import load_vehicle_config  # noqa: E402
+from ftc_common.tlog import read_tlog  # noqa: E402
+from gcs_service.live import LiveSpec, _start, _stop, run_live_async  # noqa: E402
+from gcs_service.mavclient import MavClient  # noqa: E402
+
+CONFIG = str(ROOT / "config" / "vtol.toml")
+SYNTH = str(ROOT / "config" / "gains" / "synth.toml")
+
+
+def bench_lockstep(runs: int, out: Path, duration_s: float) -> dict[str, Any]:
+    import dataclasses
+
+    cfg = load_vehicle_config(CONFIG)
+    scen = dataclasses.replace(cfg.scenario, duration_s=duration_s)
+    walls = []
+    for i in range(runs):
+        res = asyncio.run(run_live_async(LiveSpec(config=CONFIG, gains=SYNTH, scenario=scen,
+                                                  out_dir=str(out / f"lockstep{i}"),
+                                                  gamma=10.0)))
+        walls.append(res.wall_s)
+    med = statistics.median(walls)
+    return {"duration_s": duration_s, "wall_s": walls, "wall_s_median": med,
+            "real_time_factor_median": duration_s / med,
+            "per_sample_us": med / (duration_s * cfg.rates.telemetry_rate_hz) * 1e6}
+
+
+def _sample_times(tlog: Path, sysid: int) -> tuple[dict[int, int], dict[int, int]]:
+    """Wall µs at which each sample was sent, and at which its correction came back."""
+    from pymavlink.dialects.v20 import common as m2
+
+    mav = m2.MAVLink(None)
+    mav.robust_parsing = True
+    sent: dict[int, int] = {}
+    back: dict[int, int] = {}
+    for t_us, frame in read_tlog(tlog):
+        for msg in mav.parse_buffer(frame) or []:
+            if msg.get_type() == "ACTUATOR_CONTROL_TARGET" and msg.get_srcSystem() == sysid:
+                sent.setdefault(msg.time_usec, t_us)
+            elif msg.get_type() == "SET_ACTUATOR_CONTROL_TARGET":
+                back.setdefault(msg.time_usec, t_us)
+    return sent, back
+
+
+async def _realtime_fleet(n: int, duration_s: float, out: Path) -> list[tuple[dict, dict]]:
+    py = sys.executable
+    out.mkdir(parents=True, exist_ok=True)
+    vehicles = []
+    try:
+        for i in range(n):
+            cmd = [py, "-m", "sim_vehicle.cli", "--config", CONFIG, "--gains", SYNTH,
+                   "--listen", "udpin://127.0.0.1:0", "--hold", "--exit-at-end",
+                   "--sysid", str(i + 1), "--tlog", str(out / f"v{i + 1}.tlog")]
+            vehicles.append(await _start(cmd, out / f"v{i + 1}.log", 30.0))
+        svc_cmd = [py, "-m", "gcs_service.cli", "run", "--config", CONFIG, "--gains", SYNTH,
+                   "--listen", "udpin://127.0.0.1:0", "--no-zenoh", "--gamma", "10"]
+        for _, info in vehicles:
+            svc_cmd += ["--vehicle", f"udpout://127.0.0.1:{info['port']}"]
+        svc, _ = await _start(svc_cmd, out / "service.log", 60.0)
+        try:
+            clients = []
+            for i, (_, info) in enumerate(vehicles):
+                cli = MavClient(("127.0.0.1", int(info["port"])), target_system=i + 1)
+                await cli.__aenter__()
+                clients.append(cli)
+                await cli.connect()
+                await cli.set_param("SIM_DURATION", duration_s)
+            # The service heartbeats every vehicle as soon as it is listening (before it
+            # printed its port), so each vehicle already knows it: start them together.
+            await asyncio.gather(*(c.set_param("SIM_RUN", 1.0) for c in clients))
+            for c in clients:
+                c.passive = True
+            await asyncio.wait_for(asyncio.gather(*(p.wait() for p, _ in vehicles)),
+                                   duration_s * 3 + 30)
+            for c in clients:
+                await c.__aexit__(None, None, None)
+        finally:
+            await _stop(svc)
+    finally:
+        for p, _ in vehicles:
+            await _stop(p)
+    return [_sample_times(out / f"v{i + 1}.tlog", i + 1) for i in range(n)]
+
+
+def _served(sent: dict[int, int], back: dict[int, int]) -> tuple[int, int, list[float]]:
+    keys = sorted(sent)
+    served, lat = 0, []
+    for a, b in zip(keys, keys[1:]):
+        if a in back:
+            lat.append((back[a] - sent[a]) / 1e3)
+            if back[a] < sent[b]:
+                served += 1
+    return served, len(keys) - 1, lat
+
+
+def bare_pymavlink_echo(count: int) -> list[float]:
+    """RTT (ms) of the same 3-message datagram answered by a pymavlink echo over UDP."""
+    import threading
+
+    os.environ["MAVLINK20"] = "1"
+    from pymavlink import mavutil
+    from pymavlink.dialects.v20 import common as m2
+
+    srv = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=255)
+    port = srv.port.getsockname()[1]
+    stop = threading.Event()
+
+    def echo() -> None:
+        while not stop.is_set():
+            msg = srv.recv_match(type="ACTUATOR_CONTROL_TARGET", blocking=True, timeout=0.2)
+            if msg is not None:
+                srv.mav.set_actuator_control_target_send(msg.time_usec, 0, 1, 1, [0.1] * 8)
+
+    th = threading.Thread(target=echo, daemon=True)
+    th.start()
+    mav = m2.MAVLink(None, srcSystem=1, srcComponent=1)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.settimeout(1.0)
+    parser = m2.MAVLink(None)
+    rtts = []
+    for k in range(count):
+        t_us = k * 4000
+        dg = (mav.attitude_encode(t_us // 1000, 0, 0.1, 0, 0, 0.2, 0).pack(mav)
+              + mav.local_position_ned_encode(t_us // 1000, 0, 0, 0, 0.1, 0, 0.2).pack(mav)
+              + mav.actuator_control_target_encode(t_us, 0, [0.1] * 8).pack(mav))
+        t0 = time.perf_counter()
+        sock.sendto(dg, ("127.0.0.1", port))
+        while True:
+            data, _ = sock.recvfrom(4096)
+            msgs = parser.parse_buffer(data) or []
+            if any(m.get_type() == "SET_ACTUATOR_CONTROL_TARGET" and m.time_usec == t_us
+                   for m in msgs):
+                break
+        rtts.append((time.perf_counter() - t0) * 1e3)
+    stop.set()
+    th.join()
+    srv.close()
+    return rtts
+
+
+def bench_latency(duration_s: float, out: Path, echo_count: int) -> dict[str, Any]:
+    (sent, back), = asyncio.run(_realtime_fleet(1, duration_s, out / "latency"))
+    served, total, lat = _served(sent, back)
+    echo = bare_pymavlink_echo(echo_count)
+    return {"samples": total, "served_within_interval": served,
+            "latency_ms_p50": float(np.percentile(lat, 50)),
+            "latency_ms_p99": float(np.percentile(lat, 99)),
+            "pymavlink_echo_ms_p50": float(np.percentile(echo, 50)),
+            "pymavlink_echo_ms_p99": float(np.percentile(echo, 99))}
+
+
+def bench_vehicles(counts: list[int], duration_s: float, out: Path) -> dict[str, Any]:
+    rows = []
+    best = 0
+    for n in counts:
+        d = out / f"fleet{n}"
+        d.mkdir(parents=True, exist_ok=True)
+        res = asyncio.run(_realtime_fleet(n, duration_s, d))
+        served = total = 0
+        lat: list[float] = []
+        for sent, back in res:
+            s, t, l_ = _served(sent, back)
+            served, total, lat = served + s, total + t, lat + l_
+        rows.append({"vehicles": n, "samples": total, "served": served,
+                     "unserved": total - served,
+                     "latency_ms_p99": float(np.percentile(lat, 99)) if lat else None})
+        if served == total:
+            best = n
+        else:
+            break
+    return {"rows": rows, "max_vehicles_all_served": best, "duration_s": duration_s}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--only", default="lockstep,latency,vehicles")
+    p.add_argument("--runs", type=int, default=3)
+    p.add_argument("--out", type=Path, default=Path("/tmp/bench_live"))
+    a = p.parse_args(argv)
+    a.out.mkdir(parents=True, exist_ok=True)
+    only = set(a.only.split(","))
+    res: dict[str, Any] = {"machine": f"{os.cpu_count()} cores, Python {sys.version.split()[0]}"}
+    if "lockstep" in only:
+        res["lockstep"] = bench_lockstep(1 if a.quick else a.runs, a.out,
+                                         10.0 if a.quick else 60.0)
+        r = res["lockstep"]
+        print(f"lockstep: {r['duration_s']:g} s simulated in {r['wall_s_median']:.2f} s "
+              f"(median of {len(r['wall_s'])}) = {r['real_time_factor_median']:.1f}x real time, "
+              f"{r['per_sample_us']:.0f} us per sample round trip")
+    if "latency" in only:
+        res["latency"] = bench_latency(5.0 if a.quick else 20.0, a.out,
+                                       500 if a.quick else 5000)
+        r = res["latency"]
+        print(f"latency (real time): p50 {r['latency_ms_p50']:.3f} ms, p99 "
+              f"{r['latency_ms_p99']:.3f} ms; bare pymavlink echo p50 "
+              f"{r['pymavlink_echo_ms_p50']:.3f} ms, p99 {r['pymavlink_echo_ms_p99']:.3f} ms; "
+              f"{r['served_within_interval']}/{r['samples']} served within one interval")
+    if "vehicles" in only:
+        res["vehicles"] = bench_vehicles([1, 2] if a.quick else [1, 2, 3, 4, 6, 8, 10, 12],
+                                         4.0 if a.quick else 20.0, a.out)
+        for row in res["vehicles"]["rows"]:
+            print(f"vehicles {row['vehicles']:2d}: {row['served']}/{row['samples']} samples "
+                  f"served, p99 latency {row['latency_ms_p99']:.2f} ms")
+        print(f"most vehicles with every sample served: "
+              f"{res['vehicles']['max_vehicles_all_served']}")
+    if a.json:
+        a.json.write_text(json.dumps(res, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
