@@ -17,7 +17,6 @@ import asyncio
 import json
 import logging
 import signal
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
