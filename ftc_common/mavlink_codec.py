@@ -21,6 +21,16 @@ Invariants
 
 pymavlink's ``mavutil`` is never imported: it picks the protocol version from the environment and
 can swap in a fresh codec without the key (trap P1).
+
+Fast path
+---------
+By default (``fast=True``) a datagram made only of well-formed MAVLink 2 frames of known ids with
+good CRCs is framed by :mod:`ftc_common.mavlink_fast` instead of pymavlink's byte parser; the
+signature, replay-window and whitelist decisions below are the same code and update the same
+counters and pymavlink signing state. Any other datagram (MAVLink 1, garbage, truncated, unknown
+id, bad CRC...) is parsed by pymavlink as a whole. ``encode`` packs with a precompiled plan and
+falls back to ``msg.pack`` for classes without one and to obtain pymavlink's own errors.
+``fast=False`` forces the pymavlink path everywhere (the reference the tests compare against).
 """
 
 from __future__ import annotations
@@ -29,6 +39,7 @@ import hashlib
 import hmac
 import logging
 import math
+import struct
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields
@@ -36,6 +47,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2  # type: ignore[import-untyped]
 
+from ftc_common import mavlink_fast
 from ftc_common.errors import ConfigError, LinkError, SigningError
 from ftc_common.signing import SigningConfig, SigningState
 
@@ -48,6 +60,7 @@ UNSIGNED_WHITELIST = frozenset({mavlink2.MAVLINK_MSG_ID_HEARTBEAT, mavlink2.MAVL
 
 _STALE_STREAM_TS = 6_000_000  # 60 s in 10 µs units: the spec's "one minute behind local time"
 _SIG_LEN = mavlink2.MAVLINK_SIGNATURE_BLOCK_LEN
+_SIG_TRAILER = struct.Struct("<BIH6s")  # link_id, 48-bit timestamp (low 32, high 16), signature
 
 
 @dataclass(frozen=True, slots=True)
@@ -80,6 +93,10 @@ class Frame:
     raw: bytes
 
 
+# Frame(...) by position, about four times faster than the frozen dataclass's __init__.
+_new_frame = mavlink_fast.slots_constructor(Frame)
+
+
 @dataclass(slots=True)
 class DropCounters:
     """Frames seen by :meth:`MavCodec.decode`, by outcome. All counts start at 0."""
@@ -94,6 +111,7 @@ class DropCounters:
     replay: int = 0  #: timestamp not newer than the last one on its stream
     stale_stream: int = 0  #: new stream more than 60 s behind local time
     unknown_id: int = 0  #: message id not in the common dialect (P4)
+    own_frame: int = 0  #: carries this codec's own system and component id: a reflection (P5)
     internal_error: int = 0  #: unexpected exception inside pymavlink; logged
 
     def as_dict(self) -> dict[str, int]:
@@ -146,31 +164,32 @@ class _VerifyingMAVLink(mavlink2.MAVLink):  # type: ignore[misc]
 
     verdict: str | None = None
 
-    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:  # noqa: N803
-        key = self.signing.secret_key
+    def check_signature(self, msgbuf: bytes | bytearray, srcSystem: int, srcComponent: int) -> bool:  # noqa: N803
+        signing = self.signing
+        key = signing.secret_key
         if key is None or len(msgbuf) < _SIG_LEN + 1:
             self.verdict = "bad_signature"
             return False
         # Trap P2: pymavlink stores the stream timestamp first, so one forged frame with a
         # far-future timestamp blocks the real sender. Authenticate first, then judge freshness.
-        expected = hashlib.sha256(key + bytes(msgbuf[:-6])).digest()[:6]
-        if not hmac.compare_digest(expected, bytes(msgbuf[-6:])):
+        link_id, ts_low, ts_high, signature = _SIG_TRAILER.unpack_from(msgbuf, len(msgbuf) - _SIG_LEN)
+        if not hmac.compare_digest(hashlib.sha256(key + msgbuf[:-6]).digest()[:6], signature):
             self.verdict = "bad_signature"
             return False
-        link_id = msgbuf[-_SIG_LEN]
-        timestamp = int.from_bytes(msgbuf[-12:-6], "little")
+        timestamp = ts_low | (ts_high << 32)
         stream = (srcSystem, srcComponent, link_id)
-        last = self.signing.stream_timestamps.get(stream)
+        stamps = signing.stream_timestamps
+        last = stamps.get(stream)
         if last is not None:
             if timestamp <= last:
                 self.verdict = "replay"
                 return False
-        elif timestamp + _STALE_STREAM_TS < self.signing.timestamp:
+        elif timestamp + _STALE_STREAM_TS < signing.timestamp:
             self.verdict = "stale_stream"
             return False
-        self.signing.stream_timestamps[stream] = timestamp
+        stamps[stream] = timestamp
         # As in the spec (and pymavlink): a clock-less side follows the newest verified time.
-        self.signing.timestamp = max(self.signing.timestamp, timestamp)
+        signing.timestamp = max(signing.timestamp, timestamp)
         self.verdict = "ok"
         return True
 
@@ -190,6 +209,9 @@ class MavCodec:
         Signing settings; ``None`` disables signing (all well-formed frames are accepted).
     now_us : callable or None
         Returns unix time in microseconds; defaults to the system clock. Tests pass a fake.
+    fast : bool
+        Use the fast framing of :mod:`ftc_common.mavlink_fast` where it applies (the default);
+        False parses and packs every frame with pymavlink. Results and counters are identical.
 
     Raises
     ------
@@ -204,6 +226,7 @@ class MavCodec:
         component_id: int,
         signing: SigningConfig | None = None,
         now_us: Callable[[], int] | None = None,
+        fast: bool = True,
     ) -> None:
         for label, value in (("system_id", system_id), ("component_id", component_id)):
             if not isinstance(value, int) or not 0 <= value <= 255:
@@ -213,10 +236,14 @@ class MavCodec:
             # turns CRC checks off for the whole process.
             raise ConfigError("environment MAV_IGNORE_CRC is set: pymavlink would skip CRC checks; unset it")
         self._now_us = now_us or _default_now_us
+        self._sys_id, self._comp_id = system_id, component_id
+        self._fast = bool(fast)
         self._signing = signing
+        self._required = signing is not None and signing.require_signed
         self._mav = _VerifyingMAVLink(_DiscardFile(), srcSystem=system_id, srcComponent=component_id)
         self._mav.robust_parsing = True  # bad bytes become BAD_DATA messages, not MAVError
         self._state: SigningState | None = None
+        self._unsigned_cb = self._allow_unsigned  # one bound method, so that it can be compared by identity
         self.counters = DropCounters()
         if signing is not None:
             self._state = SigningState(signing, self._now_us())
@@ -224,7 +251,7 @@ class MavCodec:
             self._mav.signing.link_id = signing.link_id
             self._mav.signing.sign_outgoing = signing.sign_outgoing
             self._mav.signing.timestamp = self._state.timestamp
-            self._mav.signing.allow_unsigned_callback = self._allow_unsigned
+            self._mav.signing.allow_unsigned_callback = self._unsigned_cb
 
     # -- properties ------------------------------------------------------------------------
 
@@ -241,9 +268,9 @@ class MavCodec:
         if cfg is None or s.secret_key is None:
             return False
         return (
-            hmac.compare_digest(bytes(s.secret_key), cfg.key)
+            (s.secret_key is cfg.key or hmac.compare_digest(bytes(s.secret_key), cfg.key))
             and s.sign_outgoing == cfg.sign_outgoing
-            and s.allow_unsigned_callback == self._allow_unsigned
+            and (s.allow_unsigned_callback is self._unsigned_cb or s.allow_unsigned_callback == self._allow_unsigned)
         )
 
     @property
@@ -278,7 +305,7 @@ class MavCodec:
         if self._state is not None:
             self._mav.signing.timestamp = self._state.local_timestamp(now)
         try:
-            buf = bytes(msg.pack(self._mav))
+            buf = self._pack(msg)
         except Exception as exc:  # struct.error, TypeError... from out-of-range fields
             raise LinkError(f"cannot pack {type(msg).__name__}: {exc}") from None
         self._mav.seq = (self._mav.seq + 1) % 256
@@ -286,6 +313,15 @@ class MavCodec:
             self._state.observe(self._mav.signing.timestamp)  # pymavlink added 1 after signing
             self._state.maybe_save(now)
         return buf
+
+    def _pack(self, msg: Any) -> bytes:
+        plan = mavlink_fast.plan_for(type(msg)) if self._fast else None
+        if plan is not None:
+            try:
+                return plan.encode(msg, self._mav)  # type: ignore[no-any-return]  # mavlink_fast.pack_frame
+            except Exception:  # pack_frame raises before it changes any state:
+                pass  # let pymavlink raise its own error (or succeed) below
+        return bytes(msg.pack(self._mav))
 
     # -- decode ----------------------------------------------------------------------------
 
@@ -314,7 +350,14 @@ class MavCodec:
         if self._state is not None:
             self._mav.signing.timestamp = self._state.local_timestamp(now)
         try:
-            self._parse(bytes(datagram), accepted)  # bytes() inside: a wrong type is counted too
+            data = bytes(datagram)  # inside the try: a wrong type is counted too
+            mav = self._mav  # the fast path mirrors pymavlink's robust parser, with CRCs, no callback
+            fast = self._fast and mav.robust_parsing and mav.callback is None and not mavlink2.MAVLINK_IGNORE_CRC
+            frames = mavlink_fast.scan(data) if fast else None
+            if frames is None:
+                self._parse(data, accepted)
+            else:
+                self._parse_fast(data, frames, accepted)
         except Exception:  # never let hostile input raise through
             self.counters.internal_error += 1
             logger.warning("pymavlink raised while parsing a datagram", exc_info=True)
@@ -342,6 +385,39 @@ class MavCodec:
         if mav.buf_len() > 0:
             self.counters.truncated += 1
 
+    def _parse_fast(self, data: bytes, frames: list[mavlink_fast.ScannedFrame], out: list[Frame]) -> None:
+        """Decode frames that :func:`mavlink_fast.scan` vetted, as ``MAVLink.decode`` would."""
+        mav = self._mav
+        signing = mav.signing
+        admit = self._admit
+        mav.total_bytes_received += len(data)
+        for frame in frames:
+            plan, start, end, iflags, _, _, _, sys_id, comp_id, msg_id = frame
+            mav.verdict = None
+            mav.total_packets_received += 1
+            raw = data[start:end]
+            msgbuf = bytearray(raw)
+            if signing.secret_key is None:  # pymavlink only counts signatures then
+                sig_ok = False
+                if iflags:
+                    signing.sig_count += 1
+            else:
+                # raw holds the same bytes as msgbuf; as bytes, hashing them needs no copy.
+                accept, sig_ok = mavlink_fast.signing_block(mav, raw, iflags, msg_id, sys_id, comp_id)
+                if not accept:  # pymavlink: MAVError("Invalid signature") -> BAD_DATA
+                    mav.total_receive_errors += 1
+                    self._count_signature_drop(mav.verdict, False)
+                    continue
+            try:
+                m = plan.build(frame, data, sig_ok, msgbuf)  # mavlink_fast.build_message
+            except Exception:  # pymavlink: "Unable to instantiate ..." -> BAD_DATA
+                mav.total_receive_errors += 1
+                self.counters.bad_data += 1
+                continue
+            accepted = admit(m, msg_id, plan.cls.msgname, sig_ok, raw, False, sys_id, comp_id)
+            if accepted is not None:
+                out.append(accepted)
+
     def _classify(self, m: Any) -> Frame | None:
         c = self.counters
         msg_id = m.get_msgId()
@@ -350,23 +426,35 @@ class MavCodec:
             return None
         raw = bytes(m.get_msgbuf())
         is_v1 = bool(raw) and raw[0] == mavlink2.PROTOCOL_MARKER_V1
-        verdict = self._mav.verdict
-        required = self._signing is not None and self._signing.require_signed
         if msg_id == mavlink2.MAVLINK_MSG_ID_BAD_DATA:
             reason = str(getattr(m, "reason", ""))
             if reason == "Invalid signature":
-                self._count_signature_drop(verdict, is_v1)
+                self._count_signature_drop(self._mav.verdict, is_v1)
             elif "CRC" in reason:
                 c.crc += 1
             else:
                 c.bad_data += 1
             return None
+        hdr = m.get_header()
+        return self._admit(m, msg_id, m.get_type(), m.get_signed(), raw, is_v1, hdr.srcSystem, hdr.srcComponent)
+
+    def _admit(self, m: Any, msg_id: int, name: str, msg_signed: bool, raw: bytes, is_v1: bool, sys_id: int,
+               comp_id: int) -> Frame | None:
+        """Policy for a message that pymavlink (or its mirror) decoded; both paths end here."""
+        c = self.counters
+        if sys_id == self._sys_id and comp_id == self._comp_id:
+            # P5: a frame with our own ids is one we sent, reflected back by someone. Its
+            # signature verifies (it is ours), so it would otherwise authenticate the reflector.
+            c.own_frame += 1
+            return None
+        verdict = self._mav.verdict
+        required = self._required
         # The pymavlink callback already refused these; the checks are repeated here so that
         # acceptance never rests on a single layer.
         if verdict not in (None, "ok"):
             self._count_signature_drop(verdict, is_v1)
             return None
-        signed = bool(m.get_signed()) and verdict == "ok"
+        signed = bool(msg_signed) and verdict == "ok"
         if required and is_v1:
             c.mavlink1 += 1
             return None
@@ -374,17 +462,7 @@ class MavCodec:
             c.unsigned += 1
             return None
         c.accepted += 1
-        hdr = m.get_header()
-        return Frame(
-            msg=m,
-            msg_id=msg_id,
-            name=m.get_type(),
-            sys_id=hdr.srcSystem,
-            comp_id=hdr.srcComponent,
-            signed=signed,
-            link_id=raw[-_SIG_LEN] if signed else None,
-            raw=raw,
-        )
+        return _new_frame(m, msg_id, name, sys_id, comp_id, signed, raw[-_SIG_LEN] if signed else None, raw)
 
     def _count_signature_drop(self, verdict: str | None, is_v1: bool) -> None:
         c = self.counters

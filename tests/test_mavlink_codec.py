@@ -368,3 +368,16 @@ def test_decode_never_raises_on_mutated_frames_with_valid_crc(
     for codec in (plain_codec(2, 1), signed_codec(2, 1), signed_codec(2, 1, require_signed=False)):
         _check(codec, bytes(frame) + tail)
         _check(codec, bytes(frame))
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_own_frame_reflected_back_is_dropped_and_counted(fast: bool) -> None:
+    """P5: a frame carrying the receiver's own ids verifies (it was signed with our key) but
+    was sent by us; accepting it would let whoever reflected it pass for a peer."""
+    clock = FakeClock()
+    me = MavCodec(system_id=1, component_id=1, signing=SigningConfig(key=KEY), now_us=clock, fast=fast)
+    ours = me.encode(build(me.mav, "HEARTBEAT"))
+    assert me.decode(ours) == []
+    assert me.counters == DropCounters(own_frame=1)
+    other = signed_codec(255, 190, clock=clock)
+    assert [f.name for f in other.decode(ours)] == ["HEARTBEAT"]  # the same bytes are fine elsewhere
