@@ -153,10 +153,15 @@ class VehicleChannel:
         """Step the core with one sample; None when the sample is rejected."""
         events: list[AlarmEvent] = []
         t_s = sample.t_us * 1e-6
-        if self._last_t_us is not None and sample.t_us <= self._last_t_us:
+        if self.link_up and self._last_t_us is not None and sample.t_us <= self._last_t_us:
+            # Order is judged within one link session: once the link has gone stale, a vehicle
+            # that restarted (its time back near 0) starts a new session below.
             self.counters.rejected["out_of_order"] += 1
             return None
         try:
+            # The whole sample is checked before anything steps: bridging a gap steps the core
+            # on interpolated values, and a rejected sample must change nothing but a counter.
+            self.core.check(sample.y, sample.u_mean)
             gap = 0 if self._last_t_us is None else \
                 int(round((sample.t_us - self._last_t_us) * 1e-6 / self.dt_s))
             if self._last_t_us is None or not self.link_up or gap > self.max_gap:

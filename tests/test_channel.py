@@ -1,0 +1,550 @@
+"""VehicleChannel and SampleAssembler without sockets (RELIABILITY.md requirement 3).
+
+The harness :class:`Pair` runs the vehicle's plant (``sim_vehicle.dynamics.VehicleDynamics``,
+with the configured disturbance and an optional bias fault) and one ``VehicleChannel`` in
+lockstep, in memory: sample k -> ``on_sample`` -> correction applied over (t_k, t_k+1]. The
+service's local clock ``now_s`` is passed in explicitly, so staleness is exact.
+
+"State" below means everything the channel carries from one sample to the next: the core's
+memory ``[x^, De, y_prev, ey_prev]``, its u_add and e_y buffers and time, and the detector's
+ring, sum and statistic. A rejected sample must leave all of it bit-identical.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink2
+
+from ftc_common.config import load_vehicle_config
+from ftc_common.faults import disturbance
+from ftc_common.gains import load_gains
+from ftc_common.mavlink_codec import Frame, MavCodec
+from ftc_common.model import reference
+from gcs_service.calibration import detector_for
+from gcs_service.channel import AlarmEvent, StepOutcome, TelemetrySample, VehicleChannel
+from gcs_service.mavlink_adapter import (GCS_COMPID, GCS_SYSID, VEHICLE_COMPID, SampleAssembler,
+                                         encode_correction)
+from sim_vehicle.dynamics import VehicleDynamics
+
+ROOT = Path(__file__).resolve().parents[1]
+CFG = load_vehicle_config(ROOT / "config" / "vtol.toml")
+GAINS = load_gains(ROOT / "config" / "gains" / "synth.toml", CFG.plant)
+DETECTOR = detector_for(CFG, GAINS)
+DT = CFG.rates.dt_s
+RATE = CFG.rates.telemetry_rate_hz
+TIMEOUT_S = 0.5
+
+
+def t_us_of(k: int) -> int:
+    return int(round(k * 1_000_000 / RATE))
+
+
+def f32(x: float) -> float:
+    return float(np.float32(x))
+
+
+def new_channel(sys_id: int = 1, **kw: object) -> VehicleChannel:
+    return VehicleChannel(sys_id, CFG.plant, GAINS, DETECTOR, CFG.ftc.gamma, DT,
+                          CFG.ftc.u_add_limit, telemetry_timeout_s=TIMEOUT_S, **kw)
+
+
+@dataclass(frozen=True)
+class Bias:
+    actuator: int
+    value: float
+    t0_s: float
+    t1_s: float = np.inf
+
+
+class Pair:
+    """Plant under its nominal autopilot + the service's channel, stepped in lockstep."""
+
+    def __init__(self, sys_id: int = 1, fault: Bias | None = None, channel: VehicleChannel | None = None
+                 ) -> None:
+        P = CFG.plant
+        self.dyn = VehicleDynamics(P, GAINS.Kx, GAINS.Kr, reference(P, CFG.scenario.u_ref),
+                                   CFG.rates, GAINS.autopilot, CFG.scenario.x0[None])
+        self.ch = channel or new_channel(sys_id)
+        self.sys_id = sys_id
+        self.fault = fault
+        self.k = 0
+        self.u_add = np.zeros(P.m)          # what the vehicle holds over the next interval
+        self.applied = np.zeros(P.m)        # u_add applied over the interval ending at t_k
+        self._m, self._d = P.m, P.D.shape[1]
+
+    @property
+    def t_s(self) -> float:
+        return self.k * DT
+
+    def sample(self) -> TelemetrySample:
+        return TelemetrySample(sys_id=self.sys_id, t_us=t_us_of(self.k),
+                               y=self.dyn.output()[0].copy(), u_mean=self.dyn.u_mean[0].copy(),
+                               u_add_applied=self.applied.copy())
+
+    def advance(self) -> None:
+        dyn, m, d = self.dyn, self._m, self._d
+        tau = dyn.substep_times(self.t_s)
+        fw = np.zeros((dyn.n_sub, m + d))
+        if self.fault is not None:
+            on = (tau >= self.fault.t0_s) & (tau < self.fault.t1_s)
+            fw[on, self.fault.actuator] = self.fault.value
+        fw[:, m:] = disturbance(CFG.scenario.disturbance, tau).reshape(-1, 1)
+        dyn.advance(self.u_add[None], fw.reshape(1, -1), np.zeros(1))
+        self.applied = self.u_add.copy()
+        self.k += 1
+
+    def deliver(self, sample: TelemetrySample | None = None, now_s: float | None = None
+                ) -> StepOutcome | None:
+        """Hand the current (or a given) sample to the channel; hold the correction it returns."""
+        s = self.sample() if sample is None else sample
+        out = self.ch.on_sample(s, self.t_s if now_s is None else now_s)
+        if out is not None and out.correction is not None:
+            self.u_add = np.asarray(out.correction.u_add, float)
+        return out
+
+    def run(self, until_s: float, *, deliver: bool = True) -> list[AlarmEvent]:
+        """Step to ``until_s``; every sample delivered (or, with ``deliver=False``, none)."""
+        events: list[AlarmEvent] = []
+        while self.k < round(until_s / DT):
+            if deliver:
+                out = self.deliver()
+                if out is not None:
+                    events += out.events
+            self.advance()
+        return events
+
+
+def state(ch: VehicleChannel) -> bytes:
+    """Everything a rejected sample must not touch, as bytes."""
+    core, det = ch.core, ch.detector
+    parts = [core.memory, core.u_add, core.e_y, np.array([np.nan if core.t_s is None else core.t_s]),
+             det._ring, det._sum, det.statistic, det.alarm, det._above, det._below,
+             np.array([det._k, ch._last_t_us or -1, ch.counters.samples,
+                       ch.counters.corrections, ch.counters.resets, ch.counters.gaps_bridged])]
+    return b"".join(np.ascontiguousarray(p).tobytes() for p in parts)
+
+
+def rejected(ch: VehicleChannel) -> dict[str, int]:
+    return dict(ch.counters.rejected)
+
+
+# -- link supervision ---------------------------------------------------------------------------
+
+def test_stale_telemetry_raises_one_link_alarm_and_stops_corrections() -> None:
+    pair = Pair()
+    assert pair.run(1.0) == []                      # no alarm while telemetry flows
+    ch = pair.ch
+    last_rx = ch.last_rx_s
+    corrections = ch.counters.corrections
+    assert ch.on_tick(last_rx + TIMEOUT_S) == []    # exactly at the timeout: not yet stale
+    events = ch.on_tick(last_rx + TIMEOUT_S + 0.01)
+    assert len(events) == 1
+    [ev] = events
+    assert (ev.event, ev.kind) == ("raise", "link")
+    assert ev.t_s == pytest.approx((pair.k - 1) * DT)           # time of the newest sample
+    assert ev.statistic == pytest.approx(TIMEOUT_S + 0.01)      # its age on the local clock
+    assert ev.threshold == TIMEOUT_S
+    assert ch.link_alarm and not ch.link_up
+    for dt in (0.5, 1.0, 5.0, 60.0):                # one alarm, not one per tick
+        assert ch.on_tick(last_rx + dt + TIMEOUT_S) == []
+    # Without telemetry the channel produces no correction at all (the vehicle's watchdog then
+    # returns it to the nominal autopilot).
+    assert ch.counters.corrections == corrections
+
+
+def test_returning_telemetry_clears_the_link_alarm_and_reinitialises_the_observer() -> None:
+    pair = Pair(fault=Bias(1, 0.5, 0.5))
+    pair.run(3.0)
+    ch = pair.ch
+    assert np.abs(pair.u_add[1] + 0.5) < 0.05       # compensating before the outage
+    resets = ch.counters.resets
+    ch.on_tick(ch.last_rx_s + 1.0)
+    assert ch.link_alarm
+    pair.run(4.0, deliver=False)                    # 1 s without telemetry reaching the service
+    s = pair.sample()
+    out = pair.deliver(now_s=10.0)
+    assert out is not None
+    assert [(e.event, e.kind) for e in out.events] == [("clear", "link")]
+    assert out.events[0].t_s == pytest.approx(4.0)
+    assert not ch.link_alarm and ch.link_up
+    assert ch.counters.resets == resets + 1
+    # Re-initialised from the new sample: x^ is the least-squares solution of C x^ = y, De = 0,
+    # hence e_y = 0 and the first correction is exactly zero, not the stale state's value.
+    np.testing.assert_allclose(ch.core.x_hat[0], np.linalg.pinv(CFG.plant.C) @ s.y, atol=1e-12)
+    assert np.all(ch.core.delta_e == 0.0)
+    assert out.u_add.tolist() == [0.0, 0.0]
+    assert ch.status()["warming_up"]
+    # ... and it converges again to the compensation.
+    pair.run(7.0)
+    assert np.abs(pair.u_add[1] + 0.5) < 0.05
+
+
+def test_link_loss_during_a_fault_alarm_also_clears_the_fault_alarm() -> None:
+    pair = Pair(fault=Bias(0, 0.8, 2.5))
+    events = pair.run(4.0)
+    assert [(e.event, e.kind) for e in events] == [("raise", "fault")]
+    assert 2.5 < events[0].t_s < 2.5 + 0.2
+    ev = pair.ch.on_tick(pair.ch.last_rx_s + 1.0)
+    assert [(e.event, e.kind) for e in ev] == [("raise", "link"), ("clear", "fault")]
+    assert not pair.ch.fault_alarm
+
+
+# -- rejected samples ---------------------------------------------------------------------------
+
+def _bad_variants(s: TelemetrySample) -> Iterator[tuple[str, TelemetrySample]]:
+    def with_(y: np.ndarray | None = None, u: np.ndarray | None = None) -> TelemetrySample:
+        return TelemetrySample(s.sys_id, s.t_us, s.y.copy() if y is None else y,
+                               s.u_mean.copy() if u is None else u, s.u_add_applied.copy())
+
+    for i in range(3):
+        for bad in (np.nan, np.inf, -np.inf, 2e3, -1e30):
+            y = s.y.copy()
+            y[i] = bad
+            yield f"y[{i}]={bad}", with_(y=y)
+    for i in range(2):
+        for bad in (np.nan, np.inf, 5e3):
+            u = s.u_mean.copy()
+            u[i] = bad
+            yield f"u_mean[{i}]={bad}", with_(u=u)
+
+
+def test_non_finite_or_out_of_range_samples_are_rejected_without_touching_the_state() -> None:
+    """Each bad sample answers the same time as the good one that follows (a corrupted copy):
+    the channel that saw the bad ones ends bit-identical to one that never did."""
+    ref, pair = Pair(fault=Bias(1, 0.5, 1.0)), Pair(fault=Bias(1, 0.5, 1.0))
+    ref.run(1.5)
+    pair.run(1.5)
+    count = 0
+    for _ in range(20):
+        good = pair.sample()
+        for label, bad in _bad_variants(good):
+            before = state(pair.ch)
+            assert pair.ch.on_sample(bad, pair.t_s) is None, label
+            assert state(pair.ch) == before, label
+            count += 1
+        assert rejected(pair.ch) == {"non_finite_or_range": count, "out_of_order": 0}
+        a, b = ref.deliver(), pair.deliver()
+        assert a is not None and b is not None
+        assert b.u_add.tobytes() == a.u_add.tobytes()           # the next good one steps normally
+        assert state(pair.ch) == state(ref.ch)
+        ref.advance()
+        pair.advance()
+    assert pair.ch.core.memory.tobytes() == ref.ch.core.memory.tobytes()
+    assert pair.ch.counters.samples == ref.ch.counters.samples
+
+
+def test_rejected_first_sample_leaves_the_link_down() -> None:
+    pair = Pair()
+    s = pair.sample()
+    bad = TelemetrySample(1, s.t_us, np.array([np.nan, 0.0, 0.0]), s.u_mean, s.u_add_applied)
+    assert pair.ch.on_sample(bad, 0.0) is None
+    assert not pair.ch.link_up and pair.ch.counters.samples == 0
+    assert pair.ch.counters.rejected["non_finite_or_range"] == 1
+    out = pair.deliver()
+    assert out is not None and pair.ch.link_up and pair.ch.counters.resets == 1
+
+
+def test_out_of_order_and_duplicate_sample_times_are_rejected() -> None:
+    pair = Pair(fault=Bias(0, 0.3, 0.5))
+    old = []
+    for _ in range(round(1.0 / DT)):
+        old.append(pair.sample())
+        pair.deliver()
+        pair.advance()
+    ch = pair.ch
+    before = state(ch)
+    assert ch.on_sample(old[-1], 2.0) is None                # duplicate of the newest
+    assert ch.on_sample(old[-2], 2.0) is None                # one interval back
+    assert ch.on_sample(old[0], 2.0) is None                 # far back
+    assert state(ch) == before
+    assert rejected(ch) == {"non_finite_or_range": 0, "out_of_order": 3}
+    assert ch.last_rx_s == pytest.approx(old[-1].t_us * 1e-6)  # rejected samples are not "alive"
+    assert pair.deliver() is not None
+
+
+# -- gaps -----------------------------------------------------------------------------------------
+
+def test_short_gaps_are_bridged_and_long_gaps_reset() -> None:
+    ref, pair = Pair(fault=Bias(1, 0.5, 0.5)), Pair(fault=Bias(1, 0.5, 0.5))
+    ref.run(3.0)
+    pair.run(3.0)
+    ch = pair.ch
+    assert (ch.counters.resets, ch.counters.gaps_bridged) == (1, 0)
+    # Lose 3 samples (4 intervals between the two delivered), five times over.
+    for _ in range(5):
+        for _ in range(3):
+            pair.advance()
+        out = pair.deliver()
+        assert out is not None and out.t_s == pytest.approx(pair.t_s)
+        pair.advance()
+        pair.run(pair.t_s + 0.2)
+    assert (ch.counters.resets, ch.counters.gaps_bridged) == (1, 5)
+    ref.run(pair.t_s)
+    # Bridged (y interpolated, input held), the observer stays on track: same correction as
+    # the lossless loop to within 2 % of the fault.
+    assert np.abs(pair.u_add - ref.u_add).max() < 0.01
+    assert np.abs(ch.core.x_hat - ref.ch.core.x_hat).max() < 0.01
+    # Exactly max_gap intervals are still bridged ...
+    for _ in range(ch.max_gap - 1):
+        pair.advance()
+    assert pair.deliver() is not None
+    assert (ch.counters.resets, ch.counters.gaps_bridged) == (1, 6)
+    pair.advance()
+    # ... one more interval re-initialises the observer.
+    for _ in range(ch.max_gap):
+        pair.advance()
+    out = pair.deliver()
+    assert out is not None
+    assert (ch.counters.resets, ch.counters.gaps_bridged) == (2, 6)
+    assert out.u_add.tolist() == [0.0, 0.0] and ch.link_up and out.events == ()
+
+
+def test_out_of_range_sample_after_a_gap_leaves_the_state_untouched() -> None:
+    pair = Pair()
+    pair.run(1.0)
+    pair.advance()
+    pair.advance()                                  # two samples lost: gap of 3 intervals
+    s = pair.sample()
+    bad = TelemetrySample(1, s.t_us, np.array([1500.0, s.y[1], s.y[2]]), s.u_mean,
+                          s.u_add_applied)
+    before = state(pair.ch)
+    assert pair.ch.on_sample(bad, pair.t_s) is None
+    assert pair.ch.counters.rejected["non_finite_or_range"] == 1
+    assert state(pair.ch) == before
+
+
+def test_good_samples_after_a_rejected_gap_sample_step_normally() -> None:
+    pair = Pair()
+    pair.run(1.0)
+    pair.advance()
+    pair.advance()
+    s = pair.sample()
+    pair.ch.on_sample(TelemetrySample(1, s.t_us, np.array([1500.0, s.y[1], s.y[2]]), s.u_mean,
+                                      s.u_add_applied), pair.t_s)
+    pair.advance()
+    lost = 0
+    for _ in range(40):
+        lost += pair.deliver() is None
+        pair.advance()
+    assert (lost, pair.ch.counters.resets) == (0, 1)
+
+
+def test_non_finite_sample_after_a_gap_leaves_the_state_untouched() -> None:
+    pair = Pair()
+    pair.run(1.0)
+    pair.advance()
+    pair.advance()
+    s = pair.sample()
+    for y, u in ((np.array([np.nan, 0.0, 0.0]), s.u_mean), (s.y, np.array([0.0, np.inf]))):
+        before = state(pair.ch)
+        assert pair.ch.on_sample(TelemetrySample(1, s.t_us, y, u, s.u_add_applied),
+                                 pair.t_s) is None
+        assert state(pair.ch) == before
+    assert pair.ch.counters.rejected["non_finite_or_range"] == 2
+    assert pair.deliver() is not None and pair.ch.counters.gaps_bridged == 1
+
+
+# -- independence of channels --------------------------------------------------------------------
+
+def test_two_channels_fed_different_faults_keep_independent_state_and_alarms() -> None:
+    a, b = Pair(sys_id=1, fault=Bias(0, 0.8, 2.5)), Pair(sys_id=2, fault=Bias(1, -0.4, 3.5, 4.5))
+    solo_b = Pair(sys_id=2, fault=Bias(1, -0.4, 3.5, 4.5))
+    ev_a: list[AlarmEvent] = []
+    ev_b: list[AlarmEvent] = []
+    while a.t_s < 9.0 - DT / 2:                       # interleaved, as one service would
+        for pair, evs in ((a, ev_a), (b, ev_b)):
+            out = pair.deliver()
+            assert out is not None and out.correction is not None
+            assert out.correction.sys_id == pair.sys_id
+            evs += out.events
+            pair.advance()
+    solo_b.run(9.0)
+    assert [(e.event, e.kind) for e in ev_a] == [("raise", "fault")]
+    assert 2.5 < ev_a[0].t_s < 2.7
+    assert [(e.event, e.kind) for e in ev_b] == [("raise", "fault"), ("clear", "fault")]
+    # b's alarm clears once the statistic has decayed after the fault ended at 4.5 s.
+    assert 3.5 < ev_b[0].t_s < 3.7 and 4.5 < ev_b[1].t_s < 9.0
+    assert a.u_add[0] == pytest.approx(-0.8, abs=0.05) and abs(a.u_add[1]) < 0.05
+    # Interleaving changed nothing in b: bit-identical to b alone.
+    assert state(b.ch) == state(solo_b.ch)
+    # Vehicle 1 goes silent while 2 keeps talking: only 1 gets a link alarm.
+    b.run(9.8)
+    now = b.t_s
+    ev1, ev2 = a.ch.on_tick(now), b.ch.on_tick(now)
+    assert [(e.event, e.kind) for e in ev1] == [("raise", "link"), ("clear", "fault")]
+    assert ev2 == [] and b.ch.link_up and not a.ch.link_up
+
+
+# -- SampleAssembler ------------------------------------------------------------------------------
+
+def telemetry_frames(codec: MavCodec, t_us: int, y: np.ndarray, u_mean: np.ndarray,
+                     u_applied: np.ndarray, q: float = 0.0, **over: float) -> list[bytes]:
+    """The vehicle's three telemetry frames of one sample, exactly as docs/mavlink.md, §3."""
+    ms = t_us // 1000
+    vh, vv, theta = (float(v) for v in y)
+    f = {"roll": 0.0, "pitch": theta, "yaw": 0.0, "rollspeed": 0.0, "pitchspeed": q,
+         "yawspeed": 0.0, "vx": vh, "vz": vv, "c0": float(u_mean[0]), "c1": float(u_mean[1]),
+         "c2": float(u_applied[0]), "c3": float(u_applied[1]), "c7": 0.0, **over}
+    mav = codec.mav
+    return [
+        codec.encode(mav.attitude_encode(ms, f["roll"], f["pitch"], f["yaw"], f["rollspeed"],
+                                         f["pitchspeed"], f["yawspeed"])),
+        codec.encode(mav.local_position_ned_encode(ms, 0.0, 0.0, 0.0, f["vx"], 0.0, f["vz"])),
+        codec.encode(mav.actuator_control_target_encode(
+            t_us, 0, [f["c0"], f["c1"], f["c2"], f["c3"], 0.0, 0.0, 0.0, f["c7"]])),
+    ]
+
+
+@pytest.fixture
+def codecs() -> Iterator[tuple[MavCodec, MavCodec]]:
+    veh = MavCodec(system_id=1, component_id=VEHICLE_COMPID)
+    gcs = MavCodec(system_id=GCS_SYSID, component_id=GCS_COMPID)
+    yield veh, gcs
+    veh.close()
+    gcs.close()
+
+
+def decoded(gcs: MavCodec, raw: list[bytes]) -> list[Frame]:
+    frames = gcs.decode(b"".join(raw))
+    assert len(frames) == len(raw)
+    return frames
+
+
+Y = np.array([1.25, -0.5, 0.03])
+U = np.array([0.7, 0.9])
+UA = np.array([-0.1, 0.2])
+
+
+def test_assembler_bounds_incomplete_samples(codecs: tuple[MavCodec, MavCodec]) -> None:
+    veh, gcs = codecs
+    asm = SampleAssembler()
+    for k in range(40):                                # ATTITUDE only: never complete
+        [att] = decoded(gcs, telemetry_frames(veh, t_us_of(k), Y, U, UA)[:1])
+        assert asm.feed(att) is None
+        assert len(asm._pending) <= asm.max_pending
+    assert len(asm._pending) == asm.max_pending == 16
+    assert asm.counters.incomplete_dropped == 40 - 16
+    # The oldest were evicted: completing one of them now does not yield a sample.
+    frames = decoded(gcs, telemetry_frames(veh, t_us_of(0), Y, U, UA))
+    assert [asm.feed(f) for f in frames[1:]] == [None, None]
+    # A complete new sample still assembles.
+    out = [asm.feed(f) for f in decoded(gcs, telemetry_frames(veh, t_us_of(100), Y, U, UA))]
+    assert out[:2] == [None, None] and out[2] is not None and asm.counters.samples == 1
+    assert len(asm._pending) <= asm.max_pending
+
+
+def test_assembler_does_not_combine_mismatched_times_or_vehicles(
+        codecs: tuple[MavCodec, MavCodec]) -> None:
+    veh, gcs = codecs
+    other = MavCodec(system_id=2, component_id=VEHICLE_COMPID)
+    asm = SampleAssembler()
+    att, pos, _ = decoded(gcs, telemetry_frames(veh, t_us_of(1), Y, U, UA))
+    _, _, act_later = decoded(gcs, telemetry_frames(veh, t_us_of(2), Y, U, UA))
+    _, _, act_other = decoded(gcs, telemetry_frames(other, t_us_of(1), Y, U, UA))
+    assert act_other.sys_id == 2
+    for f in (att, pos, act_later, act_other):
+        assert asm.feed(f) is None
+    assert asm.counters.samples == 0 and len(asm._pending) == 3
+    # The matching third part (any order of arrival) completes exactly that sample.
+    _, _, act = decoded(gcs, telemetry_frames(veh, t_us_of(1), Y, U, UA))
+    s = asm.feed(act)
+    assert s is not None and (s.sys_id, s.t_us) == (1, t_us_of(1))
+    other.close()
+
+
+@pytest.mark.parametrize("field", ["pitch", "vx", "vz", "c0", "c1", "c2", "c3"])
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_assembler_drops_samples_with_a_non_finite_used_field(
+        codecs: tuple[MavCodec, MavCodec], field: str, bad: float) -> None:
+    veh, gcs = codecs
+    asm = SampleAssembler()
+    frames = decoded(gcs, telemetry_frames(veh, t_us_of(3), Y, U, UA, **{field: bad}))
+    assert [asm.feed(f) for f in frames] == [None, None, None]
+    assert (asm.counters.non_finite, asm.counters.samples) == (1, 0)
+    assert len(asm._pending) == 0                      # consumed, not left pending
+    good = [asm.feed(f) for f in decoded(gcs, telemetry_frames(veh, t_us_of(4), Y, U, UA))]
+    assert good[2] is not None and asm.counters.samples == 1
+
+
+def test_assembler_ignores_non_finite_fields_the_service_does_not_use(
+        codecs: tuple[MavCodec, MavCodec]) -> None:
+    """Documented: only the converted fields are checked (roll, yawspeed, controls[7] unused)."""
+    veh, gcs = codecs
+    asm = SampleAssembler()
+    raw = telemetry_frames(veh, t_us_of(5), Y, U, UA, roll=np.nan, yawspeed=np.inf, c7=np.nan)
+    s = [asm.feed(f) for f in decoded(gcs, raw)][2]
+    assert s is not None and np.all(np.isfinite(s.y)) and asm.counters.non_finite == 0
+
+
+def test_float32_extremes_pass_the_assembler_and_are_rejected_by_the_channel(
+        codecs: tuple[MavCodec, MavCodec]) -> None:
+    veh, gcs = codecs
+    asm = SampleAssembler()
+    s = [asm.feed(f) for f in decoded(gcs, telemetry_frames(veh, t_us_of(0), Y, U, UA,
+                                                              vx=3e38, vz=3e38))][2]
+    assert s is not None and s.y[0] == pytest.approx(3e38, rel=1e-6)
+    ch = new_channel()
+    assert ch.on_sample(s, 0.0) is None
+    assert ch.counters.rejected["non_finite_or_range"] == 1 and not ch.link_up
+
+
+# -- an in-memory MAVLink pair --------------------------------------------------------------------
+
+def test_mavlink_pair_round_trip_fields_units_and_time_echo(
+        codecs: tuple[MavCodec, MavCodec]) -> None:
+    """Vehicle telemetry encoded per docs/mavlink.md, decoded by the service's codec, assembled,
+    stepped, answered with encode_correction and decoded by the vehicle's codec; a bias of 0.5
+    on delta_l from t = 1 s is compensated through the wire as it is in memory."""
+    veh, gcs = codecs
+    asm = SampleAssembler()
+    pair = Pair(fault=Bias(1, 0.5, 1.0))
+    mem = Pair(fault=Bias(1, 0.5, 1.0))              # the same loop without MAVLink
+    echoed = 0
+    while pair.t_s < 4.0 - DT / 2:
+        s = pair.sample()
+        q = float(pair.dyn.x[0, 2])
+        frames = decoded(gcs, telemetry_frames(veh, s.t_us, s.y, s.u_mean, s.u_add_applied, q=q))
+        assert [(f.name, f.sys_id, f.comp_id) for f in frames] == [
+            ("ATTITUDE", 1, 1), ("LOCAL_POSITION_NED", 1, 1), ("ACTUATOR_CONTROL_TARGET", 1, 1)]
+        att, pos, act = (f.msg for f in frames)
+        assert att.time_boot_ms == pos.time_boot_ms == s.t_us // 1000
+        assert act.time_usec == s.t_us
+        assert att.pitchspeed == f32(q)                  # q: true state, rad/s
+        got = [asm.feed(f) for f in frames]
+        assert got[:2] == [None, None]
+        wire = got[2]
+        assert wire is not None and wire.sys_id == 1 and wire.t_us == s.t_us
+        # y = [Vh, Vv, theta] in m/s, m/s (positive down, no sign change) and rad; float32 on
+        # the wire, so equal to the float32 rounding of the vehicle's values.
+        assert wire.y.tolist() == [f32(v) for v in s.y]
+        assert wire.u_mean.tolist() == [f32(v) for v in s.u_mean]
+        assert wire.u_add_applied.tolist() == [f32(v) for v in s.u_add_applied]
+        out = pair.ch.on_sample(wire, pair.t_s)
+        assert out is not None and out.correction is not None
+        data = encode_correction(gcs, out.correction)
+        [cf] = veh.decode(data)
+        c = cf.msg
+        assert (cf.name, cf.sys_id, cf.comp_id) == ("SET_ACTUATOR_CONTROL_TARGET", GCS_SYSID,
+                                                   GCS_COMPID)
+        assert (c.time_usec, c.group_mlx) == (s.t_us, 0)          # echoes the sample time
+        assert (c.target_system, c.target_component) == (1, VEHICLE_COMPID)
+        assert list(c.controls[:2]) == [f32(u) for u in out.correction.u_add]
+        assert list(c.controls[2:]) == [0.0] * 6
+        assert np.all(np.abs(c.controls[:2]) <= CFG.ftc.u_add_limit)
+        echoed += 1
+        pair.u_add = np.array(c.controls[:2], dtype=float)        # what the vehicle receives
+        mem.deliver()
+        pair.advance()
+        mem.advance()
+    assert echoed == round(4.0 / DT)
+    assert asm.counters.samples == echoed and asm.counters.non_finite == 0
+    assert gcs.counters.dropped == 0 and veh.counters.dropped == 0
+    # Compensation through the wire: u_add on delta_l -> -0.5, and float32 rounding on the wire
+    # moves it by less than 1e-4 from the in-memory loop.
+    assert pair.u_add[1] == pytest.approx(-0.5, abs=0.05)
+    assert np.abs(pair.u_add - mem.u_add).max() < 1e-4
