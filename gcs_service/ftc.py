@@ -114,6 +114,9 @@ class FtcCore:
         lim = np.full(m, np.inf) if u_add_limit is None else np.asarray(u_add_limit, float)
         self._lo, self._hi = -lim, lim
         self.e_y = self._o[:, 2 * n:2 * n + p]        # view of the latest residual
+        self._sample = self._s[:, iu.start:iy.stop]   # view of the input columns [u_mean, y]
+        self._y_shapes = frozenset({(p,), (batch, p)})
+        self._u_shapes = frozenset({(m,), (batch, m)})
         self.t_s: float | None = None
 
     # -------------------------------------------------------------------- state
@@ -151,6 +154,10 @@ class FtcCore:
         self.t_s = float(t_s)
         return self.u_add
 
+    def check(self, y: FloatArray, u: FloatArray) -> None:
+        """Raise :class:`LinkError` if ``step(t, y, u)`` would reject these values; change nothing."""
+        self._validate(y, u)
+
     def _validate(self, y: FloatArray, u: FloatArray) -> None:
         if np.shape(y) not in ((self.p,), (self.N, self.p)) or \
                 np.shape(u) not in ((self.m,), (self.N, self.m)):
@@ -171,11 +178,19 @@ class FtcCore:
         """
         if self.t_s is not None and not t_s > self.t_s:
             raise LinkError(f"sample rejected: time {t_s:.6f} s is not after {self.t_s:.6f} s")
-        self._validate(y, u_mean)
         s, o = self._s, self._o
         _, _, iyp, ieyp, iu, iy = self._sl
+        # The sample goes into the input columns [u_mean, y] of s, which the core does not
+        # remember between steps, and is checked there with two reductions: min and max
+        # propagate NaN and every comparison with NaN is False, so one test rejects non-finite
+        # and out-of-range values alike. A rejected sample leaves the memory columns untouched.
+        if getattr(y, "shape", None) not in self._y_shapes or getattr(u_mean, "shape", None) not in self._u_shapes:
+            self._validate(y, u_mean)  # a list, a wrong shape...: the full check, with its message
         s[:, iu] = u_mean
         s[:, iy] = y
+        v = self._sample
+        if not (v.max() <= self.y_abs_max and v.min() >= -self.y_abs_max):
+            self._validate(y, u_mean)  # names the cause: non-finite or out of range
         np.matmul(s, self._W, out=o)
         n2 = 2 * self.n
         s[:, :n2] = o[:, :n2]
