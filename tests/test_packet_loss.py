@@ -1,0 +1,440 @@
+"""The live loop on a bad link (RELIABILITY.md requirements 2 and 5), in REAL-TIME mode.
+
+Two real processes, ``sim-vehicle`` (no ``--lockstep``: it runs against the wall clock) and
+``gcs-service run``, talk MAVLink 2 over UDP on 127.0.0.1. Both apply the seeded ``--netem``
+shim (``ftc_common/netem.py``) to everything they send: 10 % loss and a one-way delay of
+20 +/- 10 ms, hence reordering (the jitter spans five telemetry intervals of 4 ms).
+
+Scenario (12 s of simulated time, the same for the lossy and the lossless run):
+
+* a bias of 0.5 on delta_l (FLT2_*) from t = 4 s, armed by PARAM_SET + MAV_CMD_INJECT_FAILURE;
+* 0 <= t < ~2 s: SIM_WDOG_MS at its default, 5 T = 20 ms. A 20 +/- 10 ms one-way delay makes
+  every round trip at least 20 ms plus processing, so on the lossy link every correction is
+  stale: the vehicle drops them all and flies its nominal autopilot;
+* at t ~ 2 s SIM_WDOG_MS is raised to 150 ms by PARAM_SET: a round trip of at most 60 ms plus
+  processing is then fresh, and the service's corrections take effect.
+
+The vehicle's .tlog holds every sample it sent and every frame it received, in processing
+order; its STATUSTEXT drop reports carry the guard's counters. The service's status on Zenoh
+carries its channel counters (gaps bridged, out-of-order samples rejected, resets).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import select
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Awaitable, Callable
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink2
+
+from ftc_common.config import load_vehicle_config
+from ftc_common.mavlink_codec import MavCodec
+from ftc_common.model import reference
+from ftc_common.tlog import read_tlog
+from gcs_service.live import _start, _stop, read_vehicle_tlog
+from gcs_service.mavclient import InjectionError, MavClient
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = str(ROOT / "config" / "vtol.toml")
+SYNTH = str(ROOT / "config" / "gains" / "synth.toml")
+CFG = load_vehicle_config(CONFIG)
+R = reference(CFG.plant, CFG.scenario.u_ref)
+
+DURATION_S = 12.0
+FAULT = (1, 0.5, 4.0)            # delta_l, bias 0.5, onset t = 4 s (until the end)
+WDOG_AT_S = 2.0                  # SIM_WDOG_MS raised from 20 ms to WDOG_MS here
+WDOG_MS = 150.0
+LOSSY = "loss=0.1,delay=20ms,jitter=10ms"
+VEHICLE_SEED, SERVICE_SEED = 11, 12
+
+
+async def retry(call: Callable[[], Awaitable[Any]], tries: int = 5) -> Any:
+    """MavClient already resends 3 times; on a 10 % lossy link give it a few more rounds."""
+    for i in range(tries):
+        try:
+            return await call()
+        except InjectionError:
+            if i == tries - 1:
+                raise
+    return None
+
+
+class StatusSubscriber:
+    """A zenoh peer connected to the service, keeping the last ftc.status/1 document."""
+
+    def __init__(self, endpoints: list[str]) -> None:
+        import zenoh
+
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"peer"')
+        conf.insert_json5("listen/endpoints", "[]")
+        conf.insert_json5("connect/endpoints", json.dumps(endpoints))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        self.last: dict[str, Any] | None = None
+        self._lock = threading.Lock()
+        self._changed = threading.Event()
+        self.session = zenoh.open(conf)
+        self.sub = self.session.declare_subscriber("ftc/*/status", self._on)
+
+    def _on(self, sample: Any) -> None:
+        with self._lock:
+            self.last = json.loads(sample.payload.to_bytes())
+            self._changed.set()
+
+    async def wait_for(self, pred: Callable[[dict[str, Any]], bool], timeout_s: float
+                       ) -> dict[str, Any] | None:
+        """The first status document (the current one included) for which ``pred`` holds."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            with self._lock:
+                doc, self._changed = self.last, threading.Event()
+            if doc is not None and pred(doc):
+                return dict(doc)
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return None
+            changed = self._changed
+            await asyncio.get_running_loop().run_in_executor(None, changed.wait, remaining)
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        self.session.close()
+
+
+@dataclass
+class Run:
+    t: np.ndarray
+    y: np.ndarray
+    u_applied: np.ndarray
+    drop_reports: list[tuple[int, dict[str, int]]]
+    """(time_usec of the newest sample sent before it, counts) for every drop report sent."""
+    wdog_set_at_us: int
+    corrections: int
+    reordered: int
+    """Corrections received whose time_usec is not newer than one received before them."""
+    replicated: dict[str, int]
+    """The guard's order and staleness rules replayed on the tlog (see replay_guard)."""
+    status: dict[str, Any]
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def rms(self, t0: float, t1: float) -> float:
+        sel = (self.t >= t0) & (self.t <= t1)
+        return float(np.sqrt(np.mean((R[None] - self.y[sel]) ** 2)))
+
+    @property
+    def final_drops(self) -> dict[str, int]:
+        return self.drop_reports[-1][1] if self.drop_reports else {}
+
+
+def replay_guard(tlog: Path) -> tuple[int, int, int, int, dict[str, int], list]:
+    """Replay sim_vehicle/safety.py's order and staleness rules on the vehicle's tlog.
+
+    The tlog is in processing order. A correction handled while sample k is the newest sent
+    sees a simulated time in [t_k, t_k + T) (real time, not late), so its age is at least
+    t_k - time_usec; age lower bounds are multiples of T = 4 ms, which makes "stale" exact for
+    the 20 ms timeout and ambiguous within one T for 150 ms (never reached at these delays).
+    """
+    mav = mavlink2.MAVLink(None)
+    mav.robust_parsing = True
+    newest_sent = 0
+    timeout_us = 20_000
+    wdog_at = -1
+    last_accepted = -1
+    run_max = -1
+    n = reordered = 0
+    counts = {"out_of_order": 0, "stale": 0}
+    reports: list[tuple[int, dict[str, int]]] = []
+    for _t, raw in read_tlog(tlog):
+        for m in mav.parse_buffer(raw) or []:
+            kind, src = m.get_type(), m.get_srcSystem()
+            if kind == "ACTUATOR_CONTROL_TARGET" and src == 1:
+                newest_sent = int(m.time_usec)
+            elif kind == "PARAM_SET" and m.param_id == "SIM_WDOG_MS":
+                timeout_us = int(round(m.param_value * 1000))
+                wdog_at = newest_sent
+            elif kind == "SET_ACTUATOR_CONTROL_TARGET":
+                n += 1
+                t = int(m.time_usec)
+                reordered += t <= run_max
+                run_max = max(run_max, t)
+                if t <= last_accepted:
+                    counts["out_of_order"] += 1
+                elif newest_sent - t > timeout_us or (newest_sent - t == timeout_us == 20_000):
+                    counts["stale"] += 1
+                else:
+                    last_accepted = t
+            elif kind == "STATUSTEXT" and src == 1 and m.text.startswith("drops:"):
+                reports.append((newest_sent, {k: int(v) for k, v in
+                                              (item.split("=") for item in m.text.split()[1:])}))
+    return n, reordered, wdog_at, last_accepted, counts, reports
+
+
+async def run_realtime(tmp: Path, vehicle_netem: str | None, service_netem: str | None) -> Run:
+    tmp.mkdir(parents=True, exist_ok=True)
+    py = sys.executable
+    veh_cmd = [py, "-m", "sim_vehicle.cli", "--config", CONFIG, "--gains", SYNTH,
+               "--listen", "udpin://127.0.0.1:0", "--hold", "--tlog", str(tmp / "vehicle.tlog")]
+    if vehicle_netem:
+        veh_cmd += ["--netem", vehicle_netem]
+    vehicle, vinfo = await _start(veh_cmd, tmp / "vehicle.log", 30.0)
+    port = int(vinfo["port"])
+    svc_cmd = [py, "-m", "gcs_service.cli", "run", "--config", CONFIG, "--gains", SYNTH,
+               "--listen", "udpin://127.0.0.1:0", "--vehicle", f"udpout://127.0.0.1:{port}",
+               "--gamma", "10", "--zenoh-listen", "tcp/127.0.0.1:0",
+               "--alarm-log", str(tmp / "alarms.jsonl")]
+    if service_netem:
+        svc_cmd += ["--netem", service_netem]
+    service = None
+    sub = None
+    status: dict[str, Any] = {}
+    try:
+        async with MavClient(("127.0.0.1", port)) as cli:
+            await cli.connect()
+            axis, value, t0 = FAULT
+            p = f"FLT{axis + 1}_"
+            for name, v in (("SIM_DURATION", DURATION_S), (p + "TYPE", 1.0), (p + "OFFSET", value),
+                            (p + "START", t0), (p + "STOP", -1.0)):
+                await retry(lambda: cli.set_param(name, v))
+            await retry(lambda: cli.command_long(mavlink2.MAV_CMD_INJECT_FAILURE,
+                                                 mavlink2.FAILURE_UNIT_SYSTEM_SERVO,
+                                                 mavlink2.FAILURE_TYPE_WRONG, axis + 1))
+            service, sinfo = await _start(svc_cmd, tmp / "service.log", 60.0)
+            sub = StatusSubscriber(sinfo["zenoh"])
+            # The vehicle learns the service from its first heartbeat; samples sent before that
+            # reach only this client. The first WDOG_AT_S seconds are judged from the tlog, by
+            # what was actually received, so the start needs no synchronisation.
+            await retry(lambda: cli.set_param("SIM_RUN", 1.0))
+
+            async def reach(t_s: float, timeout_s: float) -> None:
+                f = await cli.wait_for(lambda f: f.name == "ACTUATOR_CONTROL_TARGET"
+                                       and f.msg.time_usec >= t_s * 1e6, timeout_s)
+                assert f is not None, f"vehicle did not reach t = {t_s} s"
+
+            await reach(WDOG_AT_S, 15.0)
+            await retry(lambda: cli.set_param("SIM_WDOG_MS", WDOG_MS))
+            await reach(DURATION_S - 0.2, DURATION_S + 15.0)
+            # Wait for a 1 Hz status that covers the whole run (the service's last sample).
+            near_end = await sub.wait_for(lambda st: st.get("t_s", 0.0) >= DURATION_S - 0.2, 10.0)
+            assert near_end is not None, "no status from the service on Zenoh near the end"
+            # The vehicle sends nothing after its last sample, so the next status is final.
+            status = await sub.wait_for(lambda st: st["uptime_s"] > near_end["uptime_s"] + 0.5, 10.0)
+            assert status is not None, "no final status from the service on Zenoh"
+            await _stop(service)
+            service = None
+            # The vehicle checks its drop counters on each 1 Hz tick, right after its heartbeat:
+            # three heartbeats after the service stopped, a tick has run after the last correction.
+            for _ in range(3):
+                beat = await cli.wait_for(lambda f: f.name == "HEARTBEAT" and f.sys_id == 1, 5.0)
+                assert beat is not None, "the vehicle stopped sending heartbeats"
+    finally:
+        if sub is not None:
+            sub.close()
+        if service is not None:
+            await _stop(service)
+        await _stop(vehicle)
+    t, y, _u_mean, u_applied = read_vehicle_tlog(tmp / "vehicle.tlog")
+    n, reordered, wdog_at, _, counts, reports = replay_guard(tmp / "vehicle.tlog")
+    alarms = [json.loads(line) for line in (tmp / "alarms.jsonl").read_text().splitlines()]
+    return Run(t=t, y=y, u_applied=u_applied, drop_reports=reports, wdog_set_at_us=wdog_at,
+               corrections=n, reordered=reordered, replicated=counts, status=status,
+               extra={"alarms": alarms})
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Run]:
+    tmp = tmp_path_factory.mktemp("loss")
+
+    async def both() -> dict[str, Run]:
+        # One after the other: real-time runs must not compete for the CPU.
+        lossless = await run_realtime(tmp / "lossless", None, None)
+        lossy = await run_realtime(tmp / "lossy", f"{LOSSY},seed={VEHICLE_SEED}",
+                                   f"{LOSSY},seed={SERVICE_SEED}")
+        return {"lossless": lossless, "lossy": lossy}
+
+    return asyncio.run(both())
+
+
+def test_the_whole_scenario_ran_in_real_time(runs: dict[str, Run]) -> None:
+    for name, run in runs.items():
+        # The tlog records a sample when it is sent, whatever netem does to it afterwards.
+        assert len(run.t) == round(DURATION_S * 250) + 1, name
+        assert run.t[-1] == pytest.approx(DURATION_S)
+        assert 1.9 <= run.wdog_set_at_us * 1e-6 < 3.0, name
+
+
+def test_loop_stays_stable_and_bounded_under_loss(runs: dict[str, Run]) -> None:
+    for name, run in runs.items():
+        assert np.all(np.isfinite(run.y)) and np.all(np.isfinite(run.u_applied)), name
+        assert np.abs(run.y).max() < 10.0, name
+        assert np.abs(run.u_applied).max() <= 3.0, name          # UADD_LIM_C/L
+    lossy, lossless = runs["lossy"], runs["lossless"]
+    # Same envelope: the output peak under loss is within 10 % of the lossless one.
+    assert np.abs(lossy.y).max() <= 1.1 * np.abs(lossless.y).max()
+
+
+def test_compensation_survives_loss(runs: dict[str, Run]) -> None:
+    """u_add applied on delta_l approaches -f = -0.5.
+
+    Tolerance: 2 s after the onset, |u_add + 0.5| <= 0.025 on average and <= 0.05 at worst
+    (5 % and 10 % of the fault). The lossless run itself is ~0.006 / ~0.013 off, because the
+    correction also answers the disturbance (0.1 sin 1.3 t + 0.05 sin 5.1 t) through the
+    observer; under loss a correction is ~40 ms old and refreshed every ~12 ms on average
+    (about a third of the samples end in an accepted correction), which at 5.1 rad/s adds a
+    phase lag of ~0.2 rad on a 0.05 component, i.e. ~0.01.
+    """
+    for name, run in runs.items():
+        sel = run.t >= FAULT[2] + 2.0
+        err = np.abs(run.u_applied[sel, FAULT[0]] + FAULT[1])
+        assert err.mean() <= 0.025 and err.max() <= 0.05, (name, err.mean(), err.max())
+        assert np.abs(run.u_applied[sel, 1 - FAULT[0]]).max() < 0.05, name
+
+
+def test_rms_error_in_the_fault_window_is_within_a_factor_of_the_lossless_run(
+        runs: dict[str, Run]) -> None:
+    """Factor 2.5: measured ~1.6 here (bench/bench_loss.py gives the paper scenario's figures).
+    The excess comes from the onset transient: the first corrections after t = 4 s reach the
+    vehicle ~40 ms later and a third as often, so the fault acts uncompensated a little longer."""
+    lossless = runs["lossless"].rms(FAULT[2], DURATION_S)
+    lossy = runs["lossy"].rms(FAULT[2], DURATION_S)
+    runs["lossy"].extra["rms_ratio"] = lossy / lossless
+    assert lossy <= 2.5 * lossless, (lossy, lossless)
+    # And with the fault compensated, the late window is as good as without loss (+50 %).
+    assert runs["lossy"].rms(8.0, DURATION_S) <= 1.5 * runs["lossless"].rms(8.0, DURATION_S)
+
+
+def test_vehicle_drops_out_of_order_and_stale_corrections(runs: dict[str, Run]) -> None:
+    run = runs["lossy"]
+    drops = run.final_drops
+    assert drops.get("out_of_order", 0) > 0 and drops.get("stale", 0) > 0, drops
+    assert set(drops) <= {"out_of_order", "stale"}, drops          # nothing else went wrong
+    # Reordering on the wire is visible in the tlog; an out-of-order drop needs one.
+    assert run.reordered > 0
+    assert drops["out_of_order"] <= run.reordered
+    # The guard's rules replayed on the tlog give the vehicle's own counts (up to corrections
+    # arriving when the vehicle loop is late, which the replay cannot see).
+    tol = max(5, int(0.02 * run.corrections))
+    for reason in ("out_of_order", "stale"):
+        assert abs(run.replicated[reason] - drops[reason]) <= tol, (reason, run.replicated, drops)
+    # Loss: about 10 % of the corrections sent never arrived (the service answers every sample
+    # it accepts; it accepts fewer than it receives, see test_service_bridges_gaps...).
+    answered = run.status["corrections"]
+    assert 0.8 * answered <= run.corrections <= 0.97 * answered, (run.corrections, answered)
+
+
+def test_default_watchdog_rejects_a_40_ms_round_trip(runs: dict[str, Run]) -> None:
+    """Before SIM_WDOG_MS is raised, every correction on the lossy link is stale (a round trip
+    is >= 20 ms + processing, the default timeout is 20 ms): none is applied and the vehicle
+    flies on its nominal autopilot, stably."""
+    run = runs["lossy"]
+    phase1 = (run.t > 0.05) & (run.t < run.wdog_set_at_us * 1e-6)
+    assert phase1.sum() > 400
+    assert np.all(run.u_applied[phase1] == 0.0)
+    early = [c for t_us, c in run.drop_reports if t_us < run.wdog_set_at_us]
+    assert early and early[-1].get("stale", 0) > 100
+    # Lossless, the round trip is ~1 ms: corrections are applied from the start (stale drops
+    # there are limited to the vehicle's start-up transient).
+    base = runs["lossless"]
+    sel = (base.t > 0.5) & (base.t < base.wdog_set_at_us * 1e-6)
+    assert np.abs(base.u_applied[sel]).max() > 0.0
+
+
+def test_service_bridges_gaps_and_rejects_reordered_telemetry(runs: dict[str, Run]) -> None:
+    st = runs["lossy"].status
+    assert st["gaps_bridged"] > 50, st                        # lost samples bridged ...
+    assert st["resets"] <= 2, st                              # ... not re-initialised
+    assert st["rejected"]["out_of_order"] > 50, st            # overtaken samples dropped
+    assert st["rejected"]["non_finite_or_range"] == 0
+    base = runs["lossless"].status
+    assert base["rejected"]["out_of_order"] == 0 and base["resets"] == 1
+    assert base["samples"] == round(DURATION_S * 250) + 1
+
+
+def test_loss_raises_no_false_link_alarm_and_the_fault_is_still_detected(
+        runs: dict[str, Run]) -> None:
+    for name, run in runs.items():
+        alarms = [(a["event"], a["kind"], a["t_s"]) for a in run.extra["alarms"]]
+        link = [a for a in alarms if a[1] == "link"]
+        # The only link alarm is the end of the scenario (telemetry stops at t = 12 s).
+        assert [(e, k) for e, k, _ in link] == [("raise", "link")], (name, alarms)
+        assert link[0][2] == pytest.approx(DURATION_S)
+        fault = [a for a in alarms if a[1] == "fault"]
+        assert fault and fault[0][0] == "raise", (name, alarms)
+        assert FAULT[2] < fault[0][2] < FAULT[2] + 0.2, (name, alarms)
+
+
+# -- the service sends only to configured peers ---------------------------------------------------
+
+def _telemetry(codec: MavCodec, k: int) -> bytes:
+    t_us = k * 4000
+    mav = codec.mav
+    return b"".join(codec.encode(m) for m in (
+        mav.heartbeat_encode(mavlink2.MAV_TYPE_VTOL_TILTROTOR, mavlink2.MAV_AUTOPILOT_GENERIC,
+                             0, 0, mavlink2.MAV_STATE_ACTIVE),
+        mav.attitude_encode(t_us // 1000, 0.0, 0.01, 0.0, 0.0, 0.0, 0.0),
+        mav.local_position_ned_encode(t_us // 1000, 0.0, 0.0, 0.0, 1.0, 0.0, 0.1),
+        mav.actuator_control_target_encode(t_us, 0, [0.5, 0.5, 0, 0, 0, 0, 0, 0])))
+
+
+def _drain(sock: socket.socket, seconds: float) -> list[bytes]:
+    out = []
+    deadline = time.monotonic() + seconds
+    while (left := deadline - time.monotonic()) > 0:
+        if select.select([sock], [], [], left)[0]:
+            out.append(sock.recv(65535))
+    return out
+
+
+def test_service_sends_only_to_configured_peers(tmp_path: Path) -> None:
+    socks = []
+    for _ in range(2):
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", 0))
+        socks.append(s)
+    configured, stranger = socks
+    cmd = [sys.executable, "-m", "gcs_service.cli", "run", "--config", CONFIG, "--gains", SYNTH,
+           "--listen", "udpin://127.0.0.1:0", "--no-zenoh",
+           "--vehicle", f"udpout://127.0.0.1:{configured.getsockname()[1]}"]
+    with open(tmp_path / "service.log", "wb") as err:
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err,
+                                env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        assert proc.stdout is not None
+        assert select.select([proc.stdout], [], [], 60.0)[0], "service did not start"
+        port = json.loads(proc.stdout.readline())["port"]
+        rx = MavCodec(system_id=1, component_id=1)
+        tx = MavCodec(system_id=1, component_id=1)
+        # A stranger sends heartbeats and complete telemetry samples (valid CRCs, the sysid of
+        # a real vehicle): nothing comes back to it, not even a heartbeat.
+        for k in range(100):
+            stranger.sendto(_telemetry(tx, k), ("127.0.0.1", port))
+        assert _drain(stranger, 1.5) == []
+        # The configured vehicle gets the heartbeats, and corrections echoing its samples ...
+        got = _drain(configured, 0.1)
+        for k in range(100, 150):
+            configured.sendto(_telemetry(tx, k), ("127.0.0.1", port))
+            stranger.sendto(_telemetry(tx, k + 1000), ("127.0.0.1", port))
+        got += _drain(configured, 1.5)
+        frames = [f for d in got for f in rx.decode(d)]
+        names = {f.name for f in frames}
+        assert "HEARTBEAT" in names
+        echoed = sorted(f.msg.time_usec for f in frames if f.name == "SET_ACTUATOR_CONTROL_TARGET")
+        assert echoed == [k * 4000 for k in range(100, 150)]
+        # ... while the stranger, interleaved with it, still gets nothing.
+        assert _drain(stranger, 0.5) == []
+        assert proc.poll() is None
+    finally:
+        proc.terminate()
+        proc.wait(10)
+        for s in socks:
+            s.close()
