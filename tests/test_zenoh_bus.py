@@ -294,12 +294,12 @@ ACL = """{
 class Router:
     """A zenoh-python session in router mode with a password dictionary and the ACL above."""
 
-    def __init__(self, tmp: Path) -> None:
+    def __init__(self, tmp: Path, listen: tuple[str, ...] = ("tcp/127.0.0.1:0",)) -> None:
         (tmp / "users").write_text("gcs:gcs-pw\nviewer:viewer-pw\n")
         (tmp / "acl.json5").write_text(ACL)
         self.tmp = tmp
-        cfg = ZenohConfig(mode="router", adminspace=True, auth_dictionary_file=str(tmp / "users"),
-                          acl_file=str(tmp / "acl.json5"))
+        cfg = ZenohConfig(mode="router", listen=listen, adminspace=True,
+                          auth_dictionary_file=str(tmp / "users"), acl_file=str(tmp / "acl.json5"))
         self.session = zenoh.open(cfg.to_zenoh_config())
         self.endpoints = tuple(session_locators(self.session, "router"))
 
@@ -369,3 +369,39 @@ def test_router_loss_is_seen_and_alarms_stay_in_the_log(tmp_path: Path) -> None:
         sent = bus.publish_alarm("uav1", FAULT)  # put() raises nothing; the log keeps it
         assert list(log.replay()) == [sent]
         listener.undeclare()
+
+
+def test_router_comes_back_and_the_missed_alarm_can_be_queried(tmp_path: Path) -> None:
+    """The service's session outlives its router: it reconnects by itself when the router
+    returns (on the port it had), and an alarm raised during the outage is in the history."""
+    router = Router(tmp_path)
+    events: list[zenoh.SampleKind] = []
+    changed = threading.Condition()
+
+    def on_transport(ev: Any) -> None:
+        with changed:
+            events.append(ev.kind)
+            changed.notify_all()
+
+    def wait_kind(kind: zenoh.SampleKind, count: int) -> bool:
+        with changed:
+            return changed.wait_for(lambda: events.count(kind) >= count, TIMEOUT_S * 4)
+
+    with AlarmLog(tmp_path / "alarms.jsonl") as log, \
+            ZenohBus.open(router.client("gcs", "gcs-pw"), alarm_log=log) as bus:
+        listener = bus.session.info.declare_transport_events_listener(on_transport)
+        before = bus.publish_alarm("uav1", {**FAULT, "event": "raise"})
+        router.session.close()
+        assert wait_kind(zenoh.SampleKind.DELETE, 1)
+        missed = bus.publish_alarm("uav1", {**FAULT, "event": "clear"})
+        back = Router(tmp_path, listen=router.endpoints)   # the same port, picked by the OS before
+        try:
+            assert wait_kind(zenoh.SampleKind.PUT, 1), "the service did not reconnect"
+            assert bus.router_connected()
+            with zenoh.open(back.client("viewer", "viewer-pw").to_zenoh_config()) as viewer:
+                [(key, doc)] = replies(viewer, f"ftc/uav1/alarm/history?since_seq={before['seq']}")
+            assert key == "ftc/uav1/alarm/history"
+            assert doc["alarms"] == [missed]
+        finally:
+            listener.undeclare()
+            back.session.close()
