@@ -8,6 +8,8 @@ Ports: every listener uses port 0 and the admin space, so zenoh reports the port
 from __future__ import annotations
 
 import json
+import shutil
+import subprocess
 import threading
 from collections.abc import Iterator
 from pathlib import Path
@@ -405,3 +407,54 @@ def test_router_comes_back_and_the_missed_alarm_can_be_queried(tmp_path: Path) -
         finally:
             listener.undeclare()
             back.session.close()
+
+
+# -- mutual TLS on loopback ------------------------------------------------------------------------
+
+def _pki(tmp: Path) -> dict[str, str]:
+    """A CA, a router certificate for IP 127.0.0.1, a client certificate, and a stranger's
+    self-signed certificate, made with the openssl command line."""
+    def ssl(*args: str) -> None:
+        subprocess.run(["openssl", *args], cwd=tmp, check=True, capture_output=True, timeout=60)
+
+    ssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem",
+        "-days", "2", "-subj", "/CN=ftc-test-ca")
+    for name in ("router", "client"):
+        ssl("req", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{name}.key", "-out",
+            f"{name}.csr", "-subj", f"/CN={name}")
+        (tmp / f"{name}.ext").write_text("subjectAltName=IP:127.0.0.1\n")
+        ssl("x509", "-req", "-in", f"{name}.csr", "-CA", "ca.pem", "-CAkey", "ca.key",
+            "-CAcreateserial", "-out", f"{name}.pem", "-days", "2", "-extfile", f"{name}.ext")
+    ssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "stranger.key", "-out",
+        "stranger.pem", "-days", "2", "-subj", "/CN=stranger", "-addext",
+        "subjectAltName=IP:127.0.0.1")
+    return {n: str(tmp / n) for n in ("ca.pem", "router.pem", "router.key", "client.pem",
+                                       "client.key", "stranger.pem", "stranger.key")}
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="needs the openssl command")
+def test_mutual_tls_admits_a_certified_client_and_refuses_a_stranger(tmp_path: Path) -> None:
+    pki = _pki(tmp_path)
+    router_cfg = ZenohConfig(mode="router", listen=("tls/127.0.0.1:0",), adminspace=True,
+                             tls_root_ca=pki["ca.pem"], tls_cert=pki["router.pem"],
+                             tls_key=pki["router.key"], mtls=True)
+    with zenoh.open(router_cfg.to_zenoh_config()) as router:
+        endpoints = tuple(session_locators(router, "router"))
+        assert endpoints and all(e.startswith("tls/127.0.0.1:") for e in endpoints)
+
+        def client(cert: str, key: str) -> ZenohConfig:
+            return ZenohConfig(mode="client", listen=(), connect=endpoints,
+                               tls_root_ca=pki["ca.pem"], tls_cert=cert, tls_key=key, mtls=True)
+
+        inbox = Inbox()
+        with ZenohBus.open(client(pki["client.pem"], pki["client.key"])) as bus, \
+                zenoh.open(client(pki["client.pem"], pki["client.key"]).to_zenoh_config()) as viewer, \
+                viewer.declare_subscriber("ftc/*/alarm", inbox):
+            assert bus.router_connected()
+            assert bus.wait_for_subscriber("uav1", "alarm", TIMEOUT_S)
+            sent = bus.publish_alarm("uav1", FAULT)
+            [(_, _, doc)] = inbox.wait(1)
+            assert doc == sent
+        # A certificate the router's CA did not sign: the TLS handshake fails, no session.
+        with pytest.raises(ZenohBusError, match="cannot open zenoh session"):
+            ZenohBus.open(client(pki["stranger.pem"], pki["stranger.key"]))
