@@ -8,6 +8,9 @@ Steps: start ``sim-vehicle --lockstep --hold`` and ``gcs-service run`` (each pri
 line with its ports), subscribe to the service's alarms on Zenoh, write the fault profiles
 with PARAM_SET (echo checked) and arm them with MAV_CMD_INJECT_FAILURE (ACK checked), set
 SIM_RUN = 1, wait for the vehicle to finish, stop the service, and read the vehicle's .tlog.
+
+``LiveSpec.realtime`` runs the vehicle against the clock instead, and ``LiveSpec.netem`` puts
+the seeded loss/delay shim on both send paths (``bench/bench_loss.py`` uses both).
 """
 
 from __future__ import annotations
@@ -51,6 +54,13 @@ class LiveSpec:
     """Sensor-noise seed of the vehicle (its --seed)."""
     disturbance_scale: float = 1.0
     """Scale of the configured disturbance (SIM_DIST_SCALE)."""
+    realtime: bool = False
+    """Run the vehicle against the clock instead of in lockstep."""
+    netem: str | None = None
+    """Seeded loss/delay/jitter on both processes' send paths (``--netem``, without ``seed=``);
+    the vehicle uses seed 1 and the service seed 2."""
+    params: tuple[tuple[str, float], ...] = ()
+    """Extra vehicle parameters set before the run, e.g. ``(("SIM_WDOG_MS", 150.0),)``."""
 
 
 @dataclass
@@ -143,10 +153,14 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
     t_start = time.monotonic()
     py = sys.executable
     veh_cmd = [py, "-m", "sim_vehicle.cli", "--config", spec.config, "--gains", spec.gains,
-               "--listen", "udpin://127.0.0.1:0", "--lockstep", "--hold", "--exit-at-end",
+               "--listen", "udpin://127.0.0.1:0", "--hold", "--exit-at-end",
                "--tlog", str(out / "vehicle.tlog")]
+    if not spec.realtime:
+        veh_cmd.append("--lockstep")
     if spec.seed is not None:
         veh_cmd += ["--seed", str(spec.seed)]
+    if spec.netem:
+        veh_cmd += ["--netem", f"{spec.netem},seed=1"]
     vehicle, vinfo = await _start(veh_cmd, out / "vehicle.log", 30.0)
     service = None
     alarms: list[dict[str, Any]] = []
@@ -158,12 +172,16 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
                    "--alarm-log", str(out / "alarms_service.jsonl"),
                    "--tlog", str(out / "service.tlog")]
         svc_cmd += ["--no-ftc"] if spec.gamma is None else ["--gamma", f"{spec.gamma:g}"]
+        if spec.netem:
+            svc_cmd += ["--netem", f"{spec.netem},seed=2"]
         service, sinfo = await _start(svc_cmd, out / "service.log", 60.0)
         sub = _subscribe_alarms(sinfo.get("zenoh", []), alarms, out / "alarms.jsonl")
         try:
             async with MavClient(("127.0.0.1", int(vinfo["port"]))) as cli:
                 await cli.connect()
                 await cli.set_param("SIM_DURATION", spec.scenario.duration_s)
+                for name, value in spec.params:
+                    await cli.set_param(name, float(value))
                 if spec.disturbance_scale != 1.0:
                     await cli.set_param("SIM_DIST_SCALE", spec.disturbance_scale)
                 if spec.sensor_noise is not None:
