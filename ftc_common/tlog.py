@@ -72,7 +72,12 @@ class TlogWriter:
     path : path-like
         The file; created if missing, appended to otherwise.
     fsync : bool
-        Also ``os.fsync`` after each record (durable against power loss, slower).
+        Also ``os.fsync`` at each flush (durable against power loss, slower).
+    flush_interval_us : int
+        Records are flushed to the file when their timestamps have advanced by this much since
+        the last flush (default 0.1 s), and on close. A process killed outright loses at most
+        that much of its recording; 0 flushes every record. The timestamps are the caller's,
+        so the writer reads no clock.
 
     Raises
     ------
@@ -80,9 +85,12 @@ class TlogWriter:
         If the file cannot be opened.
     """
 
-    def __init__(self, path: str | os.PathLike[str], *, fsync: bool = False) -> None:
+    def __init__(self, path: str | os.PathLike[str], *, fsync: bool = False,
+                 flush_interval_us: int = 100_000) -> None:
         self.path = Path(path)
         self._fsync = fsync
+        self._flush_interval_us = flush_interval_us
+        self._flushed_us: int | None = None
         self._f: BinaryIO | None = None
         self.records = 0
 
@@ -121,18 +129,28 @@ class TlogWriter:
         try:
             # One write call per record keeps the record contiguous in the append stream.
             self._f.write(_TS.pack(t_us) + frame)
-            self._f.flush()
-            if self._fsync:
-                os.fsync(self._f.fileno())
+            if self._flushed_us is None or abs(t_us - self._flushed_us) >= self._flush_interval_us:
+                self._flush()
+                self._flushed_us = t_us
         except OSError as exc:
             raise LinkError(f"{self.path}: tlog write failed ({exc.strerror or exc})") from None
         self.records += 1
 
+    def _flush(self) -> None:
+        assert self._f is not None
+        self._f.flush()
+        if self._fsync:
+            os.fsync(self._f.fileno())
+
     def close(self) -> None:
-        """Close the file; further writes raise."""
-        f, self._f = self._f, None
+        """Flush and close the file; further writes raise."""
+        f = self._f
         if f is not None:
-            f.close()
+            try:
+                self._flush()
+            finally:
+                self._f = None
+                f.close()
 
     def __enter__(self) -> TlogWriter:
         self.open()

@@ -120,3 +120,17 @@ def test_writer_refuses_bad_input(tmp_path: Path) -> None:
 def test_unwritable_path_is_link_error(tmp_path: Path) -> None:
     with pytest.raises(LinkError, match="cannot open"), TlogWriter(tmp_path / "missing-dir" / "s.tlog"):
         pass
+
+
+def test_records_reach_the_file_by_the_flush_interval_and_on_close(tmp_path: Path) -> None:
+    path = tmp_path / "s.tlog"
+    frames = session_frames()
+    with TlogWriter(path, flush_interval_us=100_000) as w:
+        w.write(frames[0], t_us=T0_US)                 # the first record is flushed at once
+        assert [f for _, f in read_tlog(path)] == frames[:1]
+        w.write(frames[1], t_us=T0_US + 50_000)        # within the interval: buffered
+        assert [f for _, f in read_tlog(path)] == frames[:1]
+        w.write(frames[2], t_us=T0_US + 100_000)       # interval reached: everything so far
+        assert [f for _, f in read_tlog(path)] == frames[:3]
+        w.write(frames[3], t_us=T0_US + 120_000)
+    assert [f for _, f in read_tlog(path)] == frames[:4]   # close flushes the rest
