@@ -33,6 +33,7 @@ from ftc_common.model import reference
 from .campaign_spec import Campaign, CampaignScenario, as_mapping, fault_free_seconds, load_campaign, run_id
 
 RESULTS = "results.jsonl"
+INVOCATIONS = "invocations.jsonl"
 
 
 @dataclass(frozen=True)
@@ -243,10 +244,21 @@ def command(args: argparse.Namespace) -> int:
     out = Path(args.out)
     console.print(f"campaign '{campaign.name}': {len(campaign.scenarios)} scenarios, "
                   f"{len(campaign.runs())} runs, {args.jobs} job(s)")
+    before = len(_read_jsonl(out / RESULTS))
     t0 = time.monotonic()
     records = run_campaign(campaign, out, args.jobs, console, args.limit)
     wall = time.monotonic() - t0
-    report = write_report(campaign, records, out, console, wall_s=wall, jobs=args.jobs)
+    # Every invocation that ran something is kept, so that a report rewritten by a resumed
+    # (or an all-done) invocation still gives the wall time the runs took.
+    invocations = out / INVOCATIONS
+    ran = len(records) - before
+    if ran > 0:
+        with open(invocations, "a", encoding="utf-8") as fh:
+            fh.write(json.dumps({"jobs": args.jobs, "runs": ran, "wall_s": wall}) + "\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+    report = write_report(campaign, records, out, console, invocations=_read_jsonl(invocations),
+                          jobs=args.jobs)
     console.print(f"wrote {report} and {out / RESULTS}")
     failed = sum(1 for r in records.values() if r["status"] != "ok")
     return 1 if failed else 0

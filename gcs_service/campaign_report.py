@@ -11,12 +11,13 @@ import os
 import platform
 import statistics
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
 from .campaign_spec import Campaign
 from .replay import alarm_times
+from .scoring import detections
 
 
 def _fmt(v: Any, spec: str = ".3f") -> str:
@@ -214,15 +215,12 @@ def tradeoff_curve(campaign: Campaign, records: Mapping[str, dict[str, Any]], ou
         for r, t, stat in traces:
             scen = spec[r["scenario"]].scenario
             events = alarm_times(stat, t, h, det.clear_ratio, clear_hold, campaign.warmup_s)
-            raises = [te for k, te in events if k == "raise"]
-            explained = set()
-            for f in scen.faults:
-                t1 = min(f.t1_s, scen.duration_s)
-                hit = [te for te in raises if f.t0_s <= te <= t1 + campaign.detection_grace_s]
-                if hit:
-                    delays.append(hit[0] - f.t0_s)
-                explained |= {te for te in raises if f.t0_s <= te < t1 + campaign.settle_s}
-            fa += sum(1 for te in raises if te not in explained)
+            # The same rules as the live scores (scoring.detections), so that the 1x point
+            # of the curve agrees with the summary table.
+            found, false = detections(scen, events, grace_s=campaign.detection_grace_s,
+                                      settle_s=campaign.settle_s, warmup_s=campaign.warmup_s)
+            delays += [d for d in found if d is not None]
+            fa += len(false)
             free_s += r["scores"]["fault_free_s"]
         n_faults = sum(len(spec[r["scenario"]].scenario.faults) for r, _, _ in traces)
         curve.append({"threshold_scale": scale, "threshold": h,
@@ -234,7 +232,8 @@ def tradeoff_curve(campaign: Campaign, records: Mapping[str, dict[str, Any]], ou
 
 
 def write_report(campaign: Campaign, records: Mapping[str, dict[str, Any]], out: Path,
-                 console: Any, *, wall_s: float | None = None, jobs: int = 1) -> Path:
+                 console: Any, *, invocations: Sequence[dict[str, Any]] = (), jobs: int = 1
+                 ) -> Path:
     rows = summarize(records)
     print_summary(rows, f"Campaign {campaign.name}", console)
     plots = _plots(campaign, records, out)
@@ -249,8 +248,9 @@ def write_report(campaign: Campaign, records: Mapping[str, dict[str, Any]], out:
              f"* simulated time: {sum(r['spec']['duration_s'] for r in ok):.0f} s"
              f", run wall time (sum): {sum(r['wall_s'] for r in records.values()):.0f} s",
              f"* machine: {_machine()}"]
-    if wall_s is not None:
-        lines.append(f"* wall time of this invocation: {wall_s:.1f} s with --jobs {jobs}")
+    for inv in invocations:
+        lines.append(f"* an invocation with --jobs {inv['jobs']} ran {inv['runs']} runs in "
+                     f"{inv['wall_s']:.1f} s of wall time")
     lines += ["", "Definitions: docs/campaigns.md (delays are from onset to the first fault "
               "alarm raised by the service, as logged durably; false alarms are raises outside "
               "every fault window extended by the settle time).", "",

@@ -39,21 +39,17 @@ def _alarm_active_at(events: list[tuple[str, float]], t: float) -> bool:
     return state
 
 
-def score_run(scenario: Scenario, t_s: FloatArray, y: FloatArray, r: FloatArray,
-              u_add: FloatArray, alarms: Sequence[dict[str, Any]], *, tolerance: float,
-              grace_s: float, settle_s: float, warmup_s: float, fault_free_s: float
-              ) -> dict[str, Any]:
-    events = _fault_events(alarms)
+def detections(scenario: Scenario, events: Sequence[tuple[str, float]], *, grace_s: float,
+               settle_s: float, warmup_s: float) -> tuple[list[float | None], list[float]]:
+    """Detection delay of each fault (None: missed) and the false-alarm times, by the rules
+    above, from time-sorted fault-alarm events ``(event, t_s)`` with event "raise"/"clear"."""
+    events = list(events)
     raises = [te for kind, te in events if kind == "raise"]
-    e = r[None, :] - y
-    e_inf = np.abs(e).max(axis=1) if len(e) else np.zeros(0)
-    faults = []
+    delays: list[float | None] = []
     explained: set[int] = set()
     for f in scenario.faults:
         t1 = min(f.t1_s, scenario.duration_s)
-        delay = None
-        if _alarm_active_at(events, f.t0_s):
-            delay = 0.0
+        delay = 0.0 if _alarm_active_at(events, f.t0_s) else None
         for i, te in enumerate(raises):
             if f.t0_s <= te <= t1 + grace_s:
                 explained.add(i)
@@ -62,6 +58,22 @@ def score_run(scenario: Scenario, t_s: FloatArray, y: FloatArray, r: FloatArray,
         for i, te in enumerate(raises):
             if f.t0_s <= te < t1 + settle_s:
                 explained.add(i)
+        delays.append(delay)
+    false = [te for i, te in enumerate(raises) if i not in explained and te >= warmup_s]
+    return delays, false
+
+
+def score_run(scenario: Scenario, t_s: FloatArray, y: FloatArray, r: FloatArray,
+              u_add: FloatArray, alarms: Sequence[dict[str, Any]], *, tolerance: float,
+              grace_s: float, settle_s: float, warmup_s: float, fault_free_s: float
+              ) -> dict[str, Any]:
+    delays, false = detections(scenario, _fault_events(alarms), grace_s=grace_s,
+                               settle_s=settle_s, warmup_s=warmup_s)
+    e = r[None, :] - y
+    e_inf = np.abs(e).max(axis=1) if len(e) else np.zeros(0)
+    faults = []
+    for f, delay in zip(scenario.faults, delays):
+        t1 = min(f.t1_s, scenario.duration_s)
         sel = (t_s >= f.t0_s) & (t_s <= t1)
         rms = float(np.sqrt(np.mean(e[sel] ** 2))) if sel.any() else None
         recovery = None
@@ -76,7 +88,6 @@ def score_run(scenario: Scenario, t_s: FloatArray, y: FloatArray, r: FloatArray,
         faults.append({"name": f.name, "kind": f.kind, "t0_s": f.t0_s, "t1_s": t1,
                        "detected": delay is not None, "delay_s": delay, "rms_error": rms,
                        "recovery_s": recovery})
-    false = [te for i, te in enumerate(raises) if i not in explained and te >= warmup_s]
     hours = fault_free_s / 3600.0
     return {
         "faults": faults,

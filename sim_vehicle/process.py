@@ -220,7 +220,8 @@ class _Runner:
                     break
                 self._wake.clear()
                 try:
-                    await asyncio.wait_for(self._wake.wait(), remaining)
+                    async with asyncio.timeout(remaining):  # no task per wait, unlike wait_for
+                        await self._wake.wait()
                 except TimeoutError:
                     pass
             return

@@ -17,7 +17,8 @@ from ftc_common.errors import ConfigError
 from gcs_service import cli
 from gcs_service.campaign import run_campaign
 from gcs_service.campaign_spec import load_campaign
-from gcs_service.scoring import score_run
+from gcs_service.replay import alarm_times
+from gcs_service.scoring import detections, score_run
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = str(ROOT / "config" / "vtol.toml")
@@ -89,6 +90,23 @@ def test_scores_of_a_known_scenario(tmp_path):
     assert s["false_alarms"] == 1 and s["false_alarm_times_s"] == [2.5]
     assert s["false_alarm_rate_per_h"] == pytest.approx(1 / (1.5 / 3600))
     assert s["peak_abs_u_add"] == [0.0, 0.5]
+
+
+def test_replayed_thresholds_are_scored_by_the_live_rules(tmp_path):
+    """The threshold trade-off re-scores replayed statistics with ``scoring.detections``, the
+    rules of the live scores: an alarm still raised at an onset detects that fault at once."""
+    camp = load_campaign(write(tmp_path, BIAS))
+    scen = camp.scenarios[1].scenario                 # one bias from t = 3 s
+    t = np.arange(0, 8.0 + 1e-9, 0.004)
+    stat = np.zeros_like(t)
+    stat[(t >= 2.9) & (t < 6.0)] = 10.0               # raised 0.1 s before the onset
+    events = alarm_times(stat, t, 5.0, 0.5, 1, camp.warmup_s)
+    assert [k for k, _ in events] == ["raise", "clear"]
+    delays, false = detections(scen, events, grace_s=1.0, settle_s=1.5, warmup_s=2.0)
+    assert false == [pytest.approx(2.9)]              # outside the fault window ...
+    assert delays == [0.0]                            # ... and still up at the onset
+    late = [("raise", 3.0 + 3.0 + 1.0 + 0.1)]         # after t1 + grace: missed
+    assert detections(scen, late, grace_s=1.0, settle_s=1.5, warmup_s=2.0)[0] == [None]
 
 
 def test_small_campaign_end_to_end(tmp_path):
