@@ -185,7 +185,10 @@ class _Runner:
         for frame in frames:
             self._record([frame.raw])
             allowed = addr in self.link.allowed_peers
-            if frame.signed:
+            # A signature proves who made a frame, not who sent it: a frame signed for another
+            # vehicle and relayed here must not make its relayer a peer (P5). Only frames
+            # addressed to this vehicle, broadcast, or untargeted (HEARTBEAT) authenticate.
+            if frame.signed and getattr(frame.msg, "target_system", 0) in (0, self.opts.sysid):
                 self.link.authenticate_peer(addr)
             elif not self.signing and frame.name == "HEARTBEAT":
                 self.link.learn_peer(addr)
@@ -260,15 +263,19 @@ class _Runner:
             if v.stepping:                # SIM_RUN may have dropped to 0 while waiting
                 v.advance()
 
+    def _link_drops(self) -> dict[str, int]:
+        """The codec's drop counters (everything but ``accepted``)."""
+        drops = self.codec.counters.as_dict()
+        drops.pop("accepted", None)
+        return drops
+
     async def ticker(self) -> None:
         """Wall-clock 1 Hz: heartbeat when the stepper sent none, drop report when changed."""
         next_tick = self.loop.time()
         while True:
             if self.loop.time() - self._last_beat >= 0.9 * _TICK_S:
                 self._heartbeat()
-            drops = self.codec.counters.as_dict()
-            drops.pop("accepted", None)
-            self.broadcast(self.v.drop_report(drops))
+            self.broadcast(self.v.drop_report(self._link_drops()))
             next_tick += _TICK_S
             await asyncio.sleep(max(0.0, next_tick - self.loop.time()))
 
@@ -288,7 +295,8 @@ class _Runner:
                 for t in tasks:
                     t.cancel()
         logger.info("stopped at t=%.3f s: drops %s, overruns %d, lockstep timeouts %d",
-                    self.v.t_s, self.v.drop_counts(), self.overruns, self.lockstep_timeouts)
+                    self.v.t_s, self.v.drop_counts(self._link_drops()), self.overruns,
+                    self.lockstep_timeouts)
 
 
 def _signing(opts: ProcessOptions) -> SigningConfig | None:
