@@ -1,12 +1,23 @@
 """Offline simulation: the vehicle's dynamics and the service's core wired together without sockets.
 
+Two engines compute the same :class:`SimResult`:
+
+* ``engine="reference"`` steps the live processes' functions one sample at a time:
+  ``VehicleDynamics.advance``, ``FtcCore.step``, ``ResidualDetector.step`` and ``limit_step``.
+* ``engine="fast"`` (default, :mod:`gcs_service.batch`) fuses one interval of that loop into
+  one matrix per value of the parameter fault (probed from the same step functions), applies
+  the limits in between, and evaluates faults, noise, outputs and the detector per chunk.
+
 Invariants
 ----------
-* The same step functions as the live processes: ``VehicleDynamics.advance`` and
-  ``FtcCore.step``, plus the vehicle's amplitude and slew limits on u_add.
-* Batch mode runs N scenarios at once through the same code with state arrays of shape (N, .).
-  A scenario gives the same numbers alone or inside a batch (its noise comes from its own
-  seeded generator, drawn in the same chunks).
+* Both engines run the same model: the vehicle's plant under its autopilot, the core, the
+  vehicle's amplitude and slew limits on u_add and the residual detector; they agree to
+  rounding (tests hold the fast engine to the reference to 1e-9, alarms identical).
+* Batch mode runs N scenarios at once with state arrays of shape (N, .) (reference) or
+  (., N) (fast). A scenario gives the same numbers alone or inside a batch (its noise comes
+  from its own seeded generator, drawn in the same chunks of ``CHUNK`` samples).
+* The per-step loops write into preallocated buffers; faults, disturbance and noise are
+  evaluated per chunk.
 * No I/O: results come back as arrays.
 """
 
@@ -25,6 +36,7 @@ from ftc_common.model import reference
 from sim_vehicle.dynamics import VehicleDynamics
 from sim_vehicle.safety import limit_step
 
+from .batch import simulate_fast
 from .detector import ResidualDetector
 from .ftc import FtcCore
 
@@ -65,7 +77,7 @@ def rms_error(res: SimResult, t0_s: float, t1_s: float) -> FloatArray:
 def simulate(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequence[Scenario],
              ftc: FtcSettings, *, gamma: float | FloatArray | None = None, enabled: bool = True,
              detector: DetectorSettings | None = None, disturbance_phase: FloatArray | None = None,
-             ) -> SimResult:
+             engine: str = "fast") -> SimResult:
     """Run N scenarios of equal duration through the closed loop, in lockstep.
 
     Parameters
@@ -74,7 +86,10 @@ def simulate(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequence[Sce
     enabled : False runs the observer and detector but applies no correction ("no FTC").
     detector : settings of the residual detector; None skips it (statistic stays 0).
     disturbance_phase : (N, k) extra phase of each disturbance term per scenario.
+    engine : "fast" (fused per-step map, the default) or "reference" (the live step functions).
     """
+    if engine not in ("fast", "reference"):
+        raise ValueError(f"unknown engine {engine!r} (expected 'fast' or 'reference')")
     N = len(scenarios)
     dt = rates.dt_s
     durations = {s.duration_s for s in scenarios}
@@ -84,9 +99,17 @@ def simulate(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequence[Sce
     n, m, p = plant.n, plant.m, plant.p
     t = np.arange(T) * dt
     r = np.stack([reference(plant, s.u_ref) for s in scenarios])
+    dist_terms = scenarios[0].disturbance
+    if any(s.disturbance != dist_terms for s in scenarios):
+        raise ValueError("batch scenarios must share one disturbance model "
+                         "(vary it with disturbance_phase)")
+    gamma_ = ftc.gamma if gamma is None else gamma
+    if engine == "fast":
+        return _simulate_fast(plant, gains, rates, scenarios, ftc, gamma_, enabled, detector,
+                              disturbance_phase, T, t, r)
     x0 = np.stack([s.x0 for s in scenarios])
     veh = VehicleDynamics(plant, gains.Kx, gains.Kr, r, rates, gains.autopilot, x0)
-    core = FtcCore(plant, gains, ftc.gamma if gamma is None else gamma, dt, ftc.u_add_limit,
+    core = FtcCore(plant, gains, gamma_, dt, ftc.u_add_limit,
                    enabled=enabled, batch=N)
     det = None
     if detector is not None:
@@ -97,10 +120,6 @@ def simulate(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequence[Sce
                                clear_hold=max(1, int(round(detector.clear_hold_s / dt))),
                                batch=N)
     schedule = FaultSchedule([s.faults for s in scenarios], m)
-    dist_terms = scenarios[0].disturbance
-    if any(s.disturbance != dist_terms for s in scenarios):
-        raise ValueError("batch scenarios must share one disturbance model "
-                         "(vary it with disturbance_phase)")
     rngs = [np.random.default_rng(s.seed) for s in scenarios]
     noise_std = np.stack([s.sensor_noise_std for s in scenarios])     # (N, p)
     noisy = bool(np.any(noise_std > 0))
@@ -155,3 +174,26 @@ def simulate(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequence[Sce
     out_u[T - 1] = limit_step(applied, core.u_add, limit, max_step)
     return SimResult(t_s=t, r=r, y=out_y, u_add=out_u, u_mean=out_um, e_y=out_e, statistic=out_s,
                      alarm=out_a, f=f_s, f3=f3_s)
+
+
+def _simulate_fast(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequence[Scenario],
+                   ftc: FtcSettings, gamma: float | FloatArray, enabled: bool,
+                   detector: DetectorSettings | None, disturbance_phase: FloatArray | None,
+                   T: int, t: FloatArray, r: FloatArray) -> SimResult:
+    N = len(scenarios)
+    m, p = plant.m, plant.p
+    out = {"y": np.empty((T, N, p)), "u_add": np.empty((T, N, m)), "u_mean": np.empty((T, N, m)),
+           "e_y": np.empty((T, N, p))}
+    if detector is None:
+        out["statistic"] = np.zeros((T, N))
+        out["alarm"] = np.zeros((T, N), dtype=bool)
+    else:
+        out["statistic"] = np.empty((T, N))
+        out["alarm"] = np.empty((T, N), dtype=bool)
+    simulate_fast(plant, gains, rates, scenarios, gamma, ftc.u_add_limit,
+                  ftc.u_add_rate_limit_per_s, enabled, detector, disturbance_phase, T, r, CHUNK,
+                  out)
+    f_s, f3_s = FaultSchedule([s.faults for s in scenarios], m).evaluate(t)
+    return SimResult(t_s=t, r=r, y=out["y"], u_add=out["u_add"], u_mean=out["u_mean"],
+                     e_y=out["e_y"], statistic=out["statistic"], alarm=out["alarm"], f=f_s,
+                     f3=f3_s)

@@ -152,3 +152,143 @@ def test_paper_scenario_order_and_metrics_schema(cfg: VehicleConfig,
     e["gamma_10"], e["none"] = e["none"], e["gamma_10"]
     assert not report.order_holds(broken)
     assert "f2" in console.file.getvalue()  # type: ignore[attr-defined]
+
+
+# -- the fast engine against the reference engine -------------------------------------------
+
+COMPARED = ("y", "u_add", "u_mean", "e_y", "statistic")
+
+
+def assert_engines_agree(fast: SimResult, ref: SimResult, atol: float = 1e-9) -> None:
+    np.testing.assert_array_equal(fast.t_s, ref.t_s)
+    np.testing.assert_array_equal(fast.r, ref.r)
+    for name in COMPARED:
+        a, b = getattr(fast, name), getattr(ref, name)
+        assert a.shape == b.shape, name
+        diff = float(np.abs(a - b).max(initial=0.0))
+        assert diff <= atol, f"{name}: max |fast - reference| = {diff:.3e}"
+    np.testing.assert_array_equal(fast.alarm, ref.alarm)
+    np.testing.assert_array_equal(fast.f, ref.f)
+    np.testing.assert_array_equal(fast.f3, ref.f3)
+
+
+def both(cfg: VehicleConfig, gains: GainSet, scen: list[Scenario], ftc=None, **kw):  # type: ignore[no-untyped-def]
+    ftc = cfg.ftc if ftc is None else ftc
+    fast = simulate(cfg.plant, gains, cfg.rates, scen, ftc, engine="fast", **kw)
+    ref = simulate(cfg.plant, gains, cfg.rates, scen, ftc, engine="reference", **kw)
+    return fast, ref
+
+
+def test_fast_engine_matches_reference_on_the_paper_scenario(
+        cfg: VehicleConfig, gain_sets: dict[str, GainSet]) -> None:
+    """The config's 60 s scenario (f1, f2 on the actuators, the parameter fault f3), Gamma = 10,
+    with and without sensor noise, the calibrated detector."""
+    gains = gain_sets["synth"]
+    det = detector_for(cfg, gains)
+    scen = [cfg.scenario,
+            dataclasses.replace(cfg.scenario, sensor_noise_std=np.full(3, 0.002), seed=3)]
+    fast, ref = both(cfg, gains, scen, gamma=10.0, detector=det)
+    assert_engines_agree(fast, ref)
+    assert np.any(fast.f3 != 0.0) and np.any(fast.f != 0.0) and fast.alarm.any()
+
+
+@pytest.mark.parametrize("which", ["synth", "paper"])
+def test_fast_engine_matches_reference_mixed_batch(cfg: VehicleConfig,
+                                                   gain_sets: dict[str, GainSet],
+                                                   which: str) -> None:
+    """Noise, every fault kind, per-scenario x0, u_ref and phases, and f3 differing between
+    scenarios at the same time (0.3, 0 and -0.2 over 2 s < t < 3 s); both autopilots."""
+    gains = gain_sets[which]
+    det = detector_for(cfg, gains)
+    scen = six_scenarios(cfg, 4.0)
+    # Reorder so that the parameter-fault scenarios are not adjacent in the caller's order.
+    scen = [scen[3], scen[0], scen[5], scen[1], scen[4], scen[2]]
+    phases = np.random.default_rng(7).uniform(0, 2 * np.pi, size=(6, len(cfg.scenario.disturbance)))
+    fast, ref = both(cfg, gains, scen, detector=det, disturbance_phase=phases)
+    f3_at = fast.f3[int(round(2.5 / cfg.rates.dt_s))]
+    assert len(set(f3_at.tolist())) == 3
+    assert_engines_agree(fast, ref)
+    fast, ref = both(cfg, gains, scen, detector=det, enabled=False)
+    assert_engines_agree(fast, ref)
+    assert np.all(fast.u_add == 0.0)
+
+
+def test_fast_engine_matches_reference_when_the_limits_bind(
+        cfg: VehicleConfig, gain_sets: dict[str, GainSet]) -> None:
+    gains = gain_sets["synth"]
+    ftc = dataclasses.replace(cfg.ftc, u_add_limit=np.array([0.4, 0.3]),
+                              u_add_rate_limit_per_s=np.array([5.0, 2.0]))
+    base = dataclasses.replace(cfg.scenario, duration_s=3.0, sensor_noise_std=np.full(3, 0.001))
+    scen = [dataclasses.replace(base, faults=(fault("bias", 0, offset=2.0, t0_s=0.5),), seed=1),
+            dataclasses.replace(base, faults=(fault("bias", 1, offset=-1.5, t0_s=0.2),
+                                              fault("parameter", offset=0.2, t0_s=1.0)), seed=2)]
+    fast, ref = both(cfg, gains, scen, ftc, detector=detector_for(cfg, gains))
+    assert_engines_agree(fast, ref)
+    dt = cfg.rates.dt_s
+    assert np.isclose(np.abs(fast.u_add[:, :, 0]).max(), 0.4)            # amplitude binds
+    assert np.isclose(np.abs(fast.u_add[:, :, 1]).max(), 0.3)
+    slew = np.abs(np.diff(fast.u_add, axis=0)).max(axis=(0, 1))
+    np.testing.assert_allclose(slew, [5.0 * dt, 2.0 * dt], rtol=1e-9)     # slew binds
+
+
+def test_fast_engine_noise_spans_chunks(cfg: VehicleConfig, gain_sets: dict[str, GainSet]
+                                        ) -> None:
+    """Longer than one noise chunk, with enough scenarios to draw noise in the worker thread."""
+    from gcs_service import batch
+    from gcs_service.simulate import CHUNK
+    gains = gain_sets["synth"]
+    dur = 1.2 * CHUNK * cfg.rates.dt_s
+    base = dataclasses.replace(cfg.scenario, duration_s=dur, faults=(
+        fault("sinusoid", 0, offset=0.2, amplitude=0.1, omega_rad_s=3.0, t0_s=0.5),))
+    N = batch._THREAD_MIN // CHUNK + 1
+    scen = [dataclasses.replace(base, sensor_noise_std=np.full(3, 0.002 * (1 + i % 3)), seed=i)
+            for i in range(N)]
+    fast, ref = both(cfg, gains, scen, detector=detector_for(cfg, gains))
+    assert_engines_agree(fast, ref)
+    one = simulate(cfg.plant, gains, cfg.rates, scen[5:6], cfg.ftc)
+    np.testing.assert_allclose(one.y[:, 0], fast.y[:, 5], rtol=0, atol=1e-9)
+
+
+def test_fast_step_loop_allocates_nothing(cfg: VehicleConfig, gain_sets: dict[str, GainSet]
+                                          ) -> None:
+    """The per-step loop writes into preallocated buffers: its peak traced memory stays far
+    below one (2, N) temporary."""
+    import tracemalloc
+
+    from gcs_service import batch
+    N, D, S, m, O, steps = 20000, 21, 14, 2, 8, 16
+    rng = np.random.default_rng(0)
+    rec = rng.standard_normal((D + O, steps + 1, N))
+    ia = slice(S - m, S)
+    rec[ia, 0] = np.clip(rec[ia, 0], -1.0, 1.0)      # the applied u_add is within the limit
+    views = [(rec[:D, i], rec[:S, i], rec[ia, i][None], rec[ia, i], rec[D:, i])
+             for i in range(steps + 1)]
+    W = rng.standard_normal((steps + 1, 2, S, D)) * 0.1
+    Wo = rng.standard_normal((steps + 1, 2, O, D))
+    uniform = np.ones(steps, dtype=bool)
+    uniform[5] = False
+    bounds = [(0, N // 2), (N // 2, N)]
+    ms = np.full((m, 1), 0.1)
+    pm = np.stack([-ms, ms])
+    lo, hi = np.full((m, 1), -1.0), np.full((m, 1), 1.0)
+    bnd = np.empty((2, m, N))
+    batch.step_loop(W, Wo, views, uniform, bounds, 1, 2, True, pm, lo, hi, bnd)   # warm up
+    tracemalloc.start()
+    try:
+        before, _ = tracemalloc.get_traced_memory()
+        tracemalloc.reset_peak()
+        batch.step_loop(W, Wo, views, uniform, bounds, 1, steps + 1, True, pm, lo, hi, bnd)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak - before < 2 * m * N * 8 / 10, peak - before
+    # And the loop did the work: u_add within the limits and slewed by at most max_step.
+    a = rec[ia]
+    assert np.all(np.abs(a) <= 1.0) and np.all(np.abs(np.diff(a, axis=1)) <= 0.1 + 1e-15)
+    np.testing.assert_allclose(rec[D:, 3], Wo[3, 0] @ rec[:D, 2], rtol=1e-12, atol=1e-12)
+
+
+def test_unknown_engine_is_refused(cfg: VehicleConfig, gain_sets: dict[str, GainSet]) -> None:
+    with pytest.raises(ValueError, match="engine"):
+        simulate(cfg.plant, gain_sets["synth"], cfg.rates, [cfg.scenario], cfg.ftc,
+                 engine="turbo")
