@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import statistics
 import sys
 import time
@@ -140,20 +139,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     calls = args.calls if args.calls is not None else (300 if args.quick else 3000)
     if runs < 5 or calls < 1:
         parser.error("--runs must be at least 5 and --calls at least 1")
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from _machine import print_machine
+
+    machine = print_machine("pymavlink")
     rows = run(runs, calls)
     print(f"MavCodec fast path vs pymavlink reference: median of {runs} runs x {calls} calls")
     print(_table(rows))
     if args.json is not None:
-        import pymavlink  # type: ignore[import-untyped]
-
-        report = {
-            "runs": runs,
-            "calls": calls,
-            "python": platform.python_version(),
-            "pymavlink": getattr(pymavlink, "__version__", "unknown"),
-            "machine": platform.machine(),
-            "results": rows,
-        }
+        report = {"runs": runs, "calls": calls, "machine": machine, "results": rows}
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(report, indent=2) + "\n")
         print(f"wrote {args.json}")
