@@ -7,8 +7,10 @@
 * latency: real-time mode; from the vehicle's tlog, the time from sending sample k to
   receiving the correction that echoes it (p50, p99), against a bare pymavlink UDP echo of
   the same datagram measured in the same run (the floor that Python, UDP and pymavlink set).
-* vehicles: N real-time vehicles at 250 Hz against one service; a sample is served when its
-  correction arrives before the next sample is sent. The largest N with every sample served.
+* vehicles: N real-time vehicles at 250 Hz against one service. A sample is dropped when no
+  correction for it arrives within the vehicle's watchdog (SIM_WDOG_MS, 20 ms), after which
+  the vehicle would not apply it; the largest N with no dropped sample, and how many samples
+  were answered before the next one was sent.
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ from gcs_service.mavclient import MavClient  # noqa: E402
 
 CONFIG = str(ROOT / "config" / "vtol.toml")
 SYNTH = str(ROOT / "config" / "gains" / "synth.toml")
+WATCHDOG_MS = 20.0  # SIM_WDOG_MS default: 5 telemetry intervals at 250 Hz
 
 
 def bench_lockstep(runs: int, out: Path, duration_s: float) -> dict[str, Any]:
@@ -112,15 +115,21 @@ async def _realtime_fleet(n: int, duration_s: float, out: Path) -> list[tuple[di
     return [_sample_times(out / f"v{i + 1}.tlog", i + 1) for i in range(n)]
 
 
-def _served(sent: dict[int, int], back: dict[int, int]) -> tuple[int, int, list[float]]:
+def _served(sent: dict[int, int], back: dict[int, int], watchdog_ms: float = WATCHDOG_MS
+            ) -> tuple[int, int, int, list[float]]:
+    """(on time, answered, total, latencies ms): a sample is on time when its correction
+    arrived before the next sample was sent, answered when it arrived within the vehicle's
+    correction watchdog (the vehicle applies it); any other sample is dropped."""
     keys = sorted(sent)
-    served, lat = 0, []
+    on_time = answered = 0
+    lat = []
     for a, b in zip(keys, keys[1:]):
         if a in back:
-            lat.append((back[a] - sent[a]) / 1e3)
-            if back[a] < sent[b]:
-                served += 1
-    return served, len(keys) - 1, lat
+            ms = (back[a] - sent[a]) / 1e3
+            lat.append(ms)
+            on_time += back[a] < sent[b]
+            answered += ms <= watchdog_ms
+    return on_time, answered, len(keys) - 1, lat
 
 
 def bare_pymavlink_echo(count: int) -> list[float]:
@@ -170,9 +179,9 @@ def bare_pymavlink_echo(count: int) -> list[float]:
 
 def bench_latency(duration_s: float, out: Path, echo_count: int) -> dict[str, Any]:
     (sent, back), = asyncio.run(_realtime_fleet(1, duration_s, out / "latency"))
-    served, total, lat = _served(sent, back)
+    on_time, answered, total, lat = _served(sent, back)
     echo = bare_pymavlink_echo(echo_count)
-    return {"samples": total, "served_within_interval": served,
+    return {"samples": total, "served_within_interval": on_time, "answered": answered,
             "latency_ms_p50": float(np.percentile(lat, 50)),
             "latency_ms_p99": float(np.percentile(lat, 99)),
             "pymavlink_echo_ms_p50": float(np.percentile(echo, 50)),
@@ -186,15 +195,15 @@ def bench_vehicles(counts: list[int], duration_s: float, out: Path) -> dict[str,
         d = out / f"fleet{n}"
         d.mkdir(parents=True, exist_ok=True)
         res = asyncio.run(_realtime_fleet(n, duration_s, d))
-        served = total = 0
+        on_time = answered = total = 0
         lat: list[float] = []
         for sent, back in res:
-            s, t, l_ = _served(sent, back)
-            served, total, lat = served + s, total + t, lat + l_
-        rows.append({"vehicles": n, "samples": total, "served": served,
-                     "unserved": total - served,
+            o, a, t, l_ = _served(sent, back)
+            on_time, answered, total, lat = on_time + o, answered + a, total + t, lat + l_
+        rows.append({"vehicles": n, "samples": total, "on_time": on_time, "answered": answered,
+                     "dropped": total - answered,
                      "latency_ms_p99": float(np.percentile(lat, 99)) if lat else None})
-        if served == total:
+        if answered == total:
             best = n
         else:
             break
@@ -211,7 +220,10 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
     only = set(a.only.split(","))
-    res: dict[str, Any] = {"machine": f"{os.cpu_count()} cores, Python {sys.version.split()[0]}"}
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from _machine import print_machine
+
+    res: dict[str, Any] = {"machine": print_machine("pymavlink", "eclipse-zenoh")}
     if "lockstep" in only:
         res["lockstep"] = bench_lockstep(1 if a.quick else a.runs, a.out,
                                          10.0 if a.quick else 60.0)
@@ -226,14 +238,17 @@ def main(argv: list[str] | None = None) -> int:
         print(f"latency (real time): p50 {r['latency_ms_p50']:.3f} ms, p99 "
               f"{r['latency_ms_p99']:.3f} ms; bare pymavlink echo p50 "
               f"{r['pymavlink_echo_ms_p50']:.3f} ms, p99 {r['pymavlink_echo_ms_p99']:.3f} ms; "
-              f"{r['served_within_interval']}/{r['samples']} served within one interval")
+              f"{r['served_within_interval']}/{r['samples']} answered before the next sample, "
+              f"{r['answered']}/{r['samples']} within the watchdog")
     if "vehicles" in only:
         res["vehicles"] = bench_vehicles([1, 2] if a.quick else [1, 2, 3, 4, 6, 8, 10, 12],
                                          4.0 if a.quick else 20.0, a.out)
         for row in res["vehicles"]["rows"]:
-            print(f"vehicles {row['vehicles']:2d}: {row['served']}/{row['samples']} samples "
-                  f"served, p99 latency {row['latency_ms_p99']:.2f} ms")
-        print(f"most vehicles with every sample served: "
+            print(f"vehicles {row['vehicles']:2d}: {row['samples']} samples, "
+                  f"{row['answered']} answered within the {WATCHDOG_MS:g} ms watchdog "
+                  f"({row['dropped']} dropped), {row['on_time']} before the next sample, "
+                  f"p99 latency {row['latency_ms_p99']:.2f} ms")
+        print(f"most vehicles with no dropped sample: "
               f"{res['vehicles']['max_vehicles_all_served']}")
     if a.json:
         a.json.write_text(json.dumps(res, indent=2))

@@ -40,6 +40,7 @@ from _machine import print_machine  # noqa: E402
 from ftc_common.tlog import frame_length  # noqa: E402
 from gcs_service.live import _start, _stop  # noqa: E402
 from gcs_service.mavclient import MavClient  # noqa: E402
+from gcs_service.zenoh_config import ZenohConfig  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 CONFIG = str(ROOT / "config" / "vtol.toml")
@@ -113,11 +114,8 @@ class AlarmCounter:
     def __init__(self, endpoints: list[str]) -> None:
         import zenoh
 
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"peer"')
-        conf.insert_json5("listen/endpoints", "[]")
-        conf.insert_json5("connect/endpoints", json.dumps(endpoints))
-        conf.insert_json5("scouting/multicast/enabled", "false")
+        # A loopback-only peer that connects to the given endpoints and listens nowhere.
+        conf = ZenohConfig(listen=(), connect=tuple(endpoints)).to_zenoh_config()
         self.counts: dict[str, int] = {}
         self._lock = threading.Lock()
         self.session = zenoh.open(conf)

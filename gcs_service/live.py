@@ -231,11 +231,10 @@ class _AlarmSubscription:
     def __init__(self, endpoints: list[str], sink: list[dict[str, Any]], path: Path) -> None:
         import zenoh
 
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"peer"')
-        conf.insert_json5("listen/endpoints", "[]")
-        conf.insert_json5("connect/endpoints", json.dumps(endpoints))
-        conf.insert_json5("scouting/multicast/enabled", "false")
+        from .zenoh_config import ZenohConfig
+
+        # A loopback-only peer that connects to the given endpoints and listens nowhere.
+        conf = ZenohConfig(listen=(), connect=tuple(endpoints)).to_zenoh_config()
         self._fh = open(path, "a", buffering=1)  # noqa: SIM115 - closed in close()
         self._sink = sink
         self.session = zenoh.open(conf)

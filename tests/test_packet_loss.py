@@ -44,6 +44,7 @@ from ftc_common.model import reference
 from ftc_common.tlog import read_tlog
 from gcs_service.live import _start, _stop, read_vehicle_tlog
 from gcs_service.mavclient import InjectionError, MavClient
+from gcs_service.zenoh_config import ZenohConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = str(ROOT / "config" / "vtol.toml")
@@ -76,11 +77,8 @@ class StatusSubscriber:
     def __init__(self, endpoints: list[str]) -> None:
         import zenoh
 
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"peer"')
-        conf.insert_json5("listen/endpoints", "[]")
-        conf.insert_json5("connect/endpoints", json.dumps(endpoints))
-        conf.insert_json5("scouting/multicast/enabled", "false")
+        # A loopback-only peer that connects to the given endpoints and listens nowhere.
+        conf = ZenohConfig(listen=(), connect=tuple(endpoints)).to_zenoh_config()
         self.last: dict[str, Any] | None = None
         self._lock = threading.Lock()
         self._changed = threading.Event()

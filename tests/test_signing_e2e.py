@@ -23,8 +23,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import math
-import os
 import random
 import struct
 import sys
@@ -44,6 +42,7 @@ from ftc_common.tlog import read_tlog
 from ftc_common.udp import Address, UdpLink
 from gcs_service.live import _start, _stop, read_vehicle_tlog
 from gcs_service.mavclient import MavClient, _param_id
+from gcs_service.zenoh_config import ZenohConfig
 from sim_vehicle.process import ProcessOptions, build_vehicle
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -281,11 +280,8 @@ class ZenohTap:
     def __init__(self, endpoints: list[str]) -> None:
         import zenoh
 
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"peer"')
-        conf.insert_json5("listen/endpoints", "[]")
-        conf.insert_json5("connect/endpoints", json.dumps(endpoints))
-        conf.insert_json5("scouting/multicast/enabled", "false")
+        # A loopback-only peer that connects to the given endpoints and listens nowhere.
+        conf = ZenohConfig(listen=(), connect=tuple(endpoints)).to_zenoh_config()
         self.loop = asyncio.get_running_loop()
         self.raw: list[tuple[str, bytes]] = []
         self.docs: list[tuple[str, dict[str, Any]]] = []
