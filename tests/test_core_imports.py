@@ -23,6 +23,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 CORE = [
     "gcs_service.synthesis", "gcs_service.ftc", "gcs_service.detector", "gcs_service.simulate",
+    "gcs_service.batch",
     "gcs_service.certify", "gcs_service.calibration", "sim_vehicle.dynamics",
     "sim_vehicle.safety", "ftc_common.model", "ftc_common.faults", "ftc_common.config",
 ]
