@@ -19,7 +19,7 @@ from __future__ import annotations
 import asyncio
 import ipaddress
 import logging
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Literal
@@ -177,6 +177,7 @@ class UdpLink:
             if p[1] == 0:
                 raise ConfigError(f"UdpLink peer {p!r}: port must be in 1..65535")
         self._dynamic: set[Address] = set()
+        self._peers_changed()
         self._learn = learn_peers
         self._max_peers = max_peers
         self._transport: asyncio.DatagramTransport | None = None
@@ -236,7 +237,12 @@ class UdpLink:
     @property
     def allowed_peers(self) -> frozenset[Address]:
         """Configured peers plus authenticated or learned ones."""
-        return self._configured | self._dynamic
+        return self._allowed
+
+    def _peers_changed(self) -> None:
+        # Kept ready: the receive and send paths consult them for every datagram.
+        self._allowed = self._configured | self._dynamic
+        self._targets = tuple(sorted(self._allowed))
 
     def authenticate_peer(self, addr: Address) -> bool:
         """Allow sending to ``addr``; call it after a frame from it verified its signature.
@@ -246,14 +252,17 @@ class UdpLink:
         bool
             True if ``addr`` is now allowed, False if ``max_peers`` was reached.
         """
+        if type(addr) is tuple and addr in self._allowed:  # a known peer, already normalised
+            return True
         peer = _normalise(addr, "UdpLink peer")
-        if peer in self._configured or peer in self._dynamic:
+        if peer in self._allowed:
             return True
         if len(self._dynamic) >= self._max_peers:
             self.counters.peers_refused += 1
             logger.warning("UdpLink: peer table full (%d), not adding %s:%d", self._max_peers, *peer)
             return False
         self._dynamic.add(peer)
+        self._peers_changed()
         logger.info("UdpLink: peer %s:%d allowed", *peer)
         return True
 
@@ -272,6 +281,7 @@ class UdpLink:
     def revoke_peer(self, addr: Address) -> None:
         """Forget an authenticated or learned peer (configured peers stay)."""
         self._dynamic.discard(_normalise(addr, "UdpLink peer"))
+        self._peers_changed()
 
     # -- data ------------------------------------------------------------------------------
 
@@ -292,7 +302,9 @@ class UdpLink:
         if transport is None or transport.is_closing():
             raise LinkError("UdpLink is not open")
         if addr is None:
-            targets = sorted(self.allowed_peers)
+            targets: Sequence[Address] = self._targets
+        elif type(addr) is tuple and addr in self._allowed:
+            targets = (addr,)  # already normalised: every allowed peer was, when it was added
         else:
             try:
                 peer = _normalise(addr, "UdpLink send address")

@@ -159,14 +159,16 @@ class VehicleChannel:
             self.counters.rejected["out_of_order"] += 1
             return None
         try:
-            # The whole sample is checked before anything steps: bridging a gap steps the core
-            # on interpolated values, and a rejected sample must change nothing but a counter.
-            self.core.check(sample.y, sample.u_mean)
             gap = 0 if self._last_t_us is None else \
                 int(round((sample.t_us - self._last_t_us) * 1e-6 / self.dt_s))
             if self._last_t_us is None or not self.link_up or gap > self.max_gap:
                 self._reset(sample)
             else:
+                if gap > 1:
+                    # Checked before anything steps: bridging steps the core on interpolated
+                    # values, and a rejected sample must change nothing but a counter. (A
+                    # single step checks its own sample and leaves the state untouched.)
+                    self.core.check(sample.y, sample.u_mean)
                 for j in range(1, gap):
                     # Bridge missing samples: y interpolated, the reported input held.
                     np.multiply(self._last_y, 1.0 - j / gap, out=self._y_mid[0])
