@@ -365,7 +365,10 @@ def test_loss_raises_no_false_link_alarm_and_the_fault_is_still_detected(
         link = [a for a in alarms if a[1] == "link"]
         # The only link alarm is the end of the scenario (telemetry stops at t = 12 s).
         assert [(e, k) for e, k, _ in link] == [("raise", "link")], (name, alarms)
-        assert link[0][2] == pytest.approx(DURATION_S)
+        # It carries the time of the last sample received: on the lossy link the last few
+        # samples may be among the 10 % lost.
+        lost_tail_s = 0.0 if name == "lossless" else 0.05
+        assert DURATION_S - lost_tail_s - 1e-9 <= link[0][2] <= DURATION_S + 1e-9, (name, link)
         fault = [a for a in alarms if a[1] == "fault"]
         assert fault and fault[0][0] == "raise", (name, alarms)
         assert FAULT[2] < fault[0][2] < FAULT[2] + 0.2, (name, alarms)
