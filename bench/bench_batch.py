@@ -4,6 +4,11 @@ Scenario: the paper scenario of config/vtol.toml (f1, f2 on the actuators, the p
 f3), gains config/gains/synth.toml, Gamma = 10, the calibrated detector, sensor noise on, one
 seed per scenario. Throughput is scenario-samples per second: N * samples / wall time.
 
+The fast engine is timed twice: recording every trace of SimResult (the default) and recording
+only what the campaign metrics use (``record=METRIC_FIELDS``: y, u_add, statistic, alarm).
+Both keep at least the outputs y that python-control returns; the table says what each row
+records.
+
 The python-control alternative is the same linear closed loop (plant under the autopilot,
 observer, Delta-e filter, u_add; no limits, no detector) as a discrete state-space system per
 value of f3, run with ``control.forced_response`` scenario by scenario and segment by segment
@@ -40,7 +45,7 @@ from ftc_common.model import reference  # noqa: E402
 from gcs_service import batch  # noqa: E402
 from gcs_service.calibration import detector_for  # noqa: E402
 from gcs_service.ftc import FtcCore  # noqa: E402
-from gcs_service.simulate import CHUNK, simulate  # noqa: E402
+from gcs_service.simulate import CHUNK, FIELDS, METRIC_FIELDS, simulate  # noqa: E402
 from sim_vehicle.dynamics import substeps  # noqa: E402
 
 GAMMA = 10.0
@@ -142,7 +147,10 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenarios", type=int, default=1000)
     ap.add_argument("--duration", type=float, default=60.0, help="seconds per scenario")
-    ap.add_argument("--runs", type=int, default=5, help="runs of the fast engine (median)")
+    ap.add_argument("--runs", type=int, default=5,
+                    help="runs of the fast engine per recorded set (median)")
+    ap.add_argument("--threads", type=int, default=None,
+                    help="threads of the fast engine (default: simulate()'s)")
     ap.add_argument("--reference-runs", type=int, default=1)
     ap.add_argument("--control-scenarios", type=int, default=50,
                     help="scenarios timed with python-control (extrapolated per scenario)")
@@ -166,20 +174,25 @@ def main() -> int:
           f"{det.threshold:.3g}, noise std {NOISE_STD}; N = {N}, T = {T} samples "
           f"({args.duration:g} s at {cfg.rates.telemetry_rate_hz:g} Hz)")
 
-    def timed(engine: str) -> tuple[float, object]:
+    def timed(engine: str, record=None) -> tuple[float, object]:  # type: ignore[no-untyped-def]
+        kw = {} if engine == "reference" else {"threads": args.threads}
         t0 = time.perf_counter()
         res = simulate(cfg.plant, gains, cfg.rates, scen, cfg.ftc, gamma=GAMMA, detector=det,
-                       engine=engine)
+                       engine=engine, record=record, **kw)
         return time.perf_counter() - t0, res
 
-    walls: dict[str, list[float]] = {"fast": [], "reference": [], "control": []}
+    walls: dict[str, list[float]] = {"fast": [], "fast_metrics": [], "reference": [],
+                                     "control": []}
     res = None
-    for _ in range(args.runs):
-        w, res = timed("fast")
-        walls["fast"].append(w)
-        print(f"  fast engine: {w:.3f} s", flush=True)
+    for key, record in (("fast", None), ("fast_metrics", METRIC_FIELDS)):
+        for _ in range(args.runs):
+            res = None
+            w, res = timed("fast", record)
+            walls[key].append(w)
+            print(f"  fast engine, record {'all' if record is None else '+'.join(record)}: "
+                  f"{w:.3f} s", flush=True)
     for _ in range(args.reference_runs):
-        del res
+        res = None
         w, res = timed("reference")
         walls["reference"].append(w)
         print(f"  reference engine: {w:.3f} s", flush=True)
@@ -213,22 +226,30 @@ def main() -> int:
         print(f"  check vs python-control (noise {noise}): limits bind: {binds}; "
               f"max |dy| = {dy:.2e}, max |de_y| = {de:.2e}")
 
-    med = {k_: statistics.median(v) for k_, v in walls.items()}
+    med = {k_: statistics.median(v) for k_, v in walls.items() if v}
     rate = {k_: samples / v for k_, v in med.items()}
     print()
-    print(f"{'engine':<34}{'scenario-samples/s':>20}{'vs python-control':>20}")
-    labels = {"fast": "simulate(engine='fast')", "reference": "simulate(engine='reference')",
+    labels = {"fast": "simulate(engine='fast')", "fast_metrics": "simulate(engine='fast')",
+              "reference": "simulate(engine='reference')",
               "control": "python-control forced_response"}
-    for k_ in ("fast", "reference", "control"):
-        print(f"{labels[k_]:<34}{rate[k_]:>20.3e}{rate[k_] / rate['control']:>19.1f}x")
-    print(f"(median of {args.runs} / {args.reference_runs} / {args.control_runs} runs; "
-          f"python-control timed on {k} scenarios and extrapolated to {N})")
+    records = {"fast": "all: " + ", ".join(FIELDS), "fast_metrics": ", ".join(METRIC_FIELDS),
+               "reference": "all: " + ", ".join(FIELDS),
+               "control": "outputs y, e_y (states returned, not kept)"}
+    print(f"{'engine':<32}{'scenario-samples/s':>19}{'vs python-control':>19}  records")
+    for k_ in ("fast", "fast_metrics", "reference", "control"):
+        if k_ in rate:
+            print(f"{labels[k_]:<32}{rate[k_]:>19.3e}{rate[k_] / rate['control']:>18.1f}x  "
+                  f"{records[k_]}")
+    print(f"(median of {args.runs} + {args.runs} / {args.reference_runs} / {args.control_runs} "
+          f"runs; python-control timed on {k} scenarios and extrapolated to {N}; python-control "
+          "runs no limits and no detector)")
 
     if args.json is not None:
         args.json.write_text(json.dumps({
             "machine": machine, "scenarios": N, "samples_per_scenario": T,
             "duration_s": args.duration, "gamma": GAMMA, "noise_std": NOISE_STD,
             "walls_s": walls, "median_wall_s": med, "scenario_samples_per_s": rate,
+            "records": records, "threads": args.threads,
             "ratio_vs_control": {k_: rate[k_] / rate["control"] for k_ in rate},
             "control_scenarios_timed": k, "checks": checks,
         }, indent=2))

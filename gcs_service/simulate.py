@@ -18,13 +18,20 @@ Invariants
   from its own seeded generator, drawn in the same chunks of ``CHUNK`` samples).
 * The per-step loops write into preallocated buffers; faults, disturbance and noise are
   evaluated per chunk.
+* ``record`` selects the traces kept: a field not recorded is None in the result (both
+  engines); the recorded ones do not depend on the selection. ``t_s`` and ``r`` are always
+  set. ``f`` and ``f3`` of the fast engine may be read-only broadcast views (scenarios that
+  share one fault list share its trace).
+* ``threads`` (fast engine; default 1) splits the scenario axis into contiguous parts run in
+  parallel threads; the results are identical to one thread's (each scenario's arithmetic is
+  the same).
 * No I/O: results come back as arrays.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Collection, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -45,25 +52,37 @@ FloatArray = NDArray[np.float64]
 #: Time steps evaluated at once for faults, disturbance and noise.
 CHUNK = 512
 
+#: The traces a :class:`SimResult` can hold, in its field order; ``record`` picks among them.
+FIELDS = ("y", "u_add", "u_mean", "e_y", "statistic", "alarm", "f", "f3")
+
+#: The traces the campaign metrics (RMS error, peak u_add, detection) use.
+METRIC_FIELDS = ("y", "u_add", "statistic", "alarm")
+
 
 @dataclass(frozen=True, slots=True)
 class SimResult:
-    """Traces of N scenarios over T samples (time axis first)."""
+    """Traces of N scenarios over T samples (time axis first).
 
-    t_s: FloatArray          # (T,)
-    r: FloatArray            # (N, p)
-    y: FloatArray            # (T, N, p) measured outputs
-    u_add: FloatArray        # (T, N, m) correction applied over the interval after each sample
-    u_mean: FloatArray       # (T, N, m) mean applied input reported with each sample
-    e_y: FloatArray          # (T, N, p) residual
-    statistic: FloatArray    # (T, N) detector statistic
-    alarm: NDArray[np.bool_]  # (T, N) detector state after each sample
-    f: FloatArray            # (T, N, m) actuator fault at the sample times
-    f3: FloatArray           # (T, N) parameter fault at the sample times
+    ``t_s`` and ``r`` are always set; each trace is None when it was not in ``record``.
+    """
+
+    t_s: FloatArray                 # (T,)
+    r: FloatArray                   # (N, p)
+    y: FloatArray | None            # (T, N, p) measured outputs
+    u_add: FloatArray | None        # (T, N, m) correction applied over the interval after each
+    #                                 sample
+    u_mean: FloatArray | None       # (T, N, m) mean applied input reported with each sample
+    e_y: FloatArray | None          # (T, N, p) residual
+    statistic: FloatArray | None    # (T, N) detector statistic
+    alarm: NDArray[np.bool_] | None  # (T, N) detector state after each sample
+    f: FloatArray | None            # (T, N, m) actuator fault at the sample times
+    f3: FloatArray | None           # (T, N) parameter fault at the sample times
 
     @property
     def error(self) -> FloatArray:
         """Tracking error e = r - y, (T, N, p)."""
+        if self.y is None:
+            raise ValueError("y was not recorded")
         return self.r[None] - self.y
 
 
@@ -77,7 +96,8 @@ def rms_error(res: SimResult, t0_s: float, t1_s: float) -> FloatArray:
 def simulate(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequence[Scenario],
              ftc: FtcSettings, *, gamma: float | FloatArray | None = None, enabled: bool = True,
              detector: DetectorSettings | None = None, disturbance_phase: FloatArray | None = None,
-             engine: str = "fast") -> SimResult:
+             engine: str = "fast", record: Collection[str] | None = None,
+             threads: int | None = None) -> SimResult:
     """Run N scenarios of equal duration through the closed loop, in lockstep.
 
     Parameters
@@ -87,16 +107,27 @@ def simulate(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequence[Sce
     detector : settings of the residual detector; None skips it (statistic stays 0).
     disturbance_phase : (N, k) extra phase of each disturbance term per scenario.
     engine : "fast" (fused per-step map, the default) or "reference" (the live step functions).
+    record : the traces to keep, among :data:`FIELDS`; None (default) keeps all of them. The
+        others are None in the result (e.g. :data:`METRIC_FIELDS` for campaign metrics).
+    threads : threads of the fast engine, each on a contiguous part of the scenario axis; the
+        results do not depend on it. None (default) is 1: the step loop is bound by the
+        interpreter (many small numpy calls under the GIL), and two threads measured slower
+        than one on 1000 scenarios (bench/bench_batch.py). The reference engine ignores it.
     """
     if engine not in ("fast", "reference"):
         raise ValueError(f"unknown engine {engine!r} (expected 'fast' or 'reference')")
+    keep = frozenset(FIELDS if record is None else record)
+    unknown = keep - set(FIELDS)
+    if unknown:
+        raise ValueError(f"unknown field(s) to record {sorted(unknown)} (expected some of "
+                         f"{FIELDS})")
     N = len(scenarios)
     dt = rates.dt_s
     durations = {s.duration_s for s in scenarios}
     if len(durations) != 1:
         raise ValueError("batch scenarios must share one duration")
     T = int(round(durations.pop() / dt)) + 1
-    n, m, p = plant.n, plant.m, plant.p
+    m, p = plant.m, plant.p
     t = np.arange(T) * dt
     r = np.stack([reference(plant, s.u_ref) for s in scenarios])
     dist_terms = scenarios[0].disturbance
@@ -105,8 +136,10 @@ def simulate(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequence[Sce
                          "(vary it with disturbance_phase)")
     gamma_ = ftc.gamma if gamma is None else gamma
     if engine == "fast":
+        if threads is None:
+            threads = 1
         return _simulate_fast(plant, gains, rates, scenarios, ftc, gamma_, enabled, detector,
-                              disturbance_phase, T, t, r)
+                              disturbance_phase, T, t, r, keep, threads)
     x0 = np.stack([s.x0 for s in scenarios])
     veh = VehicleDynamics(plant, gains.Kx, gains.Kr, r, rates, gains.autopilot, x0)
     core = FtcCore(plant, gains, gamma_, dt, ftc.u_add_limit,
@@ -172,28 +205,38 @@ def simulate(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequence[Sce
                 out_s[k] = det.step(core.e_y)
                 out_a[k] = det.alarm
     out_u[T - 1] = limit_step(applied, core.u_add, limit, max_step)
-    return SimResult(t_s=t, r=r, y=out_y, u_add=out_u, u_mean=out_um, e_y=out_e, statistic=out_s,
-                     alarm=out_a, f=f_s, f3=f3_s)
+    full = dict(y=out_y, u_add=out_u, u_mean=out_um, e_y=out_e, statistic=out_s, alarm=out_a,
+                f=f_s, f3=f3_s)
+    return SimResult(t_s=t, r=r, **{k: (v if k in keep else None) for k, v in full.items()})
 
 
 def _simulate_fast(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequence[Scenario],
                    ftc: FtcSettings, gamma: float | FloatArray, enabled: bool,
                    detector: DetectorSettings | None, disturbance_phase: FloatArray | None,
-                   T: int, t: FloatArray, r: FloatArray) -> SimResult:
+                   T: int, t: FloatArray, r: FloatArray, keep: frozenset[str], threads: int
+                   ) -> SimResult:
     N = len(scenarios)
     m, p = plant.m, plant.p
-    out = {"y": np.empty((T, N, p)), "u_add": np.empty((T, N, m)), "u_mean": np.empty((T, N, m)),
-           "e_y": np.empty((T, N, p))}
-    if detector is None:
-        out["statistic"] = np.zeros((T, N))
-        out["alarm"] = np.zeros((T, N), dtype=bool)
-    else:
-        out["statistic"] = np.empty((T, N))
-        out["alarm"] = np.empty((T, N), dtype=bool)
+    shapes = {"y": (T, N, p), "u_add": (T, N, m), "u_mean": (T, N, m), "e_y": (T, N, p)}
+    out = {name: np.empty(shape) for name, shape in shapes.items() if name in keep}
+    for name, dtype in (("statistic", float), ("alarm", bool)):
+        if name in keep:
+            out[name] = (np.zeros if detector is None else np.empty)((T, N), dtype)
     simulate_fast(plant, gains, rates, scenarios, gamma, ftc.u_add_limit,
                   ftc.u_add_rate_limit_per_s, enabled, detector, disturbance_phase, T, r, CHUNK,
-                  out)
-    f_s, f3_s = FaultSchedule([s.faults for s in scenarios], m).evaluate(t)
-    return SimResult(t_s=t, r=r, y=out["y"], u_add=out["u_add"], u_mean=out["u_mean"],
-                     e_y=out["e_y"], statistic=out["statistic"], alarm=out["alarm"], f=f_s,
-                     f3=f3_s)
+                  {k: v for k, v in out.items() if k not in ("statistic", "alarm")
+                   or detector is not None}, threads=threads)
+    f_s = f3_s = None
+    if "f" in keep or "f3" in keep:
+        # One trace per distinct fault list, spread to its scenarios without copies when
+        # they all share it.
+        schedule = FaultSchedule([s.faults for s in scenarios], m)
+        fg, f3g = schedule.evaluate_groups(t)
+        if schedule.n_groups == 1:
+            f_s, f3_s = np.broadcast_to(fg, (T, N, m)), np.broadcast_to(f3g, (T, N))
+        else:
+            f_s, f3_s = np.take(fg, schedule.group, axis=1), np.take(f3g, schedule.group, axis=1)
+    return SimResult(t_s=t, r=r, y=out.get("y"), u_add=out.get("u_add"),
+                     u_mean=out.get("u_mean"), e_y=out.get("e_y"),
+                     statistic=out.get("statistic"), alarm=out.get("alarm"),
+                     f=f_s if "f" in keep else None, f3=f3_s if "f3" in keep else None)

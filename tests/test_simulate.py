@@ -267,17 +267,17 @@ def test_fast_step_loop_allocates_nothing(cfg: VehicleConfig, gain_sets: dict[st
     Wo = rng.standard_normal((steps + 1, 2, O, D))
     uniform = np.ones(steps, dtype=bool)
     uniform[5] = False
-    bounds = [(0, N // 2), (N // 2, N)]
+    calls = ([(0, 0, N)], [(0, 0, N // 2), (1, N // 2, N)])
     ms = np.full((m, 1), 0.1)
     pm = np.stack([-ms, ms])
     lo, hi = np.full((m, 1), -1.0), np.full((m, 1), 1.0)
     bnd = np.empty((2, m, N))
-    batch.step_loop(W, Wo, views, uniform, bounds, 1, 2, True, pm, lo, hi, bnd)   # warm up
+    batch.step_loop(W, Wo, views, uniform, calls, 1, 2, True, pm, lo, hi, bnd)   # warm up
     tracemalloc.start()
     try:
         before, _ = tracemalloc.get_traced_memory()
         tracemalloc.reset_peak()
-        batch.step_loop(W, Wo, views, uniform, bounds, 1, steps + 1, True, pm, lo, hi, bnd)
+        batch.step_loop(W, Wo, views, uniform, calls, 1, steps + 1, True, pm, lo, hi, bnd)
         _, peak = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()
@@ -292,3 +292,98 @@ def test_unknown_engine_is_refused(cfg: VehicleConfig, gain_sets: dict[str, Gain
     with pytest.raises(ValueError, match="engine"):
         simulate(cfg.plant, gain_sets["synth"], cfg.rates, [cfg.scenario], cfg.ftc,
                  engine="turbo")
+
+
+# -- threads and record= ----------------------------------------------------------------------
+
+ALL_FIELDS = ("y", "u_add", "u_mean", "e_y", "statistic", "alarm", "f", "f3")
+
+
+def many_scenarios(cfg: VehicleConfig, k: int, duration_s: float) -> list[Scenario]:
+    """The six scenarios k times over (distinct seeds): several parameter-fault blocks."""
+    return [dataclasses.replace(s, seed=100 + i)
+            for i, s in enumerate(six_scenarios(cfg, duration_s) * k)]
+
+
+@pytest.mark.parametrize("which", ["synth", "paper"])
+def test_threads_give_identical_results(cfg: VehicleConfig, gain_sets: dict[str, GainSet],
+                                        which: str) -> None:
+    from gcs_service import batch
+    gains = gain_sets[which]
+    det = detector_for(cfg, gains)
+    scen = many_scenarios(cfg, 40, 3.0)                 # 240 scenarios, blocks 160 / 40 / 40
+    # Not adjacent in the caller's order: the split is in sorted order.
+    scen = scen[1::2] + scen[::2]
+    phases = np.random.default_rng(3).uniform(0, 2 * np.pi,
+                                              size=(len(scen), len(cfg.scenario.disturbance)))
+    perm, bounds = batch._order(scen)
+    assert len(bounds) == 3 and batch._split_points(bounds, len(scen), 2)
+    kw = dict(detector=det, disturbance_phase=phases)
+    one = simulate(cfg.plant, gains, cfg.rates, scen, cfg.ftc, threads=1, **kw)
+    for threads in (2, 3):
+        par = simulate(cfg.plant, gains, cfg.rates, scen, cfg.ftc, threads=threads, **kw)
+        for name in ALL_FIELDS:
+            np.testing.assert_array_equal(getattr(par, name), getattr(one, name),
+                                          err_msg=f"{name}, threads={threads}")
+    assert one.alarm.any()
+    # And the split batch still agrees with one scenario run alone.
+    for i in (0, 3, len(scen) - 1):
+        alone = simulate(cfg.plant, gains, cfg.rates, scen[i:i + 1], cfg.ftc, threads=1,
+                         detector=det, disturbance_phase=phases[i:i + 1])
+        for name in FIELDS:
+            np.testing.assert_allclose(getattr(alone, name)[:, 0], getattr(one, name)[:, i],
+                                       rtol=1e-9, atol=1e-9, err_msg=f"{name} of #{i}")
+
+
+def test_split_points_keep_tiles(cfg: VehicleConfig) -> None:
+    from gcs_service import batch
+    t = batch.TILE
+    assert batch._split_points([(0, 1000)], 1000, 2) == [8 * t]          # nearest 500
+    assert batch._split_points([(0, 1000)], 1000, 1) == []
+    assert batch._split_points([(0, 10)], 10, 2) == []                     # too small
+    # A cut is a multiple of TILE at a block's start or inside a block starting at one.
+    assert batch._split_points([(0, 30), (30, 3 * t + 5), (3 * t + 5, 6 * t)], 6 * t, 2) == []
+    assert batch._split_points([(0, 30), (30, 2 * t), (2 * t, 7 * t)], 7 * t, 2) == [3 * t]
+    assert batch._split_points([(0, 30), (30, 4 * t), (4 * t, 5 * t)], 5 * t, 2) == [4 * t]
+
+
+def test_threads_report_the_same_link_error(cfg: VehicleConfig,
+                                            gain_sets: dict[str, GainSet]) -> None:
+    from ftc_common.errors import LinkError
+    scen = many_scenarios(cfg, 30, 1.0)
+    scen[-1] = dataclasses.replace(scen[-1], x0=np.full(4, 1e12))      # rejected first sample
+    msgs = []
+    for threads in (1, 2):
+        with pytest.raises(LinkError) as err:
+            simulate(cfg.plant, gain_sets["synth"], cfg.rates, scen, cfg.ftc, threads=threads)
+        msgs.append(str(err.value))
+    assert msgs[0] == msgs[1]
+
+
+@pytest.mark.parametrize("engine", ["fast", "reference"])
+def test_record_subsets_equal_the_full_run(cfg: VehicleConfig, gain_sets: dict[str, GainSet],
+                                           engine: str) -> None:
+    from gcs_service.simulate import METRIC_FIELDS
+    gains = gain_sets["synth"]
+    det = detector_for(cfg, gains)
+    scen = six_scenarios(cfg, 2.0)
+    full = simulate(cfg.plant, gains, cfg.rates, scen, cfg.ftc, detector=det, engine=engine)
+    for record in (METRIC_FIELDS, ("y",), ("f", "f3"), ("e_y", "alarm"), ()):
+        part = simulate(cfg.plant, gains, cfg.rates, scen, cfg.ftc, detector=det, engine=engine,
+                        record=record)
+        np.testing.assert_array_equal(part.t_s, full.t_s)
+        np.testing.assert_array_equal(part.r, full.r)
+        for name in ALL_FIELDS:
+            if name in record:
+                np.testing.assert_array_equal(getattr(part, name), getattr(full, name),
+                                              err_msg=f"{name} in {record}")
+            else:
+                assert getattr(part, name) is None, (name, record)
+    no_y = simulate(cfg.plant, gains, cfg.rates, scen, cfg.ftc, engine=engine, record=("u_add",))
+    with pytest.raises(ValueError, match="y was not recorded"):
+        _ = no_y.error
+    nodet = simulate(cfg.plant, gains, cfg.rates, scen, cfg.ftc, engine=engine,
+                     record=("statistic", "alarm"))
+    assert not nodet.statistic.any() and not nodet.alarm.any()
+    with pytest.raises(ValueError, match="record"):
+        simulate(cfg.plant, gains, cfg.rates, scen, cfg.ftc, engine=engine, record=("x",))
