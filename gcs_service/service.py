@@ -35,8 +35,8 @@ from ftc_common.udp import Address, UdpLink, parse_mavlink_url
 
 from .calibration import detector_for
 from .channel import OUTPUT_NAMES, VehicleChannel
-from .mavlink_adapter import (GCS_COMPID, GCS_SYSID, SampleAssembler, encode_correction,
-                              encode_heartbeat)
+from .mavlink_adapter import (GCS_COMPID, GCS_SYSID, VEHICLE_COMPID, SampleAssembler,
+                              encode_correction, encode_heartbeat)
 
 log = logging.getLogger(__name__)
 
@@ -92,15 +92,40 @@ class Service:
 
     # ------------------------------------------------------------------ receive path
 
+    def _new_channel(self, sys_id: int) -> VehicleChannel:
+        return VehicleChannel(sys_id, self.cfg.plant, self.gains, self.detector, self.gamma,
+                              self.cfg.rates.dt_s, self.cfg.ftc.u_add_limit,
+                              enabled=self.opts.enabled,
+                              telemetry_timeout_s=self.opts.telemetry_timeout_s)
+
     def _channel(self, sys_id: int) -> VehicleChannel:
         ch = self.channels.get(sys_id)
         if ch is None:
-            ch = VehicleChannel(sys_id, self.cfg.plant, self.gains, self.detector, self.gamma,
-                                self.cfg.rates.dt_s, self.cfg.ftc.u_add_limit,
-                                enabled=self.opts.enabled,
-                                telemetry_timeout_s=self.opts.telemetry_timeout_s)
-            self.channels[sys_id] = ch
+            ch = self.channels[sys_id] = self._new_channel(sys_id)
         return ch
+
+    def warm_up(self, samples: int = 3) -> None:
+        """Take a few synthetic samples through throwaway codecs, assembler and channel.
+
+        The first sample otherwise pays for lazy imports, the codec's per-class plans and
+        first-call paths in numpy and scipy (20-30 ms here), and a vehicle's first samples
+        would miss its correction watchdog. Nothing of the service's own state is touched.
+        """
+        vehicle = MavCodec(system_id=1, component_id=VEHICLE_COMPID)
+        gcs = MavCodec(system_id=self.opts.sys_id, component_id=GCS_COMPID)
+        asm, ch, mav = SampleAssembler(), self._new_channel(1), vehicle.mav
+        dt_us = round(self.cfg.rates.dt_s * 1e6)
+        for k in range(1, samples + 1):
+            t_us = k * dt_us
+            datagram = b"".join(vehicle.encode(m) for m in (
+                mav.attitude_encode(t_us // 1000, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+                mav.local_position_ned_encode(t_us // 1000, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+                mav.actuator_control_target_encode(t_us, 0, [0.0] * 8)))
+            for frame in gcs.decode(datagram):
+                sample = asm.feed(frame)
+                out = None if sample is None else ch.on_sample(sample, 0.0)
+                if out is not None and out.correction is not None:
+                    vehicle.decode(encode_correction(gcs, out.correction))
 
     def handle_datagram(self, data: bytes, addr: Address) -> None:
         assert self.link is not None
@@ -300,6 +325,7 @@ def run(opts: ServiceOptions, cfg: VehicleConfig, gains: GainSet) -> int:
         bus = None
         service = Service(opts, cfg, gains)
         stack.callback(service.codec.close)
+        service.warm_up()
         if opts.zenoh is not None:
             from .alarm_log import AlarmLog
             from .zenoh_bus import StreamChannels, ZenohBus

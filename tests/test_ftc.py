@@ -238,3 +238,33 @@ def test_wrong_sized_sample_raises_link_error(cfg: VehicleConfig, gain_sets: dic
     core = _core_after_some_steps(cfg, gain_sets["synth"])
     with pytest.raises(LinkError):
         core.step(core.t_s + cfg.rates.dt_s, y, u)  # type: ignore[operator]
+
+
+def test_service_warm_up_touches_nothing_of_its_own_state(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Service.warm_up runs synthetic samples, corrections included, through throwaway
+    objects only."""
+    from pathlib import Path
+
+    from ftc_common.config import load_vehicle_config
+    from ftc_common.gains import load_gains
+    from gcs_service import service as service_module
+    from gcs_service.service import Service, ServiceOptions
+
+    corrected = []
+    real = service_module.encode_correction
+
+    def counting(codec, corr):  # type: ignore[no-untyped-def]
+        corrected.append(corr.t_us)
+        return real(codec, corr)
+
+    monkeypatch.setattr(service_module, "encode_correction", counting)
+
+    root = Path(__file__).resolve().parents[1]
+    cfg = load_vehicle_config(root / "config" / "vtol.toml")
+    gains = load_gains(root / "config" / "gains" / "synth.toml", cfg.plant)
+    svc = Service(ServiceOptions(listen=("127.0.0.1", 0), vehicles=(("127.0.0.1", 9),)), cfg, gains)
+    before = (svc.codec.counters.as_dict(), svc.codec.mav.seq, svc.assembler.counters)
+    svc.warm_up()
+    assert corrected == [4000, 8000, 12000]           # every synthetic sample was answered
+    assert svc.channels == {} and svc.address_of == {}
+    assert (svc.codec.counters.as_dict(), svc.codec.mav.seq, svc.assembler.counters) == before
