@@ -9,8 +9,9 @@
   the same datagram measured in the same run (the floor that Python, UDP and pymavlink set).
 * vehicles: N real-time vehicles at 250 Hz against one service. A sample is dropped when no
   correction for it arrives within the vehicle's watchdog (SIM_WDOG_MS, 20 ms), after which
-  the vehicle would not apply it; the largest N with no dropped sample, and how many samples
-  were answered before the next one was sent.
+  the vehicle would not apply it; the largest N with no dropped sample, the largest N with
+  none dropped after the first second (all N vehicles start in the same instant), and how
+  many samples were answered before the next one was sent.
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ from gcs_service.mavclient import MavClient  # noqa: E402
 CONFIG = str(ROOT / "config" / "vtol.toml")
 SYNTH = str(ROOT / "config" / "gains" / "synth.toml")
 WATCHDOG_MS = 20.0  # SIM_WDOG_MS default: 5 telemetry intervals at 250 Hz
+STARTUP_US = 1_000_000  # "sustained": samples from the first second of a run are left out
 
 
 def bench_lockstep(runs: int, out: Path, duration_s: float) -> dict[str, Any]:
@@ -78,6 +80,8 @@ def _sample_times(tlog: Path, sysid: int) -> tuple[dict[int, int], dict[int, int
 async def _realtime_fleet(n: int, duration_s: float, out: Path) -> list[tuple[dict, dict]]:
     py = sys.executable
     out.mkdir(parents=True, exist_ok=True)
+    for old in out.glob("*.tlog"):
+        old.unlink()  # tlogs are appended to: a recording of an earlier run would be read too
     vehicles = []
     try:
         for i in range(n):
@@ -115,12 +119,13 @@ async def _realtime_fleet(n: int, duration_s: float, out: Path) -> list[tuple[di
     return [_sample_times(out / f"v{i + 1}.tlog", i + 1) for i in range(n)]
 
 
-def _served(sent: dict[int, int], back: dict[int, int], watchdog_ms: float = WATCHDOG_MS
-            ) -> tuple[int, int, int, list[float]]:
-    """(on time, answered, total, latencies ms): a sample is on time when its correction
-    arrived before the next sample was sent, answered when it arrived within the vehicle's
-    correction watchdog (the vehicle applies it); any other sample is dropped."""
-    keys = sorted(sent)
+def _served(sent: dict[int, int], back: dict[int, int], watchdog_ms: float = WATCHDOG_MS,
+            from_us: int = 0) -> tuple[int, int, int, list[float]]:
+    """(on time, answered, total, latencies ms) over the samples from ``from_us`` on: a sample
+    is on time when its correction arrived before the next sample was sent, answered when it
+    arrived within the vehicle's correction watchdog (the vehicle applies it); any other
+    sample is dropped."""
+    keys = [k for k in sorted(sent) if k >= from_us]
     on_time = answered = 0
     lat = []
     for a, b in zip(keys, keys[1:]):
@@ -190,24 +195,29 @@ def bench_latency(duration_s: float, out: Path, echo_count: int) -> dict[str, An
 
 def bench_vehicles(counts: list[int], duration_s: float, out: Path) -> dict[str, Any]:
     rows = []
-    best = 0
+    best = best_steady = 0
     for n in counts:
         d = out / f"fleet{n}"
         d.mkdir(parents=True, exist_ok=True)
         res = asyncio.run(_realtime_fleet(n, duration_s, d))
-        on_time = answered = total = 0
+        on_time = answered = total = steady_dropped = 0
         lat: list[float] = []
         for sent, back in res:
             o, a, t, l_ = _served(sent, back)
             on_time, answered, total, lat = on_time + o, answered + a, total + t, lat + l_
+            _, a1, t1, _ = _served(sent, back, from_us=STARTUP_US)
+            steady_dropped += t1 - a1
         rows.append({"vehicles": n, "samples": total, "on_time": on_time, "answered": answered,
-                     "dropped": total - answered,
+                     "dropped": total - answered, "dropped_after_first_second": steady_dropped,
                      "latency_ms_p99": float(np.percentile(lat, 99)) if lat else None})
         if answered == total:
             best = n
+        if steady_dropped == 0:
+            best_steady = n
         else:
             break
-    return {"rows": rows, "max_vehicles_all_served": best, "duration_s": duration_s}
+    return {"rows": rows, "max_vehicles_all_served": best,
+            "max_vehicles_sustained": best_steady, "duration_s": duration_s}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -246,10 +256,12 @@ def main(argv: list[str] | None = None) -> int:
         for row in res["vehicles"]["rows"]:
             print(f"vehicles {row['vehicles']:2d}: {row['samples']} samples, "
                   f"{row['answered']} answered within the {WATCHDOG_MS:g} ms watchdog "
-                  f"({row['dropped']} dropped), {row['on_time']} before the next sample, "
+                  f"({row['dropped']} dropped, {row['dropped_after_first_second']} after the "
+                  f"first second), {row['on_time']} before the next sample, "
                   f"p99 latency {row['latency_ms_p99']:.2f} ms")
         print(f"most vehicles with no dropped sample: "
-              f"{res['vehicles']['max_vehicles_all_served']}")
+              f"{res['vehicles']['max_vehicles_all_served']}; with none dropped after the "
+              f"first second: {res['vehicles']['max_vehicles_sustained']}")
     if a.json:
         a.json.write_text(json.dumps(res, indent=2))
     return 0

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import json
 import logging
 import signal
@@ -326,6 +327,9 @@ def run(opts: ServiceOptions, cfg: VehicleConfig, gains: GainSet) -> int:
         service = Service(opts, cfg, gains)
         stack.callback(service.codec.close)
         service.warm_up()
+        # Everything allocated so far lives as long as the process: keep it out of the cyclic
+        # collector, so that a full collection in the hot path has only the new objects to scan.
+        gc.freeze()
         if opts.zenoh is not None:
             from .alarm_log import AlarmLog
             from .zenoh_bus import StreamChannels, ZenohBus
