@@ -198,14 +198,17 @@ class VehicleChannel:
             converged = stat < self.detector.clear_level or self.threshold <= 0
             if age >= self.warmup_max_s or (age >= self.warmup_s and converged):
                 self._warm = False
-        warm = self._warm
-        if self.detector.raised[0] and not warm:
-            self.fault_alarm = True
-            events.append(AlarmEvent("raise", "fault", t_s, stat, self.threshold,
-                                     self._fault_channels(e_y)))
-        elif self.detector.raised[0]:
-            self.detector.alarm[0] = False          # held back during warm-up
-        elif self.detector.cleared[0] and self.fault_alarm:
+        # Events follow the detector's state, not its transitions of this step alone: the
+        # steps that bridged a gap above may have raised or cleared it already.
+        alarm = bool(self.detector.alarm[0])
+        if alarm and not self.fault_alarm:
+            if self._warm:
+                self.detector.alarm[0] = False      # held back during warm-up
+            else:
+                self.fault_alarm = True
+                events.append(AlarmEvent("raise", "fault", t_s, stat, self.threshold,
+                                         self._fault_channels(e_y)))
+        elif not alarm and self.fault_alarm:
             self.fault_alarm = False
             events.append(AlarmEvent("clear", "fault", t_s, stat, self.threshold))
         u = self.core.u_add[0]

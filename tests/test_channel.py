@@ -194,6 +194,21 @@ def test_link_loss_during_a_fault_alarm_also_clears_the_fault_alarm() -> None:
     assert not pair.ch.fault_alarm
 
 
+@pytest.mark.parametrize("skipped", [6, 12, 20])
+def test_a_raise_inside_a_bridged_gap_is_reported(skipped: int) -> None:
+    """The fault's first detectable samples are lost: the detector crosses its threshold on
+    a step that bridges the gap, and the alarm must still go out with the next sample."""
+    pair = Pair(fault=Bias(0, 0.8, 2.5))
+    assert pair.run(2.5) == []                      # warm-up over, no alarm
+    for _ in range(skipped):                        # lost across the onset
+        pair.advance()
+    out = pair.deliver()
+    assert out is not None and pair.ch.counters.gaps_bridged == 1
+    events = list(out.events) + pair.run(4.0)
+    assert [(e.event, e.kind) for e in events][:1] == [("raise", "fault")], events
+    assert pair.ch.fault_alarm and bool(pair.ch.detector.alarm[0])
+
+
 # -- rejected samples ---------------------------------------------------------------------------
 
 def _bad_variants(s: TelemetrySample) -> Iterator[tuple[str, TelemetrySample]]:
