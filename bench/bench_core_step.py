@@ -43,13 +43,13 @@ from ftc_common.gains import load_gains  # noqa: E402
 from ftc_common.mavlink_codec import MavCodec  # noqa: E402
 from ftc_common.model import reference  # noqa: E402
 from ftc_common.signing import SigningConfig  # noqa: E402
+from ftc_common.telemetry import telemetry_messages  # noqa: E402
 from gcs_service.calibration import detector_for  # noqa: E402
 from gcs_service.channel import TelemetrySample, VehicleChannel  # noqa: E402
 from gcs_service.detector import ResidualDetector  # noqa: E402
 from gcs_service.ftc import FtcCore  # noqa: E402
 from gcs_service.mavlink_adapter import (GCS_COMPID, GCS_SYSID, VEHICLE_COMPID,  # noqa: E402
                                          SampleAssembler, encode_correction)
-from pymavlink.dialects.v20 import common as mav  # noqa: E402
 from sim_vehicle.dynamics import VehicleDynamics  # noqa: E402
 
 KEY = bytes(range(32))
@@ -75,17 +75,8 @@ def _trajectory(cfg: Any, gains: Any, n: int) -> tuple[np.ndarray, np.ndarray, n
 def _datagrams(ys: np.ndarray, us: np.ndarray, qs: np.ndarray, dt_us: int,
                signing: SigningConfig | None) -> list[bytes]:
     veh = MavCodec(system_id=1, component_id=VEHICLE_COMPID, signing=signing, now_us=lambda: T0_US)
-    out = []
-    for k in range(len(ys)):
-        t_us = (k + 1) * dt_us
-        ms = t_us // 1000
-        vh, vv, theta = (float(v) for v in ys[k])
-        controls = [float(us[k, 0]), float(us[k, 1]), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
-        msgs = [mav.MAVLink_attitude_message(ms, 0.0, theta, 0.0, 0.0, float(qs[k]), 0.0),
-                mav.MAVLink_local_position_ned_message(ms, 0.0, 0.0, 0.0, vh, 0.0, vv),
-                mav.MAVLink_actuator_control_target_message(t_us, 0, controls)]
-        out.append(b"".join(veh.encode(m) for m in msgs))
-    return out
+    msgs = (telemetry_messages((k + 1) * dt_us, ys[k], us[k], (0.0, 0.0), qs[k]) for k in range(len(ys)))
+    return [b"".join(veh.encode(m) for m in sample) for sample in msgs]
 
 
 def _per_call_us(fn: Callable[[int], None], n: int) -> float:

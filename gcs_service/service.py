@@ -31,6 +31,7 @@ from ftc_common.gains import GainSet, load_gains
 from ftc_common.mavlink_codec import MavCodec
 from ftc_common.netem import Netem, NetemSpec
 from ftc_common.signing import SigningConfig, load_key_file
+from ftc_common.telemetry import telemetry_messages
 from ftc_common.tlog import TlogWriter
 from ftc_common.udp import Address, UdpLink, parse_mavlink_url
 
@@ -114,14 +115,11 @@ class Service:
         """
         vehicle = MavCodec(system_id=1, component_id=VEHICLE_COMPID)
         gcs = MavCodec(system_id=self.opts.sys_id, component_id=GCS_COMPID)
-        asm, ch, mav = SampleAssembler(), self._new_channel(1), vehicle.mav
+        asm, ch = SampleAssembler(), self._new_channel(1)
         dt_us = round(self.cfg.rates.dt_s * 1e6)
         for k in range(1, samples + 1):
-            t_us = k * dt_us
-            datagram = b"".join(vehicle.encode(m) for m in (
-                mav.attitude_encode(t_us // 1000, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
-                mav.local_position_ned_encode(t_us // 1000, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
-                mav.actuator_control_target_encode(t_us, 0, [0.0] * 8)))
+            messages = telemetry_messages(k * dt_us, (0.0, 0.0, 0.0), (0.0, 0.0), (0.0, 0.0))
+            datagram = b"".join(vehicle.encode(m) for m in messages)
             for frame in gcs.decode(datagram):
                 sample = asm.feed(frame)
                 out = None if sample is None else ch.on_sample(sample, 0.0)

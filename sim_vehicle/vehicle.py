@@ -35,6 +35,7 @@ from ftc_common.errors import ConfigError
 from ftc_common.faults import FaultSchedule, disturbance
 from ftc_common.gains import GainSet
 from ftc_common.model import reference
+from ftc_common.telemetry import telemetry_messages
 
 from .dynamics import VehicleDynamics
 from .params import ArmingDenied, ParamTable, actuator_fault, default_params, parameter_fault
@@ -253,16 +254,7 @@ class Vehicle:
 
     def sample(self) -> list[Any]:
         """Telemetry of the current sample: ATTITUDE, LOCAL_POSITION_NED, ACTUATOR_CONTROL_TARGET."""
-        t_us = self.t_us
-        ms = t_us // 1000
-        vh, vv, theta = (float(v) for v in self.y)
-        controls = [float(self.u_mean[0]), float(self.u_mean[1]),
-                    float(self.applied[0]), float(self.applied[1]), 0.0, 0.0, 0.0, 0.0]
-        return [
-            mav.MAVLink_attitude_message(ms, 0.0, theta, 0.0, 0.0, self.q_rad_s, 0.0),
-            mav.MAVLink_local_position_ned_message(ms, 0.0, 0.0, 0.0, vh, 0.0, vv),
-            mav.MAVLink_actuator_control_target_message(t_us, 0, controls),
-        ]
+        return telemetry_messages(self.t_us, self.y, self.u_mean, self.applied, self.q_rad_s)
 
     def heartbeat(self) -> Any:
         """HEARTBEAT: ACTIVE while stepping, STANDBY while holding or after the end."""

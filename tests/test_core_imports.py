@@ -30,7 +30,7 @@ CORE = [
 NETWORK = {"socket", "_socket", "zenoh", "pymavlink", "asyncio", "ssl", "selectors",
            "socketserver", "http", "urllib.request"}
 ADAPTERS = {"ftc_common.udp", "ftc_common.mavlink_codec", "ftc_common.signing",
-            "ftc_common.tlog", "gcs_service.zenoh_bus", "gcs_service.monitor",
+            "ftc_common.telemetry", "ftc_common.tlog", "gcs_service.zenoh_bus", "gcs_service.monitor",
             "gcs_service.alarm_log", "gcs_service.cli"}
 PROJECT = ("ftc_common", "gcs_service", "sim_vehicle")
 

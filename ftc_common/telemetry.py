@@ -1,0 +1,33 @@
+"""One telemetry sample on the wire: the three common-dialect messages of ``docs/mavlink.md`` §3.
+
+The vehicle sends them (``sim_vehicle.vehicle.Vehicle.sample``); the service's
+``gcs_service.mavlink_adapter.SampleAssembler`` puts them back together. Anything else that
+has to produce a sample (the service's warm-up, benchmarks) builds it here too, so that the
+field mapping is written once.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+from pymavlink.dialects.v20 import common as mav  # type: ignore[import-untyped]
+
+
+def telemetry_messages(t_us: int, y: Sequence[float], u_mean: Sequence[float],
+                       u_applied: Sequence[float], q_rad_s: float = 0.0) -> list[Any]:
+    """ATTITUDE, LOCAL_POSITION_NED and ACTUATOR_CONTROL_TARGET of the sample at ``t_us``.
+
+    ``y`` = [Vh, Vv, theta] (m/s, m/s positive down, rad); ``u_mean`` is the mean input
+    commanded over the interval ending at ``t_us`` and ``u_applied`` the u_add applied over
+    it, both [delta_c, delta_l]; ``q_rad_s`` is the pitch rate (not used by the service).
+    """
+    ms = t_us // 1000
+    vh, vv, theta = (float(v) for v in y)
+    controls = [float(u_mean[0]), float(u_mean[1]), float(u_applied[0]), float(u_applied[1]),
+                0.0, 0.0, 0.0, 0.0]
+    return [
+        mav.MAVLink_attitude_message(ms, 0.0, theta, 0.0, 0.0, float(q_rad_s), 0.0),
+        mav.MAVLink_local_position_ned_message(ms, 0.0, 0.0, 0.0, vh, 0.0, vv),
+        mav.MAVLink_actuator_control_target_message(t_us, 0, controls),
+    ]
