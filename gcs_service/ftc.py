@@ -137,7 +137,7 @@ class FtcCore:
     def reset(self, t_s: float, y: FloatArray, x_hat0: FloatArray | None = None) -> FloatArray:
         """Start from a first sample: x^ = x_hat0 (default: least-squares C x^ = y), De = 0."""
         y = np.asarray(y, float).reshape(self.N, self.p)
-        self._validate(y, np.zeros((self.N, self.m)))
+        self.check(y, np.zeros((self.N, self.m)))
         ix, ide, iyp, ieyp, _, _ = self._sl
         if x_hat0 is None:
             x_hat0 = y @ np.linalg.pinv(self.C).T
@@ -156,9 +156,6 @@ class FtcCore:
 
     def check(self, y: FloatArray, u: FloatArray) -> None:
         """Raise :class:`LinkError` if ``step(t, y, u)`` would reject these values; change nothing."""
-        self._validate(y, u)
-
-    def _validate(self, y: FloatArray, u: FloatArray) -> None:
         if np.shape(y) not in ((self.p,), (self.N, self.p)) or \
                 np.shape(u) not in ((self.m,), (self.N, self.m)):
             raise LinkError(f"sample rejected: y has shape {np.shape(y)} and u {np.shape(u)}, "
@@ -185,12 +182,12 @@ class FtcCore:
         # propagate NaN and every comparison with NaN is False, so one test rejects non-finite
         # and out-of-range values alike. A rejected sample leaves the memory columns untouched.
         if getattr(y, "shape", None) not in self._y_shapes or getattr(u_mean, "shape", None) not in self._u_shapes:
-            self._validate(y, u_mean)  # a list, a wrong shape...: the full check, with its message
+            self.check(y, u_mean)  # a list, a wrong shape...: the full check, with its message
         s[:, iu] = u_mean
         s[:, iy] = y
         v = self._sample
         if not (v.max() <= self.y_abs_max and v.min() >= -self.y_abs_max):
-            self._validate(y, u_mean)  # names the cause: non-finite or out of range
+            self.check(y, u_mean)  # names the cause: non-finite or out of range
         np.matmul(s, self._W, out=o)
         n2 = 2 * self.n
         s[:, :n2] = o[:, :n2]
