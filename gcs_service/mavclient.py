@@ -155,6 +155,11 @@ class MavClient:
                                  f"{RESULT_NAMES.get(result, str(result))}")
         raise InjectionError(f"COMMAND_LONG {command}: no COMMAND_ACK after {self.tries} tries")
 
+    async def set_message_interval(self, msg_id: int, interval_us: float) -> int:
+        """MAV_CMD_SET_MESSAGE_INTERVAL on this client's link: -1 off, 0 default, else µs."""
+        return await self.command_long(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id),
+                                       float(interval_us))
+
 
 def _param_id(msg: Any) -> str:
     pid = msg.param_id

@@ -152,14 +152,33 @@ class _Runner:
         if sent:
             self._record(frames)
 
-    def broadcast(self, msgs: list[Any], *, one_datagram: bool = False) -> None:
-        """Send to every allowed peer; telemetry is one datagram, anything else one per message."""
+    def broadcast(self, msgs: list[Any]) -> None:
+        """Send to every allowed peer, one datagram per message (telemetry: :meth:`send_sample`)."""
+        for f in self._encode(msgs):
+            self._send([f], None)
+
+    def send_sample(self, msgs: list[Any]) -> None:
+        """The sample's frames as one datagram to every peer; on a link with message intervals
+        set (MAV_CMD_SET_MESSAGE_INTERVAL) only the frames due on it, and nothing if none is."""
         frames = self._encode(msgs)
-        if one_datagram:
+        streams = self.v.streams
+        if not streams.active or len(frames) != len(streams.msg_ids):
             self._send(frames, None)
-        else:
-            for f in frames:
-                self._send([f], None)
+            return
+        t_us = self.v.t_us
+        used = [False] * len(frames)
+        for peer in self.link.allowed_peers:
+            due = streams.select(peer, t_us)
+            part = frames if due is None else [f for f, d in zip(frames, due) if d]
+            if not part:
+                continue
+            try:
+                self.link.send(b"".join(part), peer)
+            except LinkError:
+                self.replies_refused += 1
+                continue
+            used = [u or due is None or due[i] for i, u in enumerate(used)]
+        self._record([f for f, u in zip(frames, used) if u])
 
     def _heartbeat(self, addr: Address | None = None) -> None:
         self._last_beat = self.loop.time()
@@ -194,7 +213,7 @@ class _Runner:
                 self.link.learn_peer(addr)
             if not allowed and addr in self.link.allowed_peers:
                 self._heartbeat(addr)     # a new peer need not wait a second to find us
-            for f in self._encode(self.v.handle(frame, self.sim_now())):
+            for f in self._encode(self.v.handle(frame, self.sim_now(), addr)):
                 self._send([f], addr)
         if self.v.stepping and not was_stepping:
             self._anchor = self.loop.time() - self.v.t_s    # real time resumes from here
@@ -249,7 +268,7 @@ class _Runner:
             if sent_k != v.k:
                 if self.opts.lockstep and v.t_us % 1_000_000 < round(v.dt_s * 1e6):
                     self._heartbeat()     # 1 Hz of simulated time
-                self.broadcast(v.sample(), one_datagram=True)
+                self.send_sample(v.sample())
                 sent_k = v.k
             self.broadcast(v.take_notices())
             if v.at_end:

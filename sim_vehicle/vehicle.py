@@ -25,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from collections.abc import Hashable
 from typing import TYPE_CHECKING, Any, Mapping
 
 import numpy as np
@@ -40,12 +41,16 @@ from ftc_common.telemetry import telemetry_messages
 from .dynamics import VehicleDynamics
 from .params import ArmingDenied, ParamTable, actuator_fault, default_params, parameter_fault
 from .safety import CorrectionGuard
+from .streams import StreamIntervals
 
 if TYPE_CHECKING:      # the adapter's frame type; the state machine needs no codec at run time
     from ftc_common.mavlink_codec import Frame
 
 __all__ = ["Vehicle", "VehicleSettings"]
 
+#: The telemetry messages of one sample, in the order they are sent (docs/mavlink.md §3).
+TELEMETRY_IDS = (mav.MAVLINK_MSG_ID_ATTITUDE, mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+                 mav.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET)
 _BLOCK = 256                                # intervals of faults/disturbance evaluated at once
 _TEXT_LEN = 50                              # STATUSTEXT.text is char[50]
 _PARAM = mav.MAV_PARAM_TYPE_REAL32
@@ -154,6 +159,8 @@ class Vehicle:
         self._end_noticed = False
         self._text_id = 0
         self._last_command: dict[tuple[int, int], tuple[tuple[float, ...], int]] = {}
+        self.streams = StreamIntervals(TELEMETRY_IDS, round(self.dt_s * 1e6))
+        """Per-link intervals of the telemetry messages (MAV_CMD_SET_MESSAGE_INTERVAL)."""
         self._measure()
 
     # -- time and state ----------------------------------------------------------------------
@@ -303,7 +310,7 @@ class Vehicle:
 
     # -- incoming ---------------------------------------------------------------------------
 
-    def handle(self, frame: Frame, now_s: float) -> list[Any]:
+    def handle(self, frame: Frame, now_s: float, link: Hashable = None) -> list[Any]:
         """React to one accepted frame; return the replies for its sender.
 
         Parameters
@@ -311,6 +318,8 @@ class Vehicle:
         frame : an accepted frame from :class:`~ftc_common.mavlink_codec.MavCodec`.
         now_s : current simulated time (s): ``t_s`` in lockstep, the wall-clock-driven
             simulated time in real time. Used for correction staleness and fault onsets.
+        link : the link the frame came in on (the adapter passes the sender's address);
+            message intervals are set per link.
         """
         name = frame.name
         if self.settings.signing_required and not frame.signed:
@@ -328,7 +337,7 @@ class Vehicle:
         if name == "PARAM_REQUEST_READ":
             return self._param_read(msg) if self._for_me(msg) else []
         if name == "COMMAND_LONG":
-            return self._command(frame, now_s) if self._for_me(msg) else []
+            return self._command(frame, now_s, link) if self._for_me(msg) else []
         return []
 
     def _for_me(self, msg: Any) -> bool:
@@ -396,9 +405,11 @@ class Vehicle:
 
     # -- fault injection --------------------------------------------------------------------
 
-    def _command(self, frame: Frame, now_s: float) -> list[Any]:
+    def _command(self, frame: Frame, now_s: float, link: Hashable = None) -> list[Any]:
         msg = frame.msg
         sender = (frame.sys_id, frame.comp_id)
+        if msg.command in (mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAV_CMD_GET_MESSAGE_INTERVAL):
+            return self._message_interval(msg, link, sender)
         if msg.command != mav.MAV_CMD_INJECT_FAILURE:
             return [self._ack(msg.command, mav.MAV_RESULT_UNSUPPORTED, sender)]
         args = (float(msg.param1), float(msg.param2), float(msg.param3))
@@ -410,6 +421,25 @@ class Vehicle:
         self._last_command[sender] = (args, result)
         severity = mav.MAV_SEVERITY_INFO if result == mav.MAV_RESULT_ACCEPTED else mav.MAV_SEVERITY_WARNING
         return [self._ack(msg.command, result, sender), *self._statustext(severity, text)]
+
+    def _message_interval(self, msg: Any, link: Hashable, sender: tuple[int, int]) -> list[Any]:
+        """SET_MESSAGE_INTERVAL (param1 message id, param2 interval µs: -1 off, 0 default) on
+        the sender's link, answered by COMMAND_ACK; GET_MESSAGE_INTERVAL (param1 message id),
+        answered by MESSAGE_INTERVAL and COMMAND_ACK. Refusals also get a STATUSTEXT."""
+        msg_id = float(msg.param1)
+        if msg.command == mav.MAV_CMD_GET_MESSAGE_INTERVAL:
+            iv = self.streams.get(link, msg_id)
+            if iv is None:
+                return [self._ack(msg.command, mav.MAV_RESULT_DENIED, sender),
+                        *self._statustext(mav.MAV_SEVERITY_WARNING,
+                                          f"message interval: message {msg_id:g} not streamed")]
+            return [mav.MAVLink_message_interval_message(int(msg_id), iv),
+                    self._ack(msg.command, mav.MAV_RESULT_ACCEPTED, sender)]
+        result, text = self.streams.set(link, msg_id, float(msg.param2))
+        replies = [self._ack(msg.command, result, sender)]
+        if result != mav.MAV_RESULT_ACCEPTED:
+            replies += self._statustext(mav.MAV_SEVERITY_WARNING, text)
+        return replies
 
     def _ack(self, command: int, result: int, sender: tuple[int, int]) -> Any:
         return mav.MAVLink_command_ack_message(command, result, 0, 0, sender[0], sender[1])
