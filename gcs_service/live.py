@@ -37,6 +37,10 @@ from .mavclient import InjectionError, MavClient
 FloatArray = NDArray[np.float64]
 
 
+#: Interval of the run's progress (ACTUATOR_CONTROL_TARGET on the scripted client's link), µs.
+PROGRESS_INTERVAL_US = 1_000_000
+
+
 @dataclass(frozen=True)
 class LiveSpec:
     """Everything one live run needs; picklable."""
@@ -104,12 +108,6 @@ async def _stop(proc: asyncio.subprocess.Process, timeout_s: float = 10.0) -> in
             proc.kill()
             await proc.wait()
     return proc.returncode or 0
-
-
-def cfg_rate_hz(config: str) -> float:
-    from ftc_common.config import load_vehicle_config
-
-    return load_vehicle_config(config).rates.telemetry_rate_hz
 
 
 def read_vehicle_tlog(path: Path, sysid: int = 1) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
@@ -193,20 +191,32 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
                     for name, value in inj.params:
                         await cli.set_param(name, float(value))
                     await cli.command_long(mavlink2.MAV_CMD_INJECT_FAILURE, *inj.command)
+                # This client only watches the run: on its link the vehicle sends one
+                # ACTUATOR_CONTROL_TARGET per simulated second (its time_usec is the progress)
+                # and no other telemetry, so that it does not compete for the CPU with the
+                # two processes it measures. The service's link keeps every sample.
+                await cli.set_message_interval(mavlink2.MAVLINK_MSG_ID_ATTITUDE, -1)
+                await cli.set_message_interval(mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, -1)
+                await cli.set_message_interval(mavlink2.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET,
+                                               PROGRESS_INTERVAL_US)
+                seen = [0.0]
+
+                def on_frame(frame: Any) -> None:
+                    if frame.name == "ACTUATOR_CONTROL_TARGET":
+                        seen[0] = max(seen[0], frame.msg.time_usec * 1e-6)
+
+                cli.on_frame = on_frame
                 await cli.set_param("SIM_RUN", 1.0)
-                cli.passive = True
-                dt = 1.0 / cfg_rate_hz(spec.config)
                 waiter = asyncio.ensure_future(vehicle.wait())
                 try:
                     deadline = time.monotonic() + spec.timeout_s
                     while not waiter.done():
-                        # One datagram per sample (plus a heartbeat a second): progress only.
                         if progress is not None:
-                            progress(min(cli.datagrams * dt, spec.scenario.duration_s))
+                            progress(min(seen[0], spec.scenario.duration_s))
                         if time.monotonic() > deadline:
                             raise InjectionError(
                                 f"vehicle did not finish within {spec.timeout_s:g} s "
-                                f"(about t = {cli.datagrams * dt:.1f} s)")
+                                f"(last seen t = {seen[0]:.1f} s)")
                         await asyncio.wait([waiter], timeout=0.25)
                 finally:
                     if not waiter.done():
