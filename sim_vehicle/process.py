@@ -20,6 +20,7 @@ Invariants
 from __future__ import annotations
 
 import asyncio
+import gc
 import json
 import logging
 import signal
@@ -101,6 +102,9 @@ class _Runner:
         self._wake = asyncio.Event()        # ... or the correction for the current sample arrived
         self._anchor = self.loop.time()     # real time: loop time of simulated t = 0
         self._last_beat = -1e9              # loop time of the last heartbeat sent
+        self._sent_k = -1                   # the sample last sent
+        self._deadline = 0.0                # lockstep: loop time to give up waiting for its answer
+        self._dt_us = round(vehicle.dt_s * 1e6)
         self.exit_status = 0
         self.overruns = 0
         self.lockstep_timeouts = 0
@@ -156,6 +160,16 @@ class _Runner:
         """Send to every allowed peer, one datagram per message (telemetry: :meth:`send_sample`)."""
         for f in self._encode(msgs):
             self._send([f], None)
+
+    def _emit(self) -> None:
+        """Send the current sample (once per sample), preceded in lockstep by the heartbeat
+        of every simulated second, and start its lockstep deadline."""
+        v = self.v
+        if self.opts.lockstep and v.t_us % 1_000_000 < self._dt_us:
+            self._heartbeat()             # 1 Hz of simulated time
+        self.send_sample(v.sample())
+        self._sent_k = v.k
+        self._deadline = self.loop.time() + self.opts.lockstep_timeout_ms / 1e3
 
     def send_sample(self, msgs: list[Any]) -> None:
         """The sample's frames as one datagram to every peer; on a link with message intervals
@@ -217,6 +231,13 @@ class _Runner:
                 self._send([f], addr)
         if self.v.stepping and not was_stepping:
             self._anchor = self.loop.time() - self.v.t_s    # real time resumes from here
+        if (self.opts.lockstep and self.v.answered and self.v.stepping
+                and self._sent_k == self.v.k and not self.stop.is_set()):
+            # Lockstep: the answer to the current sample is here, so step and send the next
+            # sample now, without a round through the event loop to the stepper task (which
+            # keeps waiting, and only acts on a timeout, a mode change or the end).
+            self.v.advance()
+            self._emit()
         if (self.v.running, self.v.at_end) != before:
             self._state.set()
             self._wake.set()
@@ -234,9 +255,10 @@ class _Runner:
         """Lockstep: until the correction arrives or the timeout. Real time: until the tick."""
         v = self.v
         if self.opts.lockstep:
-            deadline = self.loop.time() + self.opts.lockstep_timeout_ms / 1e3
+            # The deadline is the current sample's: a sample stepped to and sent by the
+            # datagram callback while this waits brings its own.
             while v.stepping and not v.answered:
-                remaining = deadline - self.loop.time()
+                remaining = self._deadline - self.loop.time()
                 if remaining <= 0:
                     self.lockstep_timeouts += 1
                     break
@@ -260,16 +282,13 @@ class _Runner:
 
     async def stepper(self) -> None:
         """Send each sample once, wait for its answer (lockstep) or its tick, then advance."""
-        v, sent_k = self.v, -1
+        v = self.v
         while not self.stop.is_set():
             if not v.running:
                 await self._wait_state()
                 continue
-            if sent_k != v.k:
-                if self.opts.lockstep and v.t_us % 1_000_000 < round(v.dt_s * 1e6):
-                    self._heartbeat()     # 1 Hz of simulated time
-                self.send_sample(v.sample())
-                sent_k = v.k
+            if self._sent_k != v.k:
+                self._emit()
             self.broadcast(v.take_notices())
             if v.at_end:
                 if self.opts.exit_at_end:
@@ -278,9 +297,10 @@ class _Runner:
                     return
                 await self._wait_state()
                 continue
+            k = v.k
             await self._wait_interval()
-            if v.stepping:                # SIM_RUN may have dropped to 0 while waiting
-                v.advance()
+            if v.stepping and v.k == k:   # SIM_RUN may have dropped to 0 while waiting, or
+                v.advance()               # the datagram callback stepped already
 
     def _link_drops(self) -> dict[str, int]:
         """The codec's drop counters (everything but ``accepted``)."""
@@ -417,6 +437,9 @@ async def serve(opts: ProcessOptions, *, announce: Callable[[Address], None] | N
                     installed.append(sig)
                 except (NotImplementedError, RuntimeError, ValueError):
                     pass                  # not the main thread: the caller stops us via ``stop``
+            # Everything allocated so far lives as long as the process: keep it out of the
+            # cyclic collector, so that collections while stepping scan only new objects.
+            gc.freeze()
             try:
                 await runner.main(announce, stop)
             finally:
