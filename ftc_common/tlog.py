@@ -18,7 +18,7 @@ from __future__ import annotations
 import logging
 import os
 import struct
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from types import TracebackType
 from typing import BinaryIO
@@ -119,22 +119,33 @@ class TlogWriter:
             If ``frame`` is not one whole MAVLink frame, ``t_us`` does not fit 64 bits, the
             writer is closed, or the write fails.
         """
+        self.write_many((frame,), t_us=t_us)
+
+    def write_many(self, frames: Sequence[bytes], *, t_us: int) -> None:
+        """Append one record per frame, all with ``t_us``, as :meth:`write` would one by one
+        (same checks, nothing written if any frame is not one whole MAVLink frame)."""
         if self._f is None:
             raise LinkError(f"{self.path}: tlog writer is not open")
         if not 0 <= t_us < 1 << 64:
             raise LinkError(f"tlog timestamp out of range: {t_us}")
-        frame = bytes(frame)
-        if frame_length(frame[:3]) != len(frame):
-            raise LinkError(f"tlog: frame length {len(frame)} does not match its header")
+        ts = _TS.pack(t_us)
+        parts = []
+        for frame in frames:
+            frame = bytes(frame)
+            if frame_length(frame[:3]) != len(frame):
+                raise LinkError(f"tlog: frame length {len(frame)} does not match its header")
+            parts.append(ts)
+            parts.append(frame)
+        if not parts:
+            return
         try:
-            # One write call per record keeps the record contiguous in the append stream.
-            self._f.write(_TS.pack(t_us) + frame)
+            self._f.write(b"".join(parts))
             if self._flushed_us is None or abs(t_us - self._flushed_us) >= self._flush_interval_us:
                 self._flush()
                 self._flushed_us = t_us
         except OSError as exc:
             raise LinkError(f"{self.path}: tlog write failed ({exc.strerror or exc})") from None
-        self.records += 1
+        self.records += len(parts) // 2
 
     def _flush(self) -> None:
         assert self._f is not None

@@ -134,3 +134,26 @@ def test_records_reach_the_file_by_the_flush_interval_and_on_close(tmp_path: Pat
         assert [f for _, f in read_tlog(path)] == frames[:3]
         w.write(frames[3], t_us=T0_US + 120_000)
     assert [f for _, f in read_tlog(path)] == frames[:4]   # close flushes the rest
+
+
+def test_write_many_is_write_one_by_one(tmp_path: Path) -> None:
+    frames = session_frames()
+    one, many = tmp_path / "one.tlog", tmp_path / "many.tlog"
+    with TlogWriter(one) as w:
+        for f in frames:
+            w.write(f, t_us=T0_US)
+    with TlogWriter(many) as w:
+        w.write_many(frames, t_us=T0_US)
+        w.write_many([], t_us=T0_US)
+        assert w.records == len(frames)
+    assert many.read_bytes() == one.read_bytes()
+
+
+def test_write_many_writes_nothing_if_one_frame_is_bad(tmp_path: Path) -> None:
+    frames = session_frames()
+    path = tmp_path / "s.tlog"
+    with TlogWriter(path) as w:
+        with pytest.raises(LinkError, match="does not match its header"):
+            w.write_many([frames[0], frames[1][:-1], frames[2]], t_us=T0_US)
+        assert w.records == 0
+    assert path.read_bytes() == b""
