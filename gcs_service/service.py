@@ -134,9 +134,7 @@ class Service:
         now = time.monotonic()
         frames = self.codec.decode(data)
         if self.tlog is not None:
-            t_us = time.time_ns() // 1000
-            for frame in frames:
-                self.tlog.write(frame.raw, t_us=t_us)
+            self.tlog.write_many([frame.raw for frame in frames], t_us=time.time_ns() // 1000)
         for frame in frames:
             sample = self.assembler.feed(frame)
             if sample is None:

@@ -136,14 +136,12 @@ class _Runner:
     def _record(self, frames: list[bytes]) -> None:
         if self.tlog is None:
             return
-        t_us = _now_us()
-        for f in frames:
-            try:
-                self.tlog.write(f, t_us=t_us)
-            except LinkError as exc:
-                self.tlog_errors += 1
-                if self.tlog_errors == 1:
-                    logger.error("%s", exc)
+        try:
+            self.tlog.write_many(frames, t_us=_now_us())
+        except LinkError as exc:
+            self.tlog_errors += 1
+            if self.tlog_errors == 1:
+                logger.error("%s", exc)
 
     def _send(self, frames: list[bytes], addr: Address | None) -> None:
         if not frames:
@@ -213,10 +211,11 @@ class _Runner:
         except SigningError as exc:
             self._fail_closed(exc)
             return
-        before = (self.v.running, self.v.at_end)
-        was_stepping = self.v.stepping
+        v = self.v
+        before = (v.running, v.at_end)
+        was_stepping = before[0] and not before[1]
+        self._record([frame.raw for frame in frames])
         for frame in frames:
-            self._record([frame.raw])
             allowed = addr in self.link.allowed_peers
             # A signature proves who made a frame, not who sent it: a frame signed for another
             # vehicle and relayed here must not make its relayer a peer (P5). Only frames
@@ -229,21 +228,22 @@ class _Runner:
                 self._heartbeat(addr)     # a new peer need not wait a second to find us
             for f in self._encode(self.v.handle(frame, self.sim_now(), addr)):
                 self._send([f], addr)
-        if self.v.stepping and not was_stepping:
-            self._anchor = self.loop.time() - self.v.t_s    # real time resumes from here
-        if (self.opts.lockstep and self.v.answered and self.v.stepping
-                and self._sent_k == self.v.k and not self.stop.is_set()):
+        stepping = v.stepping
+        if stepping and not was_stepping:
+            self._anchor = self.loop.time() - v.t_s    # real time resumes from here
+        if (self.opts.lockstep and v.answered and stepping
+                and self._sent_k == v.k and not self.stop.is_set()):
             # Lockstep: the answer to the current sample is here, so step and send the next
             # sample now, without a round through the event loop to the stepper task (which
             # keeps waiting, and only acts on a timeout, a mode change or the end).
-            self.v.advance()
+            v.advance()
             self._emit()
-        if (self.v.running, self.v.at_end) != before:
+        if (v.running, v.at_end) != before:
             self._state.set()
             self._wake.set()
-        if self.v.answered:
+        if v.answered:
             self._wake.set()
-        self.broadcast(self.v.take_notices())
+        self.broadcast(v.take_notices())
 
     # -- loops ------------------------------------------------------------------------------
 

@@ -12,6 +12,7 @@ Invariants
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -66,7 +67,7 @@ class CorrectionGuard:
         reason = None
         if values.shape != self.limit.shape:
             reason = "wrong_size"
-        elif not np.all(np.isfinite(values)):
+        elif not all(map(math.isfinite, values.tolist())):   # a few values: no numpy reduction
             reason = "non_finite"
         elif sample_time_us <= self.last_sample_us:
             reason = "out_of_order"

@@ -151,6 +151,8 @@ class Vehicle:
         self._schedule: FaultSchedule | None = None
         self._rebuild_schedule()
         self.k = 0
+        self.t_us = 0
+        """Time of the current sample in µs (exact for rates that divide 1e6), kept with k."""
         self.applied = np.zeros(plant.m)             # u_add held over (t_{k-1}, t_k]
         self.answered = False                        # a correction for t_k has arrived
         self.drops = {"unsigned": 0, "wrong_target": 0, "wrong_group": 0, "future": 0}
@@ -164,11 +166,6 @@ class Vehicle:
         self._measure()
 
     # -- time and state ----------------------------------------------------------------------
-
-    @property
-    def t_us(self) -> int:
-        """Time of the current sample in µs (exact for rates that divide 1e6)."""
-        return int(round(self.k * 1_000_000 / self.rate_hz))
 
     @property
     def t_s(self) -> float:
@@ -212,6 +209,7 @@ class Vehicle:
         fw, f3 = self._inputs(self.k)
         self.dynamics.advance(u_add[None], fw, f3)
         self.k += 1
+        self.t_us = int(round(self.k * 1_000_000 / self.rate_hz))
         self.applied = u_add
         self.answered = False
         self._measure()
