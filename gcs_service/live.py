@@ -115,26 +115,34 @@ def read_vehicle_tlog(path: Path, sysid: int = 1) -> tuple[FloatArray, FloatArra
     from pymavlink.dialects.v20 import common as mavlink2
 
     mav = mavlink2.MAVLink(None)
-    mav.robust_parsing = True
+    att_id, pos_id = mavlink2.MAVLINK_MSG_ID_ATTITUDE, mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+    act_id = mavlink2.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET
     att: dict[int, float] = {}
     pos: dict[int, tuple[float, float]] = {}
     rows = []
     for _t, frame in read_tlog(path):
-        for msg in mav.parse_buffer(frame) or []:
-            if msg.get_srcSystem() != sysid:
-                continue
-            name = msg.get_type()
-            if name == "ATTITUDE":
-                att[msg.time_boot_ms] = msg.pitch
-            elif name == "LOCAL_POSITION_NED":
-                pos[msg.time_boot_ms] = (msg.vx, msg.vz)
-            elif name == "ACTUATOR_CONTROL_TARGET":
-                ms = msg.time_usec // 1000
-                if ms in att and ms in pos:
-                    c = msg.controls
-                    rows.append((msg.time_usec * 1e-6, pos[ms][0], pos[ms][1], att.pop(ms),
-                                 c[0], c[1], c[2], c[3]))
-                    pos.pop(ms)
+        # A record is one frame: its MAVLink 2 header says whose and what it is, so only the
+        # vehicle's telemetry is decoded (by pymavlink, CRC checked; a bad frame is skipped).
+        if len(frame) < 12 or frame[0] != mavlink2.PROTOCOL_MARKER_V2 or frame[5] != sysid:
+            continue
+        msg_id = frame[7] | (frame[8] << 8) | (frame[9] << 16)
+        if msg_id not in (att_id, pos_id, act_id):
+            continue
+        try:
+            msg = mav.decode(bytearray(frame))
+        except Exception:  # noqa: BLE001 - pymavlink raises MAVError and others on bad frames
+            continue
+        if msg_id == att_id:
+            att[msg.time_boot_ms] = msg.pitch
+        elif msg_id == pos_id:
+            pos[msg.time_boot_ms] = (msg.vx, msg.vz)
+        else:
+            ms = msg.time_usec // 1000
+            if ms in att and ms in pos:
+                c = msg.controls
+                rows.append((msg.time_usec * 1e-6, pos[ms][0], pos[ms][1], att.pop(ms),
+                             c[0], c[1], c[2], c[3]))
+                pos.pop(ms)
     if not rows:
         return np.zeros(0), np.zeros((0, 3)), np.zeros((0, 2)), np.zeros((0, 2))
     a = np.array(sorted(rows))
