@@ -529,7 +529,7 @@ def _simulate_part(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequen
     # Steps go in blocks of SUB (records stay in cache); noise in blocks of ``chunk``.
     C = min(SUB, chunk) if chunk % SUB == 0 else chunk
     # Record rows: [state | exogenous inputs | one] feed the step, [y, e_y, u_mean] reported.
-    rec = np.zeros((D + O, C + 1, N))
+    rec = _record_buffer(D + O, C + 1, N)
     rec[rs["one"]] = 1.0
     if "uref" in rs:
         rec[rs["uref"]] = u_ref.T[:, None, :]
@@ -771,6 +771,15 @@ def _put(dst: NDArray, c0: int, c1: int, src: NDArray, identity: bool, perm: NDA
         return
     for j in range(src.shape[0]):
         dst[c0:c1, cols, j] = src[j]
+
+
+def _record_buffer(rows: int, steps: int, N: int) -> FloatArray:
+    """Zeroed record (rows, steps, N) whose rows (the matmuls' inner dimension) lie an odd
+    number of cache lines apart: at a multiple of 4 KiB (e.g. 65 steps of 512 scenarios) the
+    rows of a column would share one L1 set, and the step's matmul takes 1.4 times as long."""
+    R = steps * N
+    R += (8 - R % 16) % 16                     # R = 8 (mod 16): R * 8 bytes = 64 * odd
+    return np.zeros((rows, R))[:, :steps * N].reshape(rows, steps, N)
 
 
 def _init_record(rec: FloatArray, x0: FloatArray, C: FloatArray, pinvC: FloatArray,
