@@ -3,7 +3,10 @@
     python bench/bench_live.py [--quick] [--json PATH] [--only lockstep,latency,vehicles]
 
 * lockstep: wall time of the paper scenario (60 s, synthesized gains, Gamma = 10) in lockstep,
-  as a multiple of real time; median of --runs runs.
+  as a multiple of real time, median of --runs runs: the whole job (processes started, faults
+  armed, run, recording read back) and the stepping alone (from the PARAM_SET SIM_RUN = 1 to
+  the last sample, from the vehicle's tlog); and, in the same run, the mean round trip of a
+  bare asyncio UDP echo between two Python processes (the event-loop floor).
 * latency: real-time mode; from the vehicle's tlog, the time from sending sample k to
   receiving the correction that echoes it (p50, p99), against a bare pymavlink UDP echo of
   the same datagram measured in the same run (the floor that Python, UDP and pymavlink set).
@@ -43,21 +46,140 @@ WATCHDOG_MS = 20.0  # SIM_WDOG_MS default: 5 telemetry intervals at 250 Hz
 STARTUP_US = 1_000_000  # "sustained": samples from the first second of a run are left out
 
 
+def _stepping_s(tlog: Path, sysid: int = 1) -> float:
+    """Wall time from the PARAM_SET that starts the run (SIM_RUN, the last one the vehicle
+    received) to the vehicle's last telemetry sample, from the vehicle's tlog."""
+    param_set, act = 23, 140
+    start = last = None
+    for t_us, frame in read_tlog(tlog):
+        if len(frame) < 12 or frame[0] != 0xFD:
+            continue
+        msg_id = frame[7] | (frame[8] << 8) | (frame[9] << 16)
+        if msg_id == param_set:
+            start = t_us
+        elif msg_id == act and frame[5] == sysid:
+            last = t_us
+    if start is None or last is None or last <= start:
+        raise RuntimeError(f"{tlog}: no run found (PARAM_SET then telemetry)")
+    return (last - start) * 1e-6
+
+
+def asyncio_echo_us(count: int, size: int = 150) -> float:
+    """Mean round trip of one datagram between two Python processes, each on an asyncio
+    event loop with a datagram protocol that only answers: the least a lockstep round trip
+    between two such processes costs, before any MAVLink or simulation work."""
+    a = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    a.bind(("127.0.0.1", 0))
+    b = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    b.bind(("127.0.0.1", 0))
+
+    class Echo(asyncio.DatagramProtocol):
+        def __init__(self, done: asyncio.Future[None] | None) -> None:
+            self.done, self.n = done, 0
+
+        def connection_made(self, transport: Any) -> None:
+            self.t = transport
+
+        def datagram_received(self, data: bytes, addr: Any) -> None:
+            self.n += 1
+            if self.done is None or self.n < count:
+                self.t.sendto(data, addr)
+            elif not self.done.done():
+                self.done.set_result(None)
+
+    pid = os.fork()
+    if pid == 0:                                   # the answering side
+        try:
+            async def answer() -> None:
+                loop = asyncio.get_running_loop()
+                await loop.create_datagram_endpoint(lambda: Echo(None), sock=b)
+                await asyncio.sleep(3600)
+            asyncio.run(answer())
+        finally:
+            os._exit(0)
+
+    async def ask() -> float:
+        loop = asyncio.get_running_loop()
+        done: asyncio.Future[None] = loop.create_future()
+        t, _ = await loop.create_datagram_endpoint(lambda: Echo(done), sock=a)
+        t0 = time.perf_counter()
+        t.sendto(bytes(size), b.getsockname())
+        await asyncio.wait_for(done, 60.0)
+        return (time.perf_counter() - t0) / count * 1e6
+
+    try:
+        return asyncio.run(ask())
+    finally:
+        os.kill(pid, 9)
+        os.waitpid(pid, 0)
+
+
+async def _one_process_lockstep(duration_s: float) -> float:
+    """Seconds per sample of a lockstep run with the vehicle and the service on one event
+    loop in this process, over the same UDP sockets (no Zenoh, no tlogs): the Python work of
+    a round trip without a second process."""
+    from ftc_common.gains import load_gains
+    from gcs_service.service import Service, ServiceOptions
+    from sim_vehicle.process import ProcessOptions, serve
+
+    cfg = load_vehicle_config(CONFIG)
+    gains = load_gains(SYNTH, cfg.plant)
+    loop = asyncio.get_running_loop()
+    addr: asyncio.Future[tuple[str, int]] = loop.create_future()
+    vehicle = asyncio.ensure_future(serve(
+        ProcessOptions(config_path=Path(CONFIG), gains_path=Path(SYNTH),
+                       listen="udpin://127.0.0.1:0", lockstep=True, hold=True,
+                       exit_at_end=True, scenario=True),
+        announce=addr.set_result))
+    va = await addr
+    svc = Service(ServiceOptions(listen=("127.0.0.1", 0), vehicles=(va,), gamma=(10.0, 10.0)),
+                  cfg, gains)
+    svc.warm_up()
+    stop = asyncio.Event()
+    service = asyncio.ensure_future(svc.run(stop))
+    try:
+        async with MavClient(va) as cli:
+            await cli.connect()
+            await cli.set_param("SIM_DURATION", duration_s)
+            for msg_id in (30, 32, 140):
+                await cli.set_message_interval(msg_id, -1)
+            # Until the vehicle has answered the service's first heartbeat (it is a peer
+            # then); each PARAM_SET is a round trip, so this waits without sleeping.
+            while svc.link is None or svc.link.counters.received == 0:
+                await cli.set_param("SIM_DURATION", duration_s)
+            t0 = time.perf_counter()
+            await cli.set_param("SIM_RUN", 1.0)
+            await vehicle
+            wall = time.perf_counter() - t0
+    finally:
+        stop.set()
+        await service
+    return wall / (duration_s * cfg.rates.telemetry_rate_hz)
+
+
 def bench_lockstep(runs: int, out: Path, duration_s: float) -> dict[str, Any]:
     import dataclasses
 
     cfg = load_vehicle_config(CONFIG)
     scen = dataclasses.replace(cfg.scenario, duration_s=duration_s)
-    walls = []
+    walls, steps = [], []
     for i in range(runs):
         res = asyncio.run(run_live_async(LiveSpec(config=CONFIG, gains=SYNTH, scenario=scen,
                                                   out_dir=str(out / f"lockstep{i}"),
                                                   gamma=10.0)))
         walls.append(res.wall_s)
-    med = statistics.median(walls)
+        steps.append(_stepping_s(out / f"lockstep{i}" / "vehicle.tlog"))
+    med, med_step = statistics.median(walls), statistics.median(steps)
+    samples = duration_s * cfg.rates.telemetry_rate_hz
+    echo = [asyncio_echo_us(20_000) for _ in range(3)]
+    one = [asyncio.run(_one_process_lockstep(20.0)) * 1e6 for _ in range(3)]
     return {"duration_s": duration_s, "wall_s": walls, "wall_s_median": med,
             "real_time_factor_median": duration_s / med,
-            "per_sample_us": med / (duration_s * cfg.rates.telemetry_rate_hz) * 1e6}
+            "stepping_s": steps, "stepping_s_median": med_step,
+            "stepping_real_time_factor_median": duration_s / med_step,
+            "per_sample_us": med_step / samples * 1e6,
+            "asyncio_echo_us": echo, "asyncio_echo_us_median": statistics.median(echo),
+            "one_process_us": one, "one_process_us_median": statistics.median(one)}
 
 
 def _sample_times(tlog: Path, sysid: int) -> tuple[dict[int, int], dict[int, int]]:
@@ -238,9 +360,14 @@ def main(argv: list[str] | None = None) -> int:
         res["lockstep"] = bench_lockstep(1 if a.quick else a.runs, a.out,
                                          10.0 if a.quick else 60.0)
         r = res["lockstep"]
-        print(f"lockstep: {r['duration_s']:g} s simulated in {r['wall_s_median']:.2f} s "
-              f"(median of {len(r['wall_s'])}) = {r['real_time_factor_median']:.1f}x real time, "
-              f"{r['per_sample_us']:.0f} us per sample round trip")
+        print(f"lockstep: {r['duration_s']:g} s simulated in {r['wall_s_median']:.2f} s of wall "
+              f"time from start to report (median of {len(r['wall_s'])}) = "
+              f"{r['real_time_factor_median']:.1f}x real time; the stepping alone (SIM_RUN to the "
+              f"last sample) {r['stepping_s_median']:.2f} s = "
+              f"{r['stepping_real_time_factor_median']:.1f}x, {r['per_sample_us']:.0f} us per "
+              f"sample round trip; bare asyncio UDP echo between two processes, same run: "
+              f"{r['asyncio_echo_us_median']:.0f} us per round trip; vehicle and service on one "
+              f"event loop in one process: {r['one_process_us_median']:.0f} us per sample")
     if "latency" in only:
         res["latency"] = bench_latency(5.0 if a.quick else 20.0, a.out,
                                        500 if a.quick else 5000)
