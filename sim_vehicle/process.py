@@ -167,6 +167,11 @@ class _Runner:
             self._heartbeat()             # 1 Hz of simulated time
         self.send_sample(v.sample())
         self._sent_k = v.k
+        self._restart_deadline()
+
+    def _restart_deadline(self) -> None:
+        """Lockstep: a sample sent before a pause (SIM_RUN = 0, or the end) gets the whole
+        timeout again when stepping resumes."""
         self._deadline = self.loop.time() + self.opts.lockstep_timeout_ms / 1e3
 
     def send_sample(self, msgs: list[Any]) -> None:
@@ -286,6 +291,7 @@ class _Runner:
         while not self.stop.is_set():
             if not v.running:
                 await self._wait_state()
+                self._restart_deadline()
                 continue
             if self._sent_k != v.k:
                 self._emit()
@@ -296,6 +302,7 @@ class _Runner:
                     self.stop.set()
                     return
                 await self._wait_state()
+                self._restart_deadline()
                 continue
             k = v.k
             await self._wait_interval()

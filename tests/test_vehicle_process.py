@@ -309,3 +309,39 @@ def test_fuzzed_datagrams_leave_the_vehicle_serving(tmp_path: Path, procs: list[
     errors = [p.read_text() for p in tmp_path.glob("stderr-*.txt")]
     assert not any("Traceback" in e for e in errors)
     gcs.close()
+
+
+def test_lockstep_pause_gives_the_unanswered_sample_its_whole_timeout(tmp_path: Path,
+                                                                      procs: list[Any]) -> None:
+    """A sample left unanswered across SIM_RUN = 0 waits for its answer after SIM_RUN = 1,
+    instead of being stepped past at once as if its timeout had run during the pause."""
+    proc, port = spawn(tmp_path, "--lockstep", "--hold", "--lockstep-timeout-ms", "500",
+                       "--exit-at-end", "--log-level", "INFO")
+    procs.append(proc)
+    gcs = Client(port)
+    gcs.mav.heartbeat_send(mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+    gcs.of("HEARTBEAT")
+    assert gcs.param_set("SIM_DURATION", 0.1).param_value == f32(0.1)
+    assert gcs.param_set("SIM_RUN", 1).param_value == 1.0
+    times = []
+    paused = False
+    while True:
+        msg = gcs.next(lambda m: m.get_type() in ("ACTUATOR_CONTROL_TARGET", "STATUSTEXT"))
+        if msg.get_type() == "STATUSTEXT":
+            break
+        times.append(msg.time_usec)
+        if msg.time_usec == 20_000 and not paused:
+            # Leave this sample unanswered over a pause longer than the timeout: the vehicle's
+            # wall-clock heartbeats while holding mark the time passing.
+            paused = True
+            assert gcs.param_set("SIM_RUN", 0).param_value == 0.0
+            for _ in range(2):
+                gcs.of("HEARTBEAT")
+            assert gcs.param_set("SIM_RUN", 1).param_value == 1.0
+        if msg.time_usec < 100_000:
+            gcs.mav.set_actuator_control_target_send(msg.time_usec, 0, 1, 1, [0.0] * 8)
+    assert times == [4000 * k for k in range(26)]
+    assert proc.wait(TIMEOUT_S) == 0
+    log = next(p for p in sorted(tmp_path.glob("stderr-*.txt")))
+    assert "lockstep timeouts 0" in log.read_text()
+    gcs.close()
