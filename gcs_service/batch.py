@@ -7,9 +7,9 @@ limits on u_add) is, apart from the limits, linear in
 
 with x the vehicle state, x^ / De the core's observer and filter states, a the applied u_add
 of interval k, v the sensor noise, f / w the fault and disturbance at the substeps of interval
-k. So a step is ``state_k = W_k @ record_{k-1}`` (one matmul) followed by the limits, and one
-more matmul gives the reported [y, e_y, u_mean] of the sample; a block of steps' reports are
-then copied into the result arrays a channel at a time.
+k. So a step is ``[report_k; state_k] = W_k @ record_{k-1}`` (one matmul: the reported
+[y, e_y, u_mean] of the sample and the next state) followed by the limits; a block of steps'
+reports are then copied into the result arrays a channel at a time.
 
 Invariants
 ----------
@@ -22,39 +22,53 @@ Invariants
   schedules are contiguous (a step with different f3 values is one matmul per block), and
   put back in the caller's order in the result.
 * A scenario's arithmetic does not depend on the other scenarios of the batch or on the
-  thread split: the step matmuls are cut into whole ``TILE``s of columns from each block's
-  start and the rest (BLAS can sum a call's last columns in another order), the matmuls over
-  the scenario axis outside the step loop (initial record, reference input, the detector's
-  quadratic form) are elementwise ufuncs in index order, and the record layout is decided
-  on the whole batch.
-* ``threads`` > 1 splits the sorted scenario axis at multiples of ``TILE`` that leave every
-  call's tiles unchanged, one thread per part with its own buffers writing its columns of
-  the shared result arrays; results are identical to one thread. (Default one thread: the
-  step loop is many small numpy calls under the GIL, and two threads measured slower.)
+  split into parts: the step matmuls are cut into whole ``TILE``s of columns from each
+  block's start and the rest (BLAS can sum a call's last columns in another order), the
+  matmuls over the scenario axis outside the step loop (initial record, reference input, the
+  detector's quadratic form) are elementwise ufuncs in index order, and the record layout
+  and the fused maps are those of the whole batch (:class:`_Maps`, all built before the
+  first step).
+* ``workers`` > 1 splits the sorted scenario axis at multiples of ``TILE`` that leave every
+  call's tiles unchanged, into contiguous parts: the calling process runs the first, a worker
+  process forked for each of the others (``os.fork``: it inherits the arguments, nothing is
+  pickled but its outcome) the rest, each with its own buffers writing its columns of the
+  result arrays, which are then in anonymous shared memory (:func:`shared_array`). Results
+  are identical to one process's. Every worker is reaped before :func:`simulate_fast`
+  returns or raises (killed first if the caller is interrupted); one that dies without
+  reporting raises a RuntimeError naming it. Without ``os.fork`` (not Linux) one process
+  runs the whole batch; :func:`workers_for` is the automatic choice.
 * Only the requested outputs are stored (``out`` holds them); the rest are computed per
   block and dropped.
-* The per-step loop (:func:`step_loop`) does the matmuls and three elementwise ufunc calls,
+* The per-step loop (:func:`step_loop`) does the matmul and three elementwise ufunc calls,
   all into preallocated buffers; it allocates nothing. Steps run in blocks of ``SUB`` so that
   a block's records are still in cache for the output and detector passes after it; faults,
   disturbance and the fused matrices are evaluated per block.
 * Noise comes from each scenario's own generator, drawn in chunks of ``CHUNK`` samples as in
   the reference engine, so a scenario gives the same numbers alone or inside a batch. For
-  large batches the next chunk is drawn in one worker thread while the steps run; the
-  numbers do not depend on it.
+  large batches in one process the next chunk is drawn in a thread while the steps run (not
+  when the batch is split: every core has a part then); the numbers do not depend on it.
 * The detector does not feed back, so it runs after each block, with the reference's window
   (re-summed at the same samples, the same additions in the same order) and hysteresis rules;
   its prefix sums, run lengths and latch go a sample (a row of N) at a time.
 * A sample the core would reject (non-finite or above its range) raises the core's
-  :class:`LinkError`, once per block instead of at the sample (with threads, the earliest
-  block's error; the other parts stop before that block).
-* No I/O.
+  :class:`LinkError`, once per block instead of at the sample (with workers, the earliest
+  block's error, whichever process met it; the other parts stop before that block, which
+  they read from a slot per part in shared memory, :class:`_Abort`).
+* No I/O but the workers' plumbing: a pipe per worker for its outcome, anonymous shared
+  memory for the results (no files, no sockets, no printing).
 """
 
 from __future__ import annotations
 
 import inspect
+import mmap
+import os
+import pickle
+import signal
+import sys
+import traceback
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -285,27 +299,35 @@ def simulate_fast(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequenc
                   gamma: float | FloatArray, u_add_limit: FloatArray, rate_limit: FloatArray,
                   enabled: bool, detector: DetectorSettings | None,
                   disturbance_phase: FloatArray | None, T: int, r: FloatArray, chunk: int,
-                  out: dict[str, FloatArray], threads: int = 1) -> None:
+                  out: dict[str, FloatArray], workers: int = 1,
+                  schedule: FaultSchedule | None = None) -> None:
     """Fill the arrays in ``out`` (any of y, u_add, u_mean, e_y, statistic, alarm, in the
     reference's shapes (T, N, .)); the fields not in ``out`` are computed but not stored.
+    ``schedule``: the scenarios' FaultSchedule if the caller has it.
 
-    ``threads`` > 1 splits the scenario axis (in sorted order) into that many contiguous parts,
-    each run in its own thread with its own buffers into its columns of the arrays. It changes
-    no number: a scenario's arithmetic does not depend on the split (see TILE).
+    ``workers`` > 1 splits the scenario axis (in sorted order) into up to that many contiguous
+    parts: this process runs the first, a forked worker process each of the others, each with
+    its own buffers writing its columns of the arrays, which must then be in shared memory
+    (:func:`shared_array`). It changes no number: a scenario's arithmetic does not depend on
+    the split (see TILE). Without ``os.fork`` (not Linux) one process runs everything.
     """
     N = len(scenarios)
-    threads = max(1, int(threads))
+    workers = max(1, int(workers)) if _FORK else 1
     perm, bounds = _order(scenarios)
-    cuts = _split_points(bounds, N, threads)
+    cuts = _split_points(bounds, N, workers)
+    maps = _Maps(plant, gains, rates, gamma, enabled,
+                 _Flags.of(plant, gains, scenarios, disturbance_phase, r, schedule))
+    # All maps before the first step, in this process: building one runs scipy's expm, after
+    # which its BLAS threads spin for a while, on the core another part needs (OpenBLAS ends
+    # its threads at a fork, and the parts build none).
+    maps.build(scenarios, bounds, perm, T)
     if not cuts:
         _simulate_part(plant, gains, rates, scenarios, gamma, u_add_limit, rate_limit, enabled,
-                       detector, disturbance_phase, T, r, chunk, out, _Abort(), None, None)
+                       detector, disturbance_phase, T, r, chunk, out, _Abort(), maps, None)
         return
-    flags = _Flags.of(plant, gains, scenarios, disturbance_phase, r)
-    from concurrent.futures import ThreadPoolExecutor
     edges = [0, *cuts, N]
     identity = bool(np.array_equal(perm, np.arange(N)))
-    abort = _Abort()
+    abort = _Abort(len(edges) - 1)
     phases = None if disturbance_phase is None else np.asarray(disturbance_phase, float)
 
     def part(j: int) -> None:
@@ -315,35 +337,220 @@ def simulate_fast(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequenc
             dst, cols = {name: arr[:, a:b] for name, arr in out.items()}, None
         else:
             dst, cols = out, idx
+        mine = abort.part(j)
         try:
             _simulate_part(plant, gains, rates, [scenarios[i] for i in idx], gamma, u_add_limit,
                            rate_limit, enabled, detector,
-                           None if phases is None else phases[idx], T, r[idx], chunk, dst, abort,
-                           flags, cols)
+                           None if phases is None else phases[idx], T, r[idx], chunk, dst, mine,
+                           maps, cols, noise_thread=False)
         except BaseException as exc:
-            abort.at(getattr(exc, "_ftc_block", 0))
+            mine.at(getattr(exc, "_ftc_block", 0))
             raise
 
-    with ThreadPoolExecutor(max_workers=len(edges) - 2) as pool:
-        futures = [pool.submit(part, j) for j in range(1, len(edges) - 1)]
-        errors: list[BaseException] = []
+    _run_parts(part, len(edges) - 1)
+
+
+# -- worker processes ---------------------------------------------------------------------------
+
+#: Whether parts can run in forked worker processes (Linux: ``os.fork`` with copy-on-write
+#: memory and shared anonymous mappings).
+_FORK = hasattr(os, "fork") and sys.platform.startswith("linux")
+
+#: True in a worker process of :func:`_run_parts`.
+_IN_WORKER = False
+
+#: Scenario-samples (N * T) below which the automatic choice is one process. A worker costs
+#: its fork, its exit and a second pass of the per-step interpreter overhead: on 2 cores two
+#: processes broke even with one at about 1.3e5 scenario-samples (128 to 512 scenarios) and
+#: were 1.2 to 1.5 times as fast from 2.5e5 on.
+_WORKERS_MIN_SAMPLES = 250_000
+
+
+def usable_cores() -> int:
+    """CPUs this process may run on (its affinity mask where the platform has one)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def workers_for(N: int, T: int, workers: int | None = None) -> int:
+    """Processes :func:`simulate_fast` is to use on N scenarios of T samples.
+
+    An explicit ``workers`` (at least 1) is kept, except that it is 1 without ``os.fork``.
+    None chooses: the usable cores, but 1 for a small batch (N * T below
+    ``_WORKERS_MIN_SAMPLES``, or fewer than 2 * TILE scenarios, which cannot be split), 1
+    without ``os.fork``, and 1 in a worker process already (one of ours, or a
+    ``multiprocessing`` child such as a ProcessPoolExecutor's, whose parent spreads the work).
+    """
+    if workers is not None:
+        if isinstance(workers, bool) or int(workers) != workers or workers < 1:
+            raise ValueError(f"workers must be a whole number of at least 1, got {workers!r}")
+        return int(workers) if _FORK else 1
+    if not _FORK or _IN_WORKER or N < 2 * TILE or N * T < _WORKERS_MIN_SAMPLES:
+        return 1
+    mp = sys.modules.get("multiprocessing")
+    if mp is not None and mp.parent_process() is not None:
+        return 1
+    return min(usable_cores(), N // TILE)
+
+
+def shared_array(shape: tuple[int, ...],
+                 dtype: type | np.dtype) -> NDArray:  # type: ignore[type-arg]
+    """A zero-filled writable array in anonymous shared memory: the worker processes forked
+    after it write into the parent's pages."""
+    dt = np.dtype(dtype)
+    count = int(np.prod(shape, dtype=np.int64))
+    buf = mmap.mmap(-1, max(1, count * dt.itemsize))
+    return np.frombuffer(buf, dtype=dt, count=count).reshape(shape)
+
+
+class _Worker:
+    """A forked process running one part; its report comes back through a pipe."""
+
+    def __init__(self, j: int, pid: int, fd: int) -> None:
+        self.j, self.pid, self.fd = j, pid, fd
+
+    def collect(self) -> BaseException | None:
+        """Wait for the worker: None if its part succeeded, else the part's exception (or a
+        RuntimeError if the worker ended without a report)."""
+        chunks = []
+        while True:
+            data = os.read(self.fd, 1 << 16)
+            if not data:
+                break
+            chunks.append(data)
+        os.close(self.fd)
+        self.fd = -1
+        _, status = os.waitpid(self.pid, 0)
+        pid, self.pid = self.pid, 0
+        blob = b"".join(chunks)
+        if blob:
+            try:
+                return pickle.loads(blob)  # type: ignore[no-any-return]
+            except Exception:  # noqa: BLE001 - a truncated report: the worker died writing it
+                pass
+        if os.WIFSIGNALED(status):
+            sig = os.WTERMSIG(status)
+            name = signal.Signals(sig).name if sig in signal.valid_signals() else str(sig)
+            how = f"was killed by signal {name}"
+        else:
+            how = f"exited with status {os.waitstatus_to_exitcode(status)}"
+        return RuntimeError(f"batch worker process {self.j} (pid {pid}) {how} without "
+                            "reporting its part of the batch")
+
+    def kill(self) -> None:
+        """End and reap the worker if it was not collected."""
+        if self.pid:
+            try:
+                os.kill(self.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            os.waitpid(self.pid, 0)
+            self.pid = 0
+        if self.fd >= 0:
+            os.close(self.fd)
+            self.fd = -1
+
+
+def _run_parts(part: Callable[[int], None], n: int) -> None:
+    """part(0) in this process and part(1) .. part(n-1) in forked workers, all to the end;
+    then the error of the earliest block, if any part raised (the one the single-process run
+    raises). Every worker is reaped, also when this process's part or the wait is interrupted
+    (they are killed then)."""
+    workers: list[_Worker] = []
+    errors: list[BaseException] = []
+    try:
+        for j in range(1, n):
+            workers.append(_fork(part, j, [w.fd for w in workers]))
         try:
             part(0)
-        except BaseException as exc:  # noqa: BLE001 - re-raised below, the earliest first
+        except Exception as exc:  # noqa: BLE001 - re-raised below, the earliest first
             errors.append(exc)
-        for fut in futures:
-            exc_ = fut.exception()
+        for w in workers:
+            exc_ = w.collect()
             if exc_ is not None:
                 errors.append(exc_)
+    finally:
+        for w in workers:
+            w.kill()
     if errors:
-        # The error of the earliest block, as the single-threaded run would raise it.
+        # The error of the earliest block, as the single-process run would raise it (a worker
+        # that died without a report first).
         raise min(errors, key=lambda e: getattr(e, "_ftc_block", -1))
+
+
+def _fork(part: Callable[[int], None], j: int, inherited: list[int]) -> _Worker:
+    """Start a worker process running part(j). It inherits everything (no pickling), sends
+    back None or the part's exception (its attributes kept, ``_ftc_block`` among them), and
+    leaves with ``os._exit``: it never returns into the caller's code."""
+    rfd, wfd = os.pipe()
+    pid = os.fork()
+    if pid == 0:                                        # the worker
+        code = 70
+        try:
+            global _IN_WORKER
+            _IN_WORKER = True
+            os.close(rfd)
+            for fd in inherited:
+                os.close(fd)
+            _worker_signals()
+            report: BaseException | None = None
+            try:
+                part(j)
+            except BaseException as exc:  # noqa: BLE001 - reported to the parent
+                report = exc
+            _report(wfd, report, j)
+            code = 0
+        finally:
+            os._exit(code)
+    os.close(wfd)
+    return _Worker(j, pid, rfd)
+
+
+def _worker_signals() -> None:
+    """Signals in a worker: the caller's Python handlers (and its wakeup fd) stay the caller's,
+    the default action applies instead; an interrupt is the caller's to handle (it kills its
+    workers), so the worker ignores SIGINT."""
+    try:
+        signal.set_wakeup_fd(-1)
+    except (ValueError, OSError):
+        pass
+    for sig in signal.valid_signals():
+        try:
+            if callable(signal.getsignal(sig)):
+                signal.signal(sig, signal.SIG_DFL)
+        except (ValueError, OSError, RuntimeError):
+            pass
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _report(fd: int, exc: BaseException | None, j: int) -> None:
+    """Write a worker's outcome to its pipe: the pickled exception (with the worker's
+    traceback as a note), a RuntimeError naming it if it does not pickle and unpickle, or
+    None."""
+    if exc is not None:
+        exc.add_note(f"raised in batch worker process {j}:\n"
+                     + "".join(traceback.format_tb(exc.__traceback__)).rstrip())
+    try:
+        blob = pickle.dumps(exc)
+        pickle.loads(blob)                    # e.g. an __init__ that does not take its args
+    except Exception:  # noqa: BLE001 - an exception that does not pickle
+        assert exc is not None
+        sub = RuntimeError(f"batch worker process {j}: {type(exc).__name__}: {exc}")
+        if hasattr(exc, "_ftc_block"):
+            sub._ftc_block = exc._ftc_block  # type: ignore[attr-defined]
+        blob = pickle.dumps(sub)
+    view = memoryview(blob)
+    while view:
+        view = view[os.write(fd, view):]
+    os.close(fd)
 
 
 #: Column tile of the step matmuls: a call covers a multiple of TILE columns, or is the tail of
 #: a block. BLAS may sum a column differently depending on where it falls in a call (the last
 #: few columns of a call can go to another kernel); with calls cut at the same multiples of
-#: TILE from a block's start, a column's arithmetic is the same whatever the thread split.
+#: TILE from a block's start, a column's arithmetic is the same whatever the split into parts.
 TILE = 64
 
 
@@ -374,11 +581,11 @@ def _tiles(j0: int, j1: int) -> list[tuple[int, int]]:
     return [(a, b) for a, b in ((j0, k), (k, j1)) if b > a]
 
 
-def _split_points(bounds: list[tuple[int, int]], N: int, threads: int) -> list[int]:
-    """Cuts of the sorted scenario axis into ``threads`` parts that leave every column's
+def _split_points(bounds: list[tuple[int, int]], N: int, parts: int) -> list[int]:
+    """Cuts of the sorted scenario axis into ``parts`` parts that leave every column's
     arithmetic unchanged: multiples of TILE that are a block's start, or inside a block that
     starts at a multiple of TILE. Nearest the even split; [] for one part (or none found)."""
-    if threads <= 1:
+    if parts <= 1:
         return []
     ok: list[int] = []
     for j0, j1 in bounds:
@@ -386,9 +593,9 @@ def _split_points(bounds: list[tuple[int, int]], N: int, threads: int) -> list[i
             ok += range(j0 if j0 > 0 else TILE, j1, TILE)
     ok = sorted(set(c for c in ok if 0 < c < N))
     cuts: list[int] = []
-    for q in range(1, threads):
+    for q in range(1, parts):
         best = min((c for c in ok if not cuts or c > cuts[-1]),
-                   key=lambda c: abs(c - q * N / threads), default=None)
+                   key=lambda c: abs(c - q * N / parts), default=None)
         if best is not None:
             cuts.append(best)
     return cuts
@@ -430,33 +637,126 @@ def _rowdot(a: FloatArray, B: FloatArray) -> FloatArray:
 
 
 class _Abort:
-    """The earliest block at which a part failed: the other parts stop before reaching it."""
+    """The earliest block at which a part failed: the other parts stop before reaching it.
 
-    def __init__(self) -> None:
-        self.block = np.iinfo(np.int64).max
+    One slot per part, in shared memory when there are several (the parts run in different
+    processes); a part writes only its own slot and reads the minimum of all.
+    """
+
+    def __init__(self, parts: int = 1) -> None:
+        big = np.iinfo(np.int64).max
+        self._slots = shared_array((parts,), np.int64) if parts > 1 else np.zeros(1, np.int64)
+        self._slots[:] = big
+        self._own = 0
+
+    def part(self, j: int) -> "_Abort":
+        """The view of part j: the same slots, writing slot j."""
+        view = _Abort.__new__(_Abort)
+        view._slots, view._own = self._slots, j
+        return view
+
+    @property
+    def block(self) -> int:
+        return int(self._slots.min())
 
     def at(self, c0: int) -> None:
-        self.block = min(self.block, c0)
+        self._slots[self._own] = min(int(self._slots[self._own]), c0)
+
+
+class _Maps:
+    """The record layout of a batch and its fused maps in the step's form, one per value of
+    the parameter fault f3 (built on first use, or ahead with :meth:`build`). Every part of a
+    split uses the batch's: the same record rows and the same matrices.
+
+    Record rows: the state [x, x^, De, a], the per-scenario exogenous inputs, a row of ones
+    that carries the inputs common to all scenarios (they enter W's last column).
+    """
+
+    def __init__(self, plant: Plant, gains: GainSet, rates: Rates, gamma: float | FloatArray,
+                 enabled: bool, flags: _Flags) -> None:
+        n, m, p = plant.n, plant.m, plant.p
+        n_sub = substeps(rates, gains.autopilot)
+        self.lay = lay = Layout(n, m, p, n_sub, plant.D.shape[1])
+        self.flags = flags
+        self.plant, self.gains, self.rates, self.enabled = plant, gains, rates, enabled
+        S = lay.n_state
+        probe = lay.probe_slices()
+        rows: list[tuple[str, int]] = []
+        if flags.noisy:
+            rows += [("vprev", p), ("v", p)]
+        if not flags.f_common:
+            rows.append(("f", n_sub * m))
+        if flags.w_per_scen:
+            rows.append(("w", n_sub))
+        if not flags.uref_common:
+            rows.append(("uref", m))
+        self.common_names = [nm for nm in ("f", "w", "uref") if nm not in dict(rows)]
+        rows.append(("one", 1))
+        self.rs: dict[str, slice] = {}
+        pos = S
+        for nm, width in rows:
+            self.rs[nm] = slice(pos, pos + width)
+            pos += width
+        self.D = pos
+        self.rec_cols = np.concatenate(
+            [np.arange(S)] + [np.arange(probe[nm].start, probe[nm].stop)
+                              for nm, _ in rows if nm != "one"])
+        self.com_cols = (np.concatenate([np.arange(probe[nm].start, probe[nm].stop)
+                                         for nm in self.common_names])
+                         if self.common_names else np.zeros(0, np.intp))
+        self.n_com = self.com_cols.size
+        self.core = FtcCore(plant, gains, gamma, rates.dt_s, None, enabled=True,
+                            batch=lay.n_probe, y_abs_max=np.inf)
+        self._ids: dict[float, int] = {}
+        # Per map, column form, rows [y, e_y, u_mean; state] (the order of the record's rows
+        # that the step writes): W_rec (O + S, D - 1) on the record, W_com (O + S, n_com) on
+        # the common inputs.
+        self.W_rec: list[FloatArray] = []
+        self.W_com: list[FloatArray] = []
+
+    def id(self, value: float) -> int:
+        """Index of the map at f3 = value in W_rec / W_com."""
+        i = self._ids.get(value)
+        if i is None:
+            M = fused_map(self.plant, self.gains, self.rates, self.core, value, self.lay)
+            if not self.enabled:
+                M[:, 3 * self.lay.n:self.lay.n_state] = 0.0      # u_add stays zero
+            i = self._ids[value] = len(self.W_rec)
+            S = self.lay.n_state
+            rows = np.r_[S:M.shape[1], 0:S]               # outputs [state; reported] reordered
+            self.W_rec.append(np.ascontiguousarray(M[self.rec_cols].T[rows]))
+            self.W_com.append(np.ascontiguousarray(M[self.com_cols].T[rows]))
+        return i
+
+    def build(self, scenarios: Sequence[Scenario], bounds: list[tuple[int, int]],
+              perm: NDArray[np.intp], T: int) -> None:
+        """The maps of every f3 value the steps will meet, evaluated as the step loop does
+        (at the same times, on one fault list per parameter-fault block)."""
+        sched = FaultSchedule([scenarios[perm[j0]].faults for j0, _ in bounds], self.lay.m)
+        dt = self.rates.dt_s
+        for c0 in range(0, T, 4096):
+            ks = np.arange(c0, min(T, c0 + 4096))
+            _, f3 = sched.evaluate_groups((ks - 1) * dt + 0.5 * dt)
+            for value in np.unique(f3).tolist():
+                self.id(value)
 
 
 def _simulate_part(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequence[Scenario],
                    gamma: float | FloatArray, u_add_limit: FloatArray, rate_limit: FloatArray,
                    enabled: bool, detector: DetectorSettings | None,
                    disturbance_phase: FloatArray | None, T: int, r: FloatArray, chunk: int,
-                   out: dict[str, FloatArray], abort: "_Abort", flags: "_Flags | None",
-                   cols: NDArray[np.intp] | None) -> None:
+                   out: dict[str, FloatArray], abort: "_Abort", maps: "_Maps",
+                   cols: NDArray[np.intp] | None, noise_thread: bool = True) -> None:
     """:func:`simulate_fast` on one set of scenarios, into ``out`` (views allowed), or into
-    the columns ``cols`` of ``out``; ``flags`` of the whole batch (None: these scenarios are
-    the whole batch)."""
+    the columns ``cols`` of ``out``, with the record layout and fused maps of the whole
+    batch (``maps``). ``noise_thread``: noise may be drawn in a thread (a large part alone in
+    its process)."""
     N = len(scenarios)
     dt = rates.dt_s
-    n, m, p = plant.n, plant.m, plant.p
-    d = plant.D.shape[1]
-    n_sub = substeps(rates, gains.autopilot)
-    lay = Layout(n, m, p, n_sub, d)
-    S = lay.n_state
+    m, p = plant.m, plant.p
+    lay = maps.lay
+    n, n_sub, S = lay.n, lay.n_sub, lay.n_state
     ia = slice(3 * n, S)
-    probe = lay.probe_slices()
 
     # Scenario order: equal parameter-fault schedules contiguous.
     lperm, bounds = _order(scenarios)
@@ -467,8 +767,7 @@ def _simulate_part(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequen
     identity = bool(np.array_equal(perm, np.arange(N))) and cols is None
 
     schedule = FaultSchedule([s.faults for s in scen], m)
-    if flags is None:
-        flags = _Flags.of(plant, gains, scenarios, disturbance_phase, r, schedule)
+    flags = maps.flags
     f_common, w_per_scen = flags.f_common, flags.w_per_scen
     uref_common, noisy = flags.uref_common, flags.noisy
     dist_terms = scen[0].disturbance
@@ -478,48 +777,10 @@ def _simulate_part(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequen
     rngs = [np.random.default_rng(s.seed) for s in scen]
     x0 = np.stack([s.x0 for s in scen]).astype(float)                  # (N, n)
 
-    # Record rows: the state [x, x^, De, a], the per-scenario exogenous inputs, a row of ones
-    # that carries the inputs common to all scenarios (they enter W's last column).
-    rows: list[tuple[str, int]] = []
-    if noisy:
-        rows += [("vprev", p), ("v", p)]
-    if not f_common:
-        rows.append(("f", n_sub * m))
-    if w_per_scen:
-        rows.append(("w", n_sub))
-    if not uref_common:
-        rows.append(("uref", m))
-    common_names = [nm for nm in ("f", "w", "uref") if nm not in dict(rows)]
-    rows.append(("one", 1))
-    rs: dict[str, slice] = {}
-    pos = S
-    for nm, width in rows:
-        rs[nm] = slice(pos, pos + width)
-        pos += width
-    D = pos
-    rec_cols = np.concatenate([np.arange(S)] + [np.arange(probe[nm].start, probe[nm].stop)
-                                                  for nm, _ in rows if nm != "one"])
-    com_cols = np.concatenate([np.arange(probe[nm].start, probe[nm].stop)
-                               for nm in common_names]) if common_names else np.zeros(0, np.intp)
-    n_com = com_cols.size
-
-    core = FtcCore(plant, gains, gamma, dt, None, enabled=True, batch=lay.n_probe,
-                   y_abs_max=np.inf)
-    maps: dict[float, int] = {}
-    W_rec: list[FloatArray] = []      # (S + m, D - 1) per map, column form: [state; u_mean]
-    W_com: list[FloatArray] = []      # (S + m, n_com)
+    rs, D, common_names = maps.rs, maps.D, maps.common_names
+    n_com = maps.n_com
+    W_rec, W_com, map_id = maps.W_rec, maps.W_com, maps.id
     O = 2 * p + m                                      # reported rows [y, e_y, u_mean]
-
-    def map_id(value: float) -> int:
-        i = maps.get(value)
-        if i is None:
-            M = fused_map(plant, gains, rates, core, value, lay)
-            if not enabled:
-                M[:, ia] = 0.0                      # u_add stays zero
-            i = maps[value] = len(W_rec)
-            W_rec.append(np.ascontiguousarray(M[rec_cols].T))
-            W_com.append(np.ascontiguousarray(M[com_cols].T))
-        return i
 
     lim = np.asarray(u_add_limit, float).reshape(m, 1)
     ms = (np.asarray(rate_limit, float) * dt).reshape(m, 1)
@@ -528,8 +789,10 @@ def _simulate_part(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequen
 
     # Steps go in blocks of SUB (records stay in cache); noise in blocks of ``chunk``.
     C = min(SUB, chunk) if chunk % SUB == 0 else chunk
-    # Record rows: [state | exogenous inputs | one] feed the step, [y, e_y, u_mean] reported.
-    rec = _record_buffer(D + O, C + 1, N)
+    # Record rows: [y, e_y, u_mean] reported (``rep``), then [state | exogenous inputs | one]
+    # (``rec``), which feed the step; a step writes the reported rows and the state at once.
+    mem = _record_buffer(O + D, C + 1, N)
+    rep, rec = mem[:O], mem[O:]
     rec[rs["one"]] = 1.0
     if "uref" in rs:
         rec[rs["uref"]] = u_ref.T[:, None, :]
@@ -538,10 +801,8 @@ def _simulate_part(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequen
     # has the same map, else block by block; each cut into whole TILEs and the rest.
     calls = ([(0, a, b) for a, b in _tiles(0, N)],
              [(k, a, b) for k, (j0, j1) in enumerate(bounds) for a, b in _tiles(j0, j1)])
-    views = [(rec[:D, i], rec[:S, i], rec[ia, i][None], rec[ia, i], rec[D:, i])
-             for i in range(C + 1)]
-    W_state = np.empty((C + 1, B, S, D))
-    W_out = np.empty((C + 1, B, O, D))
+    views = [(rec[:D, i], mem[:O + S, i], rec[ia, i][None], rec[ia, i]) for i in range(C + 1)]
+    W_step = np.empty((C + 1, B, O + S, D))
     common_in = np.zeros((C + 1, n_com))
     h = dt / n_sub
     det = None
@@ -553,16 +814,16 @@ def _simulate_part(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequen
     stat_buf = np.empty((C, N))
     alarm_buf = np.empty((C, N), dtype=bool)
     pinvC = np.linalg.pinv(plant.C)
-    GK = core.Gamma @ gains.K
-    noise = _Noise(rngs, noise_std, chunk, threaded=N * chunk >= _THREAD_MIN) if noisy else None
-    v_chunk = None
+    GK = maps.core.Gamma @ gains.K
+    noise = (_Noise(rngs, noise_std, chunk, threaded=noise_thread and N * chunk >= _THREAD_MIN)
+             if noisy else None)
     if noise is not None:
         noise.request(min(T, chunk))
 
     def emit(c0: int, c1: int) -> None:
         """Reported outputs and detector of samples c0..c1-1 (record rows 1..nc)."""
         nc = c1 - c0
-        rep_rows = rec[D:, 1:nc + 1]
+        rep_rows = rep[:, 1:nc + 1]
         yv = rep_rows[:p]
         uv = rep_rows[2 * p:]
         if not (max(yv.max(), uv.max()) <= _CORE_Y_ABS_MAX
@@ -597,12 +858,12 @@ def _simulate_part(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequen
             if noise is not None:
                 off = c0 % chunk
                 if off == 0:
-                    v_chunk = noise.take()
+                    noise.take()
                     nxt = c0 + chunk
                     if nxt < T:
                         noise.request(min(T, nxt + chunk) - nxt)
                 v = rec[rs["v"], :nc]
-                v[...] = v_chunk[:, off:off + nc]
+                noise.fill(off, v)
                 rec[rs["vprev"], 1:nc + 1] = v     # row 0's is the previous block's last v
             com_parts = []
             if f_common:
@@ -627,22 +888,19 @@ def _simulate_part(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequen
             ids = np.empty((nc, B), dtype=np.intp)
             for val in np.unique(f3_blk):
                 ids[f3_blk == val] = map_id(float(val))
-            Wr = np.stack(W_rec)[ids]                                     # (nc, B, S+m, D-1)
-            Wcol = np.einsum("ibok,ik->ibo", np.stack(W_com)[ids], common_in[1:nc + 1])
-            W_state[1:nc + 1, :, :, :D - 1] = Wr[:, :, :S]
-            W_state[1:nc + 1, :, :, D - 1] = Wcol[:, :, :S]
-            W_out[1:nc + 1, :, :, :D - 1] = Wr[:, :, S:]
-            W_out[1:nc + 1, :, :, D - 1] = Wcol[:, :, S:]
+            W_step[1:nc + 1, :, :, :D - 1] = np.stack(W_rec)[ids]         # (nc, B, O+S, D-1)
+            W_step[1:nc + 1, :, :, D - 1] = np.einsum("ibok,ik->ibo", np.stack(W_com)[ids],
+                                                      common_in[1:nc + 1])
             uniform = np.all(ids == ids[:, :1], axis=1)                   # (nc,)
 
             # --- the step loop
             i0 = 1
             if c0 == 0:
-                _init_record(rec, x0, plant.C, pinvC, GK, enabled, lo, hi, ms, n, ia, rs, noisy, D)
-                rec[D + 2 * p:, 1] = (_rowdot(x0, np.asarray(gains.Kx, float)) + u_ref).T
+                _init_record(rec, rep, x0, plant.C, pinvC, GK, enabled, lo, hi, ms, n, ia, rs,
+                             noisy)
+                rep[2 * p:, 1] = (_rowdot(x0, np.asarray(gains.Kx, float)) + u_ref).T
                 i0 = 2
-            step_loop(W_state, W_out, views, uniform, calls, i0, nc + 1, enabled, pm, lo, hi,
-                      bnd)
+            step_loop(W_step, views, uniform, calls, i0, nc + 1, enabled, pm, lo, hi, bnd)
 
             # --- reported outputs and detector of the block
             emit(c0, c1)
@@ -664,12 +922,17 @@ SUB = 64
 #: Scenario-samples per chunk above which noise is drawn in a worker thread.
 _THREAD_MIN = 32768
 
+#: Samples of noise transposed at once into the (p, samples, N) layout.
+_NOISE_ROWS = 16
+
 
 class _Noise:
     """Sensor noise of each scenario from its own generator, drawn a chunk at a time in order.
 
     The draws can run in one worker thread (the generators release the GIL while filling) so
-    that they overlap the step loop; the numbers do not depend on it.
+    that they overlap the step loop, which then copies the scaled chunk; without the thread a
+    chunk is drawn when it is taken and scaled straight into the record. The numbers do not
+    depend on it.
     """
 
     def __init__(self, rngs: list[np.random.Generator], std: FloatArray, chunk: int,
@@ -678,38 +941,61 @@ class _Noise:
         self.rngs = rngs
         self.std = std.T[:, None, :]                   # (p, 1, N)
         self.raw = np.empty((N, chunk, p))
-        self.stage = [np.empty((p, chunk, N)), np.empty((p, chunk, N))]
-        self.turn = 0
-        self.n = [0, 0]
+        self.requested = 0
         self.pool = None
         self.pending = None
         if threaded:
             from concurrent.futures import ThreadPoolExecutor
+            self.stage = [np.empty((p, chunk, N)), np.empty((p, chunk, N))]
+            self.sizes = [0, 0]
+            self.turn = 0
+            self.current = self.stage[0]
             self.pool = ThreadPoolExecutor(max_workers=1)
 
-    def _draw(self, n: int, slot: int) -> None:
-        raw = self.raw[:, :n]
+    def _draw(self, n: int) -> None:
         for j, g in enumerate(self.rngs):
             g.standard_normal(out=self.raw[j, :n])
-        np.multiply(raw.transpose(2, 1, 0), self.std, out=self.stage[slot][:, :n])
-        self.n[slot] = n
+
+    def _scale(self, t0: int, dst: FloatArray) -> None:
+        """Samples t0.. of the drawn chunk, times the std, into dst (p, n, N): a few samples at
+        a time, so that the scenarios' rows of those samples stay in cache for all p."""
+        src = self.raw.transpose(2, 1, 0)
+        n = dst.shape[1]
+        for a in range(0, n, _NOISE_ROWS):
+            b = min(n, a + _NOISE_ROWS)
+            np.multiply(src[:, t0 + a:t0 + b], self.std, out=dst[:, a:b])
+
+    def _draw_staged(self, n: int, slot: int) -> None:
+        self._draw(n)
+        self._scale(0, self.stage[slot][:, :n])
+        self.sizes[slot] = n
 
     def request(self, n: int) -> None:
-        """Start drawing the next ``n`` samples of every scenario."""
-        slot = self.turn
+        """Ask for the next ``n`` samples of every scenario (drawing starts now in the thread)."""
         if self.pool is None:
-            self._draw(n, slot)
+            self.requested = n
         else:
-            self.pending = self.pool.submit(self._draw, n, slot)
+            self.pending = self.pool.submit(self._draw_staged, n, self.turn)
 
-    def take(self) -> FloatArray:
-        """The requested chunk, scaled by the std: (p, n, N), valid until the next take."""
-        if self.pending is not None:
-            self.pending.result()
-            self.pending = None
+    def take(self) -> int:
+        """Make the requested chunk the current one; its number of samples."""
+        if self.pool is None:
+            self._draw(self.requested)
+            return self.requested
+        assert self.pending is not None
+        self.pending.result()
+        self.pending = None
         slot = self.turn
         self.turn ^= 1
-        return self.stage[slot][:, :self.n[slot]]
+        self.current = self.stage[slot]
+        return self.sizes[slot]
+
+    def fill(self, t0: int, out: FloatArray) -> None:
+        """Samples t0.. of the current chunk, scaled by the std, into out (p, n, N)."""
+        if self.pool is None:
+            self._scale(t0, out)
+        else:
+            out[...] = self.current[:, t0:t0 + out.shape[1]]
 
     def close(self) -> None:
         if self.pool is not None:
@@ -722,31 +1008,29 @@ class _Noise:
             self.pool.shutdown(wait=True)
 
 
-def step_loop(W_state: FloatArray, W_out: FloatArray, views: list[tuple[FloatArray, ...]],
-              uniform: NDArray[np.bool_],
+def step_loop(W: FloatArray, views: list[tuple[FloatArray, ...]], uniform: NDArray[np.bool_],
               calls: tuple[list[tuple[int, int, int]], list[tuple[int, int, int]]],
               i0: int, i1: int,
               enabled: bool, pm: FloatArray, lo: FloatArray, hi: FloatArray, bnd: FloatArray
               ) -> None:
-    """Record rows i0..i1-1 from their predecessors: the fused matmul for the state and one for
-    the reported [y, e_y, u_mean], then u_add clamped to +/- limit and slewed by at most
+    """Record rows i0..i1-1 from their predecessors: the fused matmul for the reported
+    [y, e_y, u_mean] and the state, then u_add clamped to +/- limit and slewed by at most
     max_step from the previous interval's (``limit_step``, as one clip to the intersection of
-    the two intervals). ``calls`` are the (map, j0, j1) matmuls of a step whose blocks share one
-    map, and of one whose blocks do not. Allocates nothing."""
+    the two intervals). ``views[i]`` is (record i, its reported rows and state, u_add as
+    (1, m, N), u_add); ``calls`` are the (map, j0, j1) matmuls of a step whose blocks share
+    one map, and of one whose blocks do not. Allocates nothing."""
     mm, add, clip = np.matmul, np.add, _clip
     b0, b1 = bnd[0], bnd[1]
     one_call = len(calls[0]) == 1
     uniform = uniform.tolist()
     for i in range(i0, i1):
-        prev, _, a3, _, _ = views[i - 1]
-        _, cur_s, _, raw, cur_o = views[i]
+        prev, _, a3, _ = views[i - 1]
+        _, cur, _, raw = views[i]
         if uniform[i - 1] and one_call:
-            mm(W_state[i, 0], prev, out=cur_s)
-            mm(W_out[i, 0], prev, out=cur_o)
+            mm(W[i, 0], prev, out=cur)
         else:
             for b, j0, j1 in calls[0] if uniform[i - 1] else calls[1]:
-                mm(W_state[i, b], prev[:, j0:j1], out=cur_s[:, j0:j1])
-                mm(W_out[i, b], prev[:, j0:j1], out=cur_o[:, j0:j1])
+                mm(W[i, b], prev[:, j0:j1], out=cur[:, j0:j1])
         if enabled:
             # [a - max_step, a + max_step] within [lo, hi]: as |a| <= limit, the same as
             # [max(a - max_step, lo), min(a + max_step, hi)]; then raw clipped into it.
@@ -782,11 +1066,12 @@ def _record_buffer(rows: int, steps: int, N: int) -> FloatArray:
     return np.zeros((rows, R))[:, :steps * N].reshape(rows, steps, N)
 
 
-def _init_record(rec: FloatArray, x0: FloatArray, C: FloatArray, pinvC: FloatArray,
-                 GK: FloatArray, enabled: bool, lo: FloatArray, hi: FloatArray, ms: FloatArray,
-                 n: int, ia: slice, rs: dict[str, slice], noisy: bool, D: int) -> None:
+def _init_record(rec: FloatArray, rep: FloatArray, x0: FloatArray, C: FloatArray,
+                 pinvC: FloatArray, GK: FloatArray, enabled: bool, lo: FloatArray,
+                 hi: FloatArray, ms: FloatArray, n: int, ia: slice, rs: dict[str, slice],
+                 noisy: bool) -> None:
     """Record of sample 0 into row 1: the vehicle's x0 and ``FtcCore.reset`` on y0; the
-    reported y0 and e_y0 into rows D.. (u_mean is the caller's)."""
+    reported y0 and e_y0 into ``rep`` (u_mean is the caller's)."""
     y0 = _rowdot(x0, C)
     if noisy:
         y0 = y0 + rec[rs["v"], 0].T
@@ -795,8 +1080,8 @@ def _init_record(rec: FloatArray, x0: FloatArray, C: FloatArray, pinvC: FloatArr
     xh = _rowdot(y0, pinvC)
     ey = y0 - _rowdot(xh, C)
     p = C.shape[0]
-    rec[D:D + p, 1] = y0.T
-    rec[D + p:D + 2 * p, 1] = ey.T
+    rep[:p, 1] = y0.T
+    rep[p:2 * p, 1] = ey.T
     rec[:n, 1] = x0.T
     rec[n:2 * n, 1] = xh.T
     rec[2 * n:3 * n, 1] = 0.0

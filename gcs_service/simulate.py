@@ -22,10 +22,14 @@ Invariants
   engines); the recorded ones do not depend on the selection. ``t_s`` and ``r`` are always
   set. ``f`` and ``f3`` of the fast engine may be read-only broadcast views (scenarios that
   share one fault list share its trace).
-* ``threads`` (fast engine; default 1) splits the scenario axis into contiguous parts run in
-  parallel threads; the results are identical to one thread's (each scenario's arithmetic is
-  the same).
-* No I/O: results come back as arrays.
+* ``workers`` (fast engine) splits the scenario axis into contiguous parts run in parallel
+  processes: this one and workers forked for the others (Linux), writing into result arrays
+  in anonymous shared memory, which come back as ordinary writable arrays. The results are
+  identical to one process's (each scenario's arithmetic is the same); by default as many
+  processes as usable cores for a large batch, one for a small one, inside a worker process,
+  or without ``os.fork``.
+* No I/O (the fast engine's workers only report through a pipe each): results come back as
+  arrays.
 """
 
 from __future__ import annotations
@@ -43,7 +47,7 @@ from ftc_common.model import reference
 from sim_vehicle.dynamics import VehicleDynamics
 from sim_vehicle.safety import limit_step
 
-from .batch import simulate_fast
+from .batch import shared_array, simulate_fast, workers_for
 from .detector import ResidualDetector
 from .ftc import FtcCore
 
@@ -97,7 +101,7 @@ def simulate(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequence[Sce
              ftc: FtcSettings, *, gamma: float | FloatArray | None = None, enabled: bool = True,
              detector: DetectorSettings | None = None, disturbance_phase: FloatArray | None = None,
              engine: str = "fast", record: Collection[str] | None = None,
-             threads: int | None = None) -> SimResult:
+             workers: int | None = None) -> SimResult:
     """Run N scenarios of equal duration through the closed loop, in lockstep.
 
     Parameters
@@ -109,10 +113,14 @@ def simulate(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequence[Sce
     engine : "fast" (fused per-step map, the default) or "reference" (the live step functions).
     record : the traces to keep, among :data:`FIELDS`; None (default) keeps all of them. The
         others are None in the result (e.g. :data:`METRIC_FIELDS` for campaign metrics).
-    threads : threads of the fast engine, each on a contiguous part of the scenario axis; the
-        results do not depend on it. None (default) is 1: the step loop is bound by the
-        interpreter (many small numpy calls under the GIL), and two threads measured slower
-        than one on 1000 scenarios (bench/bench_batch.py). The reference engine ignores it.
+    workers : processes of the fast engine, each on a contiguous part of the scenario axis:
+        this one, and a worker forked for each other part, all writing into result arrays in
+        anonymous shared memory. The results do not depend on it. None (default) chooses
+        (:func:`gcs_service.batch.workers_for`): the usable cores, but one process for a small
+        batch (below 2.5e5 scenario-samples N * T, or fewer than 128 scenarios), inside a
+        worker process already (the engine's or a ``multiprocessing`` child's), and without
+        ``os.fork`` (not Linux), where any value means one process. Below 1 is a ValueError.
+        The reference engine ignores it.
     """
     if engine not in ("fast", "reference"):
         raise ValueError(f"unknown engine {engine!r} (expected 'fast' or 'reference')")
@@ -129,17 +137,22 @@ def simulate(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequence[Sce
     T = int(round(durations.pop() / dt)) + 1
     m, p = plant.m, plant.p
     t = np.arange(T) * dt
-    r = np.stack([reference(plant, s.u_ref) for s in scenarios])
+    refs: dict[bytes, FloatArray] = {}                 # reference() once per distinct u_ref
+    rows = []
+    for s in scenarios:
+        key = np.asarray(s.u_ref, float).tobytes()
+        if key not in refs:
+            refs[key] = reference(plant, s.u_ref)
+        rows.append(refs[key])
+    r = np.stack(rows)
     dist_terms = scenarios[0].disturbance
     if any(s.disturbance != dist_terms for s in scenarios):
         raise ValueError("batch scenarios must share one disturbance model "
                          "(vary it with disturbance_phase)")
     gamma_ = ftc.gamma if gamma is None else gamma
     if engine == "fast":
-        if threads is None:
-            threads = 1
         return _simulate_fast(plant, gains, rates, scenarios, ftc, gamma_, enabled, detector,
-                              disturbance_phase, T, t, r, keep, threads)
+                              disturbance_phase, T, t, r, keep, workers_for(N, T, workers))
     x0 = np.stack([s.x0 for s in scenarios])
     veh = VehicleDynamics(plant, gains.Kx, gains.Kr, r, rates, gains.autopilot, x0)
     core = FtcCore(plant, gains, gamma_, dt, ftc.u_add_limit,
@@ -213,24 +226,26 @@ def simulate(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequence[Sce
 def _simulate_fast(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequence[Scenario],
                    ftc: FtcSettings, gamma: float | FloatArray, enabled: bool,
                    detector: DetectorSettings | None, disturbance_phase: FloatArray | None,
-                   T: int, t: FloatArray, r: FloatArray, keep: frozenset[str], threads: int
+                   T: int, t: FloatArray, r: FloatArray, keep: frozenset[str], workers: int
                    ) -> SimResult:
     N = len(scenarios)
     m, p = plant.m, plant.p
-    shapes = {"y": (T, N, p), "u_add": (T, N, m), "u_mean": (T, N, m), "e_y": (T, N, p)}
-    out = {name: np.empty(shape) for name, shape in shapes.items() if name in keep}
-    for name, dtype in (("statistic", float), ("alarm", bool)):
-        if name in keep:
-            out[name] = (np.zeros if detector is None else np.empty)((T, N), dtype)
+    # The traces live in anonymous shared memory (zero-filled), which the worker processes
+    # write into; without a detector, statistic and alarm stay zero.
+    shapes = {"y": ((T, N, p), float), "u_add": ((T, N, m), float),
+              "u_mean": ((T, N, m), float), "e_y": ((T, N, p), float),
+              "statistic": ((T, N), float), "alarm": ((T, N), bool)}
+    out = {name: shared_array(shape, dtype) for name, (shape, dtype) in shapes.items()
+           if name in keep}
+    schedule = FaultSchedule([s.faults for s in scenarios], m)
     simulate_fast(plant, gains, rates, scenarios, gamma, ftc.u_add_limit,
                   ftc.u_add_rate_limit_per_s, enabled, detector, disturbance_phase, T, r, CHUNK,
                   {k: v for k, v in out.items() if k not in ("statistic", "alarm")
-                   or detector is not None}, threads=threads)
+                   or detector is not None}, workers=workers, schedule=schedule)
     f_s = f3_s = None
     if "f" in keep or "f3" in keep:
         # One trace per distinct fault list, spread to its scenarios without copies when
         # they all share it.
-        schedule = FaultSchedule([s.faults for s in scenarios], m)
         fg, f3g = schedule.evaluate_groups(t)
         if schedule.n_groups == 1:
             f_s, f3_s = np.broadcast_to(fg, (T, N, m)), np.broadcast_to(f3g, (T, N))

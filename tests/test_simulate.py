@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import io
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -258,13 +259,14 @@ def test_fast_step_loop_allocates_nothing(cfg: VehicleConfig, gain_sets: dict[st
     from gcs_service import batch
     N, D, S, m, O, steps = 20000, 21, 14, 2, 8, 16
     rng = np.random.default_rng(0)
-    rec = rng.standard_normal((D + O, steps + 1, N))
+    mem = rng.standard_normal((O + D, steps + 1, N))
+    rep, rec = mem[:O], mem[O:]                      # reported rows, then the record
     ia = slice(S - m, S)
     rec[ia, 0] = np.clip(rec[ia, 0], -1.0, 1.0)      # the applied u_add is within the limit
-    views = [(rec[:D, i], rec[:S, i], rec[ia, i][None], rec[ia, i], rec[D:, i])
+    views = [(rec[:D, i], mem[:O + S, i], rec[ia, i][None], rec[ia, i])
              for i in range(steps + 1)]
-    W = rng.standard_normal((steps + 1, 2, S, D)) * 0.1
     Wo = rng.standard_normal((steps + 1, 2, O, D))
+    W = np.concatenate([Wo, rng.standard_normal((steps + 1, 2, S, D)) * 0.1], axis=2)
     uniform = np.ones(steps, dtype=bool)
     uniform[5] = False
     calls = ([(0, 0, N)], [(0, 0, N // 2), (1, N // 2, N)])
@@ -272,12 +274,12 @@ def test_fast_step_loop_allocates_nothing(cfg: VehicleConfig, gain_sets: dict[st
     pm = np.stack([-ms, ms])
     lo, hi = np.full((m, 1), -1.0), np.full((m, 1), 1.0)
     bnd = np.empty((2, m, N))
-    batch.step_loop(W, Wo, views, uniform, calls, 1, 2, True, pm, lo, hi, bnd)   # warm up
+    batch.step_loop(W, views, uniform, calls, 1, 2, True, pm, lo, hi, bnd)   # warm up
     tracemalloc.start()
     try:
         before, _ = tracemalloc.get_traced_memory()
         tracemalloc.reset_peak()
-        batch.step_loop(W, Wo, views, uniform, calls, 1, steps + 1, True, pm, lo, hi, bnd)
+        batch.step_loop(W, views, uniform, calls, 1, steps + 1, True, pm, lo, hi, bnd)
         _, peak = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()
@@ -285,7 +287,7 @@ def test_fast_step_loop_allocates_nothing(cfg: VehicleConfig, gain_sets: dict[st
     # And the loop did the work: u_add within the limits and slewed by at most max_step.
     a = rec[ia]
     assert np.all(np.abs(a) <= 1.0) and np.all(np.abs(np.diff(a, axis=1)) <= 0.1 + 1e-15)
-    np.testing.assert_allclose(rec[D:, 3], Wo[3, 0] @ rec[:D, 2], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(rep[:, 3], Wo[3, 0] @ rec[:D, 2], rtol=1e-12, atol=1e-12)
 
 
 def test_unknown_engine_is_refused(cfg: VehicleConfig, gain_sets: dict[str, GainSet]) -> None:
@@ -294,7 +296,7 @@ def test_unknown_engine_is_refused(cfg: VehicleConfig, gain_sets: dict[str, Gain
                  engine="turbo")
 
 
-# -- threads and record= ----------------------------------------------------------------------
+# -- worker processes and record= ---------------------------------------------------------------
 
 ALL_FIELDS = ("y", "u_add", "u_mean", "e_y", "statistic", "alarm", "f", "f3")
 
@@ -306,29 +308,30 @@ def many_scenarios(cfg: VehicleConfig, k: int, duration_s: float) -> list[Scenar
 
 
 @pytest.mark.parametrize("which", ["synth", "paper"])
-def test_threads_give_identical_results(cfg: VehicleConfig, gain_sets: dict[str, GainSet],
+def test_workers_give_identical_results(cfg: VehicleConfig, gain_sets: dict[str, GainSet],
                                         which: str) -> None:
     from gcs_service import batch
     gains = gain_sets[which]
     det = detector_for(cfg, gains)
     scen = many_scenarios(cfg, 40, 3.0)                 # 240 scenarios, blocks 160 / 40 / 40
-    # Not adjacent in the caller's order: the split is in sorted order.
+    # Not adjacent in the caller's order: the split is in sorted order (and the columns of a
+    # part are scattered over the caller's).
     scen = scen[1::2] + scen[::2]
     phases = np.random.default_rng(3).uniform(0, 2 * np.pi,
                                               size=(len(scen), len(cfg.scenario.disturbance)))
     perm, bounds = batch._order(scen)
     assert len(bounds) == 3 and batch._split_points(bounds, len(scen), 2)
     kw = dict(detector=det, disturbance_phase=phases)
-    one = simulate(cfg.plant, gains, cfg.rates, scen, cfg.ftc, threads=1, **kw)
-    for threads in (2, 3):
-        par = simulate(cfg.plant, gains, cfg.rates, scen, cfg.ftc, threads=threads, **kw)
+    one = simulate(cfg.plant, gains, cfg.rates, scen, cfg.ftc, workers=1, **kw)
+    for workers in (2, 3):
+        par = simulate(cfg.plant, gains, cfg.rates, scen, cfg.ftc, workers=workers, **kw)
         for name in ALL_FIELDS:
             np.testing.assert_array_equal(getattr(par, name), getattr(one, name),
-                                          err_msg=f"{name}, threads={threads}")
+                                          err_msg=f"{name}, workers={workers}")
     assert one.alarm.any()
     # And the split batch still agrees with one scenario run alone.
     for i in (0, 3, len(scen) - 1):
-        alone = simulate(cfg.plant, gains, cfg.rates, scen[i:i + 1], cfg.ftc, threads=1,
+        alone = simulate(cfg.plant, gains, cfg.rates, scen[i:i + 1], cfg.ftc, workers=1,
                          detector=det, disturbance_phase=phases[i:i + 1])
         for name in FIELDS:
             np.testing.assert_allclose(getattr(alone, name)[:, 0], getattr(one, name)[:, i],
@@ -347,17 +350,42 @@ def test_split_points_keep_tiles(cfg: VehicleConfig) -> None:
     assert batch._split_points([(0, 30), (30, 4 * t), (4 * t, 5 * t)], 5 * t, 2) == [4 * t]
 
 
-def test_threads_report_the_same_link_error(cfg: VehicleConfig,
-                                            gain_sets: dict[str, GainSet]) -> None:
+def blow_up(s: Scenario, t0_s: float) -> Scenario:
+    """The scenario with an actuator bias from t0 that drives y beyond the core's range."""
+    return dataclasses.replace(s, faults=(*s.faults, fault("bias", 0, offset=1e12, t0_s=t0_s)))
+
+
+@pytest.mark.parametrize("where", ["child", "parent", "child first", "parent first"])
+def test_workers_report_the_earliest_link_error(cfg: VehicleConfig,
+                                                gain_sets: dict[str, GainSet],
+                                                where: str) -> None:
+    """The error of the earliest block, whichever process's part raised it: the same
+    exception as one process raises."""
     from ftc_common.errors import LinkError
-    scen = many_scenarios(cfg, 30, 1.0)
-    scen[-1] = dataclasses.replace(scen[-1], x0=np.full(4, 1e12))      # rejected first sample
+    from gcs_service import batch
+    base = dataclasses.replace(cfg.scenario, duration_s=2.0, faults=())
+    scen = [dataclasses.replace(base, seed=i) for i in range(4 * batch.TILE)]
+    assert batch._split_points(batch._order(scen)[1], len(scen), 2) == [2 * batch.TILE]
+    parent, child = 5, 3 * batch.TILE + 7                   # one scenario in each part
+    if where == "child":
+        scen[child] = dataclasses.replace(scen[child], x0=np.full(4, 1e12))  # first sample
+    elif where == "parent":
+        scen[parent] = dataclasses.replace(scen[parent], x0=np.full(4, 1e12))
+    elif where == "child first":
+        scen[child], scen[parent] = blow_up(scen[child], 0.4), blow_up(scen[parent], 1.2)
+    else:
+        scen[child], scen[parent] = blow_up(scen[child], 1.2), blow_up(scen[parent], 0.4)
     msgs = []
-    for threads in (1, 2):
+    for workers in (1, 2):
         with pytest.raises(LinkError) as err:
-            simulate(cfg.plant, gain_sets["synth"], cfg.rates, scen, cfg.ftc, threads=threads)
+            simulate(cfg.plant, gain_sets["synth"], cfg.rates, scen, cfg.ftc, workers=workers)
         msgs.append(str(err.value))
     assert msgs[0] == msgs[1]
+    if where.endswith("first"):
+        # The block of t = 0.4 s (not the one of 1.2 s).
+        k = int(round(0.4 / cfg.rates.dt_s))
+        c0, c1 = [int(x) for x in re.findall(r"samples (\d+) and (\d+)", msgs[0])[0]]
+        assert c0 <= k + 2 * batch.SUB and c1 < int(round(1.2 / cfg.rates.dt_s)), msgs[0]
 
 
 @pytest.mark.parametrize("engine", ["fast", "reference"])
