@@ -4,10 +4,12 @@ Scenario: the paper scenario of config/vtol.toml (f1, f2 on the actuators, the p
 f3), gains config/gains/synth.toml, Gamma = 10, the calibrated detector, sensor noise on, one
 seed per scenario. Throughput is scenario-samples per second: N * samples / wall time.
 
-The fast engine is timed twice: recording every trace of SimResult (the default) and recording
-only what the campaign metrics use (``record=METRIC_FIELDS``: y, u_add, statistic, alarm).
-Both keep at least the outputs y that python-control returns; the table says what each row
-records.
+The fast engine is timed recording every trace of SimResult (the default) and recording only
+what the campaign metrics use (``record=METRIC_FIELDS``: y, u_add, statistic, alarm), each in
+one process (``workers=1``) and with the workers of ``--workers`` (default: simulate()'s
+automatic choice, the usable cores for a batch this size), the two alternating run by run so
+that their ratio is measured on the same machine state. All keep at least the outputs y that
+python-control returns; the table says what each row records and how many processes ran it.
 
 The python-control alternative is the same linear closed loop (plant under the autopilot,
 observer, Delta-e filter, u_add; no limits, no detector) as a discrete state-space system per
@@ -17,6 +19,7 @@ reference of each scenario. Its matrices are the fast engine's fused map, so on 
 where the limits do not bind its outputs agree with ours to rounding.
 
     python bench/bench_batch.py --scenarios 1000 --duration 60 --runs 5 --json out.json
+    python bench/bench_batch.py --workers 2
     python bench/bench_batch.py --quick
 """
 
@@ -149,8 +152,9 @@ def main() -> int:
     ap.add_argument("--duration", type=float, default=60.0, help="seconds per scenario")
     ap.add_argument("--runs", type=int, default=5,
                     help="runs of the fast engine per recorded set (median)")
-    ap.add_argument("--threads", type=int, default=None,
-                    help="threads of the fast engine (default: simulate()'s)")
+    ap.add_argument("--workers", type=int, default=None,
+                    help="processes of the fast engine (default: simulate()'s automatic "
+                         "choice); it is also timed with one")
     ap.add_argument("--reference-runs", type=int, default=1)
     ap.add_argument("--control-scenarios", type=int, default=50,
                     help="scenarios timed with python-control (extrapolated per scenario)")
@@ -170,27 +174,33 @@ def main() -> int:
     N = len(scen)
     T = int(round(args.duration / cfg.rates.dt_s)) + 1
     samples = N * T
+    workers = batch.workers_for(N, T, args.workers)
     print(f"scenario: paper (f1, f2, f3), gains synth, Gamma {GAMMA:g}, detector threshold "
           f"{det.threshold:.3g}, noise std {NOISE_STD}; N = {N}, T = {T} samples "
           f"({args.duration:g} s at {cfg.rates.telemetry_rate_hz:g} Hz)")
+    print(f"fast engine: {workers} worker process(es) "
+          f"({'--workers' if args.workers is not None else 'automatic'}; "
+          f"{batch.usable_cores()} usable cores), and 1 for comparison")
 
-    def timed(engine: str, record=None) -> tuple[float, object]:  # type: ignore[no-untyped-def]
-        kw = {} if engine == "reference" else {"threads": args.threads}
+    def timed(engine: str, record=None,  # type: ignore[no-untyped-def]
+              n_workers=None) -> tuple[float, object]:
+        kw = {} if engine == "reference" else {"workers": n_workers}
         t0 = time.perf_counter()
         res = simulate(cfg.plant, gains, cfg.rates, scen, cfg.ftc, gamma=GAMMA, detector=det,
                        engine=engine, record=record, **kw)
         return time.perf_counter() - t0, res
 
-    walls: dict[str, list[float]] = {"fast": [], "fast_metrics": [], "reference": [],
-                                     "control": []}
+    walls: dict[str, list[float]] = {"fast_1": [], "fast": [], "fast_metrics_1": [],
+                                     "fast_metrics": [], "reference": [], "control": []}
     res = None
     for key, record in (("fast", None), ("fast_metrics", METRIC_FIELDS)):
         for _ in range(args.runs):
-            res = None
-            w, res = timed("fast", record)
-            walls[key].append(w)
-            print(f"  fast engine, record {'all' if record is None else '+'.join(record)}: "
-                  f"{w:.3f} s", flush=True)
+            for k_, n_workers in ((key + "_1", 1), (key, workers)):
+                res = None
+                w, res = timed("fast", record, n_workers)
+                walls[k_].append(w)
+                print(f"  fast engine, record {'all' if record is None else '+'.join(record)}, "
+                      f"{n_workers} process(es): {w:.3f} s", flush=True)
     for _ in range(args.reference_runs):
         res = None
         w, res = timed("reference")
@@ -229,27 +239,38 @@ def main() -> int:
     med = {k_: statistics.median(v) for k_, v in walls.items() if v}
     rate = {k_: samples / v for k_, v in med.items()}
     print()
-    labels = {"fast": "simulate(engine='fast')", "fast_metrics": "simulate(engine='fast')",
+    fast = "simulate(engine='fast')"
+    labels = {"fast_1": fast, "fast": fast, "fast_metrics_1": fast, "fast_metrics": fast,
               "reference": "simulate(engine='reference')",
               "control": "python-control forced_response"}
-    records = {"fast": "all: " + ", ".join(FIELDS), "fast_metrics": ", ".join(METRIC_FIELDS),
-               "reference": "all: " + ", ".join(FIELDS),
-               "control": "outputs y, e_y (states returned, not kept)"}
-    print(f"{'engine':<32}{'scenario-samples/s':>19}{'vs python-control':>19}  records")
-    for k_ in ("fast", "fast_metrics", "reference", "control"):
+    procs = {"fast_1": 1, "fast": workers, "fast_metrics_1": 1, "fast_metrics": workers,
+             "reference": 1, "control": 1}
+    every, metric = "all: " + ", ".join(FIELDS), ", ".join(METRIC_FIELDS)
+    records = {"fast_1": every, "fast": every, "fast_metrics_1": metric, "fast_metrics": metric,
+               "reference": every, "control": "outputs y, e_y (states returned, not kept)"}
+    print(f"{'engine':<32}{'processes':>10}{'scenario-samples/s':>20}{'vs python-control':>19}"
+          "  records")
+    for k_ in ("fast_1", "fast", "fast_metrics_1", "fast_metrics", "reference", "control"):
         if k_ in rate:
-            print(f"{labels[k_]:<32}{rate[k_]:>19.3e}{rate[k_] / rate['control']:>18.1f}x  "
-                  f"{records[k_]}")
-    print(f"(median of {args.runs} + {args.runs} / {args.reference_runs} / {args.control_runs} "
-          f"runs; python-control timed on {k} scenarios and extrapolated to {N}; python-control "
-          "runs no limits and no detector)")
+            print(f"{labels[k_]:<32}{procs[k_]:>10}{rate[k_]:>20.3e}"
+                  f"{rate[k_] / rate['control']:>18.1f}x  {records[k_]}")
+    speedup = {k_: rate[k_] / rate[k_ + "_1"] for k_ in ("fast", "fast_metrics")
+               if k_ in rate and k_ + "_1" in rate}
+    if speedup:
+        print(f"{workers} processes vs 1: " + ", ".join(
+            f"{v:.2f}x ({'all traces' if k_ == 'fast' else 'metric traces'})"
+            for k_, v in speedup.items()))
+    print(f"(medians: {args.runs} runs per fast row, {args.reference_runs} reference, "
+          f"{args.control_runs} python-control; python-control timed on {k} scenarios and "
+          f"extrapolated to {N}; python-control runs no limits and no detector)")
 
     if args.json is not None:
         args.json.write_text(json.dumps({
             "machine": machine, "scenarios": N, "samples_per_scenario": T,
             "duration_s": args.duration, "gamma": GAMMA, "noise_std": NOISE_STD,
             "walls_s": walls, "median_wall_s": med, "scenario_samples_per_s": rate,
-            "records": records, "threads": args.threads,
+            "records": records, "workers": workers, "workers_arg": args.workers,
+            "processes": procs, "speedup_vs_one_process": speedup,
             "ratio_vs_control": {k_: rate[k_] / rate["control"] for k_ in rate},
             "control_scenarios_timed": k, "checks": checks,
         }, indent=2))
