@@ -342,7 +342,7 @@ def simulate_fast(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequenc
             _simulate_part(plant, gains, rates, [scenarios[i] for i in idx], gamma, u_add_limit,
                            rate_limit, enabled, detector,
                            None if phases is None else phases[idx], T, r[idx], chunk, dst, mine,
-                           maps, cols, noise_thread=False)
+                           maps, cols, noise_thread=False, stagger=j / (len(edges) - 1))
         except BaseException as exc:
             mine.at(getattr(exc, "_ftc_block", 0))
             raise
@@ -746,11 +746,12 @@ def _simulate_part(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequen
                    enabled: bool, detector: DetectorSettings | None,
                    disturbance_phase: FloatArray | None, T: int, r: FloatArray, chunk: int,
                    out: dict[str, FloatArray], abort: "_Abort", maps: "_Maps",
-                   cols: NDArray[np.intp] | None, noise_thread: bool = True) -> None:
+                   cols: NDArray[np.intp] | None, noise_thread: bool = True,
+                   stagger: float = 0.0) -> None:
     """:func:`simulate_fast` on one set of scenarios, into ``out`` (views allowed), or into
     the columns ``cols`` of ``out``, with the record layout and fused maps of the whole
     batch (``maps``). ``noise_thread``: noise may be drawn in a thread (a large part alone in
-    its process)."""
+    its process); ``stagger`` in [0, 1): where in the list of traces a block's copies start."""
     N = len(scenarios)
     dt = rates.dt_s
     m, p = plant.m, plant.p
@@ -820,6 +821,14 @@ def _simulate_part(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequen
     if noise is not None:
         noise.request(min(T, chunk))
 
+    # The stored traces, in an order that starts ``stagger`` of the way along: parts in
+    # different processes then fault in fresh pages of different arrays at a time (faults on
+    # one shared-memory array contend in the kernel).
+    put_order = [nm for nm in ("y", "e_y", "u_mean", "u_add", "statistic", "alarm")
+                 if nm in out and (det is not None or nm not in ("statistic", "alarm"))]
+    k = int(stagger * len(put_order))
+    put_order = put_order[k:] + put_order[:k]
+
     def emit(c0: int, c1: int) -> None:
         """Reported outputs and detector of samples c0..c1-1 (record rows 1..nc)."""
         nc = c1 - c0
@@ -833,16 +842,13 @@ def _simulate_part(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequen
                             f"above {_CORE_Y_ABS_MAX:g} (between samples {c0} and {c1 - 1})")
             err._ftc_block = c0  # type: ignore[attr-defined]
             raise err
-        for name, src in (("y", yv), ("e_y", rep_rows[p:2 * p]), ("u_mean", uv),
-                          ("u_add", rec[ia, 1:nc + 1])):
-            if name in out:
-                _put(out[name], c0, c1, src, identity, perm)
         if det is not None:
             det.run(rep_rows[p:2 * p].reshape(p, nc * N), nc, c0, stat_buf[:nc],
                     alarm_buf[:nc])
-            for name, src in (("statistic", stat_buf[:nc]), ("alarm", alarm_buf[:nc])):
-                if name in out:
-                    _put(out[name], c0, c1, src, identity, perm)
+        srcs = {"y": yv, "e_y": rep_rows[p:2 * p], "u_mean": uv, "u_add": rec[ia, 1:nc + 1],
+                "statistic": stat_buf[:nc], "alarm": alarm_buf[:nc]}
+        for name in put_order:
+            _put(out[name], c0, c1, srcs[name], identity, perm)
 
     try:
         for c0 in range(0, T, C):
@@ -922,8 +928,8 @@ SUB = 64
 #: Scenario-samples per chunk above which noise is drawn in a worker thread.
 _THREAD_MIN = 32768
 
-#: Samples of noise transposed at once into the (p, samples, N) layout.
-_NOISE_ROWS = 16
+#: Samples and scenarios of noise transposed at once into the (p, samples, N) layout.
+_NOISE_TILE = 64
 
 
 class _Noise:
@@ -957,13 +963,17 @@ class _Noise:
             g.standard_normal(out=self.raw[j, :n])
 
     def _scale(self, t0: int, dst: FloatArray) -> None:
-        """Samples t0.. of the drawn chunk, times the std, into dst (p, n, N): a few samples at
-        a time, so that the scenarios' rows of those samples stay in cache for all p."""
+        """Samples t0.. of the drawn chunk, times the std, into dst (p, n, N): in tiles of
+        samples by scenarios whose rows stay in cache for all p."""
         src = self.raw.transpose(2, 1, 0)
-        n = dst.shape[1]
-        for a in range(0, n, _NOISE_ROWS):
-            b = min(n, a + _NOISE_ROWS)
-            np.multiply(src[:, t0 + a:t0 + b], self.std, out=dst[:, a:b])
+        std = self.std
+        n, N = dst.shape[1], dst.shape[2]
+        for j0 in range(0, N, _NOISE_TILE):
+            j1 = min(N, j0 + _NOISE_TILE)
+            for a in range(0, n, _NOISE_TILE):
+                b = min(n, a + _NOISE_TILE)
+                np.multiply(src[:, t0 + a:t0 + b, j0:j1], std[:, :, j0:j1],
+                            out=dst[:, a:b, j0:j1])
 
     def _draw_staged(self, n: int, slot: int) -> None:
         self._draw(n)
