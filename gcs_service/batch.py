@@ -395,13 +395,15 @@ def workers_for(N: int, T: int, workers: int | None = None) -> int:
     return min(usable_cores(), N // TILE)
 
 
-def shared_array(shape: tuple[int, ...],
-                 dtype: type | np.dtype) -> NDArray:  # type: ignore[type-arg]
+def shared_array(shape: tuple[int, ...], dtype: type | np.dtype,  # type: ignore[type-arg]
+                 shared: bool = True) -> NDArray:  # type: ignore[type-arg]
     """A zero-filled writable array in anonymous shared memory: the worker processes forked
-    after it write into the parent's pages."""
+    after it write into the parent's pages. ``shared=False``: the same in private memory (for
+    one process; its pages fault in a little cheaper)."""
     dt = np.dtype(dtype)
     count = int(np.prod(shape, dtype=np.int64))
-    buf = mmap.mmap(-1, max(1, count * dt.itemsize))
+    flags = mmap.MAP_SHARED if shared else mmap.MAP_PRIVATE
+    buf = mmap.mmap(-1, max(1, count * dt.itemsize), flags=flags)
     return np.frombuffer(buf, dtype=dt, count=count).reshape(shape)
 
 

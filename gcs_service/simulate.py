@@ -24,7 +24,8 @@ Invariants
   share one fault list share its trace).
 * ``workers`` (fast engine) splits the scenario axis into contiguous parts run in parallel
   processes: this one and workers forked for the others (Linux), writing into result arrays
-  in anonymous shared memory, which come back as ordinary writable arrays. The results are
+  in anonymous shared memory (private memory for one process), which come back as ordinary
+  writable arrays. The results are
   identical to one process's (each scenario's arithmetic is the same); by default as many
   processes as usable cores for a large batch, one for a small one, inside a worker process,
   or without ``os.fork``.
@@ -230,13 +231,13 @@ def _simulate_fast(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequen
                    ) -> SimResult:
     N = len(scenarios)
     m, p = plant.m, plant.p
-    # The traces live in anonymous shared memory (zero-filled), which the worker processes
-    # write into; without a detector, statistic and alarm stay zero.
+    # The traces live in anonymous memory (zero-filled), shared when worker processes write
+    # into it; without a detector, statistic and alarm stay zero.
     shapes = {"y": ((T, N, p), float), "u_add": ((T, N, m), float),
               "u_mean": ((T, N, m), float), "e_y": ((T, N, p), float),
               "statistic": ((T, N), float), "alarm": ((T, N), bool)}
-    out = {name: shared_array(shape, dtype) for name, (shape, dtype) in shapes.items()
-           if name in keep}
+    out = {name: shared_array(shape, dtype, shared=workers > 1)
+           for name, (shape, dtype) in shapes.items() if name in keep}
     schedule = FaultSchedule([s.faults for s in scenarios], m)
     simulate_fast(plant, gains, rates, scenarios, gamma, ftc.u_add_limit,
                   ftc.u_add_rate_limit_per_s, enabled, detector, disturbance_phase, T, r, CHUNK,

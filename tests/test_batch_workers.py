@@ -161,16 +161,19 @@ def test_metric_traces_without_detector_stay_zero(cfg: VehicleConfig, gains: Gai
 
 def test_shared_array_is_zeroed_and_shared_with_a_fork() -> None:
     a = batch.shared_array((3, 4, 2), np.float64)
+    own = batch.shared_array((3, 4, 2), np.float64, shared=False)
     b = batch.shared_array((0, 5), bool)
-    assert a.shape == (3, 4, 2) and not a.any() and b.shape == (0, 5)
+    assert a.shape == (3, 4, 2) and not a.any() and not own.any() and b.shape == (0, 5)
     if not batch._FORK:
         return
     pid = os.fork()
     if pid == 0:
         a[1, 2, 1] = 7.5
+        own[1, 2, 1] = 7.5
         os._exit(0)
     os.waitpid(pid, 0)
     assert a[1, 2, 1] == 7.5 and a.sum() == 7.5
+    assert not own.any()                                  # private: the fork wrote its copy
 
 
 # -- the plumbing, with parts that are plain functions ------------------------------------------
