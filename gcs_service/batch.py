@@ -28,15 +28,16 @@ Invariants
   detector's quadratic form) are elementwise ufuncs in index order, and the record layout
   and the fused maps are those of the whole batch (:class:`_Maps`, all built before the
   first step).
-* ``workers`` > 1 splits the sorted scenario axis at multiples of ``TILE`` that leave every
-  call's tiles unchanged, into contiguous parts: the calling process runs the first, a worker
-  process forked for each of the others (``os.fork``: it inherits the arguments, nothing is
-  pickled but its outcome) the rest, each with its own buffers writing its columns of the
-  result arrays, which are then in anonymous shared memory (:func:`shared_array`). Results
-  are identical to one process's. Every worker is reaped before :func:`simulate_fast`
-  returns or raises (killed first if the caller is interrupted); one that dies without
-  reporting raises a RuntimeError naming it. Without ``os.fork`` (not Linux) one process
-  runs the whole batch; :func:`workers_for` is the automatic choice.
+* ``workers`` > 1 splits the sorted scenario axis into contiguous parts, at multiples of
+  ``TILE`` that leave every call's tiles unchanged. The calling process runs the first part
+  and a worker process forked for each other part runs that one (``os.fork``: the worker
+  inherits the arguments, only its outcome is pickled), each with its own buffers, writing
+  its columns of the result arrays, which are then in anonymous shared memory
+  (:func:`shared_array`); each part starts its copies at a different trace. Results are
+  identical to one process's. Every worker is reaped before :func:`simulate_fast` returns or
+  raises (killed first if the caller is interrupted); one that dies without reporting raises
+  a RuntimeError naming it. Without ``os.fork`` (not Linux) one process runs the whole
+  batch; :func:`workers_for` is the automatic choice.
 * Only the requested outputs are stored (``out`` holds them); the rest are computed per
   block and dropped.
 * The per-step loop (:func:`step_loop`) does the matmul and three elementwise ufunc calls,
