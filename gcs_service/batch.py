@@ -68,6 +68,7 @@ import pickle
 import signal
 import sys
 import traceback
+import weakref
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
@@ -316,6 +317,11 @@ def simulate_fast(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequenc
     workers = max(1, int(workers)) if _FORK else 1
     perm, bounds = _order(scenarios)
     cuts = _split_points(bounds, N, workers)
+    private = sorted(name for name, arr in out.items() if not in_shared_memory(arr)) if cuts else []
+    if private:
+        # A worker's writes to private memory would be lost without a trace.
+        raise ValueError(f"simulate_fast with workers > 1: result array(s) {', '.join(private)} "
+                         "not in shared memory (allocate them with shared_array)")
     maps = _Maps(plant, gains, rates, gamma, enabled,
                  _Flags.of(plant, gains, scenarios, disturbance_phase, r, schedule))
     # All maps before the first step, in this process: building one runs scipy's expm, after
@@ -405,7 +411,28 @@ def shared_array(shape: tuple[int, ...], dtype: type | np.dtype,  # type: ignore
     count = int(np.prod(shape, dtype=np.int64))
     flags = mmap.MAP_SHARED if shared else mmap.MAP_PRIVATE
     buf = mmap.mmap(-1, max(1, count * dt.itemsize), flags=flags)
+    if shared:
+        _SHARED.add(buf)
     return np.frombuffer(buf, dtype=dt, count=count).reshape(shape)
+
+
+#: The mappings made by :func:`shared_array` with ``shared=True`` (an mmap object does not say
+#: whether it is shared).
+_SHARED: "weakref.WeakSet[mmap.mmap]" = weakref.WeakSet()
+
+
+def in_shared_memory(arr: NDArray) -> bool:  # type: ignore[type-arg]
+    """Whether ``arr`` (or the array it views) is memory from ``shared_array(shared=True)``."""
+    b: object = arr
+    for _ in range(64):
+        if isinstance(b, memoryview):
+            b = b.obj
+        if isinstance(b, mmap.mmap):
+            return b in _SHARED
+        if not isinstance(b, np.ndarray):
+            return False
+        b = b.base
+    return False
 
 
 class _Worker:

@@ -336,3 +336,29 @@ def test_a_worker_leaves_interrupts_and_handlers_to_the_caller(monkeypatch: pyte
         assert handled == []
     finally:
         signal.signal(signal.SIGUSR1, previous)
+
+
+def test_in_shared_memory_follows_views() -> None:
+    shared = batch.shared_array((4, 6, 2), float)
+    private = batch.shared_array((4, 6, 2), float, shared=False)
+    assert batch.in_shared_memory(shared) and batch.in_shared_memory(shared[:, 2:4, 1])
+    assert not batch.in_shared_memory(private)
+    assert not batch.in_shared_memory(np.zeros((4, 6, 2)))
+
+
+@needs_fork
+def test_a_split_into_private_arrays_is_refused_before_anything_runs(
+        cfg: VehicleConfig, gains: GainSet, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Workers would write their columns into their own copies of private memory: the call
+    is refused instead of returning arrays with those columns left empty."""
+    forks = Forks(monkeypatch)
+    scen = noisy_batch(cfg, 2 * batch.TILE, 0.1)
+    T, N = 26, len(scen)
+    out = {"y": np.zeros((T, N, cfg.plant.p)),
+           "u_add": batch.shared_array((T, N, cfg.plant.m), float)}
+    r = np.zeros((N, cfg.plant.p))
+    with pytest.raises(ValueError, match="result array.s. y not in shared memory"):
+        batch.simulate_fast(cfg.plant, gains, cfg.rates, scen, 10.0, cfg.ftc.u_add_limit,
+                            cfg.ftc.u_add_rate_limit_per_s, True, None, None, T, r, 256, out,
+                            workers=2)
+    assert forks.workers == []
