@@ -199,14 +199,7 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
                     for name, value in inj.params:
                         await cli.set_param(name, float(value))
                     await cli.command_long(mavlink2.MAV_CMD_INJECT_FAILURE, *inj.command)
-                # This client only watches the run: on its link the vehicle sends one
-                # ACTUATOR_CONTROL_TARGET per simulated second (its time_usec is the progress)
-                # and no other telemetry, so that it does not compete for the CPU with the
-                # two processes it measures. The service's link keeps every sample.
-                await cli.set_message_interval(mavlink2.MAVLINK_MSG_ID_ATTITUDE, -1)
-                await cli.set_message_interval(mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, -1)
-                await cli.set_message_interval(mavlink2.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET,
-                                               PROGRESS_INTERVAL_US)
+                quiet = await _quiet_link(cli)
                 seen = [0.0]
 
                 def on_frame(frame: Any) -> None:
@@ -240,7 +233,31 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
     # u_add applied over (t_k, t_k+1] is reported with sample k+1.
     u_add = np.vstack([u_applied[1:], u_applied[-1:]]) if len(t) else u_applied
     return LiveResult(t_s=t, y=y, u_add=u_add, u_mean=u_mean, alarms=alarms,
-                      wall_s=time.monotonic() - t_start, samples=len(t))
+                      wall_s=time.monotonic() - t_start, samples=len(t),
+                      extra={"client_telemetry": "1 Hz" if quiet else "every sample"})
+
+
+async def _quiet_link(cli: MavClient) -> bool:
+    """Ask for one ACTUATOR_CONTROL_TARGET per simulated second (its time_usec is the
+    progress) and no other telemetry on the client's link: the client only watches the run
+    and must not compete for the CPU with the two processes it measures; the service's link
+    keeps every sample. False if the vehicle refuses (the run then goes on, the client taking
+    every sample)."""
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    try:
+        await cli.set_message_interval(mavlink2.MAVLINK_MSG_ID_ATTITUDE, -1)
+        await cli.set_message_interval(mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, -1)
+        await cli.set_message_interval(mavlink2.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET,
+                                       PROGRESS_INTERVAL_US)
+    except InjectionError:
+        for msg_id in (mavlink2.MAVLINK_MSG_ID_ATTITUDE, mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED):
+            try:
+                await cli.set_message_interval(msg_id, 0)   # undo what was accepted
+            except InjectionError:
+                pass
+        return False
+    return True
 
 
 class _AlarmSubscription:

@@ -52,6 +52,7 @@ def test_injected_fault_raises_and_clears_alarm_on_zenoh(cfg, tmp_path):
     spec = LiveSpec(config=CONFIG, gains=SYNTH, scenario=scen, out_dir=str(tmp_path), gamma=10.0)
     res = asyncio.run(run_live_async(spec))
     assert res.samples == int(10.0 * 250) + 1
+    assert res.extra["client_telemetry"] == "1 Hz"
     events = alarms_of(res)
     assert events, f"no fault alarm received on Zenoh: {res.alarms}"
     kind, t_raise = events[0]
@@ -67,6 +68,30 @@ def test_injected_fault_raises_and_clears_alarm_on_zenoh(cfg, tmp_path):
     # While compensating, u_add approaches -f on delta_l.
     sel = (res.t_s > 3.5) & (res.t_s < 4.0)
     assert np.abs(res.u_add[sel, 1] + 0.5).max() < 0.05
+
+
+def test_a_vehicle_refusing_message_intervals_still_runs(cfg, tmp_path, monkeypatch):
+    """The scripted client's 1 Hz telemetry is a saving, not a condition: refused, the run
+    goes on with the client taking every sample, and every sample is stepped."""
+    from gcs_service.mavclient import InjectionError, MavClient
+
+    real = MavClient.set_message_interval
+    asked: list[tuple[int, float]] = []
+
+    async def refuse_one(self, msg_id, interval_us):  # type: ignore[no-untyped-def]
+        asked.append((msg_id, interval_us))
+        if msg_id == 140 and interval_us != 0:
+            raise InjectionError("COMMAND_LONG 511 refused: MAV_RESULT_DENIED")
+        return await real(self, msg_id, interval_us)
+
+    monkeypatch.setattr(MavClient, "set_message_interval", refuse_one)
+    scen = dataclasses.replace(cfg.scenario, duration_s=2.0, faults=())
+    res = asyncio.run(run_live_async(LiveSpec(config=CONFIG, gains=SYNTH, scenario=scen,
+                                              out_dir=str(tmp_path), gamma=10.0)))
+    assert res.extra["client_telemetry"] == "every sample"
+    assert asked == [(30, -1), (32, -1), (140, 1_000_000), (30, 0), (32, 0)]
+    assert res.samples == 501
+    assert np.array_equal(np.round(res.t_s * 1e6).astype(int), np.arange(501) * 4000)
 
 
 def test_live_paper_scenario_matches_offline(cfg, tmp_path):
