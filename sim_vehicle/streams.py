@@ -17,6 +17,7 @@ Invariants
 
 from __future__ import annotations
 
+import math
 from collections.abc import Hashable, Sequence
 
 from pymavlink.dialects.v20 import common as mav  # type: ignore[import-untyped]
@@ -57,7 +58,7 @@ class StreamIntervals:
         ``interval_us`` -1 turns the message off on this link, 0 restores the default, a
         positive value sends it at most once per that many µs of simulated time.
         """
-        if not (msg_id == msg_id and interval_us == interval_us):          # NaN
+        if not (math.isfinite(msg_id) and math.isfinite(interval_us)):
             return mav.MAV_RESULT_DENIED, "message interval: non-finite parameter"
         if msg_id != int(msg_id) or int(msg_id) not in self.msg_ids:
             return mav.MAV_RESULT_DENIED, f"message interval: message {msg_id:g} not streamed"
@@ -85,7 +86,7 @@ class StreamIntervals:
     def get(self, link: Hashable, msg_id: float) -> int | None:
         """``interval_us`` of MESSAGE_INTERVAL for ``msg_id`` on ``link`` (-1 off), or None if
         the message is not streamed."""
-        if not msg_id == msg_id or msg_id != int(msg_id) or int(msg_id) not in self.msg_ids:
+        if not math.isfinite(msg_id) or msg_id != int(msg_id) or int(msg_id) not in self.msg_ids:
             return None
         iv = self._interval.get(link, {}).get(int(msg_id), DEFAULT)
         return DISABLED if iv == DISABLED else max(iv, self.dt_us)

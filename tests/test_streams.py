@@ -67,7 +67,10 @@ def test_a_restart_of_simulated_time_sends_at_once() -> None:
     (mav.MAVLINK_MSG_ID_HEARTBEAT, -1, "not streamed"),
     (30.5, -1, "not streamed"),
     (math.nan, -1, "non-finite"),
+    (math.inf, -1, "non-finite"),
+    (-math.inf, 0, "non-finite"),
     (ATT, math.nan, "non-finite"),
+    (ATT, math.inf, "non-finite"),
     (ATT, -2, "invalid"),
     (ATT, 2e9, "invalid"),
 ])
@@ -116,6 +119,11 @@ def test_vehicle_answers_set_and_get_message_interval() -> None:
     assert ack.result == DENIED and "not streamed" in text.text and len(text.text) <= 50
     ack, text = _command(v, tx, rx, "a", mav.MAV_CMD_GET_MESSAGE_INTERVAL, 0)
     assert ack.result == DENIED and "not streamed" in text.text and len(text.text) <= 50
+    for bad in (math.inf, math.nan):
+        ack, _ = _command(v, tx, rx, "a", mav.MAV_CMD_GET_MESSAGE_INTERVAL, bad)
+        assert ack.result == DENIED
+        ack, _ = _command(v, tx, rx, "a", mav.MAV_CMD_SET_MESSAGE_INTERVAL, ATT, bad)
+        assert ack.result == DENIED
 
 
 def test_each_link_gets_the_telemetry_it_asked_for(tmp_path: Path, procs: list[Any]  # noqa: F811
