@@ -8,6 +8,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mav  # type: ignore[import-untyped]
 
 from ftc_common.config import load_vehicle_config
@@ -159,3 +161,27 @@ def test_each_link_gets_the_telemetry_it_asked_for(tmp_path: Path, procs: list[A
     assert seen == [["ACTUATOR_CONTROL_TARGET"]] * 5         # t = 0, 0.1, 0.2, 0.3, 0.4 s
     gcs.close()
     watcher.close()
+
+
+@settings(max_examples=300, deadline=None)
+@given(command=st.sampled_from([mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAV_CMD_GET_MESSAGE_INTERVAL]),
+       p1=st.floats(width=32), p2=st.floats(width=32))
+def test_any_float32_parameters_get_an_answer(shared_vehicle: Any, command: int, p1: float,
+                                              p2: float) -> None:
+    """Whatever two float32 parameters arrive, the vehicle answers with a COMMAND_ACK of a
+    defined result and never raises."""
+    v, tx, rx = shared_vehicle
+    replies = _command(v, tx, rx, "fuzz", command, p1, p2)
+    acks = [r for r in replies if r.get_type() == "COMMAND_ACK"]
+    assert len(acks) == 1 and acks[0].command == command
+    assert acks[0].result in (ACCEPTED, DENIED, mav.MAV_RESULT_TEMPORARILY_REJECTED)
+    v.streams.set("fuzz", ATT, 0)            # leave the shared vehicle at the default
+    v.streams.set("fuzz", POS, 0)
+    v.streams.set("fuzz", ACT, 0)
+    assert v.streams.select("fuzz", 0) is None
+
+
+
+@pytest.fixture(scope="module")
+def shared_vehicle() -> tuple[Vehicle, MavCodec, MavCodec]:
+    return _vehicle()
