@@ -345,3 +345,36 @@ def test_lockstep_pause_gives_the_unanswered_sample_its_whole_timeout(tmp_path: 
     log = next(p for p in sorted(tmp_path.glob("stderr-*.txt")))
     assert "lockstep timeouts 0" in log.read_text()
     gcs.close()
+
+
+def test_lockstep_extended_after_its_end_steps_on_at_once(tmp_path: Path, procs: list[Any]
+                                                          ) -> None:
+    """Raising SIM_DURATION after the end sample was answered continues stepping at once,
+    without waiting out the lockstep timeout."""
+    proc, port = spawn(tmp_path, "--lockstep", "--hold", "--lockstep-timeout-ms", "2000",
+                       "--log-level", "INFO")
+    procs.append(proc)
+    gcs = Client(port)
+    gcs.mav.heartbeat_send(mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+    gcs.of("HEARTBEAT")
+    assert gcs.param_set("SIM_DURATION", 0.04).param_value == f32(0.04)
+    assert gcs.param_set("SIM_RUN", 1).param_value == 1.0
+    times = []
+    extended = False
+    while True:
+        msg = gcs.next(lambda m: m.get_type() in ("ACTUATOR_CONTROL_TARGET", "STATUSTEXT"))
+        if msg.get_type() == "STATUSTEXT":
+            if extended:
+                break
+            assert msg.text == "scenario complete t=0.040"
+            extended = True
+            assert gcs.param_set("SIM_DURATION", 0.08).param_value == f32(0.08)
+            continue
+        times.append(msg.time_usec)
+        gcs.mav.set_actuator_control_target_send(msg.time_usec, 0, 1, 1, [0.0] * 8)
+    assert times == [4000 * k for k in range(21)]
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(TIMEOUT_S) == 0
+    log = next(p for p in sorted(tmp_path.glob("stderr-*.txt")))
+    assert "lockstep timeouts 0" in log.read_text()
+    gcs.close()
