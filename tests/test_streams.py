@@ -135,8 +135,7 @@ def test_each_link_gets_the_telemetry_it_asked_for(tmp_path: Path, procs: list[A
     procs.append(proc)
     gcs, watcher = Client(port), Client(port, sysid=253)
     for c in (gcs, watcher):
-        c.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
-        c.of("HEARTBEAT")
+        c.connect()
     for msg_id, interval in ((ATT, -1), (POS, -1), (ACT, 100_000)):
         watcher.mav.command_long_send(1, 1, mav.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id,
                                       interval, 0, 0, 0, 0, 0)

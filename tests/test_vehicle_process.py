@@ -90,6 +90,11 @@ class Client:
         self.mav.param_set_send(1, 1, name.encode(), value, REAL32)
         return self.of("PARAM_VALUE", param_id=name)
 
+    def connect(self) -> Any:
+        """Signing off: our first HEARTBEAT makes us a peer; the vehicle's answering one."""
+        self.mav.heartbeat_send(mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        return self.of("HEARTBEAT")
+
 
 def spawn(tmp_path: Path, *args: str) -> tuple[subprocess.Popen[str], int]:
     stderr = open(tmp_path / f"stderr-{len(list(tmp_path.iterdir()))}.txt", "w")  # noqa: SIM115
@@ -127,9 +132,7 @@ def test_lockstep_session_with_an_independent_client(tmp_path: Path, procs: list
                        "--exit-at-end", "--tlog", str(tlog))
     procs.append(proc)
     gcs = Client(port)
-    # Signing off: our first HEARTBEAT makes us a peer, and the vehicle answers at once.
-    gcs.mav.heartbeat_send(mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, 0)
-    hb = gcs.of("HEARTBEAT")
+    hb = gcs.connect()                              # the vehicle answers at once
     assert (hb.type, hb.autopilot) == (mavlink2.MAV_TYPE_VTOL_TILTROTOR, mavlink2.MAV_AUTOPILOT_GENERIC)
     assert hb.system_status == mavlink2.MAV_STATE_STANDBY
     assert (hb.get_srcSystem(), hb.get_srcComponent()) == (1, 1)
@@ -311,18 +314,29 @@ def test_fuzzed_datagrams_leave_the_vehicle_serving(tmp_path: Path, procs: list[
     gcs.close()
 
 
+def start_lockstep(tmp_path: Path, procs: list[Any], timeout_ms: int, duration_s: float,
+                   *args: str) -> tuple[subprocess.Popen[str], Client]:
+    """A lockstep vehicle logging at INFO, connected, running for ``duration_s``."""
+    proc, port = spawn(tmp_path, "--lockstep", "--hold", "--lockstep-timeout-ms",
+                       str(timeout_ms), "--log-level", "INFO", *args)
+    procs.append(proc)
+    gcs = Client(port)
+    gcs.connect()
+    assert gcs.param_set("SIM_DURATION", duration_s).param_value == f32(duration_s)
+    assert gcs.param_set("SIM_RUN", 1).param_value == 1.0
+    return proc, gcs
+
+
+def first_log(tmp_path: Path) -> str:
+    """stderr of the first process ``spawn`` started in ``tmp_path``."""
+    return (tmp_path / "stderr-0.txt").read_text()
+
+
 def test_lockstep_pause_gives_the_unanswered_sample_its_whole_timeout(tmp_path: Path,
                                                                       procs: list[Any]) -> None:
     """A sample left unanswered across SIM_RUN = 0 waits for its answer after SIM_RUN = 1,
     instead of being stepped past at once as if its timeout had run during the pause."""
-    proc, port = spawn(tmp_path, "--lockstep", "--hold", "--lockstep-timeout-ms", "500",
-                       "--exit-at-end", "--log-level", "INFO")
-    procs.append(proc)
-    gcs = Client(port)
-    gcs.mav.heartbeat_send(mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, 0)
-    gcs.of("HEARTBEAT")
-    assert gcs.param_set("SIM_DURATION", 0.1).param_value == f32(0.1)
-    assert gcs.param_set("SIM_RUN", 1).param_value == 1.0
+    proc, gcs = start_lockstep(tmp_path, procs, 500, 0.1, "--exit-at-end")
     times = []
     paused = False
     while True:
@@ -342,8 +356,7 @@ def test_lockstep_pause_gives_the_unanswered_sample_its_whole_timeout(tmp_path: 
             gcs.mav.set_actuator_control_target_send(msg.time_usec, 0, 1, 1, [0.0] * 8)
     assert times == [4000 * k for k in range(26)]
     assert proc.wait(TIMEOUT_S) == 0
-    log = next(p for p in sorted(tmp_path.glob("stderr-*.txt")))
-    assert "lockstep timeouts 0" in log.read_text()
+    assert "lockstep timeouts 0" in first_log(tmp_path)
     gcs.close()
 
 
@@ -351,14 +364,7 @@ def test_lockstep_extended_after_its_end_steps_on_at_once(tmp_path: Path, procs:
                                                           ) -> None:
     """Raising SIM_DURATION after the end sample was answered continues stepping at once,
     without waiting out the lockstep timeout."""
-    proc, port = spawn(tmp_path, "--lockstep", "--hold", "--lockstep-timeout-ms", "2000",
-                       "--log-level", "INFO")
-    procs.append(proc)
-    gcs = Client(port)
-    gcs.mav.heartbeat_send(mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, 0)
-    gcs.of("HEARTBEAT")
-    assert gcs.param_set("SIM_DURATION", 0.04).param_value == f32(0.04)
-    assert gcs.param_set("SIM_RUN", 1).param_value == 1.0
+    proc, gcs = start_lockstep(tmp_path, procs, 2000, 0.04)
     times = []
     extended = False
     while True:
@@ -375,6 +381,5 @@ def test_lockstep_extended_after_its_end_steps_on_at_once(tmp_path: Path, procs:
     assert times == [4000 * k for k in range(21)]
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(TIMEOUT_S) == 0
-    log = next(p for p in sorted(tmp_path.glob("stderr-*.txt")))
-    assert "lockstep timeouts 0" in log.read_text()
+    assert "lockstep timeouts 0" in first_log(tmp_path)
     gcs.close()
