@@ -44,13 +44,20 @@ class StreamIntervals:
         self.msg_ids = tuple(int(i) for i in msg_ids)
         self.dt_us = int(dt_us)
         self.max_links = max_links
-        self._interval: dict[Hashable, dict[int, int]] = {}
-        self._last: dict[Hashable, dict[int, int]] = {}
+        # link -> message id -> [interval µs (-1 off), sample time last sent (-1: never)];
+        # only non-default settings, and only links that hold one.
+        self._links: dict[Hashable, dict[int, list[int]]] = {}
 
     @property
     def active(self) -> bool:
         """Some link has a non-default interval."""
-        return bool(self._interval)
+        return bool(self._links)
+
+    def _streamed(self, msg_id: float) -> int | None:
+        """``msg_id`` as one of ``msg_ids``, or None (not finite, not whole, not streamed)."""
+        if math.isfinite(msg_id) and msg_id == int(msg_id) and int(msg_id) in self.msg_ids:
+            return int(msg_id)
+        return None
 
     def set(self, link: Hashable, msg_id: float, interval_us: float) -> tuple[int, str]:
         """SET_MESSAGE_INTERVAL(``msg_id``, ``interval_us``) from ``link``: (MAV_RESULT, text).
@@ -60,35 +67,37 @@ class StreamIntervals:
         """
         if not (math.isfinite(msg_id) and math.isfinite(interval_us)):
             return mav.MAV_RESULT_DENIED, "message interval: non-finite parameter"
-        if msg_id != int(msg_id) or int(msg_id) not in self.msg_ids:
-            return mav.MAV_RESULT_DENIED, f"message interval: message {msg_id:g} not streamed"
+        mid = self._streamed(msg_id)
+        if mid is None:
+            return mav.MAV_RESULT_DENIED, not_streamed(msg_id)
         if not (interval_us == DISABLED or 0 <= interval_us <= 1e9):
             return mav.MAV_RESULT_DENIED, f"message interval: {interval_us:g} us invalid"
-        mid, iv = int(msg_id), int(round(interval_us))
-        table = self._interval.get(link)
-        if table is None:
-            if iv == DEFAULT:
-                return mav.MAV_RESULT_ACCEPTED, f"message {mid}: default interval"
-            if len(self._interval) >= self.max_links:
-                return mav.MAV_RESULT_TEMPORARILY_REJECTED, "message interval: too many links"
-            table = self._interval[link] = {}
-            self._last[link] = {}
+        iv = int(round(interval_us))
+        table = self._links.get(link)
         if iv == DEFAULT:
-            table.pop(mid, None)
-            self._last[link].pop(mid, None)
-            if not table:
-                del self._interval[link], self._last[link]
+            if table is not None:
+                table.pop(mid, None)
+                if not table:
+                    del self._links[link]
             return mav.MAV_RESULT_ACCEPTED, f"message {mid}: default interval"
-        table[mid] = iv
+        if table is None:
+            if len(self._links) >= self.max_links:
+                return mav.MAV_RESULT_TEMPORARILY_REJECTED, "message interval: too many links"
+            table = self._links[link] = {}
+        table.setdefault(mid, [iv, -1])[0] = iv
         what = "off" if iv == DISABLED else f"every {iv} us"
         return mav.MAV_RESULT_ACCEPTED, f"message {mid}: {what} on this link"
 
     def get(self, link: Hashable, msg_id: float) -> int | None:
         """``interval_us`` of MESSAGE_INTERVAL for ``msg_id`` on ``link`` (-1 off), or None if
         the message is not streamed."""
-        if not math.isfinite(msg_id) or msg_id != int(msg_id) or int(msg_id) not in self.msg_ids:
+        mid = self._streamed(msg_id)
+        if mid is None:
             return None
-        iv = self._interval.get(link, {}).get(int(msg_id), DEFAULT)
+        entry = self._links.get(link, {}).get(mid)
+        if entry is None:
+            return self.dt_us
+        iv = entry[0]
         return DISABLED if iv == DISABLED else max(iv, self.dt_us)
 
     def select(self, link: Hashable, t_us: int) -> tuple[bool, ...] | None:
@@ -97,19 +106,24 @@ class StreamIntervals:
         A message with an interval is sent with the first sample, then with the first sample
         at least the interval after the last one sent.
         """
-        table = self._interval.get(link)
+        table = self._links.get(link)
         if table is None:
             return None
-        last = self._last[link]
         due = []
         for mid in self.msg_ids:
-            iv = table.get(mid, DEFAULT)
-            if iv == DISABLED:
-                due.append(False)
+            entry = table.get(mid)
+            if entry is None:
+                due.append(True)
                 continue
-            prev = last.get(mid)
-            ok = iv <= self.dt_us or prev is None or t_us - prev >= iv or t_us < prev
+            iv, prev = entry
+            ok = iv != DISABLED and (iv <= self.dt_us or prev < 0 or t_us - prev >= iv
+                                     or t_us < prev)
             if ok:
-                last[mid] = t_us
+                entry[1] = t_us
             due.append(ok)
         return tuple(due)
+
+
+def not_streamed(msg_id: float) -> str:
+    """STATUSTEXT of a SET or GET_MESSAGE_INTERVAL for a message the vehicle does not stream."""
+    return f"message interval: message {msg_id:g} not streamed"

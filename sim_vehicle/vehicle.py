@@ -41,7 +41,7 @@ from ftc_common.telemetry import telemetry_messages
 from .dynamics import VehicleDynamics
 from .params import ArmingDenied, ParamTable, actuator_fault, default_params, parameter_fault
 from .safety import CorrectionGuard
-from .streams import StreamIntervals
+from .streams import StreamIntervals, not_streamed
 
 if TYPE_CHECKING:      # the adapter's frame type; the state machine needs no codec at run time
     from ftc_common.mavlink_codec import Frame
@@ -429,8 +429,7 @@ class Vehicle:
             iv = self.streams.get(link, msg_id)
             if iv is None:
                 return [self._ack(msg.command, mav.MAV_RESULT_DENIED, sender),
-                        *self._statustext(mav.MAV_SEVERITY_WARNING,
-                                          f"message interval: message {msg_id:g} not streamed")]
+                        *self._statustext(mav.MAV_SEVERITY_WARNING, not_streamed(msg_id))]
             return [mav.MAVLink_message_interval_message(int(msg_id), iv),
                     self._ack(msg.command, mav.MAV_RESULT_ACCEPTED, sender)]
         result, text = self.streams.set(link, msg_id, float(msg.param2))
