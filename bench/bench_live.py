@@ -36,7 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from ftc_common.config import load_vehicle_config  # noqa: E402
-from ftc_common.tlog import read_tlog  # noqa: E402
+from ftc_common.tlog import frame_ids, read_tlog  # noqa: E402
 from gcs_service.live import LiveSpec, _start, _stop, run_live_async  # noqa: E402
 from gcs_service.mavclient import MavClient  # noqa: E402
 
@@ -52,12 +52,12 @@ def _stepping_s(tlog: Path, sysid: int = 1) -> float:
     param_set, act = 23, 140
     start = last = None
     for t_us, frame in read_tlog(tlog):
-        if len(frame) < 12 or frame[0] != 0xFD:
+        ids = frame_ids(frame)
+        if ids is None:
             continue
-        msg_id = frame[7] | (frame[8] << 8) | (frame[9] << 16)
-        if msg_id == param_set:
+        if ids[1] == param_set:
             start = t_us
-        elif msg_id == act and frame[5] == sysid:
+        elif ids == (sysid, act):
             last = t_us
     if start is None or last is None or last <= start:
         raise RuntimeError(f"{tlog}: no run found (PARAM_SET then telemetry)")

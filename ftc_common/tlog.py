@@ -36,6 +36,14 @@ _IFLAG_SIGNED = 0x01
 _SIGNATURE_LEN = 13
 
 
+def frame_ids(frame: bytes) -> tuple[int, int] | None:
+    """(system id, message id) from a MAVLink 2 frame's header, or None for anything else
+    (MAVLink 1, too short). Nothing is checked beyond the header: no CRC, no signature."""
+    if len(frame) < 12 or frame[0] != _MAGIC_V2:
+        return None
+    return frame[5], frame[7] | (frame[8] << 8) | (frame[9] << 16)
+
+
 def frame_length(header: bytes) -> int:
     """Total length of a MAVLink frame from its first bytes.
 

@@ -29,7 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ftc_common.config import Scenario
-from ftc_common.tlog import read_tlog
+from ftc_common.tlog import frame_ids, read_tlog
 
 from .injection import injections_for
 from .mavclient import InjectionError, MavClient
@@ -123,11 +123,10 @@ def read_vehicle_tlog(path: Path, sysid: int = 1) -> tuple[FloatArray, FloatArra
     for _t, frame in read_tlog(path):
         # A record is one frame: its MAVLink 2 header says whose and what it is, so only the
         # vehicle's telemetry is decoded (by pymavlink, CRC checked; a bad frame is skipped).
-        if len(frame) < 12 or frame[0] != mavlink2.PROTOCOL_MARKER_V2 or frame[5] != sysid:
+        ids = frame_ids(frame)
+        if ids is None or ids[0] != sysid or ids[1] not in (att_id, pos_id, act_id):
             continue
-        msg_id = frame[7] | (frame[8] << 8) | (frame[9] << 16)
-        if msg_id not in (att_id, pos_id, act_id):
-            continue
+        msg_id = ids[1]
         try:
             msg = mav.decode(bytearray(frame))
         except Exception:  # noqa: BLE001 - pymavlink raises MAVError and others on bad frames

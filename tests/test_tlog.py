@@ -15,7 +15,7 @@ from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 from ftc_common.errors import LinkError  # noqa: E402
 from ftc_common.mavlink_codec import MavCodec  # noqa: E402
 from ftc_common.signing import SigningConfig  # noqa: E402
-from ftc_common.tlog import TlogWriter, frame_length, read_tlog  # noqa: E402
+from ftc_common.tlog import TlogWriter, frame_ids, frame_length, read_tlog  # noqa: E402
 
 T0_US = 1_700_000_000_000_000
 
@@ -157,3 +157,13 @@ def test_write_many_writes_nothing_if_one_frame_is_bad(tmp_path: Path) -> None:
             w.write_many([frames[0], frames[1][:-1], frames[2]], t_us=T0_US)
         assert w.records == 0
     assert path.read_bytes() == b""
+
+
+def test_frame_ids_read_the_mavlink2_header() -> None:
+    frames = session_frames()
+    assert frame_ids(frames[0]) == (1, mavlink2.MAVLINK_MSG_ID_HEARTBEAT)
+    assert frame_ids(frames[2]) == (255, mavlink2.MAVLINK_MSG_ID_SET_ACTUATOR_CONTROL_TARGET)
+    sender = mavlink2.MAVLink(None, srcSystem=7, srcComponent=1)
+    v1 = sender.heartbeat_encode(2, 12, 0, 0, 4).pack(sender, force_mavlink1=True)
+    assert frame_ids(v1) is None
+    assert frame_ids(frames[0][:11]) is None
