@@ -37,7 +37,8 @@ sys.path.insert(0, str(ROOT))
 
 from ftc_common.config import load_vehicle_config  # noqa: E402
 from ftc_common.tlog import frame_ids, read_tlog  # noqa: E402
-from gcs_service.live import LiveSpec, _start, _stop, run_live_async  # noqa: E402
+from gcs_service.live import (LiveSpec, _start, _stop, run_live_async, service_command,  # noqa: E402
+                               vehicle_command)
 from gcs_service.mavclient import MavClient  # noqa: E402
 
 CONFIG = str(ROOT / "config" / "vtol.toml")
@@ -200,21 +201,17 @@ def _sample_times(tlog: Path, sysid: int) -> tuple[dict[int, int], dict[int, int
 
 
 async def _realtime_fleet(n: int, duration_s: float, out: Path) -> list[tuple[dict, dict]]:
-    py = sys.executable
     out.mkdir(parents=True, exist_ok=True)
     for old in out.glob("*.tlog"):
         old.unlink()  # tlogs are appended to: a recording of an earlier run would be read too
     vehicles = []
     try:
         for i in range(n):
-            cmd = [py, "-m", "sim_vehicle.cli", "--config", CONFIG, "--gains", SYNTH,
-                   "--listen", "udpin://127.0.0.1:0", "--hold", "--exit-at-end",
-                   "--sysid", str(i + 1), "--tlog", str(out / f"v{i + 1}.tlog")]
+            cmd = vehicle_command(CONFIG, SYNTH, "--exit-at-end", "--sysid", str(i + 1),
+                                  "--tlog", str(out / f"v{i + 1}.tlog"))
             vehicles.append(await _start(cmd, out / f"v{i + 1}.log", 30.0))
-        svc_cmd = [py, "-m", "gcs_service.cli", "run", "--config", CONFIG, "--gains", SYNTH,
-                   "--listen", "udpin://127.0.0.1:0", "--no-zenoh", "--gamma", "10"]
-        for _, info in vehicles:
-            svc_cmd += ["--vehicle", f"udpout://127.0.0.1:{info['port']}"]
+        svc_cmd = service_command(CONFIG, SYNTH, [int(info["port"]) for _, info in vehicles],
+                                  "--no-zenoh", "--gamma", "10")
         svc, _ = await _start(svc_cmd, out / "service.log", 60.0)
         try:
             clients = []

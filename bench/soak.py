@@ -38,7 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _machine import print_machine  # noqa: E402
 
 from ftc_common.tlog import frame_length  # noqa: E402
-from gcs_service.live import _start, _stop  # noqa: E402
+from gcs_service.live import _start, _stop, service_command, vehicle_command  # noqa: E402
 from gcs_service.mavclient import MavClient  # noqa: E402
 from gcs_service.zenoh_config import ZenohConfig  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
@@ -144,17 +144,13 @@ def _pct(values: list[float], q: float) -> float:
 
 
 async def soak(hours: float, fault_every_s: float, out: Path) -> dict[str, Any]:
-    py = sys.executable
     duration_s = hours * 3600 + 120
-    vcmd = [py, "-m", "sim_vehicle.cli", "--config", CONFIG, "--gains", SYNTH,
-            "--listen", "udpin://127.0.0.1:0", "--hold", "--exit-at-end",
-            "--tlog", str(out / "vehicle.tlog")]
+    vcmd = vehicle_command(CONFIG, SYNTH, "--exit-at-end", "--tlog", str(out / "vehicle.tlog"))
     vehicle, vinfo = await _start(vcmd, out / "vehicle.log", 30.0)
     port = int(vinfo["port"])
-    scmd = [py, "-m", "gcs_service.cli", "run", "--config", CONFIG, "--gains", SYNTH,
-            "--listen", "udpin://127.0.0.1:0", "--vehicle", f"udpout://127.0.0.1:{port}",
-            "--gamma", "10", "--zenoh-listen", "tcp/127.0.0.1:0",
-            "--alarm-log", str(out / "alarms.jsonl")]
+    scmd = service_command(CONFIG, SYNTH, [port], "--gamma", "10",
+                           "--zenoh-listen", "tcp/127.0.0.1:0",
+                           "--alarm-log", str(out / "alarms.jsonl"))
     service, sinfo = await _start(scmd, out / "service.log", 60.0)
     alarms = AlarmCounter(sinfo["zenoh"])
     tail = TlogTail(out / "vehicle.tlog")

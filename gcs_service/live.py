@@ -23,7 +23,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -78,6 +78,24 @@ class LiveResult:
     samples: int
     error: str | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+
+
+def vehicle_command(config: str, gains: str, *args: str) -> list[str]:
+    """``sim-vehicle`` run by this interpreter, on a port the OS picks, holding until SIM_RUN;
+    ``args`` are further options."""
+    return [sys.executable, "-m", "sim_vehicle.cli", "--config", config, "--gains", gains,
+            "--listen", "udpin://127.0.0.1:0", "--hold", *args]
+
+
+def service_command(config: str, gains: str, vehicle_ports: Iterable[int], *args: str
+                    ) -> list[str]:
+    """``gcs-service run`` by this interpreter, on a port the OS picks, serving the vehicles
+    listening on ``vehicle_ports`` of 127.0.0.1; ``args`` are further options."""
+    cmd = [sys.executable, "-m", "gcs_service.cli", "run", "--config", config, "--gains", gains,
+           "--listen", "udpin://127.0.0.1:0"]
+    for port in vehicle_ports:
+        cmd += ["--vehicle", f"udpout://127.0.0.1:{port}"]
+    return cmd + list(args)
 
 
 async def _start(cmd: list[str], log_path: Path, timeout_s: float) -> tuple[asyncio.subprocess.Process, dict[str, Any]]:
@@ -156,10 +174,8 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
         # A run directory holds one run: recordings of an earlier attempt are replaced.
         (out / stale).unlink(missing_ok=True)
     t_start = time.monotonic()
-    py = sys.executable
-    veh_cmd = [py, "-m", "sim_vehicle.cli", "--config", spec.config, "--gains", spec.gains,
-               "--listen", "udpin://127.0.0.1:0", "--hold", "--exit-at-end",
-               "--tlog", str(out / "vehicle.tlog")]
+    veh_cmd = vehicle_command(spec.config, spec.gains, "--exit-at-end",
+                              "--tlog", str(out / "vehicle.tlog"))
     if not spec.realtime:
         veh_cmd.append("--lockstep")
     if spec.seed is not None:
@@ -170,12 +186,10 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
     service = None
     alarms: list[dict[str, Any]] = []
     try:
-        svc_cmd = [py, "-m", "gcs_service.cli", "run", "--config", spec.config,
-                   "--gains", spec.gains, "--listen", "udpin://127.0.0.1:0",
-                   "--vehicle", f"udpout://127.0.0.1:{vinfo['port']}",
-                   "--zenoh-listen", "tcp/127.0.0.1:0",
-                   "--alarm-log", str(out / "alarms_service.jsonl"),
-                   "--tlog", str(out / "service.tlog")]
+        svc_cmd = service_command(spec.config, spec.gains, [int(vinfo["port"])],
+                                  "--zenoh-listen", "tcp/127.0.0.1:0",
+                                  "--alarm-log", str(out / "alarms_service.jsonl"),
+                                  "--tlog", str(out / "service.tlog"))
         svc_cmd += ["--no-ftc"] if spec.gamma is None else ["--gamma", f"{spec.gamma:g}"]
         if spec.netem:
             svc_cmd += ["--netem", f"{spec.netem},seed=2"]

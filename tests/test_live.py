@@ -10,7 +10,6 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import json
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +20,8 @@ from ftc_common.config import FaultSpec, load_vehicle_config
 from ftc_common.gains import load_gains
 from ftc_common.model import reference
 from gcs_service import report
-from gcs_service.live import LiveSpec, _start, _stop, read_vehicle_tlog, run_live_async
+from gcs_service.live import (LiveSpec, _start, _stop, read_vehicle_tlog, run_live_async,
+                              service_command, vehicle_command)
 from gcs_service.mavclient import MavClient
 from gcs_service.reproduce import run_variants
 
@@ -119,19 +119,15 @@ def test_live_paper_scenario_matches_offline(cfg, tmp_path):
 
 
 async def _vehicle(tmp: Path, *extra: str, sysid: int = 1) -> tuple[Any, int]:
-    cmd = [sys.executable, "-m", "sim_vehicle.cli", "--config", CONFIG, "--gains", SYNTH,
-           "--listen", "udpin://127.0.0.1:0", "--lockstep", "--hold", "--exit-at-end",
-           "--sysid", str(sysid), "--tlog", str(tmp / f"vehicle{sysid}.tlog"), *extra]
+    cmd = vehicle_command(CONFIG, SYNTH, "--lockstep", "--exit-at-end", "--sysid", str(sysid),
+                          "--tlog", str(tmp / f"vehicle{sysid}.tlog"), *extra)
     proc, info = await _start(cmd, tmp / f"vehicle{sysid}.log", 30.0)
     return proc, int(info["port"])
 
 
 async def _service(tmp: Path, ports: list[int], tag: str = "svc") -> tuple[Any, dict]:
-    cmd = [sys.executable, "-m", "gcs_service.cli", "run", "--config", CONFIG, "--gains", SYNTH,
-           "--listen", "udpin://127.0.0.1:0", "--zenoh-listen", "tcp/127.0.0.1:0",
-           "--alarm-log", str(tmp / f"{tag}_alarms.jsonl"), "--gamma", "10"]
-    for p in ports:
-        cmd += ["--vehicle", f"udpout://127.0.0.1:{p}"]
+    cmd = service_command(CONFIG, SYNTH, ports, "--zenoh-listen", "tcp/127.0.0.1:0",
+                          "--alarm-log", str(tmp / f"{tag}_alarms.jsonl"), "--gamma", "10")
     return await _start(cmd, tmp / f"{tag}.log", 60.0)
 
 

@@ -27,7 +27,6 @@ import os
 import select
 import socket
 import subprocess
-import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -42,7 +41,7 @@ from ftc_common.config import load_vehicle_config
 from ftc_common.mavlink_codec import MavCodec
 from ftc_common.model import reference
 from ftc_common.tlog import read_tlog
-from gcs_service.live import _start, _stop, read_vehicle_tlog
+from gcs_service.live import _start, _stop, read_vehicle_tlog, service_command, vehicle_command
 from gcs_service.mavclient import InjectionError, MavClient
 from gcs_service.zenoh_config import ZenohConfig
 
@@ -180,17 +179,14 @@ def replay_guard(tlog: Path) -> tuple[int, int, int, int, dict[str, int], list]:
 
 async def run_realtime(tmp: Path, vehicle_netem: str | None, service_netem: str | None) -> Run:
     tmp.mkdir(parents=True, exist_ok=True)
-    py = sys.executable
-    veh_cmd = [py, "-m", "sim_vehicle.cli", "--config", CONFIG, "--gains", SYNTH,
-               "--listen", "udpin://127.0.0.1:0", "--hold", "--tlog", str(tmp / "vehicle.tlog")]
+    veh_cmd = vehicle_command(CONFIG, SYNTH, "--tlog", str(tmp / "vehicle.tlog"))
     if vehicle_netem:
         veh_cmd += ["--netem", vehicle_netem]
     vehicle, vinfo = await _start(veh_cmd, tmp / "vehicle.log", 30.0)
     port = int(vinfo["port"])
-    svc_cmd = [py, "-m", "gcs_service.cli", "run", "--config", CONFIG, "--gains", SYNTH,
-               "--listen", "udpin://127.0.0.1:0", "--vehicle", f"udpout://127.0.0.1:{port}",
-               "--gamma", "10", "--zenoh-listen", "tcp/127.0.0.1:0",
-               "--alarm-log", str(tmp / "alarms.jsonl")]
+    svc_cmd = service_command(CONFIG, SYNTH, [port], "--gamma", "10",
+                              "--zenoh-listen", "tcp/127.0.0.1:0",
+                              "--alarm-log", str(tmp / "alarms.jsonl"))
     if service_netem:
         svc_cmd += ["--netem", service_netem]
     service = None
@@ -403,9 +399,7 @@ def test_service_sends_only_to_configured_peers(tmp_path: Path) -> None:
         s.bind(("127.0.0.1", 0))
         socks.append(s)
     configured, stranger = socks
-    cmd = [sys.executable, "-m", "gcs_service.cli", "run", "--config", CONFIG, "--gains", SYNTH,
-           "--listen", "udpin://127.0.0.1:0", "--no-zenoh",
-           "--vehicle", f"udpout://127.0.0.1:{configured.getsockname()[1]}"]
+    cmd = service_command(CONFIG, SYNTH, [configured.getsockname()[1]], "--no-zenoh")
     with open(tmp_path / "service.log", "wb") as err:
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err,
                                 env={**os.environ, "PYTHONUNBUFFERED": "1"})
