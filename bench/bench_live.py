@@ -5,8 +5,10 @@
 * lockstep: wall time of the paper scenario (60 s, synthesized gains, Gamma = 10) in lockstep,
   as a multiple of real time, median of --runs runs: the whole job (processes started, faults
   armed, run, recording read back) and the stepping alone (from the PARAM_SET SIM_RUN = 1 to
-  the last sample, from the vehicle's tlog); and, in the same run, the mean round trip of a
-  bare asyncio UDP echo between two Python processes (the event-loop floor).
+  the last sample, from the vehicle's tlog), with the pair pinned to one CPU (``--cpu auto``,
+  the ``demo`` default) and unpinned, alternately; and, in the same run, the mean round trip
+  of a bare asyncio UDP echo between two Python processes, unpinned and pinned (the
+  event-loop floor), and the same work on one event loop in one process.
 * latency: real-time mode; from the vehicle's tlog, the time from sending sample k to
   receiving the correction that echoes it (p50, p99), against a bare pymavlink UDP echo of
   the same datagram measured in the same run (the floor that Python, UDP and pymavlink set).
@@ -65,10 +67,11 @@ def _stepping_s(tlog: Path, sysid: int = 1) -> float:
     return (last - start) * 1e-6
 
 
-def asyncio_echo_us(count: int, size: int = 150) -> float:
+def asyncio_echo_us(count: int, size: int = 150, cpu: int | None = None) -> float:
     """Mean round trip of one datagram between two Python processes, each on an asyncio
     event loop with a datagram protocol that only answers: the least a lockstep round trip
-    between two such processes costs, before any MAVLink or simulation work."""
+    between two such processes costs, before any MAVLink or simulation work. With ``cpu``,
+    both processes are pinned to it (as a pinned lockstep pair), this one only meanwhile."""
     a = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     a.bind(("127.0.0.1", 0))
     b = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -88,6 +91,9 @@ def asyncio_echo_us(count: int, size: int = 150) -> float:
             elif not self.done.done():
                 self.done.set_result(None)
 
+    saved = os.sched_getaffinity(0) if cpu is not None else None
+    if cpu is not None:
+        os.sched_setaffinity(0, {cpu})             # inherited by the answering side
     pid = os.fork()
     if pid == 0:                                   # the answering side
         try:
@@ -113,6 +119,8 @@ def asyncio_echo_us(count: int, size: int = 150) -> float:
     finally:
         os.kill(pid, 9)
         os.waitpid(pid, 0)
+        if saved is not None:
+            os.sched_setaffinity(0, saved)
 
 
 async def _one_process_lockstep(duration_s: float) -> float:
@@ -159,28 +167,48 @@ async def _one_process_lockstep(duration_s: float) -> float:
 
 
 def bench_lockstep(runs: int, out: Path, duration_s: float) -> dict[str, Any]:
+    """The paper scenario in lockstep, ``runs`` times with the pair pinned to one CPU (the
+    ``demo`` default, ``--cpu auto``) and ``runs`` times unpinned, alternating."""
     import dataclasses
+
+    from gcs_service.live import lockstep_cpu
 
     cfg = load_vehicle_config(CONFIG)
     scen = dataclasses.replace(cfg.scenario, duration_s=duration_s)
-    walls, steps = [], []
-    for i in range(runs):
-        res = asyncio.run(run_live_async(LiveSpec(config=CONFIG, gains=SYNTH, scenario=scen,
-                                                  out_dir=str(out / f"lockstep{i}"),
-                                                  gamma=10.0)))
-        walls.append(res.wall_s)
-        steps.append(_stepping_s(out / f"lockstep{i}" / "vehicle.tlog"))
-    med, med_step = statistics.median(walls), statistics.median(steps)
     samples = duration_s * cfg.rates.telemetry_rate_hz
+    modes = {"pinned": lockstep_cpu("auto"), "unpinned": None}
+    walls: dict[str, list[float]] = {m: [] for m in modes}
+    steps: dict[str, list[float]] = {m: [] for m in modes}
+    cpus: dict[str, Any] = {}
+    for i in range(runs):
+        for mode, cpu in modes.items():
+            run_dir = out / f"lockstep{i}_{mode}"
+            res = asyncio.run(run_live_async(LiveSpec(config=CONFIG, gains=SYNTH, scenario=scen,
+                                                      out_dir=str(run_dir), gamma=10.0,
+                                                      cpu=cpu)))
+            walls[mode].append(res.wall_s)
+            steps[mode].append(_stepping_s(run_dir / "vehicle.tlog"))
+            cpus[mode] = res.extra["cpu"]
     echo = [asyncio_echo_us(20_000) for _ in range(3)]
+    echo_pinned = ([asyncio_echo_us(20_000, cpu=modes["pinned"]) for _ in range(3)]
+                   if modes["pinned"] is not None else [])
     one = [asyncio.run(_one_process_lockstep(20.0)) * 1e6 for _ in range(3)]
-    return {"duration_s": duration_s, "wall_s": walls, "wall_s_median": med,
-            "real_time_factor_median": duration_s / med,
-            "stepping_s": steps, "stepping_s_median": med_step,
-            "stepping_real_time_factor_median": duration_s / med_step,
-            "per_sample_us": med_step / samples * 1e6,
-            "asyncio_echo_us": echo, "asyncio_echo_us_median": statistics.median(echo),
-            "one_process_us": one, "one_process_us_median": statistics.median(one)}
+    res_: dict[str, Any] = {"duration_s": duration_s, "runs": runs,
+                            "asyncio_echo_us": echo,
+                            "asyncio_echo_us_median": statistics.median(echo),
+                            "asyncio_echo_pinned_us": echo_pinned,
+                            "asyncio_echo_pinned_us_median":
+                                statistics.median(echo_pinned) if echo_pinned else None,
+                            "one_process_us": one,
+                            "one_process_us_median": statistics.median(one)}
+    for mode in modes:
+        med, med_step = statistics.median(walls[mode]), statistics.median(steps[mode])
+        res_[mode] = {"cpu": cpus[mode], "wall_s": walls[mode], "wall_s_median": med,
+                      "real_time_factor_median": duration_s / med,
+                      "stepping_s": steps[mode], "stepping_s_median": med_step,
+                      "stepping_real_time_factor_median": duration_s / med_step,
+                      "per_sample_us": med_step / samples * 1e6}
+    return res_
 
 
 def _sample_times(tlog: Path, sysid: int) -> tuple[dict[int, int], dict[int, int]]:
@@ -357,14 +385,21 @@ def main(argv: list[str] | None = None) -> int:
         res["lockstep"] = bench_lockstep(1 if a.quick else a.runs, a.out,
                                          10.0 if a.quick else 60.0)
         r = res["lockstep"]
-        print(f"lockstep: {r['duration_s']:g} s simulated in {r['wall_s_median']:.2f} s of wall "
-              f"time from start to report (median of {len(r['wall_s'])}) = "
-              f"{r['real_time_factor_median']:.1f}x real time; the stepping alone (SIM_RUN to the "
-              f"last sample) {r['stepping_s_median']:.2f} s = "
-              f"{r['stepping_real_time_factor_median']:.1f}x, {r['per_sample_us']:.0f} us per "
-              f"sample round trip; bare asyncio UDP echo between two processes, same run: "
-              f"{r['asyncio_echo_us_median']:.0f} us per round trip; vehicle and service on one "
-              f"event loop in one process: {r['one_process_us_median']:.0f} us per sample")
+        for mode in ("pinned", "unpinned"):
+            m = r[mode]
+            where = f"on CPU {m['cpu']}" if m["cpu"] is not None else "left to the scheduler"
+            print(f"lockstep, {mode} ({where}): {r['duration_s']:g} s simulated in "
+                  f"{m['wall_s_median']:.2f} s of wall time from start to report (median of "
+                  f"{r['runs']}) = {m['real_time_factor_median']:.1f}x real time; the stepping "
+                  f"alone (SIM_RUN to the last sample) {m['stepping_s_median']:.2f} s = "
+                  f"{m['stepping_real_time_factor_median']:.1f}x, {m['per_sample_us']:.0f} us "
+                  f"per sample round trip")
+        pinned_echo = ("" if r["asyncio_echo_pinned_us_median"] is None else
+                       f", {r['asyncio_echo_pinned_us_median']:.0f} us pinned to one CPU")
+        print(f"lockstep floors, same run: bare asyncio UDP echo between two processes "
+              f"{r['asyncio_echo_us_median']:.0f} us per round trip unpinned{pinned_echo}; vehicle and "
+              f"service on one event loop in one process: {r['one_process_us_median']:.0f} us "
+              f"per sample")
     if "latency" in only:
         res["latency"] = bench_latency(5.0 if a.quick else 20.0, a.out,
                                        500 if a.quick else 5000)

@@ -48,6 +48,22 @@ class Job:
     grace_s: float
     settle_s: float
     warmup_s: float
+    cpu: int | str | None = None
+    """CPU of the run's lockstep pair (:attr:`LiveSpec.cpu`); ``"worker"``: the CPU this pool
+    worker was given at start-up."""
+
+
+_WORKER_CPU: int | None = None
+
+
+def _init_worker(counter: Any, cpus: tuple[int, ...]) -> None:
+    """Pool worker start-up: take the next of ``cpus``, so that concurrent runs' lockstep
+    pairs are pinned to different CPUs (round robin when there are more jobs than CPUs)."""
+    global _WORKER_CPU
+    with counter.get_lock():
+        slot = counter.value
+        counter.value += 1
+    _WORKER_CPU = cpus[slot % len(cpus)]
 
 
 def run_job(job: Job) -> dict[str, Any]:
@@ -66,7 +82,8 @@ def run_job(job: Job) -> dict[str, Any]:
         spec = LiveSpec(config=job.config_path, gains=job.gains_path,
                         scenario=job.scenario.scenario, out_dir=job.out_dir, gamma=job.gamma,
                         sensor_noise=job.scenario.noise_std, seed=job.scenario.seed,
-                        disturbance_scale=job.scenario.disturbance_scale)
+                        disturbance_scale=job.scenario.disturbance_scale,
+                        cpu=_WORKER_CPU if job.cpu == "worker" else job.cpu)
         res = run_live(spec)
         cfg = load_vehicle_config(job.config_path)
         r = reference(cfg.plant, cfg.scenario.u_ref)
@@ -84,6 +101,7 @@ def run_job(job: Job) -> dict[str, Any]:
                 "reason": None if status == "ok" else
                 f"{res.samples} samples recorded, {expected} expected",
                 "scores": scores, "samples": res.samples, "wall_s": time.time() - t0,
+                "cpu": res.extra["cpu"],
                 "alarms_logged": len(logged), "alarms_zenoh": len(res.alarms),
                 "finished_unix_s": time.time()}
     except FtcError as exc:
@@ -160,7 +178,8 @@ def prepare(campaign: Campaign, out: Path) -> ResultLog:
     return ResultLog(out / RESULTS)
 
 
-def jobs_for(campaign: Campaign, out: Path, done: Iterable[str]) -> list[Job]:
+def jobs_for(campaign: Campaign, out: Path, done: Iterable[str], cpu: int | str | None = None
+             ) -> list[Job]:
     skip = set(done)
     jobs = []
     for scen, gamma in campaign.runs():
@@ -170,13 +189,22 @@ def jobs_for(campaign: Campaign, out: Path, done: Iterable[str]) -> list[Job]:
         jobs.append(Job(run=rid, scenario=scen, gamma=gamma, config_path=campaign.config_path,
                         gains_path=campaign.gains_path, out_dir=str(out / "runs" / rid),
                         tolerance=campaign.tolerance, grace_s=campaign.detection_grace_s,
-                        settle_s=campaign.settle_s, warmup_s=campaign.warmup_s))
+                        settle_s=campaign.settle_s, warmup_s=campaign.warmup_s, cpu=cpu))
     return jobs
 
 
 def run_campaign(campaign: Campaign, out: Path, jobs: int = 1, console: Any = None,
-                 limit: int | None = None) -> dict[str, dict[str, Any]]:
-    """Run what is not yet in DIR/results.jsonl; return every record (old and new)."""
+                 limit: int | None = None, cpu: str | int | None = None
+                 ) -> dict[str, dict[str, Any]]:
+    """Run what is not yet in DIR/results.jsonl; return every record (old and new).
+
+    ``cpu`` places each run's lockstep pair (:attr:`LiveSpec.cpu`): with ``"auto"`` and one
+    job, as ``demo`` does; with several jobs, each pool worker takes its own CPU.
+    """
+    import multiprocessing
+
+    from .live import lockstep_cpu
+
     from rich.console import Console
     from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
                                TimeElapsedColumn, TimeRemainingColumn)
@@ -184,7 +212,11 @@ def run_campaign(campaign: Campaign, out: Path, jobs: int = 1, console: Any = No
     console = console or Console()
     log = prepare(campaign, out)
     try:
-        todo = jobs_for(campaign, out, log.records)
+        pinned = lockstep_cpu(cpu)
+        cpus: tuple[int, ...] = ()
+        if pinned is not None and jobs > 1 and cpu == "auto":
+            cpus = tuple(sorted(os.sched_getaffinity(0), reverse=True))
+        todo = jobs_for(campaign, out, log.records, "worker" if cpus else pinned)
         if limit is not None:
             todo = todo[:limit]
         total = len(campaign.runs())
@@ -198,7 +230,13 @@ def run_campaign(campaign: Campaign, out: Path, jobs: int = 1, console: Any = No
                 for job in todo:
                     _record(log, run_job(job), bar, task, console)
             else:
-                with cf.ProcessPoolExecutor(max_workers=jobs) as pool:
+                # Spawned, not forked: a caller that has used Zenoh (or any library with
+                # threads) holds locks that a forked child would inherit locked, and hang on.
+                ctx = multiprocessing.get_context("spawn")
+                init: dict[str, Any] = {}
+                if cpus:
+                    init = {"initializer": _init_worker, "initargs": (ctx.Value("i", 0), cpus)}
+                with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, **init) as pool:
                     futures = [pool.submit(run_job, j) for j in todo]
                     try:
                         for fut in cf.as_completed(futures):
@@ -228,6 +266,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("file", help="campaign file (TOML), see docs/campaigns.md")
     p.add_argument("--out", required=True, help="output directory (resumable)")
     p.add_argument("--jobs", type=int, default=1, help="runs in parallel (processes)")
+    p.add_argument("--cpu", default="auto", metavar="auto|none|N",
+                   help="CPU for each run's vehicle and service main threads, which take turns "
+                        "in lockstep (default auto: one CPU per job; none: leave them to the "
+                        "scheduler; N: every run on CPU N)")
     p.add_argument("--limit", type=int, default=None,
                    help="run at most this many of the remaining runs, then report")
 
@@ -237,8 +279,11 @@ def command(args: argparse.Namespace) -> int:
 
     from .campaign_report import write_report
 
+    from .live import lockstep_cpu
+
     if args.jobs < 1:
         raise ConfigError(f"--jobs {args.jobs}: expected an integer >= 1")
+    lockstep_cpu(args.cpu)                  # a bad --cpu is refused before anything starts
     campaign = load_campaign(args.file)
     console = Console()
     out = Path(args.out)
@@ -246,7 +291,7 @@ def command(args: argparse.Namespace) -> int:
                   f"{len(campaign.runs())} runs, {args.jobs} job(s)")
     before = len(_read_jsonl(out / RESULTS))
     t0 = time.monotonic()
-    records = run_campaign(campaign, out, args.jobs, console, args.limit)
+    records = run_campaign(campaign, out, args.jobs, console, args.limit, args.cpu)
     wall = time.monotonic() - t0
     # Every invocation that ran something is kept, so that a report rewritten by a resumed
     # (or an all-done) invocation still gives the wall time the runs took.

@@ -11,6 +11,13 @@ SIM_RUN = 1, wait for the vehicle to finish, stop the service, and read the vehi
 
 ``LiveSpec.realtime`` runs the vehicle against the clock instead, and ``LiveSpec.netem`` puts
 the seeded loss/delay shim on both send paths (``bench/bench_loss.py`` uses both).
+
+``LiveSpec.cpu`` co-locates a lockstep pair: once both processes are up, their main threads
+are pinned to one CPU. In lockstep they take turns (each waits for the other's datagram), so
+nothing is lost by sharing a CPU, and every hand-over becomes a wake-up on the same CPU
+instead of one across CPUs, which is several times dearer on virtual machines
+(``docs/performance.md``). Start-up stays unpinned, so both import in parallel, and so do
+the service's Zenoh threads, which work beside the loop. Real-time runs are never pinned.
 """
 
 from __future__ import annotations
@@ -29,6 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ftc_common.config import Scenario
+from ftc_common.errors import ConfigError
 from ftc_common.tlog import frame_ids, read_tlog
 
 from .injection import injections_for
@@ -65,6 +73,9 @@ class LiveSpec:
     the vehicle uses seed 1 and the service seed 2."""
     params: tuple[tuple[str, float], ...] = ()
     """Extra vehicle parameters set before the run, e.g. ``(("SIM_WDOG_MS", 150.0),)``."""
+    cpu: int | str | None = None
+    """Lockstep only: the CPU both processes' main threads are pinned to once started,
+    ``"auto"`` for :func:`lockstep_cpu`'s choice, None to leave them to the scheduler."""
 
 
 @dataclass
@@ -96,6 +107,48 @@ def service_command(config: str, gains: str, vehicle_ports: Iterable[int], *args
     for port in vehicle_ports:
         cmd += ["--vehicle", f"udpout://127.0.0.1:{port}"]
     return cmd + list(args)
+
+
+def lockstep_cpu(choice: int | str | None) -> int | None:
+    """The CPU a lockstep pair is pinned to, or None for no pinning.
+
+    ``"auto"`` takes the highest-numbered CPU this process may run on (CPU 0 usually serves
+    the most interrupts), or None where the platform cannot pin (no ``os.sched_setaffinity``).
+    An integer must be one of this process's CPUs.
+
+    Raises
+    ------
+    ConfigError
+        For an integer outside this process's CPUs, a platform that cannot pin, or any other
+        value.
+    """
+    if choice is None or choice == "none":
+        return None
+    can_pin = hasattr(os, "sched_setaffinity") and hasattr(os, "sched_getaffinity")
+    if choice == "auto":
+        return max(os.sched_getaffinity(0)) if can_pin else None
+    try:
+        cpu = int(choice)
+    except (TypeError, ValueError):
+        raise ConfigError(f"cpu {choice!r}: expected auto, none or a CPU number") from None
+    if not can_pin:
+        raise ConfigError(f"cpu {cpu}: this platform cannot pin processes to a CPU")
+    allowed = sorted(os.sched_getaffinity(0))
+    if cpu not in allowed:
+        raise ConfigError(f"cpu {cpu}: not one of the CPUs this process may use "
+                          f"({', '.join(map(str, allowed))})")
+    return cpu
+
+
+def _pin(pids: Iterable[int], cpu: int) -> bool:
+    """Pin the main thread of each process to ``cpu``; False (nothing raised) if one of them
+    cannot be, e.g. because it has exited: the run then shows why on its own."""
+    try:
+        for pid in pids:
+            os.sched_setaffinity(pid, {cpu})
+    except OSError:
+        return False
+    return True
 
 
 async def _start(cmd: list[str], log_path: Path, timeout_s: float) -> tuple[asyncio.subprocess.Process, dict[str, Any]]:
@@ -173,6 +226,7 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
     for stale in ("vehicle.tlog", "service.tlog", "alarms.jsonl", "alarms_service.jsonl"):
         # A run directory holds one run: recordings of an earlier attempt are replaced.
         (out / stale).unlink(missing_ok=True)
+    cpu = None if spec.realtime else lockstep_cpu(spec.cpu)
     t_start = time.monotonic()
     veh_cmd = vehicle_command(spec.config, spec.gains, "--exit-at-end",
                               "--tlog", str(out / "vehicle.tlog"))
@@ -220,6 +274,8 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
                         seen[0] = max(seen[0], frame.msg.time_usec * 1e-6)
 
                 cli.on_frame = on_frame
+                if cpu is not None and not _pin((vehicle.pid, service.pid), cpu):
+                    cpu = None
                 await cli.set_param("SIM_RUN", 1.0)
                 waiter = asyncio.ensure_future(vehicle.wait())
                 try:
@@ -247,7 +303,7 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
     u_add = np.vstack([u_applied[1:], u_applied[-1:]]) if len(t) else u_applied
     return LiveResult(t_s=t, y=y, u_add=u_add, u_mean=u_mean, alarms=alarms,
                       wall_s=time.monotonic() - t_start, samples=len(t),
-                      extra={"client_telemetry": "1 Hz" if quiet else "every sample"})
+                      extra={"client_telemetry": "1 Hz" if quiet else "every sample", "cpu": cpu})
 
 
 async def _quiet_link(cli: MavClient) -> bool:

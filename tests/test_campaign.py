@@ -112,15 +112,28 @@ def test_replayed_thresholds_are_scored_by_the_live_rules(tmp_path):
 def test_small_campaign_end_to_end(tmp_path):
     """Two scenarios through real processes: the fault-free run has no alarm; the bias run is
     detected within 0.2 s, compensated (u_add -> -f, proved in docs/mathematics.md), and
-    without FTC ends with the steady-state error the plant's gain predicts."""
+    without FTC ends with the steady-state error the plant's gain predicts.
+
+    The caller holds a Zenoh session meanwhile, as a tool that monitors while it runs a
+    campaign would: its threads must not hang the pool's workers (they are spawned, not
+    forked). Each worker pins its runs' lockstep pairs to a CPU of its own."""
+    import zenoh
+
     from ftc_common.config import load_vehicle_config
     from ftc_common.gains import load_gains
+    from gcs_service.zenoh_config import ZenohConfig
 
     camp = load_campaign(write(tmp_path, BIAS))
     out = tmp_path / "out"
-    records = run_campaign(camp, out, jobs=2)
+    session = zenoh.open(ZenohConfig(listen=(), connect=()).to_zenoh_config())
+    try:
+        records = run_campaign(camp, out, jobs=2, cpu="auto")
+    finally:
+        session.close()
     assert set(records) == {"free/none", "free/gamma_10", "bias/none", "bias/gamma_10"}
     assert all(r["status"] == "ok" for r in records.values()), records
+    if hasattr(os, "sched_setaffinity"):
+        assert {r["cpu"] for r in records.values()} <= os.sched_getaffinity(0)
     for v in ("none", "gamma_10"):
         free = records[f"free/{v}"]["scores"]
         assert free["false_alarms"] == 0 and free["faults"] == []
