@@ -61,6 +61,7 @@ UNSIGNED_WHITELIST = frozenset({mavlink2.MAVLINK_MSG_ID_HEARTBEAT, mavlink2.MAVL
 _STALE_STREAM_TS = 6_000_000  # 60 s in 10 µs units: the spec's "one minute behind local time"
 _SIG_LEN = mavlink2.MAVLINK_SIGNATURE_BLOCK_LEN
 _SIG_TRAILER = struct.Struct("<BIH6s")  # link_id, 48-bit timestamp (low 32, high 16), signature
+_PAYLOAD_SPECS: dict[int, tuple[int, bytes]] = {}  # msg id -> full payload length, CRC_EXTRA byte
 
 
 @dataclass(frozen=True, slots=True)
@@ -300,14 +301,47 @@ class MavCodec:
         SigningError
             If signing was configured and has been switched off (fail closed, P1).
         """
+        return self._framed(self._pack, msg)
+
+    def encode_payload(self, msg_id: int, payload: bytes) -> bytes:
+        """The frame :meth:`encode` gives for the message of id ``msg_id`` whose fields,
+        packed in wire order at full length (``cls.unpacker.pack``), are ``payload``: same
+        bytes, sequence number, signature and signing state. For a sender on a hot path that
+        packs its payloads itself, without building pymavlink messages.
+
+        Raises
+        ------
+        LinkError
+            If ``msg_id`` is not in the common dialect or ``payload`` has the wrong length.
+        SigningError
+            As :meth:`encode`.
+        """
+        spec = _PAYLOAD_SPECS.get(msg_id)
+        if spec is None:
+            cls = mavlink2.mavlink_map.get(msg_id)
+            if cls is None:
+                raise LinkError(f"cannot pack message id {msg_id}: not in the common dialect")
+            spec = _PAYLOAD_SPECS[msg_id] = (cls.unpacker.size, bytes((cls.crc_extra,)))
+        if len(payload) != spec[0]:
+            raise LinkError(f"cannot pack message id {msg_id}: payload of {len(payload)} bytes, "
+                            f"expected {spec[0]}")
+        return self._framed(self._pack_payload, (msg_id, spec[1], payload))
+
+    def _pack_payload(self, item: tuple[int, bytes, bytes]) -> bytes:
+        return mavlink_fast.pack_payload(self._mav, *item)
+
+    def _framed(self, pack: Callable[[Any], bytes], what: Any) -> bytes:
+        """Sequence number and signing state around one ``pack(what)``."""
         self._assert_signing()
         now = self._now_us()
         if self._state is not None:
             self._mav.signing.timestamp = self._state.local_timestamp(now)
         try:
-            buf = self._pack(msg)
+            buf = pack(what)
+        except LinkError:
+            raise
         except Exception as exc:  # struct.error, TypeError... from out-of-range fields
-            raise LinkError(f"cannot pack {type(msg).__name__}: {exc}") from None
+            raise LinkError(f"cannot pack {type(what).__name__}: {exc}") from None
         self._mav.seq = (self._mav.seq + 1) % 256
         if self._state is not None:
             self._state.observe(self._mav.signing.timestamp)  # pymavlink added 1 after signing

@@ -35,8 +35,8 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2  # type: ignore[import-untyped]
 
-__all__ = ["MessagePlan", "ScannedFrame", "build_message", "message_state", "pack_frame", "plan_for", "scan",
-           "signing_block", "slots_constructor", "x25_crc"]
+__all__ = ["MessagePlan", "ScannedFrame", "build_message", "message_state", "pack_frame", "pack_payload",
+           "plan_for", "scan", "signing_block", "slots_constructor", "x25_crc"]
 
 # -- CRC-16/MCRF4XX (the "X.25" checksum of MAVLink) ------------------------------------------
 #
@@ -171,6 +171,25 @@ _ENCODER = (
     "        signing.timestamp += 1\n"
     "    return bytes(msgbuf)\n"
 )
+
+
+def pack_payload(mav: Any, msg_id: int, extra: bytes, payload: bytes) -> bytes:
+    """The frame ``msg.pack(mav)`` returns for a message whose full payload (every field, wire
+    order) is ``payload``, with the same state left on ``mav.signing``; ``extra`` is the
+    class's CRC_EXTRA as one byte. The per-class encoders above do the same after packing the
+    message's attributes; this one is for callers that pack the payload themselves."""
+    body = payload.rstrip(b"\x00") or payload[:1]  # MAVLink 2 truncation keeps 1 byte
+    signing = mav.signing
+    iflags = 1 if signing.sign_outgoing else 0
+    head = _HDR.pack(_MAGIC, len(body), iflags, 0, mav.seq, mav.srcSystem, mav.srcComponent,
+                     msg_id & 0xFFFF, msg_id >> 16) + body
+    frame = head + binascii.crc_hqx((head[1:] + extra).translate(_REV8), 0xFFFF).to_bytes(2, "big").translate(_REV8)
+    if not iflags:
+        return frame
+    frame += _SIGN_TAIL.pack(signing.link_id, signing.timestamp)[:7]
+    frame += hashlib.sha256(signing.secret_key + frame).digest()[:6]
+    signing.timestamp += 1
+    return frame
 
 
 def _compile(source: str, namespace: dict[str, Any]) -> Any:

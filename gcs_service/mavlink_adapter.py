@@ -13,6 +13,7 @@ Invariants
 from __future__ import annotations
 
 import math
+import struct
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any
@@ -20,6 +21,7 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
+from ftc_common.errors import LinkError
 from ftc_common.mavlink_codec import Frame, MavCodec
 
 from .channel import Correction, TelemetrySample
@@ -29,6 +31,8 @@ GCS_COMPID = mavlink2.MAV_COMP_ID_MISSIONPLANNER
 VEHICLE_COMPID = mavlink2.MAV_COMP_ID_AUTOPILOT1
 
 _PARTS = ("ATTITUDE", "LOCAL_POSITION_NED", "ACTUATOR_CONTROL_TARGET")
+_SET_ACT = mavlink2.MAVLink_set_actuator_control_target_message.unpacker
+_SET_ACT_ID = mavlink2.MAVLINK_MSG_ID_SET_ACTUATOR_CONTROL_TARGET
 
 
 @dataclass
@@ -80,11 +84,17 @@ class SampleAssembler:
 
 
 def encode_correction(codec: MavCodec, corr: Correction) -> bytes:
-    """SET_ACTUATOR_CONTROL_TARGET: time_usec echoes the sample, controls[0:2] = u_add."""
-    controls = list(corr.u_add) + [0.0] * (8 - len(corr.u_add))
-    msg = codec.mav.set_actuator_control_target_encode(corr.t_us, 0, corr.sys_id,
-                                                       VEHICLE_COMPID, controls)
-    return codec.encode(msg)
+    """SET_ACTUATOR_CONTROL_TARGET: time_usec echoes the sample, controls[0:2] = u_add.
+
+    Packed in the class's wire order (time_usec, controls[8], group_mlx, target_system,
+    target_component) and framed by the codec: the same bytes as encoding the message.
+    """
+    controls = (*corr.u_add, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)[:8]
+    try:
+        payload = _SET_ACT.pack(corr.t_us, *controls, 0, corr.sys_id, VEHICLE_COMPID)
+    except (struct.error, OverflowError, TypeError) as exc:
+        raise LinkError(f"cannot pack SET_ACTUATOR_CONTROL_TARGET: {exc}") from None
+    return codec.encode_payload(_SET_ACT_ID, payload)
 
 
 def encode_heartbeat(codec: MavCodec) -> bytes:

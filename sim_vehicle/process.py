@@ -133,6 +133,21 @@ class _Runner:
                     logger.warning("cannot encode %s: %s", m.get_type(), exc)
         return frames
 
+    def _encode_sample(self) -> list[bytes]:
+        """The current sample's three frames, or none if a value does not fit the wire."""
+        try:
+            payloads = self.v.sample_payloads()
+        except LinkError as exc:        # e.g. |y| > float32 max: the sample cannot be sent
+            self.encode_errors += 1
+            if self.encode_errors <= 10:
+                logger.warning("cannot encode sample k=%d: %s", self.v.k, exc)
+            return []
+        try:
+            return [self.codec.encode_payload(msg_id, p) for msg_id, p in payloads]
+        except SigningError as exc:
+            self._fail_closed(exc)
+            return []
+
     def _record(self, frames: list[bytes]) -> None:
         if self.tlog is None:
             return
@@ -165,7 +180,7 @@ class _Runner:
         v = self.v
         if self.opts.lockstep and v.t_us % 1_000_000 < self._dt_us:
             self._heartbeat()             # 1 Hz of simulated time
-        self.send_sample(v.sample())
+        self.send_sample(self._encode_sample())
         self._sent_k = v.k
         self._restart_deadline()
 
@@ -174,10 +189,9 @@ class _Runner:
         timeout again when stepping resumes."""
         self._deadline = self.loop.time() + self.opts.lockstep_timeout_ms / 1e3
 
-    def send_sample(self, msgs: list[Any]) -> None:
+    def send_sample(self, frames: list[bytes]) -> None:
         """The sample's frames as one datagram to every peer; on a link with message intervals
         set (MAV_CMD_SET_MESSAGE_INTERVAL) only the frames due on it, and nothing if none is."""
-        frames = self._encode(msgs)
         streams = self.v.streams
         if not streams.active or len(frames) != len(streams.msg_ids):
             self._send(frames, None)

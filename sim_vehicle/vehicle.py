@@ -36,7 +36,7 @@ from ftc_common.errors import ConfigError
 from ftc_common.faults import FaultSchedule, disturbance
 from ftc_common.gains import GainSet
 from ftc_common.model import reference
-from ftc_common.telemetry import telemetry_messages
+from ftc_common.telemetry import telemetry_messages, telemetry_payloads
 
 from .dynamics import VehicleDynamics
 from .params import ArmingDenied, ParamTable, actuator_fault, default_params, parameter_fault
@@ -260,6 +260,18 @@ class Vehicle:
     def sample(self) -> list[Any]:
         """Telemetry of the current sample: ATTITUDE, LOCAL_POSITION_NED, ACTUATOR_CONTROL_TARGET."""
         return telemetry_messages(self.t_us, self.y, self.u_mean, self.applied, self.q_rad_s)
+
+    def sample_payloads(self) -> tuple[tuple[int, bytes], ...]:
+        """:meth:`sample` as packed ``(msg_id, payload)`` pairs, the form the adapter sends
+        (same bytes on the wire, no message objects).
+
+        Raises
+        ------
+        LinkError
+            If a value does not fit its wire type (|y| beyond the float32 range).
+        """
+        return telemetry_payloads(self.t_us, self.y.tolist(), self.u_mean.tolist(),
+                                  self.applied.tolist(), self.q_rad_s)
 
     def heartbeat(self) -> Any:
         """HEARTBEAT: ACTIVE while stepping, STANDBY while holding or after the end."""
