@@ -87,16 +87,18 @@ class CorrectionGuard:
 
     def apply(self, now_s: float, dt_s: float) -> FloatArray:
         """The u_add to hold over the next interval of length ``dt_s`` starting at ``now_s``."""
-        if not self.fresh(now_s) and np.any(self.target != 0.0):
+        target = self.target.tolist()
+        if not self.fresh(now_s) and any(t != 0.0 for t in target):
             self.target = np.zeros_like(self.target)
+            target = self.target.tolist()
             self.watchdog_trips += 1
-        # Same arithmetic as limit_step, element by element: for the two inputs of one vehicle
-        # this is several times cheaper than numpy's clip on tiny arrays.
-        out = self.applied.copy()
-        for i in range(out.shape[0]):
-            lim = float(self.limit[i])
-            step = float(self.rate_limit_per_s[i]) * dt_s
-            tgt = min(max(float(self.target[i]), -lim), lim)
-            out[i] = float(out[i]) + min(max(tgt - float(out[i]), -step), step)
-        self.applied = out
+        # Same arithmetic as limit_step, element by element on Python floats: for the two
+        # inputs of one vehicle this is several times cheaper than numpy on tiny arrays.
+        out = []
+        for cur, tgt, lim, rate in zip(self.applied.tolist(), target, self.limit.tolist(),
+                                       self.rate_limit_per_s.tolist()):
+            step = rate * dt_s
+            tgt = min(max(tgt, -lim), lim)
+            out.append(cur + min(max(tgt - cur, -step), step))
+        self.applied = np.array(out)
         return self.applied
