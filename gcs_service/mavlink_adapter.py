@@ -69,7 +69,30 @@ class SampleAssembler:
         if len(parts) < len(_PARTS):
             return None
         del self._pending[key]
-        att, pos, act = (parts[k] for k in _PARTS)
+        return self._complete(frame.sys_id, *(parts[k] for k in _PARTS))
+
+    def feed_datagram(self, frames: list[Frame]) -> list[TelemetrySample]:
+        """:meth:`feed` for each frame of one datagram; the samples completed, in order.
+
+        The datagram of one sample (ATTITUDE, LOCAL_POSITION_NED, ACTUATOR_CONTROL_TARGET of
+        one vehicle and one time, as the vehicle sends them) is assembled at once when
+        nothing is pending, which is what feeding its frames one by one would give.
+        """
+        if len(frames) == 3 and not self._pending:
+            a, p, c = frames
+            if (a.name, p.name, c.name) == _PARTS and a.sys_id == p.sys_id == c.sys_id:
+                att, pos, act = a.msg, p.msg, c.msg
+                if int(att.time_boot_ms) == int(pos.time_boot_ms) == int(act.time_usec) // 1000:
+                    sample = self._complete(a.sys_id, att, pos, act)
+                    return [] if sample is None else [sample]
+        out = []
+        for frame in frames:
+            sample = self.feed(frame)
+            if sample is not None:
+                out.append(sample)
+        return out
+
+    def _complete(self, sys_id: int, att: Any, pos: Any, act: Any) -> TelemetrySample | None:
         c = act.controls
         # A sum of floats is finite iff every term is (an overflow is out of range anyway).
         if not math.isfinite(pos.vx + pos.vz + att.pitch + c[0] + c[1] + c[2] + c[3]):
@@ -77,7 +100,7 @@ class SampleAssembler:
             return None
         self.counters.samples += 1
         return TelemetrySample(
-            sys_id=frame.sys_id, t_us=int(act.time_usec),
+            sys_id=sys_id, t_us=int(act.time_usec),
             y=np.array([pos.vx, pos.vz, att.pitch], dtype=float),
             u_mean=np.array([c[0], c[1]], dtype=float),
             u_add_applied=np.array([c[2], c[3]], dtype=float))

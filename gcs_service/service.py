@@ -135,10 +135,7 @@ class Service:
         frames = self.codec.decode(data)
         if self.tlog is not None:
             self.tlog.write_many([frame.raw for frame in frames], t_us=time.time_ns() // 1000)
-        for frame in frames:
-            sample = self.assembler.feed(frame)
-            if sample is None:
-                continue
+        for sample in self.assembler.feed_datagram(frames):
             ch = self._channel(sample.sys_id)
             self.address_of[sample.sys_id] = addr
             out = ch.on_sample(sample, now)

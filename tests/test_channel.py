@@ -18,7 +18,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from pymavlink.dialects.v20 import common as mavlink2
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from ftc_common.config import load_vehicle_config
 from ftc_common.faults import disturbance
@@ -563,3 +564,32 @@ def test_mavlink_pair_round_trip_fields_units_and_time_echo(
     # moves it by less than 1e-4 from the in-memory loop.
     assert pair.u_add[1] == pytest.approx(-0.5, abs=0.05)
     assert np.abs(pair.u_add - mem.u_add).max() < 1e-4
+
+
+def _samples_equal(a: list[TelemetrySample], b: list[TelemetrySample]) -> bool:
+    return len(a) == len(b) and all(
+        (x.sys_id, x.t_us) == (y.sys_id, y.t_us) and np.array_equal(x.y, y.y)
+        and np.array_equal(x.u_mean, y.u_mean) and np.array_equal(x.u_add_applied, y.u_add_applied)
+        for x, y in zip(a, b))
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 5), st.integers(1, 2), st.sampled_from([
+    (0, 1, 2), (0, 1, 2), (0, 1, 2), (2, 1, 0), (0, 2), (1,), (0, 1, 2, 0), ()]),
+    st.booleans()), max_size=30))
+def test_a_datagram_assembles_as_its_frames_fed_one_by_one(datagrams) -> None:
+    """Whole samples, partial ones, reordered, duplicated, two vehicles, non-finite values:
+    ``feed_datagram`` gives the samples and counters of ``feed`` frame by frame."""
+    codecs = {1: MavCodec(system_id=1, component_id=VEHICLE_COMPID),
+              2: MavCodec(system_id=2, component_id=VEHICLE_COMPID)}
+    gcs = MavCodec(system_id=GCS_SYSID, component_id=GCS_COMPID)
+    whole, single = SampleAssembler(max_pending=4), SampleAssembler(max_pending=4)
+    for k, sys_id, parts, bad in datagrams:
+        raw = telemetry_frames(codecs[sys_id], t_us_of(k), Y, U, UA,
+                               **({"vx": np.nan} if bad else {}))
+        frames = decoded(gcs, [raw[i] for i in parts])
+        by_datagram = whole.feed_datagram(frames)
+        by_frame = [s for s in map(single.feed, frames) if s is not None]
+        assert _samples_equal(by_datagram, by_frame)
+        assert whole.counters == single.counters
+        assert list(whole._pending) == list(single._pending)
