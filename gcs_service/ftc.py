@@ -113,6 +113,7 @@ class FtcCore:
         self.u_add = np.zeros((batch, m))
         lim = np.full(m, np.inf) if u_add_limit is None else np.asarray(u_add_limit, float)
         self._lo, self._hi = -lim, lim
+        self._bounds = list(zip((-lim).tolist(), lim.tolist()))  # per input, for N = 1
         self.e_y = self._o[:, 2 * n:2 * n + p]        # view of the latest residual
         self._sample = self._s[:, iu.start:iy.stop]   # view of the input columns [u_mean, y]
         self._y_shapes = frozenset({(p,), (batch, p)})
@@ -186,7 +187,13 @@ class FtcCore:
         s[:, iu] = u_mean
         s[:, iy] = y
         v = self._sample
-        if not (v.max() <= self.y_abs_max and v.min() >= -self.y_abs_max):
+        lim = self.y_abs_max
+        if self.N == 1:
+            # One vehicle: a few Python floats are cheaper to test than two numpy reductions;
+            # a comparison with NaN is False, so non-finite values fail the same test.
+            if not all(-lim <= x <= lim for x in v[0].tolist()):
+                self.check(y, u_mean)
+        elif not (v.max() <= lim and v.min() >= -lim):
             self.check(y, u_mean)  # names the cause: non-finite or out of range
         np.matmul(s, self._W, out=o)
         n2 = 2 * self.n
@@ -194,6 +201,10 @@ class FtcCore:
         s[:, iyp] = y
         s[:, ieyp] = self.e_y
         if self.enabled:
-            np.clip(o[:, -self.m:], self._lo, self._hi, out=self.u_add)
+            if self.N == 1:     # np.clip on two values costs more than the step's matmul
+                self.u_add[0] = [min(max(x, lo), hi) for x, (lo, hi)
+                                 in zip(o[0, -self.m:].tolist(), self._bounds)]
+            else:
+                np.clip(o[:, -self.m:], self._lo, self._hi, out=self.u_add)
         self.t_s = float(t_s)
         return self.u_add
