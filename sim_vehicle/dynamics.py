@@ -110,6 +110,9 @@ class VehicleDynamics:
         n = plant.n
         self._out = np.empty((self.N, 2 * n))
         self._u_ff = np.empty((self.N, plant.m))
+        self._fused: dict[float, FloatArray] = {}
+        self._z = np.empty((1, 0))          # one copy: [x | u_ff | fw], sized on first use
+        self._zo = np.empty((1, n + plant.m))
         self.u_mean = self.x @ self.Kx.T + self.u_ref                 # input at t = 0
 
     def _map(self, f3: float) -> IntervalMap:
@@ -134,9 +137,12 @@ class VehicleDynamics:
         f3 : (N,) parameter fault over the interval.
         """
         n = self.plant.n
-        np.add(u_add, self.u_ref, out=self._u_ff)
         f3_first = float(f3[0])
-        if self.N == 1 or np.all(f3 == f3_first):
+        if self.N == 1:
+            self._advance_one(u_add, fw, f3_first)
+            return
+        np.add(u_add, self.u_ref, out=self._u_ff)
+        if np.all(f3 == f3_first):
             mp = self._map(f3_first)
             np.matmul(self.x, mp.Mx, out=self._out)
             self._out += self._u_ff @ mp.Mu
@@ -149,6 +155,26 @@ class VehicleDynamics:
         self.x[:] = self._out[:, :n]
         # Mean commanded input over the interval: Kx mean(x) + Kr r + u_add.
         self.u_mean = self._out[:, n:] @ self.Kx.T + self._u_ff
+
+    def _advance_one(self, u_add: FloatArray, fw: FloatArray, f3: float) -> None:
+        """One copy: ``[x_next | u_mean] = [x | u_ff | fw] @ W`` in one product, W the
+        interval map stacked, with u_mean = Kx x_mean + u_ff folded into its last columns."""
+        W = self._fused.get(f3)
+        n, m = self.plant.n, self.plant.m
+        if W is None:
+            mp = self._map(f3)
+            M = np.vstack([mp.Mx, mp.Mu, mp.Mfw])            # rows: x, u_ff, fw
+            U = M[:, n:] @ self.Kx.T                         # Kx x_mean ...
+            U[n:n + m] += np.eye(m)                          # ... + u_ff
+            W = self._fused[f3] = np.ascontiguousarray(np.hstack([M[:, :n], U]))
+            self._z = np.empty((1, W.shape[0]))
+        z = self._z
+        z[:, :n] = self.x
+        np.add(u_add, self.u_ref, out=z[:, n:n + m])
+        z[:, n + m:] = fw
+        np.matmul(z, W, out=self._zo)
+        self.x[:] = self._zo[:, :n]
+        self.u_mean = self._zo[:, n:].copy()
 
     def output(self) -> FloatArray:
         """y = C x, shape (N, p), noise-free."""
