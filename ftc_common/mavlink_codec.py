@@ -41,7 +41,7 @@ import logging
 import math
 import struct
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
@@ -316,21 +316,36 @@ class MavCodec:
         SigningError
             As :meth:`encode`.
         """
-        spec = _PAYLOAD_SPECS.get(msg_id)
-        if spec is None:
-            cls = mavlink2.mavlink_map.get(msg_id)
-            if cls is None:
-                raise LinkError(f"cannot pack message id {msg_id}: not in the common dialect")
-            spec = _PAYLOAD_SPECS[msg_id] = (cls.unpacker.size, bytes((cls.crc_extra,)))
-        if len(payload) != spec[0]:
-            raise LinkError(f"cannot pack message id {msg_id}: payload of {len(payload)} bytes, "
-                            f"expected {spec[0]}")
-        return self._framed(self._pack_payload, (msg_id, spec[1], payload))
+        return self.encode_payloads(((msg_id, payload),))[0]
 
-    def _pack_payload(self, item: tuple[int, bytes, bytes]) -> bytes:
-        return mavlink_fast.pack_payload(self._mav, *item)
+    def encode_payloads(self, items: Sequence[tuple[int, bytes]]) -> list[bytes]:
+        """:meth:`encode_payload` for each ``(msg_id, payload)``, in order: the frames of one
+        datagram. Every item is checked before any is framed; the frames then take
+        consecutive sequence numbers and signing timestamps, as one by one."""
+        specs = []
+        for msg_id, payload in items:
+            spec = _PAYLOAD_SPECS.get(msg_id)
+            if spec is None:
+                cls = mavlink2.mavlink_map.get(msg_id)
+                if cls is None:
+                    raise LinkError(f"cannot pack message id {msg_id}: not in the common dialect")
+                spec = _PAYLOAD_SPECS[msg_id] = (cls.unpacker.size, bytes((cls.crc_extra,)))
+            if len(payload) != spec[0]:
+                raise LinkError(f"cannot pack message id {msg_id}: payload of {len(payload)} "
+                                f"bytes, expected {spec[0]}")
+            specs.append((msg_id, spec[1], payload))
+        return self._framed(self._pack_payloads, specs)
 
-    def _framed(self, pack: Callable[[Any], bytes], what: Any) -> bytes:
+    def _pack_payloads(self, specs: list[tuple[int, bytes, bytes]]) -> list[bytes]:
+        mav, pack = self._mav, mavlink_fast.pack_payload
+        frames = []
+        for i, (msg_id, extra, payload) in enumerate(specs):
+            if i:
+                mav.seq = (mav.seq + 1) % 256      # the last one is counted by _framed
+            frames.append(pack(mav, msg_id, extra, payload))
+        return frames
+
+    def _framed(self, pack: Callable[[Any], Any], what: Any) -> Any:
         """Sequence number and signing state around one ``pack(what)``."""
         self._assert_signing()
         now = self._now_us()
@@ -380,6 +395,7 @@ class MavCodec:
             error that must stop the process rather than accept unsigned commands (P1).
         """
         accepted: list[Frame] = []
+        fast_path = False
         now = self._now_us()
         if self._state is not None:
             self._mav.signing.timestamp = self._state.local_timestamp(now)
@@ -391,12 +407,14 @@ class MavCodec:
             if frames is None:
                 self._parse(data, accepted)
             else:
+                fast_path = True  # pymavlink's parser state was not touched
                 self._parse_fast(data, frames, accepted)
         except Exception:  # never let hostile input raise through
             self.counters.internal_error += 1
             logger.warning("pymavlink raised while parsing a datagram", exc_info=True)
         finally:
-            self._reset_parser()
+            if not fast_path:
+                self._reset_parser()
         if self._state is not None:
             self._state.observe(self._mav.signing.timestamp)
             self._state.maybe_save(now)

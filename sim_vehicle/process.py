@@ -143,7 +143,7 @@ class _Runner:
                 logger.warning("cannot encode sample k=%d: %s", self.v.k, exc)
             return []
         try:
-            return [self.codec.encode_payload(msg_id, p) for msg_id, p in payloads]
+            return self.codec.encode_payloads(payloads)
         except SigningError as exc:
             self._fail_closed(exc)
             return []
@@ -197,19 +197,32 @@ class _Runner:
             self._send(frames, None)
             return
         t_us = self.v.t_us
-        used = [False] * len(frames)
+        whole: bytes | None = None
+        sent_all = False                  # some peer took every frame: all are recorded
+        used: list[bool] | None = None    # else the frames some peer took
         for peer in self.link.allowed_peers:
             due = streams.select(peer, t_us)
-            part = frames if due is None else [f for f, d in zip(frames, due) if d]
-            if not part:
+            if due is None:
+                if whole is None:
+                    whole = b"".join(frames)
+                data = whole
+            elif not any(due):
                 continue
+            else:
+                data = b"".join([f for f, d in zip(frames, due) if d])
             try:
-                self.link.send(b"".join(part), peer)
+                self.link.send(data, peer)
             except LinkError:
                 self.replies_refused += 1
                 continue
-            used = [u or due is None or due[i] for i, u in enumerate(used)]
-        self._record([f for f, u in zip(frames, used) if u])
+            if due is None:
+                sent_all = True
+            elif not sent_all:
+                used = list(due) if used is None else [u or d for u, d in zip(used, due)]
+        if sent_all:
+            self._record(frames)
+        elif used is not None:
+            self._record([f for f, u in zip(frames, used) if u])
 
     def _heartbeat(self, addr: Address | None = None) -> None:
         self._last_beat = self.loop.time()

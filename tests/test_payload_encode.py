@@ -43,9 +43,11 @@ def test_telemetry_payloads_frame_as_the_messages(t_us, y, u, a, q, signed) -> N
     NaN): three frames of the same bytes, twice in a row (sequence numbers and signing
     timestamps advance alike)."""
     by_msg, by_payload = pair(signed)
-    for _ in range(2):
+    for one_by_one in (True, False):
         want = [by_msg.encode(m) for m in telemetry_messages(t_us, y, u, a, q)]
-        got = [by_payload.encode_payload(i, p) for i, p in telemetry_payloads(t_us, y, u, a, q)]
+        payloads = telemetry_payloads(t_us, y, u, a, q)
+        got = ([by_payload.encode_payload(i, p) for i, p in payloads] if one_by_one
+               else by_payload.encode_payloads(payloads))
         assert got == want
     assert by_payload.mav.seq == by_msg.mav.seq == 6
     assert by_payload.signing_timestamp == by_msg.signing_timestamp
@@ -83,6 +85,9 @@ def test_unknown_ids_and_wrong_lengths_are_refused_and_change_nothing() -> None:
         codec.encode_payload(77777, b"\x00")
     with pytest.raises(LinkError, match="payload of 27 bytes, expected 28"):
         codec.encode_payload(mavlink2.MAVLINK_MSG_ID_ATTITUDE, bytes(27))
+    with pytest.raises(LinkError, match="payload of 27 bytes"):  # checked before any is framed
+        codec.encode_payloads([(mavlink2.MAVLINK_MSG_ID_ATTITUDE, bytes(28)),
+                               (mavlink2.MAVLINK_MSG_ID_ATTITUDE, bytes(27))])
     assert codec.mav.seq == 0 and codec.signing_timestamp == ts
 
 
