@@ -139,11 +139,16 @@ class TlogWriter:
         ts = _TS.pack(t_us)
         parts = []
         for frame in frames:
-            frame = bytes(frame)
-            if frame_length(frame[:3]) != len(frame):
-                raise LinkError(f"tlog: frame length {len(frame)} does not match its header")
-            parts.append(ts)
-            parts.append(frame)
+            if type(frame) is not bytes:
+                frame = bytes(frame)
+            n = len(frame)
+            # The MAVLink 2 case of frame_length inline (every frame of a live run); anything
+            # else goes through it, and a bad magic byte raises there.
+            if not (n >= 12 and frame[0] == _MAGIC_V2
+                    and 12 + frame[1] + (_SIGNATURE_LEN if frame[2] & _IFLAG_SIGNED else 0) == n) \
+                    and frame_length(frame[:3]) != n:
+                raise LinkError(f"tlog: frame length {n} does not match its header")
+            parts.append(ts + frame)
         if not parts:
             return
         try:
@@ -153,7 +158,7 @@ class TlogWriter:
                 self._flushed_us = t_us
         except OSError as exc:
             raise LinkError(f"{self.path}: tlog write failed ({exc.strerror or exc})") from None
-        self.records += len(parts) // 2
+        self.records += len(parts)
 
     def _flush(self) -> None:
         assert self._f is not None
