@@ -182,36 +182,45 @@ async def _stop(proc: asyncio.subprocess.Process, timeout_s: float = 10.0) -> in
 
 
 def read_vehicle_tlog(path: Path, sysid: int = 1) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-    """Samples sent by the vehicle: t (s), y (T, 3), u_mean (T, 2), u_add applied (T, 2)."""
+    """Samples sent by the vehicle: t (s), y (T, 3), u_mean (T, 2), u_add applied (T, 2).
+
+    A record is one frame: its MAVLink 2 header says whose and what it is, so only the
+    vehicle's telemetry is decoded. A frame counts only if it is one whole MAVLink 2 frame
+    with a good CRC (``mavlink_fast.scan``); its payload is unpacked with the message class's
+    own layout, the trailing zeros MAVLink 2 strips put back, giving the values pymavlink
+    would decode.
+    """
     from pymavlink.dialects.v20 import common as mavlink2
 
-    mav = mavlink2.MAVLink(None)
+    from ftc_common.mavlink_fast import scan
+
     att_id, pos_id = mavlink2.MAVLINK_MSG_ID_ATTITUDE, mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED
     act_id = mavlink2.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET
+    wanted = (att_id, pos_id, act_id)
     att: dict[int, float] = {}
     pos: dict[int, tuple[float, float]] = {}
     rows = []
     for _t, frame in read_tlog(path):
-        # A record is one frame: its MAVLink 2 header says whose and what it is, so only the
-        # vehicle's telemetry is decoded (by pymavlink, CRC checked; a bad frame is skipped).
         ids = frame_ids(frame)
-        if ids is None or ids[0] != sysid or ids[1] not in (att_id, pos_id, act_id):
+        if ids is None or ids[0] != sysid or ids[1] not in wanted:
             continue
+        found = scan(frame)
+        if not found or len(found) != 1:
+            continue                          # not one whole frame with a good CRC: skipped
+        plan, mlen = found[0][0], found[0][5]
+        size = plan.size
+        body = frame[10:10 + min(mlen, size)]
+        t = plan.cls.unpacker.unpack(body + bytes(size - len(body)))
         msg_id = ids[1]
-        try:
-            msg = mav.decode(bytearray(frame))
-        except Exception:  # noqa: BLE001 - pymavlink raises MAVError and others on bad frames
-            continue
         if msg_id == att_id:
-            att[msg.time_boot_ms] = msg.pitch
+            att[t[0]] = t[2]                  # time_boot_ms, pitch
         elif msg_id == pos_id:
-            pos[msg.time_boot_ms] = (msg.vx, msg.vz)
+            pos[t[0]] = (t[4], t[6])          # time_boot_ms, vx, vz
         else:
-            ms = msg.time_usec // 1000
+            ms = t[0] // 1000                 # time_usec, controls[8], group_mlx
             if ms in att and ms in pos:
-                c = msg.controls
-                rows.append((msg.time_usec * 1e-6, pos[ms][0], pos[ms][1], att.pop(ms),
-                             c[0], c[1], c[2], c[3]))
+                rows.append((t[0] * 1e-6, pos[ms][0], pos[ms][1], att.pop(ms),
+                             t[1], t[2], t[3], t[4]))
                 pos.pop(ms)
     if not rows:
         return np.zeros(0), np.zeros((0, 3)), np.zeros((0, 2)), np.zeros((0, 2))

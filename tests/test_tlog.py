@@ -167,3 +167,60 @@ def test_frame_ids_read_the_mavlink2_header() -> None:
     v1 = sender.heartbeat_encode(2, 12, 0, 0, 4).pack(sender, force_mavlink1=True)
     assert frame_ids(v1) is None
     assert frame_ids(frames[0][:11]) is None
+
+
+def _reference_read(path: Path, sysid: int) -> list[tuple]:
+    """read_vehicle_tlog's rows, decoded by pymavlink (CRC checked; bad frames skipped)."""
+    mav = mavlink2.MAVLink(None)
+    att, pos, rows = {}, {}, []
+    for _t, frame in read_tlog(path):
+        try:
+            msg = mav.decode(bytearray(frame))
+        except Exception:  # noqa: BLE001
+            continue
+        if msg.get_srcSystem() != sysid:
+            continue
+        name = msg.get_type()
+        if name == "ATTITUDE":
+            att[msg.time_boot_ms] = msg.pitch
+        elif name == "LOCAL_POSITION_NED":
+            pos[msg.time_boot_ms] = (msg.vx, msg.vz)
+        elif name == "ACTUATOR_CONTROL_TARGET":
+            ms = msg.time_usec // 1000
+            if ms in att and ms in pos:
+                c = msg.controls
+                rows.append((msg.time_usec * 1e-6, *pos.pop(ms), att.pop(ms), *c[:4]))
+    return sorted(rows)
+
+
+def test_the_vehicle_recording_reads_as_pymavlink_decodes_it(tmp_path: Path) -> None:
+    """Signed and unsigned samples, all-zero values (truncated payloads), a second vehicle,
+    other messages, and a frame with a bad CRC: the same rows as pymavlink gives."""
+    import numpy as np
+
+    from ftc_common.telemetry import telemetry_payloads
+    from gcs_service.live import read_vehicle_tlog
+
+    clock = lambda: T0_US  # noqa: E731
+    signed = MavCodec(system_id=1, component_id=1, signing=SigningConfig(key=bytes(range(32))),
+                      now_us=clock)
+    plain = MavCodec(system_id=1, component_id=1, now_us=clock)
+    other = MavCodec(system_id=2, component_id=1, now_us=clock)
+    path = tmp_path / "v.tlog"
+    rng = np.random.default_rng(7)
+    with TlogWriter(path) as w:
+        for k in range(1, 60):
+            codec = signed if k % 2 else plain
+            values = (0.0, 0.0, 0.0) if k % 7 == 0 else tuple(rng.normal(size=3))
+            frames = codec.encode_payloads(telemetry_payloads(
+                k * 4000, values, tuple(rng.normal(size=2)), (0.0, 0.0) if k % 5 else (0.1, -0.2)))
+            if k == 30:
+                frames[1] = frames[1][:-3] + bytes([frames[1][-3] ^ 0xFF]) + frames[1][-2:]
+            w.write_many(frames, t_us=T0_US + k)
+            w.write(other.encode(other.mav.attitude_encode(k * 4, 1.0, 2.0, 3.0, 0, 0, 0)),
+                    t_us=T0_US + k)
+            w.write(codec.encode(codec.mav.heartbeat_encode(2, 12, 0, 0, 4)), t_us=T0_US + k)
+    t, y, u_mean, u_applied = read_vehicle_tlog(path)
+    ref = _reference_read(path, 1)
+    assert len(ref) == 58                      # sample 30 lost its LOCAL_POSITION_NED
+    assert np.array_equal(np.column_stack([t, y, u_mean, u_applied]), np.array(ref))
