@@ -19,6 +19,7 @@ from __future__ import annotations
 import asyncio
 import ipaddress
 import logging
+import socket
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from types import TracebackType
@@ -152,6 +153,9 @@ class UdpLink:
         Allow :meth:`learn_peer` to add senders of valid frames. Use only with signing off.
     max_peers : int
         Bound on dynamically added peers, so that a sender cannot grow the table without limit.
+    sock : socket.socket or None
+        An already bound UDP socket to use instead of binding ``local`` (an inherited one, as
+        in socket activation); the link owns it from here and closes it.
 
     Examples
     --------
@@ -167,8 +171,16 @@ class UdpLink:
         peers: Iterable[Address] = (),
         learn_peers: bool = False,
         max_peers: int = 16,
+        sock: socket.socket | None = None,
     ) -> None:
         self._on_datagram = on_datagram
+        self._sock = sock
+        if sock is not None:
+            if sock.family != socket.AF_INET or sock.type != socket.SOCK_DGRAM:
+                raise ConfigError(f"UdpLink socket: expected a bound IPv4 UDP socket, got {sock!r}")
+            local = sock.getsockname()
+            if local[1] == 0:
+                raise ConfigError("UdpLink socket: it is not bound to an address")
         self._local = _normalise(local, "UdpLink local address")
         if self._local[0] == "0.0.0.0":
             logger.warning("UdpLink binds all interfaces (0.0.0.0); prefer an explicit address")
@@ -201,7 +213,12 @@ class UdpLink:
         loop = asyncio.get_running_loop()
         self._closed = loop.create_future()
         try:
-            transport, _ = await loop.create_datagram_endpoint(lambda: _Protocol(self), local_addr=self._local)
+            if self._sock is not None:
+                transport, _ = await loop.create_datagram_endpoint(lambda: _Protocol(self),
+                                                                   sock=self._sock)
+            else:
+                transport, _ = await loop.create_datagram_endpoint(lambda: _Protocol(self),
+                                                                   local_addr=self._local)
         except OSError as exc:
             raise LinkError(f"cannot bind UDP {self._local[0]}:{self._local[1]}: {exc.strerror or exc}") from None
         self._transport = transport

@@ -26,6 +26,7 @@ import asyncio
 import json
 import os
 import signal
+import socket
 import sys
 import time
 from dataclasses import dataclass, field
@@ -151,11 +152,20 @@ def _pin(pids: Iterable[int], cpu: int) -> bool:
     return True
 
 
-async def _start(cmd: list[str], log_path: Path, timeout_s: float) -> tuple[asyncio.subprocess.Process, dict[str, Any]]:
+async def _spawn(cmd: list[str], log_path: Path, pass_fds: tuple[int, ...] = ()
+                 ) -> asyncio.subprocess.Process:
     err = open(log_path, "wb")  # noqa: SIM115 - closed when the process ends
-    proc = await asyncio.create_subprocess_exec(*cmd, stdout=asyncio.subprocess.PIPE, stderr=err,
-                                                env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    err.close()
+    try:
+        return await asyncio.create_subprocess_exec(
+            *cmd, stdout=asyncio.subprocess.PIPE, stderr=err, pass_fds=pass_fds,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    finally:
+        err.close()
+
+
+async def _listening(proc: asyncio.subprocess.Process, cmd: list[str], log_path: Path,
+                     timeout_s: float) -> dict[str, Any]:
+    """The one JSON line a started program prints once it listens."""
     assert proc.stdout is not None
     try:
         line = await asyncio.wait_for(proc.stdout.readline(), timeout_s)
@@ -167,7 +177,23 @@ async def _start(cmd: list[str], log_path: Path, timeout_s: float) -> tuple[asyn
         await proc.wait()
         tail = log_path.read_text(errors="replace").strip().splitlines()[-1:] or ["no output"]
         raise InjectionError(f"{cmd[2]} exited with {proc.returncode}: {tail[0]}")
-    return proc, json.loads(line)
+    return json.loads(line)  # type: ignore[no-any-return]
+
+
+async def _start(cmd: list[str], log_path: Path, timeout_s: float) -> tuple[asyncio.subprocess.Process, dict[str, Any]]:
+    proc = await _spawn(cmd, log_path)
+    return proc, await _listening(proc, cmd, log_path, timeout_s)
+
+
+def _bound_udp_socket() -> socket.socket:
+    """A UDP socket on 127.0.0.1 and a port the OS picks, for a vehicle to inherit."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        sock.bind(("127.0.0.1", 0))
+    except OSError:
+        sock.close()
+        raise
+    return sock
 
 
 async def _stop(proc: asyncio.subprocess.Process, timeout_s: float = 10.0) -> int:
@@ -237,7 +263,12 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
         (out / stale).unlink(missing_ok=True)
     cpu = None if spec.realtime else lockstep_cpu(spec.cpu)
     t_start = time.monotonic()
+    # The vehicle's socket is bound here, so its port is known at once and the two programs
+    # start (and import) side by side; the vehicle inherits the socket (--listen-fd).
+    vsock = _bound_udp_socket()
+    vport = vsock.getsockname()[1]
     veh_cmd = vehicle_command(spec.config, spec.gains, "--exit-at-end",
+                              "--listen-fd", str(vsock.fileno()),
                               "--tlog", str(out / "vehicle.tlog"))
     if not spec.realtime:
         veh_cmd.append("--lockstep")
@@ -245,18 +276,26 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
         veh_cmd += ["--seed", str(spec.seed)]
     if spec.netem:
         veh_cmd += ["--netem", f"{spec.netem},seed=1"]
-    vehicle, vinfo = await _start(veh_cmd, out / "vehicle.log", 30.0)
+    try:
+        vehicle = await _spawn(veh_cmd, out / "vehicle.log", pass_fds=(vsock.fileno(),))
+    finally:
+        vsock.close()                     # the vehicle holds its own copy
     service = None
     alarms: list[dict[str, Any]] = []
     try:
-        svc_cmd = service_command(spec.config, spec.gains, [int(vinfo["port"])],
+        svc_cmd = service_command(spec.config, spec.gains, [vport],
                                   "--zenoh-listen", "tcp/127.0.0.1:0",
                                   "--alarm-log", str(out / "alarms_service.jsonl"),
                                   "--tlog", str(out / "service.tlog"))
         svc_cmd += ["--no-ftc"] if spec.gamma is None else ["--gamma", f"{spec.gamma:g}"]
         if spec.netem:
             svc_cmd += ["--netem", f"{spec.netem},seed=2"]
-        service, sinfo = await _start(svc_cmd, out / "service.log", 60.0)
+        service = await _spawn(svc_cmd, out / "service.log")
+        vinfo = await _listening(vehicle, veh_cmd, out / "vehicle.log", 30.0)
+        if int(vinfo["port"]) != vport:
+            raise InjectionError(f"sim_vehicle.cli listens on port {vinfo['port']}, "
+                                 f"not on the inherited socket's {vport}")
+        sinfo = await _listening(service, svc_cmd, out / "service.log", 60.0)
         sub = _subscribe_alarms(sinfo.get("zenoh", []), alarms, out / "alarms.jsonl")
         try:
             async with MavClient(("127.0.0.1", int(vinfo["port"]))) as cli:

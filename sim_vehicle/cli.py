@@ -37,6 +37,10 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sysid", type=int, default=1, help="MAVLink system id, 1..255 (default: 1)")
     p.add_argument("--listen", default="udpin://127.0.0.1:14560", metavar="URL",
                    help="udpin://host:port to bind; port 0 lets the OS pick (default: %(default)s)")
+    p.add_argument("--listen-fd", type=int, default=None, metavar="FD",
+                   help="serve on the bound UDP socket inherited as file descriptor FD instead "
+                        "of binding --listen (the parent binds it, on a port the OS picks, and "
+                        "knows the port before this process has started)")
     p.add_argument("--peer", action="append", default=[], metavar="URL",
                    help="udpout://host:port to send to (repeatable); others must authenticate")
     p.add_argument("--lockstep", action="store_true",
@@ -74,6 +78,7 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[ProcessOptions, str]:
     a = _build_parser().parse_args(argv)
     opts = ProcessOptions(
         config_path=a.config, gains_path=a.gains, sysid=a.sysid, listen=a.listen,
+        listen_fd=a.listen_fd,
         peers=tuple(a.peer), lockstep=a.lockstep, lockstep_timeout_ms=a.lockstep_timeout_ms,
         hold=a.hold, exit_at_end=a.exit_at_end, duration_s=a.duration, scenario=a.scenario,
         seed=a.seed, key_file=a.key_file, signing_ts_file=a.signing_ts_file,

@@ -24,6 +24,7 @@ import gc
 import json
 import logging
 import signal
+import socket
 import sys
 import time
 from dataclasses import dataclass
@@ -57,6 +58,8 @@ class ProcessOptions:
     gains_path: Path = Path("config/gains/synth.toml")
     sysid: int = 1
     listen: str = "udpin://127.0.0.1:14560"
+    listen_fd: int | None = None
+    """An inherited, bound UDP socket to serve on instead of binding ``listen``."""
     peers: tuple[str, ...] = ()
     lockstep: bool = False
     lockstep_timeout_ms: float = 1000.0
@@ -84,8 +87,8 @@ class _Runner:
     """The live vehicle: callbacks from the socket and the two timed loops."""
 
     def __init__(self, opts: ProcessOptions, vehicle: Vehicle, codec: MavCodec,
-                 tlog: TlogWriter | None, local: Address, peers: list[Address], signing: bool
-                 ) -> None:
+                 tlog: TlogWriter | None, local: Address, peers: list[Address], signing: bool,
+                 sock: socket.socket | None = None) -> None:
         self.opts = opts
         self.v = vehicle
         self.codec = codec
@@ -93,7 +96,7 @@ class _Runner:
         self.signing = signing
         # Without signing a valid HEARTBEAT is the only credential; with it, a verified signature.
         self.link = UdpLink(on_datagram=self._on_datagram, local=local, peers=peers,
-                            learn_peers=not signing)
+                            learn_peers=not signing, sock=sock)
         if opts.netem is not None:
             self.link.netem = Netem(NetemSpec.parse(opts.netem))
         self.loop = asyncio.get_running_loop()
@@ -421,6 +424,24 @@ def _check(opts: ProcessOptions) -> tuple[Address, list[Address]]:
     return listen.address, peers
 
 
+def inherited_socket(fd: int) -> socket.socket:
+    """The bound UDP socket inherited as file descriptor ``fd`` (``--listen-fd``).
+
+    Raises
+    ------
+    ConfigError
+        If ``fd`` is not an open, bound IPv4 UDP socket.
+    """
+    try:
+        sock = socket.socket(fileno=fd)
+    except OSError as exc:
+        raise ConfigError(f"--listen-fd {fd}: not an open socket ({exc.strerror or exc})") from None
+    if sock.family != socket.AF_INET or sock.type != socket.SOCK_DGRAM or sock.getsockname()[1] == 0:
+        sock.detach()                     # not ours to close
+        raise ConfigError(f"--listen-fd {fd}: expected a bound IPv4 UDP socket")
+    return sock
+
+
 def print_listening(stream: TextIO, addr: Address, sysid: int) -> None:
     """Write the single JSON line a parent process reads to learn the bound port."""
     line = {"event": "listening", "host": addr[0], "port": addr[1], "sysid": sysid}
@@ -451,6 +472,7 @@ async def serve(opts: ProcessOptions, *, announce: Callable[[Address], None] | N
         If the socket cannot be bound or the tlog cannot be opened.
     """
     local, peers = _check(opts)
+    sock = inherited_socket(opts.listen_fd) if opts.listen_fd is not None else None
     vehicle = build_vehicle(opts)
     signing = _signing(opts)
     if announce is None:
@@ -463,7 +485,7 @@ async def serve(opts: ProcessOptions, *, announce: Callable[[Address], None] | N
         if tlog is not None:
             tlog.open()
         try:
-            runner = _Runner(opts, vehicle, codec, tlog, local, peers, signing is not None)
+            runner = _Runner(opts, vehicle, codec, tlog, local, peers, signing is not None, sock)
             installed = []
             for sig in (signal.SIGINT, signal.SIGTERM):
                 try:

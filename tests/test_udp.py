@@ -184,3 +184,58 @@ def test_bind_failure_is_link_error() -> None:
                     pass
 
     asyncio.run(main())
+
+
+def test_an_inherited_socket_is_served_on() -> None:
+    """A socket bound by someone else (socket activation): the link serves on its address."""
+    import socket
+
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    got: list[bytes] = []
+
+    async def main() -> None:
+        arrived = asyncio.Event()
+
+        def on_datagram(data: bytes, addr: object) -> None:
+            got.append(data)
+            arrived.set()
+
+        async with UdpLink(on_datagram=on_datagram, sock=sock) as link:
+            assert link.local_address == ("127.0.0.1", port)
+            async with UdpLink(on_datagram=lambda d, a: None,
+                               peers=[("127.0.0.1", port)]) as sender:
+                sender.send(b"ping")
+                await asyncio.wait_for(arrived.wait(), 10.0)
+        assert sock.fileno() == -1                   # the link closed it
+
+    asyncio.run(main())
+    assert got == [b"ping"]
+
+
+def test_an_inherited_socket_of_the_wrong_kind_is_refused() -> None:
+    import os
+    import socket
+
+    from sim_vehicle.process import inherited_socket
+
+    tcp = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    tcp.bind(("127.0.0.1", 0))
+    unbound = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    r, w = os.pipe()
+    try:
+        with pytest.raises(ConfigError, match="expected a bound IPv4 UDP socket"):
+            UdpLink(on_datagram=lambda d, a: None, sock=tcp)
+        with pytest.raises(ConfigError, match="not bound"):
+            UdpLink(on_datagram=lambda d, a: None, sock=unbound)
+        with pytest.raises(ConfigError, match=rf"--listen-fd {tcp.fileno()}: expected a bound IPv4 UDP"):
+            inherited_socket(tcp.fileno())
+        assert tcp.fileno() >= 0                      # refused, and left open for its owner
+        with pytest.raises(ConfigError, match=rf"--listen-fd {r}: not an open socket"):
+            inherited_socket(r)
+    finally:
+        tcp.close()
+        unbound.close()
+        os.close(r)
+        os.close(w)
