@@ -20,6 +20,7 @@ import asyncio
 import ipaddress
 import logging
 import socket
+import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from types import TracebackType
@@ -37,6 +38,7 @@ Address = tuple[str, int]
 DEFAULT_HOST = "127.0.0.1"
 _LOG_FIRST_ERRORS = 10  # then one in _LOG_EVERY, so a hostile sender cannot flood the log
 _LOG_EVERY = 1000
+_MAX_DATAGRAM = 65535  # the largest UDP payload
 
 
 @dataclass(frozen=True, slots=True)
@@ -212,22 +214,53 @@ class UdpLink:
             raise LinkError("UdpLink is already open")
         loop = asyncio.get_running_loop()
         self._closed = loop.create_future()
+        sock = self._sock
         try:
-            if self._sock is not None:
-                transport, _ = await loop.create_datagram_endpoint(lambda: _Protocol(self),
-                                                                   sock=self._sock)
-            else:
-                transport, _ = await loop.create_datagram_endpoint(lambda: _Protocol(self),
-                                                                   local_addr=self._local)
+            if sock is None:               # bound here, so that poll() can read it directly
+                sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                try:
+                    sock.bind(self._local)
+                except OSError:
+                    sock.close()
+                    raise
+            transport, _ = await loop.create_datagram_endpoint(lambda: _Protocol(self), sock=sock)
         except OSError as exc:
             raise LinkError(f"cannot bind UDP {self._local[0]}:{self._local[1]}: {exc.strerror or exc}") from None
+        self._sock = sock
         self._transport = transport
+
+    def poll(self, timeout_s: float) -> bool:
+        """Busy-wait up to ``timeout_s`` for the next datagram and deliver it now, as the event
+        loop would (``on_datagram``); False if none came, or the link is not open.
+
+        For a process that expects an answer within microseconds and has a CPU to itself: it
+        sees the datagram without sleeping in the event loop and being woken. Call it from a
+        datagram callback to go on with the exchange inline; the event loop waits meanwhile.
+        """
+        sock, transport = self._sock, self._transport
+        if sock is None or transport is None or transport.is_closing():
+            return False
+        recvfrom, clock = sock.recvfrom, time.perf_counter
+        end = clock() + timeout_s
+        while True:
+            try:
+                data, addr = recvfrom(_MAX_DATAGRAM)
+            except (BlockingIOError, InterruptedError):
+                if clock() >= end:
+                    return False
+                continue
+            except OSError as exc:        # e.g. an ICMP port unreachable for an earlier send
+                self._socket_error(exc)
+                return False
+            self._deliver(data, (addr[0], addr[1]))
+            return True
 
     async def close(self) -> None:
         """Close the socket and wait until asyncio has released it."""
         transport, self._transport = self._transport, None
         if transport is None:
             return
+        self._sock = None                 # closed with the transport
         transport.close()
         if self._closed is not None:
             await self._closed

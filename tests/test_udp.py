@@ -239,3 +239,21 @@ def test_an_inherited_socket_of_the_wrong_kind_is_refused() -> None:
         unbound.close()
         os.close(r)
         os.close(w)
+
+
+def test_poll_delivers_a_waiting_datagram_and_times_out_without_one() -> None:
+    got: list[tuple[bytes, tuple[str, int]]] = []
+
+    async def main() -> None:
+        async with UdpLink(on_datagram=lambda d, a: got.append((d, a))) as link:
+            port = link.local_address[1]
+            async with UdpLink(on_datagram=lambda d, a: None,
+                               peers=[("127.0.0.1", port)]) as sender:
+                sender.send(b"one")
+                assert link.poll(5.0)                # delivered through on_datagram, at once
+                assert got == [(b"one", sender.local_address)]
+                assert not link.poll(0.001)          # nothing more: False after the budget
+                assert link.counters.received == 1
+        assert not link.poll(0.001)                  # closed: False, nothing raised
+
+    asyncio.run(main())
