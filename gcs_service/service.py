@@ -62,6 +62,13 @@ class ServiceOptions:
     vehicle_names: dict[int, str] = field(default_factory=dict)
     netem: NetemSpec | None = None
     """Emulated loss/delay/reordering on everything the service sends (tests, benchmarks)."""
+    busy_poll_us: float = 0.0
+    """After a datagram, poll the socket for the next one for up to this long (µs) before
+    sleeping in the event loop; 0 = off. For a service with a CPU to itself, serving a
+    lockstep vehicle that answers within microseconds."""
+
+
+_INLINE_MAX_S = 0.01     # busy polling: back to the event loop at least this often
 
 
 def vehicle_name(opts: ServiceOptions, sys_id: int) -> str:
@@ -88,6 +95,7 @@ class Service:
         self.foreign_datagrams = 0
         self.send_errors = 0
         self.started = time.monotonic()
+        self._polling = False               # a busy poll is under way (see handle_datagram)
         self.detector = detector_for(cfg, gains)
         g = cfg.ftc.gamma if opts.gamma is None else np.asarray(opts.gamma, float)
         self.gamma = np.broadcast_to(np.asarray(g, float), (cfg.plant.m,)).copy()
@@ -127,6 +135,23 @@ class Service:
                     vehicle.decode(encode_correction(gcs, out.correction))
 
     def handle_datagram(self, data: bytes, addr: Address) -> None:
+        self._handle_datagram(data, addr)
+        budget = self.opts.busy_poll_us * 1e-6
+        if budget <= 0 or self._polling:
+            return
+        # Busy polling: the next datagram (a lockstep vehicle's next sample) is handled here
+        # when it comes within the budget, instead of after a sleep in the event loop; back
+        # to the loop when none does, or after _INLINE_MAX_S, so that timers and signals run.
+        self._polling = True
+        try:
+            link, clock = self.link, time.perf_counter
+            until = clock() + _INLINE_MAX_S
+            while link is not None and clock() < until and link.poll(budget):
+                pass
+        finally:
+            self._polling = False
+
+    def _handle_datagram(self, data: bytes, addr: Address) -> None:
         assert self.link is not None
         if addr not in self.link.allowed_peers:
             self.foreign_datagrams += 1
@@ -248,6 +273,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-zenoh", action="store_true")
     p.add_argument("--alarm-log", type=Path, default=Path("ftc_alarms.jsonl"))
     p.add_argument("--name", default="gcs", help="service name (liveliness token)")
+    p.add_argument("--busy-poll-us", type=float, default=0.0, metavar="US",
+                   help="after each datagram, poll for the next one for up to US microseconds "
+                        "before sleeping (default 0: off); for a service with a CPU to itself "
+                        "serving a lockstep vehicle")
     p.add_argument("--netem", default=None, metavar="SPEC",
                    help="emulate a bad link on what the service sends, e.g. "
                         "loss=0.1,delay=20ms,jitter=10ms,seed=1")
@@ -302,13 +331,16 @@ def options_from_args(args: argparse.Namespace) -> ServiceOptions:
         vehicles.append(u.address)
     if not vehicles:
         raise ConfigError("--vehicle: at least one vehicle endpoint udpout://HOST:PORT is needed")
+    if not 0 <= args.busy_poll_us <= 100_000:
+        raise ConfigError(f"--busy-poll-us: expected 0..100000 (0 = off), got {args.busy_poll_us:g}")
     return ServiceOptions(
         listen=listen.address, vehicles=tuple(vehicles), gamma=_parse_gamma(args.gamma),
         enabled=not args.no_ftc, telemetry_timeout_s=args.telemetry_timeout_ms / 1000.0,
         key_file=args.key_file, tlog=args.tlog,
         zenoh=None if args.no_zenoh else zenoh_config_from_args(args),
         alarm_log=args.alarm_log, service_name=args.name,
-        netem=None if args.netem is None else NetemSpec.parse(args.netem))
+        netem=None if args.netem is None else NetemSpec.parse(args.netem),
+        busy_poll_us=args.busy_poll_us)
 
 
 def run(opts: ServiceOptions, cfg: VehicleConfig, gains: GainSet) -> int:

@@ -47,6 +47,10 @@ def _build_parser() -> argparse.ArgumentParser:
                    help="advance one interval per answered sample (default: real time)")
     p.add_argument("--lockstep-timeout-ms", type=float, default=1000.0, metavar="MS",
                    help="wall-clock wait for a correction before advancing without it (default: 1000)")
+    p.add_argument("--busy-poll-us", type=float, default=0.0, metavar="US",
+                   help="lockstep: after sending a sample, poll for its correction for up to US "
+                        "microseconds before sleeping (default 0: off); for a vehicle with a "
+                        "CPU to itself")
     p.add_argument("--hold", action="store_true", help="start holding (SIM_RUN = 0) at t = 0")
     p.add_argument("--exit-at-end", action="store_true",
                    help="exit 0 when the simulated time reaches SIM_DURATION")
@@ -80,6 +84,7 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[ProcessOptions, str]:
         config_path=a.config, gains_path=a.gains, sysid=a.sysid, listen=a.listen,
         listen_fd=a.listen_fd,
         peers=tuple(a.peer), lockstep=a.lockstep, lockstep_timeout_ms=a.lockstep_timeout_ms,
+        busy_poll_us=a.busy_poll_us,
         hold=a.hold, exit_at_end=a.exit_at_end, duration_s=a.duration, scenario=a.scenario,
         seed=a.seed, key_file=a.key_file, signing_ts_file=a.signing_ts_file,
         allow_unsigned_read=a.allow_unsigned_read, tlog=a.tlog, netem=a.netem)

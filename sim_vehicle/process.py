@@ -46,6 +46,7 @@ __all__ = ["ProcessOptions", "run", "serve"]
 
 logger = logging.getLogger(__name__)
 
+_INLINE_MAX_S = 0.01     # busy polling: back to the event loop at least this often
 _TICK_S = 1.0            # heartbeat (real time / holding) and drop-report period, wall clock
 _MAX_BEHIND_S = 1.0      # real time: further behind than this, re-anchor instead of bursting
 
@@ -64,6 +65,9 @@ class ProcessOptions:
     lockstep: bool = False
     lockstep_timeout_ms: float = 1000.0
     """Wall-clock wait for the correction of a sample before advancing without it (ms)."""
+    busy_poll_us: float = 0.0
+    """Lockstep: after sending a sample, poll the socket for its correction for up to this
+    long (µs) before sleeping in the event loop; 0 = off. For a vehicle with a CPU to itself."""
     hold: bool = False
     exit_at_end: bool = False
     duration_s: float | None = None
@@ -108,6 +112,7 @@ class _Runner:
         self._sent_k = -1                   # the sample last sent
         self._deadline = 0.0                # lockstep: loop time to give up waiting for its answer
         self._dt_us = round(vehicle.dt_s * 1e6)
+        self._polling = False               # a busy poll is under way (see _on_datagram)
         self.exit_status = 0
         self.overruns = 0
         self.lockstep_timeouts = 0
@@ -241,6 +246,26 @@ class _Runner:
         return max(self.v.t_s, self.loop.time() - self._anchor)
 
     def _on_datagram(self, data: bytes, addr: Address) -> None:
+        self._handle_datagram(data, addr)
+        budget = self.opts.busy_poll_us * 1e-6
+        if budget <= 0 or self._polling:
+            return
+        # Busy polling: while the sample just sent waits for its correction, poll for it
+        # here instead of sleeping in the event loop (each answer steps and sends the next
+        # sample, so the exchange goes on inline); back to the loop when none comes within
+        # the budget, at the end, or after _INLINE_MAX_S, so that timers and signals run.
+        self._polling = True
+        try:
+            v, clock = self.v, time.perf_counter
+            until = clock() + _INLINE_MAX_S
+            while (v.stepping and self._sent_k == v.k and not v.answered
+                   and not self.stop.is_set() and clock() < until
+                   and self.link.poll(budget)):
+                pass
+        finally:
+            self._polling = False
+
+    def _handle_datagram(self, data: bytes, addr: Address) -> None:
         try:
             frames = self.codec.decode(data)
         except SigningError as exc:
@@ -403,6 +428,8 @@ def build_vehicle(opts: ProcessOptions) -> Vehicle:
 def _check(opts: ProcessOptions) -> tuple[Address, list[Address]]:
     if not 1 <= opts.sysid <= 255:
         raise ConfigError(f"--sysid: expected 1..255, got {opts.sysid}")
+    if not 0 <= opts.busy_poll_us <= 100_000:
+        raise ConfigError(f"--busy-poll-us: expected 0..100000 (0 = off), got {opts.busy_poll_us:g}")
     if not 0 < opts.lockstep_timeout_ms <= 60_000:
         raise ConfigError("--lockstep-timeout-ms: expected 0 < ms <= 60000, "
                           f"got {opts.lockstep_timeout_ms:g}")

@@ -383,3 +383,25 @@ def test_lockstep_extended_after_its_end_steps_on_at_once(tmp_path: Path, procs:
     assert proc.wait(TIMEOUT_S) == 0
     assert "lockstep timeouts 0" in first_log(tmp_path)
     gcs.close()
+
+
+@pytest.mark.parametrize("value", ["-1", "100001", "nan"])
+def test_a_bad_busy_poll_budget_is_one_line_and_exit_2(value: str,
+                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["--busy-poll-us", value, "--listen", "udpin://127.0.0.1:0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"sim-vehicle: error: --busy-poll-us: expected 0..100000 (0 = off), got {float(value):g}"]
+
+
+def test_a_bad_listen_fd_is_one_line_and_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
+    r, w = os.pipe()
+    try:
+        assert main(["--listen-fd", str(r)]) == 2
+    finally:
+        os.close(w)
+        try:
+            os.close(r)
+        except OSError:
+            pass                                  # closed already by the refused socket
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"sim-vehicle: error: --listen-fd {r}: not an open socket")
