@@ -5,8 +5,9 @@
 * lockstep: wall time of the paper scenario (60 s, synthesized gains, Gamma = 10) in lockstep,
   as a multiple of real time, median of --runs runs: the whole job (processes started, faults
   armed, run, recording read back) and the stepping alone (from the PARAM_SET SIM_RUN = 1 to
-  the last sample, from the vehicle's tlog), with the pair pinned to one CPU (``--cpu auto``,
-  the ``demo`` default) and unpinned, alternately; and, in the same run, the mean round trip
+  the last sample, from the vehicle's tlog), with the pair on two CPUs busy-polling
+  (``--cpus auto``, the ``demo`` default), on one CPU, and unpinned, alternately; and, in the
+  same run, the mean round trip
   of a bare asyncio UDP echo between two Python processes, unpinned and pinned (the
   event-loop floor), and the same work on one event loop in one process.
 * latency: real-time mode; from the vehicle's tlog, the time from sending sample k to
@@ -167,33 +168,40 @@ async def _one_process_lockstep(duration_s: float) -> float:
 
 
 def bench_lockstep(runs: int, out: Path, duration_s: float) -> dict[str, Any]:
-    """The paper scenario in lockstep, ``runs`` times with the pair pinned to one CPU (the
-    ``demo`` default, ``--cpu auto``) and ``runs`` times unpinned, alternating."""
+    """The paper scenario in lockstep, ``runs`` times in each placement, alternating: on two
+    CPUs busy-polling (the ``demo`` default, ``--cpus auto``), both on one CPU, and left to
+    the scheduler."""
     import dataclasses
 
-    from gcs_service.live import lockstep_cpu
+    from gcs_service.live import lockstep_cpus
 
     cfg = load_vehicle_config(CONFIG)
     scen = dataclasses.replace(cfg.scenario, duration_s=duration_s)
     samples = duration_s * cfg.rates.telemetry_rate_hz
-    modes = {"pinned": lockstep_cpu("auto"), "unpinned": None}
+    auto = lockstep_cpus("auto")
+    modes: dict[str, tuple[int, ...] | None] = {}
+    if auto is not None and len(auto) == 2:
+        modes["two_cpus"] = auto
+    if auto is not None:
+        modes["one_cpu"] = auto[:1]
+    modes["unpinned"] = None
     walls: dict[str, list[float]] = {m: [] for m in modes}
     steps: dict[str, list[float]] = {m: [] for m in modes}
-    cpus: dict[str, Any] = {}
+    extra: dict[str, Any] = {}
     for i in range(runs):
-        for mode, cpu in modes.items():
+        for mode, cpus in modes.items():
             run_dir = out / f"lockstep{i}_{mode}"
             res = asyncio.run(run_live_async(LiveSpec(config=CONFIG, gains=SYNTH, scenario=scen,
                                                       out_dir=str(run_dir), gamma=10.0,
-                                                      cpu=cpu)))
+                                                      cpus=cpus)))
             walls[mode].append(res.wall_s)
             steps[mode].append(_stepping_s(run_dir / "vehicle.tlog"))
-            cpus[mode] = res.extra["cpu"]
+            extra[mode] = {"cpus": res.extra["cpus"], "busy_poll_us": res.extra["busy_poll_us"]}
     echo = [asyncio_echo_us(20_000) for _ in range(3)]
-    echo_pinned = ([asyncio_echo_us(20_000, cpu=modes["pinned"]) for _ in range(3)]
-                   if modes["pinned"] is not None else [])
+    echo_pinned = ([asyncio_echo_us(20_000, cpu=auto[0]) for _ in range(3)]
+                   if auto is not None else [])
     one = [asyncio.run(_one_process_lockstep(20.0)) * 1e6 for _ in range(3)]
-    res_: dict[str, Any] = {"duration_s": duration_s, "runs": runs,
+    res_: dict[str, Any] = {"duration_s": duration_s, "runs": runs, "modes": list(modes),
                             "asyncio_echo_us": echo,
                             "asyncio_echo_us_median": statistics.median(echo),
                             "asyncio_echo_pinned_us": echo_pinned,
@@ -203,7 +211,7 @@ def bench_lockstep(runs: int, out: Path, duration_s: float) -> dict[str, Any]:
                             "one_process_us_median": statistics.median(one)}
     for mode in modes:
         med, med_step = statistics.median(walls[mode]), statistics.median(steps[mode])
-        res_[mode] = {"cpu": cpus[mode], "wall_s": walls[mode], "wall_s_median": med,
+        res_[mode] = {**extra[mode], "wall_s": walls[mode], "wall_s_median": med,
                       "real_time_factor_median": duration_s / med,
                       "stepping_s": steps[mode], "stepping_s_median": med_step,
                       "stepping_real_time_factor_median": duration_s / med_step,
@@ -385,10 +393,12 @@ def main(argv: list[str] | None = None) -> int:
         res["lockstep"] = bench_lockstep(1 if a.quick else a.runs, a.out,
                                          10.0 if a.quick else 60.0)
         r = res["lockstep"]
-        for mode in ("pinned", "unpinned"):
+        for mode in r["modes"]:
             m = r[mode]
-            where = f"on CPU {m['cpu']}" if m["cpu"] is not None else "left to the scheduler"
-            print(f"lockstep, {mode} ({where}): {r['duration_s']:g} s simulated in "
+            where = {"two_cpus": "vehicle and service on CPUs {c[0]} and {c[1]}, busy-polling",
+                     "one_cpu": "both on CPU {c[0]}",
+                     "unpinned": "left to the scheduler"}[mode].format(c=m["cpus"])
+            print(f"lockstep, {where}: {r['duration_s']:g} s simulated in "
                   f"{m['wall_s_median']:.2f} s of wall time from start to report (median of "
                   f"{r['runs']}) = {m['real_time_factor_median']:.1f}x real time; the stepping "
                   f"alone (SIM_RUN to the last sample) {m['stepping_s_median']:.2f} s = "

@@ -48,9 +48,9 @@ class Job:
     grace_s: float
     settle_s: float
     warmup_s: float
-    cpu: int | str | None = None
-    """CPU of the run's lockstep pair (:attr:`LiveSpec.cpu`); ``"worker"``: the CPU this pool
-    worker was given at start-up."""
+    cpus: int | str | tuple[int, ...] | None = None
+    """Where the run's lockstep pair runs (:attr:`LiveSpec.cpus`); ``"worker"``: on the CPU
+    this pool worker was given at start-up."""
 
 
 _WORKER_CPU: int | None = None
@@ -83,7 +83,7 @@ def run_job(job: Job) -> dict[str, Any]:
                         scenario=job.scenario.scenario, out_dir=job.out_dir, gamma=job.gamma,
                         sensor_noise=job.scenario.noise_std, seed=job.scenario.seed,
                         disturbance_scale=job.scenario.disturbance_scale,
-                        cpu=_WORKER_CPU if job.cpu == "worker" else job.cpu)
+                        cpus=_WORKER_CPU if job.cpus == "worker" else job.cpus)
         res = run_live(spec)
         cfg = load_vehicle_config(job.config_path)
         r = reference(cfg.plant, cfg.scenario.u_ref)
@@ -101,7 +101,7 @@ def run_job(job: Job) -> dict[str, Any]:
                 "reason": None if status == "ok" else
                 f"{res.samples} samples recorded, {expected} expected",
                 "scores": scores, "samples": res.samples, "wall_s": time.time() - t0,
-                "cpu": res.extra["cpu"],
+                "cpus": res.extra["cpus"],
                 "alarms_logged": len(logged), "alarms_zenoh": len(res.alarms),
                 "finished_unix_s": time.time()}
     except FtcError as exc:
@@ -178,8 +178,8 @@ def prepare(campaign: Campaign, out: Path) -> ResultLog:
     return ResultLog(out / RESULTS)
 
 
-def jobs_for(campaign: Campaign, out: Path, done: Iterable[str], cpu: int | str | None = None
-             ) -> list[Job]:
+def jobs_for(campaign: Campaign, out: Path, done: Iterable[str],
+             cpus: int | str | tuple[int, ...] | None = None) -> list[Job]:
     skip = set(done)
     jobs = []
     for scen, gamma in campaign.runs():
@@ -189,21 +189,22 @@ def jobs_for(campaign: Campaign, out: Path, done: Iterable[str], cpu: int | str 
         jobs.append(Job(run=rid, scenario=scen, gamma=gamma, config_path=campaign.config_path,
                         gains_path=campaign.gains_path, out_dir=str(out / "runs" / rid),
                         tolerance=campaign.tolerance, grace_s=campaign.detection_grace_s,
-                        settle_s=campaign.settle_s, warmup_s=campaign.warmup_s, cpu=cpu))
+                        settle_s=campaign.settle_s, warmup_s=campaign.warmup_s, cpus=cpus))
     return jobs
 
 
 def run_campaign(campaign: Campaign, out: Path, jobs: int = 1, console: Any = None,
-                 limit: int | None = None, cpu: str | int | None = None
+                 limit: int | None = None, cpus: str | int | tuple[int, ...] | None = None
                  ) -> dict[str, dict[str, Any]]:
     """Run what is not yet in DIR/results.jsonl; return every record (old and new).
 
-    ``cpu`` places each run's lockstep pair (:attr:`LiveSpec.cpu`): with ``"auto"`` and one
-    job, as ``demo`` does; with several jobs, each pool worker takes its own CPU.
+    ``cpus`` places each run's lockstep pair (:attr:`LiveSpec.cpus`): with ``"auto"`` and one
+    job, as ``demo`` does; with several jobs, each pool worker takes a CPU of its own for
+    both processes of its runs (two busy-polling CPUs per run would oversubscribe them).
     """
     import multiprocessing
 
-    from .live import lockstep_cpu
+    from .live import lockstep_cpus
 
     from rich.console import Console
     from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
@@ -212,11 +213,11 @@ def run_campaign(campaign: Campaign, out: Path, jobs: int = 1, console: Any = No
     console = console or Console()
     log = prepare(campaign, out)
     try:
-        pinned = lockstep_cpu(cpu)
-        cpus: tuple[int, ...] = ()
-        if pinned is not None and jobs > 1 and cpu == "auto":
-            cpus = tuple(sorted(os.sched_getaffinity(0), reverse=True))
-        todo = jobs_for(campaign, out, log.records, "worker" if cpus else pinned)
+        placed = lockstep_cpus(cpus)
+        per_worker: tuple[int, ...] = ()
+        if placed is not None and jobs > 1 and cpus == "auto":
+            per_worker = tuple(sorted(os.sched_getaffinity(0), reverse=True))
+        todo = jobs_for(campaign, out, log.records, "worker" if per_worker else placed)
         if limit is not None:
             todo = todo[:limit]
         total = len(campaign.runs())
@@ -234,8 +235,9 @@ def run_campaign(campaign: Campaign, out: Path, jobs: int = 1, console: Any = No
                 # threads) holds locks that a forked child would inherit locked, and hang on.
                 ctx = multiprocessing.get_context("spawn")
                 init: dict[str, Any] = {}
-                if cpus:
-                    init = {"initializer": _init_worker, "initargs": (ctx.Value("i", 0), cpus)}
+                if per_worker:
+                    init = {"initializer": _init_worker,
+                            "initargs": (ctx.Value("i", 0), per_worker)}
                 with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, **init) as pool:
                     futures = [pool.submit(run_job, j) for j in todo]
                     try:
@@ -266,10 +268,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("file", help="campaign file (TOML), see docs/campaigns.md")
     p.add_argument("--out", required=True, help="output directory (resumable)")
     p.add_argument("--jobs", type=int, default=1, help="runs in parallel (processes)")
-    p.add_argument("--cpu", default="auto", metavar="auto|none|N",
-                   help="CPU for each run's vehicle and service main threads, which take turns "
-                        "in lockstep (default auto: one CPU per job; none: leave them to the "
-                        "scheduler; N: every run on CPU N)")
+    p.add_argument("--cpus", default="auto", metavar="auto|none|N|V,S",
+                   help="where each run's vehicle and service run (see demo --cpus); default "
+                        "auto: as demo with one job, one CPU per job with several")
     p.add_argument("--limit", type=int, default=None,
                    help="run at most this many of the remaining runs, then report")
 
@@ -279,11 +280,11 @@ def command(args: argparse.Namespace) -> int:
 
     from .campaign_report import write_report
 
-    from .live import lockstep_cpu
+    from .live import lockstep_cpus
 
     if args.jobs < 1:
         raise ConfigError(f"--jobs {args.jobs}: expected an integer >= 1")
-    lockstep_cpu(args.cpu)                  # a bad --cpu is refused before anything starts
+    lockstep_cpus(args.cpus)                # a bad --cpus is refused before anything starts
     campaign = load_campaign(args.file)
     console = Console()
     out = Path(args.out)
@@ -291,7 +292,7 @@ def command(args: argparse.Namespace) -> int:
                   f"{len(campaign.runs())} runs, {args.jobs} job(s)")
     before = len(_read_jsonl(out / RESULTS))
     t0 = time.monotonic()
-    records = run_campaign(campaign, out, args.jobs, console, args.limit, args.cpu)
+    records = run_campaign(campaign, out, args.jobs, console, args.limit, args.cpus)
     wall = time.monotonic() - t0
     # Every invocation that ran something is kept, so that a report rewritten by a resumed
     # (or an all-done) invocation still gives the wall time the runs took.

@@ -23,7 +23,7 @@ from ftc_common.gains import load_gains
 from ftc_common.model import reference
 
 from . import report
-from .live import LiveSpec, lockstep_cpu, run_live_async
+from .live import LiveSpec, lockstep_cpus, run_live_async
 from .reproduce import run_variants
 
 import numpy as np
@@ -35,15 +35,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                                                   "config/gains/synth.toml"])
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--no-figures", action="store_true")
-    p.add_argument("--cpu", default="auto", metavar="auto|none|N",
-                   help="CPU for each run's vehicle and service main threads, which take turns "
-                        "in lockstep (default auto: the highest-numbered CPU this process may "
-                        "use; none: leave them to the scheduler)")
+    p.add_argument("--cpus", default="auto", metavar="auto|none|N|V,S",
+                   help="where each run's vehicle and service run: on two CPUs V and S, each "
+                        "busy-polling for the other's datagram, or both on CPU N, or none: left "
+                        "to the scheduler (default auto: the two highest-numbered CPUs this "
+                        "process may use, or its only one)")
 
 
 async def _run_all(args: argparse.Namespace, console: Console) -> dict[str, Any]:
     cfg = load_vehicle_config(args.config)
-    cpu = lockstep_cpu(args.cpu)             # a bad --cpu is refused before anything starts
+    cpus = lockstep_cpus(args.cpus)          # a bad --cpus is refused before anything starts
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     variants: list[float | None] = [None, *cfg.ftc.gammas]
@@ -68,7 +69,7 @@ async def _run_all(args: argparse.Namespace, console: Console) -> dict[str, Any]
                 bar.update(task, description=f"{gains.name} {key}")
                 spec = LiveSpec(config=args.config, gains=gains_path, scenario=cfg.scenario,
                                 out_dir=str(out / "runs" / f"{gains.name}_{key}"), gamma=gamma,
-                                cpu=cpu)
+                                cpus=cpus)
                 base = done
                 res = await run_live_async(spec, progress=lambda t: bar.update(
                     task, completed=base + t))
@@ -76,7 +77,7 @@ async def _run_all(args: argparse.Namespace, console: Console) -> dict[str, Any]
                 bar.update(task, completed=done)
                 traces[key] = report.Trace(res.t_s, r, res.y, res.u_add)
                 raises = [a for a in res.alarms if a.get("event") == "raise"]
-                runs[key] = {"samples": res.samples, "wall_s": res.wall_s, "cpu": res.extra["cpu"],
+                runs[key] = {"samples": res.samples, "wall_s": res.wall_s, "cpus": res.extra["cpus"],
                              "real_time_factor": cfg.scenario.duration_s / res.wall_s,
                              "alarms_received": len(res.alarms),
                              "first_fault_alarm_t_s": min((a["t_s"] for a in raises

@@ -12,12 +12,13 @@ SIM_RUN = 1, wait for the vehicle to finish, stop the service, and read the vehi
 ``LiveSpec.realtime`` runs the vehicle against the clock instead, and ``LiveSpec.netem`` puts
 the seeded loss/delay shim on both send paths (``bench/bench_loss.py`` uses both).
 
-``LiveSpec.cpu`` co-locates a lockstep pair: once both processes are up, their main threads
-are pinned to one CPU. In lockstep they take turns (each waits for the other's datagram), so
-nothing is lost by sharing a CPU, and every hand-over becomes a wake-up on the same CPU
-instead of one across CPUs, which is several times dearer on virtual machines
-(``docs/performance.md``). Start-up stays unpinned, so both import in parallel, and so do
-the service's Zenoh threads, which work beside the loop. Real-time runs are never pinned.
+``LiveSpec.cpus`` places a lockstep pair. In lockstep the two processes take turns, each
+waiting for the other's datagram, and being woken on another CPU is what that wait costs most
+(several times the work of a sample on virtual machines, ``docs/performance.md``). On two CPUs
+of their own, each busy-polls for the other's answer (``--busy-poll-us``), so neither sleeps
+and each keeps its caches warm; on one shared CPU, the hand-over is a wake-up on the same CPU.
+Their main threads are pinned once both are up, so start-up still runs in parallel, and the
+service's Zenoh threads stay free. Real-time runs are never pinned.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -45,6 +46,10 @@ from .mavclient import InjectionError, MavClient
 
 FloatArray = NDArray[np.float64]
 
+
+#: Busy-polling budget of a lockstep pair on two CPUs (µs): far above a round trip (about
+#: 0.1 ms), so that each waits spinning, well below anything a person would notice at the end.
+BUSY_POLL_US = 2000.0
 
 #: Interval of the run's progress (ACTUATOR_CONTROL_TARGET on the scripted client's link), µs.
 PROGRESS_INTERVAL_US = 1_000_000
@@ -74,9 +79,10 @@ class LiveSpec:
     the vehicle uses seed 1 and the service seed 2."""
     params: tuple[tuple[str, float], ...] = ()
     """Extra vehicle parameters set before the run, e.g. ``(("SIM_WDOG_MS", 150.0),)``."""
-    cpu: int | str | None = None
-    """Lockstep only: the CPU both processes' main threads are pinned to once started,
-    ``"auto"`` for :func:`lockstep_cpu`'s choice, None to leave them to the scheduler."""
+    cpus: int | str | tuple[int, ...] | None = None
+    """Lockstep only, see :func:`lockstep_cpus`: None leaves both processes to the scheduler;
+    one CPU pins both main threads to it; two pin the vehicle's to the first and the
+    service's to the second, and both busy-poll; ``"auto"`` chooses."""
 
 
 @dataclass
@@ -110,43 +116,57 @@ def service_command(config: str, gains: str, vehicle_ports: Iterable[int], *args
     return cmd + list(args)
 
 
-def lockstep_cpu(choice: int | str | None) -> int | None:
-    """The CPU a lockstep pair is pinned to, or None for no pinning.
+def lockstep_cpus(choice: int | str | Sequence[int] | None) -> tuple[int, ...] | None:
+    """Where a lockstep pair runs: None (left to the scheduler), one CPU for both, or two,
+    the vehicle's and the service's, each then busy-polling for the other's datagram.
 
-    ``"auto"`` takes the highest-numbered CPU this process may run on (CPU 0 usually serves
-    the most interrupts), or None where the platform cannot pin (no ``os.sched_setaffinity``).
-    An integer must be one of this process's CPUs.
+    ``"auto"`` takes the two highest-numbered CPUs this process may run on (CPU 0 usually
+    serves the most interrupts), or its only one; None where the platform cannot pin (no
+    ``os.sched_setaffinity``). ``"none"`` is None; ``"N"`` or ``"A,B"`` (or ints) name CPUs,
+    which must be this process's.
 
     Raises
     ------
     ConfigError
-        For an integer outside this process's CPUs, a platform that cannot pin, or any other
-        value.
+        For CPUs outside this process's, the same CPU twice, more than two, a platform that
+        cannot pin, or any other value.
     """
     if choice is None or choice == "none":
         return None
     can_pin = hasattr(os, "sched_setaffinity") and hasattr(os, "sched_getaffinity")
     if choice == "auto":
-        return max(os.sched_getaffinity(0)) if can_pin else None
+        if not can_pin:
+            return None
+        return tuple(sorted(os.sched_getaffinity(0), reverse=True)[:2])
     try:
-        cpu = int(choice)
+        if isinstance(choice, str):
+            cpus = tuple(int(c) for c in choice.split(","))
+        elif isinstance(choice, int):
+            cpus = (choice,)
+        else:
+            cpus = tuple(int(c) for c in choice)
     except (TypeError, ValueError):
-        raise ConfigError(f"cpu {choice!r}: expected auto, none or a CPU number") from None
+        raise ConfigError(f"cpus {choice!r}: expected auto, none, a CPU number or two "
+                          f"(vehicle,service)") from None
+    if not 1 <= len(cpus) <= 2 or len(set(cpus)) != len(cpus):
+        raise ConfigError(f"cpus {choice!r}: expected one CPU, or two different ones")
     if not can_pin:
-        raise ConfigError(f"cpu {cpu}: this platform cannot pin processes to a CPU")
+        raise ConfigError(f"cpus {choice!r}: this platform cannot pin processes to a CPU")
     allowed = sorted(os.sched_getaffinity(0))
-    if cpu not in allowed:
-        raise ConfigError(f"cpu {cpu}: not one of the CPUs this process may use "
-                          f"({', '.join(map(str, allowed))})")
-    return cpu
+    for cpu in cpus:
+        if cpu not in allowed:
+            raise ConfigError(f"cpu {cpu}: not one of the CPUs this process may use "
+                              f"({', '.join(map(str, allowed))})")
+    return cpus
 
 
-def _pin(pids: Iterable[int], cpu: int) -> bool:
-    """Pin the main thread of each process to ``cpu``; False (nothing raised) if one of them
-    cannot be, e.g. because it has exited: the run then shows why on its own."""
+def _pin(pids: Sequence[int], cpus: Sequence[int]) -> bool:
+    """Pin the main thread of ``pids[i]`` to ``cpus[i]`` (to ``cpus[0]`` for every one if
+    there is only one); False (nothing raised) if one cannot be, e.g. because it has exited:
+    the run then shows why on its own."""
     try:
-        for pid in pids:
-            os.sched_setaffinity(pid, {cpu})
+        for i, pid in enumerate(pids):
+            os.sched_setaffinity(pid, {cpus[i] if len(cpus) > 1 else cpus[0]})
     except OSError:
         return False
     return True
@@ -261,7 +281,8 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
     for stale in ("vehicle.tlog", "service.tlog", "alarms.jsonl", "alarms_service.jsonl"):
         # A run directory holds one run: recordings of an earlier attempt are replaced.
         (out / stale).unlink(missing_ok=True)
-    cpu = None if spec.realtime else lockstep_cpu(spec.cpu)
+    cpus = None if spec.realtime else lockstep_cpus(spec.cpus)
+    poll = [] if cpus is None or len(cpus) < 2 else ["--busy-poll-us", f"{BUSY_POLL_US:g}"]
     t_start = time.monotonic()
     # The vehicle's socket is bound here, so its port is known at once and the two programs
     # start (and import) side by side; the vehicle inherits the socket (--listen-fd).
@@ -269,7 +290,7 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
     vport = vsock.getsockname()[1]
     veh_cmd = vehicle_command(spec.config, spec.gains, "--exit-at-end",
                               "--listen-fd", str(vsock.fileno()),
-                              "--tlog", str(out / "vehicle.tlog"))
+                              "--tlog", str(out / "vehicle.tlog"), *poll)
     if not spec.realtime:
         veh_cmd.append("--lockstep")
     if spec.seed is not None:
@@ -286,7 +307,7 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
         svc_cmd = service_command(spec.config, spec.gains, [vport],
                                   "--zenoh-listen", "tcp/127.0.0.1:0",
                                   "--alarm-log", str(out / "alarms_service.jsonl"),
-                                  "--tlog", str(out / "service.tlog"))
+                                  "--tlog", str(out / "service.tlog"), *poll)
         svc_cmd += ["--no-ftc"] if spec.gamma is None else ["--gamma", f"{spec.gamma:g}"]
         if spec.netem:
             svc_cmd += ["--netem", f"{spec.netem},seed=2"]
@@ -322,8 +343,8 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
                         seen[0] = max(seen[0], frame.msg.time_usec * 1e-6)
 
                 cli.on_frame = on_frame
-                if cpu is not None and not _pin((vehicle.pid, service.pid), cpu):
-                    cpu = None
+                if cpus is not None and not _pin((vehicle.pid, service.pid), cpus):
+                    cpus = None
                 await cli.set_param("SIM_RUN", 1.0)
                 waiter = asyncio.ensure_future(vehicle.wait())
                 try:
@@ -351,7 +372,9 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
     u_add = np.vstack([u_applied[1:], u_applied[-1:]]) if len(t) else u_applied
     return LiveResult(t_s=t, y=y, u_add=u_add, u_mean=u_mean, alarms=alarms,
                       wall_s=time.monotonic() - t_start, samples=len(t),
-                      extra={"client_telemetry": "1 Hz" if quiet else "every sample", "cpu": cpu})
+                      extra={"client_telemetry": "1 Hz" if quiet else "every sample",
+                             "cpus": None if cpus is None else list(cpus),
+                             "busy_poll_us": BUSY_POLL_US if poll else 0.0})
 
 
 async def _quiet_link(cli: MavClient) -> bool:

@@ -127,13 +127,14 @@ def test_small_campaign_end_to_end(tmp_path):
     out = tmp_path / "out"
     session = zenoh.open(ZenohConfig(listen=(), connect=()).to_zenoh_config())
     try:
-        records = run_campaign(camp, out, jobs=2, cpu="auto")
+        records = run_campaign(camp, out, jobs=2, cpus="auto")
     finally:
         session.close()
     assert set(records) == {"free/none", "free/gamma_10", "bias/none", "bias/gamma_10"}
     assert all(r["status"] == "ok" for r in records.values()), records
-    if hasattr(os, "sched_setaffinity"):
-        assert {r["cpu"] for r in records.values()} <= os.sched_getaffinity(0)
+    if hasattr(os, "sched_setaffinity"):                # one CPU per worker, for both processes
+        assert all(len(r["cpus"]) == 1 for r in records.values())
+        assert {r["cpus"][0] for r in records.values()} <= os.sched_getaffinity(0)
     for v in ("none", "gamma_10"):
         free = records[f"free/{v}"]["scores"]
         assert free["false_alarms"] == 0 and free["faults"] == []

@@ -1,5 +1,5 @@
-"""Co-location of a lockstep pair: the CPU choice, its refusals, and a pinned live run that
-steps exactly as an unpinned one."""
+"""Placement of a lockstep pair: the CPU choice and its refusals; live runs on one CPU and on
+two busy-polling CPUs that step exactly as an unpinned one."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ import pytest
 from ftc_common.config import load_vehicle_config
 from ftc_common.errors import ConfigError
 from gcs_service import campaign, cli, live
-from gcs_service.live import LiveSpec, lockstep_cpu, run_live_async
+from gcs_service.live import BUSY_POLL_US, LiveSpec, lockstep_cpus, run_live_async
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = str(ROOT / "config" / "vtol.toml")
@@ -26,39 +26,50 @@ can_pin = pytest.mark.skipif(not hasattr(os, "sched_setaffinity"),
 
 
 def test_no_pinning_unless_asked() -> None:
-    assert lockstep_cpu(None) is None
-    assert lockstep_cpu("none") is None
+    assert lockstep_cpus(None) is None
+    assert lockstep_cpus("none") is None
 
 
 @can_pin
-def test_auto_takes_the_highest_allowed_cpu() -> None:
-    assert lockstep_cpu("auto") == max(os.sched_getaffinity(0))
+def test_auto_takes_the_two_highest_allowed_cpus() -> None:
+    assert lockstep_cpus("auto") == tuple(sorted(os.sched_getaffinity(0), reverse=True)[:2])
 
 
 @can_pin
-def test_an_allowed_cpu_is_taken_as_given() -> None:
-    cpu = min(os.sched_getaffinity(0))
-    assert lockstep_cpu(cpu) == cpu
-    assert lockstep_cpu(str(cpu)) == cpu       # as it comes from the command line
+def test_allowed_cpus_are_taken_as_given() -> None:
+    cpus = sorted(os.sched_getaffinity(0))
+    assert lockstep_cpus(cpus[0]) == (cpus[0],)
+    assert lockstep_cpus(str(cpus[0])) == (cpus[0],)      # as it comes from the command line
+    if len(cpus) > 1:
+        assert lockstep_cpus(f"{cpus[1]},{cpus[0]}") == (cpus[1], cpus[0])
+        assert lockstep_cpus((cpus[0], cpus[1])) == (cpus[0], cpus[1])
 
 
 @can_pin
 def test_a_cpu_outside_the_affinity_set_is_refused() -> None:
     outside = max(os.sched_getaffinity(0)) + 1
     with pytest.raises(ConfigError, match=rf"cpu {outside}: not one of the CPUs"):
-        lockstep_cpu(outside)
+        lockstep_cpus(outside)
+    with pytest.raises(ConfigError, match=rf"cpu {outside}: not one of the CPUs"):
+        lockstep_cpus(f"{min(os.sched_getaffinity(0))},{outside}")
+
+
+@pytest.mark.parametrize("bad", ["0,0", "0,1,2", ""])
+def test_the_same_cpu_twice_or_more_than_two_are_refused(bad: str) -> None:
+    with pytest.raises(ConfigError, match="cpus"):
+        lockstep_cpus(bad)
 
 
 def test_a_word_other_than_auto_or_none_is_refused() -> None:
-    with pytest.raises(ConfigError, match="expected auto, none or a CPU number"):
-        lockstep_cpu("fastest")
+    with pytest.raises(ConfigError, match="expected auto, none, a CPU number or two"):
+        lockstep_cpus("fastest")
 
 
 @can_pin
 def test_demo_refuses_a_bad_cpu_before_starting_anything(tmp_path: Path,
                                                          capsys: pytest.CaptureFixture[str]) -> None:
     outside = max(os.sched_getaffinity(0)) + 1
-    code = cli.main(["demo", "--out", str(tmp_path / "demo"), "--cpu", str(outside)])
+    code = cli.main(["demo", "--out", str(tmp_path / "demo"), "--cpus", str(outside)])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2
     assert err == [f"gcs-service: error: cpu {outside}: not one of the CPUs this process may use "
@@ -76,36 +87,51 @@ def test_campaign_workers_take_cpus_round_robin() -> None:
 
 
 @can_pin
-def test_a_pinned_run_steps_exactly_as_an_unpinned_one(tmp_path: Path,
-                                                       monkeypatch: pytest.MonkeyPatch) -> None:
-    """Both main threads are on the chosen CPU while stepping, and the samples are the same,
-    bit for bit (lockstep does not depend on where or how fast the processes run)."""
+def test_pinned_and_busy_polling_runs_step_exactly_as_an_unpinned_one(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """On one CPU, and (with two CPUs to use) on two busy-polling ones, the main threads are
+    where they were put while stepping, and the samples are those of an unpinned run, bit for
+    bit: lockstep does not depend on where or how fast the processes run."""
     cfg = load_vehicle_config(CONFIG)
     scen = dataclasses.replace(cfg.scenario, duration_s=2.0)
-    cpu = lockstep_cpu("auto")
-    seen: list[set[int]] = []
+    allowed = sorted(os.sched_getaffinity(0), reverse=True)
+    placements = [(allowed[0],)] + ([tuple(allowed[:2])] if len(allowed) > 1 else [])
+    seen: list[list[set[int]]] = []
     real_pin = live._pin
 
-    def pin_and_look(pids, where):  # type: ignore[no-untyped-def]
-        pids = list(pids)
-        ok = real_pin(pids, where)
-        seen.extend(os.sched_getaffinity(pid) for pid in pids)
+    def pin_and_look(pids, cpus):  # type: ignore[no-untyped-def]
+        ok = real_pin(pids, cpus)
+        seen.append([os.sched_getaffinity(pid) for pid in pids])
         return ok
 
     monkeypatch.setattr(live, "_pin", pin_and_look)
 
-    def run(tag: str, where: int | None) -> live.LiveResult:
+    def run(tag: str, cpus: tuple[int, ...] | None) -> live.LiveResult:
         return asyncio.run(run_live_async(LiveSpec(config=CONFIG, gains=SYNTH, scenario=scen,
                                                    out_dir=str(tmp_path / tag), gamma=10.0,
-                                                   cpu=where)))
+                                                   cpus=cpus)))
 
-    pinned = run("pinned", cpu)
-    assert pinned.extra["cpu"] == cpu
-    assert seen == [{cpu}, {cpu}]
     free = run("free", None)
-    assert free.extra["cpu"] is None
-    assert len(seen) == 2                       # not called for the unpinned run
-    assert pinned.samples == free.samples == 501
-    for a, b in ((pinned.y, free.y), (pinned.u_add, free.u_add), (pinned.u_mean, free.u_mean)):
-        assert np.array_equal(a, b)
-    assert np.abs(pinned.u_add).max() > 0.0     # the comparison covers corrections, not zeros
+    assert free.extra["cpus"] is None and free.extra["busy_poll_us"] == 0.0
+    assert seen == []                            # not called for the unpinned run
+    assert free.samples == 501
+    assert np.abs(free.u_add).max() > 0.0        # the comparison covers corrections, not zeros
+    for cpus in placements:
+        res = run("_".join(map(str, cpus)), cpus)
+        assert res.extra["cpus"] == list(cpus)
+        assert res.extra["busy_poll_us"] == (BUSY_POLL_US if len(cpus) == 2 else 0.0)
+        assert seen.pop() == ([{cpus[0]}, {cpus[1]}] if len(cpus) == 2 else [{cpus[0]}] * 2)
+        assert res.samples == free.samples
+        # Equal corrections also mean that no sample was stepped past unanswered.
+        for a, b in ((res.y, free.y), (res.u_add, free.u_add), (res.u_mean, free.u_mean)):
+            assert np.array_equal(a, b)
+
+
+@pytest.mark.parametrize("value", ["-1", "100001", "nan"])
+def test_the_service_refuses_a_bad_busy_poll_budget(value: str,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    code = cli.main(["run", "--config", CONFIG, "--gains", SYNTH, "--no-zenoh",
+                     "--vehicle", "udpout://127.0.0.1:14560", "--busy-poll-us", value])
+    assert code == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        f"gcs-service: error: --busy-poll-us: expected 0..100000 (0 = off), got {float(value):g}"]
