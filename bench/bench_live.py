@@ -8,8 +8,9 @@
   the last sample, from the vehicle's tlog), with the pair on two CPUs busy-polling
   (``--cpus auto``, the ``demo`` default), on one CPU, and unpinned, alternately; and, in the
   same run, the mean round trip
-  of a bare asyncio UDP echo between two Python processes, unpinned and pinned (the
-  event-loop floor), and the same work on one event loop in one process.
+  of a bare asyncio UDP echo between two Python processes, unpinned and pinned to one CPU,
+  and of a busy-polling echo on two CPUs (the floors), and the same work on one event loop
+  in one process.
 * latency: real-time mode; from the vehicle's tlog, the time from sending sample k to
   receiving the correction that echoes it (p50, p99), against a bare pymavlink UDP echo of
   the same datagram measured in the same run (the floor that Python, UDP and pymavlink set).
@@ -124,6 +125,51 @@ def asyncio_echo_us(count: int, size: int = 150, cpu: int | None = None) -> floa
             os.sched_setaffinity(0, saved)
 
 
+def spin_echo_us(count: int, cpus: tuple[int, int], size: int = 150) -> float:
+    """Mean round trip of one datagram between two Python processes pinned to two CPUs, each
+    reading its non-blocking socket in a loop (no event loop): the floor of a busy-polling
+    lockstep pair."""
+    a = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    a.bind(("127.0.0.1", 0))
+    b = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    b.bind(("127.0.0.1", 0))
+    a.setblocking(False)
+    b.setblocking(False)
+    saved = os.sched_getaffinity(0)
+    pid = os.fork()
+    if pid == 0:                                   # the answering side
+        try:
+            os.sched_setaffinity(0, {cpus[1]})
+            for _ in range(count):
+                while True:
+                    try:
+                        data, addr = b.recvfrom(2048)
+                        break
+                    except BlockingIOError:
+                        pass
+                b.sendto(data, addr)
+        finally:
+            os._exit(0)
+    try:
+        os.sched_setaffinity(0, {cpus[0]})
+        msg, dst = bytes(size), b.getsockname()
+        t0 = time.perf_counter()
+        for _ in range(count):
+            a.sendto(msg, dst)
+            while True:
+                try:
+                    a.recv(2048)
+                    break
+                except BlockingIOError:
+                    pass
+        return (time.perf_counter() - t0) / count * 1e6
+    finally:
+        os.sched_setaffinity(0, saved)
+        os.waitpid(pid, 0)
+        a.close()
+        b.close()
+
+
 async def _one_process_lockstep(duration_s: float) -> float:
     """Seconds per sample of a lockstep run with the vehicle and the service on one event
     loop in this process, over the same UDP sockets (no Zenoh, no tlogs): the Python work of
@@ -200,8 +246,12 @@ def bench_lockstep(runs: int, out: Path, duration_s: float) -> dict[str, Any]:
     echo = [asyncio_echo_us(20_000) for _ in range(3)]
     echo_pinned = ([asyncio_echo_us(20_000, cpu=auto[0]) for _ in range(3)]
                    if auto is not None else [])
+    spin = ([spin_echo_us(20_000, modes["two_cpus"]) for _ in range(3)]  # type: ignore[arg-type]
+            if "two_cpus" in modes else [])
     one = [asyncio.run(_one_process_lockstep(20.0)) * 1e6 for _ in range(3)]
     res_: dict[str, Any] = {"duration_s": duration_s, "runs": runs, "modes": list(modes),
+                            "spin_echo_us": spin,
+                            "spin_echo_us_median": statistics.median(spin) if spin else None,
                             "asyncio_echo_us": echo,
                             "asyncio_echo_us_median": statistics.median(echo),
                             "asyncio_echo_pinned_us": echo_pinned,
@@ -406,6 +456,9 @@ def main(argv: list[str] | None = None) -> int:
                   f"per sample round trip")
         pinned_echo = ("" if r["asyncio_echo_pinned_us_median"] is None else
                        f", {r['asyncio_echo_pinned_us_median']:.0f} us pinned to one CPU")
+        if r["spin_echo_us_median"] is not None:
+            pinned_echo += (f"; busy-polling echo on two CPUs, no event loop "
+                            f"{r['spin_echo_us_median']:.1f} us")
         print(f"lockstep floors, same run: bare asyncio UDP echo between two processes "
               f"{r['asyncio_echo_us_median']:.0f} us per round trip unpinned{pinned_echo}; vehicle and "
               f"service on one event loop in one process: {r['one_process_us_median']:.0f} us "
