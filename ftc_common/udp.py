@@ -39,6 +39,7 @@ DEFAULT_HOST = "127.0.0.1"
 _LOG_FIRST_ERRORS = 10  # then one in _LOG_EVERY, so a hostile sender cannot flood the log
 _LOG_EVERY = 1000
 _MAX_DATAGRAM = 65535  # the largest UDP payload
+BUSY_POLL_MAX_S = 0.01  # busy_poll: back to the event loop at least this often
 
 
 @dataclass(frozen=True, slots=True)
@@ -197,6 +198,7 @@ class UdpLink:
         self._transport: asyncio.DatagramTransport | None = None
         self._closed: asyncio.Future[None] | None = None
         self.counters = LinkCounters()
+        self._busy_polling = False
         self.netem: Netem | None = None
         """Optional emulation of a bad network on the send path (tests and benchmarks)."""
 
@@ -254,6 +256,26 @@ class UdpLink:
                 return False
             self._deliver(data, (addr[0], addr[1]))
             return True
+
+    def busy_poll(self, budget_s: float, keep_on: Callable[[], bool] | None = None,
+                  max_s: float = BUSY_POLL_MAX_S) -> int:
+        """Go on with an exchange inline: :meth:`poll` for each next datagram, while
+        ``keep_on()`` (if given) holds, until one does not come within ``budget_s``; no poll
+        starts after ``max_s``, so the event loop gets back within ``max_s + budget_s`` to
+        run its timers and signal handlers. Called again from a datagram it delivers, it
+        returns at once: the outer call goes on. Returns how many datagrams it delivered."""
+        if self._busy_polling:
+            return 0
+        self._busy_polling = True
+        n = 0
+        try:
+            until = time.perf_counter() + max_s
+            while ((keep_on is None or keep_on()) and time.perf_counter() < until
+                   and self.poll(budget_s)):
+                n += 1
+        finally:
+            self._busy_polling = False
+        return n
 
     async def close(self) -> None:
         """Close the socket and wait until asyncio has released it."""

@@ -68,9 +68,6 @@ class ServiceOptions:
     lockstep vehicle that answers within microseconds."""
 
 
-_INLINE_MAX_S = 0.01     # busy polling: back to the event loop at least this often
-
-
 def vehicle_name(opts: ServiceOptions, sys_id: int) -> str:
     return opts.vehicle_names.get(sys_id, f"vehicle{sys_id}")
 
@@ -95,7 +92,6 @@ class Service:
         self.foreign_datagrams = 0
         self.send_errors = 0
         self.started = time.monotonic()
-        self._polling = False               # a busy poll is under way (see handle_datagram)
         self.detector = detector_for(cfg, gains)
         g = cfg.ftc.gamma if opts.gamma is None else np.asarray(opts.gamma, float)
         self.gamma = np.broadcast_to(np.asarray(g, float), (cfg.plant.m,)).copy()
@@ -136,20 +132,10 @@ class Service:
 
     def handle_datagram(self, data: bytes, addr: Address) -> None:
         self._handle_datagram(data, addr)
-        budget = self.opts.busy_poll_us * 1e-6
-        if budget <= 0 or self._polling:
-            return
-        # Busy polling: the next datagram (a lockstep vehicle's next sample) is handled here
-        # when it comes within the budget, instead of after a sleep in the event loop; back
-        # to the loop when none does, or after _INLINE_MAX_S, so that timers and signals run.
-        self._polling = True
-        try:
-            link, clock = self.link, time.perf_counter
-            until = clock() + _INLINE_MAX_S
-            while link is not None and clock() < until and link.poll(budget):
-                pass
-        finally:
-            self._polling = False
+        if self.opts.busy_poll_us > 0 and self.link is not None:
+            # Busy polling: the next datagram (a lockstep vehicle's next sample) is handled
+            # as it comes, instead of after a sleep in the event loop.
+            self.link.busy_poll(self.opts.busy_poll_us * 1e-6)
 
     def _handle_datagram(self, data: bytes, addr: Address) -> None:
         assert self.link is not None

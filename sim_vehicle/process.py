@@ -46,7 +46,6 @@ __all__ = ["ProcessOptions", "run", "serve"]
 
 logger = logging.getLogger(__name__)
 
-_INLINE_MAX_S = 0.01     # busy polling: back to the event loop at least this often
 _TICK_S = 1.0            # heartbeat (real time / holding) and drop-report period, wall clock
 _MAX_BEHIND_S = 1.0      # real time: further behind than this, re-anchor instead of bursting
 
@@ -112,7 +111,6 @@ class _Runner:
         self._sent_k = -1                   # the sample last sent
         self._deadline = 0.0                # lockstep: loop time to give up waiting for its answer
         self._dt_us = round(vehicle.dt_s * 1e6)
-        self._polling = False               # a busy poll is under way (see _on_datagram)
         self.exit_status = 0
         self.overruns = 0
         self.lockstep_timeouts = 0
@@ -247,23 +245,13 @@ class _Runner:
 
     def _on_datagram(self, data: bytes, addr: Address) -> None:
         self._handle_datagram(data, addr)
-        budget = self.opts.busy_poll_us * 1e-6
-        if budget <= 0 or self._polling:
-            return
-        # Busy polling: while the sample just sent waits for its correction, poll for it
-        # here instead of sleeping in the event loop (each answer steps and sends the next
-        # sample, so the exchange goes on inline); back to the loop when none comes within
-        # the budget, at the end, or after _INLINE_MAX_S, so that timers and signals run.
-        self._polling = True
-        try:
-            v, clock = self.v, time.perf_counter
-            until = clock() + _INLINE_MAX_S
-            while (v.stepping and self._sent_k == v.k and not v.answered
-                   and not self.stop.is_set() and clock() < until
-                   and self.link.poll(budget)):
-                pass
-        finally:
-            self._polling = False
+        if self.opts.busy_poll_us > 0:
+            # Busy polling: while the sample just sent waits for its correction, poll for it
+            # instead of sleeping in the event loop; each answer steps and sends the next
+            # sample, so the exchange goes on inline until an answer is late, or the end.
+            v = self.v
+            self.link.busy_poll(self.opts.busy_poll_us * 1e-6, lambda: (
+                v.stepping and self._sent_k == v.k and not v.answered and not self.stop.is_set()))
 
     def _handle_datagram(self, data: bytes, addr: Address) -> None:
         try:

@@ -257,3 +257,33 @@ def test_poll_delivers_a_waiting_datagram_and_times_out_without_one() -> None:
         assert not link.poll(0.001)                  # closed: False, nothing raised
 
     asyncio.run(main())
+
+
+def test_busy_poll_goes_on_inline_while_asked_and_not_when_nested() -> None:
+    """Each delivered datagram may answer and be answered in turn; the outer call handles
+    them all, a call from inside a delivered datagram returns 0, and keep_on stops it."""
+    got: list[bytes] = []
+    nested: list[int] = []
+
+    async def main() -> None:
+        link: UdpLink | None = None
+
+        def on_datagram(data: bytes, addr: object) -> None:
+            got.append(data)
+            assert link is not None
+            nested.append(link.busy_poll(0.001))       # inside a delivery: returns at once
+
+        link = UdpLink(on_datagram=on_datagram)
+        async with link:
+            port = link.local_address[1]
+            async with UdpLink(on_datagram=lambda d, a: None,
+                               peers=[("127.0.0.1", port)]) as sender:
+                for i in range(5):
+                    sender.send(b"%d" % i)
+                assert link.busy_poll(5.0, keep_on=lambda: len(got) < 3) == 3
+                assert link.busy_poll(0.5) == 2        # the rest, then none within the budget
+                assert link.busy_poll(0.001) == 0
+
+    asyncio.run(main())
+    assert got == [b"0", b"1", b"2", b"3", b"4"]
+    assert nested == [0] * 5
