@@ -141,44 +141,12 @@ _PROLOGUE = (
 ) + _header_source()
 
 
-# Every plan's encode(m, mav): MAVLink_message._pack and sign_packet, after the class's own pack()
-# arguments ({args}). Nothing changes before the last possible exception.
-_ENCODER = (
-    "def f(m, mav):\n"
-    "    payload = pack({args})\n"
-    "    body = payload.rstrip(b'\\x00') or payload[:1]\n"  # MAVLink 2 truncation keeps 1 byte
-    "    signing = mav.signing\n"
-    "    iflags = 1 if signing.sign_outgoing else 0\n"
-    "    msg_id = m._header.msgId\n"
-    "    mlen = len(body)\n"
-    "    seq = mav.seq\n"
-    "    sysid = mav.srcSystem\n"
-    "    compid = mav.srcComponent\n"
-    "    cflags = 0\n"
-    "    head = hdr_pack(253, mlen, iflags, 0, seq, sysid, compid, msg_id & 0xFFFF, msg_id >> 16) + body\n"
-    "    crc = crc_hqx((head[1:] + extra).translate(rev8), 0xFFFF).to_bytes(2, 'big').translate(rev8)\n"
-    "    msgbuf = bytearray(head + crc)\n"
-    "    if iflags:\n"
-    "        key = signing.secret_key\n"  # None raises TypeError below, as in pymavlink under -O
-    "        msgbuf += sign_tail(signing.link_id, signing.timestamp)[:7]\n"
-    "        msgbuf += sha256(key + msgbuf).digest()[:6]\n"
-) + _header_source() + (
-    "    m._payload = body\n"
-    "    m._header = h\n"
-    "    m._crc = crc[0] | (crc[1] << 8)\n"
-    "    m._msgbuf = msgbuf\n"
-    "    if iflags:\n"
-    "        signing.timestamp += 1\n"
-    "    return bytes(msgbuf)\n"
-)
-
-
-def pack_payload(mav: Any, msg_id: int, extra: bytes, payload: bytes) -> bytes:
-    """The frame ``msg.pack(mav)`` returns for a message whose full payload (every field, wire
-    order) is ``payload``, with the same state left on ``mav.signing``; ``extra`` is the
-    class's CRC_EXTRA as one byte. The per-class encoders above do the same after packing the
-    message's attributes; this one is for callers that pack the payload themselves."""
-    body = payload.rstrip(b"\x00") or payload[:1]  # MAVLink 2 truncation keeps 1 byte
+def _frame_body(mav: Any, msg_id: int, extra: bytes, body: bytes) -> bytes:
+    """MAVLink_message._pack and sign_packet for a truncated payload ``body``: header with
+    ``mav``'s sequence number and ids, CRC (``extra`` is CRC_EXTRA as one byte), and, when
+    ``mav`` signs, the signature; then the signing timestamp is incremented, as pymavlink
+    does. Any exception comes before that, so nothing has changed then (a missing key raises
+    TypeError, as in pymavlink under -O)."""
     signing = mav.signing
     iflags = 1 if signing.sign_outgoing else 0
     head = _HDR.pack(_MAGIC, len(body), iflags, 0, mav.seq, mav.srcSystem, mav.srcComponent,
@@ -190,6 +158,38 @@ def pack_payload(mav: Any, msg_id: int, extra: bytes, payload: bytes) -> bytes:
     frame += hashlib.sha256(signing.secret_key + frame).digest()[:6]
     signing.timestamp += 1
     return frame
+
+
+# Every plan's encode(m, mav): the class's own pack() arguments ({args}), _frame_body, then the
+# attributes MAVLink_message._pack leaves on the message. Nothing changes before the last
+# possible exception, which _frame_body raises before it changes anything.
+_ENCODER = (
+    "def f(m, mav):\n"
+    "    payload = pack({args})\n"
+    "    body = payload.rstrip(b'\\x00') or payload[:1]\n"  # MAVLink 2 truncation keeps 1 byte
+    "    msg_id = m._header.msgId\n"
+    "    seq = mav.seq\n"
+    "    sysid = mav.srcSystem\n"
+    "    compid = mav.srcComponent\n"
+    "    frame = frame_body(mav, msg_id, extra, body)\n"
+    "    mlen = len(body)\n"
+    "    iflags = frame[2]\n"
+    "    cflags = 0\n"
+) + _header_source() + (
+    "    m._payload = body\n"
+    "    m._header = h\n"
+    "    m._crc = frame[10 + mlen] | (frame[11 + mlen] << 8)\n"
+    "    m._msgbuf = bytearray(frame)\n"
+    "    return frame\n"
+)
+
+
+def pack_payload(mav: Any, msg_id: int, extra: bytes, payload: bytes) -> bytes:
+    """The frame ``msg.pack(mav)`` returns for a message whose full payload (every field, wire
+    order) is ``payload``, with the same state left on ``mav.signing``; ``extra`` is the
+    class's CRC_EXTRA as one byte. The per-class encoders do the same after packing the
+    message's attributes; this one is for callers that pack the payload themselves."""
+    return _frame_body(mav, msg_id, extra, payload.rstrip(b"\x00") or payload[:1])
 
 
 def _compile(source: str, namespace: dict[str, Any]) -> Any:
@@ -303,8 +303,7 @@ def _build_plan(cls: Any) -> MessagePlan | None:
     size = unpacker.size
     args = _arg_exprs(cls, unpacker.unpack(bytes(size)))
     encode = _compile(_ENCODER.format(args=", ".join(_pack_exprs(cls))), {
-        "pack": unpacker.pack, "extra": bytes((cls.crc_extra,)), "hdr_pack": _HDR.pack, "crc_hqx": binascii.crc_hqx,
-        "rev8": _REV8, "sign_tail": _SIGN_TAIL.pack, "sha256": hashlib.sha256})
+        "pack": unpacker.pack, "extra": bytes((cls.crc_extra,)), "frame_body": _frame_body})
     env = {"cls": cls, "size": size, "zeros": bytes(size), "unpack": unpacker.unpack,
            "unpack_from": unpacker.unpack_from}
     try:
