@@ -353,8 +353,6 @@ class MavCodec:
             self._mav.signing.timestamp = self._state.local_timestamp(now)
         try:
             buf = pack(what)
-        except LinkError:
-            raise
         except Exception as exc:  # struct.error, TypeError... from out-of-range fields
             raise LinkError(f"cannot pack {type(what).__name__}: {exc}") from None
         self._mav.seq = (self._mav.seq + 1) % 256

@@ -142,11 +142,7 @@ class TlogWriter:
             if type(frame) is not bytes:
                 frame = bytes(frame)
             n = len(frame)
-            # The MAVLink 2 case of frame_length inline (every frame of a live run); anything
-            # else goes through it, and a bad magic byte raises there.
-            if not (n >= 12 and frame[0] == _MAGIC_V2
-                    and 12 + frame[1] + (_SIGNATURE_LEN if frame[2] & _IFLAG_SIGNED else 0) == n) \
-                    and frame_length(frame[:3]) != n:
+            if frame_length(frame) != n:          # it reads the header only
                 raise LinkError(f"tlog: frame length {n} does not match its header")
             parts.append(ts + frame)
         if not parts:
