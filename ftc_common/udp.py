@@ -39,7 +39,21 @@ DEFAULT_HOST = "127.0.0.1"
 _LOG_FIRST_ERRORS = 10  # then one in _LOG_EVERY, so a hostile sender cannot flood the log
 _LOG_EVERY = 1000
 _MAX_DATAGRAM = 65535  # the largest UDP payload
-BUSY_POLL_MAX_S = 0.01  # busy_poll: back to the event loop at least this often
+BUSY_POLL_MAX_S = 0.01  # busy_poll starts no poll after this long: back to the event loop
+BUSY_POLL_MAX_US = 100_000  # the largest --busy-poll-us budget
+
+
+def busy_poll_budget_s(us: float) -> float:
+    """A ``--busy-poll-us`` value (µs, 0 = off) as the budget of :meth:`UdpLink.busy_poll` (s).
+
+    Raises
+    ------
+    ConfigError
+        Unless 0 <= ``us`` <= 100000 (NaN too).
+    """
+    if not 0 <= us <= BUSY_POLL_MAX_US:
+        raise ConfigError(f"--busy-poll-us: expected 0..{BUSY_POLL_MAX_US} (0 = off), got {us:g}")
+    return us * 1e-6
 
 
 @dataclass(frozen=True, slots=True)

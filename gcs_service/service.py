@@ -33,7 +33,7 @@ from ftc_common.netem import Netem, NetemSpec
 from ftc_common.signing import SigningConfig, load_key_file
 from ftc_common.telemetry import telemetry_messages
 from ftc_common.tlog import TlogWriter
-from ftc_common.udp import Address, UdpLink, parse_mavlink_url
+from ftc_common.udp import Address, UdpLink, busy_poll_budget_s, parse_mavlink_url
 
 from .calibration import detector_for
 from .channel import OUTPUT_NAMES, VehicleChannel
@@ -92,6 +92,7 @@ class Service:
         self.foreign_datagrams = 0
         self.send_errors = 0
         self.started = time.monotonic()
+        self._poll_s = busy_poll_budget_s(opts.busy_poll_us)
         self.detector = detector_for(cfg, gains)
         g = cfg.ftc.gamma if opts.gamma is None else np.asarray(opts.gamma, float)
         self.gamma = np.broadcast_to(np.asarray(g, float), (cfg.plant.m,)).copy()
@@ -132,10 +133,10 @@ class Service:
 
     def handle_datagram(self, data: bytes, addr: Address) -> None:
         self._handle_datagram(data, addr)
-        if self.opts.busy_poll_us > 0 and self.link is not None:
+        if self._poll_s > 0 and self.link is not None:
             # Busy polling: the next datagram (a lockstep vehicle's next sample) is handled
             # as it comes, instead of after a sleep in the event loop.
-            self.link.busy_poll(self.opts.busy_poll_us * 1e-6)
+            self.link.busy_poll(self._poll_s)
 
     def _handle_datagram(self, data: bytes, addr: Address) -> None:
         assert self.link is not None
@@ -317,8 +318,7 @@ def options_from_args(args: argparse.Namespace) -> ServiceOptions:
         vehicles.append(u.address)
     if not vehicles:
         raise ConfigError("--vehicle: at least one vehicle endpoint udpout://HOST:PORT is needed")
-    if not 0 <= args.busy_poll_us <= 100_000:
-        raise ConfigError(f"--busy-poll-us: expected 0..100000 (0 = off), got {args.busy_poll_us:g}")
+    busy_poll_budget_s(args.busy_poll_us)
     return ServiceOptions(
         listen=listen.address, vehicles=tuple(vehicles), gamma=_parse_gamma(args.gamma),
         enabled=not args.no_ftc, telemetry_timeout_s=args.telemetry_timeout_ms / 1000.0,

@@ -38,7 +38,7 @@ from ftc_common.mavlink_codec import MavCodec
 from ftc_common.signing import SigningConfig, load_key_file
 from ftc_common.tlog import TlogWriter
 from ftc_common.netem import Netem, NetemSpec
-from ftc_common.udp import Address, UdpLink, parse_mavlink_url
+from ftc_common.udp import Address, UdpLink, busy_poll_budget_s, parse_mavlink_url
 
 from .vehicle import Vehicle, VehicleSettings
 
@@ -111,6 +111,7 @@ class _Runner:
         self._sent_k = -1                   # the sample last sent
         self._deadline = 0.0                # lockstep: loop time to give up waiting for its answer
         self._dt_us = round(vehicle.dt_s * 1e6)
+        self._poll_s = busy_poll_budget_s(opts.busy_poll_us) if opts.lockstep else 0.0
         self.exit_status = 0
         self.overruns = 0
         self.lockstep_timeouts = 0
@@ -245,13 +246,19 @@ class _Runner:
 
     def _on_datagram(self, data: bytes, addr: Address) -> None:
         self._handle_datagram(data, addr)
-        if self.opts.busy_poll_us > 0:
-            # Busy polling: while the sample just sent waits for its correction, poll for it
-            # instead of sleeping in the event loop; each answer steps and sends the next
-            # sample, so the exchange goes on inline until an answer is late, or the end.
+        if self._poll_s > 0:
+            # Busy polling (lockstep only): while the sample just sent waits for its
+            # correction, poll for it instead of sleeping in the event loop; each answer steps
+            # and sends the next sample, so the exchange goes on inline until an answer is
+            # late, or the end.
             v = self.v
-            self.link.busy_poll(self.opts.busy_poll_us * 1e-6, lambda: (
-                v.stepping and self._sent_k == v.k and not v.answered and not self.stop.is_set()))
+            self.link.busy_poll(self._poll_s, lambda: not v.answered and self._sample_pending())
+
+    def _sample_pending(self) -> bool:
+        """Lockstep, stepping, and the current sample sent: its answer decides what is next."""
+        v = self.v
+        return (self.opts.lockstep and v.stepping and self._sent_k == v.k
+                and not self.stop.is_set())
 
     def _handle_datagram(self, data: bytes, addr: Address) -> None:
         try:
@@ -279,8 +286,7 @@ class _Runner:
         stepping = v.stepping
         if stepping and not was_stepping:
             self._anchor = self.loop.time() - v.t_s    # real time resumes from here
-        if (self.opts.lockstep and v.answered and stepping
-                and self._sent_k == v.k and not self.stop.is_set()):
+        if v.answered and self._sample_pending():
             # Lockstep: the answer to the current sample is here, so step and send the next
             # sample now, without a round through the event loop to the stepper task (which
             # keeps waiting, and only acts on a timeout, a mode change or the end).
@@ -416,8 +422,7 @@ def build_vehicle(opts: ProcessOptions) -> Vehicle:
 def _check(opts: ProcessOptions) -> tuple[Address, list[Address]]:
     if not 1 <= opts.sysid <= 255:
         raise ConfigError(f"--sysid: expected 1..255, got {opts.sysid}")
-    if not 0 <= opts.busy_poll_us <= 100_000:
-        raise ConfigError(f"--busy-poll-us: expected 0..100000 (0 = off), got {opts.busy_poll_us:g}")
+    busy_poll_budget_s(opts.busy_poll_us)
     if not 0 < opts.lockstep_timeout_ms <= 60_000:
         raise ConfigError("--lockstep-timeout-ms: expected 0 < ms <= 60000, "
                           f"got {opts.lockstep_timeout_ms:g}")

@@ -135,3 +135,43 @@ def test_the_service_refuses_a_bad_busy_poll_budget(value: str,
     assert code == 2
     assert capsys.readouterr().err.strip().splitlines() == [
         f"gcs-service: error: --busy-poll-us: expected 0..100000 (0 = off), got {float(value):g}"]
+
+
+@pytest.mark.parametrize("lockstep", [True, False])
+def test_a_vehicle_busy_polls_in_lockstep_only(lockstep: bool,
+                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    """--busy-poll-us is a lockstep option: in real time the vehicle never spins between its
+    ticks, whatever the budget; in lockstep each datagram goes on into a busy poll."""
+    from ftc_common.udp import UdpLink
+    from gcs_service.mavclient import MavClient
+    from sim_vehicle.process import ProcessOptions, serve
+
+    budgets: list[float] = []
+    real = UdpLink.busy_poll
+
+    def record(self, budget_s, keep_on=None, max_s=0.01):  # type: ignore[no-untyped-def]
+        budgets.append(budget_s)
+        return real(self, budget_s, keep_on, max_s)
+
+    monkeypatch.setattr(UdpLink, "busy_poll", record)
+
+    async def main() -> None:
+        loop = asyncio.get_running_loop()
+        addr: asyncio.Future[tuple[str, int]] = loop.create_future()
+        stop = asyncio.Event()
+        vehicle = asyncio.ensure_future(serve(
+            ProcessOptions(config_path=Path(CONFIG), gains_path=Path(SYNTH),
+                           listen="udpin://127.0.0.1:0", lockstep=lockstep, hold=False,
+                           busy_poll_us=2000.0, duration_s=0.0),
+            announce=addr.set_result, stop=stop))
+        try:
+            async with MavClient(await addr) as cli:
+                await cli.connect()
+                await cli.set_param("SIM_WDOG_MS", 40.0)
+        finally:
+            stop.set()
+            assert await vehicle == 0
+
+    asyncio.run(main())
+    assert budgets == ([0.002] * len(budgets) if lockstep else [])
+    assert len(budgets) >= (2 if lockstep else 0)    # the heartbeat and the PARAM_SET at least
