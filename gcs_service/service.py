@@ -125,9 +125,8 @@ class Service:
         for k in range(1, samples + 1):
             messages = telemetry_messages(k * dt_us, (0.0, 0.0, 0.0), (0.0, 0.0), (0.0, 0.0))
             datagram = b"".join(vehicle.encode(m) for m in messages)
-            for frame in gcs.decode(datagram):
-                sample = asm.feed(frame)
-                out = None if sample is None else ch.on_sample(sample, 0.0)
+            for sample in asm.feed_datagram(gcs.decode(datagram)):   # as handle_datagram
+                out = ch.on_sample(sample, 0.0)
                 if out is not None and out.correction is not None:
                     vehicle.decode(encode_correction(gcs, out.correction))
 
