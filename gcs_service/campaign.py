@@ -204,11 +204,11 @@ def run_campaign(campaign: Campaign, out: Path, jobs: int = 1, console: Any = No
     """
     import multiprocessing
 
-    from .live import lockstep_cpus
-
     from rich.console import Console
     from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
                                TimeElapsedColumn, TimeRemainingColumn)
+
+    from .live import lockstep_cpus, usable_cpus
 
     console = console or Console()
     log = prepare(campaign, out)
@@ -216,7 +216,7 @@ def run_campaign(campaign: Campaign, out: Path, jobs: int = 1, console: Any = No
         placed = lockstep_cpus(cpus)
         per_worker: tuple[int, ...] = ()
         if placed is not None and jobs > 1 and cpus == "auto":
-            per_worker = tuple(sorted(os.sched_getaffinity(0), reverse=True))
+            per_worker = usable_cpus()
         todo = jobs_for(campaign, out, log.records, "worker" if per_worker else placed)
         if limit is not None:
             todo = todo[:limit]
@@ -279,7 +279,6 @@ def command(args: argparse.Namespace) -> int:
     from rich.console import Console
 
     from .campaign_report import write_report
-
     from .live import lockstep_cpus
 
     if args.jobs < 1:

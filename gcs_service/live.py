@@ -116,12 +116,17 @@ def service_command(config: str, gains: str, vehicle_ports: Iterable[int], *args
     return cmd + list(args)
 
 
+def usable_cpus() -> tuple[int, ...]:
+    """The CPUs this process may run on, highest-numbered first (CPU 0 usually serves the
+    most interrupts, so it is taken last)."""
+    return tuple(sorted(os.sched_getaffinity(0), reverse=True))
+
+
 def lockstep_cpus(choice: int | str | Sequence[int] | None) -> tuple[int, ...] | None:
     """Where a lockstep pair runs: None (left to the scheduler), one CPU for both, or two,
     the vehicle's and the service's, each then busy-polling for the other's datagram.
 
-    ``"auto"`` takes the two highest-numbered CPUs this process may run on (CPU 0 usually
-    serves the most interrupts), or its only one; None where the platform cannot pin (no
+    ``"auto"`` takes the first two of :func:`usable_cpus`, or its only one; None where the platform cannot pin (no
     ``os.sched_setaffinity``). ``"none"`` is None; ``"N"`` or ``"A,B"`` (or ints) name CPUs,
     which must be this process's.
 
@@ -135,9 +140,7 @@ def lockstep_cpus(choice: int | str | Sequence[int] | None) -> tuple[int, ...] |
         return None
     can_pin = hasattr(os, "sched_setaffinity") and hasattr(os, "sched_getaffinity")
     if choice == "auto":
-        if not can_pin:
-            return None
-        return tuple(sorted(os.sched_getaffinity(0), reverse=True)[:2])
+        return usable_cpus()[:2] if can_pin else None
     try:
         if isinstance(choice, str):
             cpus = tuple(int(c) for c in choice.split(","))
