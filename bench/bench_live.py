@@ -165,6 +165,7 @@ def spin_echo_us(count: int, cpus: tuple[int, int], size: int = 150) -> float:
         return (time.perf_counter() - t0) / count * 1e6
     finally:
         os.sched_setaffinity(0, saved)
+        os.kill(pid, 9)        # done already after a full run; spinning forever after an error
         os.waitpid(pid, 0)
         a.close()
         b.close()
