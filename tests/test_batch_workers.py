@@ -127,7 +127,12 @@ def test_results_identical_on_a_large_batch(cfg: VehicleConfig, gains: GainSet,
                                             monkeypatch: pytest.MonkeyPatch) -> None:
     """A thousand scenarios (calls above the BLAS's small-matrix sizes, parts of 512 and 488
     columns): every trace is the same for 1, 2 and 3 processes, and comes back as ordinary
-    writable arrays."""
+    writable arrays.
+
+    Bit-identity, not a tolerance, is the claim, and it holds on any CPU: parts start on
+    multiples of batch.TILE, so each column meets the same kernels on the same operands in one
+    process as in three (a threaded BLAS splits a product by rows and columns, never along the
+    sum), and its noise comes from its own seed."""
     forks = Forks(monkeypatch)
     det = detector_for(cfg, gains)
     scen = noisy_batch(cfg, 1000, 0.6)

@@ -141,7 +141,8 @@ def test_small_campaign_end_to_end(tmp_path):
         fl = records[f"bias/{v}"]["scores"]["faults"][0]
         assert fl["detected"] and 0.0 < fl["delay_s"] <= 0.2
     ftc = records["bias/gamma_10"]["scores"]
-    assert ftc["peak_abs_u_add"][1] == pytest.approx(0.5, abs=0.08)
+    # u_add's peak on delta_l is the 0.5 bias it cancels, within 16 % of it (overshoot).
+    assert ftc["peak_abs_u_add"][1] == pytest.approx(0.5, abs=0.16 * 0.5)
     none = records["bias/none"]["scores"]
     assert ftc["faults"][0]["rms_error"] < 0.1 * none["faults"][0]["rms_error"]
     # Steady state without FTC: y shifts by C (-(A + B Kx)^-1) E f, computed by hand here.

@@ -31,6 +31,7 @@ from gcs_service.channel import AlarmEvent, StepOutcome, TelemetrySample, Vehicl
 from gcs_service.mavlink_adapter import (GCS_COMPID, GCS_SYSID, VEHICLE_COMPID, SampleAssembler,
                                          encode_correction)
 from sim_vehicle.dynamics import VehicleDynamics
+from tolerance import assert_close, magnitude
 
 ROOT = Path(__file__).resolve().parents[1]
 CFG = load_vehicle_config(ROOT / "config" / "vtol.toml")
@@ -162,7 +163,7 @@ def test_returning_telemetry_clears_the_link_alarm_and_reinitialises_the_observe
     pair = Pair(fault=Bias(1, 0.5, 0.5))
     pair.run(3.0)
     ch = pair.ch
-    assert np.abs(pair.u_add[1] + 0.5) < 0.05       # compensating before the outage
+    assert np.abs(pair.u_add[1] + 0.5) < 0.05       # compensating (10 % of the 0.5 bias)
     resets = ch.counters.resets
     ch.on_tick(ch.last_rx_s + 1.0)
     assert ch.link_alarm
@@ -176,7 +177,8 @@ def test_returning_telemetry_clears_the_link_alarm_and_reinitialises_the_observe
     assert ch.counters.resets == resets + 1
     # Re-initialised from the new sample: x^ is the least-squares solution of C x^ = y, De = 0,
     # hence e_y = 0 and the first correction is exactly zero, not the stale state's value.
-    np.testing.assert_allclose(ch.core.x_hat[0], np.linalg.pinv(CFG.plant.C) @ s.y, atol=1e-12)
+    Cp = np.linalg.pinv(CFG.plant.C)
+    assert_close(ch.core.x_hat[0], Cp @ s.y, rel=1e-12, scale=magnitude(np.abs(Cp) @ np.abs(s.y)))
     assert np.all(ch.core.delta_e == 0.0)
     assert out.u_add.tolist() == [0.0, 0.0]
     assert ch.status()["warming_up"]
@@ -302,7 +304,7 @@ def test_short_gaps_are_bridged_and_long_gaps_reset() -> None:
     assert (ch.counters.resets, ch.counters.gaps_bridged) == (1, 5)
     ref.run(pair.t_s)
     # Bridged (y interpolated, input held), the observer stays on track: same correction as
-    # the lossless loop to within 2 % of the fault.
+    # the lossless loop to within 2 % of the 0.5 fault, and the same state estimate to 0.01.
     assert np.abs(pair.u_add - ref.u_add).max() < 0.01
     assert np.abs(ch.core.x_hat - ref.ch.core.x_hat).max() < 0.01
     # Exactly max_gap intervals are still bridged ...

@@ -15,6 +15,7 @@ from ftc_common.gains import GainSet, load_gains
 from gcs_service.calibration import count_false_alarms, detector_for, windowed_statistic
 from gcs_service.detector import ResidualDetector, calibrate_threshold, residual_covariance_inverse
 from gcs_service.simulate import simulate
+from tolerance import assert_close, magnitude
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -98,7 +99,9 @@ def test_detector_follows_the_stated_rules(q: list[float], window: int, rh: int,
     det = ResidualDetector(np.eye(1), window, h, clear_ratio=ratio, raise_hold=rh, clear_hold=ch)
     stat, alarm, _, _ = feed(det, q)
     ref_stat, ref_alarm = reference_detector(np.array(q), window, h, ratio, rh, ch)
-    np.testing.assert_allclose(stat, ref_stat, rtol=1e-9, atol=1e-9)
+    # Window sums of integers are exact; only the division by W rounds, relative to the
+    # largest q (at most 9).
+    assert_close(stat, ref_stat, rel=1e-12, scale=max(1.0, magnitude(q)))
     # q = e^2 with integer e: sqrt in `feed` is exact and every window sum is exact, so a mean
     # equal to a level compares the same way in both.
     np.testing.assert_array_equal(alarm, ref_alarm)
@@ -124,7 +127,11 @@ def test_windowed_statistic_equals_the_online_detector() -> None:
     det = ResidualDetector(sigma_inv, W, threshold=0.0, batch=N)
     online = np.array([det.step(e[k]).copy() for k in range(T)])
     assert batch.shape == online.shape == (T, N)
-    np.testing.assert_allclose(online, batch, rtol=1e-9, atol=1e-9)
+    # A running sum and a cumulative sum both carry rounding of the largest q they have seen
+    # (the burst, ~1e4): they agree to 1e-10 of that, and a sum that did not forget the burst
+    # would be off by ~1e2.
+    history = magnitude(batch)
+    assert_close(online, batch, rel=1e-10, scale=history)
     # First samples: the mean over the samples seen so far.
     q0 = np.einsum("ni,ij,nj->n", e[0], sigma_inv, e[0])
     q1 = np.einsum("ni,ij,nj->n", e[1], sigma_inv, e[1])
@@ -132,7 +139,7 @@ def test_windowed_statistic_equals_the_online_detector() -> None:
     np.testing.assert_allclose(online[1], (q0 + q1) / 2, rtol=1e-12)
     # A full window later: exactly the mean of the last W.
     q = np.einsum("tni,ij,tnj->tn", e, sigma_inv, e)
-    np.testing.assert_allclose(online[999], q[950:1000].mean(axis=0), rtol=1e-9)
+    assert_close(online[999], q[950:1000].mean(axis=0), rel=1e-10, scale=history)
 
 
 def test_calibrate_threshold_known_quantile() -> None:
@@ -165,7 +172,10 @@ def test_residual_covariance_inverse_recovers_sigma() -> None:
     rng = np.random.default_rng(4)
     sigma = np.array([[4.0, 1.0, 0.0], [1.0, 2.0, 0.5], [0.0, 0.5, 1.0]])
     r = rng.multivariate_normal(np.zeros(3), sigma, size=(20000, 4))
-    np.testing.assert_allclose(residual_covariance_inverse(r), np.linalg.inv(sigma), atol=0.03)
+    # Estimated from 80 000 draws: sampling error ~ 1 / sqrt(80 000) of the entries (their
+    # largest is 1.17; measured error 0.005). Held to 2.5 % of that largest entry.
+    want = np.linalg.inv(sigma)
+    assert_close(residual_covariance_inverse(r), want, rel=0.025)
 
 
 def test_calibrated_synth_detector_false_alarm_rate_on_fresh_seeds(cfg: VehicleConfig,

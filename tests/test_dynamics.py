@@ -16,6 +16,7 @@ from ftc_common.faults import FaultSchedule, disturbance, fault_value
 from ftc_common.gains import GainSet, load_gains
 from sim_vehicle.dynamics import VehicleDynamics, interval_map, substeps
 from sim_vehicle.safety import CorrectionGuard, limit_step
+from tolerance import assert_close, magnitude
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -94,8 +95,11 @@ def test_interval_map_matches_fine_integration(cfg: VehicleConfig, gain_sets: di
     x_next, x_mean = out[:n], out[n:]
     u_mean = Kx @ x_mean + u_ff
     x_ref, u_ref = reference_interval(P, Kx, f3, dt, n_sub, autopilot, x0, u_ff, fw)
-    np.testing.assert_allclose(x_next, x_ref, rtol=0, atol=1e-6)
-    np.testing.assert_allclose(u_mean, u_ref, rtol=0, atol=1e-6)
+    # The reference integrates to rtol 1e-12; the map is exact up to the substep hold. Both
+    # are held to 1e-6 of the magnitude that drives the interval (state and inputs, order 1).
+    drive = magnitude(x0, u_ff, fw)
+    assert_close(x_next, x_ref, rel=1e-6, scale=drive)
+    assert_close(u_mean, u_ref, rel=1e-6, scale=magnitude(Kx) * drive + magnitude(u_ff))
     assert np.abs(x_next - x0).max() > 1e-3                # the interval does move the state
 
 
@@ -107,8 +111,11 @@ def test_parameter_fault_scales_a(cfg: VehicleConfig, gain_sets: dict[str, GainS
         scaled = interval_map(dataclasses.replace(P, A=1.3 * P.A), Kx, 0.0, cfg.rates.dt_s, 4,
                               mode)
         nominal = interval_map(P, Kx, 0.0, cfg.rates.dt_s, 4, mode)
+        # The maps are blocks of one matrix exponential, of order 1 (Mx ~ e^{A dt}): they
+        # agree to rounding relative to that, the Mu and Mfw blocks (order 1e-2) included.
+        expm_scale = magnitude(scaled.Mx)
         for a, b in ((faulty.Mx, scaled.Mx), (faulty.Mu, scaled.Mu), (faulty.Mfw, scaled.Mfw)):
-            np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+            assert_close(a, b, rel=1e-12, scale=expm_scale)
         assert np.abs(faulty.Mx - nominal.Mx).max() > 1e-3
         # B, E and D are not scaled: with x = 0 the input response changes only through A.
         nb = interval_map(dataclasses.replace(P, B=1.3 * P.B, E=1.3 * P.E, D=1.3 * P.D), Kx,
@@ -135,7 +142,8 @@ def test_batch_equals_single_runs(cfg: VehicleConfig, gain_sets: dict[str, GainS
     singles = [VehicleDynamics(P, g.Kx, g.Kr, r[i], rates, g.autopilot, x0[i:i + 1])
                for i in range(N)]
     k = batch.n_sub * (P.m + P.D.shape[1])
-    np.testing.assert_allclose(batch.u_mean, x0 @ g.Kx.T + r @ g.Kr.T, atol=1e-14)
+    assert_close(batch.u_mean, x0 @ g.Kx.T + r @ g.Kr.T, rel=1e-13,
+                 scale=magnitude(np.abs(x0) @ np.abs(g.Kx.T) + np.abs(r) @ np.abs(g.Kr.T)))
     for step in range(steps):
         u_add = rng.uniform(-0.5, 0.5, (N, P.m))
         fw = rng.uniform(-0.5, 0.5, (N, k))
@@ -144,10 +152,13 @@ def test_batch_equals_single_runs(cfg: VehicleConfig, gain_sets: dict[str, GainS
         batch.advance(u_add, fw, f3)
         for i, s in enumerate(singles):
             s.advance(u_add[i:i + 1], fw[i:i + 1], f3[i:i + 1])
+    # The same maps on 1 and on N rows: BLAS may block them differently, so they agree to
+    # rounding, relative to each trace's largest magnitude over the batch.
     for i, s in enumerate(singles):
-        np.testing.assert_allclose(batch.x[i], s.x[0], rtol=0, atol=1e-12)
-        np.testing.assert_allclose(batch.u_mean[i], s.u_mean[0], rtol=0, atol=1e-12)
-        np.testing.assert_allclose(batch.output()[i], s.output()[0], rtol=0, atol=1e-12)
+        assert_close(batch.x[i], s.x[0], rel=1e-12, scale=magnitude(batch.x))
+        assert_close(batch.u_mean[i], s.u_mean[0], rel=1e-12, scale=magnitude(batch.u_mean))
+        assert_close(batch.output()[i], s.output()[0], rel=1e-12,
+                     scale=magnitude(batch.output()))
     assert np.abs(batch.x).max() > 1e-3
 
 
@@ -207,7 +218,9 @@ def test_guard_slews_at_most_rate_dt_and_stays_within_limit(targets: list[tuple[
         now = k * dt
         g.offer(now, int(round(now * 1e6)) + 1, np.array(tv))
         out = g.apply(now, dt)
-        assert np.all(np.abs(out - prev) <= rate * dt * (1 + 1e-12) + 1e-15)
+        # A slew step is a difference of values of order the limit: rate * dt, up to a few
+        # ulps of the limit.
+        assert np.all(np.abs(out - prev) <= rate * dt + 1e-12 * limit)
         assert np.all(np.abs(out) <= limit)
         prev = out.copy()
     # With enough time at a constant target it reaches the clamped target.
@@ -216,7 +229,7 @@ def test_guard_slews_at_most_rate_dt_and_stays_within_limit(targets: list[tuple[
         steps = int(np.ceil(2 * limit / (rate * dt))) + 1
         for _ in range(steps):
             out = g.apply(len(targets) * dt, dt)
-        np.testing.assert_allclose(out, last, atol=1e-12)
+        assert_close(out, last, rel=1e-12, scale=limit)
 
 
 def test_watchdog_returns_the_target_to_zero_and_counts_the_trip() -> None:
@@ -232,7 +245,7 @@ def test_watchdog_returns_the_target_to_zero_and_counts_the_trip() -> None:
     np.testing.assert_array_equal(g.target, [0.0, 0.0])
     np.testing.assert_allclose(out, [0.4, -0.4])                         # slewing back
     out = g.apply(0.12, 0.004)
-    np.testing.assert_allclose(out, [0.0, 0.0], atol=1e-15)
+    assert_close(out, [0.0, 0.0], rel=1e-12, scale=0.4)                   # back at zero
     g.apply(0.2, 0.004)
     assert g.watchdog_trips == 1                                          # counted once
     # A fresh correction re-arms it.
@@ -272,8 +285,8 @@ PROFILES = [
 @pytest.mark.parametrize("fault,expected", PROFILES, ids=[p[0].kind for p in PROFILES])
 def test_fault_profile_values(fault: FaultSpec, expected: dict[float, float]) -> None:
     t = np.array(list(expected))
-    np.testing.assert_allclose(fault_value(fault, t), list(expected.values()), rtol=0,
-                               atol=1e-12)
+    want = list(expected.values())
+    assert_close(fault_value(fault, t), want, rel=1e-12, scale=max(1.0, magnitude(want)))
     # Zero everywhere outside [t0, t1).
     outside = np.concatenate([np.linspace(-5.0, fault.t0_s, 50, endpoint=False),
                               np.linspace(min(fault.t1_s, 1e6), min(fault.t1_s, 1e6) + 5, 50)])
@@ -306,7 +319,7 @@ def test_disturbance_formula() -> None:
     terms = (Sinusoid(0.1, 1.3), Sinusoid(0.05, 5.1, 0.2))
     t = np.array([0.0, 0.7, 12.3])
     expected = 0.1 * np.sin(1.3 * t) + 0.05 * np.sin(5.1 * t + 0.2)
-    np.testing.assert_allclose(disturbance(terms, t), expected, atol=1e-15)
+    assert_close(disturbance(terms, t), expected, rel=1e-13, scale=0.15)  # sum of amplitudes
     off = np.array([[0.5, 0.0], [0.0, 1.0]])
     w = disturbance(terms, t, off)
     assert w.shape == (3, 2)

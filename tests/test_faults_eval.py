@@ -10,8 +10,16 @@ from hypothesis import strategies as st
 
 from ftc_common.config import FaultSpec
 from ftc_common.faults import FaultSchedule, fault_value
+from tolerance import assert_close
 
 M = 2
+
+
+def term_scale(fault_lists: list[list[FaultSpec]]) -> float:
+    """The largest sum of term magnitudes (|offset| + |amplitude| per fault) any one value adds
+    up: the grouped and the naive sums round in other orders, exact to ulps of this."""
+    return max([sum(abs(f.offset) + abs(f.amplitude) for f in faults) for faults in fault_lists]
+               + [1.0])
 
 
 def naive_value(f: FaultSpec, t: float) -> float:
@@ -73,16 +81,17 @@ def test_grouped_evaluation_equals_fault_by_fault(lists: list[list[FaultSpec]],
                                                   ts: list[float]) -> None:
     t = np.array(ts)
     sched = FaultSchedule(lists, M)
+    scale = term_scale(lists)
     f, f3 = sched.evaluate(t)
     ef, ef3 = naive(lists, t)
-    np.testing.assert_allclose(f, ef, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(f3, ef3, rtol=0, atol=1e-12)
+    assert_close(f, ef, rel=1e-12, scale=scale)
+    assert_close(f3, ef3, rel=1e-12, scale=scale)
     # Per-scenario times take the other path; the same values.
     tt = np.stack([t + 0.1 * i for i in range(len(lists))], axis=1)
     f, f3 = sched.evaluate(tt)
     ef, ef3 = naive(lists, tt)
-    np.testing.assert_allclose(f, ef, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(f3, ef3, rtol=0, atol=1e-12)
+    assert_close(f, ef, rel=1e-12, scale=scale)
+    assert_close(f3, ef3, rel=1e-12, scale=scale)
     # Groups: the distinct lists, each evaluated once.
     fg, f3g = sched.evaluate_groups(t)
     np.testing.assert_array_equal(fg[:, sched.group], sched.evaluate(t)[0])
@@ -106,15 +115,15 @@ def test_each_kind_and_overlaps_on_one_actuator() -> None:
              _spec("parameter", offset=-0.1, t0_s=2.5)]
     lists = [specs, specs[:2], [], specs, specs[3:]]
     t = np.linspace(-0.5, 5.0, 223)
+    scale = term_scale(lists)
     f, f3 = FaultSchedule(lists, M).evaluate(t)
     ef, ef3 = naive(lists, t)
-    np.testing.assert_allclose(f, ef, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(f3, ef3, rtol=0, atol=1e-12)
-    # Overlap on actuator 0 at t = 2.5: bias + step + sinusoid.
+    assert_close(f, ef, rel=1e-12, scale=scale)
+    assert_close(f3, ef3, rel=1e-12, scale=scale)
+    # Overlap on actuator 0 at t = 2.5: bias + step + sinusoid (terms of magnitude 1.1 in all).
     k = int(np.argmin(np.abs(t - 2.5)))
     tk = t[k]
-    assert f[k, 0, 0] == np.float64(0.5 + -0.2 + 0.1 + 0.3 * np.sin(2.0 * tk)) or \
-        abs(f[k, 0, 0] - (0.4 + 0.3 * np.sin(2.0 * tk))) < 1e-12
+    assert_close(f[k, 0, 0], 0.4 + 0.3 * np.sin(2.0 * tk), rel=1e-12, scale=1.1)
     for s in specs:
-        np.testing.assert_allclose(fault_value(s, t), [naive_value(s, float(x)) for x in t],
-                                   rtol=0, atol=1e-12)
+        assert_close(fault_value(s, t), [naive_value(s, float(x)) for x in t], rel=1e-12,
+                     scale=term_scale([[s]]))

@@ -18,6 +18,7 @@ from gcs_service import report
 from gcs_service.calibration import detector_for
 from gcs_service.reproduce import reproduce
 from gcs_service.simulate import SimResult, rms_error, simulate
+from tolerance import assert_alarms_agree, assert_close, magnitude
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -64,6 +65,29 @@ def six_scenarios(cfg: VehicleConfig, duration_s: float) -> list[Scenario]:
 
 FIELDS = ("y", "u_add", "u_mean", "e_y", "statistic", "f", "f3")
 
+#: One scenario alone and the same scenario inside a batch run the same maps with other column
+#: counts, so BLAS may block the products differently: they agree to rounding, relative to the
+#: largest magnitude of the field over the batch (measured: below 1e-13 of it).
+BATCH_REL = 1e-11
+
+
+def assert_column_matches(one: SimResult, batch: SimResult, i: int, det_levels: tuple[float, ...]
+                          ) -> None:
+    """Scenario ``one`` (run alone) equals column ``i`` of ``batch``, to BATCH_REL of the
+    batch's scale per field; its alarms exactly, with the statistic clear of the levels."""
+    np.testing.assert_array_equal(one.t_s, batch.t_s)
+    for name in FIELDS:
+        a, b = getattr(one, name)[:, 0], getattr(batch, name)[:, i]
+        assert_close(a, b, rel=BATCH_REL, scale=magnitude(getattr(batch, name)),
+                     err_msg=f"{name} of #{i}")
+    assert_alarms_agree(one.alarm[:, 0], batch.alarm[:, i], batch.statistic[:, i], det_levels,
+                        rel=BATCH_REL, err_msg=f"alarm #{i}")
+
+
+def levels(det) -> tuple[float, ...]:  # type: ignore[no-untyped-def]
+    """The detector's decision levels: its threshold and its clear level."""
+    return (det.threshold, det.clear_ratio * det.threshold)
+
 
 @pytest.mark.parametrize("which,duration_s", [("synth", 6.0), ("paper", 5.0)])
 def test_batch_equals_one_by_one(cfg: VehicleConfig, gain_sets: dict[str, GainSet], which: str,
@@ -79,12 +103,9 @@ def test_batch_equals_one_by_one(cfg: VehicleConfig, gain_sets: dict[str, GainSe
     for i, s in enumerate(scen):
         one = simulate(cfg.plant, gains, cfg.rates, [s], cfg.ftc, detector=det,
                        disturbance_phase=phases[i:i + 1])
-        np.testing.assert_array_equal(one.t_s, batch.t_s)
-        np.testing.assert_allclose(one.r[0], batch.r[i], rtol=0, atol=1e-12)
-        for name in FIELDS:
-            a, b = getattr(one, name)[:, 0], getattr(batch, name)[:, i]
-            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9, err_msg=f"{name} of #{i}")
-        np.testing.assert_array_equal(one.alarm[:, 0], batch.alarm[:, i], err_msg=f"alarm #{i}")
+        # r = G u_ref is one small product per scenario, the same one in both runs.
+        assert_close(one.r[0], batch.r[i], rel=1e-12, scale=magnitude(batch.r))
+        assert_column_matches(one, batch, i, levels(det))
     # The scenarios really differ (faults, noise, phases), so the comparison means something.
     for i in range(1, 6):
         assert np.abs(batch.y[:, i] - batch.y[:, 0]).max() > 1e-3
@@ -159,16 +180,28 @@ def test_paper_scenario_order_and_metrics_schema(cfg: VehicleConfig,
 
 COMPARED = ("y", "u_add", "u_mean", "e_y", "statistic")
 
+#: The fast engine multiplies fused maps, the reference engine steps the observer, the filter
+#: and the plant one by one: the same quantities, rounded in another order. They agree to this
+#: fraction of each field's largest magnitude over the batch. Measured on the mixed batches
+#: with OpenBLAS's Sandybridge, Haswell, SkylakeX and Zen kernels: at most 2.8e-13 (u_add) and
+#: 2.2e-13 (the statistic, of order 5e3); an error in a map would show at 1e-3 and above.
+ENGINE_REL = 1e-10
 
-def assert_engines_agree(fast: SimResult, ref: SimResult, atol: float = 1e-9) -> None:
+
+def assert_engines_agree(fast: SimResult, ref: SimResult,
+                         det_levels: tuple[float, ...] = ()) -> None:
     np.testing.assert_array_equal(fast.t_s, ref.t_s)
     np.testing.assert_array_equal(fast.r, ref.r)
     for name in COMPARED:
         a, b = getattr(fast, name), getattr(ref, name)
         assert a.shape == b.shape, name
-        diff = float(np.abs(a - b).max(initial=0.0))
-        assert diff <= atol, f"{name}: max |fast - reference| = {diff:.3e}"
-    np.testing.assert_array_equal(fast.alarm, ref.alarm)
+        assert_close(a, b, rel=ENGINE_REL, err_msg=f"{name}: fast against reference")
+    # The alarms are decisions on the statistic: equal, and with no sample within the
+    # statistic's tolerance of a level, which is what makes them equal on every CPU.
+    assert_alarms_agree(fast.alarm, ref.alarm, ref.statistic, det_levels, rel=ENGINE_REL,
+                        err_msg="alarm: fast against reference")
+    # The fault values come from the same elementwise function of the same times in both
+    # engines: identical on any CPU.
     np.testing.assert_array_equal(fast.f, ref.f)
     np.testing.assert_array_equal(fast.f3, ref.f3)
 
@@ -189,7 +222,7 @@ def test_fast_engine_matches_reference_on_the_paper_scenario(
     scen = [cfg.scenario,
             dataclasses.replace(cfg.scenario, sensor_noise_std=np.full(3, 0.002), seed=3)]
     fast, ref = both(cfg, gains, scen, gamma=10.0, detector=det)
-    assert_engines_agree(fast, ref)
+    assert_engines_agree(fast, ref, levels(det))
     assert np.any(fast.f3 != 0.0) and np.any(fast.f != 0.0) and fast.alarm.any()
 
 
@@ -208,9 +241,9 @@ def test_fast_engine_matches_reference_mixed_batch(cfg: VehicleConfig,
     fast, ref = both(cfg, gains, scen, detector=det, disturbance_phase=phases)
     f3_at = fast.f3[int(round(2.5 / cfg.rates.dt_s))]
     assert len(set(f3_at.tolist())) == 3
-    assert_engines_agree(fast, ref)
+    assert_engines_agree(fast, ref, levels(det))
     fast, ref = both(cfg, gains, scen, detector=det, enabled=False)
-    assert_engines_agree(fast, ref)
+    assert_engines_agree(fast, ref, levels(det))
     assert np.all(fast.u_add == 0.0)
 
 
@@ -223,13 +256,16 @@ def test_fast_engine_matches_reference_when_the_limits_bind(
     scen = [dataclasses.replace(base, faults=(fault("bias", 0, offset=2.0, t0_s=0.5),), seed=1),
             dataclasses.replace(base, faults=(fault("bias", 1, offset=-1.5, t0_s=0.2),
                                               fault("parameter", offset=0.2, t0_s=1.0)), seed=2)]
-    fast, ref = both(cfg, gains, scen, ftc, detector=detector_for(cfg, gains))
-    assert_engines_agree(fast, ref)
+    det = detector_for(cfg, gains)
+    fast, ref = both(cfg, gains, scen, ftc, detector=det)
+    assert_engines_agree(fast, ref, levels(det))
     dt = cfg.rates.dt_s
-    assert np.isclose(np.abs(fast.u_add[:, :, 0]).max(), 0.4)            # amplitude binds
-    assert np.isclose(np.abs(fast.u_add[:, :, 1]).max(), 0.3)
+    # The clip returns the limit itself; a slew step is a difference of two values of order
+    # the limit, exact to a few ulps of it.
+    assert np.abs(fast.u_add[:, :, 0]).max() == 0.4                      # amplitude binds
+    assert np.abs(fast.u_add[:, :, 1]).max() == 0.3
     slew = np.abs(np.diff(fast.u_add, axis=0)).max(axis=(0, 1))
-    np.testing.assert_allclose(slew, [5.0 * dt, 2.0 * dt], rtol=1e-9)     # slew binds
+    assert_close(slew, [5.0 * dt, 2.0 * dt], rel=1e-12, scale=0.4)        # slew binds
 
 
 def test_fast_engine_noise_spans_chunks(cfg: VehicleConfig, gain_sets: dict[str, GainSet]
@@ -244,10 +280,11 @@ def test_fast_engine_noise_spans_chunks(cfg: VehicleConfig, gain_sets: dict[str,
     N = batch._THREAD_MIN // CHUNK + 1
     scen = [dataclasses.replace(base, sensor_noise_std=np.full(3, 0.002 * (1 + i % 3)), seed=i)
             for i in range(N)]
-    fast, ref = both(cfg, gains, scen, detector=detector_for(cfg, gains))
-    assert_engines_agree(fast, ref)
+    det = detector_for(cfg, gains)
+    fast, ref = both(cfg, gains, scen, detector=det)
+    assert_engines_agree(fast, ref, levels(det))
     one = simulate(cfg.plant, gains, cfg.rates, scen[5:6], cfg.ftc)
-    np.testing.assert_allclose(one.y[:, 0], fast.y[:, 5], rtol=0, atol=1e-9)
+    assert_close(one.y[:, 0], fast.y[:, 5], rel=BATCH_REL, scale=magnitude(fast.y))
 
 
 def test_fast_step_loop_allocates_nothing(cfg: VehicleConfig, gain_sets: dict[str, GainSet]
@@ -287,7 +324,10 @@ def test_fast_step_loop_allocates_nothing(cfg: VehicleConfig, gain_sets: dict[st
     # And the loop did the work: u_add within the limits and slewed by at most max_step.
     a = rec[ia]
     assert np.all(np.abs(a) <= 1.0) and np.all(np.abs(np.diff(a, axis=1)) <= 0.1 + 1e-15)
-    np.testing.assert_allclose(rep[:, 3], Wo[3, 0] @ rec[:D, 2], rtol=1e-12, atol=1e-12)
+    # One (O, D) @ (D, N) product against the same product: a sum of D = 21 terms of order
+    # 1 to 5, exact to a few ulps of the sum of their magnitudes.
+    want = Wo[3, 0] @ rec[:D, 2]
+    assert_close(rep[:, 3], want, rel=1e-12, scale=magnitude(np.abs(Wo[3, 0]) @ np.abs(rec[:D, 2])))
 
 
 def test_unknown_engine_is_refused(cfg: VehicleConfig, gain_sets: dict[str, GainSet]) -> None:
@@ -323,6 +363,10 @@ def test_workers_give_identical_results(cfg: VehicleConfig, gain_sets: dict[str,
     assert len(bounds) == 3 and batch._split_points(bounds, len(scen), 2)
     kw = dict(detector=det, disturbance_phase=phases)
     one = simulate(cfg.plant, gains, cfg.rates, scen, cfg.ftc, workers=1, **kw)
+    # Bit-identity holds on every CPU because each column meets the same arithmetic: a part
+    # starts on a multiple of batch.TILE within its block, so every step product covers the
+    # same whole tiles and tail in one process as in several, the same kernel on the same
+    # operands; noise is drawn per scenario seed. Only the process running a column differs.
     for workers in (2, 3):
         par = simulate(cfg.plant, gains, cfg.rates, scen, cfg.ftc, workers=workers, **kw)
         for name in ALL_FIELDS:
@@ -333,9 +377,7 @@ def test_workers_give_identical_results(cfg: VehicleConfig, gain_sets: dict[str,
     for i in (0, 3, len(scen) - 1):
         alone = simulate(cfg.plant, gains, cfg.rates, scen[i:i + 1], cfg.ftc, workers=1,
                          detector=det, disturbance_phase=phases[i:i + 1])
-        for name in FIELDS:
-            np.testing.assert_allclose(getattr(alone, name)[:, 0], getattr(one, name)[:, i],
-                                       rtol=1e-9, atol=1e-9, err_msg=f"{name} of #{i}")
+        assert_column_matches(alone, one, i, levels(det))
 
 
 def test_split_points_keep_tiles(cfg: VehicleConfig) -> None:

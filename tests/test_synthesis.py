@@ -21,6 +21,7 @@ from gcs_service import synthesis as syn
 from gcs_service.certify import certify, sampled_loop_matrix, synthesize
 from gcs_service.ftc import gamma_matrix
 from gcs_service.simulate import simulate
+from tolerance import assert_close, magnitude
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -62,12 +63,14 @@ def sorted_eigs(M: np.ndarray) -> np.ndarray:
 def test_feedforward_17_reproduces_the_paper_kr(cfg: VehicleConfig, paper: GainSet) -> None:
     P = cfg.plant
     Kr = syn.feedforward(P.A, P.B, P.C, paper.Kx)
+    # The paper prints Kr to 4 decimals: the tolerance is that printing precision.
     np.testing.assert_allclose(Kr, paper.Kr, rtol=0, atol=1e-4)
 
 
 def test_open_loop_eigenvalues(cfg: VehicleConfig) -> None:
     expected = np.array([-6.83, -2.55, -1.01 - 1.51j, -1.01 + 1.51j])
     got = sorted_eigs(cfg.plant.A)
+    # Quoted to 2 decimals: the tolerance is that precision.
     np.testing.assert_allclose(np.sort_complex(got), np.sort_complex(expected), atol=1e-2)
 
 
@@ -75,6 +78,7 @@ def test_paper_kx_is_stable_only_in_continuous_time(cfg: VehicleConfig, paper: G
     P = cfg.plant
     ev = np.linalg.eigvals(P.A + P.B @ paper.Kx)
     osc = ev[np.argmax(np.abs(ev.imag))]
+    # Quoted values (-1.47 +/- 87.6j, rho 1.05 and 1.002): tolerances are their last digit.
     assert abs(osc.real - (-1.47)) < 0.01
     assert abs(abs(osc.imag) - 87.6) < 0.05
     assert np.all(ev.real < 0)
@@ -87,7 +91,7 @@ def test_paper_kx_is_stable_only_in_continuous_time(cfg: VehicleConfig, paper: G
     # Independently, with model.zoh: unstable at 250 Hz and 1 kHz, stable at 5 kHz.
     rho = {hz: spectral_radius(zoh(P.A, P.B, 1.0 / hz).Phi + zoh(P.A, P.B, 1.0 / hz).Gamma
                                @ paper.Kx) for hz in (250.0, 1000.0, 5000.0)}
-    assert rho[250.0] == pytest.approx(rho_250, abs=1e-12)
+    assert rho[250.0] == pytest.approx(rho_250, rel=1e-10)      # the same radius, twice
     assert rho[1000.0] == pytest.approx(1.002, abs=5e-4)
     assert rho[5000.0] < 1.0
 
@@ -133,7 +137,9 @@ def test_synthesized_gains_are_stable_and_in_the_region(cfg: VehicleConfig,
     assert np.linalg.eigvals(P.A - g.L @ P.C).real.max() < 0
     ev = np.linalg.eigvals(P.A + P.B @ g.Kx)
     assert ev.real.max() < 0
-    tol = 1e-6
+    # The interior-point solution meets the region to the solver's tolerance, relative to the
+    # region's size (its radius, tens of rad/s).
+    tol = 1e-6 * s.region_radius_rad_s
     assert np.all(ev.real <= -s.region_decay_rad_s + tol)
     assert np.all(np.abs(ev) <= s.region_radius_rad_s + tol)
     theta = np.deg2rad(s.region_damping_deg)
@@ -141,13 +147,16 @@ def test_synthesized_gains_are_stable_and_in_the_region(cfg: VehicleConfig,
     assert np.all(np.abs(ev.imag) <= -ev.real * np.tan(theta) + tol)
     assert np.linalg.norm(g.Kx, 2) <= s.max_gain_norm
     # Kr is (17) of the synthesized Kx.
-    np.testing.assert_allclose(g.Kr, syn.feedforward(P.A, P.B, P.C, g.Kx), atol=1e-12)
+    assert_close(g.Kr, syn.feedforward(P.A, P.B, P.C, g.Kx), rel=1e-12)
 
 
 def test_synthesized_k_inverts_the_dc_gain(cfg: VehicleConfig, synthesized: GainSet) -> None:
     G0 = dc_gain(cfg.plant)
     np.testing.assert_allclose(G0, -cfg.plant.C @ np.linalg.solve(cfg.plant.A, cfg.plant.B))
-    np.testing.assert_allclose(synthesized.K @ G0, np.eye(cfg.plant.m), atol=1e-8)
+    # K is a (pseudo-)inverse of G0: K G0 = I up to the conditioning of G0, relative to the
+    # magnitude of the product's terms.
+    K = synthesized.K
+    assert_close(K @ G0, np.eye(cfg.plant.m), rel=1e-8, scale=magnitude(np.abs(K) @ np.abs(G0)))
 
 
 def test_synthesized_filter_and_sampled_loop_stable_for_every_gamma(
@@ -170,10 +179,12 @@ def test_checked_in_synth_file_passes_certify(cfg: VehicleConfig, synth_file: Ga
     stored = synth_file.certificate
     assert stored is not None and stored["passed"] is True
     for label, g in cert["gamma"].items():
+        # Stored on another machine: the radius (of order 1) of a 20 x 20 loop matrix, to 1e-9
+        # of itself, which allows for an eigenvalue's sensitivity to rounding.
         assert g["rho_sampled_loop"] == pytest.approx(stored["gamma"][label]["rho_sampled_loop"],
-                                                      abs=1e-9)
-    K = synth_file.K
-    np.testing.assert_allclose(K @ dc_gain(cfg.plant), np.eye(cfg.plant.m), atol=1e-8)
+                                                      rel=1e-9)
+    K, G0 = synth_file.K, dc_gain(cfg.plant)
+    assert_close(K @ G0, np.eye(cfg.plant.m), rel=1e-8, scale=magnitude(np.abs(K) @ np.abs(G0)))
 
 
 # ------------------------------------------------------------------ LMI (10)
@@ -271,8 +282,10 @@ def test_sampled_loop_matrix_matches_a_hand_built_loop(cfg: VehicleConfig, synth
     M = sampled_loop_matrix(cfg.plant, synth_file, cfg.rates, G)
     H = _hand_built_loop(cfg, synth_file, G)
     assert M.shape == H.shape == (20, 20)
-    np.testing.assert_allclose(M, H, rtol=0, atol=1e-9)
-    assert spectral_radius(M) == pytest.approx(spectral_radius(H), abs=1e-9)
+    # Built by two routes from the same blocks (entries up to ~16 for Gamma = 10; measured
+    # difference 2e-15): to 1e-12 of the largest entry; the radius to 1e-9 of itself.
+    assert_close(M, H, rel=1e-12)
+    assert spectral_radius(M) == pytest.approx(spectral_radius(H), rel=1e-9)
 
 
 @pytest.mark.parametrize("which", ["paper", "synth"])
@@ -300,6 +313,9 @@ def test_stepping_the_loop_matrix_reproduces_simulate(cfg: VehicleConfig, paper:
     # The limits never bind here, so the linear map is the loop.
     assert np.abs(res.u_add).max() < 0.5 * cfg.ftc.u_add_rate_limit_per_s.min() * cfg.rates.dt_s
     assert np.abs(res.y[1:, 0]).max() > 1e-3              # something actually moves
-    np.testing.assert_allclose(np.array(ys), res.y[1:, 0], rtol=0, atol=1e-9)
-    np.testing.assert_allclose(np.array(eys), res.e_y[1:, 0], rtol=0, atol=1e-9)
-    np.testing.assert_allclose(np.array(uas), res.u_add[:-1, 0], rtol=0, atol=1e-9)
+    # A linear loop driven by its initial state alone: every signal is exact to rounding
+    # relative to the state's magnitude (the largest |y|, 0.07 here; measured difference 1e-15).
+    drive = magnitude(res.y)
+    assert_close(np.array(ys), res.y[1:, 0], rel=1e-10, scale=drive)
+    assert_close(np.array(eys), res.e_y[1:, 0], rel=1e-10, scale=drive)
+    assert_close(np.array(uas), res.u_add[:-1, 0], rel=1e-10, scale=drive)

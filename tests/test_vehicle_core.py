@@ -28,6 +28,7 @@ from ftc_common.model import reference
 from sim_vehicle.dynamics import VehicleDynamics
 from sim_vehicle.params import ParamTable, default_params
 from sim_vehicle.vehicle import Vehicle, VehicleSettings
+from tolerance import assert_close, magnitude
 
 ROOT = Path(__file__).resolve().parents[1]
 GCS = (254, 190)
@@ -464,7 +465,8 @@ def test_matches_independent_integration(make: Any, wire: Wire, config: Any, gai
         _, f3 = sched.evaluate(np.array([k * dt + dt / 2]))
         ref.advance(np.zeros((1, 2)), fw, f3[0])
         v.advance()
-    assert np.allclose(v.dynamics.x, ref.x, rtol=1e-12, atol=1e-12)
+    # The same maps stepped by the vehicle and by hand: equal to rounding of the state's scale.
+    assert_close(v.dynamics.x, ref.x, rel=1e-12, scale=magnitude(ref.x))
 
 
 # -- run state, heartbeat, notices --------------------------------------------------------
