@@ -217,6 +217,12 @@ class Service:
             link.netem = Netem(self.opts.netem)
         async with link:
             self.link = link
+            # The first tick (heartbeat to every configured vehicle) goes out before the
+            # service says it is listening: whoever starts a vehicle's scenario on that word
+            # finds the service already known to the vehicle, so no first sample goes
+            # unanswered because the heartbeat was still on its way (on loopback the
+            # heartbeat is queued at the vehicle before anything sent after the word).
+            self.tick()
             if ready is not None:
                 ready(link.local_address)
             try:
@@ -227,12 +233,12 @@ class Service:
                 self.link = None
 
     async def _ticker(self, stop: asyncio.Event) -> None:
+        """Tick once a second after the first (which :meth:`run` does itself)."""
         while not stop.is_set():
-            self.tick()
             try:
                 await asyncio.wait_for(stop.wait(), timeout=1.0)
             except TimeoutError:
-                pass
+                self.tick()
 
 
 # ---------------------------------------------------------------------- command line
