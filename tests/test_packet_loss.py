@@ -29,6 +29,7 @@ import socket
 import subprocess
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Awaitable, Callable
@@ -134,16 +135,44 @@ class Run:
         return self.drop_reports[-1][1] if self.drop_reports else {}
 
 
-def replay_guard(tlog: Path) -> tuple[int, int, int, int, dict[str, int], list]:
-    """Replay sim_vehicle/safety.py's order and staleness rules on the vehicle's tlog.
+@dataclass
+class GuardReplay:
+    """What :func:`replay_guard` reads off a vehicle tlog."""
 
-    The tlog is in processing order. A correction handled while sample k is the newest sent
-    sees a simulated time in [t_k, t_k + T) (real time, not late), so its age is at least
-    t_k - time_usec; age lower bounds are multiples of T = 4 ms, which makes "stale" exact for
-    the 20 ms timeout and ambiguous within one T for 150 ms (never reached at these delays).
-    """
+    corrections: int
+    reordered: int
+    wdog_at_us: int
+    """The newest sample time sent when SIM_WDOG_MS was set (-1: never)."""
+    counts: dict[str, int]
+    """Drops by reason over the whole run."""
+    before_wdog: dict[str, int]
+    """Corrections received before SIM_WDOG_MS was set: received, stale, accepted."""
+    reports: list[tuple[int, dict[str, int]]]
+
+
+def _frames(tlog: Path) -> Iterator[tuple[int, Any]]:
     mav = mavlink2.MAVLink(None)
     mav.robust_parsing = True
+    for t_us, raw in read_tlog(tlog):
+        for m in mav.parse_buffer(raw) or []:
+            yield t_us, m
+
+
+def replay_guard(tlog: Path) -> GuardReplay:
+    """Replay sim_vehicle/safety.py's order and staleness rules on the vehicle's tlog.
+
+    The tlog is in processing order, and each record carries the wall-clock time at which it
+    was sent or received. The vehicle's simulated clock in real time is that wall clock less a
+    fixed anchor (the vehicle is never early, only late), so the anchor is the smallest
+    difference between a sample's send time and its sample time, and the simulated time at
+    which a correction was judged is its receipt time less the anchor, or the newest sample
+    sent if that is later. This holds whether or not the vehicle ran late, so the replay does
+    not depend on the host's load. (A vehicle more than 1 s behind re-anchors; it logs that,
+    and the tests check that it did not happen.)
+    """
+    anchor_us = min((t_us - int(m.time_usec) for t_us, m in _frames(tlog)
+                     if m.get_type() == "ACTUATOR_CONTROL_TARGET" and m.get_srcSystem() == 1),
+                    default=0)
     newest_sent = 0
     timeout_us = 20_000
     wdog_at = -1
@@ -151,30 +180,35 @@ def replay_guard(tlog: Path) -> tuple[int, int, int, int, dict[str, int], list]:
     run_max = -1
     n = reordered = 0
     counts = {"out_of_order": 0, "stale": 0}
+    before = {"received": 0, "stale": 0, "accepted": 0}
     reports: list[tuple[int, dict[str, int]]] = []
-    for _t, raw in read_tlog(tlog):
-        for m in mav.parse_buffer(raw) or []:
-            kind, src = m.get_type(), m.get_srcSystem()
-            if kind == "ACTUATOR_CONTROL_TARGET" and src == 1:
-                newest_sent = int(m.time_usec)
-            elif kind == "PARAM_SET" and m.param_id == "SIM_WDOG_MS":
-                timeout_us = int(round(m.param_value * 1000))
-                wdog_at = newest_sent
-            elif kind == "SET_ACTUATOR_CONTROL_TARGET":
-                n += 1
-                t = int(m.time_usec)
-                reordered += t <= run_max
-                run_max = max(run_max, t)
-                if t <= last_accepted:
-                    counts["out_of_order"] += 1
-                elif newest_sent - t > timeout_us or (newest_sent - t == timeout_us == 20_000):
-                    counts["stale"] += 1
-                else:
-                    last_accepted = t
-            elif kind == "STATUSTEXT" and src == 1 and m.text.startswith("drops:"):
-                reports.append((newest_sent, {k: int(v) for k, v in
-                                              (item.split("=") for item in m.text.split()[1:])}))
-    return n, reordered, wdog_at, last_accepted, counts, reports
+    for t_us, m in _frames(tlog):
+        kind, src = m.get_type(), m.get_srcSystem()
+        if kind == "ACTUATOR_CONTROL_TARGET" and src == 1:
+            newest_sent = int(m.time_usec)
+        elif kind == "PARAM_SET" and m.param_id == "SIM_WDOG_MS":
+            timeout_us = int(round(m.param_value * 1000))
+            wdog_at = newest_sent
+        elif kind == "SET_ACTUATOR_CONTROL_TARGET":
+            n += 1
+            t = int(m.time_usec)
+            reordered += t <= run_max
+            run_max = max(run_max, t)
+            now_us = max(newest_sent, t_us - anchor_us)
+            early = wdog_at < 0
+            before["received"] += early
+            if t <= last_accepted:
+                counts["out_of_order"] += 1
+            elif now_us - t > timeout_us:
+                counts["stale"] += 1
+                before["stale"] += early
+            else:
+                last_accepted = t
+                before["accepted"] += early
+        elif kind == "STATUSTEXT" and src == 1 and m.text.startswith("drops:"):
+            reports.append((newest_sent, {k: int(v) for k, v in
+                                          (item.split("=") for item in m.text.split()[1:])}))
+    return GuardReplay(n, reordered, wdog_at, counts, before, reports)
 
 
 async def run_realtime(tmp: Path, vehicle_netem: str | None, service_netem: str | None) -> Run:
@@ -216,6 +250,11 @@ async def run_realtime(tmp: Path, vehicle_netem: str | None, service_netem: str 
                 assert f is not None, f"vehicle did not reach t = {t_s} s"
 
             await reach(WDOG_AT_S, 15.0)
+            # Phase 1 must hold corrections to judge, however slowly the service came up on a
+            # loaded host: its status must show half a second of answers (~1 s at 250 Hz by
+            # t = 2 s on an idle host, so this normally waits for nothing).
+            answering = await sub.wait_for(lambda st: st.get("corrections", 0) >= 125, 30.0)
+            assert answering is not None, "the service never answered 125 samples"
             await retry(lambda: cli.set_param("SIM_WDOG_MS", WDOG_MS))
             await reach(DURATION_S - 0.2, DURATION_S + 15.0)
             # Wait for a 1 Hz status that covers the whole run (the service's last sample).
@@ -238,11 +277,12 @@ async def run_realtime(tmp: Path, vehicle_netem: str | None, service_netem: str 
             await _stop(service)
         await _stop(vehicle)
     t, y, _u_mean, u_applied = read_vehicle_tlog(tmp / "vehicle.tlog")
-    n, reordered, wdog_at, _, counts, reports = replay_guard(tmp / "vehicle.tlog")
+    g = replay_guard(tmp / "vehicle.tlog")
     alarms = [json.loads(line) for line in (tmp / "alarms.jsonl").read_text().splitlines()]
-    return Run(t=t, y=y, u_applied=u_applied, drop_reports=reports, wdog_set_at_us=wdog_at,
-               corrections=n, reordered=reordered, replicated=counts, status=status,
-               extra={"alarms": alarms})
+    return Run(t=t, y=y, u_applied=u_applied, drop_reports=g.reports, wdog_set_at_us=g.wdog_at_us,
+               corrections=g.corrections, reordered=g.reordered, replicated=g.counts,
+               status=status, extra={"alarms": alarms, "before_wdog": g.before_wdog,
+                                     "vehicle_log": (tmp / "vehicle.log").read_text()})
 
 
 @pytest.fixture(scope="module")
@@ -264,7 +304,9 @@ def test_the_whole_scenario_ran_in_real_time(runs: dict[str, Run]) -> None:
         # The tlog records a sample when it is sent, whatever netem does to it afterwards.
         assert len(run.t) == round(DURATION_S * 250) + 1, name
         assert run.t[-1] == pytest.approx(DURATION_S)
-        assert 1.9 <= run.wdog_set_at_us * 1e-6 < 3.0, name
+        # Raised after t = 2 s, and before the fault's onset, which phase 2 compensates.
+        assert 1.9 <= run.wdog_set_at_us * 1e-6 < FAULT[2], name
+        assert "re-anchored" not in run.extra["vehicle_log"], name    # replay_guard's premise
 
 
 def test_loop_stays_stable_and_bounded_under_loss(runs: dict[str, Run]) -> None:
@@ -315,9 +357,11 @@ def test_vehicle_drops_out_of_order_and_stale_corrections(runs: dict[str, Run]) 
     # Reordering on the wire is visible in the tlog; an out-of-order drop needs one.
     assert run.reordered > 0
     assert drops["out_of_order"] <= run.reordered
-    # The guard's rules replayed on the tlog give the vehicle's own counts (up to corrections
-    # arriving when the vehicle loop is late, which the replay cannot see).
-    tol = max(5, int(0.02 * run.corrections))
+    # The guard's rules replayed on the tlog, with the vehicle's clock read off it, give the
+    # vehicle's own counts, loaded host or not (measured: equal). The tolerance covers ages
+    # within the clock estimate's error (the smallest send latency, tens of microseconds) of
+    # the timeout.
+    tol = max(3, int(0.005 * run.corrections))
     for reason in ("out_of_order", "stale"):
         assert abs(run.replicated[reason] - drops[reason]) <= tol, (reason, run.replicated, drops)
     # Loss: about 10 % of the corrections sent never arrived (the service answers every sample
@@ -329,13 +373,18 @@ def test_vehicle_drops_out_of_order_and_stale_corrections(runs: dict[str, Run]) 
 def test_default_watchdog_rejects_a_40_ms_round_trip(runs: dict[str, Run]) -> None:
     """Before SIM_WDOG_MS is raised, every correction on the lossy link is stale (a round trip
     is >= 20 ms + processing, the default timeout is 20 ms): none is applied and the vehicle
-    flies on its nominal autopilot, stably."""
+    flies on its nominal autopilot, stably.
+
+    Judged on what the vehicle received before the change (the tlog), not on its 1 Hz drop
+    reports, whose phase against the scenario depends on how fast the processes started."""
     run = runs["lossy"]
     phase1 = (run.t > 0.05) & (run.t < run.wdog_set_at_us * 1e-6)
     assert phase1.sum() > 400
     assert np.all(run.u_applied[phase1] == 0.0)
-    early = [c for t_us, c in run.drop_reports if t_us < run.wdog_set_at_us]
-    assert early and early[-1].get("stale", 0) > 100
+    before = run.extra["before_wdog"]
+    assert before["received"] >= 50, before          # corrections did arrive ...
+    assert before["accepted"] == 0, before           # ... and none was fresh
+    assert before["stale"] >= 0.9 * before["received"], before
     # Lossless, the round trip is ~1 ms: corrections are applied from the start (stale drops
     # there are limited to the vehicle's start-up transient).
     base = runs["lossless"]
