@@ -154,7 +154,10 @@ def _plots(campaign: Campaign, records: Mapping[str, dict[str, Any]], out: Path)
     if by_gamma:
         fig, ax = plt.subplots(figsize=(7, 4))
         gs = sorted(by_gamma)
-        ax.boxplot([by_gamma[g] for g in gs], tick_labels=[f"{g:g}" for g in gs])
+        # Labels set on the axis: boxplot's own keyword is `labels` before matplotlib 3.9 and
+        # `tick_labels` from 3.9 on; set_xticks takes labels on every supported release.
+        ax.boxplot([by_gamma[g] for g in gs])
+        ax.set_xticks(range(1, len(gs) + 1), [f"{g:g}" for g in gs])
         ax.set_yscale("log")
         ax.set_xlabel("Gamma")
         ax.set_ylabel("RMS error in fault window / RMS without FTC")
