@@ -320,7 +320,11 @@ def test_fast_step_loop_allocates_nothing(cfg: VehicleConfig, gain_sets: dict[st
         _, peak = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()
-    assert peak - before < 2 * m * N * 8 / 10, peak - before
+    # numpy before 2.0 buffers broadcast strided operands in its iterator: a fixed
+    # np.getbufsize() elements per operand (3 here), whatever N. One (2, m, N) temporary is
+    # 2 * m * N * 8 bytes (640 kB), so a per-step temporary still fails this.
+    allowance = 2 * m * N * 8 / 10 + 3 * np.getbufsize() * 8
+    assert peak - before < allowance, (peak - before, allowance)
     # And the loop did the work: u_add within the limits and slewed by at most max_step.
     a = rec[ia]
     assert np.all(np.abs(a) <= 1.0) and np.all(np.abs(np.diff(a, axis=1)) <= 0.1 + 1e-15)
