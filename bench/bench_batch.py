@@ -42,14 +42,14 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from ftc_common.config import load_vehicle_config  # noqa: E402
-from ftc_common.faults import FaultSchedule, disturbance  # noqa: E402
-from ftc_common.gains import load_gains  # noqa: E402
-from ftc_common.model import reference  # noqa: E402
-from gcs_service import batch  # noqa: E402
-from gcs_service.calibration import detector_for  # noqa: E402
-from gcs_service.ftc import FtcCore  # noqa: E402
-from gcs_service.simulate import CHUNK, FIELDS, METRIC_FIELDS, simulate  # noqa: E402
-from sim_vehicle.dynamics import substeps  # noqa: E402
+from ftc_common.model.faults import FaultSchedule, disturbance  # noqa: E402
+from ftc_common.model.gains import load_gains  # noqa: E402
+from ftc_common.model.discrete import reference  # noqa: E402
+from gcs_service.sim import batch  # noqa: E402
+from gcs_service.design.calibration import detector_for  # noqa: E402
+from gcs_service.core.ftc import FtcCore  # noqa: E402
+from gcs_service.sim.simulate import CHUNK, FIELDS, METRIC_FIELDS, simulate  # noqa: E402
+from ftc_common.model.closed_loop import substeps  # noqa: E402
 
 GAMMA = 10.0
 NOISE_STD = 0.002

@@ -27,8 +27,8 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from ftc_common.mavlink_codec import MavCodec
-from ftc_common.signing import SigningConfig
+from ftc_common.mavlink.codec import MavCodec
+from ftc_common.mavlink.signing import SigningConfig
 
 KEY = bytes(range(32))
 T0_US = 1_700_000_000_000_000

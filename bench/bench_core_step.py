@@ -38,19 +38,19 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _machine import print_machine  # noqa: E402
 
 from ftc_common.config import load_vehicle_config  # noqa: E402
-from ftc_common.faults import disturbance  # noqa: E402
-from ftc_common.gains import load_gains  # noqa: E402
-from ftc_common.mavlink_codec import MavCodec  # noqa: E402
-from ftc_common.model import reference  # noqa: E402
-from ftc_common.signing import SigningConfig  # noqa: E402
-from ftc_common.telemetry import telemetry_messages  # noqa: E402
-from gcs_service.calibration import detector_for  # noqa: E402
-from gcs_service.channel import TelemetrySample, VehicleChannel  # noqa: E402
-from gcs_service.detector import ResidualDetector  # noqa: E402
-from gcs_service.ftc import FtcCore  # noqa: E402
-from gcs_service.mavlink_adapter import (GCS_COMPID, GCS_SYSID, VEHICLE_COMPID,  # noqa: E402
+from ftc_common.model.faults import disturbance  # noqa: E402
+from ftc_common.model.gains import load_gains  # noqa: E402
+from ftc_common.mavlink.codec import MavCodec  # noqa: E402
+from ftc_common.model.discrete import reference  # noqa: E402
+from ftc_common.mavlink.signing import SigningConfig  # noqa: E402
+from ftc_common.mavlink.telemetry import telemetry_messages  # noqa: E402
+from gcs_service.design.calibration import detector_for  # noqa: E402
+from gcs_service.core.channel import TelemetrySample, VehicleChannel  # noqa: E402
+from gcs_service.core.detector import ResidualDetector  # noqa: E402
+from gcs_service.core.ftc import FtcCore  # noqa: E402
+from gcs_service.service.mavlink_adapter import (GCS_COMPID, GCS_SYSID, VEHICLE_COMPID,  # noqa: E402
                                          SampleAssembler, encode_correction)
-from sim_vehicle.dynamics import VehicleDynamics  # noqa: E402
+from ftc_common.model.closed_loop import VehicleDynamics  # noqa: E402
 
 KEY = bytes(range(32))
 T0_US = 1_700_000_000_000_000

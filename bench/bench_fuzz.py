@@ -63,7 +63,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _machine import print_machine  # noqa: E402
 
-from gcs_service.live import read_vehicle_tlog  # noqa: E402
+from gcs_service.runs.live import read_vehicle_tlog  # noqa: E402
 from test_fuzz_processes import (BARRIER_SYSID, CODEC_REASONS, CORRECTION_REASONS,  # noqa: E402
                                  FuzzResult, FuzzSettings, UnsignedResult, reference_outputs,
                                  run_signed_fuzz, run_unsigned_service_fuzz, tracebacks)

@@ -40,10 +40,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from ftc_common.config import load_vehicle_config  # noqa: E402
-from ftc_common.tlog import frame_ids, read_tlog  # noqa: E402
-from gcs_service.live import (LiveSpec, _start, _stop, run_live_async, service_command,  # noqa: E402
+from ftc_common.mavlink.tlog import frame_ids, read_tlog  # noqa: E402
+from gcs_service.runs.live import (LiveSpec, _start, _stop, run_live_async, service_command,  # noqa: E402
                                vehicle_command)
-from gcs_service.mavclient import MavClient  # noqa: E402
+from gcs_service.runs.mavclient import MavClient  # noqa: E402
 
 CONFIG = str(ROOT / "config" / "vtol.toml")
 SYNTH = str(ROOT / "config" / "gains" / "synth.toml")
@@ -175,8 +175,8 @@ async def _one_process_lockstep(duration_s: float) -> float:
     """Seconds per sample of a lockstep run with the vehicle and the service on one event
     loop in this process, over the same UDP sockets (no Zenoh, no tlogs): the Python work of
     a round trip without a second process."""
-    from ftc_common.gains import load_gains
-    from gcs_service.service import Service, ServiceOptions
+    from ftc_common.model.gains import load_gains
+    from gcs_service.service.app import Service, ServiceOptions
     from sim_vehicle.process import ProcessOptions, serve
 
     cfg = load_vehicle_config(CONFIG)
@@ -220,7 +220,7 @@ def bench_lockstep(runs: int, out: Path, duration_s: float) -> dict[str, Any]:
     the scheduler."""
     import dataclasses
 
-    from gcs_service.live import lockstep_cpus
+    from gcs_service.runs.live import lockstep_cpus
 
     cfg = load_vehicle_config(CONFIG)
     scen = dataclasses.replace(cfg.scenario, duration_s=duration_s)

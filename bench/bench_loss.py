@@ -30,9 +30,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _machine import print_machine  # noqa: E402
 
 from ftc_common.config import load_vehicle_config  # noqa: E402
-from ftc_common.model import reference  # noqa: E402
-from gcs_service import report  # noqa: E402
-from gcs_service.live import LiveSpec, run_live_async  # noqa: E402
+from ftc_common.model.discrete import reference  # noqa: E402
+from gcs_service.paper import figures as report  # noqa: E402
+from gcs_service.runs.live import LiveSpec, run_live_async  # noqa: E402
 
 CONFIG = str(ROOT / "config" / "vtol.toml")
 SYNTH = str(ROOT / "config" / "gains" / "synth.toml")

@@ -2,7 +2,7 @@
 
     python bench/bench_synthesis.py [--runs 5] [--config config/vtol.toml] [--json PATH]
 
-Each run calls :func:`gcs_service.certify.synthesize` (L from (10), Kx from the pole-region
+Each run calls :func:`gcs_service.design.certify.synthesize` (L from (10), Kx from the pole-region
 profile, Kr from (17), K from (28)/(34), then the certificate) once per solver, alternating the
 solvers so that a busy machine slows both alike. Imports and the first (warm-up) call of each
 solver are excluded: the figure is what a user waits for after the program has started. Times
@@ -27,7 +27,7 @@ from _machine import print_machine  # noqa: E402
 
 from ftc_common.config import load_vehicle_config  # noqa: E402
 from ftc_common.errors import SynthesisError  # noqa: E402
-from gcs_service.certify import synthesize  # noqa: E402
+from gcs_service.design.certify import synthesize  # noqa: E402
 
 SOLVERS = ("CLARABEL", "SCS")
 STAGES = ("L", "Kx", "K", "certify")

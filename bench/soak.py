@@ -37,10 +37,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _machine import print_machine  # noqa: E402
 
-from ftc_common.tlog import frame_length  # noqa: E402
-from gcs_service.live import _start, _stop, service_command, vehicle_command  # noqa: E402
-from gcs_service.mavclient import MavClient  # noqa: E402
-from gcs_service.zenoh_config import ZenohConfig  # noqa: E402
+from ftc_common.mavlink.tlog import frame_length  # noqa: E402
+from gcs_service.runs.live import _start, _stop, service_command, vehicle_command  # noqa: E402
+from gcs_service.runs.mavclient import MavClient  # noqa: E402
+from gcs_service.bus.zenoh_config import ZenohConfig  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 CONFIG = str(ROOT / "config" / "vtol.toml")

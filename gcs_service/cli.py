@@ -24,9 +24,9 @@ log = logging.getLogger("gcs_service")
 
 def _cmd_synth(args: argparse.Namespace) -> int:
     from ftc_common.config import load_vehicle_config
-    from ftc_common.gains import write_gains
+    from ftc_common.model.gains import write_gains
 
-    from .certify import synthesize
+    from gcs_service.design.certify import synthesize
 
     cfg = load_vehicle_config(args.config)
     gains, times = synthesize(cfg, solver=args.solver, name=args.name)
@@ -42,9 +42,9 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 
 def _cmd_certify(args: argparse.Namespace) -> int:
     from ftc_common.config import load_vehicle_config
-    from ftc_common.gains import load_gains
+    from ftc_common.model.gains import load_gains
 
-    from .certify import certify
+    from gcs_service.design.certify import certify
 
     cfg = load_vehicle_config(args.config)
     status = 0
@@ -63,7 +63,7 @@ def _cmd_certify(args: argparse.Namespace) -> int:
 
 
 def _load_gain_sets(cfg_plant: object, paths: Sequence[str]) -> dict[str, object]:
-    from ftc_common.gains import load_gains
+    from ftc_common.model.gains import load_gains
 
     out: dict[str, object] = {}
     for path in paths:
@@ -75,7 +75,7 @@ def _load_gain_sets(cfg_plant: object, paths: Sequence[str]) -> dict[str, object
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     from ftc_common.config import load_vehicle_config
 
-    from .reproduce import reproduce
+    from gcs_service.paper.reproduce import reproduce
 
     cfg = load_vehicle_config(args.config)
     gain_sets = _load_gain_sets(cfg.plant, args.gains)
@@ -89,9 +89,9 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     from rich.progress import Progress
 
     from ftc_common.config import load_vehicle_config
-    from ftc_common.gains import load_gains, write_gains
+    from ftc_common.model.gains import load_gains, write_gains
 
-    from .calibration import calibrate
+    from gcs_service.design.calibration import calibrate
 
     cfg = load_vehicle_config(args.config)
     gains = load_gains(args.gains, cfg.plant)
@@ -147,7 +147,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--write", action="store_true", help="store the result in the gain file")
     p.set_defaults(func=_cmd_calibrate)
 
-    from . import campaign, demo, service
+    from gcs_service.campaigns import runner as campaign
+    from gcs_service.runs import demo
+    from gcs_service.service import app as service
 
     p = sub.add_parser("run", help="run the service: MAVLink telemetry in, corrections out, "
                                    "alarms on Zenoh")
@@ -171,7 +173,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _cmd_monitor(args: argparse.Namespace) -> int:
-    from .monitor import main_monitor
+    from gcs_service.bus.monitor import main_monitor
 
     return main_monitor(args.rest)
 
@@ -180,7 +182,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["monitor"]:
         # The monitor owns its whole argument list (argparse would claim its --help).
-        from .monitor import main_monitor
+        from gcs_service.bus.monitor import main_monitor
 
         return main_monitor(argv[1:])
     parser = build_parser()

@@ -1,4 +1,4 @@
-"""The ``sim-vehicle`` process: the pure :class:`~sim_vehicle.vehicle.Vehicle` behind UDP, a codec
+"""The ``sim-vehicle`` process: the pure :class:`~sim_vehicle.core.vehicle.Vehicle` behind UDP, a codec
 and a clock.
 
 Invariants
@@ -33,14 +33,14 @@ from typing import Any, Callable, TextIO
 
 from ftc_common.config import load_vehicle_config
 from ftc_common.errors import ConfigError, LinkError, SigningError
-from ftc_common.gains import load_gains
-from ftc_common.mavlink_codec import MavCodec
-from ftc_common.signing import SigningConfig, load_key_file
-from ftc_common.tlog import TlogWriter
-from ftc_common.netem import Netem, NetemSpec
-from ftc_common.udp import Address, UdpLink, busy_poll_budget_s, parse_mavlink_url
+from ftc_common.model.gains import load_gains
+from ftc_common.mavlink.codec import MavCodec
+from ftc_common.mavlink.signing import SigningConfig, load_key_file
+from ftc_common.mavlink.tlog import TlogWriter
+from ftc_common.io.netem import Netem, NetemSpec
+from ftc_common.io.udp import Address, UdpLink, busy_poll_budget_s, parse_mavlink_url
 
-from .vehicle import Vehicle, VehicleSettings
+from sim_vehicle.core.vehicle import Vehicle, VehicleSettings
 
 __all__ = ["ProcessOptions", "run", "serve"]
 

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from gcs_service import alarm_log as alarm_log_module
-from gcs_service.alarm_log import AlarmLog, replay_file
+from gcs_service.bus import alarm_log as alarm_log_module
+from gcs_service.bus.alarm_log import AlarmLog, replay_file
 
 
 def alarm(vehicle: str, seq: int, event: str = "raise") -> dict:

@@ -15,10 +15,10 @@ import pytest
 
 from ftc_common.errors import ConfigError
 from gcs_service import cli
-from gcs_service.campaign import run_campaign
-from gcs_service.campaign_spec import load_campaign
-from gcs_service.replay import alarm_times
-from gcs_service.scoring import detections, score_run
+from gcs_service.campaigns.runner import run_campaign
+from gcs_service.campaigns.spec import load_campaign
+from gcs_service.campaigns.replay import alarm_times
+from gcs_service.campaigns.scoring import detections, score_run
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = str(ROOT / "config" / "vtol.toml")
@@ -120,8 +120,8 @@ def test_small_campaign_end_to_end(tmp_path):
     import zenoh
 
     from ftc_common.config import load_vehicle_config
-    from ftc_common.gains import load_gains
-    from gcs_service.zenoh_config import ZenohConfig
+    from ftc_common.model.gains import load_gains
+    from gcs_service.bus.zenoh_config import ZenohConfig
 
     camp = load_campaign(write(tmp_path, BIAS))
     out = tmp_path / "out"
@@ -222,7 +222,7 @@ duration_s = 4.0
 def test_campaign_refuses_another_campaigns_directory(tmp_path):
     a = load_campaign(write(tmp_path, BIAS, "a.toml"))
     out = tmp_path / "out"
-    from gcs_service.campaign import prepare
+    from gcs_service.campaigns.runner import prepare
     prepare(a, out).close()
     b = load_campaign(write(tmp_path, BIAS.replace("0.5", "0.6"), "b.toml"))
     with pytest.raises(ConfigError, match="another campaign"):

@@ -1,6 +1,6 @@
 """VehicleChannel and SampleAssembler without sockets (RELIABILITY.md requirement 3).
 
-The harness :class:`Pair` runs the vehicle's plant (``sim_vehicle.dynamics.VehicleDynamics``,
+The harness :class:`Pair` runs the vehicle's plant (``ftc_common.model.closed_loop.VehicleDynamics``,
 with the configured disturbance and an optional bias fault) and one ``VehicleChannel`` in
 lockstep, in memory: sample k -> ``on_sample`` -> correction applied over (t_k, t_k+1]. The
 service's local clock ``now_s`` is passed in explicitly, so staleness is exact.
@@ -22,15 +22,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from ftc_common.config import load_vehicle_config
-from ftc_common.faults import disturbance
-from ftc_common.gains import load_gains
-from ftc_common.mavlink_codec import Frame, MavCodec
-from ftc_common.model import reference
-from gcs_service.calibration import detector_for
-from gcs_service.channel import AlarmEvent, StepOutcome, TelemetrySample, VehicleChannel
-from gcs_service.mavlink_adapter import (GCS_COMPID, GCS_SYSID, VEHICLE_COMPID, SampleAssembler,
+from ftc_common.model.faults import disturbance
+from ftc_common.model.gains import load_gains
+from ftc_common.mavlink.codec import Frame, MavCodec
+from ftc_common.model.discrete import reference
+from gcs_service.design.calibration import detector_for
+from gcs_service.core.channel import AlarmEvent, StepOutcome, TelemetrySample, VehicleChannel
+from gcs_service.service.mavlink_adapter import (GCS_COMPID, GCS_SYSID, VEHICLE_COMPID, SampleAssembler,
                                          encode_correction)
-from sim_vehicle.dynamics import VehicleDynamics
+from ftc_common.model.closed_loop import VehicleDynamics
 from tolerance import assert_close, magnitude
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -14,8 +14,10 @@ import pytest
 
 from ftc_common.config import load_vehicle_config
 from ftc_common.errors import ConfigError
-from gcs_service import campaign, cli, live
-from gcs_service.live import BUSY_POLL_US, LiveSpec, lockstep_cpus, run_live_async
+from gcs_service import cli
+from gcs_service.campaigns import runner as campaign
+from gcs_service.runs import live
+from gcs_service.runs.live import BUSY_POLL_US, LiveSpec, lockstep_cpus, run_live_async
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = str(ROOT / "config" / "vtol.toml")
@@ -142,8 +144,8 @@ def test_a_vehicle_busy_polls_in_lockstep_only(lockstep: bool,
                                                monkeypatch: pytest.MonkeyPatch) -> None:
     """--busy-poll-us is a lockstep option: in real time the vehicle never spins between its
     ticks, whatever the budget; in lockstep each datagram goes on into a busy poll."""
-    from ftc_common.udp import UdpLink
-    from gcs_service.mavclient import MavClient
+    from ftc_common.io.udp import UdpLink
+    from gcs_service.runs.mavclient import MavClient
     from sim_vehicle.process import ProcessOptions, serve
 
     budgets: list[float] = []

@@ -11,9 +11,9 @@ import pytest
 
 from ftc_common.config import VehicleConfig, load_vehicle_config
 from ftc_common.errors import ConfigError
-from ftc_common.gains import GainSet, load_gains, write_gains
+from ftc_common.model.gains import GainSet, load_gains, write_gains
 from gcs_service import cli
-from gcs_service.certify import certify
+from gcs_service.design.certify import certify
 
 ROOT = Path(__file__).resolve().parents[1]
 VTOL = ROOT / "config" / "vtol.toml"

@@ -22,16 +22,16 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 CORE = [
-    "gcs_service.synthesis", "gcs_service.ftc", "gcs_service.detector", "gcs_service.simulate",
-    "gcs_service.batch",
-    "gcs_service.certify", "gcs_service.calibration", "sim_vehicle.dynamics",
-    "sim_vehicle.safety", "ftc_common.model", "ftc_common.faults", "ftc_common.config",
+    "gcs_service.design.synthesis", "gcs_service.core.ftc", "gcs_service.core.detector", "gcs_service.sim.simulate",
+    "gcs_service.sim.batch",
+    "gcs_service.design.certify", "gcs_service.design.calibration", "ftc_common.model.closed_loop",
+    "ftc_common.model.guard", "ftc_common.model.discrete", "ftc_common.model.faults", "ftc_common.config",
 ]
 NETWORK = {"socket", "_socket", "zenoh", "pymavlink", "asyncio", "ssl", "selectors",
            "socketserver", "http", "urllib.request"}
-ADAPTERS = {"ftc_common.udp", "ftc_common.mavlink_codec", "ftc_common.signing",
-            "ftc_common.telemetry", "ftc_common.tlog", "gcs_service.zenoh_bus", "gcs_service.monitor",
-            "gcs_service.alarm_log", "gcs_service.cli"}
+ADAPTERS = {"ftc_common.io.udp", "ftc_common.mavlink.codec", "ftc_common.mavlink.signing",
+            "ftc_common.mavlink.telemetry", "ftc_common.mavlink.tlog", "gcs_service.bus.zenoh_bus", "gcs_service.bus.monitor",
+            "gcs_service.bus.alarm_log", "gcs_service.cli"}
 PROJECT = ("ftc_common", "gcs_service", "sim_vehicle")
 
 PROBE = """

@@ -11,10 +11,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from ftc_common.config import FaultSpec, VehicleConfig, load_vehicle_config
-from ftc_common.gains import GainSet, load_gains
-from gcs_service.calibration import count_false_alarms, detector_for, windowed_statistic
-from gcs_service.detector import ResidualDetector, calibrate_threshold, residual_covariance_inverse
-from gcs_service.simulate import simulate
+from ftc_common.model.gains import GainSet, load_gains
+from gcs_service.design.calibration import count_false_alarms, detector_for, windowed_statistic
+from gcs_service.core.detector import ResidualDetector, calibrate_threshold, residual_covariance_inverse
+from gcs_service.sim.simulate import simulate
 from tolerance import assert_close, magnitude
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -12,10 +12,10 @@ from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 
 from ftc_common.config import FaultSpec, Plant, Rates, Sinusoid, VehicleConfig, load_vehicle_config
-from ftc_common.faults import FaultSchedule, disturbance, fault_value
-from ftc_common.gains import GainSet, load_gains
-from sim_vehicle.dynamics import VehicleDynamics, interval_map, substeps
-from sim_vehicle.safety import CorrectionGuard, limit_step
+from ftc_common.model.faults import FaultSchedule, disturbance, fault_value
+from ftc_common.model.gains import GainSet, load_gains
+from ftc_common.model.closed_loop import VehicleDynamics, interval_map, substeps
+from ftc_common.model.guard import CorrectionGuard, limit_step
 from tolerance import assert_close, magnitude
 
 ROOT = Path(__file__).resolve().parents[1]

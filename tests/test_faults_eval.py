@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from ftc_common.config import FaultSpec
-from ftc_common.faults import FaultSchedule, fault_value
+from ftc_common.model.faults import FaultSchedule, fault_value
 from tolerance import assert_close
 
 M = 2

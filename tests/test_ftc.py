@@ -14,13 +14,13 @@ from hypothesis import strategies as st
 
 from ftc_common.config import FaultSpec, VehicleConfig, load_vehicle_config
 from ftc_common.errors import LinkError
-from ftc_common.gains import GainSet, load_gains
-from ftc_common.model import reference
-from gcs_service.calibration import detector_for
-from gcs_service.detector import ResidualDetector
-from gcs_service.ftc import FtcCore
-from gcs_service.simulate import simulate
-from sim_vehicle.dynamics import VehicleDynamics
+from ftc_common.model.gains import GainSet, load_gains
+from ftc_common.model.discrete import reference
+from gcs_service.design.calibration import detector_for
+from gcs_service.core.detector import ResidualDetector
+from gcs_service.core.ftc import FtcCore
+from gcs_service.sim.simulate import simulate
+from ftc_common.model.closed_loop import VehicleDynamics
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -117,7 +117,7 @@ def test_service_holds_start_up_alarm_until_the_observer_has_converged() -> None
     residual transient whose statistic stays far above the threshold for seconds (about 95 h
     after 1 s with the synthesized gains). The service's channel holds fault alarms until the
     statistic has come down once (or a maximum warm-up), so no false alarm is raised."""
-    from gcs_service.channel import TelemetrySample, VehicleChannel
+    from gcs_service.core.channel import TelemetrySample, VehicleChannel
 
     gains = _GAINS["synth"]
     P, rates = _CFG.plant, _CFG.rates
@@ -246,9 +246,9 @@ def test_service_warm_up_touches_nothing_of_its_own_state(monkeypatch: pytest.Mo
     from pathlib import Path
 
     from ftc_common.config import load_vehicle_config
-    from ftc_common.gains import load_gains
-    from gcs_service import service as service_module
-    from gcs_service.service import Service, ServiceOptions
+    from ftc_common.model.gains import load_gains
+    from gcs_service.service import app as service_module
+    from gcs_service.service.app import Service, ServiceOptions
 
     corrected = []
     real = service_module.encode_correction

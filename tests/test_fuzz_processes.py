@@ -69,11 +69,11 @@ from pymavlink.dialects.v20 import common as mavlink2  # type: ignore[import-unt
 from pymavlink.generator.mavcrc import x25crc  # type: ignore[import-untyped]
 
 from ftc_common.config import load_vehicle_config
-from ftc_common.mavlink_codec import Frame, MavCodec
-from ftc_common.signing import SigningConfig
-from ftc_common.tlog import read_tlog
-from gcs_service.live import _stop, read_vehicle_tlog
-from gcs_service.mavclient import _param_id
+from ftc_common.mavlink.codec import Frame, MavCodec
+from ftc_common.mavlink.signing import SigningConfig
+from ftc_common.mavlink.tlog import read_tlog
+from gcs_service.runs.live import _stop, read_vehicle_tlog
+from gcs_service.runs.mavclient import _param_id
 from test_signing_e2e import (CONFIG, INJECT, MOTOR, REAL32, SERVO, TIMEOUT_S, WRONG, Endpoint,
                               SignedClient, ZenohTap, f32, frame_ts, make_key, parse_drops,
                               reference_outputs, start_service, start_vehicle, telemetry)

@@ -17,13 +17,13 @@ import numpy as np
 import pytest
 
 from ftc_common.config import FaultSpec, load_vehicle_config
-from ftc_common.gains import load_gains
-from ftc_common.model import reference
-from gcs_service import report
-from gcs_service.live import (LiveSpec, _start, _stop, read_vehicle_tlog, run_live_async,
+from ftc_common.model.gains import load_gains
+from ftc_common.model.discrete import reference
+from gcs_service.paper import figures as report
+from gcs_service.runs.live import (LiveSpec, _start, _stop, read_vehicle_tlog, run_live_async,
                               service_command, vehicle_command)
-from gcs_service.mavclient import MavClient
-from gcs_service.reproduce import run_variants
+from gcs_service.runs.mavclient import MavClient
+from gcs_service.paper.reproduce import run_variants
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = str(ROOT / "config" / "vtol.toml")
@@ -73,7 +73,7 @@ def test_injected_fault_raises_and_clears_alarm_on_zenoh(cfg, tmp_path):
 def test_a_vehicle_refusing_message_intervals_still_runs(cfg, tmp_path, monkeypatch):
     """The scripted client's 1 Hz telemetry is a saving, not a condition: refused, the run
     goes on with the client taking every sample, and every sample is stepped."""
-    from gcs_service.mavclient import InjectionError, MavClient
+    from gcs_service.runs.mavclient import InjectionError, MavClient
 
     real = MavClient.set_message_interval
     asked: list[tuple[int, float]] = []

@@ -1,4 +1,4 @@
-"""Tests of ftc_common.mavlink_codec: round trips, drop reasons, traps P1-P4, fuzzing."""
+"""Tests of ftc_common.mavlink.codec: round trips, drop reasons, traps P1-P4, fuzzing."""
 
 from __future__ import annotations
 
@@ -15,8 +15,8 @@ from pymavlink.dialects.v20 import common as mavlink2
 from pymavlink.generator.mavcrc import x25crc
 
 from ftc_common.errors import ConfigError, LinkError, SigningError
-from ftc_common.mavlink_codec import DropCounters, Frame, MavCodec, all_finite
-from ftc_common.signing import SigningConfig
+from ftc_common.mavlink.codec import DropCounters, Frame, MavCodec, all_finite
+from ftc_common.mavlink.signing import SigningConfig
 
 KEY = bytes(range(32))
 OTHER_KEY = bytes(range(100, 132))

@@ -1,4 +1,4 @@
-"""The fast path of MavCodec (ftc_common.mavlink_fast) against pymavlink's own parser and packer.
+"""The fast path of MavCodec (ftc_common.mavlink.fast) against pymavlink's own parser and packer.
 
 Every test runs the same input through ``MavCodec(fast=True)`` and ``MavCodec(fast=False)`` (the
 pymavlink reference path) in identical states and requires identical results: accepted frames,
@@ -20,10 +20,10 @@ from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink2  # type: ignore[import-untyped]
 from pymavlink.generator.mavcrc import x25crc  # type: ignore[import-untyped]
 
-from ftc_common import mavlink_fast
+from ftc_common.mavlink import fast as mavlink_fast
 from ftc_common.errors import LinkError
-from ftc_common.mavlink_codec import Frame, MavCodec, _new_frame
-from ftc_common.signing import SigningConfig
+from ftc_common.mavlink.codec import Frame, MavCodec, _new_frame
+from ftc_common.mavlink.signing import SigningConfig
 
 KEY = bytes(range(32))
 OTHER_KEY = bytes(range(100, 132))

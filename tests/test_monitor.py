@@ -11,9 +11,9 @@ from pathlib import Path
 import pytest
 from rich.console import Console
 
-from gcs_service.monitor import MonitorState, VehicleView, apply_event, main_monitor, \
+from gcs_service.bus.monitor import MonitorState, VehicleView, apply_event, main_monitor, \
     render_table, run_monitor
-from gcs_service.zenoh_bus import ZenohBus, ZenohConfig
+from gcs_service.bus.zenoh_bus import ZenohBus, ZenohConfig
 
 TIMEOUT_S = 5.0
 

@@ -39,12 +39,12 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from ftc_common.config import load_vehicle_config
-from ftc_common.mavlink_codec import MavCodec
-from ftc_common.model import reference
-from ftc_common.tlog import read_tlog
-from gcs_service.live import _start, _stop, read_vehicle_tlog, service_command, vehicle_command
-from gcs_service.mavclient import InjectionError, MavClient
-from gcs_service.zenoh_config import ZenohConfig
+from ftc_common.mavlink.codec import MavCodec
+from ftc_common.model.discrete import reference
+from ftc_common.mavlink.tlog import read_tlog
+from gcs_service.runs.live import _start, _stop, read_vehicle_tlog, service_command, vehicle_command
+from gcs_service.runs.mavclient import InjectionError, MavClient
+from gcs_service.bus.zenoh_config import ZenohConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = str(ROOT / "config" / "vtol.toml")

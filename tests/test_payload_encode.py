@@ -13,11 +13,11 @@ from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink2
 
 from ftc_common.errors import LinkError
-from ftc_common.mavlink_codec import MavCodec
-from ftc_common.signing import SigningConfig
-from ftc_common.telemetry import telemetry_messages, telemetry_payloads
-from gcs_service.channel import Correction
-from gcs_service.mavlink_adapter import VEHICLE_COMPID, encode_correction
+from ftc_common.mavlink.codec import MavCodec
+from ftc_common.mavlink.signing import SigningConfig
+from ftc_common.mavlink.telemetry import telemetry_messages, telemetry_payloads
+from gcs_service.core.channel import Correction
+from gcs_service.service.mavlink_adapter import VEHICLE_COMPID, encode_correction
 
 KEY = bytes(range(32))
 T0_US = 1_700_000_000_000_000

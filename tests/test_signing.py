@@ -1,4 +1,4 @@
-"""Tests of ftc_common.signing: key hygiene, key files, timestamp persistence."""
+"""Tests of ftc_common.mavlink.signing: key hygiene, key files, timestamp persistence."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 
 from ftc_common.errors import ConfigError, SigningError
-from ftc_common.mavlink_codec import MavCodec
-from ftc_common.signing import (
+from ftc_common.mavlink.codec import MavCodec
+from ftc_common.mavlink.signing import (
     SIGNING_EPOCH_UNIX_US,
     SigningConfig,
     SigningState,

@@ -36,13 +36,13 @@ import pytest
 from pymavlink.dialects.v10 import common as mavlink1  # type: ignore[import-untyped]
 from pymavlink.dialects.v20 import common as mavlink2  # type: ignore[import-untyped]
 
-from ftc_common.mavlink_codec import Frame, MavCodec
-from ftc_common.signing import SigningConfig, unix_us_to_signing_ts
-from ftc_common.tlog import read_tlog
-from ftc_common.udp import Address, UdpLink
-from gcs_service.live import _start, _stop, read_vehicle_tlog
-from gcs_service.mavclient import MavClient, _param_id
-from gcs_service.zenoh_config import ZenohConfig
+from ftc_common.mavlink.codec import Frame, MavCodec
+from ftc_common.mavlink.signing import SigningConfig, unix_us_to_signing_ts
+from ftc_common.mavlink.tlog import read_tlog
+from ftc_common.io.udp import Address, UdpLink
+from gcs_service.runs.live import _start, _stop, read_vehicle_tlog
+from gcs_service.runs.mavclient import MavClient, _param_id
+from gcs_service.bus.zenoh_config import ZenohConfig
 from sim_vehicle.process import ProcessOptions, build_vehicle
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -13,11 +13,11 @@ import pytest
 from rich.console import Console
 
 from ftc_common.config import FaultSpec, Scenario, VehicleConfig, load_vehicle_config
-from ftc_common.gains import GainSet, load_gains
-from gcs_service import report
-from gcs_service.calibration import detector_for
-from gcs_service.reproduce import reproduce
-from gcs_service.simulate import SimResult, rms_error, simulate
+from ftc_common.model.gains import GainSet, load_gains
+from gcs_service.paper import figures as report
+from gcs_service.design.calibration import detector_for
+from gcs_service.paper.reproduce import reproduce
+from gcs_service.sim.simulate import SimResult, rms_error, simulate
 from tolerance import assert_alarms_agree, assert_close, magnitude
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -271,8 +271,8 @@ def test_fast_engine_matches_reference_when_the_limits_bind(
 def test_fast_engine_noise_spans_chunks(cfg: VehicleConfig, gain_sets: dict[str, GainSet]
                                         ) -> None:
     """Longer than one noise chunk, with enough scenarios to draw noise in the worker thread."""
-    from gcs_service import batch
-    from gcs_service.simulate import CHUNK
+    from gcs_service.sim import batch
+    from gcs_service.sim.simulate import CHUNK
     gains = gain_sets["synth"]
     dur = 1.2 * CHUNK * cfg.rates.dt_s
     base = dataclasses.replace(cfg.scenario, duration_s=dur, faults=(
@@ -293,7 +293,7 @@ def test_fast_step_loop_allocates_nothing(cfg: VehicleConfig, gain_sets: dict[st
     below one (2, N) temporary."""
     import tracemalloc
 
-    from gcs_service import batch
+    from gcs_service.sim import batch
     N, D, S, m, O, steps = 20000, 21, 14, 2, 8, 16
     rng = np.random.default_rng(0)
     mem = rng.standard_normal((O + D, steps + 1, N))
@@ -354,7 +354,7 @@ def many_scenarios(cfg: VehicleConfig, k: int, duration_s: float) -> list[Scenar
 @pytest.mark.parametrize("which", ["synth", "paper"])
 def test_workers_give_identical_results(cfg: VehicleConfig, gain_sets: dict[str, GainSet],
                                         which: str) -> None:
-    from gcs_service import batch
+    from gcs_service.sim import batch
     gains = gain_sets[which]
     det = detector_for(cfg, gains)
     scen = many_scenarios(cfg, 40, 3.0)                 # 240 scenarios, blocks 160 / 40 / 40
@@ -385,7 +385,7 @@ def test_workers_give_identical_results(cfg: VehicleConfig, gain_sets: dict[str,
 
 
 def test_split_points_keep_tiles(cfg: VehicleConfig) -> None:
-    from gcs_service import batch
+    from gcs_service.sim import batch
     t = batch.TILE
     assert batch._split_points([(0, 1000)], 1000, 2) == [8 * t]          # nearest 500
     assert batch._split_points([(0, 1000)], 1000, 1) == []
@@ -408,7 +408,7 @@ def test_workers_report_the_earliest_link_error(cfg: VehicleConfig,
     """The error of the earliest block, whichever process's part raised it: the same
     exception as one process raises."""
     from ftc_common.errors import LinkError
-    from gcs_service import batch
+    from gcs_service.sim import batch
     base = dataclasses.replace(cfg.scenario, duration_s=2.0, faults=())
     scen = [dataclasses.replace(base, seed=i) for i in range(4 * batch.TILE)]
     assert batch._split_points(batch._order(scen)[1], len(scen), 2) == [2 * batch.TILE]
@@ -437,7 +437,7 @@ def test_workers_report_the_earliest_link_error(cfg: VehicleConfig,
 @pytest.mark.parametrize("engine", ["fast", "reference"])
 def test_record_subsets_equal_the_full_run(cfg: VehicleConfig, gain_sets: dict[str, GainSet],
                                            engine: str) -> None:
-    from gcs_service.simulate import METRIC_FIELDS
+    from gcs_service.sim.simulate import METRIC_FIELDS
     gains = gain_sets["synth"]
     det = detector_for(cfg, gains)
     scen = six_scenarios(cfg, 2.0)

@@ -13,10 +13,10 @@ from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mav  # type: ignore[import-untyped]
 
 from ftc_common.config import load_vehicle_config
-from ftc_common.gains import load_gains
-from ftc_common.mavlink_codec import MavCodec
-from sim_vehicle.streams import StreamIntervals
-from sim_vehicle.vehicle import TELEMETRY_IDS, Vehicle, VehicleSettings
+from ftc_common.model.gains import load_gains
+from ftc_common.mavlink.codec import MavCodec
+from sim_vehicle.core.streams import StreamIntervals
+from sim_vehicle.core.vehicle import TELEMETRY_IDS, Vehicle, VehicleSettings
 
 from test_vehicle_process import Client, procs, spawn  # noqa: F401 - procs is a fixture
 

@@ -15,12 +15,12 @@ import scipy.linalg as sla
 
 from ftc_common.config import VehicleConfig, load_vehicle_config
 from ftc_common.errors import SynthesisError
-from ftc_common.gains import GainSet, load_gains
-from ftc_common.model import dc_gain, spectral_radius, zoh
-from gcs_service import synthesis as syn
-from gcs_service.certify import certify, sampled_loop_matrix, synthesize
-from gcs_service.ftc import gamma_matrix
-from gcs_service.simulate import simulate
+from ftc_common.model.gains import GainSet, load_gains
+from ftc_common.model.discrete import dc_gain, spectral_radius, zoh
+from gcs_service.design import synthesis as syn
+from gcs_service.design.certify import certify, sampled_loop_matrix, synthesize
+from gcs_service.core.ftc import gamma_matrix
+from gcs_service.sim.simulate import simulate
 from tolerance import assert_close, magnitude
 
 ROOT = Path(__file__).resolve().parents[1]

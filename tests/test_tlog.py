@@ -1,4 +1,4 @@
-"""Tests of ftc_common.tlog: record format, round trip, pymavlink compatibility, crash tails."""
+"""Tests of ftc_common.mavlink.tlog: record format, round trip, pymavlink compatibility, crash tails."""
 
 from __future__ import annotations
 
@@ -13,9 +13,9 @@ from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from ftc_common.errors import LinkError  # noqa: E402
-from ftc_common.mavlink_codec import MavCodec  # noqa: E402
-from ftc_common.signing import SigningConfig  # noqa: E402
-from ftc_common.tlog import TlogWriter, frame_ids, frame_length, read_tlog  # noqa: E402
+from ftc_common.mavlink.codec import MavCodec  # noqa: E402
+from ftc_common.mavlink.signing import SigningConfig  # noqa: E402
+from ftc_common.mavlink.tlog import TlogWriter, frame_ids, frame_length, read_tlog  # noqa: E402
 
 T0_US = 1_700_000_000_000_000
 
@@ -198,8 +198,8 @@ def test_the_vehicle_recording_reads_as_pymavlink_decodes_it(tmp_path: Path) -> 
     other messages, and a frame with a bad CRC: the same rows as pymavlink gives."""
     import numpy as np
 
-    from ftc_common.telemetry import telemetry_payloads
-    from gcs_service.live import read_vehicle_tlog
+    from ftc_common.mavlink.telemetry import telemetry_payloads
+    from gcs_service.runs.live import read_vehicle_tlog
 
     clock = lambda: T0_US  # noqa: E731
     signed = MavCodec(system_id=1, component_id=1, signing=SigningConfig(key=bytes(range(32))),

@@ -1,4 +1,4 @@
-"""Tests of ftc_common.udp: URL parsing, peer policy (P5), callback isolation, real sockets."""
+"""Tests of ftc_common.io.udp: URL parsing, peer policy (P5), callback isolation, real sockets."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import logging
 import pytest
 
 from ftc_common.errors import ConfigError, LinkError
-from ftc_common.mavlink_codec import MavCodec
-from ftc_common.signing import SigningConfig
-from ftc_common.udp import MavUrl, UdpLink, parse_mavlink_url
+from ftc_common.mavlink.codec import MavCodec
+from ftc_common.mavlink.signing import SigningConfig
+from ftc_common.io.udp import MavUrl, UdpLink, parse_mavlink_url
 
 TIMEOUT_S = 5.0
 KEY = bytes(range(32))
@@ -143,7 +143,7 @@ def test_callback_exception_is_caught_logged_and_counted(caplog: pytest.LogCaptu
             assert [d for d, _ in inbox.items] == [b"boom", b"fine"]
             assert a.counters.callback_errors == 1 and a.counters.received == 2
 
-    with caplog.at_level(logging.ERROR, logger="ftc_common.udp"):
+    with caplog.at_level(logging.ERROR, logger="ftc_common.io.udp"):
         asyncio.run(main())
     assert "on_datagram raised" in caplog.text and "handler bug" in caplog.text
 

@@ -1,4 +1,4 @@
-"""Tests of the pure vehicle (sim_vehicle.vehicle, sim_vehicle.params): no sockets, no clocks.
+"""Tests of the pure vehicle (sim_vehicle.core.vehicle, sim_vehicle.core.params): no sockets, no clocks.
 
 Frames are built the way they travel: packed by a client MavCodec and decoded by the vehicle's,
 so float32 rounding and NaN transport are the real ones.
@@ -21,13 +21,13 @@ from pymavlink.dialects.v20 import common as mav  # type: ignore[import-untyped]
 
 from ftc_common.config import load_vehicle_config
 from ftc_common.errors import ConfigError
-from ftc_common.faults import FaultSchedule, disturbance
-from ftc_common.gains import load_gains
-from ftc_common.mavlink_codec import Frame, MavCodec
-from ftc_common.model import reference
-from sim_vehicle.dynamics import VehicleDynamics
-from sim_vehicle.params import ParamTable, default_params
-from sim_vehicle.vehicle import Vehicle, VehicleSettings
+from ftc_common.model.faults import FaultSchedule, disturbance
+from ftc_common.model.gains import load_gains
+from ftc_common.mavlink.codec import Frame, MavCodec
+from ftc_common.model.discrete import reference
+from ftc_common.model.closed_loop import VehicleDynamics
+from sim_vehicle.core.params import ParamTable, default_params
+from sim_vehicle.core.vehicle import Vehicle, VehicleSettings
 from tolerance import assert_close, magnitude
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -512,9 +512,9 @@ def test_drop_report_only_when_changed(make: Any, wire: Wire) -> None:
 
 
 def test_core_imports_no_io_and_no_service() -> None:
-    code = ("import sys, sim_vehicle.vehicle, sim_vehicle.params;"
-            "bad = [m for m in ('asyncio', 'ftc_common.udp', 'ftc_common.tlog', 'ftc_common.mavlink_codec',"
-            " 'ftc_common.signing') if m in sys.modules];"
+    code = ("import sys, sim_vehicle.core.vehicle, sim_vehicle.core.params;"
+            "bad = [m for m in ('asyncio', 'ftc_common.io.udp', 'ftc_common.mavlink.tlog', 'ftc_common.mavlink.codec',"
+            " 'ftc_common.mavlink.signing') if m in sys.modules];"
             "import sim_vehicle.cli;"
             "bad += [m for m in sys.modules if m.startswith(('gcs_service', 'zenoh'))];"
             "assert not bad, bad")

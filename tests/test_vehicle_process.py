@@ -27,7 +27,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2  # type: ignore[import-untyped]
 from pymavlink.generator.mavcrc import x25crc  # type: ignore[import-untyped]
 
-from ftc_common.tlog import read_tlog
+from ftc_common.mavlink.tlog import read_tlog
 from sim_vehicle.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]

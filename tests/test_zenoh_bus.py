@@ -19,8 +19,8 @@ import pytest
 import zenoh
 
 from ftc_common.errors import ConfigError
-from gcs_service.alarm_log import AlarmLog
-from gcs_service.zenoh_bus import ZenohBus, ZenohBusError, ZenohConfig, session_locators
+from gcs_service.bus.alarm_log import AlarmLog
+from gcs_service.bus.zenoh_bus import ZenohBus, ZenohBusError, ZenohConfig, session_locators
 
 TIMEOUT_S = 5.0
 GAINS = {"Kx": [[-1.0, 0.5, 0.0, 2.0], [0.1, -0.2, 0.3, 0.0]], "certificate": {"stable": True}}

@@ -1,0 +1,441 @@
+"""A thin asyncio UDP adapter with an explicit peer policy, and MAVLink-style URLs.
+
+Invariants
+----------
+* Datagrams go only to *allowed* peers: those given in configuration, plus those the application
+  explicitly authenticated (after a verified signed frame) or, with ``learn_peers``, those that
+  sent a valid frame while signing is off. Unlike pymavlink's ``udpin`` (trap P5), a source
+  address never becomes a peer just by sending something.
+* Sending to an address that is not allowed raises :class:`~ftc_common.errors.LinkError`.
+* An exception raised by ``on_datagram`` is logged and counted, never propagated into the event
+  loop; the link keeps serving.
+* Addresses are IPv4 literals normalised to ``(str(IPv4Address), port)``, the form asyncio
+  reports for received datagrams, so that policy lookups compare like with like.
+* The default host is 127.0.0.1, never 0.0.0.0.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import ipaddress
+import logging
+import socket
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Literal
+from urllib.parse import urlsplit
+
+from ftc_common.errors import ConfigError, LinkError
+from ftc_common.io.netem import Netem
+
+__all__ = ["Address", "LinkCounters", "MavUrl", "UdpLink", "parse_mavlink_url"]
+
+logger = logging.getLogger(__name__)
+
+Address = tuple[str, int]
+DEFAULT_HOST = "127.0.0.1"
+_LOG_FIRST_ERRORS = 10  # then one in _LOG_EVERY, so a hostile sender cannot flood the log
+_LOG_EVERY = 1000
+_MAX_DATAGRAM = 65535  # the largest UDP payload
+BUSY_POLL_MAX_S = 0.01  # busy_poll starts no poll after this long: back to the event loop
+BUSY_POLL_MAX_US = 100_000  # the largest --busy-poll-us budget
+
+
+def busy_poll_budget_s(us: float) -> float:
+    """A ``--busy-poll-us`` value (µs, 0 = off) as the budget of :meth:`UdpLink.busy_poll` (s).
+
+    Raises
+    ------
+    ConfigError
+        Unless 0 <= ``us`` <= 100000 (NaN too).
+    """
+    if not 0 <= us <= BUSY_POLL_MAX_US:
+        raise ConfigError(f"--busy-poll-us: expected 0..{BUSY_POLL_MAX_US} (0 = off), got {us:g}")
+    return us * 1e-6
+
+
+@dataclass(frozen=True, slots=True)
+class MavUrl:
+    """A parsed ``udpin://host:port`` (bind) or ``udpout://host:port`` (send to peer) URL."""
+
+    mode: Literal["udpin", "udpout"]
+    host: str
+    port: int
+
+    @property
+    def address(self) -> Address:
+        """``(host, port)``."""
+        return (self.host, self.port)
+
+
+def _normalise_host(host: str, what: str) -> str:
+    if host == "localhost":
+        return DEFAULT_HOST
+    try:
+        return str(ipaddress.IPv4Address(host))
+    except ValueError:
+        raise ConfigError(f"{what}: expected an IPv4 address such as 127.0.0.1, got {host!r}") from None
+
+
+def _normalise(addr: Iterable[object], what: str) -> Address:
+    try:
+        host, port = addr
+    except (TypeError, ValueError):
+        raise ConfigError(f"{what}: expected a (host, port) pair, got {addr!r}") from None
+    if not isinstance(host, str) or not isinstance(port, int) or isinstance(port, bool):
+        raise ConfigError(f"{what}: expected (str, int), got {addr!r}")
+    if not 0 <= port <= 65535:
+        raise ConfigError(f"{what}: port must be in 0..65535, got {port}")
+    return (_normalise_host(host, what), port)
+
+
+def parse_mavlink_url(url: str) -> MavUrl:
+    """Parse a MAVLink-style UDP connection URL.
+
+    Parameters
+    ----------
+    url : str
+        ``udpin://[host]:port`` to bind (port 0 lets the OS pick) or ``udpout://[host]:port`` to
+        send to a peer (port 1..65535). A missing host means 127.0.0.1.
+
+    Returns
+    -------
+    MavUrl
+
+    Raises
+    ------
+    ConfigError
+        For any other scheme, a missing or invalid port, a non-IPv4 host, or extra URL parts.
+    """
+    what = f"connection URL {url!r}"
+    if not isinstance(url, str):
+        raise ConfigError(f"connection URL: expected a string, got {type(url).__name__}")
+    parts = urlsplit(url)
+    if parts.scheme not in ("udpin", "udpout") or not url.startswith(parts.scheme + "://"):
+        raise ConfigError(f"{what}: expected udpin://host:port or udpout://host:port")
+    if parts.path or parts.query or parts.fragment or parts.username or parts.password:
+        raise ConfigError(f"{what}: expected only host:port after the scheme")
+    try:
+        port = parts.port
+    except ValueError:
+        port = None
+    if port is None:
+        raise ConfigError(f"{what}: expected a port in 0..65535")
+    if parts.scheme == "udpout" and port == 0:
+        raise ConfigError(f"{what}: a udpout peer needs a port in 1..65535")
+    host = _normalise_host(parts.hostname or DEFAULT_HOST, what)
+    return MavUrl(mode=parts.scheme, host=host, port=port)  # type: ignore[arg-type]
+
+
+@dataclass(slots=True)
+class LinkCounters:
+    """Datagram counts of one :class:`UdpLink`."""
+
+    received: int = 0
+    sent: int = 0
+    callback_errors: int = 0  #: exceptions raised by ``on_datagram``
+    socket_errors: int = 0  #: errors reported by the transport (e.g. ICMP port unreachable)
+    peers_refused: int = 0  #: authenticate/learn refused because ``max_peers`` was reached
+
+
+class _Protocol(asyncio.DatagramProtocol):
+    def __init__(self, link: UdpLink) -> None:
+        self._link = link
+
+    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
+        self._link._deliver(data, (addr[0], addr[1]))
+
+    def error_received(self, exc: Exception) -> None:
+        self._link._socket_error(exc)
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self._link._lost(exc)
+
+
+class UdpLink:
+    """A bound UDP socket that sends only to allowed peers.
+
+    Parameters
+    ----------
+    on_datagram : callable
+        ``on_datagram(data, addr)`` called for every received datagram, allowed peer or not (the
+        application needs unknown senders' frames to authenticate them).
+    local : (str, int)
+        Address to bind; port 0 lets the OS pick (see :attr:`local_address`).
+    peers : iterable of (str, int)
+        Configured peers: always allowed, never revoked.
+    learn_peers : bool
+        Allow :meth:`learn_peer` to add senders of valid frames. Use only with signing off.
+    max_peers : int
+        Bound on dynamically added peers, so that a sender cannot grow the table without limit.
+    sock : socket.socket or None
+        An already bound UDP socket to use instead of binding ``local`` (an inherited one, as
+        in socket activation); the link owns it from here and closes it.
+
+    Examples
+    --------
+    >>> async with UdpLink(on_datagram=cb, peers=[("127.0.0.1", 14550)]) as link:  # doctest: +SKIP
+    ...     link.send(frame)
+    """
+
+    def __init__(
+        self,
+        *,
+        on_datagram: Callable[[bytes, Address], None],
+        local: Address = (DEFAULT_HOST, 0),
+        peers: Iterable[Address] = (),
+        learn_peers: bool = False,
+        max_peers: int = 16,
+        sock: socket.socket | None = None,
+    ) -> None:
+        self._on_datagram = on_datagram
+        self._sock = sock
+        if sock is not None:
+            if sock.family != socket.AF_INET or sock.type != socket.SOCK_DGRAM:
+                raise ConfigError(f"UdpLink socket: expected a bound IPv4 UDP socket, got {sock!r}")
+            local = sock.getsockname()
+            if local[1] == 0:
+                raise ConfigError("UdpLink socket: it is not bound to an address")
+        self._local = _normalise(local, "UdpLink local address")
+        if self._local[0] == "0.0.0.0":
+            logger.warning("UdpLink binds all interfaces (0.0.0.0); prefer an explicit address")
+        self._configured = frozenset(_normalise(p, "UdpLink peer") for p in peers)
+        for p in self._configured:
+            if p[1] == 0:
+                raise ConfigError(f"UdpLink peer {p!r}: port must be in 1..65535")
+        self._dynamic: set[Address] = set()
+        self._peers_changed()
+        self._learn = learn_peers
+        self._max_peers = max_peers
+        self._transport: asyncio.DatagramTransport | None = None
+        self._closed: asyncio.Future[None] | None = None
+        self.counters = LinkCounters()
+        self._busy_polling = False
+        self.netem: Netem | None = None
+        """Optional emulation of a bad network on the send path (tests and benchmarks)."""
+
+    # -- lifecycle -------------------------------------------------------------------------
+
+    async def open(self) -> None:
+        """Bind the socket.
+
+        Raises
+        ------
+        LinkError
+            If the address cannot be bound or the link is already open.
+        """
+        if self._transport is not None:
+            raise LinkError("UdpLink is already open")
+        loop = asyncio.get_running_loop()
+        self._closed = loop.create_future()
+        sock = self._sock
+        try:
+            if sock is None:               # bound here, so that poll() can read it directly
+                sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                try:
+                    sock.bind(self._local)
+                except OSError:
+                    sock.close()
+                    raise
+            transport, _ = await loop.create_datagram_endpoint(lambda: _Protocol(self), sock=sock)
+        except OSError as exc:
+            raise LinkError(f"cannot bind UDP {self._local[0]}:{self._local[1]}: {exc.strerror or exc}") from None
+        self._sock = sock
+        self._transport = transport
+
+    def poll(self, timeout_s: float) -> bool:
+        """Busy-wait up to ``timeout_s`` for the next datagram and deliver it now, as the event
+        loop would (``on_datagram``); False if none came, or the link is not open.
+
+        For a process that expects an answer within microseconds and has a CPU to itself: it
+        sees the datagram without sleeping in the event loop and being woken. Call it from a
+        datagram callback to go on with the exchange inline; the event loop waits meanwhile.
+        """
+        sock, transport = self._sock, self._transport
+        if sock is None or transport is None or transport.is_closing():
+            return False
+        recvfrom, clock = sock.recvfrom, time.perf_counter
+        end = clock() + timeout_s
+        while True:
+            try:
+                data, addr = recvfrom(_MAX_DATAGRAM)
+            except (BlockingIOError, InterruptedError):
+                if clock() >= end:
+                    return False
+                continue
+            except OSError as exc:        # e.g. an ICMP port unreachable for an earlier send
+                self._socket_error(exc)
+                return False
+            self._deliver(data, (addr[0], addr[1]))
+            return True
+
+    def busy_poll(self, budget_s: float, keep_on: Callable[[], bool] | None = None,
+                  max_s: float = BUSY_POLL_MAX_S) -> int:
+        """Go on with an exchange inline: :meth:`poll` for each next datagram, while
+        ``keep_on()`` (if given) holds, until one does not come within ``budget_s``; no poll
+        starts after ``max_s``, so the event loop gets back within ``max_s + budget_s`` to
+        run its timers and signal handlers. Called again from a datagram it delivers, it
+        returns at once: the outer call goes on. Returns how many datagrams it delivered."""
+        if self._busy_polling:
+            return 0
+        self._busy_polling = True
+        n = 0
+        try:
+            until = time.perf_counter() + max_s
+            while ((keep_on is None or keep_on()) and time.perf_counter() < until
+                   and self.poll(budget_s)):
+                n += 1
+        finally:
+            self._busy_polling = False
+        return n
+
+    async def close(self) -> None:
+        """Close the socket and wait until asyncio has released it."""
+        transport, self._transport = self._transport, None
+        if transport is None:
+            return
+        self._sock = None                 # closed with the transport
+        transport.close()
+        if self._closed is not None:
+            await self._closed
+
+    async def __aenter__(self) -> UdpLink:
+        await self.open()
+        return self
+
+    async def __aexit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        await self.close()
+
+    # -- peers -----------------------------------------------------------------------------
+
+    @property
+    def local_address(self) -> Address:
+        """The bound ``(host, port)``; the real port once open, even if 0 was requested."""
+        if self._transport is None:
+            return self._local
+        host, port = self._transport.get_extra_info("sockname")[:2]
+        return (host, port)
+
+    @property
+    def allowed_peers(self) -> frozenset[Address]:
+        """Configured peers plus authenticated or learned ones."""
+        return self._allowed
+
+    def _peers_changed(self) -> None:
+        # Kept ready: the receive and send paths consult them for every datagram.
+        self._allowed = self._configured | self._dynamic
+        self._targets = tuple(sorted(self._allowed))
+
+    def authenticate_peer(self, addr: Address) -> bool:
+        """Allow sending to ``addr``; call it after a frame from it verified its signature.
+
+        Returns
+        -------
+        bool
+            True if ``addr`` is now allowed, False if ``max_peers`` was reached.
+        """
+        if type(addr) is tuple and addr in self._allowed:  # a known peer, already normalised
+            return True
+        peer = _normalise(addr, "UdpLink peer")
+        if peer in self._allowed:
+            return True
+        if len(self._dynamic) >= self._max_peers:
+            self.counters.peers_refused += 1
+            logger.warning("UdpLink: peer table full (%d), not adding %s:%d", self._max_peers, *peer)
+            return False
+        self._dynamic.add(peer)
+        self._peers_changed()
+        logger.info("UdpLink: peer %s:%d allowed", *peer)
+        return True
+
+    def learn_peer(self, addr: Address) -> bool:
+        """Allow ``addr`` after a valid (unsigned) frame, only if ``learn_peers`` was set.
+
+        Returns
+        -------
+        bool
+            True if ``addr`` is now allowed.
+        """
+        if not self._learn:
+            return _normalise(addr, "UdpLink peer") in self.allowed_peers
+        return self.authenticate_peer(addr)
+
+    def revoke_peer(self, addr: Address) -> None:
+        """Forget an authenticated or learned peer (configured peers stay)."""
+        self._dynamic.discard(_normalise(addr, "UdpLink peer"))
+        self._peers_changed()
+
+    # -- data ------------------------------------------------------------------------------
+
+    def send(self, data: bytes, addr: Address | None = None) -> int:
+        """Send one datagram to ``addr``, or to every allowed peer if ``addr`` is None.
+
+        Returns
+        -------
+        int
+            Number of peers the datagram was handed to.
+
+        Raises
+        ------
+        LinkError
+            If the link is not open or ``addr`` is not an allowed peer.
+        """
+        transport = self._transport
+        if transport is None or transport.is_closing():
+            raise LinkError("UdpLink is not open")
+        if addr is None:
+            targets: Sequence[Address] = self._targets
+        elif type(addr) is tuple and addr in self._allowed:
+            targets = (addr,)  # already normalised: every allowed peer was, when it was added
+        else:
+            try:
+                peer = _normalise(addr, "UdpLink send address")
+            except ConfigError as exc:
+                raise LinkError(str(exc)) from None
+            if peer not in self.allowed_peers:
+                raise LinkError(f"UdpLink: {peer[0]}:{peer[1]} is not a configured or authenticated peer")
+            targets = [peer]
+        netem = self.netem
+        for peer in targets:
+            if netem is None:
+                transport.sendto(data, peer)
+            else:
+                netem.send(asyncio.get_running_loop(), self._deferred(data, peer))
+        self.counters.sent += len(targets)
+        return len(targets)
+
+    def _deferred(self, data: bytes, peer: Address) -> Callable[[], None]:
+        def deliver() -> None:
+            transport = self._transport
+            if transport is not None and not transport.is_closing():
+                transport.sendto(data, peer)
+        return deliver
+
+    # -- protocol callbacks ----------------------------------------------------------------
+
+    def _deliver(self, data: bytes, addr: Address) -> None:
+        self.counters.received += 1
+        try:
+            self._on_datagram(data, addr)
+        except Exception:
+            # A bug or a hostile datagram must not kill the receive path or leak into asyncio.
+            self.counters.callback_errors += 1
+            n = self.counters.callback_errors
+            if n <= _LOG_FIRST_ERRORS or n % _LOG_EVERY == 0:
+                logger.exception("UdpLink: on_datagram raised (%d so far) for a datagram from %s:%d", n, *addr)
+
+    def _socket_error(self, exc: Exception) -> None:
+        self.counters.socket_errors += 1
+        n = self.counters.socket_errors
+        if n <= _LOG_FIRST_ERRORS or n % _LOG_EVERY == 0:
+            logger.warning("UdpLink: socket error (%d so far): %s", n, exc)
+
+    def _lost(self, exc: Exception | None) -> None:
+        if exc is not None:
+            logger.warning("UdpLink: connection lost: %s", exc)
+        if self._closed is not None and not self._closed.done():
+            self._closed.set_result(None)

@@ -1,0 +1,2 @@
+"""Eclipse Zenoh: session configuration, the publishers and queryables, the durable
+alarm log, and the monitor that reads them back."""

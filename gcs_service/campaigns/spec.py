@@ -1,0 +1,231 @@
+"""Campaign files (TOML): scenarios, grids and seeded random draws, validated before anything runs.
+
+See ``docs/campaigns.md`` for the format. Invariants:
+
+* Every scenario is fully expanded and validated at load time (fault kinds, actuators, onsets
+  before the end, one fault per profile slot); a bad file raises one ConfigError line naming
+  the file and the key, and nothing starts.
+* Expansion is deterministic: the same file gives the same scenarios, names and seeds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from ftc_common.config import (FAULT_KINDS, FaultSpec, Scenario, VehicleConfig, TableReader,
+                               load_vehicle_config, parse_fault, read_toml)
+from ftc_common.errors import ConfigError
+
+from gcs_service.runs.injection import injections_for
+
+
+@dataclass(frozen=True)
+class CampaignScenario:
+    name: str
+    scenario: Scenario
+    gammas: tuple[float | None, ...]
+    """Variants run for this scenario; None is "no FTC"."""
+    noise_std: tuple[float, float, float]
+    seed: int
+    disturbance_scale: float
+
+
+@dataclass(frozen=True)
+class Campaign:
+    name: str
+    source: str
+    config_path: str
+    gains_path: str
+    config: VehicleConfig
+    scenarios: tuple[CampaignScenario, ...]
+    tolerance: float
+    """Recovery band on the tracking error |e|_inf."""
+    detection_grace_s: float
+    """A raise up to this long after a fault ends still counts as its detection."""
+    settle_s: float
+    """After a fault ends, raises within this long are not counted as false alarms."""
+    warmup_s: float
+
+    def runs(self) -> list[tuple[CampaignScenario, float | None]]:
+        return [(s, g) for s in self.scenarios for g in s.gammas]
+
+
+def run_id(scenario: CampaignScenario, gamma: float | None) -> str:
+    return f"{scenario.name}/{'none' if gamma is None else f'gamma_{gamma:g}'}"
+
+
+def _gammas(r: TableReader, default: tuple[float | None, ...]) -> tuple[float | None, ...]:
+    if not r.has("gamma") and not r.has("compare_no_ftc"):
+        return default
+    g = r.vector("gamma", None, default=[10.0], lo=1.0)
+    out: tuple[float | None, ...] = tuple(float(v) for v in g)
+    if r.boolean("compare_no_ftc", True):
+        out = (None,) + out
+    return out
+
+
+def _uniform(r: TableReader, name: str, rng: np.random.Generator, default: tuple[float, float]
+             ) -> float:
+    lo, hi = r.vector(name, 2, default=list(default)) if r.has(name) else default
+    if hi < lo:
+        raise r.fail(name, f"[low, high] with low <= high, got [{lo}, {hi}]")
+    return float(rng.uniform(lo, hi))
+
+
+def _random_scenarios(r: TableReader, base: Scenario, m: int, defaults: dict[str, Any]
+                      ) -> list[dict[str, Any]]:
+    count = r.integer("count", lo=1, hi=100000)
+    rng = np.random.default_rng(r.integer("seed", 0, lo=0))
+    kinds = r.data.get("kinds", ["bias", "sinusoid", "ramp", "intermittent", "parameter"])
+    if not isinstance(kinds, list) or not kinds or any(k not in FAULT_KINDS for k in kinds):
+        raise r.fail("kinds", f"a non-empty list of {', '.join(FAULT_KINDS)}")
+    gam = r.vector("gamma_choices", None, default=[10.0], lo=1.0)
+    n_lo, n_hi = (int(v) for v in r.vector("faults_per_scenario", 2, default=[1, 1]))
+    out = []
+    for i in range(count):
+        n_faults = int(rng.integers(n_lo, n_hi + 1))
+        faults: list[dict[str, Any]] = []
+        used: set[int] = set()
+        for j in range(n_faults):
+            kind = str(kinds[int(rng.integers(len(kinds)))])
+            slot = 2 if kind == "parameter" else int(rng.integers(m))
+            if slot in used:
+                continue
+            used.add(slot)
+            mag = _uniform(r, "magnitude", rng, (0.1, 1.0))
+            sign = 1.0 if kind == "parameter" else float(rng.choice([-1.0, 1.0]))
+            t0 = _uniform(r, "onset_s", rng, (3.0, base.duration_s / 2))
+            t1 = min(base.duration_s, t0 + _uniform(r, "length_s", rng, (2.0, 8.0)))
+            f: dict[str, Any] = {"name": f"f{j + 1}", "kind": kind, "t0_s": round(t0, 3),
+                                 "t1_s": round(t1, 3)}
+            if kind == "parameter":
+                f["offset"] = round(0.5 * mag, 4)   # dA = A f3: keep f3 within (0, 0.5]
+            else:
+                f.update(actuator=slot, offset=round(sign * mag, 4))
+                if kind == "sinusoid":
+                    f.update(amplitude=round(0.2 * mag, 4), omega_rad_s=2.0)
+                elif kind == "ramp":
+                    f.update(ramp_s=2.0)
+                elif kind == "intermittent":
+                    f.update(period_s=2.0, duty=0.5)
+            faults.append(f)
+        noise = _uniform(r, "noise_std", rng, (0.0, 0.0))
+        out.append({"name": f"mc{i:04d}", "faults": faults, "noise_std": [noise] * 3,
+                    "seed": int(rng.integers(1, 2**24)),   # SIM_SEED is a float32: exact below 2^24
+                    "gamma": [float(gam[int(rng.integers(len(gam)))])],
+                    "compare_no_ftc": defaults["compare_no_ftc"]})
+    return out
+
+
+def _grid_scenarios(r: TableReader) -> list[dict[str, Any]]:
+    keys = [k for k, v in r.data.items() if isinstance(v, list) and k != "gamma"]
+    fixed = {k: v for k, v in r.data.items() if k not in keys and k != "name"}
+    pattern = r.string("name", "grid_" + "_".join("{%s}" % k for k in keys))
+    out = []
+    for combo in itertools.product(*(r.data[k] for k in keys)):
+        values = dict(zip(keys, combo))
+        fault = {**fixed, **values}
+        try:
+            name = pattern.format(**values)
+        except (KeyError, IndexError, ValueError):
+            raise r.fail("name", "a pattern using only the grid's list keys, e.g. "
+                         "'sweep_{actuator}_{magnitude}'") from None
+        fault.pop("gamma", None)
+        out.append({"name": name, "faults": [fault], **({"gamma": r.data["gamma"]}
+                                                      if "gamma" in r.data else {})})
+    return out
+
+
+def load_campaign(path: str | Path) -> Campaign:
+    data = read_toml(path)
+    source = str(path)
+    root = TableReader(data, source)
+    c = root.table("campaign")
+    cfg_path = c.string("config", "config/vtol.toml")
+    gains_path = c.string("gains", "config/gains/synth.toml")
+    if not Path(gains_path).is_file():
+        raise c.fail("gains", f"an existing gain file, '{gains_path}' not found")
+    cfg = load_vehicle_config(cfg_path)
+    duration = c.number("duration_s", cfg.scenario.duration_s, lo=0.0, lo_open=True)
+    base = dataclasses.replace(cfg.scenario, duration_s=duration, faults=())
+    defaults = {"gamma": _gammas(c, (None, 10.0)),
+                "compare_no_ftc": c.boolean("compare_no_ftc", True)}
+    noise0 = c.vector("noise_std", 3, default=[0.0, 0.0, 0.0], lo=0.0)
+    seed0 = c.integer("seed", 1, lo=0)
+    dist0 = c.number("disturbance_scale", 1.0, lo=0.0, hi=100.0)
+
+    raw: list[tuple[TableReader, dict[str, Any]]] = []
+    for s in root.tables("scenario"):
+        raw.append((s, dict(s.data)))
+    if root.has("grid"):
+        g = root.table("grid")
+        raw += [(g, d) for d in _grid_scenarios(g)]
+    if root.has("random"):
+        rr = root.table("random")
+        raw += [(rr, d) for d in _random_scenarios(rr, base, cfg.plant.m, defaults)]
+    if not raw:
+        raise root.fail("scenario", "at least one [[scenario]], a [grid] or a [random] table")
+
+    scenarios: list[CampaignScenario] = []
+    names: set[str] = set()
+    for i, (where, d) in enumerate(raw):
+        r = TableReader(d, source, f"{where.prefix}{d.get('name', i)}.")
+        name = r.string("name", f"s{i:04d}")
+        if name in names:
+            raise r.fail("name", f"a unique scenario name, '{name}' is used twice")
+        names.add(name)
+        dur = r.number("duration_s", duration, lo=0.0, lo_open=True)
+        faults_raw = d.get("faults", [])
+        if not isinstance(faults_raw, list):
+            raise r.fail("faults", "an array of fault tables")
+        faults = tuple(parse_fault(TableReader(f, source, f"{r.prefix}faults[{j}]."), cfg.plant.m, dur)
+                       for j, f in enumerate(faults_raw))
+        try:
+            injections_for(faults)
+        except ConfigError as exc:
+            raise ConfigError(f"{source}: scenario '{name}': {exc}") from None
+        noise = r.vector("noise_std", 3, default=list(noise0), lo=0.0)
+        scen = dataclasses.replace(base, name=name, duration_s=dur, faults=faults,
+                                   sensor_noise_std=noise)
+        scenarios.append(CampaignScenario(
+            name=name, scenario=scen, gammas=_gammas(r, defaults["gamma"]),
+            noise_std=(float(noise[0]), float(noise[1]), float(noise[2])),
+            seed=r.integer("seed", seed0 + i, lo=0),
+            disturbance_scale=r.number("disturbance_scale", dist0, lo=0.0, hi=100.0)))
+    return Campaign(
+        name=c.string("name", Path(path).stem), source=source, config_path=cfg_path,
+        gains_path=gains_path, config=cfg, scenarios=tuple(scenarios),
+        tolerance=c.number("tolerance", 0.05, lo=0.0, lo_open=True),
+        detection_grace_s=c.number("detection_grace_s", 1.0, lo=0.0),
+        settle_s=c.number("settle_s", 5.0, lo=0.0),
+        warmup_s=c.number("warmup_s", 2.0, lo=0.0))
+
+
+def fault_free_seconds(scenario: Scenario, settle_s: float, warmup_s: float) -> float:
+    """Time in which a raise counts as a false alarm: after warm-up, outside every fault
+    window extended by ``settle_s``."""
+    t = np.arange(0.0, scenario.duration_s, 0.01)
+    free = t >= warmup_s
+    for f in scenario.faults:
+        free &= ~((t >= f.t0_s) & (t < min(f.t1_s, scenario.duration_s) + settle_s))
+    return float(free.sum() * 0.01)
+
+
+def describe(fault: FaultSpec) -> str:
+    where = "A" if fault.kind == "parameter" else ("delta_c", "delta_l")[fault.actuator]
+    end = "end" if math.isinf(fault.t1_s) else f"{fault.t1_s:g}"
+    return f"{fault.kind} {fault.offset:+g} on {where} [{fault.t0_s:g}, {end}) s"
+
+
+def as_mapping(c: CampaignScenario) -> Mapping[str, Any]:
+    return {"name": c.name, "duration_s": c.scenario.duration_s,
+            "faults": [describe(f) for f in c.scenario.faults],
+            "noise_std": list(c.noise_std), "seed": c.seed,
+            "disturbance_scale": c.disturbance_scale}

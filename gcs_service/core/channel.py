@@ -1,0 +1,241 @@
+"""One vehicle as the service sees it: its core, detector and link supervision, without I/O.
+
+Invariants
+----------
+* Time is passed in twice: ``sample.t_us`` is the vehicle's sample time (what the core
+  integrates); ``now_s`` is the service's local clock (what staleness is judged by).
+* A rejected sample changes nothing but a counter; the observer state is never corrupted.
+* While the link is stale no correction is produced; when telemetry returns, the observer is
+  re-initialised from the new sample. Its pitch-rate estimate then starts at 0, so fault
+  alarms are held until the statistic has fallen below the clear level once (the observer has
+  converged), at least ``warmup_s`` and at most ``warmup_max_s`` after the start.
+* Non-finite values never leave this module: a correction is finite and within its limits.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ftc_common.config import DetectorSettings, Plant
+from ftc_common.errors import LinkError
+from ftc_common.model.gains import GainSet
+
+from gcs_service.core.detector import ResidualDetector
+from gcs_service.core.ftc import FtcCore
+
+FloatArray = NDArray[np.float64]
+
+OUTPUT_NAMES = ("Vh", "Vv", "theta")
+
+
+@dataclass(frozen=True, slots=True)
+class TelemetrySample:
+    """One complete sample of one vehicle, converted at the MAVLink boundary."""
+
+    sys_id: int
+    t_us: int
+    """Sample time on the vehicle's clock (µs), echoed by the correction."""
+    y: FloatArray
+    """[Vh (m/s), Vv (m/s), theta (rad)]."""
+    u_mean: FloatArray
+    """Mean commanded input over the interval ending at t_us."""
+    u_add_applied: FloatArray
+    """The u_add the vehicle actually applied over that interval."""
+
+
+@dataclass(frozen=True, slots=True)
+class Correction:
+    sys_id: int
+    t_us: int
+    """Sample time it answers (µs)."""
+    u_add: tuple[float, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class AlarmEvent:
+    event: str      # "raise" | "clear"
+    kind: str       # "fault" | "link"
+    t_s: float
+    statistic: float | None
+    threshold: float | None
+    channels: tuple[str, ...] = ()
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"event": self.event, "kind": self.kind, "t_s": self.t_s,
+                "statistic": self.statistic, "threshold": self.threshold,
+                "channels": list(self.channels)}
+
+
+@dataclass
+class ChannelCounters:
+    samples: int = 0
+    corrections: int = 0
+    rejected: dict[str, int] = field(default_factory=lambda: {"non_finite_or_range": 0,
+                                                              "out_of_order": 0})
+    resets: int = 0
+    gaps_bridged: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class StepOutcome:
+    correction: Correction | None
+    events: tuple[AlarmEvent, ...]
+    t_s: float
+    u_add: FloatArray
+    e_y: FloatArray
+    statistic: float
+
+
+class VehicleChannel:
+    """Observer, FTC law, detector and link state of one vehicle (N = 1).
+
+    Parameters
+    ----------
+    telemetry_timeout_s : no sample for this long (local clock) raises a link alarm.
+    max_gap : up to this many missing intervals are bridged (y interpolated, input held);
+        a longer gap re-initialises the observer.
+    warmup_s, warmup_max_s : after a (re)start fault alarms are held at least ``warmup_s``
+        and then until the statistic is below the clear level, but no longer than
+        ``warmup_max_s`` (sample time).
+    """
+
+    def __init__(self, sys_id: int, plant: Plant, gains: GainSet, detector: DetectorSettings,
+                 gamma: FloatArray, dt_s: float, u_add_limit: FloatArray, *, enabled: bool = True,
+                 telemetry_timeout_s: float = 0.5, max_gap: int = 25, warmup_s: float = 2.0,
+                 warmup_max_s: float = 10.0, y_abs_max: float = 1e3) -> None:
+        self.sys_id = sys_id
+        self.dt_s = dt_s
+        self.core = FtcCore(plant, gains, gamma, dt_s, u_add_limit, enabled=enabled,
+                            y_abs_max=y_abs_max)
+        sig = detector.sigma_inv if detector.sigma_inv is not None else np.eye(plant.p)
+        self.threshold = detector.threshold
+        self.detector = ResidualDetector(
+            sig, int(round(detector.window_s / dt_s)), detector.threshold,
+            clear_ratio=detector.clear_ratio,
+            raise_hold=max(1, int(round(detector.raise_hold_s / dt_s))),
+            clear_hold=max(1, int(round(detector.clear_hold_s / dt_s))))
+        self._sig = sig
+        self.telemetry_timeout_s = telemetry_timeout_s
+        self.max_gap = max_gap
+        self.warmup_s = warmup_s
+        self.warmup_max_s = warmup_max_s
+        self._warm = True
+        self.counters = ChannelCounters()
+        self.link_up = False
+        self.link_alarm = False
+        self.fault_alarm = False
+        self.last_rx_s = -np.inf
+        self._started_t_s: float | None = None
+        self._last_t_us: int | None = None
+        self._last_y = np.zeros(plant.p)
+        self._y_mid = np.zeros((1, plant.p))
+
+    def _reset(self, sample: TelemetrySample) -> None:
+        self.core.t_s = None
+        self.core.reset(sample.t_us * 1e-6, sample.y)
+        self.detector.reset()
+        self._started_t_s = sample.t_us * 1e-6
+        self._warm = True
+        self.counters.resets += 1
+
+    def _fault_channels(self, e_y: FloatArray) -> tuple[str, ...]:
+        contrib = e_y * (self._sig @ e_y)
+        total = float(contrib.sum())
+        if total <= 0:
+            return ()
+        return tuple(OUTPUT_NAMES[i] for i in np.flatnonzero(contrib > 0.2 * total))
+
+    def on_sample(self, sample: TelemetrySample, now_s: float) -> StepOutcome | None:
+        """Step the core with one sample; None when the sample is rejected."""
+        events: list[AlarmEvent] = []
+        t_s = sample.t_us * 1e-6
+        if self.link_up and self._last_t_us is not None and sample.t_us <= self._last_t_us:
+            # Order is judged within one link session: once the link has gone stale, a vehicle
+            # that restarted (its time back near 0) starts a new session below.
+            self.counters.rejected["out_of_order"] += 1
+            return None
+        try:
+            gap = 0 if self._last_t_us is None else \
+                int(round((sample.t_us - self._last_t_us) * 1e-6 / self.dt_s))
+            if self._last_t_us is None or not self.link_up or gap > self.max_gap:
+                self._reset(sample)
+            else:
+                if gap > 1:
+                    # Checked before anything steps: bridging steps the core on interpolated
+                    # values, and a rejected sample must change nothing but a counter. (A
+                    # single step checks its own sample and leaves the state untouched.)
+                    self.core.check(sample.y, sample.u_mean)
+                for j in range(1, gap):
+                    # Bridge missing samples: y interpolated, the reported input held.
+                    np.multiply(self._last_y, 1.0 - j / gap, out=self._y_mid[0])
+                    self._y_mid[0] += sample.y * (j / gap)
+                    self.core.step(self._last_t_us * 1e-6 + j * self.dt_s, self._y_mid,
+                                   sample.u_mean)
+                    self.detector.step(self.core.e_y)
+                if gap > 1:
+                    self.counters.gaps_bridged += 1
+                self.core.step(t_s, sample.y, sample.u_mean)
+        except LinkError:
+            self.counters.rejected["non_finite_or_range"] += 1
+            return None
+        self._last_t_us = sample.t_us
+        self._last_y[:] = sample.y
+        self.last_rx_s = now_s
+        self.counters.samples += 1
+        if not self.link_up:
+            self.link_up = True
+            if self.link_alarm:
+                self.link_alarm = False
+                events.append(AlarmEvent("clear", "link", t_s, None, self.telemetry_timeout_s))
+        stat = float(self.detector.step(self.core.e_y)[0])
+        e_y = self.core.e_y[0]
+        if self._warm and self._started_t_s is not None:
+            age = t_s - self._started_t_s
+            converged = stat < self.detector.clear_level or self.threshold <= 0
+            if age >= self.warmup_max_s or (age >= self.warmup_s and converged):
+                self._warm = False
+        # Events follow the detector's state, not its transitions of this step alone: the
+        # steps that bridged a gap above may have raised or cleared it already.
+        alarm = bool(self.detector.alarm[0])
+        if alarm and not self.fault_alarm:
+            if self._warm:
+                self.detector.alarm[0] = False      # held back during warm-up
+            else:
+                self.fault_alarm = True
+                events.append(AlarmEvent("raise", "fault", t_s, stat, self.threshold,
+                                         self._fault_channels(e_y)))
+        elif not alarm and self.fault_alarm:
+            self.fault_alarm = False
+            events.append(AlarmEvent("clear", "fault", t_s, stat, self.threshold))
+        u = self.core.u_add[0]
+        corr = Correction(self.sys_id, sample.t_us, tuple(u.tolist()))
+        self.counters.corrections += 1
+        return StepOutcome(corr, tuple(events), t_s, u, e_y, stat)
+
+    def on_tick(self, now_s: float) -> list[AlarmEvent]:
+        """Link supervision on the local clock."""
+        if self.link_up and now_s - self.last_rx_s > self.telemetry_timeout_s:
+            self.link_up = False
+            self.link_alarm = True
+            t_s = (self._last_t_us or 0) * 1e-6
+            events = [AlarmEvent("raise", "link", t_s, now_s - self.last_rx_s,
+                                 self.telemetry_timeout_s)]
+            if self.fault_alarm:
+                # The detector restarts with the link; its alarm ends here, said explicitly.
+                self.fault_alarm = False
+                events.append(AlarmEvent("clear", "fault", t_s, None, self.threshold))
+            return events
+        return []
+
+    def status(self) -> dict[str, Any]:
+        return {"sys_id": self.sys_id, "link_up": self.link_up, "link_alarm": self.link_alarm,
+                "fault_alarm": self.fault_alarm, "samples": self.counters.samples,
+                "corrections": self.counters.corrections,
+                "rejected": dict(self.counters.rejected), "resets": self.counters.resets,
+                "gaps_bridged": self.counters.gaps_bridged,
+                "threshold": self.threshold, "calibrated": self.threshold > 0,
+                "warming_up": self._warm}

@@ -1,0 +1,151 @@
+"""Synthesize a complete gain set and certify any gain set, as it is actually run.
+
+A certificate records, for a gain set and a vehicle configuration:
+
+* the solver status and the largest eigenvalue of every LMI at its solution (must be < 0);
+* eig(A - L C), eig(A + B Kx), and eig(A - B (Gamma - I) K C) for every configured Gamma;
+* the spectral radius of A + B Kx sampled with a zero-order hold at the autopilot rate;
+* the spectral radius of the whole sampled loop (vehicle, autopilot, observer, Delta-e filter
+  and correction, at the telemetry rate) for every Gamma, obtained by probing the very step
+  functions the simulator and the processes run.
+
+A gain set passes when every one of these says "stable". Invariant: no I/O here.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ftc_common.config import Plant, Rates, VehicleConfig
+from ftc_common.errors import SynthesisError
+from ftc_common.model.gains import GainSet
+from ftc_common.model.discrete import spectral_abscissa, spectral_radius, zoh
+from ftc_common.model.closed_loop import VehicleDynamics
+
+from gcs_service.design import synthesis as syn
+from gcs_service.core.ftc import FtcCore, gamma_matrix
+
+FloatArray = NDArray[np.float64]
+
+
+def _eigs(M: FloatArray) -> list[list[float]]:
+    ev = np.linalg.eigvals(M)
+    ev = ev[np.lexsort((ev.imag, ev.real))]
+    return [[float(v.real), float(v.imag)] for v in ev]
+
+
+def sampled_loop_matrix(plant: Plant, gains: GainSet, rates: Rates, gamma: FloatArray) -> FloatArray:
+    """The linear map of one telemetry interval of the closed loop, with r = 0, f = 0, w = 0.
+
+    The state is [x (n), service memory (2n + 2p), u_add (m)]. It is probed through
+    ``VehicleDynamics.advance`` and ``FtcCore.step`` with one batch column per state entry, so
+    it is the loop as implemented, not a re-derivation.
+    """
+    n, m, p = plant.n, plant.m, plant.p
+    dim = n + 2 * n + 2 * p + m
+    basis = np.eye(dim)
+    veh = VehicleDynamics(plant, gains.Kx, gains.Kr, np.zeros(p), rates, gains.autopilot,
+                          basis[:, :n])
+    core = FtcCore(plant, gains, gamma, rates.dt_s, None, batch=dim)
+    core.memory[:] = basis[:, n:n + 2 * n + 2 * p]
+    core.t_s = 0.0
+    u_add = basis[:, -m:].copy()
+    d = plant.D.shape[1]
+    veh.advance(u_add, np.zeros((dim, veh.n_sub * (m + d))), np.zeros(dim))
+    core.step(rates.dt_s, veh.output(), veh.u_mean)
+    nxt = np.hstack([veh.x, core.memory, core.u_add])
+    return nxt.T   # column form: z_next = M z
+
+
+def certify(gains: GainSet, cfg: VehicleConfig, lmi_records: Sequence[syn.LmiRecord] = (),
+            gammas: Sequence[FloatArray] | None = None) -> dict[str, Any]:
+    """Build the certificate of ``gains`` for ``cfg``; ``passed`` says whether it holds."""
+    P, rates = cfg.plant, cfg.rates
+    m = P.m
+    if gammas is None:
+        gammas = [gamma_matrix(g, m) for g in cfg.ftc.gammas] + [gamma_matrix(cfg.ftc.gamma, m)]
+    uniq: dict[tuple[float, ...], FloatArray] = {}
+    for G in gammas:
+        uniq.setdefault(tuple(np.round(np.diag(G), 9)), G)
+    checks: dict[str, bool] = {}
+    cert: dict[str, Any] = {"gain_set": gains.name, "autopilot": gains.autopilot,
+                            "telemetry_rate_hz": rates.telemetry_rate_hz,
+                            "autopilot_rate_hz": rates.autopilot_rate_hz}
+    lmis = {}
+    for rec in lmi_records:
+        lmis[rec.name] = rec.as_dict()
+        checks[f"LMI {rec.name}"] = max(rec.max_eig.values()) < -syn.LMI_TOL
+    if lmis:
+        cert["lmi"] = lmis
+    obs = P.A - gains.L @ P.C
+    cl = P.A + P.B @ gains.Kx
+    cert["eig_A_minus_LC"] = _eigs(obs)
+    cert["eig_A_plus_BKx"] = _eigs(cl)
+    checks["A - LC Hurwitz"] = spectral_abscissa(obs) < 0
+    checks["A + BKx Hurwitz"] = spectral_abscissa(cl) < 0
+    if gains.autopilot == "discrete":
+        d = zoh(P.A, P.B, 1.0 / rates.autopilot_rate_hz)
+        rho = spectral_radius(d.Phi + d.Gamma @ gains.Kx)
+        cert["rho_autopilot_zoh"] = rho
+        checks["autopilot loop stable at its rate"] = rho < 1
+    else:
+        # Reported for information: why this gain set needs a continuous autopilot.
+        d = zoh(P.A, P.B, 1.0 / rates.autopilot_rate_hz)
+        cert["rho_autopilot_zoh_if_discrete"] = spectral_radius(d.Phi + d.Gamma @ gains.Kx)
+    per_gamma = {}
+    for key, G in uniq.items():
+        label = "diag(" + ", ".join(f"{g:g}" for g in key) + ")"
+        filt = P.A - P.B @ (G - np.eye(m)) @ gains.K @ P.C
+        rho_loop = spectral_radius(sampled_loop_matrix(P, gains, rates, G))
+        per_gamma[label] = {"eig_A_minus_B_GammaI_KC": _eigs(filt),
+                            "rho_sampled_loop": rho_loop}
+        checks[f"filter Gamma={label} Hurwitz"] = spectral_abscissa(filt) < 0
+        checks[f"sampled loop Gamma={label} stable"] = rho_loop < 1
+    cert["gamma"] = per_gamma
+    cert["checks"] = checks
+    cert["passed"] = all(checks.values())
+    return cert
+
+
+def synthesize(cfg: VehicleConfig, *, solver: str = "CLARABEL", name: str = "synth"
+               ) -> tuple[GainSet, dict[str, float]]:
+    """L (10'), Kx (region or (12)), Kr (17), K (28)/(34) for ``cfg``; certified or refused.
+
+    Returns the certified gain set and the solve time of each stage in seconds.
+    """
+    P, s = cfg.plant, cfg.synthesis
+    times: dict[str, float] = {}
+    t0 = time.perf_counter()
+    L, rec_l = syn.observer_gain(P.A, P.C, s.Q, s.R, solver=solver)
+    times["L"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    if s.kx_profile == "region":
+        Kx, rec_kx = syn.state_feedback_region(
+            P.A, P.B, decay_rad_s=s.region_decay_rad_s, radius_rad_s=s.region_radius_rad_s,
+            damping_deg=s.region_damping_deg, max_gain_norm=s.max_gain_norm, solver=solver)
+    else:
+        Kx, rec_kx = syn.state_feedback_paper12(P.A, P.B, s.alpha, max_gain_norm=s.max_gain_norm,
+                                                solver=solver)
+    times["Kx"] = time.perf_counter() - t0
+    Kr = syn.feedforward(P.A, P.B, P.C, Kx)
+    m = P.m
+    gammas = [gamma_matrix(g, m) for g in cfg.ftc.gammas] + [gamma_matrix(cfg.ftc.gamma, m)]
+    t0 = time.perf_counter()
+    K, rec_k = syn.additive_gain(P.A, P.B, P.C, P.D, delta=s.delta, gamma=s.gamma, gammas=gammas,
+                                 iterations=s.k_iterations, max_gain_norm=s.max_gain_norm,
+                                 solver=solver)
+    times["K"] = time.perf_counter() - t0
+    gains = GainSet(name=name, L=L, Kx=Kx, Kr=Kr, K=K, autopilot="discrete")
+    t0 = time.perf_counter()
+    cert = certify(gains, cfg, [rec_l, rec_kx, rec_k], gammas)
+    times["certify"] = time.perf_counter() - t0
+    cert["solver"] = solver
+    if not cert["passed"]:
+        failed = [k for k, ok in cert["checks"].items() if not ok]
+        raise SynthesisError(f"synthesized gains refused: {', '.join(failed)} failed")
+    return GainSet(name=name, L=L, Kx=Kx, Kr=Kr, K=K, autopilot="discrete",
+                   certificate=cert), times

@@ -1,0 +1,1 @@
+"""The paper's scenario offline (reproduce) and its figures (Fig. 2-5)."""

@@ -1,0 +1,126 @@
+"""The service's MAVLink boundary: frames in, TelemetrySample out; Correction in, bytes out.
+
+Invariants
+----------
+* No pymavlink message travels past this module.
+* A sample is complete only when ATTITUDE, LOCAL_POSITION_NED and ACTUATOR_CONTROL_TARGET of
+  the same vehicle and the same time have arrived (ATTITUDE/LOCAL_POSITION_NED time_boot_ms
+  equals ACTUATOR_CONTROL_TARGET time_usec // 1000). Incomplete samples are bounded in number.
+* Only the fields the service uses are converted; a sample with a non-finite one is dropped
+  and counted here, so it never reaches the observer.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
+from ftc_common.errors import LinkError
+from ftc_common.mavlink.codec import Frame, MavCodec
+
+from gcs_service.core.channel import Correction, TelemetrySample
+
+GCS_SYSID = 255
+GCS_COMPID = mavlink2.MAV_COMP_ID_MISSIONPLANNER
+VEHICLE_COMPID = mavlink2.MAV_COMP_ID_AUTOPILOT1
+
+_PARTS = ("ATTITUDE", "LOCAL_POSITION_NED", "ACTUATOR_CONTROL_TARGET")
+_SET_ACT = mavlink2.MAVLink_set_actuator_control_target_message.unpacker
+_SET_ACT_ID = mavlink2.MAVLINK_MSG_ID_SET_ACTUATOR_CONTROL_TARGET
+
+
+@dataclass
+class AssemblerCounters:
+    non_finite: int = 0
+    incomplete_dropped: int = 0
+    samples: int = 0
+
+
+@dataclass
+class SampleAssembler:
+    """Groups the three telemetry messages of one sample."""
+
+    max_pending: int = 16
+    counters: AssemblerCounters = field(default_factory=AssemblerCounters)
+    _pending: "OrderedDict[tuple[int, int], dict[str, Any]]" = field(default_factory=OrderedDict)
+
+    def feed(self, frame: Frame) -> TelemetrySample | None:
+        if frame.name not in _PARTS:
+            return None
+        msg = frame.msg
+        if frame.name == "ACTUATOR_CONTROL_TARGET":
+            t_ms = int(msg.time_usec) // 1000
+        else:
+            t_ms = int(msg.time_boot_ms)
+        key = (frame.sys_id, t_ms)
+        parts = self._pending.get(key)
+        if parts is None:
+            parts = self._pending[key] = {}
+            while len(self._pending) > self.max_pending:
+                self._pending.popitem(last=False)
+                self.counters.incomplete_dropped += 1
+        parts[frame.name] = msg
+        if len(parts) < len(_PARTS):
+            return None
+        del self._pending[key]
+        return self._complete(frame.sys_id, *(parts[k] for k in _PARTS))
+
+    def feed_datagram(self, frames: list[Frame]) -> list[TelemetrySample]:
+        """:meth:`feed` for each frame of one datagram; the samples completed, in order.
+
+        The datagram of one sample (ATTITUDE, LOCAL_POSITION_NED, ACTUATOR_CONTROL_TARGET of
+        one vehicle and one time, as the vehicle sends them) is assembled at once when
+        nothing is pending, which is what feeding its frames one by one would give.
+        """
+        if len(frames) == 3 and not self._pending:
+            a, p, c = frames
+            if (a.name, p.name, c.name) == _PARTS and a.sys_id == p.sys_id == c.sys_id:
+                att, pos, act = a.msg, p.msg, c.msg
+                if int(att.time_boot_ms) == int(pos.time_boot_ms) == int(act.time_usec) // 1000:
+                    sample = self._complete(a.sys_id, att, pos, act)
+                    return [] if sample is None else [sample]
+        out = []
+        for frame in frames:
+            sample = self.feed(frame)
+            if sample is not None:
+                out.append(sample)
+        return out
+
+    def _complete(self, sys_id: int, att: Any, pos: Any, act: Any) -> TelemetrySample | None:
+        c = act.controls
+        # A sum of floats is finite iff every term is (an overflow is out of range anyway).
+        if not math.isfinite(pos.vx + pos.vz + att.pitch + c[0] + c[1] + c[2] + c[3]):
+            self.counters.non_finite += 1
+            return None
+        self.counters.samples += 1
+        return TelemetrySample(
+            sys_id=sys_id, t_us=int(act.time_usec),
+            y=np.array([pos.vx, pos.vz, att.pitch], dtype=float),
+            u_mean=np.array([c[0], c[1]], dtype=float),
+            u_add_applied=np.array([c[2], c[3]], dtype=float))
+
+
+def encode_correction(codec: MavCodec, corr: Correction) -> bytes:
+    """SET_ACTUATOR_CONTROL_TARGET: time_usec echoes the sample, controls[0:2] = u_add.
+
+    Packed in the class's wire order (time_usec, controls[8], group_mlx, target_system,
+    target_component) and framed by the codec: the same bytes as encoding the message.
+    """
+    controls = (*corr.u_add, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)[:8]
+    try:
+        payload = _SET_ACT.pack(corr.t_us, *controls, 0, corr.sys_id, VEHICLE_COMPID)
+    except (struct.error, OverflowError, TypeError) as exc:
+        raise LinkError(f"cannot pack SET_ACTUATOR_CONTROL_TARGET: {exc}") from None
+    return codec.encode_payload(_SET_ACT_ID, payload)
+
+
+def encode_heartbeat(codec: MavCodec) -> bytes:
+    msg = codec.mav.heartbeat_encode(mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0,
+                                     mavlink2.MAV_STATE_ACTIVE)
+    return codec.encode(msg)
