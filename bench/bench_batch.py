@@ -46,7 +46,7 @@ from ftc_common.model.faults import FaultSchedule, disturbance  # noqa: E402
 from ftc_common.model.gains import load_gains  # noqa: E402
 from ftc_common.model.discrete import reference  # noqa: E402
 from gcs_service.sim import batch  # noqa: E402
-from gcs_service.design.calibration import detector_for  # noqa: E402
+from gcs_service.core.detector import detector_for  # noqa: E402
 from gcs_service.core.ftc import FtcCore  # noqa: E402
 from gcs_service.sim.simulate import CHUNK, FIELDS, METRIC_FIELDS, simulate  # noqa: E402
 from ftc_common.model.closed_loop import substeps  # noqa: E402

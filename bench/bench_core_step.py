@@ -44,7 +44,7 @@ from ftc_common.mavlink.codec import MavCodec  # noqa: E402
 from ftc_common.model.discrete import reference  # noqa: E402
 from ftc_common.mavlink.signing import SigningConfig  # noqa: E402
 from ftc_common.mavlink.telemetry import telemetry_messages  # noqa: E402
-from gcs_service.design.calibration import detector_for  # noqa: E402
+from gcs_service.core.detector import detector_for  # noqa: E402
 from gcs_service.core.channel import TelemetrySample, VehicleChannel  # noqa: E402
 from gcs_service.core.detector import ResidualDetector  # noqa: E402
 from gcs_service.core.ftc import FtcCore  # noqa: E402

@@ -15,7 +15,7 @@ from ftc_common.config import VehicleConfig, load_vehicle_config
 from ftc_common.errors import LinkError
 from ftc_common.model.gains import GainSet, load_gains
 from gcs_service.sim import batch
-from gcs_service.design.calibration import detector_for
+from gcs_service.core.detector import detector_for
 from gcs_service.sim.simulate import FIELDS, METRIC_FIELDS, simulate
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -26,7 +26,7 @@ from ftc_common.model.faults import disturbance
 from ftc_common.model.gains import load_gains
 from ftc_common.mavlink.codec import Frame, MavCodec
 from ftc_common.model.discrete import reference
-from gcs_service.design.calibration import detector_for
+from gcs_service.core.detector import detector_for
 from gcs_service.core.channel import AlarmEvent, StepOutcome, TelemetrySample, VehicleChannel
 from gcs_service.service.mavlink_adapter import (GCS_COMPID, GCS_SYSID, VEHICLE_COMPID, SampleAssembler,
                                          encode_correction)

@@ -12,7 +12,8 @@ from hypothesis import strategies as st
 
 from ftc_common.config import FaultSpec, VehicleConfig, load_vehicle_config
 from ftc_common.model.gains import GainSet, load_gains
-from gcs_service.design.calibration import count_false_alarms, detector_for, windowed_statistic
+from gcs_service.core.detector import detector_for
+from gcs_service.design.calibration import count_false_alarms, windowed_statistic
 from gcs_service.core.detector import ResidualDetector, calibrate_threshold, residual_covariance_inverse
 from gcs_service.sim.simulate import simulate
 from tolerance import assert_close, magnitude

@@ -16,7 +16,7 @@ from ftc_common.config import FaultSpec, VehicleConfig, load_vehicle_config
 from ftc_common.errors import LinkError
 from ftc_common.model.gains import GainSet, load_gains
 from ftc_common.model.discrete import reference
-from gcs_service.design.calibration import detector_for
+from gcs_service.core.detector import detector_for
 from gcs_service.core.detector import ResidualDetector
 from gcs_service.core.ftc import FtcCore
 from gcs_service.sim.simulate import simulate

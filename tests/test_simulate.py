@@ -15,7 +15,7 @@ from rich.console import Console
 from ftc_common.config import FaultSpec, Scenario, VehicleConfig, load_vehicle_config
 from ftc_common.model.gains import GainSet, load_gains
 from gcs_service.paper import figures as report
-from gcs_service.design.calibration import detector_for
+from gcs_service.core.detector import detector_for
 from gcs_service.paper.reproduce import reproduce
 from gcs_service.sim.simulate import SimResult, rms_error, simulate
 from tolerance import assert_alarms_agree, assert_close, magnitude

@@ -13,7 +13,7 @@ from numpy.typing import NDArray
 from ftc_common.config import VehicleConfig
 from ftc_common.model.gains import load_gains
 
-from gcs_service.design.calibration import detector_for
+from gcs_service.core.detector import detector_for
 from gcs_service.core.channel import TelemetrySample, VehicleChannel
 
 FloatArray = NDArray[np.float64]

@@ -194,7 +194,7 @@ def tradeoff_curve(campaign: Campaign, records: Mapping[str, dict[str, Any]], ou
                    scales: tuple[float, ...] = (0.25, 0.4, 0.6, 0.8, 1.0, 1.25, 1.6, 2.5, 4.0)
                    ) -> list[dict[str, Any]]:
     """Re-threshold the replayed statistics of every FTC run: delay and false-alarm rate."""
-    from gcs_service.design.calibration import detector_for
+    from gcs_service.core.detector import detector_for
     from ftc_common.model.gains import load_gains
 
     cfg = campaign.config

@@ -23,6 +23,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from ftc_common.config import DetectorSettings, TableReader, VehicleConfig, detector_from_reader
+from ftc_common.model.gains import GainSet
+
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
@@ -160,3 +163,12 @@ def calibrate_threshold(statistics: FloatArray, dt_s: float, target_per_h: float
     return Calibration(threshold=h, quantile_level=level, segment_s=seg * dt_s,
                        segments=int(maxima.size), fault_free_hours=T * R * dt_s / 3600.0,
                        margin=margin, sigma_inv=np.eye(1) if sigma_inv is None else sigma_inv)
+
+
+def detector_for(cfg: VehicleConfig, gains: GainSet) -> DetectorSettings:
+    """The configuration's detector settings, overridden by the gain set's calibration."""
+    if not gains.detector:
+        return cfg.detector
+    merged = dict(cfg.raw.get("detector", {})) | dict(gains.detector)
+    merged.pop("calibration", None)
+    return detector_from_reader(TableReader(merged, f"{gains.name} [detector]"), cfg.plant.p)

@@ -1,4 +1,4 @@
-"""Detector calibration on seeded fault-free runs, and the detector settings of a gain set.
+"""Detector calibration on seeded fault-free runs.
 
 The residual e_y = C (x - x^) does not depend on u_add (the observer sees the applied input),
 so it depends on the observer gain L, the disturbance and the sensor noise only. A calibration
@@ -16,22 +16,13 @@ from typing import Any, Callable
 import numpy as np
 from numpy.typing import NDArray
 
-from ftc_common.config import DetectorSettings, VehicleConfig, TableReader, detector_from_reader
+from ftc_common.config import DetectorSettings, VehicleConfig
 from ftc_common.model.gains import GainSet
 
 from gcs_service.core.detector import Calibration, calibrate_threshold, residual_covariance_inverse
 from gcs_service.sim.simulate import simulate
 
 FloatArray = NDArray[np.float64]
-
-
-def detector_for(cfg: VehicleConfig, gains: GainSet) -> DetectorSettings:
-    """The configuration's detector settings, overridden by the gain set's calibration."""
-    if not gains.detector:
-        return cfg.detector
-    merged = dict(cfg.raw.get("detector", {})) | dict(gains.detector)
-    merged.pop("calibration", None)
-    return detector_from_reader(TableReader(merged, f"{gains.name} [detector]"), cfg.plant.p)
 
 
 def windowed_statistic(e_y: FloatArray, sigma_inv: FloatArray, window: int) -> FloatArray:

@@ -17,7 +17,7 @@ from ftc_common.model.faults import disturbance
 from ftc_common.model.gains import GainSet
 
 from gcs_service.paper import figures as report
-from gcs_service.design.calibration import detector_for
+from gcs_service.core.detector import detector_for
 from gcs_service.sim.simulate import SimResult, simulate
 
 

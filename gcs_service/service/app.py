@@ -35,7 +35,7 @@ from ftc_common.mavlink.telemetry import telemetry_messages
 from ftc_common.mavlink.tlog import TlogWriter
 from ftc_common.io.udp import Address, UdpLink, busy_poll_budget_s, parse_mavlink_url
 
-from gcs_service.design.calibration import detector_for
+from gcs_service.core.detector import detector_for
 from gcs_service.core.channel import OUTPUT_NAMES, VehicleChannel
 from gcs_service.service.mavlink_adapter import (GCS_COMPID, GCS_SYSID, VEHICLE_COMPID, SampleAssembler, encode_correction, encode_heartbeat)
 
