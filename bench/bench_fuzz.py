@@ -2,7 +2,7 @@
 
     python bench/bench_fuzz.py [--count 20000] [--seed 1] [--json PATH] [--keep DIR]
 
-The harness of ``tests/test_fuzz_processes.py`` (read its docstring for the phases and the
+The harness of ``tests/integration/test_fuzz_processes.py`` (read its docstring for the phases and the
 datagram mix), at ``--count`` datagrams per process instead of a few hundred:
 
 * a signed ``sim-vehicle`` (about --count datagrams: half while it holds, the rest during two
@@ -59,6 +59,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(ROOT / "tests" / "integration"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _machine import print_machine  # noqa: E402

@@ -46,7 +46,7 @@ from gcs_service.runs.live import _start, _stop, read_vehicle_tlog, service_comm
 from gcs_service.runs.mavclient import InjectionError, MavClient
 from gcs_service.bus.zenoh_config import ZenohConfig
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 CONFIG = str(ROOT / "config" / "vtol.toml")
 SYNTH = str(ROOT / "config" / "gains" / "synth.toml")
 CFG = load_vehicle_config(CONFIG)

@@ -23,7 +23,7 @@ from gcs_service.core.ftc import gamma_matrix
 from gcs_service.sim.simulate import simulate
 from tolerance import assert_close, magnitude
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="session")

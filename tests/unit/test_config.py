@@ -15,7 +15,7 @@ from ftc_common.model.gains import GainSet, load_gains, write_gains
 from gcs_service import cli
 from gcs_service.design.certify import certify
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 VTOL = ROOT / "config" / "vtol.toml"
 BASE_TEXT = VTOL.read_text()
 PAPER_TEXT = (ROOT / "config" / "gains" / "paper.toml").read_text()

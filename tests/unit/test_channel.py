@@ -33,7 +33,7 @@ from gcs_service.service.mavlink_adapter import (GCS_COMPID, GCS_SYSID, VEHICLE_
 from ftc_common.model.closed_loop import VehicleDynamics
 from tolerance import assert_close, magnitude
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 CFG = load_vehicle_config(ROOT / "config" / "vtol.toml")
 GAINS = load_gains(ROOT / "config" / "gains" / "synth.toml", CFG.plant)
 DETECTOR = detector_for(CFG, GAINS)

@@ -22,7 +22,7 @@ from gcs_service.core.ftc import FtcCore
 from gcs_service.sim.simulate import simulate
 from ftc_common.model.closed_loop import VehicleDynamics
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 _CFG = load_vehicle_config(ROOT / "config" / "vtol.toml")
 _GAINS = {name: load_gains(ROOT / "config" / "gains" / f"{name}.toml", _CFG.plant)
@@ -259,7 +259,7 @@ def test_service_warm_up_touches_nothing_of_its_own_state(monkeypatch: pytest.Mo
 
     monkeypatch.setattr(service_module, "encode_correction", counting)
 
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     cfg = load_vehicle_config(root / "config" / "vtol.toml")
     gains = load_gains(root / "config" / "gains" / "synth.toml", cfg.plant)
     svc = Service(ServiceOptions(listen=("127.0.0.1", 0), vehicles=(("127.0.0.1", 9),)), cfg, gains)

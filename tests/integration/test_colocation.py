@@ -19,7 +19,7 @@ from gcs_service.campaigns import runner as campaign
 from gcs_service.runs import live
 from gcs_service.runs.live import BUSY_POLL_US, LiveSpec, lockstep_cpus, run_live_async
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 CONFIG = str(ROOT / "config" / "vtol.toml")
 SYNTH = str(ROOT / "config" / "gains" / "synth.toml")
 

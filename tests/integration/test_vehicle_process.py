@@ -30,7 +30,7 @@ from pymavlink.generator.mavcrc import x25crc  # type: ignore[import-untyped]
 from ftc_common.mavlink.tlog import read_tlog
 from sim_vehicle.cli import main
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 TIMEOUT_S = 10.0
 REAL32 = mavlink2.MAV_PARAM_TYPE_REAL32
 SIGNING_EPOCH_S = 1_420_070_400

@@ -45,7 +45,7 @@ from gcs_service.runs.mavclient import MavClient, _param_id
 from gcs_service.bus.zenoh_config import ZenohConfig
 from sim_vehicle.process import ProcessOptions, build_vehicle
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 CONFIG = str(ROOT / "config" / "vtol.toml")
 SYNTH = str(ROOT / "config" / "gains" / "synth.toml")
 PY = sys.executable

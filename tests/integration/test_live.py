@@ -25,7 +25,7 @@ from gcs_service.runs.live import (LiveSpec, _start, _stop, read_vehicle_tlog, r
 from gcs_service.runs.mavclient import MavClient
 from gcs_service.paper.reproduce import run_variants
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 CONFIG = str(ROOT / "config" / "vtol.toml")
 SYNTH = str(ROOT / "config" / "gains" / "synth.toml")
 

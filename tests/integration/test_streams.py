@@ -20,7 +20,7 @@ from sim_vehicle.core.vehicle import TELEMETRY_IDS, Vehicle, VehicleSettings
 
 from test_vehicle_process import Client, procs, spawn  # noqa: F401 - procs is a fixture
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 ATT, POS, ACT = TELEMETRY_IDS
 ACCEPTED, DENIED = mav.MAV_RESULT_ACCEPTED, mav.MAV_RESULT_DENIED
 DT_US = 4000

@@ -30,7 +30,7 @@ from sim_vehicle.core.params import ParamTable, default_params
 from sim_vehicle.core.vehicle import Vehicle, VehicleSettings
 from tolerance import assert_close, magnitude
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 GCS = (254, 190)
 REAL32 = mav.MAV_PARAM_TYPE_REAL32
 SERVO, MOTOR = mav.FAILURE_UNIT_SYSTEM_SERVO, mav.FAILURE_UNIT_SYSTEM_MOTOR

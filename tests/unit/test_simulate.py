@@ -20,7 +20,7 @@ from gcs_service.paper.reproduce import reproduce
 from gcs_service.sim.simulate import SimResult, rms_error, simulate
 from tolerance import assert_alarms_agree, assert_close, magnitude
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="session")

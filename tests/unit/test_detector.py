@@ -18,7 +18,7 @@ from gcs_service.core.detector import ResidualDetector, calibrate_threshold, res
 from gcs_service.sim.simulate import simulate
 from tolerance import assert_close, magnitude
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="session")

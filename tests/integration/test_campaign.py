@@ -20,7 +20,7 @@ from gcs_service.campaigns.spec import load_campaign
 from gcs_service.campaigns.replay import alarm_times
 from gcs_service.campaigns.scoring import detections, score_run
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 CONFIG = str(ROOT / "config" / "vtol.toml")
 SYNTH = str(ROOT / "config" / "gains" / "synth.toml")
 

@@ -18,7 +18,7 @@ from ftc_common.model.closed_loop import VehicleDynamics, interval_map, substeps
 from ftc_common.model.guard import CorrectionGuard, limit_step
 from tolerance import assert_close, magnitude
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="session")

@@ -18,7 +18,7 @@ from gcs_service.sim import batch
 from gcs_service.core.detector import detector_for
 from gcs_service.sim.simulate import FIELDS, METRIC_FIELDS, simulate
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 needs_fork = pytest.mark.skipif(not batch._FORK, reason="worker processes need os.fork (Linux)")
 

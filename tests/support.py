@@ -1,0 +1,72 @@
+"""Helpers the tests share: float32 rounding, CRC repair for valid-CRC fuzzing, and telemetry
+datagrams built exactly as the vehicle sends them (docs/mavlink.md, section 3).
+
+Fixtures (the configuration, the gain sets) are in ``conftest.py``; this module holds plain
+functions, importable from any test directory (``tests/`` is on ``sys.path`` through its
+``conftest.py``).
+"""
+
+from __future__ import annotations
+
+import struct
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2  # type: ignore[import-untyped]
+from pymavlink.generator.mavcrc import x25crc  # type: ignore[import-untyped]
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG_DIR = ROOT / "config"
+VTOL = CONFIG_DIR / "vtol.toml"
+GAINS_DIR = CONFIG_DIR / "gains"
+
+
+def f32(x: float) -> float:
+    """``x`` rounded to float32, as a MAVLink float field carries it."""
+    return float(np.float32(x))
+
+
+def fix_crc(frame: bytearray) -> None:
+    """Recompute the CRC of a MAVLink 1 or 2 frame after a mutation (valid-CRC fuzzing).
+
+    A frame whose (mutated) length no longer fits, or whose magic is gone, is left as it is."""
+    if len(frame) < 8 or frame[0] not in (0xFD, 0xFE):
+        return
+    hdr = 10 if frame[0] == 0xFD else 6
+    if len(frame) < hdr:
+        return
+    msg_id = int.from_bytes(frame[7:10], "little") if hdr == 10 else frame[5]
+    end = hdr + frame[1]
+    if end + 2 > len(frame):
+        return
+    # One table for both versions: a message's CRC extra is the same in MAVLink 1 and 2.
+    cls = mavlink2.mavlink_map.get(msg_id)
+    crc = x25crc(bytes(frame[1:end]) + bytes([cls.crc_extra if cls else 0]))
+    frame[end:end + 2] = struct.pack("<H", crc.crc)
+
+
+def telemetry_frames(codec: Any, t_us: int, y: Any, u_mean: Any, u_applied: Any,
+                     q: float = 0.0, **over: float) -> list[bytes]:
+    """The vehicle's three telemetry frames of one sample, exactly as docs/mavlink.md, §3.
+
+    ``over`` replaces single fields (``roll``, ``pitch``, ``vx``, ``c0`` .. ``c3``, ``c7``...)."""
+    ms = t_us // 1000
+    vh, vv, theta = (float(v) for v in y)
+    f = {"roll": 0.0, "pitch": theta, "yaw": 0.0, "rollspeed": 0.0, "pitchspeed": q,
+         "yawspeed": 0.0, "vx": vh, "vz": vv, "c0": float(u_mean[0]), "c1": float(u_mean[1]),
+         "c2": float(u_applied[0]), "c3": float(u_applied[1]), "c7": 0.0, **over}
+    mav = codec.mav
+    return [
+        codec.encode(mav.attitude_encode(ms, f["roll"], f["pitch"], f["yaw"], f["rollspeed"],
+                                         f["pitchspeed"], f["yawspeed"])),
+        codec.encode(mav.local_position_ned_encode(ms, 0.0, 0.0, 0.0, f["vx"], 0.0, f["vz"])),
+        codec.encode(mav.actuator_control_target_encode(
+            t_us, 0, [f["c0"], f["c1"], f["c2"], f["c3"], 0.0, 0.0, 0.0, f["c7"]])),
+    ]
+
+
+def telemetry_at_rest(codec: Any, k: int) -> bytes:
+    """One telemetry datagram for sample k (t = 4 ms k) as the vehicle sends it, at rest."""
+    zeros = np.zeros(2)
+    return b"".join(telemetry_frames(codec, 4000 * k, np.zeros(3), zeros, zeros))
