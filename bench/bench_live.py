@@ -41,7 +41,7 @@ sys.path.insert(0, str(ROOT))
 
 from ftc_common.config import load_vehicle_config  # noqa: E402
 from ftc_common.mavlink.tlog import frame_ids, read_tlog  # noqa: E402
-from gcs_service.runs.live import (LiveSpec, _start, _stop, run_live_async, service_command,  # noqa: E402
+from gcs_service.runs.live import (LiveSpec, start_process, stop_process, run_live_async, service_command,  # noqa: E402
                                vehicle_command)
 from gcs_service.runs.mavclient import MavClient  # noqa: E402
 
@@ -296,10 +296,10 @@ async def _realtime_fleet(n: int, duration_s: float, out: Path) -> list[tuple[di
         for i in range(n):
             cmd = vehicle_command(CONFIG, SYNTH, "--exit-at-end", "--sysid", str(i + 1),
                                   "--tlog", str(out / f"v{i + 1}.tlog"))
-            vehicles.append(await _start(cmd, out / f"v{i + 1}.log", 30.0))
+            vehicles.append(await start_process(cmd, out / f"v{i + 1}.log", 30.0))
         svc_cmd = service_command(CONFIG, SYNTH, [int(info["port"]) for _, info in vehicles],
                                   "--no-zenoh", "--gamma", "10")
-        svc, _ = await _start(svc_cmd, out / "service.log", 60.0)
+        svc, _ = await start_process(svc_cmd, out / "service.log", 60.0)
         try:
             clients = []
             for i, (_, info) in enumerate(vehicles):
@@ -318,10 +318,10 @@ async def _realtime_fleet(n: int, duration_s: float, out: Path) -> list[tuple[di
             for c in clients:
                 await c.__aexit__(None, None, None)
         finally:
-            await _stop(svc)
+            await stop_process(svc)
     finally:
         for p, _ in vehicles:
-            await _stop(p)
+            await stop_process(p)
     return [_sample_times(out / f"v{i + 1}.tlog", i + 1) for i in range(n)]
 
 

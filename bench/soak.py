@@ -38,7 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _machine import print_machine  # noqa: E402
 
 from ftc_common.mavlink.tlog import frame_length  # noqa: E402
-from gcs_service.runs.live import _start, _stop, service_command, vehicle_command  # noqa: E402
+from gcs_service.runs.live import start_process, stop_process, service_command, vehicle_command  # noqa: E402
 from gcs_service.runs.mavclient import MavClient  # noqa: E402
 from gcs_service.bus.zenoh_config import ZenohConfig  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
@@ -146,12 +146,12 @@ def _pct(values: list[float], q: float) -> float:
 async def soak(hours: float, fault_every_s: float, out: Path) -> dict[str, Any]:
     duration_s = hours * 3600 + 120
     vcmd = vehicle_command(CONFIG, SYNTH, "--exit-at-end", "--tlog", str(out / "vehicle.tlog"))
-    vehicle, vinfo = await _start(vcmd, out / "vehicle.log", 30.0)
+    vehicle, vinfo = await start_process(vcmd, out / "vehicle.log", 30.0)
     port = int(vinfo["port"])
     scmd = service_command(CONFIG, SYNTH, [port], "--gamma", "10",
                            "--zenoh-listen", "tcp/127.0.0.1:0",
                            "--alarm-log", str(out / "alarms.jsonl"))
-    service, sinfo = await _start(scmd, out / "service.log", 60.0)
+    service, sinfo = await start_process(scmd, out / "service.log", 60.0)
     alarms = AlarmCounter(sinfo["zenoh"])
     tail = TlogTail(out / "vehicle.tlog")
     minutes: list[dict[str, Any]] = []
@@ -197,8 +197,8 @@ async def soak(hours: float, fault_every_s: float, out: Path) -> dict[str, Any]:
     finally:
         alarms.close()
         tail.close()
-        await _stop(service)
-        await _stop(vehicle)
+        await stop_process(service)
+        await stop_process(vehicle)
     return {"minutes": minutes, "faults_armed": faults, "alarms": alarms.snapshot()}
 
 

@@ -203,7 +203,15 @@ async def _listening(proc: asyncio.subprocess.Process, cmd: list[str], log_path:
     return json.loads(line)  # type: ignore[no-any-return]
 
 
-async def _start(cmd: list[str], log_path: Path, timeout_s: float) -> tuple[asyncio.subprocess.Process, dict[str, Any]]:
+async def start_process(cmd: list[str], log_path: Path, timeout_s: float
+                        ) -> tuple[asyncio.subprocess.Process, dict[str, Any]]:
+    """Start ``sim-vehicle`` or ``gcs-service run`` (a command from :func:`vehicle_command` or
+    :func:`service_command`), its stderr to ``log_path``, and wait for its listening line.
+
+    Returns the process and the line's JSON (``port``, and ``zenoh`` endpoints for the
+    service). Raises :class:`InjectionError` naming the log if the process exits first or
+    says nothing within ``timeout_s``. Stop it with :func:`stop_process`.
+    """
     proc = await _spawn(cmd, log_path)
     return proc, await _listening(proc, cmd, log_path, timeout_s)
 
@@ -219,7 +227,8 @@ def _bound_udp_socket() -> socket.socket:
     return sock
 
 
-async def _stop(proc: asyncio.subprocess.Process, timeout_s: float = 10.0) -> int:
+async def stop_process(proc: asyncio.subprocess.Process, timeout_s: float = 10.0) -> int:
+    """SIGTERM, then SIGKILL after ``timeout_s``; the exit status (0 if it was killed)."""
     if proc.returncode is None:
         proc.send_signal(signal.SIGTERM)
         try:
@@ -368,8 +377,8 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
                 sub.close()
     finally:
         if service is not None:
-            await _stop(service)
-        await _stop(vehicle)
+            await stop_process(service)
+        await stop_process(vehicle)
     t, y, u_mean, u_applied = read_vehicle_tlog(out / "vehicle.tlog")
     # u_add applied over (t_k, t_k+1] is reported with sample k+1.
     u_add = np.vstack([u_applied[1:], u_applied[-1:]]) if len(t) else u_applied

@@ -55,7 +55,6 @@ import asyncio
 import hashlib
 import math
 import random
-import struct
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -66,17 +65,17 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v10 import common as mavlink1  # type: ignore[import-untyped]
 from pymavlink.dialects.v20 import common as mavlink2  # type: ignore[import-untyped]
-from pymavlink.generator.mavcrc import x25crc  # type: ignore[import-untyped]
 
 from ftc_common.config import load_vehicle_config
 from ftc_common.mavlink.codec import Frame, MavCodec
 from ftc_common.mavlink.signing import SigningConfig
 from ftc_common.mavlink.tlog import read_tlog
-from gcs_service.runs.live import _stop, read_vehicle_tlog
+from gcs_service.runs.live import stop_process, read_vehicle_tlog
 from gcs_service.runs.mavclient import _param_id
 from test_signing_e2e import (CONFIG, INJECT, MOTOR, REAL32, SERVO, TIMEOUT_S, WRONG, Endpoint,
                               SignedClient, ZenohTap, f32, frame_ts, make_key, parse_drops,
                               reference_outputs, start_service, start_vehicle, telemetry)
+from support import fix_crc
 
 DT_US = 4000                                     # 250 Hz in config/vtol.toml
 PROFILES = (("FLT1_TYPE", 1.0), ("FLT1_OFFSET", 0.5), ("FLT2_TYPE", 1.0), ("FLT2_OFFSET", 0.5),
@@ -96,25 +95,6 @@ FINAL_WAIT_S = 5.0        # for what is due within a tick (1 s) of the last barr
 
 
 # -- datagram construction -----------------------------------------------------------------
-
-
-def fix_crc(frame: bytearray) -> None:
-    """Recompute the CRC of a MAVLink 1 or 2 frame after a mutation (valid-CRC fuzzing).
-
-    ``test_vehicle_process._fix_crc`` extended to MAVLink 1; a frame whose (mutated) length no
-    longer fits, or whose magic is gone, is left as it is."""
-    if len(frame) < 8 or frame[0] not in (0xFD, 0xFE):
-        return
-    hdr = 10 if frame[0] == 0xFD else 6
-    if len(frame) < hdr:
-        return
-    msg_id = int.from_bytes(frame[7:10], "little") if hdr == 10 else frame[5]
-    end = hdr + frame[1]
-    if end + 2 > len(frame):
-        return
-    cls = mavlink2.mavlink_map.get(msg_id)
-    crc = x25crc(bytes(frame[1:end]) + bytes([cls.crc_extra if cls else 0]))
-    frame[end:end + 2] = struct.pack("<H", crc.crc)
 
 
 def mutate(rng: random.Random, frame: bytes) -> bytes:
@@ -758,8 +738,8 @@ async def run_signed_fuzz(tmp: Path, settings: FuzzSettings) -> FuzzResult:
             tap.close()
         rcs = {}
         if service is not None:
-            rcs["service"] = await _stop(service)
-        rcs["vehicle"] = await _stop(vehicle)
+            rcs["service"] = await stop_process(service)
+        rcs["vehicle"] = await stop_process(vehicle)
     result.returncodes = rcs
     result.harness_errors = errors
     result.phase_v_datagrams = n_v
@@ -845,7 +825,7 @@ async def run_unsigned_service_fuzz(tmp: Path, count: int, seed: int, batch: int
             wall = time.perf_counter() - t0
             alive = service.returncode is None
         finally:
-            rc = await _stop(service)
+            rc = await stop_process(service)
     corrections = [(int(f.msg.target_system), int(f.msg.time_usec), tuple(f.msg.controls))
                    for f in fake.frames if f.name == "SET_ACTUATOR_CONTROL_TARGET"]
     answered = sum(1 for s, t, _ in corrections if s == BARRIER_SYSID and t < barriers * DT_US)
@@ -1015,9 +995,9 @@ def test_relayed_frame_for_another_vehicle_does_not_authenticate_the_relayer(
                     await cli.barrier()
                     await cli.barrier()
                 finally:
-                    await _stop(service)
+                    await stop_process(service)
                 return [f.name for f in relay.frames if f.sys_id == 1]
         finally:
-            await _stop(vehicle)
+            await stop_process(vehicle)
 
     assert asyncio.run(scenario()) == []

@@ -16,11 +16,11 @@ from typing import Any
 import numpy as np
 import pytest
 
-from ftc_common.config import FaultSpec, load_vehicle_config
+from ftc_common.config import FaultSpec
 from ftc_common.model.gains import load_gains
 from ftc_common.model.discrete import reference
 from gcs_service.paper import figures as report
-from gcs_service.runs.live import (LiveSpec, _start, _stop, read_vehicle_tlog, run_live_async,
+from gcs_service.runs.live import (LiveSpec, start_process, stop_process, read_vehicle_tlog, run_live_async,
                               service_command, vehicle_command)
 from gcs_service.runs.mavclient import MavClient
 from gcs_service.paper.reproduce import run_variants
@@ -28,11 +28,6 @@ from gcs_service.paper.reproduce import run_variants
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG = str(ROOT / "config" / "vtol.toml")
 SYNTH = str(ROOT / "config" / "gains" / "synth.toml")
-
-
-@pytest.fixture(scope="module")
-def cfg():
-    return load_vehicle_config(CONFIG)
 
 
 def bias(name: str, actuator: int, value: float, t0: float, t1: float) -> FaultSpec:
@@ -121,14 +116,14 @@ def test_live_paper_scenario_matches_offline(cfg, tmp_path):
 async def _vehicle(tmp: Path, *extra: str, sysid: int = 1) -> tuple[Any, int]:
     cmd = vehicle_command(CONFIG, SYNTH, "--lockstep", "--exit-at-end", "--sysid", str(sysid),
                           "--tlog", str(tmp / f"vehicle{sysid}.tlog"), *extra)
-    proc, info = await _start(cmd, tmp / f"vehicle{sysid}.log", 30.0)
+    proc, info = await start_process(cmd, tmp / f"vehicle{sysid}.log", 30.0)
     return proc, int(info["port"])
 
 
 async def _service(tmp: Path, ports: list[int], tag: str = "svc") -> tuple[Any, dict]:
     cmd = service_command(CONFIG, SYNTH, ports, "--zenoh-listen", "tcp/127.0.0.1:0",
                           "--alarm-log", str(tmp / f"{tag}_alarms.jsonl"), "--gamma", "10")
-    return await _start(cmd, tmp / f"{tag}.log", 60.0)
+    return await start_process(cmd, tmp / f"{tag}.log", 60.0)
 
 
 async def _wait_sample_time(cli: MavClient, t_s: float, timeout_s: float) -> float:
@@ -165,9 +160,9 @@ def test_service_killed_vehicle_stays_nominal_and_restart_resumes(cfg, tmp_path)
                 svc2, _ = await _service(tmp_path, [port], "svc2")
                 t_restart = await _wait_sample_time(cli, 0.0, 5.0)
                 await asyncio.wait_for(vehicle.wait(), 120.0)
-                await _stop(svc2)
+                await stop_process(svc2)
         finally:
-            await _stop(vehicle)
+            await stop_process(vehicle)
         t, y, _u, u_applied = read_vehicle_tlog(tmp_path / "vehicle1.tlog")
         return t, y, u_applied, np.array([t_killed, t_restart])
 
@@ -210,10 +205,10 @@ def test_two_vehicles_have_independent_observers_and_alarms(cfg, tmp_path):
                     await c2.set_param("SIM_RUN", 1.0)
                     await asyncio.wait_for(asyncio.gather(v1.wait(), v2.wait()), 120.0)
             finally:
-                await _stop(svc)
+                await stop_process(svc)
         finally:
-            await _stop(v1)
-            await _stop(v2)
+            await stop_process(v1)
+            await stop_process(v2)
         return [json.loads(line) for line in
                 (tmp_path / "svc_alarms.jsonl").read_text().splitlines()]
 

@@ -42,7 +42,7 @@ from ftc_common.config import load_vehicle_config
 from ftc_common.mavlink.codec import MavCodec
 from ftc_common.model.discrete import reference
 from ftc_common.mavlink.tlog import read_tlog
-from gcs_service.runs.live import _start, _stop, read_vehicle_tlog, service_command, vehicle_command
+from gcs_service.runs.live import start_process, stop_process, read_vehicle_tlog, service_command, vehicle_command
 from gcs_service.runs.mavclient import InjectionError, MavClient
 from gcs_service.bus.zenoh_config import ZenohConfig
 
@@ -216,7 +216,7 @@ async def run_realtime(tmp: Path, vehicle_netem: str | None, service_netem: str 
     veh_cmd = vehicle_command(CONFIG, SYNTH, "--tlog", str(tmp / "vehicle.tlog"))
     if vehicle_netem:
         veh_cmd += ["--netem", vehicle_netem]
-    vehicle, vinfo = await _start(veh_cmd, tmp / "vehicle.log", 30.0)
+    vehicle, vinfo = await start_process(veh_cmd, tmp / "vehicle.log", 30.0)
     port = int(vinfo["port"])
     svc_cmd = service_command(CONFIG, SYNTH, [port], "--gamma", "10",
                               "--zenoh-listen", "tcp/127.0.0.1:0",
@@ -237,7 +237,7 @@ async def run_realtime(tmp: Path, vehicle_netem: str | None, service_netem: str 
             await retry(lambda: cli.command_long(mavlink2.MAV_CMD_INJECT_FAILURE,
                                                  mavlink2.FAILURE_UNIT_SYSTEM_SERVO,
                                                  mavlink2.FAILURE_TYPE_WRONG, axis + 1))
-            service, sinfo = await _start(svc_cmd, tmp / "service.log", 60.0)
+            service, sinfo = await start_process(svc_cmd, tmp / "service.log", 60.0)
             sub = StatusSubscriber(sinfo["zenoh"])
             # The vehicle learns the service from its first heartbeat; samples sent before that
             # reach only this client. The first WDOG_AT_S seconds are judged from the tlog, by
@@ -263,7 +263,7 @@ async def run_realtime(tmp: Path, vehicle_netem: str | None, service_netem: str 
             # The vehicle sends nothing after its last sample, so the next status is final.
             status = await sub.wait_for(lambda st: st["uptime_s"] > near_end["uptime_s"] + 0.5, 10.0)
             assert status is not None, "no final status from the service on Zenoh"
-            await _stop(service)
+            await stop_process(service)
             service = None
             # The vehicle checks its drop counters on each 1 Hz tick, right after its heartbeat:
             # three heartbeats after the service stopped, a tick has run after the last correction.
@@ -274,8 +274,8 @@ async def run_realtime(tmp: Path, vehicle_netem: str | None, service_netem: str 
         if sub is not None:
             sub.close()
         if service is not None:
-            await _stop(service)
-        await _stop(vehicle)
+            await stop_process(service)
+        await stop_process(vehicle)
     t, y, _u_mean, u_applied = read_vehicle_tlog(tmp / "vehicle.tlog")
     g = replay_guard(tmp / "vehicle.tlog")
     alarms = [json.loads(line) for line in (tmp / "alarms.jsonl").read_text().splitlines()]

@@ -24,7 +24,6 @@ from __future__ import annotations
 import asyncio
 import json
 import random
-import struct
 import sys
 import time
 from dataclasses import dataclass, field
@@ -40,10 +39,12 @@ from ftc_common.mavlink.codec import Frame, MavCodec
 from ftc_common.mavlink.signing import SigningConfig, unix_us_to_signing_ts
 from ftc_common.mavlink.tlog import read_tlog
 from ftc_common.io.udp import Address, UdpLink
-from gcs_service.runs.live import _start, _stop, read_vehicle_tlog
+from gcs_service.runs.live import start_process, stop_process, read_vehicle_tlog
 from gcs_service.runs.mavclient import MavClient, _param_id
 from gcs_service.bus.zenoh_config import ZenohConfig
 from sim_vehicle.process import ProcessOptions, build_vehicle
+from support import f32
+from support import telemetry_at_rest as telemetry
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG = str(ROOT / "config" / "vtol.toml")
@@ -55,10 +56,6 @@ SERVO, MOTOR = mavlink2.FAILURE_UNIT_SYSTEM_SERVO, mavlink2.FAILURE_UNIT_SYSTEM_
 WRONG, OK = mavlink2.FAILURE_TYPE_WRONG, mavlink2.FAILURE_TYPE_OK
 INJECT = mavlink2.MAV_CMD_INJECT_FAILURE
 N_PARAMS = 35
-
-
-def f32(x: float) -> float:
-    return struct.unpack("<f", struct.pack("<f", x))[0]
 
 
 def make_key(tmp: Path, seed: int, name: str = "mav.key") -> tuple[bytes, Path]:
@@ -95,7 +92,7 @@ async def start_vehicle(tmp: Path, tag: str, *args: str, listen: str = "udpin://
     log = tmp / f"{tag}.log"
     cmd = [PY, "-m", "sim_vehicle.cli", "--config", CONFIG, "--gains", SYNTH, "--listen", listen,
            *args]
-    proc, info = await _start(cmd, log, 30.0)
+    proc, info = await start_process(cmd, log, 30.0)
     assert info["event"] == "listening" and info["host"] == "127.0.0.1"
     return proc, int(info["port"]), log
 
@@ -108,7 +105,7 @@ async def start_service(tmp: Path, tag: str, vehicles: list[int], *args: str
            *args]
     for port in vehicles:
         cmd += ["--vehicle", f"udpout://127.0.0.1:{port}"]
-    proc, info = await _start(cmd, log, 60.0)
+    proc, info = await start_process(cmd, log, 60.0)
     assert info["event"] == "listening"
     return proc, info, log
 
@@ -332,17 +329,6 @@ class ZenohTap:
         self.session.close()
 
 
-def telemetry(codec: MavCodec, k: int) -> bytes:
-    """One telemetry datagram for sample k (t = 4 ms k) as the vehicle sends it, at rest."""
-    t_us = 4000 * k
-    mav = codec.mav
-    return b"".join([
-        codec.encode(mav.attitude_encode(t_us // 1000, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)),
-        codec.encode(mav.local_position_ned_encode(t_us // 1000, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)),
-        codec.encode(mav.actuator_control_target_encode(t_us, 0, [0.0] * 8)),
-    ])
-
-
 def reference_outputs(n: int, *, fault: bool = False) -> np.ndarray:
     """y of the first n samples of an unattacked vehicle (no fault, no correction), as float32:
     the vehicle is a pure function of k, so the process must reproduce it bit for bit."""
@@ -407,15 +393,15 @@ def signed_run(tmp_path_factory: pytest.TempPathFactory) -> SignedRun:
             # queryables too, so that every kind of document it serves is searched for the key.
             await tap.wait(lambda k, d: k == "ftc/vehicle1/status" and d["samples"] > 1000)
             queried = tap.query("ftc/*/gains") + tap.query("ftc/*/alarm/history?since_seq=0")
-            service_rc = await _stop(service)
+            service_rc = await stop_process(service)
             return SignedRun(tmp, key, vehicle_rc, service_rc, params, list(tap.raw),
                              list(tap.docs), queried)
         finally:
             if tap is not None:
                 tap.close()
             if service is not None:
-                await _stop(service)
-            await _stop(vehicle)
+                await stop_process(service)
+            await stop_process(vehicle)
 
     return asyncio.run(scenario())
 
@@ -576,7 +562,7 @@ def test_signed_vehicle_ignores_and_counts_forged_writes(tmp_path: Path) -> None
                 assert stranger.datagrams == []
             assert vehicle.returncode is None
         finally:
-            assert await _stop(vehicle) == 0
+            assert await stop_process(vehicle) == 0
         no_traceback(log)
 
     asyncio.run(scenario())
@@ -648,7 +634,7 @@ def test_signed_service_drops_and_counts_unsigned_telemetry(tmp_path: Path) -> N
                 assert service.returncode is None
             finally:
                 tap.close()
-                assert await _stop(service) == 0
+                assert await stop_process(service) == 0
         no_traceback(log)
 
     asyncio.run(scenario())
@@ -676,7 +662,7 @@ def test_vehicle_signing_timestamp_persists_across_restart(tmp_path: Path) -> No
                 await cli.param_list()
                 stamps = [frame_ts(f.raw) for f in cli.frames]
         finally:
-            assert await _stop(vehicle) == 0
+            assert await stop_process(vehicle) == 0
         no_traceback(log)
         return stamps
 
@@ -711,7 +697,7 @@ def test_reflected_own_frame_does_not_authenticate_a_stranger(tmp_path: Path) ->
                 assert stranger.datagrams == [], "the reflector was sent " + ", ".join(
                     f.name for _, d in stranger.datagrams for f in cli.codec.decode(d))
         finally:
-            await _stop(vehicle)
+            await stop_process(vehicle)
         no_traceback(log)
 
     asyncio.run(scenario())
@@ -734,7 +720,7 @@ def test_service_resumes_correcting_a_restarted_vehicle(tmp_path: Path) -> None:
                 cli.passive = True
                 assert await asyncio.wait_for(vehicle.wait(), 60.0) == 0
         finally:
-            await _stop(vehicle)
+            await stop_process(vehicle)
         no_traceback(log)
         return port
 
@@ -749,7 +735,7 @@ def test_service_resumes_correcting_a_restarted_vehicle(tmp_path: Path) -> None:
             await run("vehicle1", f"udpin://127.0.0.1:{port}")
             await run("vehicle2", f"udpin://127.0.0.1:{port}")
         finally:
-            await _stop(service)
+            await stop_process(service)
         no_traceback(slog)
 
     asyncio.run(scenario())

@@ -15,7 +15,6 @@ import random
 import select
 import signal
 import socket
-import struct
 import subprocess
 import sys
 import time
@@ -25,10 +24,10 @@ from typing import Any, Callable, Iterator
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2  # type: ignore[import-untyped]
-from pymavlink.generator.mavcrc import x25crc  # type: ignore[import-untyped]
 
 from ftc_common.mavlink.tlog import read_tlog
 from sim_vehicle.cli import main
+from support import f32, fix_crc
 
 ROOT = Path(__file__).resolve().parents[2]
 TIMEOUT_S = 10.0
@@ -120,10 +119,6 @@ def procs() -> Iterator[list[subprocess.Popen[str]]]:
         if p.poll() is None:
             p.kill()
             p.wait(TIMEOUT_S)
-
-
-def f32(x: float) -> float:
-    return float(np.float32(x))
 
 
 def test_lockstep_session_with_an_independent_client(tmp_path: Path, procs: list[Any]) -> None:
@@ -269,16 +264,6 @@ def test_help(capsys: pytest.CaptureFixture[str]) -> None:
     assert all(flag in out for flag in ("--lockstep", "--key-file", "--peer", "--exit-at-end"))
 
 
-def _fix_crc(frame: bytearray) -> None:
-    """Recompute a MAVLink 2 frame's CRC after mutating its payload (valid-CRC fuzzing)."""
-    end = 10 + frame[1]
-    if frame[0] != 0xFD or end + 2 > len(frame):
-        return
-    cls = mavlink2.mavlink_map.get(int.from_bytes(frame[7:10], "little"))
-    crc = x25crc(bytes(frame[1:end]) + bytes([cls.crc_extra if cls else 0]))
-    frame[end:end + 2] = struct.pack("<H", crc.crc)
-
-
 def test_fuzzed_datagrams_leave_the_vehicle_serving(tmp_path: Path, procs: list[Any]) -> None:
     proc, port = spawn(tmp_path, "--lockstep", "--hold")
     procs.append(proc)
@@ -300,7 +285,7 @@ def test_fuzzed_datagrams_leave_the_vehicle_serving(tmp_path: Path, procs: list[
                 frame = bytearray(rng.choice(seeds))
                 for _ in range(rng.randrange(1, 6)):   # mutate the payload, keep the CRC valid
                     frame[rng.randrange(10, len(frame) - 2)] = rng.getrandbits(8)
-                _fix_crc(frame)
+                fix_crc(frame)
                 data = bytes(frame)
             gcs.write(data)
         # Still serving after every batch (which also keeps both socket buffers from overflowing).
