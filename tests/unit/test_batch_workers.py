@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ftc_common.config import VehicleConfig, load_vehicle_config
+from ftc_common.config import VehicleConfig
 from ftc_common.errors import LinkError
-from ftc_common.model.gains import GainSet, load_gains
+from ftc_common.model.gains import GainSet
 from gcs_service.sim import batch
 from gcs_service.core.detector import detector_for
 from gcs_service.sim.simulate import FIELDS, METRIC_FIELDS, simulate
@@ -23,14 +23,9 @@ ROOT = Path(__file__).resolve().parents[2]
 needs_fork = pytest.mark.skipif(not batch._FORK, reason="worker processes need os.fork (Linux)")
 
 
-@pytest.fixture(scope="module")
-def cfg() -> VehicleConfig:
-    return load_vehicle_config(ROOT / "config" / "vtol.toml")
-
-
-@pytest.fixture(scope="module")
-def gains(cfg: VehicleConfig) -> GainSet:
-    return load_gains(ROOT / "config" / "gains" / "synth.toml", cfg.plant)
+@pytest.fixture(scope="session")
+def gains(synth: GainSet) -> GainSet:
+    return synth
 
 
 def noisy_batch(cfg: VehicleConfig, n: int, duration_s: float) -> list:  # type: ignore[type-arg]

@@ -32,6 +32,7 @@ from gcs_service.service.mavlink_adapter import (GCS_COMPID, GCS_SYSID, VEHICLE_
                                          encode_correction)
 from ftc_common.model.closed_loop import VehicleDynamics
 from tolerance import assert_close, magnitude
+from support import f32, telemetry_frames
 
 ROOT = Path(__file__).resolve().parents[2]
 CFG = load_vehicle_config(ROOT / "config" / "vtol.toml")
@@ -44,10 +45,6 @@ TIMEOUT_S = 0.5
 
 def t_us_of(k: int) -> int:
     return int(round(k * 1_000_000 / RATE))
-
-
-def f32(x: float) -> float:
-    return float(np.float32(x))
 
 
 def new_channel(sys_id: int = 1, **kw: object) -> VehicleChannel:
@@ -399,24 +396,6 @@ def test_two_channels_fed_different_faults_keep_independent_state_and_alarms() -
 
 
 # -- SampleAssembler ------------------------------------------------------------------------------
-
-def telemetry_frames(codec: MavCodec, t_us: int, y: np.ndarray, u_mean: np.ndarray,
-                     u_applied: np.ndarray, q: float = 0.0, **over: float) -> list[bytes]:
-    """The vehicle's three telemetry frames of one sample, exactly as docs/mavlink.md, §3."""
-    ms = t_us // 1000
-    vh, vv, theta = (float(v) for v in y)
-    f = {"roll": 0.0, "pitch": theta, "yaw": 0.0, "rollspeed": 0.0, "pitchspeed": q,
-         "yawspeed": 0.0, "vx": vh, "vz": vv, "c0": float(u_mean[0]), "c1": float(u_mean[1]),
-         "c2": float(u_applied[0]), "c3": float(u_applied[1]), "c7": 0.0, **over}
-    mav = codec.mav
-    return [
-        codec.encode(mav.attitude_encode(ms, f["roll"], f["pitch"], f["yaw"], f["rollspeed"],
-                                         f["pitchspeed"], f["yawspeed"])),
-        codec.encode(mav.local_position_ned_encode(ms, 0.0, 0.0, 0.0, f["vx"], 0.0, f["vz"])),
-        codec.encode(mav.actuator_control_target_encode(
-            t_us, 0, [f["c0"], f["c1"], f["c2"], f["c3"], 0.0, 0.0, 0.0, f["c7"]])),
-    ]
-
 
 @pytest.fixture
 def codecs() -> Iterator[tuple[MavCodec, MavCodec]]:

@@ -21,16 +21,6 @@ BASE_TEXT = VTOL.read_text()
 PAPER_TEXT = (ROOT / "config" / "gains" / "paper.toml").read_text()
 
 
-@pytest.fixture(scope="session")
-def cfg() -> VehicleConfig:
-    return load_vehicle_config(VTOL)
-
-
-@pytest.fixture(scope="session")
-def synth(cfg: VehicleConfig) -> GainSet:
-    return load_gains(ROOT / "config" / "gains" / "synth.toml", cfg.plant)
-
-
 def edited(text: str, old: str, new: str) -> str:
     """Replace the first occurrence of ``old`` (e.g. the first fault's kind is faults[0])."""
     assert old in text, old

@@ -1,7 +1,7 @@
 """The numerical core loads no networking at run time: no zenoh, pymavlink or asyncio (STYLE.md 1).
 
 The static rule (no layer of the core *imports* socket, asyncio, subprocess, zenoh or pymavlink,
-directly or through the project's modules) is import-linter's, in tests/test_layers.py. This
+directly or through the project's modules) is import-linter's, in tests/unit/test_layers.py. This
 module checks what a fresh interpreter actually loads when it imports the core.
 
 Why ``socket`` is not asserted on ``sys.modules`` directly: scipy itself pulls it in

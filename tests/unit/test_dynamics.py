@@ -11,25 +11,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 
-from ftc_common.config import FaultSpec, Plant, Rates, Sinusoid, VehicleConfig, load_vehicle_config
+from ftc_common.config import FaultSpec, Plant, Rates, Sinusoid, VehicleConfig
 from ftc_common.model.faults import FaultSchedule, disturbance, fault_value
-from ftc_common.model.gains import GainSet, load_gains
+from ftc_common.model.gains import GainSet
 from ftc_common.model.closed_loop import VehicleDynamics, interval_map, substeps
 from ftc_common.model.guard import CorrectionGuard, limit_step
 from tolerance import assert_close, magnitude
 
 ROOT = Path(__file__).resolve().parents[2]
-
-
-@pytest.fixture(scope="session")
-def cfg() -> VehicleConfig:
-    return load_vehicle_config(ROOT / "config" / "vtol.toml")
-
-
-@pytest.fixture(scope="session")
-def gain_sets(cfg: VehicleConfig) -> dict[str, GainSet]:
-    return {n: load_gains(ROOT / "config" / "gains" / f"{n}.toml", cfg.plant)
-            for n in ("paper", "synth")}
 
 
 # ----------------------------------------------------------------------------- interval map

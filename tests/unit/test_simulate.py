@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from rich.console import Console
 
-from ftc_common.config import FaultSpec, Scenario, VehicleConfig, load_vehicle_config
-from ftc_common.model.gains import GainSet, load_gains
+from ftc_common.config import FaultSpec, Scenario, VehicleConfig
+from ftc_common.model.gains import GainSet
 from gcs_service.paper import figures as report
 from gcs_service.core.detector import detector_for
 from gcs_service.paper.reproduce import reproduce
@@ -21,17 +21,6 @@ from gcs_service.sim.simulate import SimResult, rms_error, simulate
 from tolerance import assert_alarms_agree, assert_close, magnitude
 
 ROOT = Path(__file__).resolve().parents[2]
-
-
-@pytest.fixture(scope="session")
-def cfg() -> VehicleConfig:
-    return load_vehicle_config(ROOT / "config" / "vtol.toml")
-
-
-@pytest.fixture(scope="session")
-def gain_sets(cfg: VehicleConfig) -> dict[str, GainSet]:
-    return {n: load_gains(ROOT / "config" / "gains" / f"{n}.toml", cfg.plant)
-            for n in ("paper", "synth")}
 
 
 def fault(kind: str, actuator: int = 0, **kw: float) -> FaultSpec:

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 import scipy.linalg as sla
 
-from ftc_common.config import VehicleConfig, load_vehicle_config
+from ftc_common.config import VehicleConfig
 from ftc_common.errors import SynthesisError
-from ftc_common.model.gains import GainSet, load_gains
+from ftc_common.model.gains import GainSet
 from ftc_common.model.discrete import dc_gain, spectral_radius, zoh
 from gcs_service.design import synthesis as syn
 from gcs_service.design.certify import certify, sampled_loop_matrix, synthesize
@@ -27,18 +27,8 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="session")
-def cfg() -> VehicleConfig:
-    return load_vehicle_config(ROOT / "config" / "vtol.toml")
-
-
-@pytest.fixture(scope="session")
-def paper(cfg: VehicleConfig) -> GainSet:
-    return load_gains(ROOT / "config" / "gains" / "paper.toml", cfg.plant)
-
-
-@pytest.fixture(scope="session")
-def synth_file(cfg: VehicleConfig) -> GainSet:
-    return load_gains(ROOT / "config" / "gains" / "synth.toml", cfg.plant)
+def synth_file(synth: GainSet) -> GainSet:
+    return synth
 
 
 @pytest.fixture(scope="session")

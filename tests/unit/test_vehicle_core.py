@@ -19,16 +19,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mav  # type: ignore[import-untyped]
 
-from ftc_common.config import load_vehicle_config
 from ftc_common.errors import ConfigError
 from ftc_common.model.faults import FaultSchedule, disturbance
-from ftc_common.model.gains import load_gains
 from ftc_common.mavlink.codec import Frame, MavCodec
 from ftc_common.model.discrete import reference
 from ftc_common.model.closed_loop import VehicleDynamics
 from sim_vehicle.core.params import ParamTable, default_params
 from sim_vehicle.core.vehicle import Vehicle, VehicleSettings
 from tolerance import assert_close, magnitude
+from support import f32
 
 ROOT = Path(__file__).resolve().parents[2]
 GCS = (254, 190)
@@ -38,14 +37,14 @@ WRONG, OK, INTERMITTENT = mav.FAILURE_TYPE_WRONG, mav.FAILURE_TYPE_OK, mav.FAILU
 ACCEPTED, DENIED, UNSUPPORTED = mav.MAV_RESULT_ACCEPTED, mav.MAV_RESULT_DENIED, mav.MAV_RESULT_UNSUPPORTED
 
 
-@pytest.fixture(scope="module")
-def config() -> Any:
-    return load_vehicle_config(ROOT / "config" / "vtol.toml")
+@pytest.fixture(scope="session")
+def config(cfg: Any) -> Any:
+    return cfg
 
 
-@pytest.fixture(scope="module")
-def gains(config: Any) -> Any:
-    return load_gains(ROOT / "config" / "gains" / "paper.toml", config.plant)
+@pytest.fixture(scope="session")
+def gains(paper: Any) -> Any:
+    return paper
 
 
 @pytest.fixture
@@ -93,10 +92,6 @@ def correct(v: Vehicle, wire: Wire, time_usec: int, c: list[float], *, now_s: fl
 
 def types(msgs: list[Any]) -> list[str]:
     return [m.get_type() for m in msgs]
-
-
-def f32(x: float) -> float:
-    return float(np.float32(x))
 
 
 # -- parameters ---------------------------------------------------------------------------
