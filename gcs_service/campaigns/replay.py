@@ -13,7 +13,7 @@ from numpy.typing import NDArray
 from ftc_common.config import VehicleConfig
 from ftc_common.model.gains import load_gains
 
-from gcs_service.core.detector import detector_for
+from gcs_service.core.detector import alarm_events, detector_for
 from gcs_service.core.channel import TelemetrySample, VehicleChannel
 
 FloatArray = NDArray[np.float64]
@@ -38,19 +38,12 @@ def replay_statistic(cfg: VehicleConfig, gains_path: str, t_s: FloatArray, y: Fl
 
 
 def alarm_times(stat: FloatArray, t_s: FloatArray, threshold: float, clear_ratio: float,
-                clear_hold: int, warmup_s: float) -> list[tuple[str, float]]:
-    """Raise/clear events the detector's hysteresis would give for another threshold."""
-    events: list[tuple[str, float]] = []
-    alarm, below = False, 0
-    for k, s in enumerate(stat):
-        if not np.isfinite(s) or t_s[k] < warmup_s:
-            continue
-        if not alarm and s > threshold:
-            alarm, below = True, 0
-            events.append(("raise", float(t_s[k])))
-        elif alarm:
-            below = below + 1 if s < clear_ratio * threshold else 0
-            if below >= clear_hold:
-                alarm = False
-                events.append(("clear", float(t_s[k])))
-    return events
+                raise_hold: int, clear_hold: int, warmup_s: float) -> list[tuple[str, float]]:
+    """Raise/clear events the service's detector would give for another threshold.
+
+    The rule is the detector's own (:class:`~gcs_service.core.detector.Hysteresis`, both
+    holds included), applied to the recorded samples after ``warmup_s`` that have a finite
+    statistic, in order."""
+    keep = np.isfinite(stat) & (t_s >= warmup_s)
+    return alarm_events(stat[keep], t_s[keep], threshold, clear_ratio, raise_hold,
+                        clear_hold)[0]

@@ -194,14 +194,14 @@ def tradeoff_curve(campaign: Campaign, records: Mapping[str, dict[str, Any]], ou
                    scales: tuple[float, ...] = (0.25, 0.4, 0.6, 0.8, 1.0, 1.25, 1.6, 2.5, 4.0)
                    ) -> list[dict[str, Any]]:
     """Re-threshold the replayed statistics of every FTC run: delay and false-alarm rate."""
-    from gcs_service.core.detector import detector_for
+    from gcs_service.core.detector import DetectorSamples, detector_for
     from ftc_common.model.gains import load_gains
 
     cfg = campaign.config
     det = detector_for(cfg, load_gains(campaign.gains_path, cfg.plant))
     if det.threshold <= 0:
         return []
-    clear_hold = max(1, int(round(det.clear_hold_s / cfg.rates.dt_s)))
+    holds = DetectorSamples.of(det, cfg.rates.dt_s, cfg.plant.p)
     spec = {s.name: s for s in campaign.scenarios}
     traces = []
     for r in records.values():
@@ -217,7 +217,8 @@ def tradeoff_curve(campaign: Campaign, records: Mapping[str, dict[str, Any]], ou
         delays, fa, free_s = [], 0, 0.0
         for r, t, stat in traces:
             scen = spec[r["scenario"]].scenario
-            events = alarm_times(stat, t, h, det.clear_ratio, clear_hold, campaign.warmup_s)
+            events = alarm_times(stat, t, h, det.clear_ratio, holds.raise_hold,
+                                 holds.clear_hold, campaign.warmup_s)
             # The same rules as the live scores (scoring.detections), so that the 1x point
             # of the curve agrees with the summary table.
             found, false = detections(scen, events, grace_s=campaign.detection_grace_s,

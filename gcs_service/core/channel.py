@@ -24,7 +24,7 @@ from ftc_common.config import DetectorSettings, Plant
 from ftc_common.errors import LinkError
 from ftc_common.model.gains import GainSet
 
-from gcs_service.core.detector import ResidualDetector
+from gcs_service.core.detector import DetectorSamples
 from gcs_service.core.ftc import FtcCore
 
 FloatArray = NDArray[np.float64]
@@ -111,14 +111,10 @@ class VehicleChannel:
         self.dt_s = dt_s
         self.core = FtcCore(plant, gains, gamma, dt_s, u_add_limit, enabled=enabled,
                             y_abs_max=y_abs_max)
-        sig = detector.sigma_inv if detector.sigma_inv is not None else np.eye(plant.p)
+        samples = DetectorSamples.of(detector, dt_s, plant.p)
         self.threshold = detector.threshold
-        self.detector = ResidualDetector(
-            sig, int(round(detector.window_s / dt_s)), detector.threshold,
-            clear_ratio=detector.clear_ratio,
-            raise_hold=max(1, int(round(detector.raise_hold_s / dt_s))),
-            clear_hold=max(1, int(round(detector.clear_hold_s / dt_s))))
-        self._sig = sig
+        self.detector = samples.detector()
+        self._sig = samples.sigma_inv
         self.telemetry_timeout_s = telemetry_timeout_s
         self.max_gap = max_gap
         self.warmup_s = warmup_s

@@ -60,10 +60,13 @@ class ResidualDetector:
         self._q = np.zeros(batch)
         self.statistic = np.zeros(batch)
         self.alarm = np.zeros(batch, dtype=bool)
-        self._above = np.zeros(batch, dtype=np.int64)
+        self._above = np.zeros(batch, dtype=np.int64)     # the one-vehicle path's run lengths
         self._below = np.zeros(batch, dtype=np.int64)
         self.raised = np.zeros(batch, dtype=bool)
         self.cleared = np.zeros(batch, dtype=bool)
+        self._hysteresis = Hysteresis(self.threshold, self.clear_level, self.raise_hold,
+                                      self.clear_hold, batch)
+        self._row = np.zeros((1, batch), dtype=bool)
 
     def reset(self) -> None:
         self._ring[:] = 0.0
@@ -75,6 +78,7 @@ class ResidualDetector:
         self.cleared[:] = False
         self._above[:] = 0
         self._below[:] = 0
+        self._hysteresis.reset()
 
     def step(self, e_y: FloatArray) -> FloatArray:
         """Add one residual per detector (N, p); update ``statistic``, ``alarm``, ``raised``, ``cleared``."""
@@ -101,7 +105,8 @@ class ResidualDetector:
             self.cleared[:] = False
             return self.statistic
         if self.N == 1:
-            # Scalar fast path for the live service: same rules, no temporaries.
+            # Scalar specialisation of Hysteresis for the live service (no temporaries);
+            # tests/unit/test_detector.py holds the two equal on any input.
             stat = float(self.statistic[0])
             self._above[0] = self._above[0] + 1 if stat > self.threshold else 0
             self._below[0] = self._below[0] + 1 if stat < self.clear_level else 0
@@ -110,15 +115,146 @@ class ResidualDetector:
             self.cleared[0] = alarm and self._below[0] >= self.clear_hold
             self.alarm[0] = alarm ^ (self.raised[0] or self.cleared[0])
             return self.statistic
-        hi = self.statistic > self.threshold
-        lo = self.statistic < self.clear_level
-        self._above = np.where(hi, self._above + 1, 0)
-        self._below = np.where(lo, self._below + 1, 0)
-        np.logical_and(~self.alarm, self._above >= self.raise_hold, out=self.raised)
-        np.logical_and(self.alarm, self._below >= self.clear_hold, out=self.cleared)
-        self.alarm ^= self.raised | self.cleared
+        prev = self.alarm.copy()
+        self._hysteresis.run(self.statistic[None], self._row)
+        self.alarm[:] = self._row[0]
+        np.logical_and(~prev, self.alarm, out=self.raised)
+        np.logical_and(prev, ~self.alarm, out=self.cleared)
         return self.statistic
 
+
+
+@dataclass(frozen=True, slots=True)
+class DetectorSamples:
+    """:class:`~ftc_common.config.DetectorSettings` counted in samples of ``dt_s``: the one
+    conversion from seconds, used by the service, both simulators, calibration and replay."""
+
+    sigma_inv: FloatArray
+    """(p, p); the identity when the settings are not calibrated."""
+    window: int
+    threshold: float
+    clear_ratio: float
+    raise_hold: int
+    clear_hold: int
+
+    @classmethod
+    def of(cls, settings: DetectorSettings, dt_s: float, p: int) -> DetectorSamples:
+        def samples(t_s: float) -> int:
+            return max(1, int(round(t_s / dt_s)))
+        sig = settings.sigma_inv if settings.sigma_inv is not None else np.eye(p)
+        return cls(np.asarray(sig, float), samples(settings.window_s), settings.threshold,
+                   settings.clear_ratio, samples(settings.raise_hold_s),
+                   samples(settings.clear_hold_s))
+
+    def detector(self, batch: int = 1) -> ResidualDetector:
+        """A :class:`ResidualDetector` with these settings for ``batch`` detectors."""
+        return ResidualDetector(self.sigma_inv, self.window, self.threshold,
+                                clear_ratio=self.clear_ratio, raise_hold=self.raise_hold,
+                                clear_hold=self.clear_hold, batch=batch)
+
+class Hysteresis:
+    """The detector's raise/clear rule, for N detectors over a chunk of C samples at a time.
+
+    The alarm rises after the statistic has been above ``threshold`` for ``raise_hold``
+    consecutive samples, and clears after it has been below ``clear_level`` for
+    ``clear_hold`` consecutive samples; the run lengths carry over from one chunk to the
+    next. This is the one implementation of the rule: :class:`ResidualDetector` (its
+    one-vehicle path is a scalar specialisation held equal to this by a property test), the
+    batch simulator and the campaign's threshold replay all use it.
+
+    Parameters
+    ----------
+    threshold : h, a scalar or one per detector (N,); a level <= 0 never raises.
+    clear_level : the clear level (clear_ratio * h), scalar or (N,).
+    raise_hold, clear_hold : samples the condition must hold (>= 1).
+    N : detectors.
+    """
+
+    def __init__(self, threshold: float | FloatArray, clear_level: float | FloatArray,
+                 raise_hold: int, clear_hold: int, N: int) -> None:
+        self.threshold = np.broadcast_to(np.asarray(threshold, float), (N,)).copy()
+        self.clear_level = np.broadcast_to(np.asarray(clear_level, float), (N,)).copy()
+        self.raise_hold = max(1, int(raise_hold))
+        self.clear_hold = max(1, int(clear_hold))
+        self.enabled = self.threshold > 0.0
+        self.above = np.zeros(N, dtype=np.int32)   # run lengths at the last sample
+        self.below = np.zeros(N, dtype=np.int32)
+        self.alarm = np.zeros(N, dtype=bool)
+
+    def reset(self) -> None:
+        self.above[:] = 0
+        self.below[:] = 0
+        self.alarm[:] = False
+
+    def run(self, statistic: FloatArray, alarm_out: BoolArray) -> None:
+        """Statistics (C, N) in sample order; writes the alarm state after each sample (C, N)."""
+        C = statistic.shape[0]
+        if not self.enabled.any():
+            alarm_out[:] = False
+            return
+        rise, self.above = _held(statistic > self.threshold, self.above, self.raise_hold)
+        fall, self.below = _held(statistic < self.clear_level, self.below, self.clear_hold)
+        rise &= self.enabled
+        alarm = self.alarm
+        if np.any(self.clear_level >= self.threshold) and np.any(rise & fall):
+            # Raise and clear possible at once (clear level >= h): the rules sample by sample.
+            alarm = alarm.copy()
+            for i in range(C):
+                alarm ^= (~alarm & rise[i]) | (alarm & fall[i])
+                alarm_out[i] = alarm
+        elif not alarm.any() and not rise.any():
+            alarm_out[:] = False
+        else:
+            # Then the rules are a latch: raised by a rise, cleared by a fall (never both).
+            np.logical_not(fall, out=fall)
+            prev = alarm
+            for i in range(C):
+                cur = alarm_out[i]
+                np.logical_and(prev, fall[i], out=cur)
+                np.logical_or(cur, rise[i], out=cur)
+                prev = cur
+        self.alarm = alarm_out[-1].copy() if C else self.alarm
+
+
+def _held(cond: BoolArray, carry: NDArray[np.int32], hold: int
+          ) -> tuple[BoolArray, NDArray[np.int32]]:
+    """Whether ``cond`` has held for ``hold`` samples at each sample (C, N), continuing a run of
+    ``carry`` (N,) samples; and the run length at the last sample."""
+    if hold == 1:
+        return cond, carry                    # the run before does not matter
+    C = cond.shape[0]
+    if C == 0:
+        return cond, carry
+    run = np.empty(cond.shape, dtype=np.int32)
+    prev = carry
+    for i in range(C):
+        cur = run[i]
+        np.add(prev, 1, out=cur)
+        np.multiply(cur, cond[i], out=cur)
+        prev = cur
+    return run >= hold, run[-1].copy()
+
+
+def alarm_events(statistic: FloatArray, t_s: FloatArray, threshold: float | FloatArray,
+                 clear_ratio: float, raise_hold: int, clear_hold: int
+                 ) -> list[list[tuple[str, float]]]:
+    """Raise and clear events of :class:`Hysteresis` over one trace, for each threshold.
+
+    ``statistic`` (T,) and ``t_s`` (T,) are the samples the rule sees, in order; thresholds
+    (H,) are run side by side. Returns, per threshold, ``[("raise" | "clear", t_s), ...]``.
+    """
+    h = np.atleast_1d(np.asarray(threshold, float))
+    H, T = h.size, len(statistic)
+    hyst = Hysteresis(h, clear_ratio * h, raise_hold, clear_hold, H)
+    alarm = np.zeros((T, H), dtype=bool)
+    stat = np.ascontiguousarray(np.broadcast_to(np.asarray(statistic, float)[:, None], (T, H)))
+    hyst.run(stat, alarm)
+    changed = np.diff(np.vstack([np.zeros((1, H), dtype=bool), alarm]).astype(np.int8), axis=0)
+    out: list[list[tuple[str, float]]] = []
+    for j in range(H):
+        ks = np.flatnonzero(changed[:, j])
+        out.append([("raise" if changed[k, j] > 0 else "clear", float(t_s[k])) for k in ks])
+    return out
 
 @dataclass(frozen=True, slots=True)
 class Calibration:

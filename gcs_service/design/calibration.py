@@ -19,7 +19,8 @@ from numpy.typing import NDArray
 from ftc_common.config import DetectorSettings, VehicleConfig
 from ftc_common.model.gains import GainSet
 
-from gcs_service.core.detector import Calibration, calibrate_threshold, residual_covariance_inverse
+from gcs_service.core.detector import (Calibration, DetectorSamples, calibrate_threshold,
+                                        residual_covariance_inverse)
 from gcs_service.sim.simulate import simulate
 
 FloatArray = NDArray[np.float64]
@@ -72,7 +73,7 @@ def calibrate(cfg: VehicleConfig, gains: GainSet, *, runs: int | None = None,
     e_y = fault_free_residuals(cfg, gains, runs=runs, duration_s=duration_s, noise_std=noise,
                                seed=d.calibration_seed, progress=progress)
     sigma_inv = residual_covariance_inverse(e_y)
-    window = max(1, int(round(d.window_s / cfg.rates.dt_s)))
+    window = DetectorSamples.of(d, cfg.rates.dt_s, cfg.plant.p).window
     stat = windowed_statistic(e_y, sigma_inv, window)
     cal = calibrate_threshold(stat, cfg.rates.dt_s, d.target_false_alarm_per_h,
                               segment_s=d.calibration_segment_s, margin=d.calibration_margin,

@@ -81,6 +81,7 @@ from ftc_common.model.faults import FaultSchedule, _FaultTable, disturbance
 from ftc_common.model.gains import GainSet
 from ftc_common.model.closed_loop import VehicleDynamics, substeps
 
+from gcs_service.core.detector import DetectorSamples, Hysteresis
 from gcs_service.core.ftc import FtcCore
 
 FloatArray = NDArray[np.float64]
@@ -175,14 +176,9 @@ class _Detector:
         self.sig = np.asarray(sigma_inv, float)
         self.W = max(1, int(window))
         self.h = float(threshold)
-        self.clear_level = clear_ratio * self.h
-        self.raise_hold = max(1, int(raise_hold))
-        self.clear_hold = max(1, int(clear_hold))
+        self.hysteresis = Hysteresis(self.h, clear_ratio * self.h, raise_hold, clear_hold, N)
         self.P_cur = np.zeros((self.W, N))      # prefix sums of q in the current block of W
         self.P_prev = np.zeros((self.W, N))     # and in the previous one
-        self.above = np.zeros(N, dtype=np.int32)   # run lengths at the last sample
-        self.below = np.zeros(N, dtype=np.int32)
-        self.alarm = np.zeros(N, dtype=bool)
         try:
             self.chol: FloatArray | None = np.linalg.cholesky(self.sig).T
         except np.linalg.LinAlgError:
@@ -254,47 +250,7 @@ class _Detector:
             np.divide(stat_out, counts[:, None], out=stat_out)
         else:
             stat_out /= float(W)
-        if self.h <= 0.0:
-            alarm_out[:] = False
-            return
-        rise, self.above = _held(stat_out > self.h, self.above, self.raise_hold)
-        fall, self.below = _held(stat_out < self.clear_level, self.below, self.clear_hold)
-        alarm = self.alarm
-        if self.clear_level >= self.h and np.any(rise & fall):
-            # Raise and clear possible at once (clear_ratio > 1): the rules sample by sample.
-            alarm = alarm.copy()
-            for i in range(C):
-                alarm ^= (~alarm & rise[i]) | (alarm & fall[i])
-                alarm_out[i] = alarm
-        elif not alarm.any() and not rise.any():
-            alarm_out[:] = False
-        else:
-            # Then the rules are a latch: raised by a rise, cleared by a fall (never both).
-            np.logical_not(fall, out=fall)
-            prev = alarm
-            for i in range(C):
-                cur = alarm_out[i]
-                np.logical_and(prev, fall[i], out=cur)
-                np.logical_or(cur, rise[i], out=cur)
-                prev = cur
-        self.alarm = alarm_out[-1].copy()
-
-
-def _held(cond: NDArray[np.bool_], carry: NDArray[np.int32], hold: int
-          ) -> tuple[NDArray[np.bool_], NDArray[np.int32]]:
-    """Whether ``cond`` has held for ``hold`` samples at each sample (C, N), continuing a run of
-    ``carry`` (N,) samples; and the run length at the last sample."""
-    if hold == 1:
-        return cond, carry                    # the run before does not matter
-    C = cond.shape[0]
-    run = np.empty(cond.shape, dtype=np.int32)
-    prev = carry
-    for i in range(C):
-        cur = run[i]
-        np.add(prev, 1, out=cur)
-        np.multiply(cur, cond[i], out=cur)
-        prev = cur
-    return run >= hold, run[-1].copy()
+        self.hysteresis.run(stat_out, alarm_out)
 
 
 def simulate_fast(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequence[Scenario],
@@ -838,10 +794,9 @@ def _simulate_part(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequen
     h = dt / n_sub
     det = None
     if detector is not None:
-        sig = detector.sigma_inv if detector.sigma_inv is not None else np.eye(p)
-        det = _Detector(sig, int(round(detector.window_s / dt)), detector.threshold,
-                        detector.clear_ratio, max(1, int(round(detector.raise_hold_s / dt))),
-                        max(1, int(round(detector.clear_hold_s / dt))), N)
+        ds = DetectorSamples.of(detector, dt, p)
+        det = _Detector(ds.sigma_inv, ds.window, ds.threshold, ds.clear_ratio, ds.raise_hold,
+                        ds.clear_hold, N)
     stat_buf = np.empty((C, N))
     alarm_buf = np.empty((C, N), dtype=bool)
     pinvC = np.linalg.pinv(plant.C)

@@ -49,7 +49,7 @@ from ftc_common.model.closed_loop import VehicleDynamics
 from ftc_common.model.guard import limit_step
 
 from gcs_service.sim.batch import shared_array, simulate_fast, workers_for
-from gcs_service.core.detector import ResidualDetector
+from gcs_service.core.detector import DetectorSamples
 from gcs_service.core.ftc import FtcCore
 
 FloatArray = NDArray[np.float64]
@@ -160,12 +160,7 @@ def simulate(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequence[Sce
                    enabled=enabled, batch=N)
     det = None
     if detector is not None:
-        sig = detector.sigma_inv if detector.sigma_inv is not None else np.eye(p)
-        det = ResidualDetector(sig, int(round(detector.window_s / dt)), detector.threshold,
-                               clear_ratio=detector.clear_ratio,
-                               raise_hold=max(1, int(round(detector.raise_hold_s / dt))),
-                               clear_hold=max(1, int(round(detector.clear_hold_s / dt))),
-                               batch=N)
+        det = DetectorSamples.of(detector, dt, p).detector(batch=N)
     schedule = FaultSchedule([s.faults for s in scenarios], m)
     rngs = [np.random.default_rng(s.seed) for s in scenarios]
     noise_std = np.stack([s.sensor_noise_std for s in scenarios])     # (N, p)

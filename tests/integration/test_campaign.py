@@ -92,6 +92,24 @@ def test_scores_of_a_known_scenario(tmp_path):
     assert s["peak_abs_u_add"] == [0.0, 0.5]
 
 
+def test_replay_holds_a_raise_as_the_live_detector_does():
+    """With raise_hold > 0 a statistic above the threshold for fewer samples than the hold
+    raises nothing, live or replayed; a long enough excursion raises at the hold's end."""
+    from gcs_service.core.detector import ResidualDetector
+    t = np.arange(0, 4.0, 0.004)
+    stat = np.zeros_like(t)
+    stat[(t >= 2.5) & (t < 2.508)] = 10.0              # 2 samples above 5
+    stat[(t >= 3.0) & (t < 3.2)] = 10.0                # 50 samples above 5
+    live = ResidualDetector(np.eye(1), 1, 5.0, clear_ratio=0.5, raise_hold=3, clear_hold=1)
+    raised = []
+    for k, s in enumerate(stat):
+        live.step(np.array([[np.sqrt(s)]]))
+        if live.raised[0]:
+            raised.append(float(t[k]))
+    events = alarm_times(stat, t, 5.0, 0.5, 3, 1, warmup_s=2.0)
+    assert [t for kind, t in events if kind == "raise"] == raised == [pytest.approx(3.008)]
+
+
 def test_replayed_thresholds_are_scored_by_the_live_rules(tmp_path):
     """The threshold trade-off re-scores replayed statistics with ``scoring.detections``, the
     rules of the live scores: an alarm still raised at an onset detects that fault at once."""
@@ -100,7 +118,7 @@ def test_replayed_thresholds_are_scored_by_the_live_rules(tmp_path):
     t = np.arange(0, 8.0 + 1e-9, 0.004)
     stat = np.zeros_like(t)
     stat[(t >= 2.9) & (t < 6.0)] = 10.0               # raised 0.1 s before the onset
-    events = alarm_times(stat, t, 5.0, 0.5, 1, camp.warmup_s)
+    events = alarm_times(stat, t, 5.0, 0.5, 1, 1, camp.warmup_s)
     assert [k for k, _ in events] == ["raise", "clear"]
     delays, false = detections(scen, events, grace_s=1.0, settle_s=1.5, warmup_s=2.0)
     assert false == [pytest.approx(2.9)]              # outside the fault window ...

@@ -10,25 +10,16 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ftc_common.config import FaultSpec, VehicleConfig, load_vehicle_config
-from ftc_common.model.gains import GainSet, load_gains
+from ftc_common.config import FaultSpec, VehicleConfig
+from ftc_common.model.gains import GainSet
 from gcs_service.core.detector import detector_for
 from gcs_service.design.calibration import count_false_alarms, windowed_statistic
-from gcs_service.core.detector import ResidualDetector, calibrate_threshold, residual_covariance_inverse
+from gcs_service.core.detector import (Hysteresis, ResidualDetector, alarm_events,
+                                        calibrate_threshold, residual_covariance_inverse)
 from gcs_service.sim.simulate import simulate
 from tolerance import assert_close, magnitude
 
 ROOT = Path(__file__).resolve().parents[2]
-
-
-@pytest.fixture(scope="session")
-def cfg() -> VehicleConfig:
-    return load_vehicle_config(ROOT / "config" / "vtol.toml")
-
-
-@pytest.fixture(scope="session")
-def synth(cfg: VehicleConfig) -> GainSet:
-    return load_gains(ROOT / "config" / "gains" / "synth.toml", cfg.plant)
 
 
 def feed(det: ResidualDetector, q: list[float]) -> tuple[np.ndarray, ...]:
@@ -107,6 +98,61 @@ def test_detector_follows_the_stated_rules(q: list[float], window: int, rh: int,
     # equal to a level compares the same way in both.
     np.testing.assert_array_equal(alarm, ref_alarm)
 
+
+
+# -- one hysteresis rule: the live detector, the batch path and the threshold replay ----------
+
+statistics = st.lists(st.sampled_from([0.0, 1.0, 2.0, 3.0, 4.0, 6.0]), min_size=1, max_size=150)
+
+
+@settings(max_examples=80, deadline=None, derandomize=True)
+@given(stat=statistics, rh=st.integers(1, 5), ch=st.integers(1, 5),
+       ratio=st.sampled_from([0.25, 0.5, 1.0, 1.5]), h=st.sampled_from([0.0, 1.0, 3.0]),
+       chunk=st.integers(1, 40))
+def test_the_scalar_detector_and_the_shared_rule_agree(stat: list[float], rh: int, ch: int,
+                                                       ratio: float, h: float,
+                                                       chunk: int) -> None:
+    """ResidualDetector's one-vehicle path (a scalar specialisation) gives the alarms of
+    Hysteresis run in chunks of any length, and alarm_events the same raise/clear times."""
+    det = ResidualDetector(np.eye(1), 1, h, clear_ratio=ratio, raise_hold=rh, clear_hold=ch)
+    # The rule is compared on the statistic the detector computed (sqrt(q)^2 may round).
+    q, alarm, raised, cleared = feed(det, stat)
+    hyst = Hysteresis(h, ratio * h, rh, ch, 1)
+    shared = np.zeros((len(q), 1), dtype=bool)
+    for a in range(0, len(q), chunk):
+        hyst.run(q[a:a + chunk, None], shared[a:a + chunk])
+    np.testing.assert_array_equal(shared[:, 0], alarm)
+    t = np.arange(len(q)) * 0.004
+    want = [("raise" if r else "clear", float(t[k]))
+            for k, (r, c) in enumerate(zip(raised, cleared)) if r or c]
+    assert alarm_events(q, t, h, ratio, rh, ch)[0] == want
+
+
+@settings(max_examples=40, deadline=None, derandomize=True)
+@given(stat=st.lists(st.lists(st.sampled_from([0.0, 2.0, 4.0, 6.0]), min_size=3, max_size=3),
+                     min_size=1, max_size=80),
+       rh=st.integers(1, 4), ch=st.integers(1, 4))
+def test_the_batch_detector_is_the_scalar_one_per_column(stat: list[list[float]], rh: int,
+                                                         ch: int) -> None:
+    q = np.asarray(stat)                                   # (T, 3): three detectors
+    batch = ResidualDetector(np.eye(1), 2, 3.0, clear_ratio=0.5, raise_hold=rh,
+                             clear_hold=ch, batch=3)
+    alarms = []
+    for row in q:
+        batch.step(np.sqrt(row)[:, None])                 # same e as feed() gives each one
+        alarms.append(batch.alarm.copy())
+    for j in range(3):
+        one = ResidualDetector(np.eye(1), 2, 3.0, clear_ratio=0.5, raise_hold=rh, clear_hold=ch)
+        _, alarm, _, _ = feed(one, list(q[:, j]))
+        np.testing.assert_array_equal(np.array(alarms)[:, j], alarm)
+
+
+def test_alarm_events_run_thresholds_side_by_side() -> None:
+    stat = np.array([0, 2, 2, 5, 5, 5, 0, 0, 0, 0], float)
+    t = np.arange(10.0)
+    lo, hi = alarm_events(stat, t, [1.0, 4.0], 0.5, 2, 2)
+    assert lo == [("raise", 2.0), ("clear", 7.0)]          # above 1 from k = 1, held 2
+    assert hi == [("raise", 4.0), ("clear", 7.0)]          # above 4 from k = 3, held 2
 
 def test_zero_threshold_never_raises() -> None:
     det = ResidualDetector(np.eye(3), window=5, threshold=0.0, batch=2)

@@ -17,7 +17,7 @@ from ftc_common.errors import LinkError
 from ftc_common.model.gains import GainSet, load_gains
 from ftc_common.model.discrete import reference
 from gcs_service.core.detector import detector_for
-from gcs_service.core.detector import ResidualDetector
+from gcs_service.core.detector import DetectorSamples, ResidualDetector
 from gcs_service.core.ftc import FtcCore
 from gcs_service.sim.simulate import simulate
 from ftc_common.model.closed_loop import VehicleDynamics
@@ -43,10 +43,7 @@ def _detector(cfg: VehicleConfig, gains: GainSet) -> ResidualDetector:
     d = detector_for(cfg, gains)
     dt = cfg.rates.dt_s
     assert d.threshold > 0 and d.sigma_inv is not None
-    return ResidualDetector(d.sigma_inv, int(round(d.window_s / dt)), d.threshold,
-                            clear_ratio=d.clear_ratio,
-                            raise_hold=max(1, int(round(d.raise_hold_s / dt))),
-                            clear_hold=max(1, int(round(d.clear_hold_s / dt))))
+    return DetectorSamples.of(d, dt, cfg.plant.p).detector()
 
 
 def run_fault_free(cfg: VehicleConfig, gains: GainSet, x0: np.ndarray, u_ref: np.ndarray,
