@@ -18,8 +18,8 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from ftc_common.config import FaultSpec
 from ftc_common.errors import ConfigError
+from ftc_common.mavlink.fault_params import PARAMETER_SLOT, PROFILE_TYPE, prefix, slot_of
 
-PROFILE_TYPE = {"bias": 1, "step": 1, "sinusoid": 2, "ramp": 3, "intermittent": 4}
 
 
 @dataclass(frozen=True, slots=True)
@@ -32,13 +32,14 @@ class Injection:
 def injection_for(spec: FaultSpec) -> Injection:
     stop = -1.0 if math.isinf(spec.t1_s) else spec.t1_s
     if spec.kind == "parameter":
+        p = prefix(PARAMETER_SLOT)
         return Injection(
-            params=(("FLT3_GAIN", spec.offset), ("FLT3_START", spec.t0_s), ("FLT3_STOP", stop)),
+            params=((p + "GAIN", spec.offset), (p + "START", spec.t0_s), (p + "STOP", stop)),
             command=(mavlink2.FAILURE_UNIT_SYSTEM_MOTOR, mavlink2.FAILURE_TYPE_WRONG, 1))
-    slot = spec.actuator + 1
+    slot = slot_of(spec.kind, spec.actuator)
     ftype = (mavlink2.FAILURE_TYPE_INTERMITTENT if spec.kind == "intermittent"
              else mavlink2.FAILURE_TYPE_WRONG)
-    p = f"FLT{slot}_"
+    p = prefix(slot)
     return Injection(
         params=((p + "TYPE", PROFILE_TYPE[spec.kind]), (p + "OFFSET", spec.offset),
                 (p + "AMP", spec.amplitude), (p + "OMEGA", spec.omega_rad_s),
@@ -52,7 +53,7 @@ def injections_for(faults: Sequence[FaultSpec]) -> list[Injection]:
     used: dict[int, str] = {}
     out = []
     for f in faults:
-        slot = 3 if f.kind == "parameter" else f.actuator + 1
+        slot = slot_of(f.kind, f.actuator)
         if slot in used:
             raise ConfigError(f"fault '{f.name}': profile FLT{slot} is already used by "
                               f"'{used[slot]}' (one fault per actuator and one parameter fault)")

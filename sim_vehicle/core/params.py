@@ -25,6 +25,7 @@ import numpy as np
 
 from ftc_common.config import FaultSpec
 from ftc_common.errors import ConfigError
+from ftc_common.mavlink.fault_params import KIND_OF_TYPE, PARAMETER_SLOT, prefix
 
 __all__ = ["ArmingDenied", "FAULT_TYPES", "ParamDef", "ParamTable", "actuator_fault",
            "default_params", "parameter_fault"]
@@ -32,8 +33,8 @@ __all__ = ["ArmingDenied", "FAULT_TYPES", "ParamDef", "ParamTable", "actuator_fa
 FLOAT32_EXACT_INT = 1 << 24
 """Largest integer range float32 represents exactly (the wire type of every parameter)."""
 
-FAULT_TYPES = {1: "bias", 2: "sinusoid", 3: "ramp", 4: "intermittent"}
-"""FLTi_TYPE codes (0 = none) and the FaultSpec kind each one maps to."""
+FAULT_TYPES = KIND_OF_TYPE
+"""FLTi_TYPE codes (0 = none) and the FaultSpec kind each one maps to (the shared table)."""
 
 _MAX_TIME_S = 1e6        # fault windows and durations: about 11.6 days of simulated time
 _MAG = 100.0             # "magnitudes within +/-100": offsets, amplitudes, omega
@@ -196,11 +197,12 @@ def default_params(*, rate_hz: float, lockstep: bool, hold: bool, duration_s: fl
         P("UADD_RATE_C", rc, 0, 1e5, "1/s", "u_add slew bound on delta_c"),
         P("UADD_RATE_L", rl, 0, 1e5, "1/s", "u_add slew bound on delta_l"),
     ]
+    kinds = ", ".join(f"{code} {kind}" for code, kind in sorted(KIND_OF_TYPE.items()))
     for i, label in ((1, "delta_c"), (2, "delta_l")):
-        f = f"FLT{i}_"
+        f = prefix(i)
         defs += [
-            P(f + "TYPE", 0, 0, 4, "", f"fault kind on {label}: 0 none, 1 bias, 2 sinusoid, "
-              "3 ramp, 4 intermittent", integer=True),
+            P(f + "TYPE", 0, 0, max(KIND_OF_TYPE), "", f"fault kind on {label}: 0 none, {kinds}",
+              integer=True),
             P(f + "OFFSET", 0, -_MAG, _MAG, "", "bias / sinusoid offset / ramp end / pulse value"),
             P(f + "AMP", 0, -_MAG, _MAG, "", "sinusoid amplitude"),
             P(f + "OMEGA", 0, -_MAG, _MAG, "rad/s", "sinusoid angular frequency"),
@@ -212,10 +214,11 @@ def default_params(*, rate_hz: float, lockstep: bool, hold: bool, duration_s: fl
             P(f + "STOP", -1, 0, _MAX_TIME_S, "s", "end in simulated time (-1 = until cleared)",
               sentinel=-1.0),
         ]
+    q = prefix(PARAMETER_SLOT)
     defs += [
-        P("FLT3_GAIN", 0, -0.9, 5, "", "parameter fault f3: dA = A * f3"),
-        P("FLT3_START", -1, 0, _MAX_TIME_S, "s", "onset (-1 = when injected)", sentinel=-1.0),
-        P("FLT3_STOP", -1, 0, _MAX_TIME_S, "s", "end (-1 = until cleared)", sentinel=-1.0),
+        P(q + "GAIN", 0, -0.9, 5, "", "parameter fault f3: dA = A * f3"),
+        P(q + "START", -1, 0, _MAX_TIME_S, "s", "onset (-1 = when injected)", sentinel=-1.0),
+        P(q + "STOP", -1, 0, _MAX_TIME_S, "s", "end (-1 = until cleared)", sentinel=-1.0),
     ]
     return defs
 
@@ -252,7 +255,7 @@ def actuator_fault(params: ParamTable, actuator: int, now_s: float, *,
     ArmingDenied
         If FLTi_TYPE = 0 or the window has already ended.
     """
-    p = f"FLT{actuator + 1}_"
+    p = prefix(actuator + 1)
     code = int(params[p + "TYPE"])
     if code == 0:
         raise ArmingDenied(f"{p}TYPE is 0 (no fault profile to arm)")
@@ -274,9 +277,10 @@ def parameter_fault(params: ParamTable, now_s: float) -> FaultSpec:
     ArmingDenied
         If FLT3_GAIN = 0 (nothing to inject) or the window has already ended.
     """
-    gain = params["FLT3_GAIN"]
+    q = prefix(PARAMETER_SLOT)
+    gain = params[q + "GAIN"]
     if gain == 0.0:
-        raise ArmingDenied("FLT3_GAIN is 0 (no parameter fault to arm)")
-    t0, t1 = _window(params, "FLT3_", now_s)
+        raise ArmingDenied(f"{q}GAIN is 0 (no parameter fault to arm)")
+    t0, t1 = _window(params, q, now_s)
     return FaultSpec(name="motor:parameter", kind="parameter", actuator=-1, offset=gain,
                      amplitude=0.0, omega_rad_s=0.0, t0_s=t0, t1_s=t1)
