@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import asyncio
 import gc
-import json
 import logging
 import signal
 import socket
@@ -29,7 +28,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, TextIO
+from typing import Any, Callable
 
 from ftc_common.config import load_vehicle_config
 from ftc_common.errors import ConfigError, LinkError, SigningError
@@ -38,7 +37,8 @@ from ftc_common.mavlink.codec import MavCodec
 from ftc_common.mavlink.signing import SigningConfig, load_key_file
 from ftc_common.mavlink.tlog import TlogWriter
 from ftc_common.io.netem import Netem, NetemSpec
-from ftc_common.io.udp import Address, UdpLink, busy_poll_budget_s, parse_mavlink_url
+from ftc_common.io.endpoint import listen_address, peer_addresses, print_listening
+from ftc_common.io.udp import Address, UdpLink, busy_poll_budget_s
 
 from sim_vehicle.core.vehicle import Vehicle, VehicleSettings
 
@@ -432,16 +432,7 @@ def _check(opts: ProcessOptions) -> tuple[Address, list[Address]]:
         raise ConfigError(f"--seed: expected 0..{1 << 24} (SIM_SEED is an exact float32), got {opts.seed}")
     if opts.netem is not None:
         NetemSpec.parse(opts.netem)          # refuse a bad spec before anything starts
-    listen = parse_mavlink_url(opts.listen)
-    if listen.mode != "udpin":
-        raise ConfigError(f"--listen {opts.listen}: expected udpin://host:port")
-    peers = []
-    for p in opts.peers:
-        url = parse_mavlink_url(p)
-        if url.mode != "udpout":
-            raise ConfigError(f"--peer {p}: expected udpout://host:port")
-        peers.append(url.address)
-    return listen.address, peers
+    return listen_address(opts.listen), peer_addresses(opts.peers, "--peer")
 
 
 def inherited_socket(fd: int) -> socket.socket:
@@ -462,11 +453,6 @@ def inherited_socket(fd: int) -> socket.socket:
     return sock
 
 
-def print_listening(stream: TextIO, addr: Address, sysid: int) -> None:
-    """Write the single JSON line a parent process reads to learn the bound port."""
-    line = {"event": "listening", "host": addr[0], "port": addr[1], "sysid": sysid}
-    stream.write(json.dumps(line, separators=(",", ":")) + "\n")
-    stream.flush()
 
 
 async def serve(opts: ProcessOptions, *, announce: Callable[[Address], None] | None = None,
@@ -497,7 +483,7 @@ async def serve(opts: ProcessOptions, *, announce: Callable[[Address], None] | N
     signing = _signing(opts)
     if announce is None:
         def announce(addr: Address) -> None:
-            print_listening(sys.stdout, addr, opts.sysid)
+            print_listening(sys.stdout, addr, sysid=opts.sysid)
 
     tlog = TlogWriter(opts.tlog) if opts.tlog is not None else None
     loop = asyncio.get_running_loop()

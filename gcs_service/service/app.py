@@ -15,7 +15,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import gc
-import json
+import sys
 import logging
 import signal
 import time
@@ -33,7 +33,8 @@ from ftc_common.io.netem import Netem, NetemSpec
 from ftc_common.mavlink.signing import SigningConfig, load_key_file
 from ftc_common.mavlink.telemetry import telemetry_messages
 from ftc_common.mavlink.tlog import TlogWriter
-from ftc_common.io.udp import Address, UdpLink, busy_poll_budget_s, parse_mavlink_url
+from ftc_common.io.endpoint import listen_address, peer_addresses, print_listening
+from ftc_common.io.udp import Address, UdpLink, busy_poll_budget_s
 
 from gcs_service.core.detector import detector_for
 from gcs_service.core.channel import OUTPUT_NAMES, VehicleChannel
@@ -311,20 +312,11 @@ def zenoh_config_from_args(args: argparse.Namespace) -> Any:
 
 
 def options_from_args(args: argparse.Namespace) -> ServiceOptions:
-    listen = parse_mavlink_url(args.listen)
-    if listen.mode != "udpin":
-        raise ConfigError(f"--listen {args.listen}: expected udpin://HOST:PORT")
-    vehicles = []
-    for url in args.vehicle:
-        u = parse_mavlink_url(url)
-        if u.mode != "udpout":
-            raise ConfigError(f"--vehicle {url}: expected udpout://HOST:PORT")
-        vehicles.append(u.address)
-    if not vehicles:
-        raise ConfigError("--vehicle: at least one vehicle endpoint udpout://HOST:PORT is needed")
+    listen = listen_address(args.listen)
+    vehicles = peer_addresses(args.vehicle, "--vehicle", required=True)
     busy_poll_budget_s(args.busy_poll_us)
     return ServiceOptions(
-        listen=listen.address, vehicles=tuple(vehicles), gamma=_parse_gamma(args.gamma),
+        listen=listen, vehicles=tuple(vehicles), gamma=_parse_gamma(args.gamma),
         enabled=not args.no_ftc, telemetry_timeout_s=args.telemetry_timeout_ms / 1000.0,
         key_file=args.key_file, tlog=args.tlog,
         zenoh=None if args.no_zenoh else zenoh_config_from_args(args),
@@ -366,13 +358,13 @@ def run(opts: ServiceOptions, cfg: VehicleConfig, gains: GainSet) -> int:
                 loop.add_signal_handler(sig, stop.set)
 
             def ready(addr: Address) -> None:
-                info: dict[str, Any] = {"event": "listening", "host": addr[0], "port": addr[1]}
+                info: dict[str, Any] = {}
                 if bus is not None:
                     try:
                         info["zenoh"] = bus.local_endpoints()
                     except ConfigError:
                         info["zenoh"] = list(opts.zenoh.listen)
-                print(json.dumps(info), flush=True)
+                print_listening(sys.stdout, addr, **info)
 
             await service.run(stop, ready)
 
