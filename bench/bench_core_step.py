@@ -45,7 +45,7 @@ from ftc_common.model.discrete import reference  # noqa: E402
 from ftc_common.mavlink.signing import SigningConfig  # noqa: E402
 from ftc_common.mavlink.telemetry import telemetry_messages  # noqa: E402
 from gcs_service.core.detector import detector_for  # noqa: E402
-from gcs_service.core.channel import TelemetrySample, VehicleChannel  # noqa: E402
+from gcs_service.core.channel import Correction, TelemetrySample, VehicleChannel  # noqa: E402
 from gcs_service.core.detector import ResidualDetector  # noqa: E402
 from gcs_service.core.ftc import FtcCore  # noqa: E402
 from gcs_service.service.mavlink_adapter import (GCS_COMPID, GCS_SYSID, VEHICLE_COMPID,  # noqa: E402
@@ -132,10 +132,19 @@ def main(argv: list[str] | None = None) -> int:
             ch.on_sample(s, k * dt)
         timed["channel"] = (_clock() - t0) / count * 1e6
 
-    def service_path(datagrams: list[bytes], signing: SigningConfig | None) -> Callable[[int], None]:
+    def pymavlink_correction(codec: MavCodec, corr: Any) -> bytes:
+        """The same frame built as a pymavlink message and packed by pymavlink."""
+        controls = [*corr.u_add, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:8]
+        return codec.encode(codec.mav.set_actuator_control_target_encode(
+            corr.t_us, 0, corr.sys_id, VEHICLE_COMPID, controls))
+
+    def service_path(datagrams: list[bytes], signing: SigningConfig | None,
+                     fast: bool = True) -> Callable[[int], None]:
+        encode = encode_correction if fast else pymavlink_correction
+
         def run(count: int) -> None:
             codec = MavCodec(system_id=GCS_SYSID, component_id=GCS_COMPID, signing=signing,
-                             now_us=lambda: T0_US)
+                             now_us=lambda: T0_US, fast=fast)
             asm = SampleAssembler()
             ch = VehicleChannel(1, cfg.plant, gains, det_cfg, 10.0, dt, cfg.ftc.u_add_limit)
             for k in range(count):
@@ -144,12 +153,21 @@ def main(argv: list[str] | None = None) -> int:
                     if sample is not None:
                         out = ch.on_sample(sample, k * dt)
                         if out is not None and out.correction is not None:
-                            encode_correction(codec, out.correction)
+                            encode(codec, out.correction)
             assert ch.counters.corrections == count, "the bench lost samples"
         return run
 
+    # The pymavlink path frames the same bytes (checked here, unsigned and signed).
+    for sg in (None, SigningConfig(key=KEY)):
+        a = MavCodec(system_id=GCS_SYSID, component_id=GCS_COMPID, signing=sg, now_us=lambda: T0_US)
+        b = MavCodec(system_id=GCS_SYSID, component_id=GCS_COMPID, signing=sg, now_us=lambda: T0_US,
+                     fast=False)
+        corr = Correction(sys_id=1, t_us=123456, u_add=(0.1, -0.2))
+        assert encode_correction(a, corr) == pymavlink_correction(b, corr), "encoders differ"
+
     rows: dict[str, list[float]] = {k: [] for k in
-                                    ("core", "detector", "channel", "service_unsigned", "service_signed")}
+                                    ("core", "detector", "channel", "service_unsigned", "service_signed",
+                                     "pymavlink_unsigned", "pymavlink_signed")}
     timed: dict[str, float] = {}
     for run in range(args.runs):
         rows["core"].append(_per_call_us(core_step, n))
@@ -159,6 +177,9 @@ def main(argv: list[str] | None = None) -> int:
         rows["channel"].append(timed["channel"])
         rows["service_unsigned"].append(_per_call_us(service_path(plain, None), n))
         rows["service_signed"].append(_per_call_us(service_path(signed, SigningConfig(key=KEY)), n))
+        rows["pymavlink_unsigned"].append(_per_call_us(service_path(plain, None, fast=False), n))
+        rows["pymavlink_signed"].append(_per_call_us(
+            service_path(signed, SigningConfig(key=KEY), fast=False), n))
         print(f"run {run + 1}/{args.runs} done", file=sys.stderr)
     med = {k: statistics.median(v) for k, v in rows.items()}
     labels = {
@@ -167,6 +188,8 @@ def main(argv: list[str] | None = None) -> int:
         "channel": "VehicleChannel.on_sample (core + detector + checks)",
         "service_unsigned": "decode + assemble + on_sample + encode, unsigned",
         "service_signed": "decode + assemble + on_sample + encode, signed",
+        "pymavlink_unsigned": "the same through pymavlink alone, unsigned",
+        "pymavlink_signed": "the same through pymavlink alone, signed",
     }
     print(f"\nper-sample cost, median of {args.runs} runs x {n} samples (CPU µs)")
     for k, label in labels.items():
@@ -174,10 +197,18 @@ def main(argv: list[str] | None = None) -> int:
     overhead = med["service_signed"] - med["service_unsigned"]
     print(f"  {'signing overhead (signed - unsigned)':<58}{overhead:8.1f}"
           f"  ({overhead / med['service_unsigned'] * 100:.0f} %)")
+    from pymavlink.dialects.v20 import common as _dialect
+    crc = getattr(_dialect, "x25crc", None)
+    crc_impl = getattr(crc, "__name__", "?")
+    ratios = {sg: med[f"pymavlink_{sg}"] / med[f"service_{sg}"] for sg in ("unsigned", "signed")}
+    print(f"  fast path saves {ratios['unsigned']:.2f}x unsigned, {ratios['signed']:.2f}x signed "
+          f"on the whole per-sample path (pymavlink's CRC: {crc_impl})")
     if args.json:
         args.json.write_text(json.dumps({"machine": machine, "runs": args.runs, "samples": n,
                                          "median_us": med, "all_us": rows,
-                                         "signing_overhead_us": overhead}, indent=2))
+                                         "signing_overhead_us": overhead,
+                                         "fast_path_ratio": ratios, "pymavlink_crc": crc_impl},
+                                        indent=2))
     return 0
 
 
