@@ -37,6 +37,7 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from ftc_common.cpus import usable_cpus
 from ftc_common.config import Scenario
 from ftc_common.errors import ConfigError
 from ftc_common.mavlink.tlog import frame_ids, read_tlog
@@ -114,12 +115,6 @@ def service_command(config: str, gains: str, vehicle_ports: Iterable[int], *args
     for port in vehicle_ports:
         cmd += ["--vehicle", f"udpout://127.0.0.1:{port}"]
     return cmd + list(args)
-
-
-def usable_cpus() -> tuple[int, ...]:
-    """The CPUs this process may run on, highest-numbered first (CPU 0 usually serves the
-    most interrupts, so it is taken last)."""
-    return tuple(sorted(os.sched_getaffinity(0), reverse=True))
 
 
 def lockstep_cpus(choice: int | str | Sequence[int] | None) -> tuple[int, ...] | None:

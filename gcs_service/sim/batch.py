@@ -79,6 +79,7 @@ from ftc_common.config import DetectorSettings, Plant, Rates, Scenario
 from ftc_common.errors import LinkError
 from ftc_common.model.faults import FaultSchedule, _FaultTable, disturbance
 from ftc_common.model.gains import GainSet
+from ftc_common.cpus import usable_cores
 from ftc_common.model.closed_loop import VehicleDynamics, substeps
 
 from gcs_service.core.detector import DetectorSamples, Hysteresis
@@ -327,14 +328,6 @@ _IN_WORKER = False
 #: processes broke even with one at about 1.3e5 scenario-samples (128 to 512 scenarios) and
 #: were 1.2 to 1.5 times as fast from 2.5e5 on.
 _WORKERS_MIN_SAMPLES = 250_000
-
-
-def usable_cores() -> int:
-    """CPUs this process may run on (its affinity mask where the platform has one)."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except (AttributeError, OSError):
-        return max(1, os.cpu_count() or 1)
 
 
 def workers_for(N: int, T: int, workers: int | None = None) -> int:
