@@ -33,6 +33,7 @@ from rich.table import Table
 
 from ftc_common.errors import ConfigError
 from gcs_service.bus.zenoh_bus import ZenohConfig
+from gcs_service.bus.zenoh_config import read_zenoh_table
 
 log = logging.getLogger(__name__)
 
@@ -251,12 +252,7 @@ def main_monitor(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     try:
-        table: dict[str, Any] = {}
-        source = "<command line>"
-        if args.config:
-            source = args.config
-            with open(args.config, "rb") as f:
-                table = dict(tomllib.load(f).get("zenoh", {}))
+        table, source = read_zenoh_table(args.config)
         # A monitor only reaches out: it listens nowhere unless its config file says so.
         table.setdefault("listen", [])
         if args.connect:

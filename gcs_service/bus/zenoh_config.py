@@ -191,3 +191,21 @@ class ZenohConfig:
         if not password:
             raise ConfigError(f"{self.source}: key 'zenoh.password_file': {path} is empty")
         return password
+
+
+def read_zenoh_table(path: str | Path | None) -> tuple[dict[str, Any], str]:
+    """The ``[zenoh]`` table of a TOML file (empty without a file) and the source name to
+    quote in errors; ConfigError naming the file if it cannot be read or parsed."""
+    import tomllib
+
+    if path is None:
+        return {}, "<command line>"
+    source = str(path)
+    try:
+        with open(path, "rb") as fh:
+            table = tomllib.load(fh).get("zenoh", {})
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(f"{source}: cannot read: {exc}") from None
+    if not isinstance(table, dict):
+        raise ConfigError(f"{source}: [zenoh] must be a table")
+    return dict(table), source

@@ -287,18 +287,9 @@ def _parse_gamma(text: str | None) -> tuple[float, ...] | None:
 
 
 def zenoh_config_from_args(args: argparse.Namespace) -> Any:
-    from gcs_service.bus.zenoh_bus import ZenohConfig
-    import tomllib
+    from gcs_service.bus.zenoh_config import ZenohConfig, read_zenoh_table
 
-    table: dict[str, Any] = {}
-    source = "<command line>"
-    if args.zenoh_config is not None:
-        source = str(args.zenoh_config)
-        try:
-            with open(args.zenoh_config, "rb") as fh:
-                table = dict(tomllib.load(fh).get("zenoh", {}))
-        except (OSError, tomllib.TOMLDecodeError) as exc:
-            raise ConfigError(f"{source}: cannot read: {exc}") from None
+    table, source = read_zenoh_table(args.zenoh_config)
     if args.zenoh_listen is not None:
         table["listen"] = args.zenoh_listen
     else:
