@@ -2,8 +2,9 @@
 
 Invariants
 ----------
-* Thin adapter: every decision is made by :class:`~gcs_service.core.channel.VehicleChannel`;
-  this module moves bytes, reads the clock and publishes.
+* Thin adapter: every decision is made by the sans-I/O
+  :class:`~gcs_service.service.protocol.GcsProtocol` (and its per-vehicle channels); this
+  module moves bytes, reads the clock, records and publishes.
 * It sends only to the vehicles it was configured with (``--vehicle udpout://...``);
   telemetry from any other address is dropped and counted.
 * One ``asyncio.run``; the heartbeat/status task and the receive path live under one
@@ -31,14 +32,14 @@ from ftc_common.model.gains import GainSet, load_gains
 from ftc_common.mavlink.codec import MavCodec
 from ftc_common.io.netem import Netem, NetemSpec
 from ftc_common.mavlink.signing import SigningConfig, load_key_file
-from ftc_common.mavlink.telemetry import telemetry_messages
 from ftc_common.mavlink.tlog import TlogWriter
 from ftc_common.io.endpoint import listen_address, peer_addresses, print_listening
 from ftc_common.io.udp import Address, UdpLink, busy_poll_budget_s
 
-from gcs_service.core.detector import detector_for
-from gcs_service.core.channel import OUTPUT_NAMES, VehicleChannel
-from gcs_service.service.mavlink_adapter import (GCS_COMPID, GCS_SYSID, VEHICLE_COMPID, SampleAssembler, encode_correction, encode_heartbeat)
+from gcs_service.core.channel import OUTPUT_NAMES
+from gcs_service.service.mavlink_adapter import GCS_COMPID, GCS_SYSID
+from gcs_service.service.protocol import (AlarmChanged, FramesReceived, GcsProtocol, GcsSettings,
+                                          SampleAnswered, StatusReport)
 
 log = logging.getLogger(__name__)
 
@@ -68,12 +69,9 @@ class ServiceOptions:
     lockstep vehicle that answers within microseconds."""
 
 
-def vehicle_name(opts: ServiceOptions, sys_id: int) -> str:
-    return opts.vehicle_names.get(sys_id, f"vehicle{sys_id}")
-
-
 class Service:
-    """The running service; ``handle_datagram`` is the hot path."""
+    """The asyncio adapter around :class:`~gcs_service.service.protocol.GcsProtocol`: it owns
+    the socket, the clock, the recording and the bus; ``handle_datagram`` is the hot path."""
 
     def __init__(self, opts: ServiceOptions, cfg: VehicleConfig, gains: GainSet,
                  bus: Any = None) -> None:
@@ -83,83 +81,66 @@ class Service:
             ts_file = opts.key_file.with_name(opts.key_file.name + ".gcs.ts")
             signing = SigningConfig(key=load_key_file(opts.key_file), link_id=1,
                                     timestamp_file=ts_file)
-        self.codec = MavCodec(system_id=opts.sys_id, component_id=GCS_COMPID, signing=signing)
-        self.assembler = SampleAssembler()
-        self.channels: dict[int, VehicleChannel] = {}
-        self.address_of: dict[int, Address] = {}
+        self.protocol = GcsProtocol(
+            cfg, gains,
+            GcsSettings(vehicles=opts.vehicles, gamma=opts.gamma, enabled=opts.enabled,
+                        telemetry_timeout_s=opts.telemetry_timeout_s, sys_id=opts.sys_id,
+                        vehicle_names=opts.vehicle_names, record_frames=opts.tlog is not None),
+            codec=MavCodec(system_id=opts.sys_id, component_id=GCS_COMPID, signing=signing),
+            now=time.monotonic())
         self.link: UdpLink | None = None
         self.tlog: TlogWriter | None = None
-        self.foreign_datagrams = 0
         self.send_errors = 0
-        self.started = time.monotonic()
         self._poll_s = busy_poll_budget_s(opts.busy_poll_us)
-        self.detector = detector_for(cfg, gains)
-        g = cfg.ftc.gamma if opts.gamma is None else np.asarray(opts.gamma, float)
-        self.gamma = np.broadcast_to(np.asarray(g, float), (cfg.plant.m,)).copy()
+
+    # The protocol's state, as the service's (tests and the status document read these).
+    codec = property(lambda self: self.protocol.codec)
+    assembler = property(lambda self: self.protocol.assembler)
+    channels = property(lambda self: self.protocol.channels)
+    address_of = property(lambda self: self.protocol.address_of)
+    foreign_datagrams = property(lambda self: self.protocol.foreign_datagrams)
+    gamma = property(lambda self: self.protocol.gamma)
+
+    def warm_up(self, samples: int = 3) -> None:
+        """See :meth:`GcsProtocol.warm_up`."""
+        self.protocol.warm_up(samples)
+
+    def gains_document(self, vehicle: str) -> dict[str, Any]:
+        return self.protocol.gains_document(vehicle)
 
     # ------------------------------------------------------------------ receive path
 
-    def _new_channel(self, sys_id: int) -> VehicleChannel:
-        return VehicleChannel(sys_id, self.cfg.plant, self.gains, self.detector, self.gamma,
-                              self.cfg.rates.dt_s, self.cfg.ftc.u_add_limit,
-                              enabled=self.opts.enabled,
-                              telemetry_timeout_s=self.opts.telemetry_timeout_s)
-
-    def _channel(self, sys_id: int) -> VehicleChannel:
-        ch = self.channels.get(sys_id)
-        if ch is None:
-            ch = self.channels[sys_id] = self._new_channel(sys_id)
-        return ch
-
-    def warm_up(self, samples: int = 3) -> None:
-        """Take a few synthetic samples through throwaway codecs, assembler and channel.
-
-        The first sample otherwise pays for lazy imports, the codec's per-class plans and
-        first-call paths in numpy and scipy (20-30 ms here), and a vehicle's first samples
-        would miss its correction watchdog. Nothing of the service's own state is touched.
-        """
-        vehicle = MavCodec(system_id=1, component_id=VEHICLE_COMPID)
-        gcs = MavCodec(system_id=self.opts.sys_id, component_id=GCS_COMPID)
-        asm, ch = SampleAssembler(), self._new_channel(1)
-        dt_us = round(self.cfg.rates.dt_s * 1e6)
-        for k in range(1, samples + 1):
-            messages = telemetry_messages(k * dt_us, (0.0, 0.0, 0.0), (0.0, 0.0), (0.0, 0.0))
-            datagram = b"".join(vehicle.encode(m) for m in messages)
-            for sample in asm.feed_datagram(gcs.decode(datagram)):   # as handle_datagram
-                out = ch.on_sample(sample, 0.0)
-                if out is not None and out.correction is not None:
-                    vehicle.decode(encode_correction(gcs, out.correction))
-
     def handle_datagram(self, data: bytes, addr: Address) -> None:
-        self._handle_datagram(data, addr)
+        self.protocol.receive_datagram(data, addr, time.monotonic())
+        self._flush()
         if self._poll_s > 0 and self.link is not None:
             # Busy polling: the next datagram (a lockstep vehicle's next sample) is handled
             # as it comes, instead of after a sleep in the event loop.
             self.link.busy_poll(self._poll_s)
 
-    def _handle_datagram(self, data: bytes, addr: Address) -> None:
-        assert self.link is not None
-        if addr not in self.link.allowed_peers:
-            self.foreign_datagrams += 1
+    def _flush(self) -> None:
+        """Record what came in, send what the protocol queued, then publish its events (the
+        order of the recording: received frames before the correction that answers them)."""
+        proto = self.protocol
+        events = proto.events()
+        bus, tlog = self.bus, self.tlog
+        if tlog is not None:
+            for ev in events:
+                if type(ev) is FramesReceived:
+                    tlog.write_many(ev.frames, t_us=time.time_ns() // 1000)
+        for data, addr in proto.datagrams_to_send():
+            self._send(data, addr)
+        if bus is None:
             return
-        now = time.monotonic()
-        frames = self.codec.decode(data)
-        if self.tlog is not None:
-            self.tlog.write_many([frame.raw for frame in frames], t_us=time.time_ns() // 1000)
-        for sample in self.assembler.feed_datagram(frames):
-            ch = self._channel(sample.sys_id)
-            self.address_of[sample.sys_id] = addr
-            out = ch.on_sample(sample, now)
-            if out is None:
-                continue
-            if out.correction is not None:
-                self._send(encode_correction(self.codec, out.correction), addr)
-            if self.bus is not None:
-                name = vehicle_name(self.opts, sample.sys_id)
-                for ev in out.events:
-                    self._publish_alarm(name, ev.as_dict())
-                self.bus.publish_u_add(name, out.t_s, out.u_add)
-                self.bus.publish_residual(name, out.t_s, out.e_y, out.statistic)
+        for ev in events:
+            if type(ev) is SampleAnswered:
+                out = ev.output
+                bus.publish_u_add(ev.vehicle, out.t_s, out.u_add)
+                bus.publish_residual(ev.vehicle, out.t_s, out.e_y, out.statistic)
+            elif type(ev) is AlarmChanged:
+                self._publish_alarm(ev.vehicle, ev.alarm.as_dict())
+            elif type(ev) is StatusReport:
+                bus.publish_status(ev.vehicle, ev.document)
 
     def _publish_alarm(self, name: str, event: dict[str, Any]) -> None:
         try:
@@ -182,31 +163,8 @@ class Service:
 
     def tick(self) -> None:
         """Once a second: heartbeat to every vehicle, link supervision, status."""
-        now = time.monotonic()
-        self._send(encode_heartbeat(self.codec))
-        for sys_id, ch in self.channels.items():
-            name = vehicle_name(self.opts, sys_id)
-            events = ch.on_tick(now)
-            if self.bus is None:
-                continue
-            for ev in events:
-                self._publish_alarm(name, ev.as_dict())
-            st = ch.status()
-            st.update({"t_s": (ch._last_t_us or 0) * 1e-6, "uptime_s": now - self.started,
-                       "mavlink_drops": self.codec.counters.as_dict(),
-                       "foreign_datagrams": self.foreign_datagrams,
-                       "incomplete_samples": self.assembler.counters.incomplete_dropped,
-                       "non_finite_samples": self.assembler.counters.non_finite,
-                       "signing": self.codec.signing_active,
-                       "gamma": self.gamma.tolist(), "ftc_enabled": self.opts.enabled,
-                       "gain_set": self.gains.name, "units": {"uptime_s": "s"}})
-            self.bus.publish_status(name, st)
-
-    def gains_document(self, vehicle: str) -> dict[str, Any]:
-        doc = self.gains.as_dict()
-        doc.pop("detector", None)
-        return {"schema": "ftc.gains/1", "vehicle": vehicle, "gamma": self.gamma.tolist(),
-                "channels": {"y": list(OUTPUT_NAMES), "u": ["delta_c", "delta_l"]}, **doc}
+        self.protocol.handle_timer(time.monotonic())
+        self._flush()
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -217,6 +175,7 @@ class Service:
             link.netem = Netem(self.opts.netem)
         async with link:
             self.link = link
+            self.protocol.vehicles = link.allowed_peers     # as the link resolved them
             # The first tick (heartbeat to every configured vehicle) goes out before the
             # service says it is listening: whoever starts a vehicle's scenario on that word
             # finds the service already known to the vehicle, so no first sample goes

@@ -244,7 +244,7 @@ def test_service_warm_up_touches_nothing_of_its_own_state(monkeypatch: pytest.Mo
 
     from ftc_common.config import load_vehicle_config
     from ftc_common.model.gains import load_gains
-    from gcs_service.service import app as service_module
+    from gcs_service.service import protocol as service_module
     from gcs_service.service.app import Service, ServiceOptions
 
     corrected = []

@@ -1,0 +1,219 @@
+"""The ground station's side of the MAVLink link, without I/O (in the manner of h11 and aioquic's
+``QuicConnection``): bytes and times in, datagrams to send and typed events out.
+
+    proto = GcsProtocol(cfg, gains, GcsSettings(vehicles=(addr,)), now=t0)
+    proto.receive_datagram(data, addr, now)      # telemetry in
+    proto.handle_timer(now)                      # once a second: heartbeat, link watch, status
+    for data, to in proto.datagrams_to_send():   # corrections and heartbeats out
+        ...
+    for event in proto.events():                 # SampleAnswered, AlarmChanged, StatusReport
+        ...
+
+Invariants
+----------
+* No socket, no clock, no Zenoh: the adapter (:mod:`gcs_service.service.app`) reads the clock,
+  moves the bytes and publishes the events; tests drive it in memory.
+* Every decision is the per-vehicle :class:`~gcs_service.core.channel.VehicleChannel`'s; this
+  class decodes, routes by sysid and encodes.
+* Only the configured vehicles' addresses are listened to; any other datagram is counted as
+  foreign and otherwise ignored. Corrections go back to the address the sample came from.
+* ``datagrams_to_send`` and ``events`` hand over what accumulated since the last call, in
+  order; a datagram addressed to ``None`` goes to every configured vehicle.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ftc_common.config import VehicleConfig
+from ftc_common.mavlink.codec import MavCodec
+from ftc_common.mavlink.telemetry import telemetry_messages
+from ftc_common.model.gains import GainSet
+
+from gcs_service.core.channel import OUTPUT_NAMES, AlarmEvent, StepOutcome, VehicleChannel
+from gcs_service.core.detector import detector_for
+from gcs_service.service.mavlink_adapter import (GCS_COMPID, GCS_SYSID, VEHICLE_COMPID,
+                                                 SampleAssembler, encode_correction,
+                                                 encode_heartbeat)
+
+Address = tuple[str, int]
+
+
+@dataclass(frozen=True, slots=True)
+class GcsSettings:
+    """What the protocol needs to know of its deployment (the service's options, less I/O)."""
+
+    vehicles: tuple[Address, ...] = ()
+    """The vehicles' addresses: the only ones listened to, heartbeats go to each."""
+    gamma: tuple[float, ...] | None = None
+    """Per-input Gamma; None uses the configuration's ftc.gamma."""
+    enabled: bool = True
+    """False: monitor only, corrections are zero."""
+    telemetry_timeout_s: float = 0.5
+    sys_id: int = GCS_SYSID
+    vehicle_names: dict[int, str] = field(default_factory=dict)
+    record_frames: bool = False
+    """Emit :class:`FramesReceived` for every datagram, for the adapter's recording."""
+
+
+@dataclass(frozen=True, slots=True)
+class SampleAnswered:
+    """A vehicle's sample went through its channel (the correction, if any, is queued)."""
+
+    vehicle: str
+    output: StepOutcome
+
+
+@dataclass(frozen=True, slots=True)
+class AlarmChanged:
+    """A fault or link alarm was raised or cleared."""
+
+    vehicle: str
+    alarm: AlarmEvent
+
+
+@dataclass(frozen=True, slots=True)
+class StatusReport:
+    """A vehicle's status document (``ftc.status/1`` without the bus's own block)."""
+
+    vehicle: str
+    document: dict[str, Any]
+
+
+@dataclass(frozen=True, slots=True)
+class FramesReceived:
+    """The accepted frames of one datagram, in order (only with ``record_frames``)."""
+
+    frames: list[bytes]
+
+
+Event = SampleAnswered | AlarmChanged | StatusReport | FramesReceived
+
+
+class GcsProtocol:
+    """The ground station's MAVLink protocol state: codec, sample assembly, one channel per
+    vehicle (by sysid), counters.
+
+    Parameters
+    ----------
+    cfg, gains : the vehicle configuration and the certified gain set.
+    settings : see :class:`GcsSettings`.
+    codec : the MAVLink codec (its signing configuration decides what is accepted); by
+        default an unsigned one with the settings' sysid.
+    now : the local clock at start (s), for ``uptime_s``.
+    """
+
+    def __init__(self, cfg: VehicleConfig, gains: GainSet, settings: GcsSettings, *,
+                 codec: MavCodec | None = None, now: float = 0.0) -> None:
+        self.cfg, self.gains, self.settings = cfg, gains, settings
+        self.codec = codec if codec is not None else MavCodec(system_id=settings.sys_id,
+                                                              component_id=GCS_COMPID)
+        self.assembler = SampleAssembler()
+        self.channels: dict[int, VehicleChannel] = {}
+        self.address_of: dict[int, Address] = {}
+        self.vehicles = frozenset(settings.vehicles)
+        """The addresses listened to; an adapter whose link resolves names sets its own."""
+        self.foreign_datagrams = 0
+        self.started = now
+        self.detector = detector_for(cfg, gains)
+        g = cfg.ftc.gamma if settings.gamma is None else np.asarray(settings.gamma, float)
+        self.gamma = np.broadcast_to(np.asarray(g, float), (cfg.plant.m,)).copy()
+        self._out: list[tuple[bytes, Address | None]] = []
+        self._events: list[Event] = []
+
+    # ------------------------------------------------------------------ what goes out
+
+    def datagrams_to_send(self) -> list[tuple[bytes, Address | None]]:
+        """The datagrams queued since the last call, with their destination (None: every
+        configured vehicle)."""
+        out, self._out = self._out, []
+        return out
+
+    def events(self) -> list[Event]:
+        """The events since the last call, in order."""
+        ev, self._events = self._events, []
+        return ev
+
+    def vehicle_name(self, sys_id: int) -> str:
+        return self.settings.vehicle_names.get(sys_id, f"vehicle{sys_id}")
+
+    # ------------------------------------------------------------------ what comes in
+
+    def receive_datagram(self, data: bytes, addr: Address, now: float) -> None:
+        """One datagram from ``addr``, received at local time ``now`` (s)."""
+        if addr not in self.vehicles:
+            self.foreign_datagrams += 1
+            return
+        frames = self.codec.decode(data)
+        if self.settings.record_frames:
+            self._events.append(FramesReceived([frame.raw for frame in frames]))
+        for sample in self.assembler.feed_datagram(frames):
+            sys_id = sample.sys_id
+            ch = self.channels.get(sys_id)
+            if ch is None:
+                ch = self.channels[sys_id] = self._new_channel(sys_id)
+            self.address_of[sys_id] = addr
+            out = ch.on_sample(sample, now)
+            if out is None:
+                continue
+            if out.correction is not None:
+                self._out.append((encode_correction(self.codec, out.correction), addr))
+            name = self.vehicle_name(sys_id)
+            for ev in out.events:
+                self._events.append(AlarmChanged(name, ev))
+            self._events.append(SampleAnswered(name, out))
+
+    def handle_timer(self, now: float) -> None:
+        """Once a second: a heartbeat to every vehicle, link supervision, a status per vehicle."""
+        self._out.append((encode_heartbeat(self.codec), None))
+        for sys_id, ch in self.channels.items():
+            name = self.vehicle_name(sys_id)
+            for ev in ch.on_tick(now):
+                self._events.append(AlarmChanged(name, ev))
+            st = ch.status()
+            st.update({"t_s": (ch._last_t_us or 0) * 1e-6, "uptime_s": now - self.started,
+                       "mavlink_drops": self.codec.counters.as_dict(),
+                       "foreign_datagrams": self.foreign_datagrams,
+                       "incomplete_samples": self.assembler.counters.incomplete_dropped,
+                       "non_finite_samples": self.assembler.counters.non_finite,
+                       "signing": self.codec.signing_active,
+                       "gamma": self.gamma.tolist(), "ftc_enabled": self.settings.enabled,
+                       "gain_set": self.gains.name, "units": {"uptime_s": "s"}})
+            self._events.append(StatusReport(name, st))
+
+    # ------------------------------------------------------------------ helpers
+
+    def _new_channel(self, sys_id: int) -> VehicleChannel:
+        return VehicleChannel(sys_id, self.cfg.plant, self.gains, self.detector, self.gamma,
+                              self.cfg.rates.dt_s, self.cfg.ftc.u_add_limit,
+                              enabled=self.settings.enabled,
+                              telemetry_timeout_s=self.settings.telemetry_timeout_s)
+
+    def warm_up(self, samples: int = 3) -> None:
+        """Take a few synthetic samples through throwaway codecs, assembler and channel.
+
+        The first sample otherwise pays for lazy imports, the codec's per-class plans and
+        first-call paths in numpy and scipy (20-30 ms here), and a vehicle's first samples
+        would miss its correction watchdog. Nothing of the protocol's own state is touched.
+        """
+        vehicle = MavCodec(system_id=1, component_id=VEHICLE_COMPID)
+        gcs = MavCodec(system_id=self.settings.sys_id, component_id=GCS_COMPID)
+        asm, ch = SampleAssembler(), self._new_channel(1)
+        dt_us = round(self.cfg.rates.dt_s * 1e6)
+        for k in range(1, samples + 1):
+            messages = telemetry_messages(k * dt_us, (0.0, 0.0, 0.0), (0.0, 0.0), (0.0, 0.0))
+            datagram = b"".join(vehicle.encode(m) for m in messages)
+            for sample in asm.feed_datagram(gcs.decode(datagram)):   # as receive_datagram
+                out = ch.on_sample(sample, 0.0)
+                if out is not None and out.correction is not None:
+                    vehicle.decode(encode_correction(gcs, out.correction))
+
+    def gains_document(self, vehicle: str) -> dict[str, Any]:
+        """``ftc.gains/1`` for a vehicle: the gain set, its certificate, this Gamma."""
+        doc = self.gains.as_dict()
+        doc.pop("detector", None)
+        return {"schema": "ftc.gains/1", "vehicle": vehicle, "gamma": self.gamma.tolist(),
+                "channels": {"y": list(OUTPUT_NAMES), "u": ["delta_c", "delta_l"]}, **doc}
