@@ -1,0 +1,201 @@
+"""The sans-I/O ground-station protocol against the sans-I/O vehicle, in memory, lockstep.
+
+No socket, no process, no clock: the harness moves bytes between the vehicle's core
+(``sim_vehicle.core.vehicle``) with its codec and :class:`GcsProtocol` with its own, and
+passes both the time. These tests hold what the process tests hold where processes add
+nothing: compensation of a bias through signed MAVLink 2, the signed service dropping and
+counting unsigned, forged and foreign telemetry, link supervision on the protocol's timer,
+and that the asyncio service is the same protocol behind a socket. (The process tests in
+``tests/integration/test_signing_e2e.py`` keep the end-to-end versions: key files, timestamp
+files, real sockets.)
+"""
+
+from __future__ import annotations
+
+import random
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mav  # type: ignore[import-untyped]
+
+from ftc_common.config import VehicleConfig
+from ftc_common.mavlink.codec import MavCodec
+from ftc_common.mavlink.signing import SigningConfig
+from ftc_common.model.gains import GainSet
+from gcs_service.service.mavlink_adapter import GCS_COMPID, GCS_SYSID, VEHICLE_COMPID
+from gcs_service.service.protocol import (AlarmChanged, FramesReceived, GcsProtocol, GcsSettings,
+                                          SampleAnswered, StatusReport)
+from sim_vehicle.core.vehicle import Vehicle, VehicleSettings
+from support import telemetry_at_rest
+
+VEHICLE = ("127.0.0.1", 14560)
+KEY = bytes(range(32))
+T0_US = 1_800_000_000_000_000          # a fixed signing clock (µs since 1970)
+
+
+def clock() -> int:
+    return T0_US
+
+
+class Harness:
+    """One vehicle core and one GcsProtocol joined by two codecs, stepped in lockstep."""
+
+    def __init__(self, cfg: VehicleConfig, gains: GainSet, *, signed: bool,
+                 gamma: float = 10.0, record: bool = False) -> None:
+        sign = SigningConfig(key=KEY, link_id=1) if signed else None
+        self.vehicle = Vehicle(cfg, gains, VehicleSettings(lockstep=True, signing_required=signed))
+        self.vcodec = MavCodec(system_id=1, component_id=VEHICLE_COMPID, signing=sign,
+                               now_us=clock)
+        gcs_sign = SigningConfig(key=KEY, link_id=2) if signed else None
+        self.proto = GcsProtocol(cfg, gains, GcsSettings(vehicles=(VEHICLE,), gamma=(gamma, gamma),
+                                                        record_frames=record),
+                                 codec=MavCodec(system_id=GCS_SYSID, component_id=GCS_COMPID,
+                                                signing=gcs_sign, now_us=clock))
+        self.events: list = []
+        self.u_applied: list[np.ndarray] = []
+        self.t: list[float] = []
+
+    def telemetry(self) -> bytes:
+        return b"".join(self.vcodec.encode_payloads(self.vehicle.sample_payloads()))
+
+    def step(self) -> int:
+        """Send the current sample, deliver what the protocol answers, advance; the number
+        of corrections the vehicle accepted as answering this sample."""
+        v = self.vehicle
+        now = v.t_s
+        self.proto.receive_datagram(self.telemetry(), VEHICLE, now)
+        answered = 0
+        for data, to in self.proto.datagrams_to_send():
+            assert to in (VEHICLE, None)                 # a correction, or a heartbeat
+            for frame in self.vcodec.decode(data):
+                v.handle(frame, now, VEHICLE)
+                answered += frame.name == "SET_ACTUATOR_CONTROL_TARGET"
+        self.events += self.proto.events()
+        self.t.append(now)
+        v.advance()
+        self.u_applied.append(v.applied.copy())
+        return answered
+
+    def inject_bias(self, actuator: int, offset: float, t0_s: float) -> None:
+        p = self.vehicle.params
+        for name, value in ((f"FLT{actuator + 1}_TYPE", 1.0),
+                            (f"FLT{actuator + 1}_OFFSET", offset),
+                            (f"FLT{actuator + 1}_START", t0_s)):
+            assert p.set(name, value) is None
+        result, text = self.vehicle.inject_failure(mav.FAILURE_UNIT_SYSTEM_SERVO,
+                                                   mav.FAILURE_TYPE_WRONG, actuator + 1,
+                                                   now_s=self.vehicle.t_s)
+        assert result == mav.MAV_RESULT_ACCEPTED, text
+
+
+@pytest.mark.parametrize("signed", [True, False])
+def test_a_bias_is_compensated_through_mavlink_in_memory(cfg: VehicleConfig, synth: GainSet,
+                                                         signed: bool) -> None:
+    """A 0.5 bias on delta_l from t = 3 s (after the service's observer warm-up): every sample
+    answered, the fault alarm raised once, and the applied u_add settles at -0.5 (within 10 %
+    of the bias) as in the live loop."""
+    h = Harness(cfg, synth, signed=signed)
+    h.inject_bias(1, 0.5, 3.0)
+    answered = [h.step() for _ in range(round(6.0 / cfg.rates.dt_s))]
+    assert answered == [1] * len(answered)                 # lockstep: each sample, once
+    t = np.array(h.t)
+    ua = np.array(h.u_applied)
+    late = t > 5.0
+    assert np.abs(ua[late, 1] + 0.5).max() < 0.05
+    assert np.abs(ua[(t > 1.0) & (t < 3.0)]).max() < 0.05  # nothing to correct before the onset
+    alarms = [(e.alarm.event, e.alarm.kind) for e in h.events if type(e) is AlarmChanged]
+    assert alarms == [("raise", "fault")]
+    samples = [e for e in h.events if type(e) is SampleAnswered]
+    assert len(samples) == len(answered) and samples[0].vehicle == "vehicle1"
+    assert h.proto.codec.counters.as_dict()["accepted"] == 3 * len(answered)
+    assert h.proto.codec.signing_active is signed
+
+
+def test_the_signed_protocol_acts_on_no_unsigned_forged_or_foreign_telemetry(
+        cfg: VehicleConfig, synth: GainSet) -> None:
+    h = Harness(cfg, synth, signed=True)
+    proto = h.proto
+    plain = MavCodec(system_id=1, component_id=VEHICLE_COMPID)
+    forger = MavCodec(system_id=1, component_id=VEHICLE_COMPID,
+                      signing=SigningConfig(key=random.Random(5).randbytes(32), link_id=1))
+    for k in range(1, 6):
+        proto.receive_datagram(telemetry_at_rest(plain, k), VEHICLE, 0.004 * k)
+        proto.receive_datagram(telemetry_at_rest(forger, 10 + k), VEHICLE, 0.004 * k)
+    stranger = ("127.0.0.1", 40000)
+    for k in range(3):
+        proto.receive_datagram(h.telemetry(), stranger, 0.1)      # well signed, wrong address
+    assert proto.datagrams_to_send() == [] and proto.events() == []
+    assert proto.channels == {}
+    drops = proto.codec.counters.as_dict()
+    assert drops["unsigned"] == 15 and drops["bad_signature"] == 15, drops
+    assert proto.foreign_datagrams == 3
+    # The genuine vehicle is still served.
+    assert h.step() == 1
+
+
+def test_link_supervision_runs_on_the_protocol_timer(cfg: VehicleConfig, synth: GainSet) -> None:
+    h = Harness(cfg, synth, signed=False)
+    for _ in range(50):
+        h.step()
+    last = h.t[-1]
+    proto = h.proto
+    proto.handle_timer(last + 0.1)
+    out = proto.datagrams_to_send()
+    assert [to for _, to in out] == [None]                 # a heartbeat for every vehicle
+    [beat] = h.vcodec.decode(out[0][0])
+    assert beat.name == "HEARTBEAT" and beat.msg.type == mav.MAV_TYPE_GCS
+    status = [e for e in proto.events() if type(e) is StatusReport]
+    assert len(status) == 1 and status[0].document["link_up"] is True
+    assert status[0].document["samples"] == 50
+    proto.handle_timer(last + 1.0)                         # 1 s without telemetry: > 0.5 s
+    events = proto.events()
+    link = [(e.alarm.event, e.alarm.kind) for e in events if type(e) is AlarmChanged]
+    assert link == [("raise", "link")]
+    assert [e.document["link_up"] for e in events if type(e) is StatusReport] == [False]
+    before = len(h.events)
+    h.step()                                               # telemetry again
+    cleared = [(e.alarm.event, e.alarm.kind) for e in h.events[before:]
+               if type(e) is AlarmChanged]
+    assert cleared == [("clear", "link")]
+
+
+def test_frames_are_handed_over_for_recording_only_when_asked(cfg: VehicleConfig,
+                                                              synth: GainSet) -> None:
+    quiet = Harness(cfg, synth, signed=False)
+    quiet.step()
+    assert not [e for e in quiet.events if type(e) is FramesReceived]
+    rec = Harness(cfg, synth, signed=False, record=True)
+    sent = rec.telemetry()
+    rec.proto.receive_datagram(sent, VEHICLE, 0.0)
+    frames = [e for e in rec.proto.events() if type(e) is FramesReceived]
+    assert len(frames) == 1 and b"".join(frames[0].frames) == sent
+
+
+def test_the_asyncio_service_is_this_protocol_behind_a_socket(cfg: VehicleConfig,
+                                                              synth: GainSet) -> None:
+    """Service.handle_datagram gives the bytes the protocol gives (the adapter adds nothing
+    to a correction)."""
+    from gcs_service.service.app import Service, ServiceOptions
+
+    svc = Service(ServiceOptions(listen=("127.0.0.1", 0), vehicles=(VEHICLE,), gamma=(10.0, 10.0)),
+                  cfg, synth)
+
+    class Link:
+        allowed_peers = frozenset({VEHICLE})
+
+        def __init__(self) -> None:
+            self.sent: list[tuple[bytes, object]] = []
+
+        def send(self, data: bytes, addr: object = None) -> int:
+            self.sent.append((data, addr))
+            return 1
+
+    svc.link = Link()  # type: ignore[assignment]
+    svc.protocol.codec.mav.seq = 0
+    ref = Harness(cfg, synth, signed=False)
+    ref.proto.codec.mav.seq = 0
+    data = ref.telemetry()
+    svc.handle_datagram(data, VEHICLE)
+    ref.proto.receive_datagram(data, VEHICLE, 0.0)
+    assert svc.link.sent == ref.proto.datagrams_to_send()  # type: ignore[attr-defined]
+    assert len(svc.link.sent) == 1                         # type: ignore[attr-defined]
