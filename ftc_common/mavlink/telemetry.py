@@ -23,6 +23,16 @@ _ATT = mav.MAVLink_attitude_message.unpacker      # time_boot_ms, roll, pitch, y
 _POS = mav.MAVLink_local_position_ned_message.unpacker   # time_boot_ms, x, y, z, vx, vy, vz
 _ACT = mav.MAVLink_actuator_control_target_message.unpacker  # time_usec, controls[8], group_mlx
 
+#: Where each quantity sits in the unpacked payloads (the tuples of the layouts above), for
+#: readers that unpack payloads without building messages (the tlog reader): Vh = vx and
+#: Vv = vz of LOCAL_POSITION_NED, theta = pitch of ATTITUDE, and controls[0:4] of
+#: ACTUATOR_CONTROL_TARGET = u_mean (2), then u_add applied (2). tests/unit/test_telemetry.py
+#: holds these, the message fields and the packers to one another.
+ATT_PITCH = 2
+POS_VX, POS_VZ = 4, 6
+ACT_U_MEAN = (1, 2)
+ACT_U_APPLIED = (3, 4)
+
 
 def telemetry_messages(t_us: int, y: Sequence[float], u_mean: Sequence[float],
                        u_applied: Sequence[float], q_rad_s: float = 0.0) -> list[Any]:

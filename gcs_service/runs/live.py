@@ -245,6 +245,7 @@ def read_vehicle_tlog(path: Path, sysid: int = 1) -> tuple[FloatArray, FloatArra
     """
     from pymavlink.dialects.v20 import common as mavlink2
 
+    from ftc_common.mavlink import telemetry as tm
     from ftc_common.mavlink.fast import scan
 
     att_id, pos_id = mavlink2.MAVLINK_MSG_ID_ATTITUDE, mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED
@@ -266,14 +267,15 @@ def read_vehicle_tlog(path: Path, sysid: int = 1) -> tuple[FloatArray, FloatArra
         t = plan.cls.unpacker.unpack(body + bytes(size - len(body)))
         msg_id = ids[1]
         if msg_id == att_id:
-            att[t[0]] = t[2]                  # time_boot_ms, pitch
+            att[t[0]] = t[tm.ATT_PITCH]                   # by time_boot_ms
         elif msg_id == pos_id:
-            pos[t[0]] = (t[4], t[6])          # time_boot_ms, vx, vz
+            pos[t[0]] = (t[tm.POS_VX], t[tm.POS_VZ])      # by time_boot_ms
         else:
-            ms = t[0] // 1000                 # time_usec, controls[8], group_mlx
+            ms = t[0] // 1000                             # time_usec
             if ms in att and ms in pos:
+                (m0, m1), (a0, a1) = tm.ACT_U_MEAN, tm.ACT_U_APPLIED
                 rows.append((t[0] * 1e-6, pos[ms][0], pos[ms][1], att.pop(ms),
-                             t[1], t[2], t[3], t[4]))
+                             t[m0], t[m1], t[a0], t[a1]))
                 pos.pop(ms)
     if not rows:
         return np.zeros(0), np.zeros((0, 3)), np.zeros((0, 2)), np.zeros((0, 2))
