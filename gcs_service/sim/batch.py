@@ -92,6 +92,33 @@ _CORE_Y_ABS_MAX = float(inspect.signature(FtcCore).parameters["y_abs_max"].defau
 
 
 @dataclass(frozen=True, slots=True)
+class BatchSpec:
+    """What every part of a batch simulates alike: the loop, its limits and the horizon.
+
+    Attributes
+    ----------
+    plant, gains, rates : the plant (40), the gain set and the rates.
+    gamma : Gamma of (39), scalar or per input.
+    u_add_limit, rate_limit : the vehicle guard's amplitude (per input) and slew (per s).
+    enabled : False runs observer and detector but applies no correction.
+    detector : the residual detector's settings; None computes no statistic.
+    T : samples per scenario (the first at t = 0).
+    chunk : samples per block of noise, faults and recorded traces.
+    """
+
+    plant: Plant
+    gains: GainSet
+    rates: Rates
+    gamma: float | FloatArray
+    u_add_limit: FloatArray
+    rate_limit: FloatArray
+    enabled: bool
+    detector: DetectorSettings | None
+    T: int
+    chunk: int
+
+
+@dataclass(frozen=True, slots=True)
 class Layout:
     """Sizes of the loop, and the slices of the probe's input vector
     ``[x, x^, De, a, v_{k-1}, v_k, f (n_sub m), w (n_sub), Kr r]``."""
@@ -254,10 +281,8 @@ class _Detector:
         self.hysteresis.run(stat_out, alarm_out)
 
 
-def simulate_fast(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequence[Scenario],
-                  gamma: float | FloatArray, u_add_limit: FloatArray, rate_limit: FloatArray,
-                  enabled: bool, detector: DetectorSettings | None,
-                  disturbance_phase: FloatArray | None, T: int, r: FloatArray, chunk: int,
+def simulate_fast(spec: BatchSpec, scenarios: Sequence[Scenario],
+                  disturbance_phase: FloatArray | None, r: FloatArray,
                   out: dict[str, FloatArray], workers: int = 1,
                   schedule: FaultSchedule | None = None) -> None:
     """Fill the arrays in ``out`` (any of y, u_add, u_mean, e_y, statistic, alarm, in the
@@ -270,6 +295,7 @@ def simulate_fast(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequenc
     (:func:`shared_array`). It changes no number: a scenario's arithmetic does not depend on
     the split (see TILE). Without ``os.fork`` (not Linux) one process runs everything.
     """
+    plant, gains, rates, T = spec.plant, spec.gains, spec.rates, spec.T
     N = len(scenarios)
     workers = max(1, int(workers)) if _FORK else 1
     perm, bounds = _order(scenarios)
@@ -279,15 +305,14 @@ def simulate_fast(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequenc
         # A worker's writes to private memory would be lost without a trace.
         raise ValueError(f"simulate_fast with workers > 1: result array(s) {', '.join(private)} "
                          "not in shared memory (allocate them with shared_array)")
-    maps = _Maps(plant, gains, rates, gamma, enabled,
+    maps = _Maps(plant, gains, rates, spec.gamma, spec.enabled,
                  _Flags.of(plant, gains, scenarios, disturbance_phase, r, schedule))
     # All maps before the first step, in this process: building one runs scipy's expm, after
     # which its BLAS threads spin for a while, on the core another part needs (OpenBLAS ends
     # its threads at a fork, and the parts build none).
     maps.build(scenarios, bounds, perm, T)
     if not cuts:
-        _simulate_part(plant, gains, rates, scenarios, gamma, u_add_limit, rate_limit, enabled,
-                       detector, disturbance_phase, T, r, chunk, out, _Abort(), maps, None)
+        _simulate_part(spec, scenarios, disturbance_phase, r, out, _Abort(), maps, None)
         return
     edges = [0, *cuts, N]
     identity = bool(np.array_equal(perm, np.arange(N)))
@@ -303,10 +328,9 @@ def simulate_fast(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequenc
             dst, cols = out, idx
         mine = abort.part(j)
         try:
-            _simulate_part(plant, gains, rates, [scenarios[i] for i in idx], gamma, u_add_limit,
-                           rate_limit, enabled, detector,
-                           None if phases is None else phases[idx], T, r[idx], chunk, dst, mine,
-                           maps, cols, noise_thread=False, stagger=j / (len(edges) - 1))
+            _simulate_part(spec, [scenarios[i] for i in idx],
+                           None if phases is None else phases[idx], r[idx], dst, mine, maps, cols,
+                           noise_thread=False, stagger=j / (len(edges) - 1))
         except BaseException as exc:
             mine.at(getattr(exc, "_ftc_block", 0))
             raise
@@ -720,10 +744,8 @@ class _Maps:
                 self.id(value)
 
 
-def _simulate_part(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequence[Scenario],
-                   gamma: float | FloatArray, u_add_limit: FloatArray, rate_limit: FloatArray,
-                   enabled: bool, detector: DetectorSettings | None,
-                   disturbance_phase: FloatArray | None, T: int, r: FloatArray, chunk: int,
+def _simulate_part(spec: BatchSpec, scenarios: Sequence[Scenario],
+                   disturbance_phase: FloatArray | None, r: FloatArray,
                    out: dict[str, FloatArray], abort: "_Abort", maps: "_Maps",
                    cols: NDArray[np.intp] | None, noise_thread: bool = True,
                    stagger: float = 0.0) -> None:
@@ -731,6 +753,9 @@ def _simulate_part(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequen
     the columns ``cols`` of ``out``, with the record layout and fused maps of the whole
     batch (``maps``). ``noise_thread``: noise may be drawn in a thread (a large part alone in
     its process); ``stagger`` in [0, 1): where in the list of traces a block's copies start."""
+    plant, gains, rates, T, chunk = spec.plant, spec.gains, spec.rates, spec.T, spec.chunk
+    u_add_limit, rate_limit, enabled, detector = (spec.u_add_limit, spec.rate_limit, spec.enabled,
+                                                  spec.detector)
     N = len(scenarios)
     dt = rates.dt_s
     m, p = plant.m, plant.p

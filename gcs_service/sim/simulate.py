@@ -48,7 +48,7 @@ from ftc_common.model.discrete import reference
 from ftc_common.model.closed_loop import VehicleDynamics
 from ftc_common.model.guard import limit_step
 
-from gcs_service.sim.batch import shared_array, simulate_fast, workers_for
+from gcs_service.sim.batch import BatchSpec, shared_array, simulate_fast, workers_for
 from gcs_service.core.detector import DetectorSamples
 from gcs_service.core.ftc import FtcCore
 
@@ -234,8 +234,9 @@ def _simulate_fast(plant: Plant, gains: GainSet, rates: Rates, scenarios: Sequen
     out = {name: shared_array(shape, dtype, shared=workers > 1)
            for name, (shape, dtype) in shapes.items() if name in keep}
     schedule = FaultSchedule([s.faults for s in scenarios], m)
-    simulate_fast(plant, gains, rates, scenarios, gamma, ftc.u_add_limit,
-                  ftc.u_add_rate_limit_per_s, enabled, detector, disturbance_phase, T, r, CHUNK,
+    spec = BatchSpec(plant, gains, rates, gamma, ftc.u_add_limit, ftc.u_add_rate_limit_per_s,
+                     enabled, detector, T, CHUNK)
+    simulate_fast(spec, scenarios, disturbance_phase, r,
                   {k: v for k, v in out.items() if k not in ("statistic", "alarm")
                    or detector is not None}, workers=workers, schedule=schedule)
     f_s = f3_s = None

@@ -358,7 +358,7 @@ def test_a_split_into_private_arrays_is_refused_before_anything_runs(
            "u_add": batch.shared_array((T, N, cfg.plant.m), float)}
     r = np.zeros((N, cfg.plant.p))
     with pytest.raises(ValueError, match="result array.s. y not in shared memory"):
-        batch.simulate_fast(cfg.plant, gains, cfg.rates, scen, 10.0, cfg.ftc.u_add_limit,
-                            cfg.ftc.u_add_rate_limit_per_s, True, None, None, T, r, 256, out,
-                            workers=2)
+        spec = batch.BatchSpec(cfg.plant, gains, cfg.rates, 10.0, cfg.ftc.u_add_limit,
+                               cfg.ftc.u_add_rate_limit_per_s, True, None, T, 256)
+        batch.simulate_fast(spec, scen, None, r, out, workers=2)
     assert forks.workers == []
