@@ -274,7 +274,7 @@ def residual_covariance_inverse(residuals: FloatArray, floor: float = 1e-12) -> 
     r = residuals.reshape(-1, residuals.shape[-1])
     sigma = np.cov(r, rowvar=False)
     sigma = np.atleast_2d(sigma) + floor * np.eye(r.shape[1])
-    return np.linalg.inv(sigma)
+    return np.asarray(np.linalg.inv(sigma), dtype=np.float64)
 
 
 def calibrate_threshold(statistics: FloatArray, dt_s: float, target_per_h: float, *,

@@ -52,6 +52,7 @@ def fault_free_residuals(cfg: VehicleConfig, gains: GainSet, *, runs: int, durat
         scen = [dataclasses.replace(base, seed=seed + 1 + i) for i in range(b0, b1)]
         res = simulate(cfg.plant, gains, cfg.rates, scen, cfg.ftc,
                        disturbance_phase=phases[b0:b1] if k else None)
+        assert res.e_y is not None              # recorded by default
         chunks.append(res.e_y)
         if progress is not None:
             progress(b1, runs)
@@ -111,5 +112,7 @@ def count_false_alarms(cfg: VehicleConfig, gains: GainSet, detector: DetectorSet
     scen = [dataclasses.replace(base, seed=seed + 1 + i) for i in range(runs)]
     res = simulate(cfg.plant, gains, cfg.rates, scen, cfg.ftc, detector=detector,
                    disturbance_phase=phases if k else None)
-    raises = int(np.sum(np.diff(res.alarm.astype(np.int8), axis=0) == 1) + np.sum(res.alarm[0]))
+    alarm = res.alarm
+    assert alarm is not None                        # recorded by default
+    raises = int(np.sum(np.diff(alarm.astype(np.int8), axis=0) == 1) + np.sum(alarm[0]))
     return raises, runs * duration_s / 3600.0
