@@ -34,7 +34,7 @@ from ftc_common.config import load_vehicle_config
 from ftc_common.errors import ConfigError, LinkError, SigningError
 from ftc_common.model.gains import load_gains
 from ftc_common.mavlink.codec import MavCodec
-from ftc_common.mavlink.signing import SigningConfig, load_key_file
+from ftc_common.mavlink.signing import SigningConfig, signing_for_key_file
 from ftc_common.mavlink.tlog import TlogWriter
 from ftc_common.io.netem import Netem, NetemSpec
 from ftc_common.io.endpoint import listen_address, peer_addresses, print_listening
@@ -397,12 +397,11 @@ class _Runner:
 def _signing(opts: ProcessOptions) -> SigningConfig | None:
     if opts.key_file is None:
         return None
-    key = load_key_file(opts.key_file)
-    ts = opts.signing_ts_file or opts.key_file.with_name(opts.key_file.name + ".ts")
     # With unsigned reads allowed the codec must let unsigned frames through; the vehicle
     # then requires frame.signed for every write itself.
-    return SigningConfig(key=key, link_id=0, sign_outgoing=True,
-                         require_signed=not opts.allow_unsigned_read, timestamp_file=ts)
+    return signing_for_key_file(opts.key_file, link_id=0, timestamp_suffix="ts",
+                                timestamp_file=opts.signing_ts_file,
+                                require_signed=not opts.allow_unsigned_read)
 
 
 def build_vehicle(opts: ProcessOptions) -> Vehicle:

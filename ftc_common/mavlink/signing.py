@@ -105,6 +105,22 @@ class SigningConfig:
             object.__setattr__(self, "timestamp_file", Path(self.timestamp_file))
 
 
+def signing_for_key_file(key_file: str | os.PathLike[str], *, link_id: int, timestamp_suffix: str,
+                         timestamp_file: Path | None = None,
+                         require_signed: bool = True) -> SigningConfig:
+    """The signing configuration of a process that was given ``--key-file``.
+
+    The key is read with :func:`load_key_file`; the signing timestamp persists beside it in
+    ``<key file>.<timestamp_suffix>`` (the vehicle's ``.ts``, the ground station's
+    ``.gcs.ts``, so that two processes sharing a key never share a timestamp file), unless
+    ``timestamp_file`` names another.
+    """
+    path = Path(key_file)
+    ts = timestamp_file or path.with_name(f"{path.name}.{timestamp_suffix}")
+    return SigningConfig(key=load_key_file(path), link_id=link_id, sign_outgoing=True,
+                         require_signed=require_signed, timestamp_file=ts)
+
+
 def load_key_file(path: str | os.PathLike[str]) -> bytes:
     """Read a 32-byte signing key from a file.
 

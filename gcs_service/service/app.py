@@ -31,7 +31,7 @@ from ftc_common.errors import ConfigError
 from ftc_common.model.gains import GainSet, load_gains
 from ftc_common.mavlink.codec import MavCodec
 from ftc_common.io.netem import Netem, NetemSpec
-from ftc_common.mavlink.signing import SigningConfig, load_key_file
+from ftc_common.mavlink.signing import signing_for_key_file
 from ftc_common.mavlink.tlog import TlogWriter
 from ftc_common.io.endpoint import listen_address, peer_addresses, print_listening
 from ftc_common.io.udp import Address, UdpLink, busy_poll_budget_s
@@ -78,9 +78,7 @@ class Service:
         self.opts, self.cfg, self.gains, self.bus = opts, cfg, gains, bus
         signing = None
         if opts.key_file is not None:
-            ts_file = opts.key_file.with_name(opts.key_file.name + ".gcs.ts")
-            signing = SigningConfig(key=load_key_file(opts.key_file), link_id=1,
-                                    timestamp_file=ts_file)
+            signing = signing_for_key_file(opts.key_file, link_id=1, timestamp_suffix="gcs.ts")
         self.protocol = GcsProtocol(
             cfg, gains,
             GcsSettings(vehicles=opts.vehicles, gamma=opts.gamma, enabled=opts.enabled,

@@ -195,3 +195,21 @@ def test_failed_final_save_raises_signing_error(tmp_path: Path) -> None:
     with pytest.raises(SigningError) as err:
         state.close(T0_US + 3 * MINUTE_US)
     assert_no_key(str(err.value))
+
+
+def test_a_key_file_gives_each_process_its_own_timestamp_file(tmp_path: Path) -> None:
+    """The vehicle and the ground station read the same key file the same way; their signing
+    timestamps persist beside it in files of their own."""
+    from ftc_common.mavlink.signing import signing_for_key_file
+    key_file = tmp_path / "fleet.key"
+    key_file.write_text(bytes(range(32)).hex())
+    veh = signing_for_key_file(key_file, link_id=0, timestamp_suffix="ts", require_signed=False)
+    gcs = signing_for_key_file(key_file, link_id=1, timestamp_suffix="gcs.ts")
+    assert veh.key == gcs.key == bytes(range(32))
+    assert veh.timestamp_file == tmp_path / "fleet.key.ts"
+    assert gcs.timestamp_file == tmp_path / "fleet.key.gcs.ts"
+    assert (veh.require_signed, gcs.require_signed) == (False, True)
+    assert veh.sign_outgoing and gcs.sign_outgoing and (veh.link_id, gcs.link_id) == (0, 1)
+    other = signing_for_key_file(key_file, link_id=0, timestamp_suffix="ts",
+                                 timestamp_file=tmp_path / "elsewhere.ts")
+    assert other.timestamp_file == tmp_path / "elsewhere.ts"
