@@ -142,7 +142,7 @@ class GuardReplay:
     corrections: int
     reordered: int
     wdog_at_us: int
-    """The newest sample time sent when SIM_WDOG_MS was set (-1: never)."""
+    """The newest sample time sent when SIM_WDOG_MS was first set (-1: never)."""
     counts: dict[str, int]
     """Drops by reason over the whole run."""
     before_wdog: dict[str, int]
@@ -186,7 +186,9 @@ def replay_guard(tlog: Path) -> GuardReplay:
         kind, src = m.get_type(), m.get_srcSystem()
         if kind == "ACTUATOR_CONTROL_TARGET" and src == 1:
             newest_sent = int(m.time_usec)
-        elif kind == "PARAM_SET" and m.param_id == "SIM_WDOG_MS":
+        elif kind == "PARAM_SET" and m.param_id == "SIM_WDOG_MS" and wdog_at < 0:
+            # The first one changes the watchdog; a retry (its echo lost on the lossy link,
+            # or late on a loaded host) arrives later and changes nothing.
             timeout_us = int(round(m.param_value * 1000))
             wdog_at = newest_sent
         elif kind == "SET_ACTUATOR_CONTROL_TARGET":
