@@ -853,69 +853,84 @@ def _simulate_part(spec: BatchSpec, scenarios: Sequence[Scenario],
         for name in put_order:
             _put(out[name], c0, c1, srcs[name], identity, perm)
 
+    def load_inputs(c0: int, c1: int) -> NDArray[np.float64]:
+        """Exogenous inputs of intervals c0..c1-1 into record rows 0..nc-1 (row i-1 feeds
+        row i): noise (the next chunk is drawn meanwhile), faults, disturbance, the common
+        inputs. Returns the intervals' start times."""
+        nc = c1 - c0
+        ks = np.arange(c0, c1)
+        starts = (ks - 1) * dt
+        sub_t = (starts[:, None] + (np.arange(n_sub) + 0.5) * h).ravel()   # (nc * n_sub,)
+        if noise is not None:
+            off = c0 % chunk
+            if off == 0:
+                noise.take()
+                nxt = c0 + chunk
+                if nxt < T:
+                    noise.request(min(T, nxt + chunk) - nxt)
+            v = rec[rs["v"], :nc]
+            noise.fill(off, v)
+            rec[rs["vprev"], 1:nc + 1] = v     # row 0's is the previous block's last v
+        com_parts = []
+        if f_common:
+            fg, _ = schedule.evaluate_groups(sub_t)                  # (nc*n_sub, 1, m)
+            com_parts.append(fg.reshape(nc, n_sub * m))
+        else:
+            f_sub, _ = schedule.evaluate(sub_t)                      # (nc*n_sub, N, m)
+            rec[rs["f"], :nc] = f_sub.reshape(nc, n_sub, N, m).transpose(
+                1, 3, 0, 2).reshape(n_sub * m, nc, N)
+        if w_per_scen:
+            w_sub = disturbance(dist_terms, sub_t, phase)            # (nc*n_sub, N)
+            rec[rs["w"], :nc] = w_sub.reshape(nc, n_sub, N).transpose(1, 0, 2)
+        elif "w" in common_names:
+            w_sub = disturbance(dist_terms, sub_t)                   # (nc*n_sub,)
+            com_parts.append(w_sub.reshape(nc, n_sub))
+        if uref_common:
+            com_parts.append(np.broadcast_to(u_ref[0], (nc, m)))
+        if n_com:
+            common_in[1:nc + 1] = np.concatenate(com_parts, axis=1)
+        return starts
+
+    def load_step_maps(starts: NDArray[np.float64]) -> NDArray[np.bool_]:
+        """Each interval's fused map per block (by its f3), the common inputs folded into
+        the last column; whether all blocks share one map at each step."""
+        nc = len(starts)
+        _, f3_groups = schedule.evaluate_groups(starts + 0.5 * dt)
+        f3_blk = f3_groups[:, schedule.group[bstarts]]               # (nc, B)
+        ids = np.empty((nc, B), dtype=np.intp)
+        for val in np.unique(f3_blk):
+            ids[f3_blk == val] = map_id(float(val))
+        W_step[1:nc + 1, :, :, :D - 1] = np.stack(W_rec)[ids]         # (nc, B, O+S, D-1)
+        W_step[1:nc + 1, :, :, D - 1] = np.einsum("ibok,ik->ibo", np.stack(W_com)[ids],
+                                                  common_in[1:nc + 1])
+        return np.all(ids == ids[:, :1], axis=1)                      # (nc,)
+
+    def run_steps(c0: int, nc: int, uniform: NDArray[np.bool_]) -> None:
+        """The step loop over the block (the first block starts from the initial record)."""
+        i0 = 1
+        if c0 == 0:
+            _init_record(rec, rep, x0, plant.C, pinvC, GK, enabled, lo, hi, ms, n, ia, rs,
+                         noisy)
+            rep[2 * p:, 1] = (_rowdot(x0, np.asarray(gains.Kx, float)) + u_ref).T
+            i0 = 2
+        step_loop(W_step, views, uniform, calls, i0, nc + 1, enabled, pm, lo, hi, bnd)
+
+    def carry(nc: int) -> None:
+        """Row 0 carries the block's last record into the next block."""
+        rec[:S, 0] = rec[:S, nc]
+        if noisy:
+            rec[rs["vprev"], 0] = rec[rs["vprev"], nc]
+
     try:
         for c0 in range(0, T, C):
             if c0 >= abort.block:
                 return
             c1 = min(T, c0 + C)
-            nc = c1 - c0
-            ks = np.arange(c0, c1)
-            starts = (ks - 1) * dt
-            sub_t = (starts[:, None] + (np.arange(n_sub) + 0.5) * h).ravel()   # (nc * n_sub,)
-            # --- exogenous inputs of intervals c0..c1-1 into record rows 0..nc-1 (row i-1
-            # feeds row i); noise of the next chunk is drawn meanwhile
-            if noise is not None:
-                off = c0 % chunk
-                if off == 0:
-                    noise.take()
-                    nxt = c0 + chunk
-                    if nxt < T:
-                        noise.request(min(T, nxt + chunk) - nxt)
-                v = rec[rs["v"], :nc]
-                noise.fill(off, v)
-                rec[rs["vprev"], 1:nc + 1] = v     # row 0's is the previous block's last v
-            com_parts = []
-            if f_common:
-                fg, _ = schedule.evaluate_groups(sub_t)                  # (nc*n_sub, 1, m)
-                com_parts.append(fg.reshape(nc, n_sub * m))
-            else:
-                f_sub, _ = schedule.evaluate(sub_t)                      # (nc*n_sub, N, m)
-                rec[rs["f"], :nc] = f_sub.reshape(nc, n_sub, N, m).transpose(
-                    1, 3, 0, 2).reshape(n_sub * m, nc, N)
-            if w_per_scen:
-                w_sub = disturbance(dist_terms, sub_t, phase)            # (nc*n_sub, N)
-                rec[rs["w"], :nc] = w_sub.reshape(nc, n_sub, N).transpose(1, 0, 2)
-            elif "w" in common_names:
-                w_sub = disturbance(dist_terms, sub_t)                   # (nc*n_sub,)
-                com_parts.append(w_sub.reshape(nc, n_sub))
-            if uref_common:
-                com_parts.append(np.broadcast_to(u_ref[0], (nc, m)))
-            if n_com:
-                common_in[1:nc + 1] = np.concatenate(com_parts, axis=1)
-            _, f3_groups = schedule.evaluate_groups(starts + 0.5 * dt)
-            f3_blk = f3_groups[:, schedule.group[bstarts]]               # (nc, B)
-            ids = np.empty((nc, B), dtype=np.intp)
-            for val in np.unique(f3_blk):
-                ids[f3_blk == val] = map_id(float(val))
-            W_step[1:nc + 1, :, :, :D - 1] = np.stack(W_rec)[ids]         # (nc, B, O+S, D-1)
-            W_step[1:nc + 1, :, :, D - 1] = np.einsum("ibok,ik->ibo", np.stack(W_com)[ids],
-                                                      common_in[1:nc + 1])
-            uniform = np.all(ids == ids[:, :1], axis=1)                   # (nc,)
-
-            # --- the step loop
-            i0 = 1
-            if c0 == 0:
-                _init_record(rec, rep, x0, plant.C, pinvC, GK, enabled, lo, hi, ms, n, ia, rs,
-                             noisy)
-                rep[2 * p:, 1] = (_rowdot(x0, np.asarray(gains.Kx, float)) + u_ref).T
-                i0 = 2
-            step_loop(W_step, views, uniform, calls, i0, nc + 1, enabled, pm, lo, hi, bnd)
-
-            # --- reported outputs and detector of the block
+            starts = load_inputs(c0, c1)
+            uniform = load_step_maps(starts)
+            run_steps(c0, c1 - c0, uniform)
             emit(c0, c1)
-            rec[:S, 0] = rec[:S, nc]               # row 0 carries the block's last record
-            if noisy:
-                rec[rs["vprev"], 0] = rec[rs["vprev"], nc]
+            carry(c1 - c0)
     finally:
         if noise is not None:
             noise.close()
