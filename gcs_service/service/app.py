@@ -16,9 +16,9 @@ from __future__ import annotations
 import argparse
 import asyncio
 import gc
-import sys
 import logging
 import signal
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -83,11 +83,11 @@ class Service:
             cfg, gains,
             GcsSettings(vehicles=opts.vehicles, gamma=opts.gamma, enabled=opts.enabled,
                         telemetry_timeout_s=opts.telemetry_timeout_s, sys_id=opts.sys_id,
-                        vehicle_names=opts.vehicle_names, record_frames=opts.tlog is not None),
+                        vehicle_names=opts.vehicle_names),
             codec=MavCodec(system_id=opts.sys_id, component_id=GCS_COMPID, signing=signing),
             now=time.monotonic())
         self.link: UdpLink | None = None
-        self.tlog: TlogWriter | None = None
+        self._tlog: TlogWriter | None = None
         self.send_errors = 0
         self._poll_s = busy_poll_budget_s(opts.busy_poll_us)
 
@@ -98,6 +98,17 @@ class Service:
     address_of = property(lambda self: self.protocol.address_of)
     foreign_datagrams = property(lambda self: self.protocol.foreign_datagrams)
     gamma = property(lambda self: self.protocol.gamma)
+
+    @property
+    def tlog(self) -> TlogWriter | None:
+        """The session recording; the protocol hands over received frames only while one is
+        attached."""
+        return self._tlog
+
+    @tlog.setter
+    def tlog(self, writer: TlogWriter | None) -> None:
+        self._tlog = writer
+        self.protocol.record_frames = writer is not None
 
     def warm_up(self, samples: int = 3) -> None:
         """See :meth:`GcsProtocol.warm_up`."""

@@ -117,6 +117,8 @@ class GcsProtocol:
         self.vehicles = frozenset(settings.vehicles)
         """The addresses listened to; an adapter whose link resolves names sets its own."""
         self.foreign_datagrams = 0
+        self.record_frames = settings.record_frames
+        """Emit FramesReceived; an adapter sets it when it attaches or detaches a recording."""
         self.started = now
         self.detector = detector_for(cfg, gains)
         g = cfg.ftc.gamma if settings.gamma is None else np.asarray(settings.gamma, float)
@@ -148,7 +150,7 @@ class GcsProtocol:
             self.foreign_datagrams += 1
             return
         frames = self.codec.decode(data)
-        if self.settings.record_frames:
+        if self.record_frames:
             self._events.append(FramesReceived([frame.raw for frame in frames]))
         for sample in self.assembler.feed_datagram(frames):
             sys_id = sample.sys_id
