@@ -251,6 +251,7 @@ def read_vehicle_tlog(path: Path, sysid: int = 1) -> tuple[FloatArray, FloatArra
     att_id, pos_id = mavlink2.MAVLINK_MSG_ID_ATTITUDE, mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED
     act_id = mavlink2.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET
     wanted = (att_id, pos_id, act_id)
+    (m0, m1), (a0, a1) = tm.ACT_U_MEAN, tm.ACT_U_APPLIED
     att: dict[int, float] = {}
     pos: dict[int, tuple[float, float]] = {}
     rows = []
@@ -273,7 +274,6 @@ def read_vehicle_tlog(path: Path, sysid: int = 1) -> tuple[FloatArray, FloatArra
         else:
             ms = t[0] // 1000                             # time_usec
             if ms in att and ms in pos:
-                (m0, m1), (a0, a1) = tm.ACT_U_MEAN, tm.ACT_U_APPLIED
                 rows.append((t[0] * 1e-6, pos[ms][0], pos[ms][1], att.pop(ms),
                              t[m0], t[m1], t[a0], t[a1]))
                 pos.pop(ms)

@@ -203,8 +203,8 @@ class _Detector:
                  raise_hold: int, clear_hold: int, N: int) -> None:
         self.sig = np.asarray(sigma_inv, float)
         self.W = max(1, int(window))
-        self.h = float(threshold)
-        self.hysteresis = Hysteresis(self.h, clear_ratio * self.h, raise_hold, clear_hold, N)
+        h = float(threshold)
+        self.hysteresis = Hysteresis(h, clear_ratio * h, raise_hold, clear_hold, N)
         self.P_cur = np.zeros((self.W, N))      # prefix sums of q in the current block of W
         self.P_prev = np.zeros((self.W, N))     # and in the previous one
         try:

@@ -170,7 +170,8 @@ def replay_guard(tlog: Path) -> GuardReplay:
     not depend on the host's load. (A vehicle more than 1 s behind re-anchors; it logs that,
     and the tests check that it did not happen.)
     """
-    anchor_us = min((t_us - int(m.time_usec) for t_us, m in _frames(tlog)
+    frames = list(_frames(tlog))
+    anchor_us = min((t_us - int(m.time_usec) for t_us, m in frames
                      if m.get_type() == "ACTUATOR_CONTROL_TARGET" and m.get_srcSystem() == 1),
                     default=0)
     newest_sent = 0
@@ -182,7 +183,7 @@ def replay_guard(tlog: Path) -> GuardReplay:
     counts = {"out_of_order": 0, "stale": 0}
     before = {"received": 0, "stale": 0, "accepted": 0}
     reports: list[tuple[int, dict[str, int]]] = []
-    for t_us, m in _frames(tlog):
+    for t_us, m in frames:
         kind, src = m.get_type(), m.get_srcSystem()
         if kind == "ACTUATOR_CONTROL_TARGET" and src == 1:
             newest_sent = int(m.time_usec)
