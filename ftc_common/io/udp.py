@@ -6,6 +6,10 @@ Invariants
   explicitly authenticated (after a verified signed frame) or, with ``learn_peers``, those that
   sent a valid frame while signing is off. Unlike pymavlink's ``udpin`` (trap P5), a source
   address never becomes a peer just by sending something.
+* Added peers are bounded (``max_peers``) and expire: one not heard from (authenticated, learned
+  or touched again) for ``peer_timeout_s`` is forgotten by :meth:`UdpLink.expire_peers`, and at
+  once when the table is full and a new peer is to be added. Configured peers never expire.
+  Time is the link's ``clock`` (monotonic by default), or passed in (:class:`PeerTable`).
 * Sending to an address that is not allowed raises :class:`~ftc_common.errors.LinkError`.
 * An exception raised by ``on_datagram`` is logged and counted, never propagated into the event
   loop; the link keeps serving.
@@ -30,7 +34,8 @@ from urllib.parse import urlsplit
 from ftc_common.errors import ConfigError, LinkError
 from ftc_common.io.netem import Netem
 
-__all__ = ["Address", "LinkCounters", "MavUrl", "UdpLink", "parse_mavlink_url"]
+__all__ = ["DEFAULT_MAX_PEERS", "DEFAULT_PEER_TIMEOUT_S", "Address", "LinkCounters", "MavUrl",
+           "PeerTable", "UdpLink", "parse_mavlink_url"]
 
 logger = logging.getLogger(__name__)
 
@@ -41,6 +46,11 @@ _LOG_EVERY = 1000
 _MAX_DATAGRAM = 65535  # the largest UDP payload
 BUSY_POLL_MAX_S = 0.01  # busy_poll starts no poll after this long: back to the event loop
 BUSY_POLL_MAX_US = 100_000  # the largest --busy-poll-us budget
+DEFAULT_MAX_PEERS = 16
+"""Peers a link adds (authenticated or learned) at most, besides the configured ones."""
+DEFAULT_PEER_TIMEOUT_S = 5.0
+"""Silence after which an added peer is forgotten: five missed 1 Hz heartbeats, the GCS link
+timeout MAVLink ground stations and autopilots use (ArduPilot's FS_GCS_TIMEOUT default)."""
 
 
 def busy_poll_budget_s(us: float) -> float:
@@ -129,6 +139,84 @@ def parse_mavlink_url(url: str) -> MavUrl:
     return MavUrl(mode=parts.scheme, host=host, port=port)  # type: ignore[arg-type]
 
 
+class PeerTable:
+    """The peers a link may send to: configured ones, and added ones that expire.
+
+    Pure: time is passed in (s, any monotonic clock). Addresses must already be normalised.
+
+    Parameters
+    ----------
+    configured : addresses always allowed, never expired or revoked.
+    max_peers : at most this many added peers (0: none).
+    timeout_s : an added peer not heard from for longer than this expires; None: never.
+    """
+
+    def __init__(self, configured: Iterable[Address] = (), *, max_peers: int = DEFAULT_MAX_PEERS,
+                 timeout_s: float | None = DEFAULT_PEER_TIMEOUT_S) -> None:
+        if not isinstance(max_peers, int) or isinstance(max_peers, bool) or max_peers < 0:
+            raise ConfigError(f"max peers: expected an integer >= 0, got {max_peers!r}")
+        if timeout_s is not None and not timeout_s > 0:   # NaN too
+            raise ConfigError(f"peer timeout: expected a duration > 0 s, got {timeout_s!r}")
+        self.configured = frozenset(configured)
+        self.max_peers = max_peers
+        self.timeout_s = timeout_s
+        self._heard: dict[Address, float] = {}   # added peer -> when last heard
+        self._changed()
+
+    def _changed(self) -> None:
+        # Kept ready: the receive and send paths consult them for every datagram.
+        self.allowed: frozenset[Address] = self.configured | self._heard.keys()
+        self.targets: tuple[Address, ...] = tuple(sorted(self.allowed))
+
+    @property
+    def added(self) -> dict[Address, float]:
+        """Added peers and when each was last heard (a copy)."""
+        return dict(self._heard)
+
+    @property
+    def n_added(self) -> int:
+        """How many peers are added (not configured)."""
+        return len(self._heard)
+
+    def add(self, addr: Address, now: float) -> bool:
+        """Allow ``addr`` (or refresh it) as heard at ``now``; False if the table is full of
+        peers that have not expired."""
+        if addr in self._heard:
+            self._heard[addr] = now
+            return True
+        if addr in self.configured:
+            return True
+        if len(self._heard) >= self.max_peers:
+            self.expire(now)
+            if len(self._heard) >= self.max_peers:
+                return False
+        self._heard[addr] = now
+        self._changed()
+        return True
+
+    def touch(self, addr: Address, now: float) -> None:
+        """``addr`` was heard at ``now``: an added peer's silence restarts; others unchanged."""
+        if addr in self._heard:
+            self._heard[addr] = now
+
+    def expire(self, now: float) -> list[Address]:
+        """Forget the added peers silent for longer than the timeout; return them."""
+        if self.timeout_s is None:
+            return []
+        limit = now - self.timeout_s
+        gone = [a for a, t in self._heard.items() if t < limit]
+        for a in gone:
+            del self._heard[a]
+        if gone:
+            self._changed()
+        return gone
+
+    def revoke(self, addr: Address) -> None:
+        """Forget an added peer (configured peers stay)."""
+        if self._heard.pop(addr, None) is not None:
+            self._changed()
+
+
 @dataclass(slots=True)
 class LinkCounters:
     """Datagram counts of one :class:`UdpLink`."""
@@ -138,6 +226,7 @@ class LinkCounters:
     callback_errors: int = 0  #: exceptions raised by ``on_datagram``
     socket_errors: int = 0  #: errors reported by the transport (e.g. ICMP port unreachable)
     peers_refused: int = 0  #: authenticate/learn refused because ``max_peers`` was reached
+    peers_expired: int = 0  #: added peers forgotten after ``peer_timeout_s`` of silence
 
 
 class _Protocol(asyncio.DatagramProtocol):
@@ -170,6 +259,11 @@ class UdpLink:
         Allow :meth:`learn_peer` to add senders of valid frames. Use only with signing off.
     max_peers : int
         Bound on dynamically added peers, so that a sender cannot grow the table without limit.
+    peer_timeout_s : float or None
+        An added peer not heard from for this long (s) expires (:meth:`expire_peers`, and when
+        the table is full); None: never.
+    clock : callable
+        Monotonic time in s for peer expiry (default ``time.monotonic``; tests pass a fake).
     sock : socket.socket or None
         An already bound UDP socket to use instead of binding ``local`` (an inherited one, as
         in socket activation); the link owns it from here and closes it.
@@ -187,7 +281,9 @@ class UdpLink:
         local: Address = (DEFAULT_HOST, 0),
         peers: Iterable[Address] = (),
         learn_peers: bool = False,
-        max_peers: int = 16,
+        max_peers: int = DEFAULT_MAX_PEERS,
+        peer_timeout_s: float | None = DEFAULT_PEER_TIMEOUT_S,
+        clock: Callable[[], float] = time.monotonic,
         sock: socket.socket | None = None,
     ) -> None:
         self._on_datagram = on_datagram
@@ -201,14 +297,13 @@ class UdpLink:
         self._local = _normalise(local, "UdpLink local address")
         if self._local[0] == "0.0.0.0":
             logger.warning("UdpLink binds all interfaces (0.0.0.0); prefer an explicit address")
-        self._configured = frozenset(_normalise(p, "UdpLink peer") for p in peers)
-        for p in self._configured:
+        configured = frozenset(_normalise(p, "UdpLink peer") for p in peers)
+        for p in configured:
             if p[1] == 0:
                 raise ConfigError(f"UdpLink peer {p!r}: port must be in 1..65535")
-        self._dynamic: set[Address] = set()
-        self._peers_changed()
+        self._peers = PeerTable(configured, max_peers=max_peers, timeout_s=peer_timeout_s)
+        self._clock = clock
         self._learn = learn_peers
-        self._max_peers = max_peers
         self._transport: asyncio.DatagramTransport | None = None
         self._closed: asyncio.Future[None] | None = None
         self.counters = LinkCounters()
@@ -323,34 +418,55 @@ class UdpLink:
     @property
     def allowed_peers(self) -> frozenset[Address]:
         """Configured peers plus authenticated or learned ones."""
-        return self._allowed
+        return self._peers.allowed
 
-    def _peers_changed(self) -> None:
-        # Kept ready: the receive and send paths consult them for every datagram.
-        self._allowed = self._configured | self._dynamic
-        self._targets = tuple(sorted(self._allowed))
+    @property
+    def peer_table(self) -> PeerTable:
+        """The peer table (configured and added peers, with when each added one was heard)."""
+        return self._peers
 
     def authenticate_peer(self, addr: Address) -> bool:
-        """Allow sending to ``addr``; call it after a frame from it verified its signature.
+        """Allow sending to ``addr``, or restart its silence if it is allowed already; call it
+        after each frame from it that verified its signature.
 
         Returns
         -------
         bool
-            True if ``addr`` is now allowed, False if ``max_peers`` was reached.
+            True if ``addr`` is now allowed, False if ``max_peers`` peers are allowed and
+            none of them has expired.
         """
-        if type(addr) is tuple and addr in self._allowed:  # a known peer, already normalised
+        peers = self._peers
+        if type(addr) is tuple and addr in peers.allowed:  # a known peer, already normalised
+            peers.touch(addr, self._clock())
             return True
         peer = _normalise(addr, "UdpLink peer")
-        if peer in self._allowed:
+        if peer in peers.allowed:
+            peers.touch(peer, self._clock())
             return True
-        if len(self._dynamic) >= self._max_peers:
+        if peers.n_added >= peers.max_peers:
+            self.expire_peers()               # a full table first makes room by expiry
+        if not peers.add(peer, self._clock()):
             self.counters.peers_refused += 1
-            logger.warning("UdpLink: peer table full (%d), not adding %s:%d", self._max_peers, *peer)
+            n = self.counters.peers_refused
+            if n <= _LOG_FIRST_ERRORS or n % _LOG_EVERY == 0:
+                logger.warning("UdpLink: peer table full (%d), not adding %s:%d", peers.max_peers,
+                               *peer)
             return False
-        self._dynamic.add(peer)
-        self._peers_changed()
         logger.info("UdpLink: peer %s:%d allowed", *peer)
         return True
+
+    def touch_peer(self, addr: Address) -> None:
+        """``addr`` was heard from: an added peer's silence restarts (nothing else changes)."""
+        self._peers.touch(addr, self._clock())
+
+    def expire_peers(self) -> list[Address]:
+        """Forget the added peers not heard from for ``peer_timeout_s``; return them."""
+        gone = self._peers.expire(self._clock())
+        if gone:
+            self.counters.peers_expired += len(gone)
+            for peer in gone:
+                logger.info("UdpLink: peer %s:%d expired", *peer)
+        return gone
 
     def learn_peer(self, addr: Address) -> bool:
         """Allow ``addr`` after a valid (unsigned) frame, only if ``learn_peers`` was set.
@@ -366,8 +482,7 @@ class UdpLink:
 
     def revoke_peer(self, addr: Address) -> None:
         """Forget an authenticated or learned peer (configured peers stay)."""
-        self._dynamic.discard(_normalise(addr, "UdpLink peer"))
-        self._peers_changed()
+        self._peers.revoke(_normalise(addr, "UdpLink peer"))
 
     # -- data ------------------------------------------------------------------------------
 
@@ -388,8 +503,8 @@ class UdpLink:
         if transport is None or transport.is_closing():
             raise LinkError("UdpLink is not open")
         if addr is None:
-            targets: Sequence[Address] = self._targets
-        elif type(addr) is tuple and addr in self._allowed:
+            targets: Sequence[Address] = self._peers.targets
+        elif type(addr) is tuple and addr in self._peers.allowed:
             targets = (addr,)  # already normalised: every allowed peer was, when it was added
         else:
             try:
