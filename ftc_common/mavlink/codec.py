@@ -15,6 +15,9 @@ Invariants
 * The replay window keyed by ``(sysid, compid, link_id)`` is updated only after the HMAC verified,
   so a forged frame cannot poison it (trap P2).
 * ``UNKNOWN_<id>`` messages are counted and never returned (trap P4).
+* With ``max_frames``, the work per datagram is bounded: at most that many frames (or, in
+  garbage, that many parse steps) are looked at; the rest of the datagram is not parsed and
+  counted once as ``oversized``.
 * ``Frame.signed`` is true only when the signature verified.
 * Non-finite float fields are *not* dropped here: the application decides, using
   :func:`all_finite`, and counts them in its own terms.
@@ -62,6 +65,8 @@ _STALE_STREAM_TS = 6_000_000  # 60 s in 10 µs units: the spec's "one minute beh
 _SIG_LEN = mavlink2.MAVLINK_SIGNATURE_BLOCK_LEN
 _SIG_TRAILER = struct.Struct("<BIH6s")  # link_id, 48-bit timestamp (low 32, high 16), signature
 _PAYLOAD_SPECS: dict[int, tuple[int, bytes]] = {}  # msg id -> full payload length, CRC_EXTRA byte
+_V1_START, _V2_START = bytes((mavlink2.PROTOCOL_MARKER_V1,)), bytes((mavlink2.PROTOCOL_MARKER_V2,))
+_FRAME_STARTS = (mavlink2.PROTOCOL_MARKER_V1, mavlink2.PROTOCOL_MARKER_V2)
 
 
 @dataclass(frozen=True, slots=True)
@@ -113,6 +118,7 @@ class DropCounters:
     stale_stream: int = 0  #: new stream more than 60 s behind local time
     unknown_id: int = 0  #: message id not in the common dialect (P4)
     own_frame: int = 0  #: carries this codec's own system and component id: a reflection (P5)
+    oversized: int = 0  #: datagram with more than ``max_frames`` frames: the rest not parsed (once per datagram)
     internal_error: int = 0  #: unexpected exception inside pymavlink; logged
 
     def as_dict(self) -> dict[str, int]:
@@ -213,6 +219,10 @@ class MavCodec:
     fast : bool
         Use the fast framing of :mod:`ftc_common.mavlink.fast` where it applies (the default);
         False parses and packs every frame with pymavlink. Results and counters are identical.
+    max_frames : int or None
+        Look at no more than this many frames of one datagram (None: no bound). A process
+        facing the network sets it, so that one 64 KB datagram packed with thousands of frames
+        costs what a few frames cost.
 
     Raises
     ------
@@ -228,10 +238,14 @@ class MavCodec:
         signing: SigningConfig | None = None,
         now_us: Callable[[], int] | None = None,
         fast: bool = True,
+        max_frames: int | None = None,
     ) -> None:
         for label, value in (("system_id", system_id), ("component_id", component_id)):
             if not isinstance(value, int) or not 0 <= value <= 255:
                 raise ConfigError(f"MavCodec {label}: expected an integer in 0..255, got {value!r}")
+        if max_frames is not None and (not isinstance(max_frames, int) or max_frames < 1):
+            raise ConfigError(f"MavCodec max_frames: expected an integer >= 1 or None, got {max_frames!r}")
+        self._max_frames = max_frames
         if mavlink2.MAVLINK_IGNORE_CRC:
             # pymavlink reads MAV_IGNORE_CRC once at import; any non-empty value (even "0")
             # turns CRC checks off for the whole process.
@@ -401,12 +415,15 @@ class MavCodec:
             data = bytes(datagram)  # inside the try: a wrong type is counted too
             mav = self._mav  # the fast path mirrors pymavlink's robust parser, with CRCs, no callback
             fast = self._fast and mav.robust_parsing and mav.callback is None and not mavlink2.MAVLINK_IGNORE_CRC
-            frames = mavlink_fast.scan(data) if fast else None
+            limit = self._max_frames
+            frames = mavlink_fast.scan(data, limit) if fast else None
             if frames is None:
                 self._parse(data, accepted)
             else:
                 fast_path = True  # pymavlink's parser state was not touched
                 self._parse_fast(data, frames, accepted)
+                if limit is not None and frames and frames[-1][2] < len(data):
+                    self.counters.oversized += 1
         except Exception:  # never let hostile input raise through
             self.counters.internal_error += 1
             logger.warning("pymavlink raised while parsing a datagram", exc_info=True)
@@ -421,19 +438,48 @@ class MavCodec:
 
     def _parse(self, data: bytes, out: list[Frame]) -> None:
         mav = self._mav
-        chunk = data
-        # Each returned message consumes at least one byte; the bound is a belt and braces.
-        for _ in range(len(data) + 1):
+        mav.buf.extend(data)                     # what parse_char(data) does first
+        mav.total_bytes_received += len(data)
+        # Each step consumes at least one byte; the bound is a belt and braces without
+        # max_frames, and the bound on the work per datagram with it.
+        limit = self._max_frames
+        steps = len(data) + 1 if limit is None else min(len(data) + 1, limit)
+        for _ in range(steps):
             mav.verdict = None
-            m = mav.parse_char(chunk)
-            chunk = b""
+            if self._skip_garbage(mav):
+                continue
+            m = mav.parse_char(b"")
             if m is None:
                 break
             frame = self._classify(m)
             if frame is not None:
                 out.append(frame)
+        else:
+            if mav.buf_len() > 0:
+                self.counters.oversized += 1     # the bound was reached with bytes left
+                return
         if mav.buf_len() > 0:
             self.counters.truncated += 1
+
+    def _skip_garbage(self, mav: Any) -> bool:
+        """pymavlink's robust parser on a run of bytes that are no frame start ("Bad prefix":
+        one BAD_DATA for the run), with the run found by ``bytearray.find`` instead of a Python
+        loop over its bytes; the same parser state and counters. False if the next byte
+        starts a frame (or nothing is left)."""
+        buf, i = mav.buf, mav.buf_index
+        n = len(buf)
+        if i >= n or buf[i] in _FRAME_STARTS:
+            return False
+        ends = [j for j in (buf.find(_V1_START, i), buf.find(_V2_START, i)) if j >= 0]
+        mav.buf_index = min(ends) if ends else n
+        mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+        mav.total_receive_errors += 1
+        mav.total_packets_received += 1          # a BAD_DATA message is a packet to pymavlink
+        if mav.buf_len() == 0:
+            mav.buf = bytearray()
+            mav.buf_index = 0
+        self.counters.bad_data += 1
+        return True
 
     def _parse_fast(self, data: bytes, frames: list[mavlink_fast.ScannedFrame], out: list[Frame]) -> None:
         """Decode frames that :func:`mavlink_fast.scan` vetted, as ``MAVLink.decode`` would."""

@@ -54,6 +54,7 @@ _MAGIC = mavlink2.PROTOCOL_MARKER_V2
 _SIGNED = mavlink2.MAVLINK_IFLAG_SIGNED
 _SIG_LEN = mavlink2.MAVLINK_SIGNATURE_BLOCK_LEN
 _MIN_FRAME = mavlink2.HEADER_LEN_V2 + 2
+_MAX_FRAME = mavlink2.HEADER_LEN_V2 + 255 + 2 + _SIG_LEN  # 280 bytes: the largest MAVLink 2 frame
 _new = object.__new__
 
 
@@ -374,22 +375,32 @@ ScannedFrame = tuple[MessagePlan, int, int, int, int, int, int, int, int, int]
 """plan, start, end, incompat_flags, compat_flags, payload length, seq, sysid, compid, msgid."""
 
 
-def scan(data: bytes) -> list[ScannedFrame] | None:
+def scan(data: bytes, limit: int | None = None) -> list[ScannedFrame] | None:
     """Split a datagram into well-formed, CRC-checked MAVLink 2 frames of known ids.
+
+    Parameters
+    ----------
+    data : the datagram.
+    limit : stop after this many frames (None: no limit); the bytes after the last frame
+        returned (its ``end``) are then neither checked nor part of the result.
 
     Returns
     -------
     list or None
-        One tuple per frame, in order; ``None`` if any part of the datagram is something else
-        (MAVLink 1, garbage, a truncated tail, bad incompat flags, an unknown id, a bad CRC, or
-        a class without a plan). Nothing is changed either way.
+        One tuple per frame, in order; ``None`` if any part of the datagram (up to the limit)
+        is something else (MAVLink 1, garbage, a truncated tail, bad incompat flags, an
+        unknown id, a bad CRC, or a class without a plan). Nothing is changed either way.
     """
     n = len(data)
-    rdata = data.translate(_REV8)  # bit-reversed copy for crc_hqx, see x25_crc
+    if limit is not None:
+        n = min(n, limit * _MAX_FRAME)  # limit frames fit in this many bytes
+    rdata = data[:n].translate(_REV8)  # bit-reversed copy for crc_hqx, see x25_crc
     out: list[ScannedFrame] = []
     pos = 0
     crc_hqx, hdr_from, plans = binascii.crc_hqx, _HDR.unpack_from, _BY_ID
     while pos < n:
+        if limit is not None and len(out) >= limit:
+            break
         if n - pos < _MIN_FRAME:
             return None
         magic, mlen, iflags, cflags, seq, sysid, compid, lo, hi = hdr_from(data, pos)

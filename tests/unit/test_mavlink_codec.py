@@ -381,3 +381,93 @@ def test_own_frame_reflected_back_is_dropped_and_counted(fast: bool) -> None:
     assert me.counters == DropCounters(own_frame=1)
     other = signed_codec(255, 190, clock=clock)
     assert [f.name for f in other.decode(ours)] == ["HEARTBEAT"]  # the same bytes are fine elsewhere
+
+
+# -- bounded work per datagram -------------------------------------------------------------
+
+
+def packed_requests(tx: MavCodec, size: int = 65507) -> bytes:
+    """One UDP datagram packed with PARAM_REQUEST_LIST frames, each encoded on its own (4679
+    unsigned, or 2426 signed, in 64 KB)."""
+    frames: list[bytes] = []
+    total = 0
+    while True:
+        frame = tx.encode(tx.mav.param_request_list_encode(1, 1))
+        if total + len(frame) > size:
+            return b"".join(frames)
+        frames.append(frame)
+        total += len(frame)
+
+
+@pytest.mark.parametrize("fast", [True, False])
+@pytest.mark.parametrize("signed", [True, False])
+def test_max_frames_bounds_the_frames_looked_at_per_datagram(fast: bool, signed: bool) -> None:
+    tx = signed_codec(254, 190) if signed else plain_codec(254, 190)
+    data = packed_requests(tx)
+    assert len(data) > 65_000 and len(data) // (27 if signed else 14) in (2426, 4679)
+
+    def rx() -> MavCodec:
+        return MavCodec(system_id=1, component_id=1, now_us=FakeClock(), fast=fast, max_frames=16,
+                        signing=SigningConfig(key=KEY) if signed else None)
+
+    bounded = rx()
+    frames = bounded.decode(data)
+    assert [f.name for f in frames] == ["PARAM_REQUEST_LIST"] * 16
+    assert all(f.signed is signed for f in frames)
+    assert bounded.counters == DropCounters(accepted=16, oversized=1)
+    # Up to the bound nothing differs from no bound.
+    n = len(data) // (27 if signed else 14)
+    exact = rx()
+    assert len(exact.decode(data[:16 * len(data) // n])) == 16
+    assert exact.counters == DropCounters(accepted=16)
+    unbounded = signed_codec(1, 1) if signed else plain_codec(1, 1)
+    assert len(unbounded.decode(data)) == n and unbounded.counters.oversized == 0
+
+
+def test_max_frames_bounds_the_parse_steps_in_garbage() -> None:
+    """Garbage goes through pymavlink's parser one step per frame-like run: with the bound,
+    a 64 KB datagram of random bytes costs at most 16 steps."""
+    import random
+
+    data = random.Random(3).randbytes(65000)
+    rx = MavCodec(system_id=1, component_id=1, now_us=FakeClock(), max_frames=16)
+    assert rx.decode(data) == []
+    c = rx.counters
+    assert c.oversized == 1 and c.bad_data + c.crc + c.unknown_id <= 16
+
+
+@pytest.mark.parametrize("bad", ["max", "zero"])
+def test_max_frames_must_be_positive(bad: str) -> None:
+    with pytest.raises(ConfigError):
+        MavCodec(system_id=1, component_id=1, max_frames=0 if bad == "zero" else 2.5)  # type: ignore[arg-type]
+
+
+def _pymavlink_counts(data: bytes) -> dict[str, int]:
+    """What stock pymavlink's robust parser reports for a datagram, in the codec's terms."""
+    mav = mavlink2.MAVLink(None)
+    mav.robust_parsing = True
+    counts = {"accepted": 0, "crc": 0, "bad_data": 0, "truncated": 0, "unknown_id": 0}
+    m = mav.parse_char(data)
+    while m is not None:
+        if m.get_msgId() == mavlink2.MAVLINK_MSG_ID_UNKNOWN:
+            counts["unknown_id"] += 1
+        elif m.get_type() == "BAD_DATA":
+            counts["crc" if "CRC" in str(m.reason) else "bad_data"] += 1
+        else:
+            counts["accepted"] += 1
+        m = mav.parse_char(b"")
+    counts["truncated"] = int(mav.buf_len() > 0)
+    return counts
+
+
+@settings(derandomize=True, max_examples=200, deadline=None)
+@given(st.lists(st.one_of(st.binary(max_size=200), st.sampled_from(VALID)), max_size=6))
+def test_garbage_is_skipped_as_pymavlink_skips_it(parts: list[bytes]) -> None:
+    """The codec finds runs of bytes that start no frame with bytes.find instead of
+    pymavlink's loop over them; the counts are those of stock pymavlink."""
+    data = b"".join(parts)
+    rx = MavCodec(system_id=2, component_id=1, now_us=FakeClock(), fast=False)
+    rx.decode(data)
+    got = {k: getattr(rx.counters, k) for k in ("accepted", "crc", "bad_data", "truncated",
+                                                 "unknown_id")}
+    assert got == _pymavlink_counts(data)

@@ -11,7 +11,12 @@ import math
 import pytest
 
 from ftc_common.errors import ConfigError
-from ftc_common.io.udp import DEFAULT_MAX_PEERS, DEFAULT_PEER_TIMEOUT_S, PeerTable, UdpLink
+from ftc_common.io.udp import (
+    DEFAULT_MAX_PEERS,
+    DEFAULT_PEER_TIMEOUT_S,
+    PeerTable,
+    UdpLink,
+)
 
 CONFIGURED = ("127.0.0.1", 14550)
 
