@@ -43,6 +43,12 @@ def _build_parser() -> argparse.ArgumentParser:
                         "knows the port before this process has started)")
     p.add_argument("--peer", action="append", default=[], metavar="URL",
                    help="udpout://host:port to send to (repeatable); others must authenticate")
+    p.add_argument("--max-peers", type=int, default=16, metavar="N",
+                   help="peers added by authentication (or, signing off, by their HEARTBEAT) "
+                        "at most, besides --peer (default: 16)")
+    p.add_argument("--peer-timeout-ms", type=float, default=5000.0, metavar="MS",
+                   help="an added peer not heard from for MS is forgotten: no more telemetry "
+                        "to it (default: 5000, five missed 1 Hz heartbeats)")
     p.add_argument("--lockstep", action="store_true",
                    help="advance one interval per answered sample (default: real time)")
     p.add_argument("--lockstep-timeout-ms", type=float, default=1000.0, metavar="MS",
@@ -87,7 +93,8 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[ProcessOptions, str]:
         busy_poll_us=a.busy_poll_us,
         hold=a.hold, exit_at_end=a.exit_at_end, duration_s=a.duration, scenario=a.scenario,
         seed=a.seed, key_file=a.key_file, signing_ts_file=a.signing_ts_file,
-        allow_unsigned_read=a.allow_unsigned_read, tlog=a.tlog, netem=a.netem)
+        allow_unsigned_read=a.allow_unsigned_read, tlog=a.tlog, netem=a.netem,
+        max_peers=a.max_peers, peer_timeout_ms=a.peer_timeout_ms)
     return opts, a.log_level
 
 

@@ -6,8 +6,13 @@ Invariants
 * One ``asyncio.run``; the stepper and the 1 Hz ticker run under one ``TaskGroup``; the socket,
   the codec (signing timestamp) and the tlog are context-managed and closed on every exit path.
 * Datagrams go only to configured peers, peers authenticated by a verified signed frame, or
-  (signing off) peers learned from a valid HEARTBEAT (trap P5). Replies go to their sender
-  only if it is such a peer.
+  (signing off) peers learned from a valid HEARTBEAT (trap P5). An added peer expires after
+  ``peer_timeout_ms`` without such a frame (signing off: without any valid frame), checked
+  once a second; its message intervals and reply budget go with it.
+* A frame from a sender that is not a peer is not acted upon and not answered. The work per
+  datagram is bounded (the codec looks at 16 frames at most) and so are the replies per peer
+  (:class:`~sim_vehicle.core.requests.RequestGate`). Replies leave through a queue drained a
+  few frames per event-loop callback, so that a sample due meanwhile is sent between them.
 * Lockstep: sample k is sent once, then the vehicle waits for its correction or for the
   lockstep timeout, then advances. Real time: interval k ends at ``anchor + (k+1) dt`` on the
   loop clock; a late tick is caught up by stepping and counted as an overrun. Sleeping until
@@ -26,6 +31,7 @@ import signal
 import socket
 import sys
 import time
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -38,8 +44,9 @@ from ftc_common.mavlink.signing import SigningConfig, signing_for_key_file
 from ftc_common.mavlink.tlog import TlogWriter
 from ftc_common.io.netem import Netem, NetemSpec
 from ftc_common.io.endpoint import listen_address, peer_addresses, print_listening
-from ftc_common.io.udp import Address, UdpLink, busy_poll_budget_s
+from ftc_common.io.udp import DEFAULT_MAX_PEERS, Address, UdpLink, busy_poll_budget_s
 
+from sim_vehicle.core.requests import RequestGate, RequestLimits
 from sim_vehicle.core.vehicle import Vehicle, VehicleSettings
 
 __all__ = ["ProcessOptions", "run", "serve"]
@@ -48,6 +55,8 @@ logger = logging.getLogger(__name__)
 
 _TICK_S = 1.0            # heartbeat (real time / holding) and drop-report period, wall clock
 _MAX_BEHIND_S = 1.0      # real time: further behind than this, re-anchor instead of bursting
+_REPLY_CHUNK = 8         # reply frames sent per event-loop callback
+_MAX_QUEUED_REPLIES = 4096  # beyond this, replies are dropped (the budgets keep it far away)
 
 
 @dataclass(frozen=True, slots=True)
@@ -80,6 +89,10 @@ class ProcessOptions:
     tlog: Path | None = None
     netem: str | None = None
     """Emulated loss/delay/reordering on what the vehicle sends, e.g. loss=0.1,delay=20ms."""
+    max_peers: int = DEFAULT_MAX_PEERS
+    """Peers the vehicle adds (authenticated or learned) at most, besides ``peers``."""
+    peer_timeout_ms: float = 5000.0
+    """An added peer not heard from for this long (ms, wall clock) is forgotten."""
 
 
 def _now_us() -> int:
@@ -99,7 +112,11 @@ class _Runner:
         self.signing = signing
         # Without signing a valid HEARTBEAT is the only credential; with it, a verified signature.
         self.link = UdpLink(on_datagram=self._on_datagram, local=local, peers=peers,
-                            learn_peers=not signing, sock=sock)
+                            learn_peers=not signing, max_peers=opts.max_peers,
+                            peer_timeout_s=opts.peer_timeout_ms / 1e3, sock=sock)
+        self.gate = RequestGate(RequestLimits(), len(vehicle.params))
+        self._replies: deque[tuple[Any, Address]] = deque()
+        self._draining = False              # a drain of the reply queue is scheduled
         if opts.netem is not None:
             self.link.netem = Netem(NetemSpec.parse(opts.netem))
         self.loop = asyncio.get_running_loop()
@@ -117,6 +134,7 @@ class _Runner:
         self.lockstep_timeouts = 0
         self.encode_errors = 0
         self.replies_refused = 0
+        self.replies_dropped = 0
         self.tlog_errors = 0
 
     # -- sending ----------------------------------------------------------------------------
@@ -175,6 +193,29 @@ class _Runner:
             return
         if sent:
             self._record(frames)
+
+    def _reply(self, msgs: list[Any], addr: Address) -> None:
+        """Queue replies for ``addr``; the first few go at once if nothing is queued before
+        them, the rest a few per event-loop callback (:meth:`_drain`)."""
+        if len(self._replies) + len(msgs) > _MAX_QUEUED_REPLIES:
+            self.replies_dropped += len(msgs)
+            return
+        self._replies.extend((m, addr) for m in msgs)
+        if not self._draining:
+            self._drain()
+
+    def _drain(self) -> None:
+        """Send up to _REPLY_CHUNK queued replies, and schedule the rest for the next round of
+        the event loop: between two rounds the loop runs what is due, the next sample first."""
+        self._draining = False
+        queue = self._replies
+        for _ in range(min(_REPLY_CHUNK, len(queue))):
+            msg, addr = queue.popleft()
+            for f in self._encode([msg]):
+                self._send([f], addr)
+        if queue and not self.stop.is_set():
+            self._draining = True
+            self.loop.call_soon(self._drain)
 
     def broadcast(self, msgs: list[Any]) -> None:
         """Send to every allowed peer, one datagram per message (telemetry: :meth:`send_sample`)."""
@@ -270,19 +311,29 @@ class _Runner:
         before = (v.running, v.at_end)
         was_stepping = before[0] and not before[1]
         self._record([frame.raw for frame in frames])
+        link, gate = self.link, self.gate
+        now = self.loop.time()
         for frame in frames:
-            allowed = addr in self.link.allowed_peers
+            allowed = addr in link.allowed_peers
             # A signature proves who made a frame, not who sent it: a frame signed for another
             # vehicle and relayed here must not make its relayer a peer (P5). Only frames
             # addressed to this vehicle, broadcast, or untargeted (HEARTBEAT) authenticate.
             if frame.signed and getattr(frame.msg, "target_system", 0) in (0, self.opts.sysid):
-                self.link.authenticate_peer(addr)
-            elif not self.signing and frame.name == "HEARTBEAT":
-                self.link.learn_peer(addr)
-            if not allowed and addr in self.link.allowed_peers:
+                link.authenticate_peer(addr)      # or restarts its silence
+            elif not self.signing:
+                if frame.name == "HEARTBEAT":
+                    link.learn_peer(addr)
+                elif allowed:
+                    link.touch_peer(addr)
+            peer = addr in link.allowed_peers
+            if not allowed and peer:
                 self._heartbeat(addr)     # a new peer need not wait a second to find us
-            for f in self._encode(self.v.handle(frame, self.sim_now(), addr)):
-                self._send([f], addr)
+            if not gate.admit(frame, addr, peer=peer, now_s=now):
+                continue                  # not a peer, or over its reply budget
+            replies = self.v.handle(frame, self.sim_now(), addr)
+            if replies:
+                gate.spend(addr, len(replies), now)
+                self._reply(replies, addr)
         stepping = v.stepping
         if stepping and not was_stepping:
             self._anchor = self.loop.time() - v.t_s    # real time resumes from here
@@ -359,15 +410,25 @@ class _Runner:
                 v.advance()               # the datagram callback stepped already
 
     def _link_drops(self) -> dict[str, int]:
-        """The codec's drop counters (everything but ``accepted``)."""
+        """The codec's drop counters (everything but ``accepted``) and the request gate's."""
         drops = self.codec.counters.as_dict()
         drops.pop("accepted", None)
+        drops.update(self.gate.drops)
         return drops
 
+    def expire_peers(self) -> None:
+        """Forget the peers silent for the peer timeout, with their intervals and budgets."""
+        self.link.expire_peers()
+        allowed = self.link.allowed_peers
+        self.v.streams.retain(allowed)
+        self.gate.retain(allowed)
+
     async def ticker(self) -> None:
-        """Wall-clock 1 Hz: heartbeat when the stepper sent none, drop report when changed."""
+        """Wall-clock 1 Hz: peer expiry, heartbeat when the stepper sent none, drop report
+        when changed."""
         next_tick = self.loop.time()
         while True:
+            self.expire_peers()
             if self.loop.time() - self._last_beat >= 0.9 * _TICK_S:
                 self._heartbeat()
             self.broadcast(self.v.drop_report(self._link_drops()))
@@ -389,9 +450,11 @@ class _Runner:
                 await self.stop.wait()
                 for t in tasks:
                     t.cancel()
-        logger.info("stopped at t=%.3f s: drops %s, overruns %d, lockstep timeouts %d",
+        logger.info("stopped at t=%.3f s: drops %s, overruns %d, lockstep timeouts %d, "
+                    "peers refused %d, peers expired %d",
                     self.v.t_s, self.v.drop_counts(self._link_drops()), self.overruns,
-                    self.lockstep_timeouts)
+                    self.lockstep_timeouts, self.link.counters.peers_refused,
+                    self.link.counters.peers_expired)
 
 
 def _signing(opts: ProcessOptions) -> SigningConfig | None:
@@ -431,6 +494,12 @@ def _check(opts: ProcessOptions) -> tuple[Address, list[Address]]:
         raise ConfigError(f"--seed: expected 0..{1 << 24} (SIM_SEED is an exact float32), got {opts.seed}")
     if opts.netem is not None:
         NetemSpec.parse(opts.netem)          # refuse a bad spec before anything starts
+    if isinstance(opts.max_peers, bool) or not isinstance(opts.max_peers, int) \
+            or not 0 <= opts.max_peers <= 1024:
+        raise ConfigError(f"--max-peers: expected 0..1024, got {opts.max_peers}")
+    if not 0 < opts.peer_timeout_ms <= 3_600_000:
+        raise ConfigError("--peer-timeout-ms: expected 0 < ms <= 3600000, "
+                          f"got {opts.peer_timeout_ms:g}")
     return listen_address(opts.listen), peer_addresses(opts.peers, "--peer")
 
 
@@ -486,7 +555,8 @@ async def serve(opts: ProcessOptions, *, announce: Callable[[Address], None] | N
 
     tlog = TlogWriter(opts.tlog) if opts.tlog is not None else None
     loop = asyncio.get_running_loop()
-    with MavCodec(system_id=opts.sysid, component_id=vehicle.settings.compid, signing=signing) as codec:
+    with MavCodec(system_id=opts.sysid, component_id=vehicle.settings.compid, signing=signing,
+                  max_frames=RequestLimits().max_frames_per_datagram) as codec:
         if tlog is not None:
             tlog.open()
         try:

@@ -4,6 +4,9 @@ Used by ``demo`` and ``campaign`` to drive a vehicle the way any ground station 
 
 Protocol rules (RELIABILITY.md):
 
+* A HEARTBEAT goes out once a second while the client is open, as every MAVLink GCS does: a
+  vehicle forgets a peer it has not heard from for its peer timeout (5 s).
+
 * PARAM_SET succeeds only when the PARAM_VALUE echo carries the requested name *and* value
   (pymavlink's mavparm matches the name only; that is not enough).
 * COMMAND_LONG is resent after ``ack_timeout_s`` without a COMMAND_ACK, with ``confirmation``
@@ -52,6 +55,8 @@ class MavClient:
     ack_timeout_s: float = 0.5
     tries: int = 3
     on_frame: Callable[[Frame], None] | None = None
+    heartbeat_period_s: float | None = 1.0
+    """HEARTBEAT period while open (s); None: only those :meth:`connect` sends."""
 
     def __post_init__(self) -> None:
         self.codec = MavCodec(system_id=self.system_id, component_id=self.component_id)
@@ -61,16 +66,32 @@ class MavClient:
         """When True, datagrams are only counted: a scripted client that has nothing left to
         ask must not compete for the CPU with the processes it is measuring."""
         self.datagrams = 0
+        self._beating: asyncio.Task[None] | None = None
 
     async def __aenter__(self) -> "MavClient":
         self.link = UdpLink(on_datagram=self._on_datagram, peers=[self.vehicle])
         await self.link.open()
+        if self.heartbeat_period_s is not None:
+            self._beating = asyncio.get_running_loop().create_task(self._heartbeats())
         return self
 
     async def __aexit__(self, *exc: object) -> None:
+        if self._beating is not None:
+            self._beating.cancel()
+            await asyncio.gather(self._beating, return_exceptions=True)
+            self._beating = None
         if self.link is not None:
             await self.link.close()
         self.codec.close()
+
+    async def _heartbeats(self) -> None:
+        assert self.heartbeat_period_s is not None
+        while True:
+            await asyncio.sleep(self.heartbeat_period_s)
+            try:
+                self.heartbeat()
+            except LinkError:          # the link closed under us: __aexit__ is on its way
+                return
 
     def _on_datagram(self, data: bytes, addr: Address) -> None:
         if addr != self.vehicle:

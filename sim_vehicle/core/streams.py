@@ -12,13 +12,14 @@ Invariants
 * Intervals count in simulated time, so a lockstep run and a real-time run send the same
   samples; an interval at or below the telemetry interval means every sample.
 * With no interval set on any link, :meth:`select` returns None and costs one attribute test.
-* The table is bounded: at most ``max_links`` links hold settings.
+* The table is bounded: at most ``max_links`` links hold settings, and the adapter drops the
+  settings of a link whose peer expired (:meth:`StreamIntervals.retain`); only peers reach it.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Hashable, Sequence
+from collections.abc import Collection, Hashable, Sequence
 
 from pymavlink.dialects.v20 import common as mav  # type: ignore[import-untyped]
 
@@ -87,6 +88,12 @@ class StreamIntervals:
         table.setdefault(mid, [iv, -1])[0] = iv
         what = "off" if iv == DISABLED else f"every {iv} us"
         return mav.MAV_RESULT_ACCEPTED, f"message {mid}: {what} on this link"
+
+    def retain(self, links: Collection[Hashable]) -> None:
+        """Forget the settings of links not in ``links`` (peers that expired): a link's
+        intervals live as long as the link."""
+        for link in [k for k in self._links if k not in links]:
+            del self._links[link]
 
     def get(self, link: Hashable, msg_id: float) -> int | None:
         """``interval_us`` of MESSAGE_INTERVAL for ``msg_id`` on ``link`` (-1 off), or None if

@@ -289,8 +289,17 @@ def test_fuzzed_datagrams_leave_the_vehicle_serving(tmp_path: Path, procs: list[
                 data = bytes(frame)
             gcs.write(data)
         # Still serving after every batch (which also keeps both socket buffers from overflowing).
-        gcs.mav.param_request_read_send(1, 1, b"SIM_SEED", -1)
-        assert math.isfinite(gcs.of("PARAM_VALUE", param_id="SIM_SEED").param_value)
+        # The fuzz spends this client's reply budget: the read is retried, as a GCS retries.
+        for _ in range(40):
+            gcs.mav.param_request_read_send(1, 1, b"SIM_SEED", -1)
+            try:
+                seed = gcs.of("PARAM_VALUE", 0.5, param_id="SIM_SEED")
+                break
+            except AssertionError:
+                continue
+        else:
+            raise AssertionError("no PARAM_VALUE SIM_SEED in 40 tries")
+        assert math.isfinite(seed.param_value)
     assert proc.poll() is None
     proc.send_signal(signal.SIGINT)
     assert proc.wait(TIMEOUT_S) == 0
