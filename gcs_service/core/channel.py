@@ -10,6 +10,12 @@ Invariants
   alarms are held until the statistic has fallen below the clear level once (the observer has
   converged), at least ``warmup_s`` and at most ``warmup_max_s`` after the start.
 * Non-finite values never leave this module: a correction is finite and within its limits.
+* A sample far from the stream's recent history (more than ``max_jump_s`` ahead of or behind
+  the last accepted one, while the link is up) is held back, not stepped: the stream moves
+  there only once ``jump_confirm`` such samples in a row continue one another with no
+  sample of the current stream between them (a vehicle that restarted, say). One forged
+  far-future time therefore cannot lock the real stream out, and a forged stream that did
+  take over is left again as soon as the real one has sent ``jump_confirm`` samples.
 """
 
 from __future__ import annotations
@@ -75,7 +81,8 @@ class ChannelCounters:
     samples: int = 0
     corrections: int = 0
     rejected: dict[str, int] = field(default_factory=lambda: {"non_finite_or_range": 0,
-                                                              "out_of_order": 0})
+                                                              "out_of_order": 0,
+                                                              "time_jump": 0})
     resets: int = 0
     gaps_bridged: int = 0
 
@@ -101,12 +108,17 @@ class VehicleChannel:
     warmup_s, warmup_max_s : after a (re)start fault alarms are held at least ``warmup_s``
         and then until the statistic is below the clear level, but no longer than
         ``warmup_max_s`` (sample time).
+    max_jump_s : a sample further than this from the last accepted one (sample time, either
+        way) is held back until confirmed; None: the telemetry timeout, or the bridged gap
+        if that is longer.
+    jump_confirm : consecutive, mutually continuing far samples that move the stream.
     """
 
     def __init__(self, sys_id: int, plant: Plant, gains: GainSet, detector: DetectorSettings,
                  gamma: FloatArray, dt_s: float, u_add_limit: FloatArray, *, enabled: bool = True,
                  telemetry_timeout_s: float = 0.5, max_gap: int = 25, warmup_s: float = 2.0,
-                 warmup_max_s: float = 10.0, y_abs_max: float = 1e3) -> None:
+                 warmup_max_s: float = 10.0, y_abs_max: float = 1e3,
+                 max_jump_s: float | None = None, jump_confirm: int = 3) -> None:
         self.sys_id = sys_id
         self.dt_s = dt_s
         self.core = FtcCore(plant, gains, gamma, dt_s, u_add_limit, enabled=enabled,
@@ -129,6 +141,13 @@ class VehicleChannel:
         self._last_t_us: int | None = None
         self._last_y = np.zeros(plant.p)
         self._y_mid = np.zeros((1, plant.p))
+        if max_jump_s is None:
+            max_jump_s = max(telemetry_timeout_s, (max_gap + 1) * dt_s)
+        self._jump_us = round(max_jump_s * 1e6)
+        self._gap_us = round(max_gap * dt_s * 1e6)
+        self.jump_confirm = jump_confirm
+        self._far_t_us: int | None = None     # the last held-back far sample's time
+        self._far_n = 0                       # how many in a row continue one another
 
     def _reset(self, sample: TelemetrySample) -> None:
         self.core.t_s = None
@@ -145,19 +164,37 @@ class VehicleChannel:
             return ()
         return tuple(OUTPUT_NAMES[i] for i in np.flatnonzero(contrib > 0.2 * total))
 
+    def _far(self, t_us: int) -> bool:
+        """Hold back a far sample; True once ``jump_confirm`` of them continue one another."""
+        prev = self._far_t_us
+        if prev is not None and 0 < t_us - prev <= self._gap_us:
+            self._far_n += 1
+        else:
+            self._far_n = 1
+        self._far_t_us = t_us
+        return self._far_n >= self.jump_confirm
+
     def on_sample(self, sample: TelemetrySample, now_s: float) -> StepOutcome | None:
         """Step the core with one sample; None when the sample is rejected."""
         events: list[AlarmEvent] = []
         t_s = sample.t_us * 1e-6
-        if self.link_up and self._last_t_us is not None and sample.t_us <= self._last_t_us:
+        moved = False
+        if self.link_up and self._last_t_us is not None:
             # Order is judged within one link session: once the link has gone stale, a vehicle
             # that restarted (its time back near 0) starts a new session below.
-            self.counters.rejected["out_of_order"] += 1
-            return None
+            d_us = sample.t_us - self._last_t_us
+            if d_us > self._jump_us or d_us < -self._jump_us:
+                if not self._far(sample.t_us):
+                    self.counters.rejected["time_jump" if d_us > 0 else "out_of_order"] += 1
+                    return None
+                moved = True                  # a confirmed new stream: a new session
+            elif d_us <= 0:
+                self.counters.rejected["out_of_order"] += 1
+                return None
         try:
             gap = 0 if self._last_t_us is None else \
                 int(round((sample.t_us - self._last_t_us) * 1e-6 / self.dt_s))
-            if self._last_t_us is None or not self.link_up or gap > self.max_gap:
+            if self._last_t_us is None or not self.link_up or gap > self.max_gap or moved:
                 self._reset(sample)
             else:
                 if gap > 1:
@@ -179,6 +216,7 @@ class VehicleChannel:
             self.counters.rejected["non_finite_or_range"] += 1
             return None
         self._last_t_us = sample.t_us
+        self._far_t_us, self._far_n = None, 0
         self._last_y[:] = sample.y
         self.last_rx_s = now_s
         self.counters.samples += 1

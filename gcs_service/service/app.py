@@ -5,7 +5,7 @@ Invariants
 * Thin adapter: every decision is made by the sans-I/O
   :class:`~gcs_service.service.protocol.GcsProtocol` (and its per-vehicle channels); this
   module moves bytes, reads the clock, records and publishes.
-* It sends only to the vehicles it was configured with (``--vehicle udpout://...``);
+* It sends only to the vehicles it was configured with (``--vehicle [SYSID=]udpout://...``);
   telemetry from any other address is dropped and counted.
 * One ``asyncio.run``; the heartbeat/status task and the receive path live under one
   TaskGroup and end together on SIGINT/SIGTERM.
@@ -31,7 +31,7 @@ from ftc_common.errors import ConfigError
 from ftc_common.model.gains import GainSet, load_gains
 from ftc_common.mavlink.codec import MavCodec
 from ftc_common.io.netem import Netem, NetemSpec
-from ftc_common.mavlink.signing import signing_for_key_file
+from ftc_common.mavlink.signing import load_key_file, signing_for_key_file
 from ftc_common.mavlink.tlog import TlogWriter
 from ftc_common.io.endpoint import listen_address, peer_addresses, print_listening
 from ftc_common.io.udp import Address, UdpLink, busy_poll_budget_s
@@ -42,6 +42,9 @@ from gcs_service.service.protocol import (AlarmChanged, FramesReceived, GcsProto
                                           SampleAnswered, StatusReport)
 
 log = logging.getLogger(__name__)
+
+MAX_FRAMES_PER_DATAGRAM = 16
+"""Frames of one datagram the service looks at, at most (the vehicle sends three)."""
 
 
 @dataclass(frozen=True)
@@ -67,6 +70,10 @@ class ServiceOptions:
     """After a datagram, poll the socket for the next one for up to this long (µs) before
     sleeping in the event loop; 0 = off. For a service with a CPU to itself, serving a
     lockstep vehicle that answers within microseconds."""
+    bindings: dict[int, Address] = field(default_factory=dict)
+    """Sysids pinned to their vehicle's address (``--vehicle SYSID=udpout://...``)."""
+    vehicle_keys: dict[int, Path] = field(default_factory=dict)
+    """A vehicle's own signing key file, by sysid (``--vehicle-key SYSID=PATH``)."""
 
 
 class Service:
@@ -79,13 +86,19 @@ class Service:
         signing = None
         if opts.key_file is not None:
             signing = signing_for_key_file(opts.key_file, link_id=1, timestamp_suffix="gcs.ts")
+
+        def codec(signing: Any) -> MavCodec:
+            return MavCodec(system_id=opts.sys_id, component_id=GCS_COMPID, signing=signing,
+                            max_frames=MAX_FRAMES_PER_DATAGRAM)
+
+        own = {sys_id: codec(signing_for_key_file(path, link_id=1, timestamp_suffix="gcs.ts"))
+               for sys_id, path in sorted(opts.vehicle_keys.items())}
         self.protocol = GcsProtocol(
             cfg, gains,
             GcsSettings(vehicles=opts.vehicles, gamma=opts.gamma, enabled=opts.enabled,
                         telemetry_timeout_s=opts.telemetry_timeout_s, sys_id=opts.sys_id,
-                        vehicle_names=opts.vehicle_names),
-            codec=MavCodec(system_id=opts.sys_id, component_id=GCS_COMPID, signing=signing),
-            now=time.monotonic())
+                        vehicle_names=opts.vehicle_names, bindings=dict(opts.bindings)),
+            codec=codec(signing), vehicle_codecs=own, now=time.monotonic())
         self.link: UdpLink | None = None
         self._tlog: TlogWriter | None = None
         self.send_errors = 0
@@ -217,8 +230,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gains", default="config/gains/synth.toml")
     p.add_argument("--listen", default="udpin://127.0.0.1:14550",
                    help="local MAVLink endpoint (port 0: the OS picks)")
-    p.add_argument("--vehicle", action="append", default=[], metavar="URL",
-                   help="vehicle endpoint udpout://HOST:PORT (repeatable)")
+    p.add_argument("--vehicle", action="append", default=[], metavar="[SYSID=]URL",
+                   help="vehicle endpoint udpout://HOST:PORT (repeatable); with SYSID=, that "
+                        "system id is bound to this address only (otherwise to the first "
+                        "address it is authenticated from)")
+    p.add_argument("--vehicle-key", action="append", default=[], metavar="SYSID=PATH",
+                   help="the signing key of vehicle SYSID alone (repeatable): its frames must "
+                        "be signed with it, and what is sent to it is; others use --key-file")
     p.add_argument("--gamma", default=None, help="per-input Gamma, e.g. 10 or 10,5")
     p.add_argument("--no-ftc", action="store_true", help="monitor only: corrections are zero")
     p.add_argument("--telemetry-timeout-ms", type=float, default=500.0)
@@ -270,11 +288,49 @@ def zenoh_config_from_args(args: argparse.Namespace) -> Any:
     return ZenohConfig.from_mapping(table, source=source)
 
 
+def _sysid_prefixed(text: str, option: str, what: str) -> tuple[int, str]:
+    """``SYSID=REST`` as (sysid, rest); ConfigError naming the option otherwise."""
+    head, sep, rest = text.partition("=")
+    if not sep or not head.strip().isdigit() or not 1 <= int(head) <= 255 or not rest:
+        raise ConfigError(f"{option} {text}: expected SYSID={what} with SYSID in 1..255")
+    return int(head), rest
+
+
+def vehicle_endpoints(values: list[str]) -> tuple[list[Address], dict[int, Address]]:
+    """``--vehicle`` values as (addresses, sysids pinned to their address)."""
+    urls, pinned = [], {}
+    for value in values:
+        if "://" in value and "=" in value.split("://", 1)[0]:
+            sys_id, url = _sysid_prefixed(value, "--vehicle", "udpout://HOST:PORT")
+            if sys_id in pinned:
+                raise ConfigError(f"--vehicle {value}: sysid {sys_id} is bound twice")
+            pinned[sys_id] = peer_addresses([url], "--vehicle")[0]
+            urls.append(url)
+        else:
+            urls.append(value)
+    return peer_addresses(urls, "--vehicle", required=True), pinned
+
+
+def vehicle_keys(values: list[str]) -> dict[int, Path]:
+    """``--vehicle-key SYSID=PATH`` values by sysid; each key file is read once here, so that
+    a bad one stops the service before anything starts."""
+    keys: dict[int, Path] = {}
+    for value in values:
+        sys_id, path = _sysid_prefixed(value, "--vehicle-key", "PATH")
+        if sys_id in keys:
+            raise ConfigError(f"--vehicle-key {value}: sysid {sys_id} has a key already")
+        load_key_file(path)
+        keys[sys_id] = Path(path)
+    return keys
+
+
 def options_from_args(args: argparse.Namespace) -> ServiceOptions:
     listen = listen_address(args.listen)
-    vehicles = peer_addresses(args.vehicle, "--vehicle", required=True)
+    vehicles, pinned = vehicle_endpoints(args.vehicle)
+    keys = vehicle_keys(args.vehicle_key)
     busy_poll_budget_s(args.busy_poll_us)
     return ServiceOptions(
+        bindings=pinned, vehicle_keys=keys,
         listen=listen, vehicles=tuple(vehicles), gamma=_parse_gamma(args.gamma),
         enabled=not args.no_ftc, telemetry_timeout_s=args.telemetry_timeout_ms / 1000.0,
         key_file=args.key_file, tlog=args.tlog,
@@ -292,6 +348,8 @@ def run(opts: ServiceOptions, cfg: VehicleConfig, gains: GainSet) -> int:
         bus = None
         service = Service(opts, cfg, gains)
         stack.callback(service.codec.close)
+        for own in service.protocol.vehicle_codecs.values():
+            stack.callback(own.close)
         service.warm_up()
         # Everything allocated so far lives as long as the process: keep it out of the cyclic
         # collector, so that a full collection in the hot path has only the new objects to scan.

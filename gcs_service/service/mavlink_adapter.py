@@ -4,8 +4,9 @@ Invariants
 ----------
 * No pymavlink message travels past this module.
 * A sample is complete only when ATTITUDE, LOCAL_POSITION_NED and ACTUATOR_CONTROL_TARGET of
-  the same vehicle and the same time have arrived (ATTITUDE/LOCAL_POSITION_NED time_boot_ms
-  equals ACTUATOR_CONTROL_TARGET time_usec // 1000). Incomplete samples are bounded in number.
+  the same vehicle and the same time have arrived from the same source (ATTITUDE/
+  LOCAL_POSITION_NED time_boot_ms equals ACTUATOR_CONTROL_TARGET time_usec // 1000), so that
+  frames from two addresses never make one sample. Incomplete samples are bounded in number.
 * Only the fields the service uses are converted; a sample with a non-finite one is dropped
   and counted here, so it never reaches the observer.
 """
@@ -48,9 +49,11 @@ class SampleAssembler:
 
     max_pending: int = 16
     counters: AssemblerCounters = field(default_factory=AssemblerCounters)
-    _pending: "OrderedDict[tuple[int, int], dict[str, Any]]" = field(default_factory=OrderedDict)
+    _pending: "OrderedDict[tuple[Any, int, int], dict[str, Any]]" = field(default_factory=OrderedDict)
 
-    def feed(self, frame: Frame) -> TelemetrySample | None:
+    def feed(self, frame: Frame, source: Any = None) -> TelemetrySample | None:
+        """One frame from ``source`` (any hashable: the protocol passes the sender's address);
+        the sample it completes, if any."""
         if frame.name not in _PARTS:
             return None
         msg = frame.msg
@@ -58,7 +61,7 @@ class SampleAssembler:
             t_ms = int(msg.time_usec) // 1000
         else:
             t_ms = int(msg.time_boot_ms)
-        key = (frame.sys_id, t_ms)
+        key = (source, frame.sys_id, t_ms)
         parts = self._pending.get(key)
         if parts is None:
             parts = self._pending[key] = {}
@@ -71,8 +74,9 @@ class SampleAssembler:
         del self._pending[key]
         return self._complete(frame.sys_id, *(parts[k] for k in _PARTS))
 
-    def feed_datagram(self, frames: list[Frame]) -> list[TelemetrySample]:
-        """:meth:`feed` for each frame of one datagram; the samples completed, in order.
+    def feed_datagram(self, frames: list[Frame], source: Any = None) -> list[TelemetrySample]:
+        """:meth:`feed` for each frame of one datagram from ``source``; the samples completed,
+        in order.
 
         The datagram of one sample (ATTITUDE, LOCAL_POSITION_NED, ACTUATOR_CONTROL_TARGET of
         one vehicle and one time, as the vehicle sends them) is assembled at once when
@@ -87,7 +91,7 @@ class SampleAssembler:
                     return [] if sample is None else [sample]
         out = []
         for frame in frames:
-            sample = self.feed(frame)
+            sample = self.feed(frame, source)
             if sample is not None:
                 out.append(sample)
         return out

@@ -17,6 +17,14 @@ Invariants
   class decodes, routes by sysid and encodes.
 * Only the configured vehicles' addresses are listened to; any other datagram is counted as
   foreign and otherwise ignored. Corrections go back to the address the sample came from.
+* Each sysid is bound to one address (:class:`~gcs_service.core.binding.SysidBindings`): the
+  configured one, or the first it was authenticated from. A sample of that sysid from another
+  address is dropped and counted (``wrong_address``); frames from two addresses never make one
+  sample.
+* A vehicle may have a key of its own (``vehicle_codecs``): its frames must verify with that
+  key, a frame claiming its sysid that does not is dropped (``wrong_key_frames``), and what is
+  sent to it is signed with it. A datagram is decoded with the key of the sysid its first frame
+  carries.
 * ``datagrams_to_send`` and ``events`` hand over what accumulated since the last call, in
   order; a datagram addressed to ``None`` goes to every configured vehicle.
 """
@@ -33,6 +41,7 @@ from ftc_common.mavlink.codec import MavCodec
 from ftc_common.mavlink.telemetry import telemetry_messages
 from ftc_common.model.gains import GainSet
 
+from gcs_service.core.binding import SysidBindings
 from gcs_service.core.channel import OUTPUT_NAMES, AlarmEvent, StepOutcome, VehicleChannel
 from gcs_service.core.detector import detector_for
 from gcs_service.service.mavlink_adapter import (GCS_COMPID, GCS_SYSID, VEHICLE_COMPID,
@@ -57,6 +66,8 @@ class GcsSettings:
     vehicle_names: dict[int, str] = field(default_factory=dict)
     record_frames: bool = False
     """Emit :class:`FramesReceived` for every datagram, for the adapter's recording."""
+    bindings: dict[int, Address] = field(default_factory=dict)
+    """Sysids pinned to their configured address (each among ``vehicles``)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -103,14 +114,21 @@ class GcsProtocol:
     settings : see :class:`GcsSettings`.
     codec : the MAVLink codec (its signing configuration decides what is accepted); by
         default an unsigned one with the settings' sysid.
+    vehicle_codecs : codecs signing with a vehicle's own key, by its sysid (MAVLink 2 signing
+        keys are per link); the others share ``codec``.
     now : the local clock at start (s), for ``uptime_s``.
     """
 
     def __init__(self, cfg: VehicleConfig, gains: GainSet, settings: GcsSettings, *,
-                 codec: MavCodec | None = None, now: float = 0.0) -> None:
+                 codec: MavCodec | None = None, vehicle_codecs: dict[int, MavCodec] | None = None,
+                 now: float = 0.0) -> None:
         self.cfg, self.gains, self.settings = cfg, gains, settings
         self.codec = codec if codec is not None else MavCodec(system_id=settings.sys_id,
                                                               component_id=GCS_COMPID)
+        self.vehicle_codecs = dict(vehicle_codecs or {})
+        self.bindings = SysidBindings(settings.bindings, settings.telemetry_timeout_s)
+        self.wrong_key_frames = 0
+        """Frames claiming a sysid that has its own key, not verified with it."""
         self.assembler = SampleAssembler()
         self.channels: dict[int, VehicleChannel] = {}
         self.address_of: dict[int, Address] = {}
@@ -144,16 +162,33 @@ class GcsProtocol:
 
     # ------------------------------------------------------------------ what comes in
 
+    def codec_of(self, sys_id: int) -> MavCodec:
+        """The codec that verifies ``sys_id``'s frames and signs what is sent to it."""
+        return self.vehicle_codecs.get(sys_id, self.codec)
+
     def receive_datagram(self, data: bytes, addr: Address, now: float) -> None:
         """One datagram from ``addr``, received at local time ``now`` (s)."""
         if addr not in self.vehicles:
             self.foreign_datagrams += 1
             return
-        frames = self.codec.decode(data)
+        own = self.vehicle_codecs
+        if own:
+            # The key is chosen by the sysid of the datagram's first frame (a vehicle sends
+            # its own frames only); frames of other sysids must then verify with it too.
+            codec = own.get(data[5], self.codec) if len(data) > 5 and data[0] == 0xFD \
+                else self.codec
+            frames = codec.decode(data)
+            kept = [f for f in frames if own.get(f.sys_id, self.codec) is codec]
+            self.wrong_key_frames += len(frames) - len(kept)
+            frames = kept
+        else:
+            frames = self.codec.decode(data)
         if self.record_frames:
             self._events.append(FramesReceived([frame.raw for frame in frames]))
-        for sample in self.assembler.feed_datagram(frames):
+        for sample in self.assembler.feed_datagram(frames, addr):
             sys_id = sample.sys_id
+            if not self.bindings.accept(sys_id, addr, now, proven=sys_id in own):
+                continue                  # that sysid is bound to another address
             ch = self.channels.get(sys_id)
             if ch is None:
                 ch = self.channels[sys_id] = self._new_channel(sys_id)
@@ -162,7 +197,8 @@ class GcsProtocol:
             if out is None:
                 continue
             if out.correction is not None:
-                self._out.append((encode_correction(self.codec, out.correction), addr))
+                self._out.append((encode_correction(self.codec_of(sys_id), out.correction),
+                                  addr))
             name = self.vehicle_name(sys_id)
             for ev in out.events:
                 self._events.append(AlarmChanged(name, ev))
@@ -170,21 +206,55 @@ class GcsProtocol:
 
     def handle_timer(self, now: float) -> None:
         """Once a second: a heartbeat to every vehicle, link supervision, a status per vehicle."""
-        self._out.append((encode_heartbeat(self.codec), None))
+        self.bindings.release_stale(now)
+        self._out.extend(self._heartbeats())
+        drops = self.drop_counts()
         for sys_id, ch in self.channels.items():
             name = self.vehicle_name(sys_id)
             for ev in ch.on_tick(now):
                 self._events.append(AlarmChanged(name, ev))
             st = ch.status()
             st.update({"t_s": (ch._last_t_us or 0) * 1e-6, "uptime_s": now - self.started,
-                       "mavlink_drops": self.codec.counters.as_dict(),
+                       "mavlink_drops": drops,
                        "foreign_datagrams": self.foreign_datagrams,
+                       "wrong_address": self.bindings.refused.get(sys_id, 0),
+                       "wrong_address_samples": self.bindings.refused_total,
+                       "wrong_key_frames": self.wrong_key_frames,
                        "incomplete_samples": self.assembler.counters.incomplete_dropped,
                        "non_finite_samples": self.assembler.counters.non_finite,
-                       "signing": self.codec.signing_active,
+                       "signing": self.codec_of(sys_id).signing_active,
+                       "own_key": sys_id in self.vehicle_codecs,
                        "gamma": self.gamma.tolist(), "ftc_enabled": self.settings.enabled,
                        "gain_set": self.gains.name, "units": {"uptime_s": "s"}})
             self._events.append(StatusReport(name, st))
+
+    def drop_counts(self) -> dict[str, int]:
+        """The drop counters of every codec, summed by reason."""
+        total = self.codec.counters.as_dict()
+        for codec in self.vehicle_codecs.values():
+            for k, n in codec.counters.as_dict().items():
+                total[k] = total.get(k, 0) + n
+        return total
+
+    def _heartbeats(self) -> list[tuple[bytes, Address | None]]:
+        """One HEARTBEAT for every vehicle (None: all of them), signed with the key each
+        verifies: the key of the sysid bound to its address; for an address not bound yet, the
+        shared key and every key of a vehicle not bound yet (whichever vehicle is there finds
+        the one it can verify, and learns the service from it)."""
+        own = self.vehicle_codecs
+        if not own:
+            return [(encode_heartbeat(self.codec), None)]
+        unbound = [c for s, c in own.items() if self.bindings.address(s) is None]
+        out: list[tuple[bytes, Address | None]] = []
+        for addr in sorted(self.vehicles):
+            sysids = self.bindings.sysids_at(addr)
+            codecs = [self.codec, *unbound] if not sysids else []
+            for s in sysids:
+                c = own.get(s, self.codec)
+                if c not in codecs:
+                    codecs.append(c)
+            out += [(encode_heartbeat(c), addr) for c in codecs]
+        return out
 
     # ------------------------------------------------------------------ helpers
 

@@ -932,7 +932,8 @@ def test_service_acts_on_no_forged_telemetry(fuzz: FuzzResult) -> None:
     out of order) and got no correction; the vehicle's guard saw no forged correction either
     (a forged one arriving first would make the service's out of order)."""
     assert fuzz.zenoh_vehicles == {"vehicle1", f"vehicle{BARRIER_SYSID}"}
-    assert fuzz.vehicle1_status["rejected"] == {"non_finite_or_range": 0, "out_of_order": 0}
+    assert fuzz.vehicle1_status["rejected"] == {"non_finite_or_range": 0, "out_of_order": 0,
+                                                "time_jump": 0}
     assert fuzz.corrections_to_fuzzer == {BARRIER_SYSID: fuzz.barrier_sent}
     assert all(fuzz.vehicle_drops.get(r, 0) == 0 for r in CORRECTION_REASONS), fuzz.vehicle_drops
     assert fuzz.from_vehicle_to_fuzzer == 0 and fuzz.stranger_received == 0      # P5

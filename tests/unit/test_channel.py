@@ -242,7 +242,8 @@ def test_non_finite_or_out_of_range_samples_are_rejected_without_touching_the_st
             assert pair.ch.on_sample(bad, pair.t_s) is None, label
             assert state(pair.ch) == before, label
             count += 1
-        assert rejected(pair.ch) == {"non_finite_or_range": count, "out_of_order": 0}
+        assert rejected(pair.ch) == {"non_finite_or_range": count, "out_of_order": 0,
+                                     "time_jump": 0}
         a, b = ref.deliver(), pair.deliver()
         assert a is not None and b is not None
         assert b.u_add.tobytes() == a.u_add.tobytes()           # the next good one steps normally
@@ -277,9 +278,73 @@ def test_out_of_order_and_duplicate_sample_times_are_rejected() -> None:
     assert ch.on_sample(old[-2], 2.0) is None                # one interval back
     assert ch.on_sample(old[0], 2.0) is None                 # far back
     assert state(ch) == before
-    assert rejected(ch) == {"non_finite_or_range": 0, "out_of_order": 3}
+    assert rejected(ch) == {"non_finite_or_range": 0, "out_of_order": 3, "time_jump": 0}
     assert ch.last_rx_s == pytest.approx(old[-1].t_us * 1e-6)  # rejected samples are not "alive"
     assert pair.deliver() is not None
+
+
+def at(s: TelemetrySample, t_us: int) -> TelemetrySample:
+    """``s`` claiming another sample time."""
+    return TelemetrySample(s.sys_id, t_us, s.y, s.u_mean, s.u_add_applied)
+
+
+FAR_US = 10**12                                  # 11.6 days ahead: a forged far-future time
+
+
+def test_a_far_future_sample_cannot_lock_out_the_real_stream() -> None:
+    """One sample claiming a far-future time (as one forged datagram did) is held back, not
+    stepped: the real stream goes on as if it had never come, bit for bit."""
+    ref, pair = Pair(fault=Bias(1, 0.5, 0.5)), Pair(fault=Bias(1, 0.5, 0.5))
+    ref.run(1.0)
+    pair.run(1.0)
+    ch = pair.ch
+    before = state(ch)
+    for lead in (FAR_US, 2 * FAR_US):             # two, not continuing one another
+        assert ch.on_sample(at(pair.sample(), pair.sample().t_us + lead), pair.t_s) is None
+    assert state(ch) == before
+    assert rejected(ch) == {"non_finite_or_range": 0, "out_of_order": 0, "time_jump": 2}
+    ref.run(2.0)
+    pair.run(2.0)
+    assert ch.counters.resets == 1 and np.array_equal(pair.u_add, ref.u_add)
+    assert np.array_equal(ch.core.memory, ref.ch.core.memory)
+    # Just beyond the bridged gap but within max_jump_s (0.5 s): a gap, reset at once.
+    for _ in range(ch.max_gap + 5):
+        pair.advance()
+    assert pair.deliver() is not None and ch.counters.resets == 2
+
+
+def test_a_stream_that_took_over_is_left_when_the_real_one_goes_on() -> None:
+    """Three forged samples continuing one another far ahead do move the stream (as a
+    restarted vehicle would); the real stream takes it back with its third sample."""
+    pair = Pair()
+    pair.run(1.0)
+    ch = pair.ch
+    s = pair.sample()
+    forged = [at(s, s.t_us + FAR_US + i * 4000) for i in range(3)]
+    assert ch.on_sample(forged[0], pair.t_s) is None
+    assert ch.on_sample(forged[1], pair.t_s) is None
+    out = ch.on_sample(forged[2], pair.t_s)
+    assert out is not None and ch.counters.resets == 2
+    lost = 0
+    while pair.deliver() is None:                 # the real samples, one interval apart
+        lost += 1
+        pair.advance()
+    assert lost == ch.jump_confirm - 1 == 2
+    assert ch.counters.resets == 3 and ch._last_t_us == pair.sample().t_us
+    assert rejected(ch) == {"non_finite_or_range": 0, "out_of_order": 2, "time_jump": 2}
+
+
+def test_a_vehicle_restarted_while_the_link_is_up_is_followed_after_three_samples() -> None:
+    pair = Pair()
+    pair.run(2.0)
+    ch = pair.ch
+    restarted = Pair()                            # t back at 0, no link timeout in between
+    outs = []
+    for _ in range(4):
+        outs.append(ch.on_sample(restarted.sample(), pair.t_s))
+        restarted.advance()
+    assert outs[:2] == [None, None] and outs[2] is not None and outs[3] is not None
+    assert ch.counters.resets == 2 and ch.link_up
 
 
 # -- gaps -----------------------------------------------------------------------------------------

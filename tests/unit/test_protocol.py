@@ -13,6 +13,7 @@ files, real sockets.)
 from __future__ import annotations
 
 import random
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -26,7 +27,7 @@ from gcs_service.service.mavlink_adapter import GCS_COMPID, GCS_SYSID, VEHICLE_C
 from gcs_service.service.protocol import (AlarmChanged, FramesReceived, GcsProtocol, GcsSettings,
                                           SampleAnswered, StatusReport)
 from sim_vehicle.core.vehicle import Vehicle, VehicleSettings
-from support import telemetry_at_rest
+from support import telemetry_at_rest, telemetry_frames
 
 VEHICLE = ("127.0.0.1", 14560)
 KEY = bytes(range(32))
@@ -199,3 +200,181 @@ def test_the_asyncio_service_is_this_protocol_behind_a_socket(cfg: VehicleConfig
     ref.proto.receive_datagram(data, VEHICLE, 0.0)
     assert svc.link.sent == ref.proto.datagrams_to_send()  # type: ignore[attr-defined]
     assert len(svc.link.sent) == 1                         # type: ignore[attr-defined]
+
+
+# -- each sysid bound to its address; per-vehicle keys -------------------------------------
+
+V1, V2 = ("127.0.0.1", 14561), ("127.0.0.1", 14562)
+FAR_US = 10**12                                 # a far-future time_usec
+
+
+class Fleet:
+    """Two vehicle cores (sysids 1 and 2, at V1 and V2) and one GcsProtocol, in lockstep.
+
+    ``keys`` gives each vehicle's signing key (None: unsigned); ``shared`` is the service's
+    key for vehicles without their own (``own``: sysid -> key, as ``--vehicle-key``)."""
+
+    def __init__(self, cfg: VehicleConfig, gains: GainSet, *, keys: dict[int, bytes | None],
+                 shared: bytes | None = None, own: dict[int, bytes] | None = None,
+                 pinned: dict[int, tuple[str, int]] | None = None) -> None:
+        self.addr = {1: V1, 2: V2}
+        self.vehicles, self.codecs = {}, {}
+        for s, key in keys.items():
+            self.vehicles[s] = Vehicle(cfg, gains, VehicleSettings(
+                sysid=s, lockstep=True, signing_required=key is not None))
+            self.codecs[s] = MavCodec(system_id=s, component_id=VEHICLE_COMPID, now_us=clock,
+                                      signing=None if key is None else SigningConfig(key=key))
+
+        def gcs(key: bytes | None) -> MavCodec:
+            return MavCodec(system_id=GCS_SYSID, component_id=GCS_COMPID, now_us=clock,
+                            signing=None if key is None else SigningConfig(key=key, link_id=1))
+
+        self.proto = GcsProtocol(cfg, gains, GcsSettings(vehicles=(V1, V2), gamma=(10.0, 10.0),
+                                                         bindings=pinned or {}),
+                                 codec=gcs(shared),
+                                 vehicle_codecs={s: gcs(k) for s, k in (own or {}).items()})
+        self.answered = {s: 0 for s in keys}
+        self.stray: list[tuple[bytes, object]] = []
+        self.now = 0.0
+
+    def telemetry(self, s: int) -> bytes:
+        return b"".join(self.codecs[s].encode_payloads(self.vehicles[s].sample_payloads()))
+
+    def deliver(self) -> None:
+        for data, to in self.proto.datagrams_to_send():
+            targets = [s for s, a in self.addr.items() if to in (a, None) and s in self.codecs]
+            if not targets:
+                self.stray.append((data, to))
+            for s in targets:
+                for frame in self.codecs[s].decode(data):
+                    self.vehicles[s].handle(frame, self.vehicles[s].t_s, to)
+                    if frame.name == "SET_ACTUATOR_CONTROL_TARGET" \
+                            and frame.msg.target_system == s:
+                        self.answered[s] += 1
+
+    def step(self, *sysids: int) -> None:
+        for s in sysids or tuple(self.vehicles):
+            self.proto.receive_datagram(self.telemetry(s), self.addr[s], self.now)
+            self.deliver()
+            self.vehicles[s].advance()
+        self.now += 0.004
+
+
+@pytest.mark.parametrize("signed", [False, True])
+def test_a_sample_claiming_sysid_1_from_vehicle_2s_address_is_dropped_and_counted(
+        cfg: VehicleConfig, synth: GainSet, signed: bool) -> None:
+    """One datagram from vehicle 2's address claiming sysid 1, far in the future (signed with
+    the fleet's shared key, or unsigned): dropped and counted; vehicle 1 is answered every
+    sample, before and after, and nothing goes to vehicle 2 for it."""
+    key = KEY if signed else None
+    fleet = Fleet(cfg, synth, keys={1: key, 2: key}, shared=key)
+    for _ in range(50):
+        fleet.step()
+    impostor = MavCodec(system_id=1, component_id=VEHICLE_COMPID, now_us=clock,
+                        signing=None if key is None else SigningConfig(key=KEY, link_id=7))
+    ch1 = fleet.proto.channels[1]
+    samples = ch1.counters.samples
+    forged = b"".join(telemetry_frames(impostor, FAR_US, np.zeros(3), np.zeros(2), np.zeros(2)))
+    fleet.proto.receive_datagram(forged, V2, fleet.now)
+    assert fleet.proto.datagrams_to_send() == []
+    assert fleet.proto.bindings.refused == {1: 1} and ch1.counters.samples == samples
+    for _ in range(50):
+        fleet.step()
+    assert fleet.answered == {1: 100, 2: 100}
+    assert ch1.counters.rejected == {"non_finite_or_range": 0, "out_of_order": 0, "time_jump": 0}
+    fleet.proto.handle_timer(fleet.now)
+    status = {e.vehicle: e.document for e in fleet.proto.events() if type(e) is StatusReport}
+    assert status["vehicle1"]["wrong_address"] == 1 and status["vehicle2"]["wrong_address"] == 0
+    assert status["vehicle1"]["wrong_address_samples"] == 1
+
+
+def test_a_pinned_sysid_is_refused_from_anywhere_else_even_first(cfg: VehicleConfig,
+                                                                  synth: GainSet) -> None:
+    fleet = Fleet(cfg, synth, keys={2: None}, pinned={1: V1})
+    impostor = MavCodec(system_id=1, component_id=VEHICLE_COMPID, now_us=clock)
+    for k in range(1, 4):
+        fleet.proto.receive_datagram(telemetry_at_rest(impostor, k), V2, 0.004 * k)
+    assert fleet.proto.channels == {} and fleet.proto.bindings.refused == {1: 3}
+    fleet.proto.receive_datagram(telemetry_at_rest(impostor, 100), V2, 100.0)  # pinned for good
+    assert fleet.proto.channels == {}
+    fleet.proto.receive_datagram(telemetry_at_rest(impostor, 4), V1, 0.02)
+    assert 1 in fleet.proto.channels and fleet.proto.address_of[1] == V1
+
+
+def test_a_learned_binding_is_released_after_the_telemetry_timeout(cfg: VehicleConfig,
+                                                                   synth: GainSet) -> None:
+    """A vehicle heard at V1 that went quiet for longer than the telemetry timeout may come
+    back from V2 (a new port); before that, V2's samples of it are refused."""
+    fleet = Fleet(cfg, synth, keys={2: None})
+    moved = MavCodec(system_id=1, component_id=VEHICLE_COMPID, now_us=clock)
+    proto = fleet.proto
+    proto.receive_datagram(telemetry_at_rest(moved, 1), V1, 1.0)
+    proto.receive_datagram(telemetry_at_rest(moved, 2), V2, 1.4)
+    assert proto.bindings.refused == {1: 1} and proto.address_of[1] == V1
+    proto.handle_timer(1.6)                        # 0.6 s > 0.5 s: released
+    assert proto.bindings.address(1) is None
+    proto.receive_datagram(telemetry_at_rest(moved, 3), V2, 1.7)
+    assert proto.address_of[1] == V2 and proto.bindings.address(1) == V2
+    assert [to for _, to in proto.datagrams_to_send() if to is not None] == [V1, V2]
+
+
+def test_a_vehicle_with_its_own_key(cfg: VehicleConfig, synth: GainSet) -> None:
+    """Vehicle 1 has a key of its own, vehicle 2 the shared one. Frames claiming sysid 1
+    signed with the shared key (vehicle 2 could make them) are dropped as wrong_key; vehicle
+    1's own are corrected with its key; a sample signed with its key moves its binding at
+    once; the heartbeats are signed with the key each address can verify."""
+    own1 = bytes(range(100, 132))
+    fleet = Fleet(cfg, synth, keys={1: own1, 2: KEY}, shared=KEY, own={1: own1})
+    proto = fleet.proto
+    proto.handle_timer(0.0)
+    beats = proto.datagrams_to_send()
+    assert sorted(to for _, to in beats) == [V1, V1, V2, V2]   # shared + own1 to each, unbound
+    for _ in range(20):
+        fleet.step()
+    assert fleet.answered == {1: 20, 2: 20}
+    by_shared = MavCodec(system_id=1, component_id=VEHICLE_COMPID, now_us=clock,
+                         signing=SigningConfig(key=KEY, link_id=0))
+    forged = b"".join(telemetry_frames(by_shared, FAR_US, np.zeros(3), np.zeros(2), np.zeros(2)))
+    proto.receive_datagram(forged, V2, fleet.now)           # checked with vehicle 1's key
+    assert proto.codec_of(1).counters.bad_signature == 3
+    beat = fleet.codecs[2].encode(fleet.codecs[2].mav.heartbeat_encode(2, 12, 0, 0, 4))
+    proto.receive_datagram(beat + forged, V2, fleet.now)    # checked with the shared key
+    assert proto.wrong_key_frames == 3 and proto.datagrams_to_send() == []
+    assert proto.channels[1].counters.rejected["time_jump"] == 0
+    proto.handle_timer(fleet.now)
+    beats = proto.datagrams_to_send()
+    assert sorted(to for _, to in beats) == [V1, V2]           # bound: one key each
+    for data, to in beats:
+        [frame] = fleet.codecs[1 if to == V1 else 2].decode(data)
+        assert frame.signed                                     # verified with the right key
+    # Vehicle 1 signs from V2 now (its port changed): its own key proves it, at once.
+    fleet.addr[1] = V2
+    fleet.step(1)
+    assert proto.address_of[1] == V2 and fleet.answered[1] == 21
+    assert proto.bindings.moves == 1
+    proto.handle_timer(fleet.now)
+    docs = {e.vehicle: e.document for e in proto.events() if type(e) is StatusReport}
+    assert docs["vehicle1"]["own_key"] and not docs["vehicle2"]["own_key"]
+    assert docs["vehicle1"]["wrong_key_frames"] == 3
+
+
+def test_vehicle_options_bind_and_key_by_sysid(tmp_path: Path) -> None:
+    from ftc_common.errors import ConfigError
+    from gcs_service.service.app import vehicle_endpoints, vehicle_keys
+
+    addrs, pinned = vehicle_endpoints(["udpout://127.0.0.1:14561", "2=udpout://localhost:14562"])
+    assert addrs == [V1, V2] and pinned == {2: V2}
+    key = tmp_path / "v2.key"
+    key.write_text(KEY.hex())
+    key.chmod(0o600)
+    assert vehicle_keys([f"2={key}"]) == {2: key}
+    for bad in (["0=udpout://127.0.0.1:1"], ["x=udpout://127.0.0.1:1"],
+                ["2=udpout://127.0.0.1:1", "2=udpout://127.0.0.1:2"], ["2=udpin://127.0.0.1:1"]):
+        with pytest.raises(ConfigError) as err:
+            vehicle_endpoints(bad)
+        assert "--vehicle" in str(err.value) and "\n" not in str(err.value)
+    for bad in ([f"{key}"], [f"256={key}"], [f"2={tmp_path / 'missing.key'}"],
+                [f"2={key}", f"2={key}"]):
+        with pytest.raises(ConfigError) as err:
+            vehicle_keys(bad)
+        assert "\n" not in str(err.value)
