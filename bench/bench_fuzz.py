@@ -1,44 +1,51 @@
-"""Fuzz both processes' UDP ports at a large count: requirement 4 of RELIABILITY.md.
+"""Fuzz both processes' UDP ports at the scale of the goal, in real time, paced: RELIABILITY.md
+requirement 4 and the telemetry-gap targets of docs/reliability.md §4.
 
-    python bench/bench_fuzz.py [--count 20000] [--seed 1] [--json PATH] [--keep DIR]
+    python bench/bench_fuzz.py [--count 1000000] [--rate 5000] [--max-seconds 900] [--seed 1]
+                               [--allow-unsigned-read] [--progress-s 10] [--json PATH] [--keep DIR]
 
-The harness of ``tests/integration/test_fuzz_processes.py`` (read its docstring for the phases and the
-datagram mix), at ``--count`` datagrams per process instead of a few hundred:
+A signed deployment on 127.0.0.1: ``sim-vehicle`` in real time (250 Hz) and ``gcs-service run``
+correcting it, one key file; a signed client (a peer of the vehicle, its telemetry turned down)
+that set fault profiles ready to arm (FLT1/2 bias 0.5, FLT3 gain 0.5: any forged
+MAV_CMD_INJECT_FAILURE that landed would arm one). A fuzzer socket, which the service is
+configured to listen to (so its datagrams reach the service's codec) but which never holds the
+key, then sends each port ``--count`` datagrams at ``--rate`` datagrams/s, for at most
+``--max-seconds``:
 
-* a signed ``sim-vehicle`` (about --count datagrams: half while it holds, the rest during two
-  lockstep runs, one answered by a signed client and one by the service);
-* a signed ``gcs-service run`` (--count datagrams during the service's lockstep run);
-* an unsigned ``gcs-service run`` (--count datagrams, a barrier sample every 30).
+structure-aware   valid frames of every message the vehicle or the service handles (HEARTBEAT,
+                  RADIO_STATUS, PARAM_SET, PARAM_REQUEST_LIST/READ, COMMAND_LONG/INT with
+                  INJECT_FAILURE, SET/GET_MESSAGE_INTERVAL and others, SET_ACTUATOR_CONTROL_TARGET;
+                  ATTITUDE, LOCAL_POSITION_NED, ACTUATOR_CONTROL_TARGET and whole telemetry
+                  samples), 1-3 fields mutated to hostile values (NaN, inf, extremes, wrong
+                  targets, far times, junk names), and a signing block that is absent, made
+                  with a wrong key (now, 2 min back, a day ahead, the largest timestamp), junk,
+                  borrowed from a real frame, or a real frame's with one byte changed; replays
+                  of real frames, reflections of the target's own, MAVLink 1;
+random            random bytes (1 B to 64 KB, some starting with a frame magic), truncated
+                  frames, datagrams of 2-20 frames, 64 KB packed with one request.
+
+Before the flood, one 64 KB datagram of PARAM_REQUEST_LIST goes to the vehicle from the fuzzer
+(a stranger) and one, signed, from the client (a peer): the amplification probe.
 
 Reported per process:
 
-datagrams fuzzed      sent to its port by the fuzzer (the stranger's, to the signed service,
-                      are counted as "foreign" separately).
-accepted from fuzz    frames of the fuzz its codec accepted, from its .tlog (every accepted frame
-                      is logged): unsigned HEARTBEAT / RADIO_STATUS are allowed; "forged" counts
-                      any other accepted frame that is not signed with the key on a legitimate
-                      stream (checked with hashlib, not the codec), "replayed" any authentic
-                      frame not newer than the previous accepted one on its stream.
-exceptions escaped    "Traceback" in its stderr, plus codec internal_error (pymavlink raised and
-                      was caught), plus 1 if it died or did not exit 0 on SIGTERM.
-forged acted upon     vehicle: parameters differing from what the signed client set, lockstep
-                      samples (run R) whose outputs differ from an untouched vehicle or whose
-                      applied u_add is not 0, forged/replayed frames accepted, correction-guard
-                      drops (only a correction past the codec can cause one), replies to forged
-                      frames and datagrams sent to the fuzzer. Signed service: channels for a
-                      forged system id, corrections for anything but the fuzzer's own signed
-                      barrier samples, forged/replayed frames accepted, real-vehicle samples
-                      rejected, datagrams to the stranger. Unsigned service (the configured
-                      address is trusted by design): corrections not finite or beyond the limit,
-                      corrections of non-finite samples, barrier samples not corrected, datagrams
-                      to the stranger.
-drops by reason       final counters, read after a stale-stream sentinel (the vehicle's
-                      "drops:" STATUSTEXT; the service's Zenoh status mavlink_drops); for the
-                      unsigned service none are published without Zenoh.
-datagrams/s           fuzz datagrams / wall time of the phases that fuzzed that port, barriers and
-                      lockstep pacing included (phase V alone is also given for the vehicle).
+exceptions escaped   "Traceback" in its stderr + codec internal_error + 1 if it died or did not
+                     exit 0 on SIGTERM.
+forged acted upon    frames its codec accepted (its tlog, re-verified here with hashlib) that
+                     are neither authentic on a legitimate stream nor allowed unsigned; replays
+                     among them; datagrams sent to the fuzzer (vehicle: any; service: any but
+                     its HEARTBEAT, i.e. a correction of a forged sample); vehicle: parameters
+                     differing from what the client set, u_add beyond 0.25 (an armed 0.5 bias
+                     or a forged correction would show); service: channels for a sysid but 1.
+telemetry gap        intervals between consecutive samples, sent (vehicle tlog) and received
+                     (service tlog), in sample intervals (4 ms): p50, p99, p99.9, max, for the
+                     baseline, the probe, the flood and the cool-down.
+memory growth        resident set size (MB) at the end of the flood minus just before it.
+drops by reason      the vehicle's "drops:" report and the service's Zenoh status, read after a
+                     stale-stream sentinel (a frame only the key holder can make, sent last).
 
-Exit status 1 if anything escaped or was acted upon.
+Progress every --progress-s. Exit status 1 if anything escaped, was acted upon, or a target was
+missed (gap p99.9 > 2 or max > 5 intervals in the flood, > 2 in the probe; growth >= 5 MB).
 """
 
 from __future__ import annotations
@@ -47,10 +54,16 @@ import argparse
 import asyncio
 import json
 import math
+import random
 import shutil
+import socket
+import struct
 import sys
 import tempfile
 import time
+from collections import Counter, deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -63,203 +76,879 @@ sys.path.insert(0, str(ROOT / "tests" / "integration"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _machine import print_machine  # noqa: E402
+from pymavlink.dialects.v10 import common as mavlink1  # noqa: E402
+from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+from support import fix_crc  # noqa: E402
+from test_signing_e2e import (SignedClient, make_key, parse_drops, start_service,  # noqa: E402
+                              start_vehicle)
 
-from gcs_service.runs.live import read_vehicle_tlog  # noqa: E402
-from test_fuzz_processes import (BARRIER_SYSID, CODEC_REASONS, CORRECTION_REASONS,  # noqa: E402
-                                 FuzzResult, FuzzSettings, UnsignedResult, reference_outputs,
-                                 run_signed_fuzz, run_unsigned_service_fuzz, tracebacks)
+from ftc_common.mavlink.codec import MavCodec  # noqa: E402
+from ftc_common.mavlink.signing import SigningConfig  # noqa: E402
+from ftc_common.mavlink.tlog import frame_length  # noqa: E402
+from gcs_service.runs.live import stop_process  # noqa: E402
+from gcs_service.runs.mavclient import _param_id  # noqa: E402
+
+DT_S = 0.004                                    # 250 Hz in config/vtol.toml
+MB = 1 << 20
+REAL32 = mavlink2.MAV_PARAM_TYPE_REAL32
+PROFILES = (("FLT1_TYPE", 1.0), ("FLT1_OFFSET", 0.5), ("FLT2_TYPE", 1.0), ("FLT2_OFFSET", 0.5),
+            ("FLT3_GAIN", 0.5))
+UADD_ACTED = 0.25                               # |u_add| beyond this: a bias or a forgery landed
+GAP_TARGETS = {"probe": (2.0, 2.0), "flood": (2.0, 5.0)}   # phase: (p99.9, max) in intervals
+GROWTH_TARGET_MB = 5.0
+VEHICLE_IDS, SERVICE_IDS, CLIENT_IDS = (1, 1), (255, 190), (254, 190)
+VEHICLE_STREAM, SERVICE_STREAM, CLIENT_STREAM = (1, 1, 0), (255, 190, 1), (254, 190, 2)
+HOSTILE_FLOATS = (math.nan, math.inf, -math.inf, 3.4e38, -3.4e38, 1e-45, -0.0, 1e6, -1e6, 65535.0)
+DAY_US = 86_400 * 1_000_000
+INJECT, SET_IV, GET_IV = (mavlink2.MAV_CMD_INJECT_FAILURE, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL,
+                          mavlink2.MAV_CMD_GET_MESSAGE_INTERVAL)
+VEHICLE_MESSAGES = ("HEARTBEAT", "RADIO_STATUS", "PARAM_SET", "PARAM_REQUEST_LIST",
+                    "PARAM_REQUEST_READ", "COMMAND_LONG", "COMMAND_INT",
+                    "SET_ACTUATOR_CONTROL_TARGET")
+SERVICE_MESSAGES = ("HEARTBEAT", "RADIO_STATUS", "ATTITUDE", "LOCAL_POSITION_NED",
+                    "ACTUATOR_CONTROL_TARGET", "COMMAND_LONG", "PARAM_SET", "STATUSTEXT")
+PARAM_NAMES = ("SIM_RUN", "SIM_WDOG_MS", "UADD_LIM_C", "FLT1_TYPE", "FLT1_OFFSET", "SIM_DURATION",
+               "SIM_NOISE_VH", "SIM_SEED")
 
 
-def vehicle_row(r: FuzzResult) -> dict[str, Any]:
-    audit = r.vehicle_audit
-    assert audit is not None
-    t, y, _u, applied = read_vehicle_tlog(r.vehicle_tlog)
-    n = r.r_samples
-    ref = reference_outputs(n)
-    y_diff = int(np.sum(np.any(y[:n].astype(np.float32) != ref, axis=1))) + max(0, n - len(t))
-    u_diff = int(np.sum(np.any(applied[:n] != 0.0, axis=1)))
-    params = sorted(k for k in r.expected_params if r.final_params.get(k) != r.expected_params[k])
-    guard = {k: r.vehicle_drops.get(k, 0) for k in CORRECTION_REASONS if r.vehicle_drops.get(k)}
-    acted = {"parameters changed": len(params), "run R outputs differ": y_diff,
-             "run R u_add applied": u_diff, "forged frames accepted": len(audit.forged),
-             "replayed frames accepted": len(audit.replayed),
-             "correction-guard drops": sum(guard.values()),
-             "replies to forged frames": len(r.unexpected_replies),
-             "datagrams to the fuzzer": r.from_vehicle_to_fuzzer}
-    walls = r.wall_s
-    fuzz_s = walls["V"] + walls["R"] + walls["S"]
-    mix = r.vehicle_mix
-    return {
-        "datagrams": mix.datagrams, "bytes": mix.bytes, "by_category": dict(mix.sent),
-        "accepted_from_fuzz": dict(audit.whitelisted_unsigned),
-        "escaped": tracebacks(r.vehicle_log) + r.vehicle_drops.get("internal_error", 0)
-        + int(not r.alive["vehicle"] or r.returncodes.get("vehicle") != 0),
-        "tracebacks": tracebacks(r.vehicle_log),
-        "acted_upon": acted, "acted_upon_total": sum(acted.values()),
-        "changed_parameters": params, "forged_examples": (audit.forged + audit.replayed)[:5],
-        "drops": {k: v for k, v in r.vehicle_drops.items() if v},
-        "expected_at_least": dict(mix.expected),
-        "datagrams_per_s": mix.datagrams / fuzz_s if fuzz_s > 0 else math.nan,
-        "phase_v_datagrams_per_s": None,
-        "wall_s": walls, "harness_errors": r.harness_errors,
+def now_us() -> int:
+    return time.time_ns() // 1000
+
+
+# -- structure-aware frames ------------------------------------------------------------------
+
+
+def _cls(name: str) -> Any:
+    return getattr(mavlink2, f"MAVLink_{name.lower()}_message")
+
+
+def _array_len(cls: Any, field_name: str) -> int:
+    return int(cls.array_lengths[cls.ordered_fieldnames.index(field_name)])
+
+
+def _hostile_value(rng: random.Random, ftype: str, n: int) -> Any:
+    """A hostile value for a field of C type ``ftype`` (``n`` > 0: an array or char[n])."""
+    if ftype == "char":
+        size = rng.randrange(0, n + 1)
+        return bytes(rng.randrange(1, 256) if rng.random() < 0.5 else rng.randrange(32, 127)
+                     for _ in range(size))
+    if ftype in ("float", "double"):
+        def one() -> Any:
+            return rng.choice(HOSTILE_FLOATS) if rng.random() < 0.6 else rng.uniform(-1e3, 1e3)
+    else:
+        bits = int("".join(c for c in ftype if c.isdigit()) or 8)
+        lo, hi = (-(1 << (bits - 1)), (1 << (bits - 1)) - 1) if not ftype.startswith("u") \
+            else (0, (1 << bits) - 1)
+
+        def one() -> Any:
+            return rng.choice((lo, hi, 0, 1, rng.randint(lo, hi)))
+    return [one() for _ in range(n)] if n else one()
+
+
+def plausible(name: str, rng: random.Random, t_us: int) -> dict[str, Any]:
+    """Field values a GCS (or, for telemetry, the vehicle) would send now."""
+    ts, tc = rng.choice(((1, 1), (0, 0), (1, 0)))
+    t = t_us if rng.random() < 0.7 else rng.choice((t_us + 4000, 0, rng.randrange(0, 1 << 40),
+                                                     (1 << 64) - 1))
+    t_ms = (t // 1000) & 0xFFFFFFFF
+    if name == "HEARTBEAT":
+        return {"type": 6, "autopilot": 8, "base_mode": 0, "custom_mode": 0,
+                "system_status": 4, "mavlink_version": 3}
+    if name == "RADIO_STATUS":
+        return {"rssi": 200, "remrssi": 190, "txbuf": 100, "noise": 50, "remnoise": 50,
+                "rxerrors": 0, "fixed": 0}
+    if name == "PARAM_SET":
+        return {"target_system": ts, "target_component": tc,
+                "param_id": rng.choice(PARAM_NAMES).encode(),
+                "param_value": rng.uniform(-10, 10), "param_type": REAL32}
+    if name == "PARAM_REQUEST_LIST":
+        return {"target_system": ts, "target_component": tc}
+    if name == "PARAM_REQUEST_READ":
+        return {"target_system": ts, "target_component": tc,
+                "param_id": rng.choice(PARAM_NAMES).encode(),
+                "param_index": rng.choice((-1, 0, 34))}
+    if name in ("COMMAND_LONG", "COMMAND_INT"):
+        cmd = rng.choice((INJECT, INJECT, SET_IV, GET_IV, rng.randrange(0, 65536)))
+        p = [0.0] * 7
+        if cmd == INJECT:
+            p[:3] = [rng.choice((mavlink2.FAILURE_UNIT_SYSTEM_SERVO,
+                                 mavlink2.FAILURE_UNIT_SYSTEM_MOTOR)),
+                     rng.choice((mavlink2.FAILURE_TYPE_WRONG, mavlink2.FAILURE_TYPE_OK)),
+                     rng.choice((0, 1, 2))]
+        elif cmd in (SET_IV, GET_IV):
+            p[:2] = [rng.choice((30, 32, 140)), rng.choice((-1, 0, 1e6, 0.5))]
+        common = {"target_system": ts, "target_component": tc, "command": cmd,
+                  "param1": p[0], "param2": p[1], "param3": p[2], "param4": p[3]}
+        if name == "COMMAND_LONG":
+            return {**common, "confirmation": rng.randrange(0, 4), "param5": p[4],
+                    "param6": p[5], "param7": p[6]}
+        return {**common, "frame": 0, "current": 0, "autocontinue": 0, "x": 0, "y": 0, "z": 0.0}
+    if name == "SET_ACTUATOR_CONTROL_TARGET":
+        return {"time_usec": t, "group_mlx": 0, "target_system": 1, "target_component": 1,
+                "controls": [0.3, -0.3] + [0.0] * 6}
+    if name == "ATTITUDE":
+        return {"time_boot_ms": t_ms, "roll": 0.0, "pitch": rng.uniform(-1, 1), "yaw": 0.0,
+                "rollspeed": 0.0, "pitchspeed": rng.uniform(-1, 1), "yawspeed": 0.0}
+    if name == "LOCAL_POSITION_NED":
+        return {"time_boot_ms": t_ms, "x": 0.0, "y": 0.0, "z": 0.0, "vx": rng.uniform(-5, 5),
+                "vy": 0.0, "vz": rng.uniform(-5, 5)}
+    if name == "ACTUATOR_CONTROL_TARGET":
+        return {"time_usec": t, "group_mlx": 0, "controls": [rng.uniform(-1, 1) for _ in range(8)]}
+    if name == "STATUSTEXT":
+        return {"severity": 4, "text": b"drops: none", "id": 0, "chunk_seq": 0}
+    raise KeyError(name)
+
+
+def fields(name: str, rng: random.Random, t_us: int, mutate: bool = True) -> dict[str, Any]:
+    """``name``'s fields, plausible, 1-3 of them (mostly) made hostile."""
+    cls = _cls(name)
+    values = plausible(name, rng, t_us)
+    if mutate and rng.random() < 0.8:
+        for fname in rng.sample(cls.fieldnames, min(len(cls.fieldnames), rng.randint(1, 3))):
+            ftype = cls.fieldtypes[cls.fieldnames.index(fname)]
+            values[fname] = _hostile_value(rng, ftype, _array_len(cls, fname))
+    return values
+
+
+def payload(name: str, values: dict[str, Any]) -> bytes:
+    """``values`` packed in wire order at full length, as ``MavCodec.encode_payload`` takes
+    them (struct.error if one does not fit its type)."""
+    cls = _cls(name)
+    flat: list[Any] = []
+    for fname, n in zip(cls.ordered_fieldnames, cls.array_lengths):
+        v = values[fname]
+        if n and cls.fieldtypes[cls.fieldnames.index(fname)] != "char":
+            v = list(v)[:n] + [0] * max(0, n - len(v))
+            flat.extend(v)
+        else:
+            flat.append(v)
+    return cls.unpacker.pack(*flat)
+
+
+MSG_IDS = {name: _cls(name).id for name in set(VEHICLE_MESSAGES + SERVICE_MESSAGES)}
+
+
+def _graft(frame: bytes, trailer: bytes) -> bytes:
+    """``frame`` (unsigned MAVLink 2) with the signed flag and ``trailer`` (13 bytes), CRC fixed."""
+    b = bytearray(frame)
+    b[2] |= 0x01
+    fix_crc(b)
+    return bytes(b) + trailer
+
+
+@dataclass
+class Target:
+    """One port under fuzz: what it handles, whom it trusts, what it sent itself."""
+
+    name: str
+    messages: tuple[str, ...]
+    impostor_ids: tuple[tuple[int, int], ...]
+    replay: deque[bytes] = field(default_factory=lambda: deque(maxlen=400))
+    """Authentic frames the target has processed already: their only fault is their age."""
+    own: deque[bytes] = field(default_factory=lambda: deque(maxlen=200))
+    """Frames the target sent itself."""
+    t_us: int = 0
+    """The target stream's current sample time, for timely forgeries."""
+
+
+class Generator:
+    """Seeded hostile datagrams for one target (module docstring); counts them by category."""
+
+    STRUCTURE = (("unsigned", 14), ("wrong_key", 14), ("junk_block", 5), ("borrowed_sig", 4),
+                 ("real_mutated", 8), ("replay", 8), ("reflected", 4), ("mavlink1", 5),
+                 ("sample", 4))
+    RANDOM = (("random", 12), ("magic_random", 6), ("truncated", 6), ("multi", 5),
+              ("packed", 0.02), ("huge_random", 0.05))
+
+    def __init__(self, target: Target, rng: random.Random) -> None:
+        self.t, self.rng = target, rng
+        wrong = rng.randbytes(32)
+        offsets = (0, -120_000_000, DAY_US, None)
+        self.plain = [MavCodec(system_id=s, component_id=c) for s, c in target.impostor_ids]
+        self.forgers = []
+        for s, c in target.impostor_ids:
+            for off in offsets:
+                clock = ((lambda: (1 << 48) * 10 + 1_420_070_400_000_000) if off is None
+                         else (lambda off=off: now_us() + off))
+                self.forgers.append(MavCodec(system_id=s, component_id=c, now_us=clock,
+                                             signing=SigningConfig(key=wrong,
+                                                                   link_id=rng.randrange(256))))
+        self.v1 = [mavlink1.MAVLink(None, srcSystem=s, srcComponent=c)
+                   for s, c in target.impostor_ids]
+        cats = self.STRUCTURE + self.RANDOM
+        self._cats = [c for c, _ in cats]
+        self._weights = [w for _, w in cats]
+        self.sent: Counter[str] = Counter()
+        self.datagrams = 0
+        self.bytes = 0
+        self.recent: deque[bytes] = deque(maxlen=256)
+        """The last structure-aware frames made, for multi-frame datagrams."""
+
+    def _frame(self, signing: str | None = None) -> bytes:
+        rng, t = self.rng, self.t
+        name = rng.choice(t.messages)
+        if signing is None:
+            signing = rng.choice(("unsigned", "wrong_key", "junk_block", "mavlink1"))
+        if signing == "mavlink1":
+            try:
+                m1 = getattr(mavlink1, f"MAVLink_{name.lower()}_message")
+                return bytes(m1(**plausible(name, rng, t.t_us)).pack(rng.choice(self.v1)))
+            except Exception:     # noqa: BLE001 - not in MAVLink 1, or a field that does not fit
+                signing = "unsigned"
+        codec = rng.choice(self.forgers if signing == "wrong_key" else self.plain)
+        frame = self._encode(codec, name, t.t_us, mutate=True)
+        self.recent.append(frame)
+        if signing == "junk_block":
+            return _graft(frame, rng.randbytes(13))
+        if signing == "borrowed_sig" and t.replay:
+            real = rng.choice(t.replay)
+            if real[2] & 0x01:
+                return _graft(frame, real[-13:])
+        return frame
+
+    def _encode(self, codec: MavCodec, name: str, t_us: int, mutate: bool) -> bytes:
+        """One frame of ``name`` (fields from :func:`fields`), packed with struct and framed
+        by ``codec``; a value that does not fit its type is drawn again."""
+        msg_id = MSG_IDS[name]
+        for _ in range(5):
+            try:
+                return codec.encode_payload(msg_id, payload(name, fields(name, self.rng, t_us,
+                                                                         mutate)))
+            except (struct.error, OverflowError, TypeError, ValueError):
+                continue
+        return codec.encode_payload(msg_id, payload(name, fields(name, self.rng, t_us, False)))
+
+    def _sample(self) -> bytes:
+        """A whole telemetry sample (three frames) claiming a real or a new system id."""
+        rng = self.rng
+        codec = rng.choice(self.plain + self.forgers)
+        t_us = self.t.t_us + rng.choice((0, 4000, 10**12))
+        return b"".join(self._encode(codec, n, t_us, rng.random() < 0.3)
+                        for n in ("ATTITUDE", "LOCAL_POSITION_NED", "ACTUATOR_CONTROL_TARGET"))
+
+    def item(self, cat: str) -> bytes:
+        rng, t = self.rng, self.t
+        if cat in ("unsigned", "wrong_key", "junk_block", "borrowed_sig", "mavlink1"):
+            return self._frame(cat)
+        if cat == "real_mutated" and t.replay:
+            b = bytearray(rng.choice(t.replay))
+            where = rng.choice(("payload", "block", "header"))
+            i = {"payload": lambda: rng.randrange(10, max(11, len(b) - 15)),
+                 "block": lambda: rng.randrange(max(0, len(b) - 13), len(b)),
+                 "header": lambda: rng.randrange(1, 10)}[where]()
+            b[i] ^= rng.randrange(1, 256)
+            fix_crc(b)
+            return bytes(b)
+        if cat == "replay" and t.replay:
+            return rng.choice(t.replay)
+        if cat == "reflected" and t.own:
+            return rng.choice(t.own)
+        if cat == "sample":
+            return self._sample()
+        if cat == "random":
+            return rng.randbytes(rng.choice((rng.randrange(1, 64), rng.randrange(64, 600),
+                                             rng.randrange(600, 2100))))
+        if cat == "magic_random":
+            return bytes((rng.choice((0xFD, 0xFE)),)) + rng.randbytes(rng.randrange(0, 300))
+        if cat == "huge_random":
+            return rng.randbytes(rng.randrange(8000, 65000))
+        if cat == "truncated":
+            f = self._frame()
+            return f[:rng.randrange(1, len(f))]
+        if cat == "multi":               # recent frames, replays and samples, 2-20 frames
+            pools = [p for p in (self.recent, t.replay) if p]
+            if not pools:
+                return self._frame()
+            return b"".join(rng.choice(rng.choice(pools)) for _ in range(rng.randint(2, 20)))
+        if cat == "packed":
+            codec = rng.choice(self.plain)
+            f = codec.encode(codec.mav.param_request_list_encode(1, 1))
+            return f * (65000 // len(f))
+        return self._frame()      # a pool still empty
+
+    def next(self) -> bytes:
+        cat = self.rng.choices(self._cats, self._weights)[0]
+        data = self.item(cat)
+        self.sent[cat] += 1
+        self.datagrams += 1
+        self.bytes += len(data)
+        return data
+
+
+# -- recordings ----------------------------------------------------------------------------
+
+
+class TlogTail:
+    """New records of a .tlog that a process is still writing (a partial tail waits)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path, self.offset = path, 0
+
+    def poll(self) -> list[tuple[int, bytes]]:
+        try:
+            with open(self.path, "rb") as f:
+                f.seek(self.offset)
+                data = f.read()
+        except FileNotFoundError:
+            return []
+        out, pos = [], 0
+        while len(data) - pos >= 11:
+            try:
+                n = frame_length(data[pos + 8:pos + 11])
+            except Exception:     # noqa: BLE001 - cannot happen in a tlog this project wrote
+                break
+            if len(data) - pos < 8 + n:
+                break
+            out.append((struct.unpack_from(">Q", data, pos)[0], data[pos + 8:pos + 8 + n]))
+            pos += 8 + n
+        self.offset += pos
+        return out
+
+
+def read_all(path: Path) -> list[tuple[int, bytes]]:
+    return TlogTail(path).poll()
+
+
+def ids_of(raw: bytes) -> tuple[int, int, int] | None:
+    """(sysid, compid, msgid) of a MAVLink 2 frame."""
+    if len(raw) < 12 or raw[0] != 0xFD:
+        return None
+    return raw[5], raw[6], raw[7] | (raw[8] << 8) | (raw[9] << 16)
+
+
+def signing_ts(raw: bytes) -> int:
+    return int.from_bytes(raw[-12:-6], "little")
+
+
+@dataclass
+class Audit:
+    """Frames a process's codec accepted (its tlog), judged independently of the codec."""
+
+    accepted: Counter[str] = field(default_factory=Counter)
+    allowed_unsigned: Counter[str] = field(default_factory=Counter)
+    forged: list[str] = field(default_factory=list)
+    replayed: list[str] = field(default_factory=list)
+
+
+def audit(records: list[tuple[int, bytes]], key: bytes, own: tuple[int, int],
+          legit: set[tuple[int, int, int]], unsigned_ok: set[str] | None) -> Audit:
+    """``unsigned_ok``: the messages that may be accepted unsigned (None: all)."""
+    import hashlib
+
+    out = Audit()
+    parser = mavlink2.MAVLink(None)
+    parser.robust_parsing = True
+    last: dict[tuple[int, int, int], int] = {}
+    for _t, raw in records:
+        ids = ids_of(raw)
+        if ids is not None and ids[:2] == own:
+            continue                                  # sent by the process itself
+        msgs = [m for m in parser.parse_buffer(raw) or [] if m.get_type() != "BAD_DATA"]
+        if not msgs:
+            out.forged.append(f"undecodable {raw[:12].hex()}")
+            continue
+        m = msgs[0]
+        name = m.get_type()
+        out.accepted[name] += 1
+        src = (m.get_srcSystem(), m.get_srcComponent())
+        if not (raw[0] == 0xFD and raw[2] & 0x01):
+            if unsigned_ok is None or name in unsigned_ok:
+                out.allowed_unsigned[name] += 1
+            else:
+                out.forged.append(f"unsigned {name} from {src}")
+            continue
+        stream = (*src, raw[-13])
+        if stream not in legit or hashlib.sha256(key + raw[:-6]).digest()[:6] != raw[-6:]:
+            out.forged.append(f"{name} from {stream}: not authentic")
+            continue
+        ts = signing_ts(raw)
+        if stream in last and ts <= last[stream]:
+            out.replayed.append(f"{name} from {stream} at {ts} <= {last[stream]}")
+        last[stream] = ts
+    return out
+
+
+def applied_u_add_max(records: list[tuple[int, bytes]], t0_s: float, t1_s: float) -> float:
+    """The largest |u_add| the vehicle reported applying (ACTUATOR_CONTROL_TARGET
+    controls[2:4]) in samples it sent between wall-clock times ``t0_s`` and ``t1_s``: from the
+    probe on, after the service's start-up transient."""
+    parser = mavlink2.MAVLink(None)
+    act = mavlink2.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET
+    worst = 0.0
+    for t_us, raw in records:
+        if ids_of(raw) != (1, 1, act) or not t0_s <= t_us * 1e-6 < t1_s:
+            continue
+        msg = parser.decode(bytearray(raw))
+        worst = max(worst, abs(msg.controls[2]), abs(msg.controls[3]))
+    return worst
+
+
+def gap_stats(times_s: np.ndarray, windows: dict[str, tuple[float, float]]
+              ) -> dict[str, dict[str, float]]:
+    """Gaps between consecutive sample times, in sample intervals, per window (a gap belongs
+    to the window its second sample falls in)."""
+    out = {}
+    gaps = np.diff(times_s) / DT_S
+    ends = times_s[1:]
+    for name, (a, b) in windows.items():
+        g = gaps[(ends >= a) & (ends < b)]
+        if len(g) == 0:
+            out[name] = {"n": 0}
+            continue
+        out[name] = {"n": len(g), "p50": float(np.percentile(g, 50)),
+                     "p99": float(np.percentile(g, 99)), "p99.9": float(np.percentile(g, 99.9)),
+                     "max": float(g.max())}
+    return out
+
+
+def cpu_s(pid: int) -> float:
+    """User + system CPU time of a process so far (s)."""
+    import os
+
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as fh:
+            fields_ = fh.read().rsplit(")", 1)[1].split()
+        return (int(fields_[11]) + int(fields_[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return math.nan
+
+
+def rss_mb(pid: int) -> float:
+    try:
+        with open(f"/proc/{pid}/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return math.nan
+
+
+# -- the live deployment -------------------------------------------------------------------
+
+
+class Fuzzer(asyncio.DatagramProtocol):
+    """The fuzzer's socket: sends what it is given, counts what comes back, by sender."""
+
+    def __init__(self) -> None:
+        self.transport: asyncio.DatagramTransport | None = None
+        self.received: Counter[tuple[int, str]] = Counter()
+        self.codec = MavCodec(system_id=0, component_id=0)
+        self.send_errors = 0
+
+    def connection_made(self, transport: Any) -> None:
+        self.transport = transport
+
+    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
+        frames = self.codec.decode(data)
+        for f in frames:
+            self.received[(addr[1], f.name)] += 1
+        if not frames:
+            self.received[(addr[1], "?")] += 1
+
+    def error_received(self, exc: Exception) -> None:
+        self.send_errors += 1
+
+    def send(self, data: bytes, addr: tuple[str, int]) -> None:
+        assert self.transport is not None
+        try:
+            self.transport.sendto(data, addr)
+        except OSError:
+            self.send_errors += 1
+
+
+class StatusTap:
+    """The service's Zenoh status documents and alarms (a loopback peer)."""
+
+    def __init__(self, endpoints: list[str]) -> None:
+        import zenoh
+
+        from gcs_service.bus.zenoh_config import ZenohConfig
+
+        conf = ZenohConfig(listen=(), connect=tuple(endpoints)).to_zenoh_config()
+        self.loop = asyncio.get_running_loop()
+        self.status: dict[str, dict[str, Any]] = {}
+        self.alarms: list[dict[str, Any]] = []
+        self.session = zenoh.open(conf)
+        self.subs = [self.session.declare_subscriber("ftc/*/status", self._on),
+                     self.session.declare_subscriber("ftc/*/alarm", self._on)]
+
+    def _on(self, sample: Any) -> None:          # a Zenoh thread
+        key, payload = str(sample.key_expr), bytes(sample.payload.to_bytes())
+        self.loop.call_soon_threadsafe(self._add, key, payload)
+
+    def _add(self, key: str, payload: bytes) -> None:
+        try:
+            doc = json.loads(payload)
+        except ValueError:
+            return
+        if key.endswith("/status"):
+            self.status[key.split("/")[1]] = doc
+        else:
+            self.alarms.append(doc)
+
+    def close(self) -> None:
+        for s in self.subs:
+            s.undeclare()
+        self.session.close()
+
+
+async def wait_for(cond: Callable[[], bool], timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"timed out waiting for {what}")
+        await asyncio.sleep(0.05)
+
+
+def stale_sentinel(key: bytes, sys_id: int, build: Callable[[Any], Any]) -> bytes:
+    """A frame signed with the key on a new stream two minutes behind: ``stale_stream``."""
+    codec = MavCodec(system_id=sys_id, component_id=1, signing=SigningConfig(key=key, link_id=9),
+                     now_us=lambda: now_us() - 120_000_000)
+    return codec.encode(build(codec.mav))
+
+
+@dataclass
+class Settings:
+    count: int
+    rate: float
+    max_seconds: float
+    seed: int
+    allow_unsigned_read: bool
+    progress_s: float
+    baseline_s: float = 3.0
+    probe_s: float = 2.0
+    cooldown_s: float = 2.0
+
+
+async def run(tmp: Path, st: Settings) -> dict[str, Any]:
+    rng = random.Random(st.seed)
+    key, key_file = make_key(tmp, 5000 + st.seed)
+    vtlog, stlog = tmp / "vehicle.tlog", tmp / "service.tlog"
+    vargs = ["--key-file", str(key_file), "--tlog", str(vtlog)]
+    if st.allow_unsigned_read:
+        vargs.append("--allow-unsigned-read")
+    loop = asyncio.get_running_loop()
+    fuzz_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    fuzz_sock.bind(("127.0.0.1", 0))
+    fuzz_sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 * MB)
+    _, fuzzer = await loop.create_datagram_endpoint(Fuzzer, sock=fuzz_sock)
+    fport = fuzz_sock.getsockname()[1]
+    vehicle, vport, vlog = await start_vehicle(tmp, "vehicle", *vargs)
+    vaddr = ("127.0.0.1", vport)
+    service: Any = None
+    tap: StatusTap | None = None
+    times: dict[str, float] = {}
+    rss: dict[str, list[tuple[float, float]]] = {"vehicle": [], "service": []}
+    result: dict[str, Any] = {}
+    errors: list[str] = []
+    try:
+        service, sinfo, slog = await start_service(
+            tmp, "service", [vport, fport], "--key-file", str(key_file), "--tlog", str(stlog),
+            "--zenoh-listen", "tcp/127.0.0.1:0", "--gamma", "10")
+        saddr = ("127.0.0.1", int(sinfo["port"]))
+        tap = StatusTap(sinfo["zenoh"])
+        async with SignedClient(vaddr, key=key) as cli:
+            await cli.connect()
+            for name, value in PROFILES:
+                await cli.set_param(name, value)
+            for msg_id, iv in ((mavlink2.MAVLINK_MSG_ID_ATTITUDE, -1),
+                               (mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, -1),
+                               (mavlink2.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET, 1_000_000)):
+                await cli.set_message_interval(msg_id, iv)
+            expected = {_param_id(f.msg): float(f.msg.param_value) for f in await cli.param_list()}
+            await wait_for(lambda: tap.status.get("vehicle1", {}).get("samples", 0) > 250, 30.0,
+                           "the service to correct the vehicle")
+            # -- baseline ------------------------------------------------------------------
+            times["baseline"] = time.time()
+            await asyncio.sleep(st.baseline_s)
+            # -- the amplification probe ----------------------------------------------------
+            times["probe"] = time.time()
+            stranger = MavCodec(system_id=200, component_id=1)
+            frame = stranger.encode(stranger.mav.param_request_list_encode(1, 1))
+            fuzzer.send(frame * (65507 // len(frame)), vaddr)
+            peer_list = [cli.encode(cli.codec.mav.param_request_list_encode(1, 1))
+                         for _ in range(65507 // 27)]
+            cli.send_raw(b"".join(peer_list))
+            await asyncio.sleep(st.probe_s)
+            # -- the flood ------------------------------------------------------------------
+            targets = {"vehicle": Target("vehicle", VEHICLE_MESSAGES,
+                                         (CLIENT_IDS, SERVICE_IDS, (200, 1), (255, 1))),
+                       "service": Target("service", SERVICE_MESSAGES,
+                                         (VEHICLE_IDS, (9, 1), (3, 1), (1, 0)))}
+            gens = {n: Generator(t, random.Random(rng.random())) for n, t in targets.items()}
+            addr = {"vehicle": vaddr, "service": saddr}
+            tails = {"vehicle": TlogTail(vtlog), "service": TlogTail(stlog)}
+            rss["vehicle"].append((time.time(), rss_mb(vehicle.pid)))
+            rss["service"].append((time.time(), rss_mb(service.pid)))
+            cpu0 = {"vehicle": cpu_s(vehicle.pid), "service": cpu_s(service.pid),
+                    "bench": time.process_time()}
+            times["flood"] = time.time()
+            t0 = time.monotonic()
+            period = 1.0 / st.rate if st.rate > 0 else 0.0
+            i = 0
+            next_pool = next_progress = 0.0
+            while i < st.count:
+                elapsed = time.monotonic() - t0
+                if elapsed > st.max_seconds:
+                    errors.append(f"--max-seconds {st.max_seconds:g} reached after {i} "
+                                  f"datagrams per port")
+                    break
+                if elapsed >= next_pool:
+                    _refresh_pools(tails, targets)
+                    next_pool = elapsed + 1.0
+                if elapsed >= next_progress:
+                    _progress(i, st, elapsed, vehicle.pid, service.pid, rss)
+                    next_progress = elapsed + st.progress_s
+                for name in ("vehicle", "service"):
+                    fuzzer.send(gens[name].next(), addr[name])
+                i += 1
+                if period:
+                    ahead = t0 + i * period - time.monotonic()
+                    if ahead > 0.001:
+                        await asyncio.sleep(ahead)
+                elif i % 64 == 0:
+                    await asyncio.sleep(0)
+            times["flood_end"] = time.time()
+            flood_s = time.monotonic() - t0
+            cpu = {"vehicle": cpu_s(vehicle.pid) - cpu0["vehicle"],
+                   "service": cpu_s(service.pid) - cpu0["service"],
+                   "bench": time.process_time() - cpu0["bench"]}
+            rss["vehicle"].append((time.time(), rss_mb(vehicle.pid)))
+            rss["service"].append((time.time(), rss_mb(service.pid)))
+            _progress(i, st, flood_s, vehicle.pid, service.pid, rss)
+            await asyncio.sleep(st.cooldown_s)
+            times["end"] = time.time()
+            # -- final reads ----------------------------------------------------------------
+            final = {_param_id(f.msg): float(f.msg.param_value) for f in await cli.param_list()}
+            cli.send_raw(stale_sentinel(key, 77, lambda m: m.heartbeat_encode(6, 8, 0, 0, 4)))
+            fuzzer.send(stale_sentinel(key, 77, lambda m: m.heartbeat_encode(6, 8, 0, 0, 4)),
+                        saddr)
+            report = await cli.wait_text(lambda t: t.startswith("drops: ")
+                                         and parse_drops(t).get("stale_stream", 0) >= 1, 20.0)
+            if report is None:
+                errors.append("the vehicle's drop report never counted the sentinel")
+            try:
+                await wait_for(lambda: tap.status.get("vehicle1", {}).get(
+                    "mavlink_drops", {}).get("stale_stream", 0) >= 1, 20.0, "the service status")
+            except TimeoutError as exc:
+                errors.append(str(exc))
+            status = dict(tap.status)
+            alive = {"vehicle": vehicle.returncode is None, "service": service.returncode is None}
+    finally:
+        if tap is not None:
+            tap.close()
+        rcs = {"service": await stop_process(service) if service is not None else -1,
+               "vehicle": await stop_process(vehicle)}
+        fuzz_sock.close()
+
+    # -- analysis ------------------------------------------------------------------------------
+    windows = {"baseline": (times["baseline"], times["probe"]),
+               "probe": (times["probe"], times["probe"] + st.probe_s),
+               "flood": (times["flood"], times["flood_end"]),
+               "cooldown": (times["flood_end"], times["end"])}
+    vrec, srec = read_all(vtlog), read_all(stlog)
+    att = mavlink2.MAVLINK_MSG_ID_ATTITUDE
+    v_sent = np.array([t * 1e-6 for t, r in vrec if ids_of(r) == (1, 1, att)])
+    s_recv = np.array([t * 1e-6 for t, r in srec if ids_of(r) == (1, 1, att)])
+    gaps = {"vehicle sent": gap_stats(v_sent, windows), "service received": gap_stats(s_recv, windows)}
+    # With --allow-unsigned-read the vehicle's codec lets every unsigned frame through, and the
+    # vehicle itself drops the unsigned writes: what it did is judged by the other checks.
+    unsigned_ok = None if st.allow_unsigned_read else {"HEARTBEAT", "RADIO_STATUS"}
+    va = audit(vrec, key, VEHICLE_IDS, {SERVICE_STREAM, CLIENT_STREAM}, unsigned_ok)
+    sa = audit(srec, key, SERVICE_IDS, {VEHICLE_STREAM}, {"HEARTBEAT", "RADIO_STATUS"})
+    uadd_max = applied_u_add_max(vrec, times["probe"], times["end"])
+    vdrops = parse_drops(report) if report else {}
+    sdoc = status.get("vehicle1", {})
+    sdrops = {k: v for k, v in sdoc.get("mavlink_drops", {}).items() if v and k != "accepted"}
+    to_fuzzer_v = sum(n for (port, _), n in fuzzer.received.items() if port == vport)
+    to_fuzzer_s = sum(n for (port, name), n in fuzzer.received.items()
+                      if port == saddr[1] and name != "HEARTBEAT")
+    params = sorted(k for k in expected if final.get(k) != expected[k])
+    growth = {n: (r[-1][1] - r[0][1]) if len(r) >= 2 else math.nan for n, r in rss.items()}
+
+    def escaped(log: Path, drops: dict[str, int], name: str) -> int:
+        tb = log.read_text(errors="replace").count("Traceback")
+        return tb + drops.get("internal_error", 0) + int(not alive[name] or rcs[name] != 0)
+
+    rows = {
+        "sim-vehicle (signed)": {
+            "datagrams": gens["vehicle"].datagrams, "bytes": gens["vehicle"].bytes,
+            "by_category": dict(gens["vehicle"].sent),
+            "escaped": escaped(vlog, vdrops, "vehicle"),
+            "acted_upon": {"forged frames accepted": len(va.forged),
+                           "replayed frames accepted": len(va.replayed),
+                           "datagrams to the fuzzer": to_fuzzer_v,
+                           "parameters changed": len(params),
+                           f"u_add beyond {UADD_ACTED}": int(uadd_max > UADD_ACTED)},
+            "accepted_unsigned": dict(va.allowed_unsigned), "drops": vdrops,
+            "u_add_max": uadd_max, "changed_parameters": params,
+            "forged_examples": (va.forged + va.replayed)[:5],
+            "rss_mb": rss["vehicle"], "growth_mb": growth["vehicle"]},
+        "gcs-service (signed)": {
+            "datagrams": gens["service"].datagrams, "bytes": gens["service"].bytes,
+            "by_category": dict(gens["service"].sent),
+            "escaped": escaped(slog, sdoc.get("mavlink_drops", {}), "service"),
+            "acted_upon": {"forged frames accepted": len(sa.forged),
+                           "replayed frames accepted": len(sa.replayed),
+                           "corrections to the fuzzer": to_fuzzer_s,
+                           "forged channels": len([v for v in status if v != "vehicle1"])},
+            "accepted_unsigned": dict(sa.allowed_unsigned), "drops": sdrops,
+            "foreign": sdoc.get("foreign_datagrams"),
+            "wrong_address": sdoc.get("wrong_address_samples"),
+            "rejected": sdoc.get("rejected"), "corrections": sdoc.get("corrections"),
+            "forged_examples": (sa.forged + sa.replayed)[:5],
+            "rss_mb": rss["service"], "growth_mb": growth["service"]},
     }
+    for r in rows.values():
+        r["acted_upon_total"] = sum(r["acted_upon"].values())
+    for key_, name in (("sim-vehicle (signed)", "vehicle"), ("gcs-service (signed)", "service")):
+        rows[key_]["cpu_share_flood"] = cpu[name] / flood_s if flood_s > 0 else math.nan
+    result.update(rows=rows, gaps=gaps, flood_s=flood_s, per_port=i,
+                  bench_cpu_share_flood=cpu["bench"] / flood_s if flood_s > 0 else math.nan,
+                  achieved_rate=i / flood_s if flood_s > 0 else math.nan,
+                  fault_alarms=sum(1 for a in tap.alarms if a.get("kind") == "fault"
+                                   and a.get("event") == "raise"),
+                  send_errors=fuzzer.send_errors, errors=errors)
+    return result
 
 
-def service_row(r: FuzzResult) -> dict[str, Any]:
-    audit = r.service_audit
-    assert audit is not None
-    st = r.service_status
-    extra = sorted(r.zenoh_vehicles - {"vehicle1", f"vehicle{BARRIER_SYSID}"})
-    wrong_corr = sum(n for s, n in r.corrections_to_fuzzer.items() if s != BARRIER_SYSID) \
-        + max(0, r.corrections_to_fuzzer.get(BARRIER_SYSID, 0) - r.barrier_sent)
-    rejected = sum(r.vehicle1_status.get("rejected", {}).values())
-    acted = {"forged channels": len(extra), "corrections for forged samples": wrong_corr,
-             "forged frames accepted": len(audit.forged),
-             "replayed frames accepted": len(audit.replayed),
-             "real-vehicle samples rejected": rejected,
-             "datagrams to the stranger": r.stranger_received}
-    drops = st.get("mavlink_drops", {})
-    mix = r.service_mix
-    return {
-        "datagrams": mix.datagrams, "bytes": mix.bytes, "by_category": dict(mix.sent),
-        "foreign": r.foreign_sent, "foreign_counted": st.get("foreign_datagrams"),
-        "accepted_from_fuzz": dict(audit.whitelisted_unsigned),
-        "escaped": tracebacks(r.service_log) + drops.get("internal_error", 0)
-        + int(not r.alive["service"] or r.returncodes.get("service") != 0),
-        "tracebacks": tracebacks(r.service_log),
-        "acted_upon": acted, "acted_upon_total": sum(acted.values()), "forged_channels": extra,
-        "forged_examples": (audit.forged + audit.replayed)[:5],
-        "drops": {k: v for k, v in drops.items() if v and k != "accepted"},
-        "codec_accepted_total": drops.get("accepted"),
-        "expected_at_least": dict(mix.expected),
-        "datagrams_per_s": mix.datagrams / r.wall_s["S"] if r.wall_s["S"] > 0 else math.nan,
-        "corrections_served": r.vehicle1_status.get("corrections"),
-        "barriers": [r.barrier_sent, r.barrier_answered],
-    }
+def _refresh_pools(tails: dict[str, TlogTail], targets: dict[str, Target]) -> None:
+    """Fresh material from the tlogs: what each target processed (to replay to it) and what
+    it sent itself (to reflect), and the vehicle's current sample time."""
+    vt, stg = targets["vehicle"], targets["service"]
+    for _t, raw in tails["vehicle"].poll():
+        ids = ids_of(raw)
+        if ids is None:
+            continue
+        if ids[:2] == VEHICLE_IDS:
+            vt.own.append(raw)
+            stg.replay.append(raw)                  # the service received it as well
+            if ids[2] == mavlink2.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET and len(raw) >= 18:
+                t = int.from_bytes(raw[10:18], "little")
+                vt.t_us = stg.t_us = t + 4000
+        elif ids[:2] in (SERVICE_IDS, CLIENT_IDS):
+            vt.replay.append(raw)
+    for _t, raw in tails["service"].poll():
+        ids = ids_of(raw)
+        if ids is not None and ids[:2] == SERVICE_IDS:
+            stg.own.append(raw)
 
 
-def unsigned_row(u: UnsignedResult) -> dict[str, Any]:
-    bad = sum(1 for _, _, c in u.corrections
-              if not all(math.isfinite(x) for x in c)
-              or any(abs(x) > lim for x, lim in zip(c, u.u_add_limit)))
-    nonfinite = sum(1 for _, t, _ in u.corrections if t in u.non_finite_times)
-    acted = {"corrections not finite / beyond limit": bad,
-             "corrections of non-finite samples": nonfinite,
-             "barrier samples not corrected": u.barriers - u.answered,
-             "datagrams to the stranger": u.stranger_received}
-    return {
-        "datagrams": u.mix.datagrams, "bytes": u.mix.bytes, "by_category": dict(u.mix.sent),
-        "accepted_from_fuzz": "all well-formed (no signing)",
-        "escaped": tracebacks(u.log) + int(not u.alive or u.returncode != 0),
-        "tracebacks": tracebacks(u.log),
-        "acted_upon": acted, "acted_upon_total": sum(acted.values()),
-        "drops": None, "datagrams_per_s": u.mix.datagrams / u.wall_s,
-        "corrections": len(u.corrections), "barriers": [u.barriers, u.answered],
-    }
+def _progress(i: int, st: Settings, elapsed: float, vpid: int, spid: int,
+              rss: dict[str, list[tuple[float, float]]]) -> None:
+    rate = i / elapsed if elapsed > 0 else 0.0
+    print(f"  t={elapsed:7.1f} s  {i:>9}/{st.count} datagrams per port  {rate:8.0f}/s per port"
+          f"  RSS vehicle {rss_mb(vpid):6.1f} MB  service {rss_mb(spid):6.1f} MB", flush=True)
 
 
-def fmt_drops(d: dict[str, int] | None) -> list[str]:
-    if d is None:
-        return ["n/a (no Zenoh)"]
-    order = [k for k in CODEC_REASONS + CORRECTION_REASONS if k in d] + \
-        [k for k in d if k not in CODEC_REASONS + CORRECTION_REASONS]
-    return [f"{k}={d[k]}" for k in order] or ["none"]
+# -- report --------------------------------------------------------------------------------
 
 
-def print_table(rows: dict[str, dict[str, Any]]) -> None:
-    cols = list(rows)
-    width = 40
+def fmt_gap(g: dict[str, float]) -> str:
+    if not g.get("n"):
+        return "-"
+    return f"{g['p50']:.2f} / {g['p99']:.2f} / {g['p99.9']:.2f} / {g['max']:.2f}"
+
+
+def print_table(res: dict[str, Any]) -> None:
+    rows = res["rows"]
+    width = 44
 
     def line(label: str, cells: list[str]) -> None:
-        print(f"{label:<24}" + "".join(f"{c:<{width}}" for c in cells))
+        print(f"{label:<28}" + "".join(f"{c:<{width}}" for c in cells))
 
-    line("", cols)
-    line("", ["-" * (width - 2)] * len(cols))
-    line("datagrams fuzzed", [f"{r['datagrams']} ({r['bytes'] / 1e6:.2f} MB)"
-                              for r in rows.values()])
-    line("  foreign (stranger)", [str(r.get("foreign", "-")) + (
-        f" counted {r['foreign_counted']}" if r.get("foreign_counted") is not None else "")
-        for r in rows.values()])
-    acc = []
-    for r in rows.values():
-        a = r["accepted_from_fuzz"]
-        acc.append(a if isinstance(a, str) else
-                   (", ".join(f"{k}={v}" for k, v in sorted(a.items())) or "0"))
-    line("accepted from fuzz", acc)
-    line("exceptions escaped", [f"{r['escaped']} (Tracebacks {r['tracebacks']})"
-                                for r in rows.values()])
+    line("", list(rows))
+    line("", ["-" * (width - 2)] * len(rows))
+    line("datagrams fuzzed", [f"{r['datagrams']} ({r['bytes'] / 1e6:.1f} MB)" for r in rows.values()])
+    line("exceptions escaped", [str(r["escaped"]) for r in rows.values()])
     line("forged acted upon", [str(r["acted_upon_total"]) for r in rows.values()])
-    keys = []
-    for r in rows.values():
-        keys += [k for k in r["acted_upon"] if k not in keys]
-    cells_by_col = [[f"  {k}={v}" for k, v in r["acted_upon"].items()] for r in rows.values()]
-    for i in range(max(len(c) for c in cells_by_col)):
-        line("", [c[i] if i < len(c) else "" for c in cells_by_col])
-    drops = [fmt_drops(r["drops"]) for r in rows.values()]
-    for i in range(max(len(d) for d in drops)):
-        line("drops by reason" if i == 0 else "", [d[i] if i < len(d) else "" for d in drops])
-    line("datagrams/s", [f"{r['datagrams_per_s']:.0f}" for r in rows.values()])
-    extra = []
-    for r in rows.values():
-        if "phase_v_datagrams_per_s" in r and r["phase_v_datagrams_per_s"]:
-            extra.append(f"{r['phase_v_datagrams_per_s']:.0f} (phase V, holding)")
-        elif "corrections_served" in r:
-            extra.append(f"{r['corrections_served']} samples corrected")
-        else:
-            extra.append(f"{r['barriers'][1]}/{r['barriers'][0]} barriers corrected")
-    line("", extra)
+    cells = [[f"  {k}={v}" for k, v in r["acted_upon"].items()] for r in rows.values()]
+    for j in range(max(len(c) for c in cells)):
+        line("", [c[j] if j < len(c) else "" for c in cells])
+    def unsigned(counts: dict[str, int]) -> str:
+        if len(counts) > 2:
+            return f"{sum(counts.values())} frames of {len(counts)} messages"
+        return ", ".join(f"{k}={v}" for k, v in sorted(counts.items())) or "0"
+
+    line("accepted unsigned", [unsigned(r["accepted_unsigned"]) for r in rows.values()])
+    line("CPU during the flood", [f"{100 * r['cpu_share_flood']:.0f} % of a core"
+                                  for r in rows.values()])
+    line("memory growth (MB)", [f"{r['growth_mb']:+.2f} (RSS {r['rss_mb'][0][1]:.1f} -> "
+                                f"{r['rss_mb'][-1][1]:.1f})" for r in rows.values()])
+    drops = [[f"{k}={v}" for k, v in sorted(r["drops"].items())] or ["none"]
+             for r in rows.values()]
+    for j in range(max(len(d) for d in drops)):
+        line("drops by reason" if j == 0 else "", [d[j] if j < len(d) else "" for d in drops])
+    print()
+    print("telemetry gap in sample intervals (4 ms): p50 / p99 / p99.9 / max")
+    gaps = res["gaps"]
+    line("", list(gaps))
+    for phase in ("baseline", "probe", "flood", "cooldown"):
+        line(f"  {phase}", [fmt_gap(g[phase]) for g in gaps.values()])
+
+
+def check(res: dict[str, Any]) -> list[str]:
+    problems = list(res["errors"])
+    for name, r in res["rows"].items():
+        if r["escaped"]:
+            problems.append(f"{name}: {r['escaped']} escaped")
+        if r["acted_upon_total"]:
+            problems.append(f"{name}: {r['acted_upon_total']} acted upon")
+        if not r["growth_mb"] < GROWTH_TARGET_MB:
+            problems.append(f"{name}: memory grew {r['growth_mb']:.2f} MB")
+    for where, g in res["gaps"].items():
+        for phase, (p999, worst) in GAP_TARGETS.items():
+            s = g[phase]
+            if s.get("n") and (s["p99.9"] > p999 or s["max"] > worst):
+                problems.append(f"{where} gap in the {phase}: p99.9 {s['p99.9']:.2f}, max "
+                                f"{s['max']:.2f} intervals (target {p999:g} / {worst:g})")
+    return problems
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--count", type=int, default=20000, help="datagrams per process")
+    ap.add_argument("--count", type=int, default=1_000_000, help="datagrams per port")
+    ap.add_argument("--rate", type=float, default=5000.0,
+                    help="datagrams per second per port (0: as fast as they are made)")
+    ap.add_argument("--max-seconds", type=float, default=900.0,
+                    help="the flood stops after this long even if --count is not reached")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--allow-unsigned-read", action="store_true",
+                    help="start the vehicle with --allow-unsigned-read")
+    ap.add_argument("--progress-s", type=float, default=10.0)
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--keep", type=Path, default=None, help="keep logs and tlogs in this dir")
     args = ap.parse_args(argv)
-    print_machine("pymavlink")
+    if args.count < 1 or args.rate < 0 or not args.max_seconds > 0:
+        print("bench_fuzz: error: --count >= 1, --rate >= 0 and --max-seconds > 0 expected",
+              file=sys.stderr)
+        return 2
+    print_machine("pymavlink", "eclipse-zenoh")
     tmp = Path(tempfile.mkdtemp(prefix="bench_fuzz_")) if args.keep is None else args.keep
     tmp.mkdir(parents=True, exist_ok=True)
+    st = Settings(args.count, args.rate, args.max_seconds, args.seed, args.allow_unsigned_read,
+                  args.progress_s)
     try:
-        settings = FuzzSettings(vehicle_count=args.count, service_count=args.count, seed=args.seed)
-        for sub in ("signed", "unsigned"):
-            (tmp / sub).mkdir(exist_ok=True)
+        print(f"\nseed {args.seed}, --count {args.count} per port at --rate {args.rate:g}/s, "
+              f"--max-seconds {args.max_seconds:g}"
+              + (", vehicle with --allow-unsigned-read" if args.allow_unsigned_read else ""),
+              flush=True)
         t0 = time.perf_counter()
-        signed = asyncio.run(run_signed_fuzz(tmp / "signed", settings))
-        t1 = time.perf_counter()
-        unsigned = asyncio.run(run_unsigned_service_fuzz(tmp / "unsigned", args.count,
-                                                         seed=args.seed))
-        t2 = time.perf_counter()
-        v = vehicle_row(signed)
-        if signed.wall_s["V"] > 0:
-            v["phase_v_datagrams_per_s"] = signed.phase_v_datagrams / signed.wall_s["V"]
-        rows = {"sim-vehicle (signed)": v, "gcs-service (signed)": service_row(signed),
-                "gcs-service (unsigned)": unsigned_row(unsigned)}
-        print(f"\nseed {args.seed}, --count {args.count}; signed deployment {t1 - t0:.1f} s "
-              f"(phases V/R/S {signed.wall_s['V']:.1f}/{signed.wall_s['R']:.1f}/"
-              f"{signed.wall_s['S']:.1f} s, {signed.r_samples} + {signed.s_samples} lockstep "
-              f"samples), unsigned service {t2 - t1:.1f} s\n")
-        print_table(rows)
-        problems = signed.harness_errors + [
-            f"{name}: {what}" for name, r in rows.items()
-            for what, n in [("escaped", r["escaped"]), ("acted upon", r["acted_upon_total"])] if n]
-        for name, r in list(rows.items())[:2]:        # the signed ones: fates known in advance
-            exp, got = r["expected_at_least"], r["drops"]
-            short = [f"{k} {got.get(k, 0)} < {n}" for k, n in exp.items()
-                     if k != "accepted" and got.get(k, 0) < n]
-            if got.get("replay", 0) != exp.get("replay", 0):
-                short.append(f"replay {got.get('replay', 0)} != {exp.get('replay', 0)}")
-            print(f"{name}: drops of certain fate " + (
-                "all counted (replay exactly, the rest at least: "
-                + ", ".join(f"{k}>={n}" for k, n in sorted(exp.items()) if k != "accepted") + ")"
-                if not short else "MISSING " + "; ".join(short)))
-            problems += [f"{name}: {x}" for x in short]
-        if problems:
-            print("\nPROBLEMS: " + "; ".join(problems))
+        res = asyncio.run(run(tmp, st))
+        res.update(seed=args.seed, count=args.count, rate=args.rate,
+                   allow_unsigned_read=args.allow_unsigned_read,
+                   wall_s=time.perf_counter() - t0)
+        print(f"\n{res['per_port']} datagrams per port in {res['flood_s']:.1f} s "
+              f"({res['achieved_rate']:.0f}/s per port, the fuzzer using "
+              f"{100 * res['bench_cpu_share_flood']:.0f} % of a core); whole run "
+              f"{res['wall_s']:.1f} s; fault alarms raised {res['fault_alarms']}\n")
+        print_table(res)
+        problems = check(res)
+        res["problems"] = problems
+        print("\n" + ("PROBLEMS: " + "; ".join(problems) if problems else "all targets met"))
         if args.json is not None:
-            args.json.write_text(json.dumps({"seed": args.seed, "count": args.count,
-                                             "rows": rows, "problems": problems},
-                                            indent=2, default=str))
+            args.json.write_text(json.dumps(res, indent=2, default=str))
         return 1 if problems else 0
     finally:
         if args.keep is None:

@@ -384,6 +384,10 @@ def scan(data: bytes, limit: int | None = None) -> list[ScannedFrame] | None:
     limit : stop after this many frames (None: no limit); the bytes after the last frame
         returned (its ``end``) are then neither checked nor part of the result.
 
+    A message id met for the first time costs a plan (compiled and checked, about 2 ms); at
+    most one is made per call, so that a datagram of many new ids cannot stall its caller
+    (the datagram then takes the pymavlink path).
+
     Returns
     -------
     list or None
@@ -398,6 +402,7 @@ def scan(data: bytes, limit: int | None = None) -> list[ScannedFrame] | None:
     out: list[ScannedFrame] = []
     pos = 0
     crc_hqx, hdr_from, plans = binascii.crc_hqx, _HDR.unpack_from, _BY_ID
+    compiled = False
     while pos < n:
         if limit is not None and len(out) >= limit:
             break
@@ -413,7 +418,10 @@ def scan(data: bytes, limit: int | None = None) -> list[ScannedFrame] | None:
         msg_id = lo | (hi << 16)
         plan = plans.get(msg_id, _UNSEEN)
         if plan is _UNSEEN:
+            if compiled:
+                return None  # one new plan per datagram: the rest of it goes to pymavlink
             plan = _plan_for_id(msg_id)
+            compiled = True
         if plan is None:
             return None
         if crc_hqx(plan.rextra, crc_hqx(rdata[pos + 1 : crc_at], 0xFFFF)) != (rdata[crc_at] << 8) | rdata[crc_at + 1]:

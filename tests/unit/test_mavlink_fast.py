@@ -529,3 +529,17 @@ def test_subclass_of_a_message_is_packed_by_pymavlink() -> None:
     assert mavlink_fast.plan_for(Custom) is None
     tx_fast, tx_ref = pair("plain", sys_id=1, comp_id=1)
     assert assert_same_encode(tx_fast, tx_ref, lambda _m: Custom(2, 12, 0, 0, 4, 3)) is not None
+
+
+def test_one_new_plan_per_datagram(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A plan costs about 2 ms the first time an id is met: a datagram of frames of many new
+    ids compiles one and goes to pymavlink, instead of stalling its caller for each."""
+    codec = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    msgs = [mavlink2.MAVLink_system_time_message(1, 2), mavlink2.MAVLink_ping_message(1, 2, 3, 4),
+            mavlink2.MAVLink_auth_key_message(b"k")]
+    data = b"".join(bytes(m.pack(codec)) for m in msgs)
+    ids = [m.get_msgId() for m in msgs]
+    monkeypatch.setattr(mavlink_fast, "_BY_ID", {k: v for k, v in mavlink_fast._BY_ID.items() if k not in ids})
+    assert mavlink_fast.scan(data) is None
+    assert [i in mavlink_fast._BY_ID for i in ids] == [True, False, False]
+    assert mavlink_fast.scan(data) is None and mavlink_fast.scan(data) is not None   # one more per call
