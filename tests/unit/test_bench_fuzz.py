@@ -1,0 +1,69 @@
+"""The generators of bench/bench_fuzz.py make what its docstring claims (seeded, no process).
+
+A fuzz that silently stopped producing some message, or a signing block, would still report
+"0 acted upon"; these checks keep the bench honest.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+import sys
+from collections import Counter
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
+
+import bench_fuzz as bf  # noqa: E402
+
+from ftc_common.mavlink.codec import MavCodec  # noqa: E402
+
+
+@pytest.mark.parametrize(("name", "messages"), [("vehicle", bf.VEHICLE_MESSAGES),
+                                                 ("service", bf.SERVICE_MESSAGES)])
+def test_every_handled_message_comes_valid_mutated_and_with_every_signing_block(
+        name: str, messages: tuple[str, ...]) -> None:
+    target = bf.Target(name, messages, ((254, 190), (1, 1), (200, 1)))
+    real = MavCodec(system_id=255, component_id=190,
+                    signing=bf.SigningConfig(key=bytes(range(32)), link_id=1))
+    for _ in range(20):                          # a pool to replay, borrow from and reflect
+        frame = real.encode(real.mav.heartbeat_encode(6, 8, 0, 0, 4))
+        target.replay.append(frame)
+        target.own.append(frame)
+    gen = bf.Generator(target, random.Random(7))
+    rx = MavCodec(system_id=2, component_id=2)   # no signing: every well-formed frame parses
+    names: Counter[str] = Counter()
+    signed = 0
+    for _ in range(3000):
+        for frame in rx.decode(gen.next()):
+            names[frame.name] += 1
+            signed += frame.raw[0] == 0xFD and bool(frame.raw[2] & 0x01)
+    assert set(messages) <= set(names), set(messages) - set(names)
+    assert signed > 300
+    assert {c for c, _ in gen.STRUCTURE + gen.RANDOM if gen.sent[c] == 0} <= {"packed",
+                                                                             "huge_random"}
+    assert rx.counters.crc + rx.counters.bad_data + rx.counters.truncated > 500
+    assert gen.datagrams == 3000 and gen.bytes > 3000 * 50
+
+
+def test_hostile_values_fit_their_types_or_are_drawn_again() -> None:
+    rng = random.Random(3)
+    cls = bf._cls("SET_ACTUATOR_CONTROL_TARGET")
+    values = [bf._hostile_value(rng, "float", 8) for _ in range(200)]
+    assert all(len(v) == 8 for v in values)
+    assert any(math.isnan(v) for vs in values for v in vs)     # NaN among them
+    ints = {bf._hostile_value(rng, "uint8_t", 0) for _ in range(500)}
+    assert min(ints) == 0 and max(ints) == 255
+    assert len(bf.payload("SET_ACTUATOR_CONTROL_TARGET", bf.plausible(
+        "SET_ACTUATOR_CONTROL_TARGET", rng, 4000))) == cls.unpacker.size
+
+
+def test_gap_statistics_are_in_sample_intervals() -> None:
+    import numpy as np
+
+    t = np.concatenate([np.arange(100) * 0.004, [0.396 + 0.012], 0.408 + np.arange(1, 50) * 0.004])
+    stats = bf.gap_stats(t, {"all": (0.0, 10.0), "none": (20.0, 30.0)})
+    assert stats["all"]["max"] == pytest.approx(3.0) and stats["all"]["p50"] == pytest.approx(1.0)
+    assert stats["none"] == {"n": 0}
