@@ -143,7 +143,7 @@ class VehicleChannel:
         self._y_mid = np.zeros((1, plant.p))
         if max_jump_s is None:
             max_jump_s = max(telemetry_timeout_s, (max_gap + 1) * dt_s)
-        self._jump_us = round(max_jump_s * 1e6)
+        self._jump_us = max_jump_s * 1e6           # inf (no timeout): no far samples
         self._gap_us = round(max_gap * dt_s * 1e6)
         self.jump_confirm = jump_confirm
         self._far_t_us: int | None = None     # the last held-back far sample's time

@@ -639,3 +639,15 @@ def test_a_datagram_assembles_as_its_frames_fed_one_by_one(datagrams) -> None:
         assert _samples_equal(by_datagram, by_frame)
         assert whole.counters == single.counters
         assert list(whole._pending) == list(single._pending)
+
+
+def test_without_a_telemetry_timeout_no_sample_is_far() -> None:
+    """The offline replay runs a channel with an infinite timeout: every forward jump is a
+    gap, as before there was a far-sample rule."""
+    ch = VehicleChannel(1, CFG.plant, GAINS, DETECTOR, CFG.ftc.gamma, DT, CFG.ftc.u_add_limit,
+                        telemetry_timeout_s=np.inf)
+    pair = Pair(channel=ch)
+    pair.run(0.5)
+    s = pair.sample()
+    assert ch.on_sample(at(s, s.t_us + FAR_US), pair.t_s) is not None
+    assert ch.counters.resets == 2 and ch.counters.rejected["time_jump"] == 0
