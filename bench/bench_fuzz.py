@@ -1,8 +1,9 @@
 """Fuzz both processes' UDP ports at the scale of the goal, in real time, paced: RELIABILITY.md
-requirement 4 and the telemetry-gap targets of docs/reliability.md §4.
+requirement 4 and the telemetry-gap targets of docs/reliability.md §4-5.
 
     python bench/bench_fuzz.py [--count 1000000] [--rate 5000] [--max-seconds 900] [--seed 1]
-                               [--allow-unsigned-read] [--progress-s 10] [--json PATH] [--keep DIR]
+                               [--allow-unsigned-read] [--nice 10] [--progress-s 10] [--json PATH]
+                               [--keep DIR]
 
 A signed deployment on 127.0.0.1: ``sim-vehicle`` in real time (250 Hz) and ``gcs-service run``
 correcting it, one key file; a signed client (a peer of the vehicle, its telemetry turned down)
@@ -54,6 +55,7 @@ import argparse
 import asyncio
 import json
 import math
+import os
 import random
 import shutil
 import socket
@@ -96,6 +98,7 @@ PROFILES = (("FLT1_TYPE", 1.0), ("FLT1_OFFSET", 0.5), ("FLT2_TYPE", 1.0), ("FLT2
 UADD_ACTED = 0.25                               # |u_add| beyond this: a bias or a forgery landed
 GAP_TARGETS = {"probe": (2.0, 2.0), "flood": (2.0, 5.0)}   # phase: (p99.9, max) in intervals
 GROWTH_TARGET_MB = 5.0
+MAX_BEHIND_S = 0.02        # the fuzzer never bursts more than this much of its schedule
 VEHICLE_IDS, SERVICE_IDS, CLIENT_IDS = (1, 1), (255, 190), (254, 190)
 VEHICLE_STREAM, SERVICE_STREAM, CLIENT_STREAM = (1, 1, 0), (255, 190, 1), (254, 190, 2)
 HOSTILE_FLOATS = (math.nan, math.inf, -math.inf, 3.4e38, -3.4e38, 1e-45, -0.0, 1e6, -1e6, 65535.0)
@@ -503,8 +506,6 @@ def gap_stats(times_s: np.ndarray, windows: dict[str, tuple[float, float]]
 
 def cpu_s(pid: int) -> float:
     """User + system CPU time of a process so far (s)."""
-    import os
-
     try:
         with open(f"/proc/{pid}/stat", encoding="ascii") as fh:
             fields_ = fh.read().rsplit(")", 1)[1].split()
@@ -616,6 +617,7 @@ class Settings:
     seed: int
     allow_unsigned_read: bool
     progress_s: float
+    nice: int = 10
     baseline_s: float = 3.0
     probe_s: float = 2.0
     cooldown_s: float = 2.0
@@ -681,12 +683,17 @@ async def run(tmp: Path, st: Settings) -> dict[str, Any]:
             tails = {"vehicle": TlogTail(vtlog), "service": TlogTail(stlog)}
             rss["vehicle"].append((time.time(), rss_mb(vehicle.pid)))
             rss["service"].append((time.time(), rss_mb(service.pid)))
+            if st.nice:
+                # On one machine with the processes under test, the fuzzer stands for a sender
+                # elsewhere: it takes the CPU they leave.
+                os.nice(st.nice)
             cpu0 = {"vehicle": cpu_s(vehicle.pid), "service": cpu_s(service.pid),
                     "bench": time.process_time()}
             times["flood"] = time.time()
             t0 = time.monotonic()
             period = 1.0 / st.rate if st.rate > 0 else 0.0
-            i = 0
+            i = i_anchor = behind = 0
+            anchor = t0
             next_pool = next_progress = 0.0
             while i < st.count:
                 elapsed = time.monotonic() - t0
@@ -704,9 +711,14 @@ async def run(tmp: Path, st: Settings) -> dict[str, Any]:
                     fuzzer.send(gens[name].next(), addr[name])
                 i += 1
                 if period:
-                    ahead = t0 + i * period - time.monotonic()
+                    ahead = anchor + (i - i_anchor) * period - time.monotonic()
                     if ahead > 0.001:
                         await asyncio.sleep(ahead)
+                    elif ahead < -MAX_BEHIND_S:
+                        # Behind (the fuzzer lacked CPU): go on at the rate from now rather
+                        # than burst through the backlog; the achieved rate says so.
+                        anchor, i_anchor = time.monotonic(), i
+                        behind += 1
                 elif i % 64 == 0:
                     await asyncio.sleep(0)
             times["flood_end"] = time.time()
@@ -809,7 +821,7 @@ async def run(tmp: Path, st: Settings) -> dict[str, Any]:
                   achieved_rate=i / flood_s if flood_s > 0 else math.nan,
                   fault_alarms=sum(1 for a in tap.alarms if a.get("kind") == "fault"
                                    and a.get("event") == "raise"),
-                  send_errors=fuzzer.send_errors, errors=errors)
+                  send_errors=fuzzer.send_errors, fuzzer_fell_behind=behind, errors=errors)
     return result
 
 
@@ -917,18 +929,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--allow-unsigned-read", action="store_true",
                     help="start the vehicle with --allow-unsigned-read")
     ap.add_argument("--progress-s", type=float, default=10.0)
+    ap.add_argument("--nice", type=int, default=10,
+                    help="niceness the fuzzer adds to itself for the flood, so that the "
+                         "processes under test get the CPU first (default 10; 0: none)")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--keep", type=Path, default=None, help="keep logs and tlogs in this dir")
     args = ap.parse_args(argv)
-    if args.count < 1 or args.rate < 0 or not args.max_seconds > 0:
-        print("bench_fuzz: error: --count >= 1, --rate >= 0 and --max-seconds > 0 expected",
-              file=sys.stderr)
+    if args.count < 1 or args.rate < 0 or not args.max_seconds > 0 or not 0 <= args.nice <= 19:
+        print("bench_fuzz: error: --count >= 1, --rate >= 0, --max-seconds > 0 and --nice "
+              "0..19 expected", file=sys.stderr)
         return 2
     print_machine("pymavlink", "eclipse-zenoh")
     tmp = Path(tempfile.mkdtemp(prefix="bench_fuzz_")) if args.keep is None else args.keep
     tmp.mkdir(parents=True, exist_ok=True)
     st = Settings(args.count, args.rate, args.max_seconds, args.seed, args.allow_unsigned_read,
-                  args.progress_s)
+                  args.progress_s, args.nice)
     try:
         print(f"\nseed {args.seed}, --count {args.count} per port at --rate {args.rate:g}/s, "
               f"--max-seconds {args.max_seconds:g}"
@@ -941,8 +956,10 @@ def main(argv: list[str] | None = None) -> int:
                    wall_s=time.perf_counter() - t0)
         print(f"\n{res['per_port']} datagrams per port in {res['flood_s']:.1f} s "
               f"({res['achieved_rate']:.0f}/s per port, the fuzzer using "
-              f"{100 * res['bench_cpu_share_flood']:.0f} % of a core); whole run "
-              f"{res['wall_s']:.1f} s; fault alarms raised {res['fault_alarms']}\n")
+              f"{100 * res['bench_cpu_share_flood']:.0f} % of a core, "
+              f"{res['fuzzer_fell_behind']} times more than {MAX_BEHIND_S * 1e3:.0f} ms behind "
+              f"its schedule); whole run {res['wall_s']:.1f} s; fault alarms raised "
+              f"{res['fault_alarms']}\n")
         print_table(res)
         problems = check(res)
         res["problems"] = problems
