@@ -17,16 +17,20 @@ Scenario (12 s of simulated time, the same for the lossy and the lossless run):
 The vehicle's .tlog holds every sample it sent and every frame it received, in processing
 order; its STATUSTEXT drop reports carry the guard's counters. The service's status on Zenoh
 carries its channel counters (gaps bridged, out-of-order samples rejected, resets).
+
+The lossless run these used to be compared with, and the comparisons themselves, are in
+``tests/unit/test_lossy_link.py``: the same scenario with the sans-I/O vehicle and protocol on
+a simulated clock, through the same seeded ``Netem``, lossless and lossy, where every count is
+exact. Here the lossy run's RMS error is held against that in-memory lossless run. The test
+that the service sends only to configured peers is in-memory too
+(``tests/unit/test_protocol.py::test_a_stranger_gets_nothing_and_the_vehicle_its_answers``,
+with the link's peer policy in ``tests/integration/test_udp.py``).
 """
 
 from __future__ import annotations
 
 import asyncio
 import json
-import os
-import select
-import socket
-import subprocess
 import threading
 import time
 from collections.abc import Iterator
@@ -39,7 +43,6 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from ftc_common.config import load_vehicle_config
-from ftc_common.mavlink.codec import MavCodec
 from ftc_common.model.discrete import reference
 from ftc_common.mavlink.tlog import read_tlog
 from gcs_service.runs.live import start_process, stop_process, read_vehicle_tlog, service_command, vehicle_command
@@ -291,15 +294,9 @@ async def run_realtime(tmp: Path, vehicle_netem: str | None, service_netem: str 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Run]:
     tmp = tmp_path_factory.mktemp("loss")
-
-    async def both() -> dict[str, Run]:
-        # One after the other: real-time runs must not compete for the CPU.
-        lossless = await run_realtime(tmp / "lossless", None, None)
-        lossy = await run_realtime(tmp / "lossy", f"{LOSSY},seed={VEHICLE_SEED}",
-                                   f"{LOSSY},seed={SERVICE_SEED}")
-        return {"lossless": lossless, "lossy": lossy}
-
-    return asyncio.run(both())
+    lossy = asyncio.run(run_realtime(tmp / "lossy", f"{LOSSY},seed={VEHICLE_SEED}",
+                                     f"{LOSSY},seed={SERVICE_SEED}"))
+    return {"lossy": lossy}
 
 
 def test_the_whole_scenario_ran_in_real_time(runs: dict[str, Run]) -> None:
@@ -317,9 +314,6 @@ def test_loop_stays_stable_and_bounded_under_loss(runs: dict[str, Run]) -> None:
         assert np.all(np.isfinite(run.y)) and np.all(np.isfinite(run.u_applied)), name
         assert np.abs(run.y).max() < 10.0, name
         assert np.abs(run.u_applied).max() <= 3.0, name          # UADD_LIM_C/L
-    lossy, lossless = runs["lossy"], runs["lossless"]
-    # Same envelope: the output peak under loss is within 10 % of the lossless one.
-    assert np.abs(lossy.y).max() <= 1.1 * np.abs(lossless.y).max()
 
 
 def test_compensation_survives_loss(runs: dict[str, Run]) -> None:
@@ -340,16 +334,22 @@ def test_compensation_survives_loss(runs: dict[str, Run]) -> None:
 
 
 def test_rms_error_in_the_fault_window_is_within_a_factor_of_the_lossless_run(
-        runs: dict[str, Run]) -> None:
+        runs: dict[str, Run], cfg: Any, synth: Any) -> None:
     """Factor 2.5: measured ~1.6 here (bench/bench_loss.py gives the paper scenario's figures).
     The excess comes from the onset transient: the first corrections after t = 4 s reach the
-    vehicle ~40 ms later and a third as often, so the fault acts uncompensated a little longer."""
-    lossless = runs["lossless"].rms(FAULT[2], DURATION_S)
+    vehicle ~40 ms later and a third as often, so the fault acts uncompensated a little longer.
+
+    The lossless reference is the in-memory run of the same scenario
+    (``tests/unit/test_lossy_link.py``): on an idle loopback a correction reaches the vehicle
+    within the sample interval it answers, which is what that run models."""
+    from link_sim import run_link
+
+    lossless = run_link(cfg, synth, None, None)
+    rms = lambda run, t0: float(np.sqrt(np.mean((R[None] - run.y[run.t >= t0]) ** 2)))
     lossy = runs["lossy"].rms(FAULT[2], DURATION_S)
-    runs["lossy"].extra["rms_ratio"] = lossy / lossless
-    assert lossy <= 2.5 * lossless, (lossy, lossless)
+    assert lossy <= 2.5 * rms(lossless, FAULT[2]), (lossy, rms(lossless, FAULT[2]))
     # And with the fault compensated, the late window is as good as without loss (+50 %).
-    assert runs["lossy"].rms(8.0, DURATION_S) <= 1.5 * runs["lossless"].rms(8.0, DURATION_S)
+    assert runs["lossy"].rms(8.0, DURATION_S) <= 1.5 * rms(lossless, 8.0)
 
 
 def test_vehicle_drops_out_of_order_and_stale_corrections(runs: dict[str, Run]) -> None:
@@ -388,11 +388,6 @@ def test_default_watchdog_rejects_a_40_ms_round_trip(runs: dict[str, Run]) -> No
     assert before["received"] >= 50, before          # corrections did arrive ...
     assert before["accepted"] == 0, before           # ... and none was fresh
     assert before["stale"] >= 0.9 * before["received"], before
-    # Lossless, the round trip is ~1 ms: corrections are applied from the start (stale drops
-    # there are limited to the vehicle's start-up transient).
-    base = runs["lossless"]
-    sel = (base.t > 0.5) & (base.t < base.wdog_set_at_us * 1e-6)
-    assert np.abs(base.u_applied[sel]).max() > 0.0
 
 
 def test_service_bridges_gaps_and_rejects_reordered_telemetry(runs: dict[str, Run]) -> None:
@@ -401,9 +396,6 @@ def test_service_bridges_gaps_and_rejects_reordered_telemetry(runs: dict[str, Ru
     assert st["resets"] <= 2, st                              # ... not re-initialised
     assert st["rejected"]["out_of_order"] > 50, st            # overtaken samples dropped
     assert st["rejected"]["non_finite_or_range"] == 0
-    base = runs["lossless"].status
-    assert base["rejected"]["out_of_order"] == 0 and base["resets"] == 1
-    assert base["samples"] == round(DURATION_S * 250) + 1
 
 
 def test_loss_raises_no_false_link_alarm_and_the_fault_is_still_detected(
@@ -415,73 +407,8 @@ def test_loss_raises_no_false_link_alarm_and_the_fault_is_still_detected(
         assert [(e, k) for e, k, _ in link] == [("raise", "link")], (name, alarms)
         # It carries the time of the last sample received: on the lossy link the last few
         # samples may be among the 10 % lost.
-        lost_tail_s = 0.0 if name == "lossless" else 0.05
+        lost_tail_s = 0.05
         assert DURATION_S - lost_tail_s - 1e-9 <= link[0][2] <= DURATION_S + 1e-9, (name, link)
         fault = [a for a in alarms if a[1] == "fault"]
         assert fault and fault[0][0] == "raise", (name, alarms)
         assert FAULT[2] < fault[0][2] < FAULT[2] + 0.2, (name, alarms)
-
-
-# -- the service sends only to configured peers ---------------------------------------------------
-
-def _telemetry(codec: MavCodec, k: int) -> bytes:
-    t_us = k * 4000
-    mav = codec.mav
-    return b"".join(codec.encode(m) for m in (
-        mav.heartbeat_encode(mavlink2.MAV_TYPE_VTOL_TILTROTOR, mavlink2.MAV_AUTOPILOT_GENERIC,
-                             0, 0, mavlink2.MAV_STATE_ACTIVE),
-        mav.attitude_encode(t_us // 1000, 0.0, 0.01, 0.0, 0.0, 0.0, 0.0),
-        mav.local_position_ned_encode(t_us // 1000, 0.0, 0.0, 0.0, 1.0, 0.0, 0.1),
-        mav.actuator_control_target_encode(t_us, 0, [0.5, 0.5, 0, 0, 0, 0, 0, 0])))
-
-
-def _drain(sock: socket.socket, seconds: float) -> list[bytes]:
-    out = []
-    deadline = time.monotonic() + seconds
-    while (left := deadline - time.monotonic()) > 0:
-        if select.select([sock], [], [], left)[0]:
-            out.append(sock.recv(65535))
-    return out
-
-
-def test_service_sends_only_to_configured_peers(tmp_path: Path) -> None:
-    socks = []
-    for _ in range(2):
-        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        s.bind(("127.0.0.1", 0))
-        socks.append(s)
-    configured, stranger = socks
-    cmd = service_command(CONFIG, SYNTH, [configured.getsockname()[1]], "--no-zenoh")
-    with open(tmp_path / "service.log", "wb") as err:
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err,
-                                env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    try:
-        assert proc.stdout is not None
-        assert select.select([proc.stdout], [], [], 60.0)[0], "service did not start"
-        port = json.loads(proc.stdout.readline())["port"]
-        rx = MavCodec(system_id=1, component_id=1)
-        tx = MavCodec(system_id=1, component_id=1)
-        # A stranger sends heartbeats and complete telemetry samples (valid CRCs, the sysid of
-        # a real vehicle): nothing comes back to it, not even a heartbeat.
-        for k in range(100):
-            stranger.sendto(_telemetry(tx, k), ("127.0.0.1", port))
-        assert _drain(stranger, 1.5) == []
-        # The configured vehicle gets the heartbeats, and corrections echoing its samples ...
-        got = _drain(configured, 0.1)
-        for k in range(100, 150):
-            configured.sendto(_telemetry(tx, k), ("127.0.0.1", port))
-            stranger.sendto(_telemetry(tx, k + 1000), ("127.0.0.1", port))
-        got += _drain(configured, 1.5)
-        frames = [f for d in got for f in rx.decode(d)]
-        names = {f.name for f in frames}
-        assert "HEARTBEAT" in names
-        echoed = sorted(f.msg.time_usec for f in frames if f.name == "SET_ACTUATOR_CONTROL_TARGET")
-        assert echoed == [k * 4000 for k in range(100, 150)]
-        # ... while the stranger, interleaved with it, still gets nothing.
-        assert _drain(stranger, 0.5) == []
-        assert proc.poll() is None
-    finally:
-        proc.terminate()
-        proc.wait(10)
-        for s in socks:
-            s.close()

@@ -8,8 +8,10 @@ checked through the processes' sockets rather than on the codec alone:
   corrections are ignored by a signed vehicle (no reply, nothing changed, nothing armed) and
   counted by reason in its ``drops: ...`` STATUSTEXT; a forged far-future frame (trap P2) does
   not block the legitimate client;
-* a signed service drops unsigned and badly signed telemetry, never answers it, and counts it in
-  the ``mavlink_drops`` of its Zenoh status document, which says ``"signing": true``;
+* a signed service drops unsigned and badly signed telemetry and never answers it: in memory,
+  ``tests/unit/test_protocol.py::test_a_signed_protocol_counts_what_it_drops_in_its_status``
+  (it replaces the process test ``test_signed_service_drops_and_counts_unsigned_telemetry``;
+  the processes added only the bus, which the Zenoh tests hold);
 * the vehicle's signing timestamp persists across a restart;
 * the key appears in no log, PARAM_VALUE, Zenoh document or tlog.
 
@@ -44,7 +46,6 @@ from gcs_service.runs.mavclient import MavClient, _param_id
 from gcs_service.bus.zenoh_config import ZenohConfig
 from sim_vehicle.process import ProcessOptions, build_vehicle
 from support import f32
-from support import telemetry_at_rest as telemetry
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG = str(ROOT / "config" / "vtol.toml")
@@ -572,72 +573,6 @@ def test_signed_vehicle_ignores_and_counts_forged_writes(tmp_path: Path) -> None
     assert len(t) == 51 and np.all(applied == 0.0)
     assert np.array_equal(y.astype(np.float32), reference_outputs(len(t)))
     assert np.abs(reference_outputs(len(t), fault=True) - y).max() > 0.01
-
-
-# -- 3. a signed service against unsigned and badly signed telemetry ------------------------
-
-
-def test_signed_service_drops_and_counts_unsigned_telemetry(tmp_path: Path) -> None:
-    """The service is configured with one vehicle: a socket of this test that signs. Unsigned
-    and wrong-key telemetry from that address, and unsigned telemetry or a replay from a
-    stranger socket, get no correction; the codec counts the first (``mavlink_drops``), the
-    address filter the second (``foreign_datagrams``); the Zenoh status shows both and
-    ``"signing": true``. The stranger receives nothing."""
-    key, key_file = make_key(tmp_path, 3)
-    wrong = random.Random(98).randbytes(32)
-
-    async def scenario() -> None:
-        signed = MavCodec(system_id=1, component_id=1, signing=SigningConfig(key=key, link_id=0))
-        fake = Endpoint(MavCodec(system_id=1, component_id=1,
-                                 signing=SigningConfig(key=key, link_id=0)))
-        async with fake, Endpoint() as stranger:
-            service, sinfo, log = await start_service(
-                tmp_path, "service", [fake.address[1]], "--key-file", str(key_file),
-                "--zenoh-listen", "tcp/127.0.0.1:0")
-            svc = ("127.0.0.1", int(sinfo["port"]))
-            tap = ZenohTap(sinfo["zenoh"])
-            try:
-                def correction_for(k: int) -> Callable[[Frame], bool]:
-                    return lambda f: (f.name == "SET_ACTUATOR_CONTROL_TARGET"
-                                      and f.msg.time_usec == 4000 * k)
-
-                kept = {}
-                for k in range(10):                               # signed: answered
-                    kept[k] = telemetry(signed, k)
-                    fake.send(kept[k], svc)
-                    corr = await fake.wait_frame(correction_for(k))
-                    assert corr.signed and corr.sys_id == 255
-                plain = MavCodec(system_id=1, component_id=1)
-                forger = MavCodec(system_id=1, component_id=1,
-                                  signing=SigningConfig(key=wrong, link_id=0))
-                for k in range(10, 15):
-                    fake.send(telemetry(plain, k), svc)            # 5 x 3 unsigned
-                for k in range(15, 17):
-                    fake.send(telemetry(forger, k), svc)           # 2 x 3 bad_signature
-                fake.send(kept[5], svc)                            # 3 replay
-                for k in range(17, 20):
-                    stranger.send(telemetry(plain, k), svc)        # 3 foreign
-                stranger.send(kept[6], svc)                        # 1 foreign
-                fake.send(telemetry(signed, 20), svc)              # the barrier
-                await fake.wait_frame(correction_for(20))
-                answered = sorted(int(f.msg.time_usec) // 4000 for f in fake.frames
-                                  if f.name == "SET_ACTUATOR_CONTROL_TARGET")
-                assert answered == [*range(10), 20]
-                status = await tap.wait(
-                    lambda k, d: k == "ftc/vehicle1/status" and d["samples"] == 11)
-                assert status["signing"] is True
-                drops = status["mavlink_drops"]
-                assert (drops["unsigned"], drops["bad_signature"], drops["replay"]) == (15, 6, 3)
-                assert drops["accepted"] == 33
-                assert status["foreign_datagrams"] == 4 and status["corrections"] == 11
-                assert stranger.datagrams == []
-                assert service.returncode is None
-            finally:
-                tap.close()
-                assert await stop_process(service) == 0
-        no_traceback(log)
-
-    asyncio.run(scenario())
 
 
 # -- 4. the signing timestamp survives a restart -------------------------------------------

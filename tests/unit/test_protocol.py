@@ -199,3 +199,88 @@ def test_the_asyncio_service_is_this_protocol_behind_a_socket(cfg: VehicleConfig
     ref.proto.receive_datagram(data, VEHICLE, 0.0)
     assert svc.link.sent == ref.proto.datagrams_to_send()  # type: ignore[attr-defined]
     assert len(svc.link.sent) == 1                         # type: ignore[attr-defined]
+
+
+def test_a_stranger_gets_nothing_and_the_vehicle_its_answers(cfg: VehicleConfig,
+                                                              synth: GainSet) -> None:
+    """Replaces the process test ``test_service_sends_only_to_configured_peers`` (formerly in
+    ``tests/integration/test_packet_loss.py``): a stranger sending heartbeats and complete
+    samples with the sysid of a real vehicle and valid CRCs is answered nothing, not even by
+    the heartbeat, which goes to the configured vehicles (``None``; the link's peer policy
+    that resolves it is ``tests/integration/test_udp.py::test_exchange_and_peer_policy``),
+    while the configured vehicle, interleaved with it, gets a correction echoing each of its
+    samples and nothing else."""
+    h = Harness(cfg, synth, signed=False)
+    proto = h.proto
+    tx = MavCodec(system_id=1, component_id=VEHICLE_COMPID)
+    stranger = ("127.0.0.1", 40001)
+    beat = tx.encode(tx.mav.heartbeat_encode(mav.MAV_TYPE_VTOL_TILTROTOR,
+                                             mav.MAV_AUTOPILOT_GENERIC, 0, 0,
+                                             mav.MAV_STATE_ACTIVE))
+    for k in range(100):
+        proto.receive_datagram(beat + telemetry_at_rest(tx, k), stranger, 0.004 * k)
+    assert proto.datagrams_to_send() == [] and proto.events() == []
+    assert proto.foreign_datagrams == 100 and proto.channels == {}
+    out = []
+    for k in range(100, 150):
+        proto.receive_datagram(beat + telemetry_at_rest(tx, k), VEHICLE, 0.004 * k)
+        proto.receive_datagram(beat + telemetry_at_rest(tx, k + 1000), stranger, 0.004 * k)
+        out += proto.datagrams_to_send()
+    proto.handle_timer(0.6)
+    out += proto.datagrams_to_send()
+    assert {to for _, to in out} == {VEHICLE, None}
+    frames = [(f.name, to) for data, to in out for f in h.vcodec.decode(data)]
+    assert ("HEARTBEAT", None) in frames
+    echoed = [f.msg.time_usec for data, to in out if to == VEHICLE
+              for f in h.vcodec.decode(data)]
+    assert echoed == [4000 * k for k in range(100, 150)]
+    assert proto.foreign_datagrams == 150
+
+
+def test_a_signed_protocol_counts_what_it_drops_in_its_status(cfg: VehicleConfig,
+                                                               synth: GainSet) -> None:
+    """Replaces the process test ``test_signed_service_drops_and_counts_unsigned_telemetry``
+    (``tests/integration/test_signing_e2e.py``), sample for sample: signed telemetry is
+    answered with signed corrections; unsigned and wrong-key telemetry from the vehicle's
+    address, a byte-identical replay, and telemetry from a stranger get none; the status
+    document counts each by reason (``mavlink_drops``), the stranger's as foreign, and says
+    ``"signing": true``. (That the bus publishes this document is held by the Zenoh tests.)"""
+    h = Harness(cfg, synth, signed=True)
+    proto = h.proto
+    signed = MavCodec(system_id=1, component_id=1, signing=SigningConfig(key=KEY, link_id=0),
+                      now_us=clock)
+    plain = MavCodec(system_id=1, component_id=1)
+    forger = MavCodec(system_id=1, component_id=1,
+                      signing=SigningConfig(key=random.Random(98).randbytes(32), link_id=0))
+    stranger = ("127.0.0.1", 40002)
+    answered: list[int] = []
+
+    def send(data: bytes, addr: tuple[str, int], k: int) -> None:
+        proto.receive_datagram(data, addr, 0.004 * k)
+        for out, to in proto.datagrams_to_send():
+            assert to == VEHICLE
+            for f in h.vcodec.decode(out):
+                assert f.name == "SET_ACTUATOR_CONTROL_TARGET" and f.signed and f.sys_id == 255
+                answered.append(int(f.msg.time_usec) // 4000)
+
+    kept = {}
+    for k in range(10):                                   # signed: answered
+        kept[k] = telemetry_at_rest(signed, k)
+        send(kept[k], VEHICLE, k)
+    for k in range(10, 15):
+        send(telemetry_at_rest(plain, k), VEHICLE, k)     # 5 x 3 unsigned
+    for k in range(15, 17):
+        send(telemetry_at_rest(forger, k), VEHICLE, k)    # 2 x 3 bad_signature
+    send(kept[5], VEHICLE, 17)                            # 3 replay
+    for k in range(17, 20):
+        send(telemetry_at_rest(plain, k), stranger, k)    # 3 foreign
+    send(kept[6], stranger, 20)                           # 1 foreign
+    send(telemetry_at_rest(signed, 20), VEHICLE, 20)      # answered
+    assert answered == [*range(10), 20]
+    proto.handle_timer(0.1)
+    [status] = [e.document for e in proto.events() if type(e) is StatusReport]
+    assert status["signing"] is True and status["samples"] == 11
+    drops = status["mavlink_drops"]
+    assert (drops["unsigned"], drops["bad_signature"], drops["replay"]) == (15, 6, 3)
+    assert drops["accepted"] == 33
+    assert status["foreign_datagrams"] == 4 and status["corrections"] == 11

@@ -1,0 +1,190 @@
+"""The live loop on a bad link, in memory: the sans-I/O vehicle and ``GcsProtocol`` joined by
+the project's seeded link emulator (``ftc_common.io.netem``) on a simulated clock. The tests
+are ``tests/unit/test_lossy_link.py``; ``tests/integration/test_packet_loss.py`` uses the
+lossless run as its reference.
+
+This replaces the comparisons of ``tests/integration/test_packet_loss.py`` that need two runs
+of the same scenario, lossless and lossy (``test_rms_error_in_the_fault_window_is_within_a_
+factor_of_the_lossless_run``, the envelope in ``test_loop_stays_stable_and_bounded_under_loss``,
+the lossless halves of ``test_default_watchdog_rejects_a_40_ms_round_trip`` and
+``test_service_bridges_gaps_and_rejects_reordered_telemetry``), and holds every other
+assertion of that module a second time with exact counts instead of counts replayed from a
+tlog. The process test keeps one real-time lossy run: real sockets, a wall clock, the
+``--netem`` option of both programs.
+
+The model of real time: sample k is sent at t_k = k dt; a datagram arrives ``delay +/-
+jitter`` later unless the emulator drops it (the same ``Netem`` object, and so the same
+draws for a seed, as the processes use, with a simulated event loop in place of asyncio's);
+the vehicle judges a correction at its arrival time and holds what it accepted before t_{k+1}
+over the next interval, as ``sim_vehicle/process.py`` does between ticks. Processing takes no
+time here, which is what the processes approach on an idle host.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mav  # type: ignore[import-untyped]
+
+from ftc_common.config import VehicleConfig
+from ftc_common.io.netem import Netem, NetemSpec
+from ftc_common.mavlink.codec import MavCodec
+from ftc_common.model.discrete import reference
+from ftc_common.model.gains import GainSet
+from gcs_service.service.mavlink_adapter import GCS_COMPID, GCS_SYSID, VEHICLE_COMPID
+from gcs_service.service.protocol import AlarmChanged, GcsProtocol, GcsSettings, StatusReport
+from sim_vehicle.core.vehicle import Vehicle, VehicleSettings
+
+VEHICLE = ("127.0.0.1", 14560)
+DURATION_S = 12.0
+FAULT = (1, 0.5, 4.0)            # delta_l, bias 0.5, onset t = 4 s (until the end)
+WDOG_AT_S = 2.0                  # SIM_WDOG_MS raised from 20 ms to WDOG_MS here
+WDOG_MS = 150.0
+LOSSY = NetemSpec(loss=0.1, delay_s=0.020, jitter_s=0.010)
+VEHICLE_SEED, SERVICE_SEED = 11, 12
+
+
+class SimLoop:
+    """The one method of an asyncio loop that ``Netem.send`` uses, on a simulated clock."""
+
+    def __init__(self) -> None:
+        self.now = 0.0
+        self._queue: list[tuple[float, int, Callable[[], None]]] = []
+        self._seq = itertools.count()
+
+    def call_later(self, delay: float, callback: Callable[[], None]) -> None:
+        heapq.heappush(self._queue, (self.now + delay, next(self._seq), callback))
+
+    def run_until(self, t: float) -> None:
+        """Run every callback due before ``t``, in time order (ties in scheduling order)."""
+        while self._queue and self._queue[0][0] < t:
+            when, _, callback = heapq.heappop(self._queue)
+            self.now = when
+            callback()
+        self.now = t
+
+
+@dataclass
+class Run:
+    t: np.ndarray
+    y: np.ndarray
+    u_applied: np.ndarray
+    vehicle_drops: dict[str, int]
+    corrections_received: int
+    reordered: int
+    """Corrections received whose sample time is not newer than one received before them."""
+    before_wdog: dict[str, int]
+    status: dict[str, Any]
+    alarms: list[tuple[str, str, float]]
+    netem: dict[str, int] = field(default_factory=dict)
+
+    def rms(self, cfg: VehicleConfig, t0: float, t1: float) -> float:
+        r = reference(cfg.plant, cfg.scenario.u_ref)
+        sel = (self.t >= t0) & (self.t <= t1)
+        return float(np.sqrt(np.mean((r[None] - self.y[sel]) ** 2)))
+
+
+def run_link(cfg: VehicleConfig, gains: GainSet, spec_v: NetemSpec | None,
+             spec_s: NetemSpec | None) -> Run:
+    """The scenario of ``test_packet_loss.py`` on the simulated link; ``None``: lossless."""
+    loop = SimLoop()
+    v = Vehicle(cfg, gains, VehicleSettings(duration_s=DURATION_S))
+    vcodec = MavCodec(system_id=1, component_id=VEHICLE_COMPID)
+    proto = GcsProtocol(cfg, gains, GcsSettings(vehicles=(VEHICLE,), gamma=(10.0, 10.0)),
+                        codec=MavCodec(system_id=GCS_SYSID, component_id=GCS_COMPID))
+    client = MavCodec(system_id=254, component_id=190)
+    net_v = Netem(spec_v) if spec_v is not None else None
+    net_s = Netem(spec_s) if spec_s is not None else None
+    events: list[Any] = []
+    got = {"n": 0, "reordered": 0, "max": -1}
+    before = {"received": 0, "stale": 0, "accepted": 0}
+    wdog_raised = [False]
+
+    def send(net: Netem | None, deliver: Callable[[], None]) -> None:
+        if net is None:
+            deliver()
+        else:
+            net.send(loop, deliver)  # type: ignore[arg-type]
+
+    def to_vehicle(data: bytes) -> None:
+        for frame in vcodec.decode(data):
+            if frame.name == "SET_ACTUATOR_CONTROL_TARGET":
+                t_us = int(frame.msg.time_usec)
+                got["n"] += 1
+                got["reordered"] += t_us <= got["max"]
+                got["max"] = max(got["max"], t_us)
+                drops = dict(v.guard.drops)
+                accepted = v.guard.accepted
+            v.handle(frame, max(v.t_s, loop.now), VEHICLE)
+            if frame.name == "SET_ACTUATOR_CONTROL_TARGET" and not wdog_raised[0]:
+                before["received"] += 1
+                before["stale"] += v.guard.drops["stale"] - drops["stale"]
+                before["accepted"] += v.guard.accepted - accepted
+
+    def flush_service() -> None:
+        for data, _to in proto.datagrams_to_send():      # one vehicle: None is it too
+            send(net_s, lambda data=data: to_vehicle(data))
+        events.extend(proto.events())
+
+    def to_service(data: bytes) -> None:
+        proto.receive_datagram(data, VEHICLE, loop.now)
+        flush_service()
+
+    p = v.params
+    axis, value, t0 = FAULT
+    for name, val in ((f"FLT{axis + 1}_TYPE", 1.0), (f"FLT{axis + 1}_OFFSET", value),
+                      (f"FLT{axis + 1}_START", t0), (f"FLT{axis + 1}_STOP", -1.0)):
+        assert p.set(name, val) is None
+    result, text = v.inject_failure(mav.FAILURE_UNIT_SYSTEM_SERVO, mav.FAILURE_TYPE_WRONG,
+                                    axis + 1, now_s=0.0)
+    assert result == mav.MAV_RESULT_ACCEPTED, text
+    assert p.set("SIM_RUN", 1.0) is None
+
+    ts, ys, us = [], [], []
+    next_tick = 0.5                   # the service's 1 Hz timer, out of phase with samples
+    while True:
+        t_k = v.t_s
+        while next_tick <= t_k:
+            loop.run_until(next_tick)
+            proto.handle_timer(next_tick)
+            flush_service()
+            next_tick += 1.0
+        loop.run_until(t_k)
+        if not wdog_raised[0] and t_k >= WDOG_AT_S:
+            # The operator's PARAM_SET, as MavClient sends it (no loss: it is not under test).
+            msg = client.mav.param_set_encode(1, VEHICLE_COMPID, b"SIM_WDOG_MS", WDOG_MS,
+                                              mav.MAV_PARAM_TYPE_REAL32)
+            [frame] = vcodec.decode(client.encode(msg))
+            v.handle(frame, t_k, ("127.0.0.1", 40000))
+            wdog_raised[0] = True
+        ts.append(t_k)
+        ys.append(v.y.copy())
+        us.append(v.applied.copy())
+        data = b"".join(vcodec.encode_payloads(v.sample_payloads()))
+        send(net_v, lambda data=data: to_service(data))
+        if not v.stepping:
+            break
+        loop.run_until(t_k + v.dt_s)
+        v.advance()
+    end = ts[-1] + 2.0                # the link alarm of the end, on the service's timer
+    while next_tick <= end:
+        loop.run_until(next_tick)
+        proto.handle_timer(next_tick)
+        flush_service()
+        next_tick += 1.0
+    status = [e.document for e in events if type(e) is StatusReport][-1]
+    alarms = [(e.alarm.event, e.alarm.kind, e.alarm.t_s) for e in events
+              if type(e) is AlarmChanged]
+    return Run(t=np.array(ts), y=np.array(ys), u_applied=np.array(us),
+               vehicle_drops={k: n for k, n in v.drop_counts().items() if n},
+               corrections_received=got["n"], reordered=got["reordered"], before_wdog=before,
+               status=status, alarms=alarms,
+               netem={f"{side}_{k}": getattr(n, k) for side, n in (("vehicle", net_v),
+                                                                 ("service", net_s))
+                      if n is not None for k in ("dropped", "delayed")})
+
+
