@@ -303,6 +303,11 @@ class SynthesisSettings:
     region_damping_deg: float
     k_iterations: int
     max_gain_norm: float
+    disk_center: float = 0.0
+    """Discrete profile: eig(Phi + Gamma Kx) in the disk |z - disk_center| <= disk_radius."""
+    disk_radius: float = 0.99
+    kx_max_norm: float = 40.0
+    """Discrete profile: bound on ||Kx|| (the actuator effort the design may spend)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -418,19 +423,26 @@ def _ftc(r: TableReader, m: int) -> FtcSettings:
 
 
 def _synthesis(r: TableReader, plant: Plant) -> SynthesisSettings:
-    return SynthesisSettings(
+    s = SynthesisSettings(
         Q=r.weight("Q", plant.n) if r.has("Q") else 0.01 * np.eye(plant.n),
         R=r.weight("R", plant.p) if r.has("R") else 10.0 * np.eye(plant.p),
         alpha=r.number("alpha", 1.0, lo=0.0, lo_open=True),
         delta=r.number("delta", 0.1, lo=0.0, hi=1.0, lo_open=True),
         gamma=r.number("gamma", 10.0, lo=0.0, lo_open=True),
-        kx_profile=r.string("kx_profile", "region", choices=("region", "paper12")),
+        kx_profile=r.string("kx_profile", "region", choices=("region", "paper12", "discrete")),
         region_decay_rad_s=r.number("region_decay_rad_s", 2.0, lo=0.0, lo_open=True),
         region_radius_rad_s=r.number("region_radius_rad_s", 30.0, lo=0.0, lo_open=True),
         region_damping_deg=r.number("region_damping_deg", 45.0, lo=0.0, hi=90.0, lo_open=True),
         k_iterations=r.integer("k_iterations", 25, lo=1, hi=200),
         max_gain_norm=r.number("max_gain_norm", 100.0, lo=0.0, lo_open=True),
+        disk_center=r.number("disk_center", 0.0, lo=-1.0, hi=1.0),
+        disk_radius=r.number("disk_radius", 0.99, lo=0.0, hi=1.0, lo_open=True),
+        kx_max_norm=r.number("kx_max_norm", 40.0, lo=0.0, lo_open=True),
     )
+    if abs(s.disk_center) + s.disk_radius >= 1.0:
+        raise r.fail("disk_radius", f"a disk inside the unit circle (|disk_center| + disk_radius "
+                                    f"< 1), got {abs(s.disk_center) + s.disk_radius:g}")
+    return s
 
 
 def detector_from_reader(r: TableReader, p: int) -> DetectorSettings:
@@ -452,9 +464,42 @@ def detector_from_reader(r: TableReader, p: int) -> DetectorSettings:
     )
 
 
-def load_vehicle_config(path: str | Path) -> VehicleConfig:
-    """Load and validate a vehicle configuration file (plant, rates, scenario, settings)."""
+def _merged(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    """``over`` on top of ``base``: tables merge key by key, anything else is replaced
+    (an array of tables such as ``[[scenario.faults]]`` too, as a whole)."""
+    out = dict(base)
+    for key, value in over.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _merged(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def read_vehicle_toml(path: str | Path, _seen: tuple[Path, ...] = ()) -> dict[str, Any]:
+    """A vehicle configuration's TOML with its ``extends`` chain applied.
+
+    ``extends = "vtol.toml"`` names a base file, relative to the extending file's directory;
+    the extending file's tables are merged onto it (see :func:`_merged`).
+    """
+    path = Path(path)
     data = read_toml(path)
+    base = data.pop("extends", None)
+    if base is None:
+        return data
+    if not isinstance(base, str) or not base:
+        raise ConfigError(f"{path}: key 'extends': expected the path of a configuration file")
+    base_path = path.parent / base
+    key = base_path.resolve()
+    if key in _seen or key == path.resolve():
+        raise ConfigError(f"{path}: key 'extends': {base!r} extends itself (a cycle)")
+    return _merged(read_vehicle_toml(base_path, (*_seen, path.resolve())), data)
+
+
+def load_vehicle_config(path: str | Path) -> VehicleConfig:
+    """Load and validate a vehicle configuration file (plant, rates, scenario, settings),
+    with its ``extends`` chain (:func:`read_vehicle_toml`)."""
+    data = read_vehicle_toml(path)
     return vehicle_config_from_mapping(data, str(path))
 
 

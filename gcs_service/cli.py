@@ -58,6 +58,10 @@ def _cmd_certify(args: argparse.Namespace) -> int:
             print(f"{path}: {'PASSED' if not failed else 'FAILED: ' + ', '.join(failed)}")
             for label, g in cert["gamma"].items():
                 print(f"  Gamma={label}: sampled-loop spectral radius {g['rho_sampled_loop']:.6f}")
+            for channel, g in cert.get("gain_to_error", {}).items():
+                bound = (f", certified bound {g['lmi_bound']:.4g}" if "lmi_bound" in g else "")
+                print(f"  {channel} -> e: peak gain {g['peak']:.4g} at {g['at_rad_s']:.3g} rad/s, "
+                      f"DC {g['dc']:.4g}{bound}")
         status = status or (1 if failed else 0)
     return status
 

@@ -7,7 +7,12 @@ A certificate records, for a gain set and a vehicle configuration:
 * the spectral radius of A + B Kx sampled with a zero-order hold at the autopilot rate;
 * the spectral radius of the whole sampled loop (vehicle, autopilot, observer, Delta-e filter
   and correction, at the telemetry rate) for every Gamma, obtained by probing the very step
-  functions the simulator and the processes run.
+  functions the simulator and the processes run;
+* the gain of the autopilot loop from the actuator faults, and from the disturbance, to the
+  tracking error e = r - y, as it runs (ZOH at the autopilot rate, or in continuous time): its
+  peak over a frequency grid, refined around the peak, and its DC value. For a gain set
+  designed in discrete time the disturbance's peak must stay below the bound its LMI
+  certified.
 
 A gain set passes when every one of these says "stable". Invariant: no I/O here.
 """
@@ -19,6 +24,7 @@ from typing import Any, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.optimize import minimize_scalar
 
 from ftc_common.config import Plant, Rates, VehicleConfig
 from ftc_common.errors import SynthesisError
@@ -61,6 +67,60 @@ def sampled_loop_matrix(plant: Plant, gains: GainSet, rates: Rates, gamma: Float
     return nxt.T   # column form: z_next = M z
 
 
+def _perturbation_model(plant: Plant, gains: GainSet, rates: Rates, channel: str
+                        ) -> tuple[FloatArray, FloatArray, FloatArray, float | None]:
+    """(A_cl, B_p, C_z, h) of the autopilot loop from the actuator faults f (``channel``
+    "fault") or the disturbance w ("disturbance") to y: discrete (ZOH at the autopilot rate,
+    h its interval) or continuous (h None)."""
+    m = plant.m
+    cols = slice(0, m) if channel == "fault" else slice(m, None)
+    if gains.autopilot == "discrete":
+        h = 1.0 / rates.autopilot_rate_hz
+        d = zoh(plant.A, np.hstack([plant.B, plant.D]), h)
+        return d.Phi + d.Gamma[:, :m] @ gains.Kx, d.Gamma[:, cols], plant.C, h
+    return (plant.A + plant.B @ gains.Kx, np.hstack([plant.B, plant.D])[:, cols], plant.C,
+            None)
+
+
+def peak_gain(Acl: FloatArray, Bp: FloatArray, Cz: FloatArray, h: float | None,
+              points: int = 4000) -> dict[str, float]:
+    """Largest singular value of Cz (zI - Acl)^-1 Bp over z = exp(j w h) (discrete, interval h)
+    or of Cz (jw I - Acl)^-1 Bp (continuous, h None), and where it peaks.
+
+    Evaluated on ``points`` log-spaced frequencies from 1e-3 rad/s to the Nyquist frequency
+    (1e4 rad/s in continuous time), and at 0; then refined between the grid's neighbours of
+    the peak. The result is a lower bound of the H-infinity norm, exact to the refinement's
+    tolerance when the peak is where the grid found it.
+    """
+    n = Acl.shape[0]
+    top = np.pi / h if h is not None else 1e4
+
+    def sigma(w: FloatArray) -> FloatArray:
+        s = np.exp(1j * w * h) if h is not None else 1j * w
+        M = s[:, None, None] * np.eye(n) - Acl[None]
+        H = Cz[None] @ np.linalg.solve(M, np.broadcast_to(Bp, (w.size, *Bp.shape)))
+        return np.linalg.svd(H, compute_uv=False)[:, 0]
+
+    grid = np.concatenate([[0.0], np.logspace(-3, np.log10(top), points)])
+    vals = sigma(grid)
+    i = int(np.argmax(vals))
+    lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, grid.size - 1)]
+    peak, at = float(vals[i]), float(grid[i])
+    if hi > lo:
+        res = minimize_scalar(lambda w: -float(sigma(np.array([w]))[0]), bounds=(lo, hi),
+                              method="bounded", options={"xatol": 1e-9 * max(hi, 1.0)})
+        if -res.fun > peak:
+            peak, at = float(-res.fun), float(res.x)
+    return {"peak": peak, "at_rad_s": at, "dc": float(vals[0]), "grid_points": points}
+
+
+def perturbation_gain(plant: Plant, gains: GainSet, rates: Rates, channel: str,
+                      points: int = 4000) -> dict[str, float]:
+    """:func:`peak_gain` of the autopilot loop as it runs, from the actuator faults
+    (``channel`` "fault") or the disturbance ("disturbance") to e = r - y."""
+    return peak_gain(*_perturbation_model(plant, gains, rates, channel), points)
+
+
 def certify(gains: GainSet, cfg: VehicleConfig, lmi_records: Sequence[syn.LmiRecord] = (),
             gammas: Sequence[FloatArray] | None = None) -> dict[str, Any]:
     """Build the certificate of ``gains`` for ``cfg``; ``passed`` says whether it holds."""
@@ -96,6 +156,19 @@ def certify(gains: GainSet, cfg: VehicleConfig, lmi_records: Sequence[syn.LmiRec
         # Reported for information: why this gain set needs a continuous autopilot.
         d = zoh(P.A, P.B, 1.0 / rates.autopilot_rate_hz)
         cert["rho_autopilot_zoh_if_discrete"] = spectral_radius(d.Phi + d.Gamma @ gains.Kx)
+    if checks["A + BKx Hurwitz"] and (gains.autopilot != "discrete"
+                                      or checks["autopilot loop stable at its rate"]):
+        gains_to_e = {ch: perturbation_gain(P, gains, rates, ch)
+                      for ch in ("fault", "disturbance")}
+        # The design LMI's bound: from this solve, or as stored with the gain set (re-checked).
+        stored = (gains.certificate or {}).get("lmi", {}).get("discrete", {})
+        bound = lmis.get("discrete", stored).get("objective")
+        if bound is not None:
+            w = gains_to_e["disturbance"]
+            w["lmi_bound"] = bound
+            checks["disturbance-to-error gain within its LMI bound"] = (
+                w["peak"] <= bound * (1 + 1e-6))
+        cert["gain_to_error"] = gains_to_e
     per_gamma = {}
     for key, G in uniq.items():
         label = "diag(" + ", ".join(f"{g:g}" for g in key) + ")"
@@ -123,7 +196,12 @@ def synthesize(cfg: VehicleConfig, *, solver: str = "CLARABEL", name: str = "syn
     L, rec_l = syn.observer_gain(P.A, P.C, s.Q, s.R, solver=solver)
     times["L"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    if s.kx_profile == "region":
+    if s.kx_profile == "discrete":
+        d = zoh(P.A, np.hstack([P.B, P.D]), 1.0 / cfg.rates.autopilot_rate_hz)
+        Kx, rec_kx = syn.state_feedback_discrete(
+            d.Phi, d.Gamma[:, :P.m], d.Gamma[:, P.m:], P.C, disk_center=s.disk_center,
+            disk_radius=s.disk_radius, max_gain_norm=s.kx_max_norm, solver=solver)
+    elif s.kx_profile == "region":
         Kx, rec_kx = syn.state_feedback_region(
             P.A, P.B, decay_rad_s=s.region_decay_rad_s, radius_rad_s=s.region_radius_rad_s,
             damping_deg=s.region_damping_deg, max_gain_norm=s.max_gain_norm, solver=solver)

@@ -195,6 +195,88 @@ def state_feedback_region(A: FloatArray, B: FloatArray, *, decay_rad_s: float, r
     return Yv @ np.linalg.inv(Xv), rec
 
 
+def _discrete_blocks(Mx: Any, X: Any, Y: Any, Bp: FloatArray, Cz: FloatArray, g: Any,
+                     center: float, radius: float, bmat: Any) -> dict[str, Any]:
+    """The discrete-time LMIs of :func:`state_feedback_discrete`, each required negative
+    definite, for numeric or cvxpy X, Y (Mx = Phi X + Gamma Y) and g."""
+    n, q, p = X.shape[0], Bp.shape[1], Cz.shape[0]
+    Z = np.zeros
+    brl = bmat([[X, Mx, Bp, Z((n, p))],
+                [Mx.T, X, Z((n, q)), X @ Cz.T],
+                [Bp.T, Z((q, n)), g * np.eye(q), Z((q, p))],
+                [Z((p, n)), Cz @ X, Z((p, q)), g * np.eye(p)]])
+    S = Mx - center * X
+    return {"bounded-real": -brl,
+            "disk": bmat([[-radius * X, S], [S.T, -radius * X]])}
+
+
+def state_feedback_discrete(Phi: FloatArray, Gamma: FloatArray, Bp: FloatArray, Cz: FloatArray, *,
+                            disk_center: float, disk_radius: float, max_gain_norm: float,
+                            solver: str = "CLARABEL", x_min: float = 1e-2, x_max: float = 1e4
+                            ) -> tuple[FloatArray, LmiRecord]:
+    r"""Kx for the autopilot as it runs, in discrete time at its rate, on the ZOH model
+    :math:`x_{k+1} = \Phi x_k + \Gamma (u_k + f_k) + \Gamma_w w_k`.
+
+    With :math:`X = P^{-1}` and :math:`Y = K_x X`, :math:`M = \Phi X + \Gamma Y`:
+
+    * bounded-real lemma from the disturbance to the output deviation, ``Bp`` =
+      :math:`\Gamma_w`, ``Cz`` = C (e = r - y moves by -C dx). The actuator faults are left
+      out of the objective on purpose: u_add cancels them, and what the autopilot must reject
+      is the disturbance (and what is left of a fault while u_add converges). Including them
+      (``Bp`` = :math:`[\Gamma\;\Gamma_w]`) puts the peak at DC, where two inputs cannot
+      cancel three outputs, and the optimum then spends little gain (measured on the paper's
+      plant: the f1 error with Gamma = 10 grows by 40 % at 50 Hz);
+
+      .. math:: \begin{bmatrix} X & M & B_p & 0\\ M^T & X & 0 & X C_z^T\\
+                B_p^T & 0 & g I & 0\\ 0 & C_z X & 0 & g I\end{bmatrix} \succ 0
+                \;\Rightarrow\; \|C_z (zI - \Phi - \Gamma K_x)^{-1} B_p\|_\infty < g;
+
+    * the disk :math:`|z - c| \le r` inside the unit circle (Chilali-Gahinet):
+      :math:`\begin{bmatrix} -rX & M - cX\\ (M - cX)^T & -rX\end{bmatrix} \prec 0`;
+    * the effort bound :math:`\begin{bmatrix} \tau I & Y\\ Y^T & X\end{bmatrix} \succeq 0`
+      with :math:`X \succeq x_{min} I`, so that :math:`x_{min}\|K_x\|^2 \le \|K_x X K_x^T\|
+      \le \tau \le x_{min}` ``max_gain_norm``:sup:`2`. The bounded-real LMI is not
+      homogeneous in X, so ``x_min`` sets how much of the Lyapunov cone the effort bound
+      keeps. With 1e-2 the certified bound g is conservative (measured on the paper's plant:
+      0.193 against a true peak of 0.0167 at 250 Hz, 0.042 against 0.017 at 50 Hz;
+      ``certify`` reports both), while the gain itself is the one that a larger x_min (1)
+      also gives; a smaller one (1e-4) tightens g but leaves the effort bound unused and the
+      loop slow;
+
+    minimising g. The record's objective is g, an upper bound of the H-infinity norm that
+    :func:`gcs_service.design.certify.certify` checks again on a frequency grid.
+    """
+    n, m = Gamma.shape
+    X = cp.Variable((n, n), symmetric=True)
+    Y = cp.Variable((m, n))
+    g = cp.Variable()
+    tau = cp.Variable()
+    blocks = _discrete_blocks(Phi @ X + Gamma @ Y, X, Y, Bp, Cz, g, disk_center, disk_radius,
+                              cp.bmat)
+    cons = [_sym(b) << -_STRICT * np.eye(b.shape[0]) for b in blocks.values()]
+    cons += [X >> x_min * np.eye(n), X << x_max * np.eye(n),
+             _sym(cp.bmat([[tau * np.eye(m), Y], [Y.T, X]])) >> 0,
+             tau <= x_min * max_gain_norm**2,
+             g <= 1e6]
+    status = _solve(cp.Problem(cp.Minimize(g), cons), "discrete", solver)
+    if X.value is None or g.value is None:
+        raise SynthesisError(
+            f"discrete-time LMIs are infeasible (disk |z - {disk_center}| <= {disk_radius}, "
+            f"||Kx|| <= {max_gain_norm}; status {status})")
+    Xv, Yv, gv = _sym(X.value), Y.value, float(g.value)
+    vals = _discrete_blocks(Phi @ Xv + Gamma @ Yv, Xv, Yv, Bp, Cz, gv, disk_center,
+                            disk_radius, np.block)
+    rec = LmiRecord("discrete", status, {k: _max_eig(v) for k, v in vals.items()} |
+                    {"-X": _max_eig(-Xv)}, objective=gv)
+    _check(rec)
+    Kx = Yv @ np.linalg.inv(Xv)
+    norm = float(np.linalg.norm(Kx, 2))
+    if norm > max_gain_norm * (1 + 1e-6):
+        raise SynthesisError(f"discrete-time Kx: ||Kx|| = {norm:.6g} exceeds the bound "
+                             f"{max_gain_norm:g} at the solution (solver status {status})")
+    return Kx, rec
+
+
 # ------------------------------------------------------------------------------ Kr, (17)
 
 
