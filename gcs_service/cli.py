@@ -29,7 +29,8 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     from gcs_service.design.certify import synthesize
 
     cfg = load_vehicle_config(args.config)
-    gains, times = synthesize(cfg, solver=args.solver, name=args.name)
+    sweep = args.delay_sweep_ms / 1e3 if args.delay_sweep_ms > 0 else None
+    gains, times = synthesize(cfg, solver=args.solver, name=args.name, delay_sweep_s=sweep)
     header = (f"Synthesized by `gcs-service synth --config {args.config} --out {args.out}` "
               f"with {args.solver}.\nThe [certificate] below was checked after solving; "
               "`gcs-service certify` re-checks it.")
@@ -50,7 +51,8 @@ def _cmd_certify(args: argparse.Namespace) -> int:
     status = 0
     for path in args.gains:
         gains = load_gains(path, cfg.plant)
-        cert = certify(gains, cfg)
+        sweep = args.delay_sweep_ms / 1e3 if args.delay_sweep_ms > 0 else None
+        cert = certify(gains, cfg, delay_sweep_s=sweep)
         failed = [k for k, ok in cert["checks"].items() if not ok]
         if args.json:
             print(json.dumps({"gains": path, **cert}))
@@ -58,6 +60,12 @@ def _cmd_certify(args: argparse.Namespace) -> int:
             print(f"{path}: {'PASSED' if not failed else 'FAILED: ' + ', '.join(failed)}")
             for label, g in cert["gamma"].items():
                 print(f"  Gamma={label}: sampled-loop spectral radius {g['rho_sampled_loop']:.6f}")
+                dm = g.get("delay_margin")
+                if dm is not None:
+                    covered = ", ".join(f"{f:g}" for f in dm["f3_covered"])
+                    held = (f"{dm['samples']} samples = {dm['ms']:.0f} ms" if dm["bounded"] else
+                            f">= {dm['ms']:.0f} ms ({dm['samples']} samples, the sweep's limit)")
+                    print(f"    correction delay margin {held}, for f3 in {{{covered}}}")
             for channel, g in cert.get("gain_to_error", {}).items():
                 bound = (f", certified bound {g['lmi_bound']:.4g}" if "lmi_bound" in g else "")
                 print(f"  {channel} -> e: peak gain {g['peak']:.4g} at {g['at_rad_s']:.3g} rad/s, "
@@ -118,6 +126,12 @@ def _add_config(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default=DEFAULT_CONFIG, help="vehicle configuration (TOML)")
 
 
+def _add_delay_sweep(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--delay-sweep-ms", type=float, default=300.0, metavar="MS",
+                   help="largest correction delay (round trip) for which each Gamma's delay "
+                        "margin is computed, in ms (0: skip; default 300)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="gcs-service", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="count", default=0)
@@ -128,12 +142,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="gain file to write (TOML)")
     p.add_argument("--solver", default="CLARABEL", help="cvxpy solver (default CLARABEL)")
     p.add_argument("--name", default="synth", help="name of the gain set")
+    _add_delay_sweep(p)
     p.set_defaults(func=_cmd_synth)
 
     p = sub.add_parser("certify", help="re-check gain sets against the configuration")
     _add_config(p)
     p.add_argument("--gains", nargs="+", default=list(DEFAULT_GAINS))
     p.add_argument("--json", action="store_true")
+    _add_delay_sweep(p)
     p.set_defaults(func=_cmd_certify)
 
     p = sub.add_parser("reproduce", help="the paper scenario offline: metrics, figures, table")

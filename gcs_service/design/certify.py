@@ -24,6 +24,7 @@ from typing import Any, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
+import scipy.linalg as sla
 from scipy.optimize import minimize_scalar
 
 from ftc_common.config import Plant, Rates, VehicleConfig
@@ -65,6 +66,76 @@ def sampled_loop_matrix(plant: Plant, gains: GainSet, rates: Rates, gamma: Float
     core.step(rates.dt_s, veh.output(), veh.u_mean)
     nxt = np.hstack([veh.x, core.memory, core.u_add])
     return nxt.T   # column form: z_next = M z
+
+
+def sampled_loop_matrix_f3(plant: Plant, gains: GainSet, rates: Rates, gamma: FloatArray,
+                           f3: float) -> FloatArray:
+    """:func:`sampled_loop_matrix` with the plant under the parameter fault ``f3``
+    (dA = A f3; the service keeps the nominal model)."""
+    n, m, p = plant.n, plant.m, plant.p
+    dim = n + 2 * n + 2 * p + m
+    basis = np.eye(dim)
+    veh = VehicleDynamics(plant, gains.Kx, gains.Kr, np.zeros(p), rates, gains.autopilot,
+                          basis[:, :n])
+    core = FtcCore(plant, gains, gamma, rates.dt_s, None, batch=dim)
+    core.memory[:] = basis[:, n:n + 2 * n + 2 * p]
+    core.t_s = 0.0
+    d = plant.D.shape[1]
+    veh.advance(basis[:, -m:].copy(), np.zeros((dim, veh.n_sub * (m + d))),
+                np.full(dim, float(f3)))
+    core.step(rates.dt_s, veh.output(), veh.u_mean)
+    return np.hstack([veh.x, core.memory, core.u_add]).T
+
+
+def delayed_loop_matrix(M0: FloatArray, m: int, delay: int) -> FloatArray:
+    """The loop of ``M0`` (:func:`sampled_loop_matrix`, state [s, u]) with the correction
+    held back ``delay`` telemetry intervals: the u_add computed from sample k is applied over
+    (t_{k+d}, t_{k+d+1}].
+
+    With ``M0 = [[A_s, B_s], [C_s, D_s]]`` (s the plant and service state, u the correction
+    applied over the next interval) the state becomes [s, u_0 ... u_d], u_j to be applied j
+    intervals from now, and one interval maps s' = A_s s + B_s u_0, u_j' = u_{j+1} (j < d),
+    u_d' = C_s s + D_s u_0. ``delay = 0`` gives ``M0``.
+    """
+    k = M0.shape[0] - m
+    dim = k + m * (delay + 1)
+    M = np.zeros((dim, dim))
+    M[:k, :k] = M0[:k, :k]
+    M[:k, k:k + m] = M0[:k, k:]
+    for j in range(delay):
+        M[k + j * m:k + (j + 1) * m, k + (j + 1) * m:k + (j + 2) * m] = np.eye(m)
+    M[dim - m:, :k] = M0[k:, :k]
+    M[dim - m:, k:k + m] = M0[k:, k:]
+    return M
+
+
+def delay_margin(plant: Plant, gains: GainSet, rates: Rates, gamma: FloatArray, *,
+                 sweep_s: float = 0.3, f3_values: Sequence[float] = (0.0, 0.15, 0.3)
+                 ) -> dict[str, Any]:
+    """The largest correction delay d (telemetry intervals) such that the delayed loop is
+    stable, rho(M(d')) < 1, for every d' <= d and every parameter fault in ``f3_values``.
+
+    Swept from 0 to ``sweep_s`` (rounded down to intervals); ``bounded`` says whether an
+    unstable delay was found inside the sweep. If not, the margin is at least the sweep.
+    """
+    h = rates.dt_s
+    top = int(np.floor(sweep_s / h + 1e-9))
+    loops = {f: sampled_loop_matrix_f3(plant, gains, rates, gamma, f) for f in f3_values}
+    worst: list[float] = []
+    first_unstable: int | None = None
+    for delay in range(top + 1):
+        worst.append(max(float(np.abs(sla.eigvals(delayed_loop_matrix(M0, plant.m, delay),
+                                                   overwrite_a=True, check_finite=False)).max())
+                         for M0 in loops.values()))
+        if not worst[-1] < 1.0:
+            first_unstable = delay
+            break
+    margin = (first_unstable - 1) if first_unstable is not None else top
+    return {"samples": margin, "ms": margin * h * 1e3, "bounded": first_unstable is not None,
+            "sweep_samples": top, "sweep_ms": top * h * 1e3,
+            "f3_covered": [float(f) for f in f3_values],
+            "rho_at_margin": worst[margin] if margin >= 0 else None,
+            "rho_first_unstable": worst[-1] if first_unstable is not None else None}
 
 
 def _perturbation_model(plant: Plant, gains: GainSet, rates: Rates, channel: str
@@ -122,8 +193,12 @@ def perturbation_gain(plant: Plant, gains: GainSet, rates: Rates, channel: str,
 
 
 def certify(gains: GainSet, cfg: VehicleConfig, lmi_records: Sequence[syn.LmiRecord] = (),
-            gammas: Sequence[FloatArray] | None = None) -> dict[str, Any]:
-    """Build the certificate of ``gains`` for ``cfg``; ``passed`` says whether it holds."""
+            gammas: Sequence[FloatArray] | None = None, *,
+            delay_sweep_s: float | None = None) -> dict[str, Any]:
+    """Build the certificate of ``gains`` for ``cfg``; ``passed`` says whether it holds.
+
+    With ``delay_sweep_s``, each Gamma's entry also holds its :func:`delay_margin` over that
+    sweep (information, not a check: the margin says which delays the loop survives)."""
     P, rates = cfg.plant, cfg.rates
     m = P.m
     if gammas is None:
@@ -176,6 +251,9 @@ def certify(gains: GainSet, cfg: VehicleConfig, lmi_records: Sequence[syn.LmiRec
         rho_loop = spectral_radius(sampled_loop_matrix(P, gains, rates, G))
         per_gamma[label] = {"eig_A_minus_B_GammaI_KC": _eigs(filt),
                             "rho_sampled_loop": rho_loop}
+        if delay_sweep_s is not None and rho_loop < 1:
+            per_gamma[label]["delay_margin"] = delay_margin(P, gains, rates, G,
+                                                            sweep_s=delay_sweep_s)
         checks[f"filter Gamma={label} Hurwitz"] = spectral_abscissa(filt) < 0
         checks[f"sampled loop Gamma={label} stable"] = rho_loop < 1
     cert["gamma"] = per_gamma
@@ -184,8 +262,8 @@ def certify(gains: GainSet, cfg: VehicleConfig, lmi_records: Sequence[syn.LmiRec
     return cert
 
 
-def synthesize(cfg: VehicleConfig, *, solver: str = "CLARABEL", name: str = "synth"
-               ) -> tuple[GainSet, dict[str, float]]:
+def synthesize(cfg: VehicleConfig, *, solver: str = "CLARABEL", name: str = "synth",
+               delay_sweep_s: float | None = None) -> tuple[GainSet, dict[str, float]]:
     """L (10'), Kx (region or (12)), Kr (17), K (28)/(34) for ``cfg``; certified or refused.
 
     Returns the certified gain set and the solve time of each stage in seconds.
@@ -219,7 +297,7 @@ def synthesize(cfg: VehicleConfig, *, solver: str = "CLARABEL", name: str = "syn
     times["K"] = time.perf_counter() - t0
     gains = GainSet(name=name, L=L, Kx=Kx, Kr=Kr, K=K, autopilot="discrete")
     t0 = time.perf_counter()
-    cert = certify(gains, cfg, [rec_l, rec_kx, rec_k], gammas)
+    cert = certify(gains, cfg, [rec_l, rec_kx, rec_k], gammas, delay_sweep_s=delay_sweep_s)
     times["certify"] = time.perf_counter() - t0
     cert["solver"] = solver
     if not cert["passed"]:
