@@ -2,8 +2,9 @@
 where they listen.
 
 * ``--listen`` takes a ``udpin://HOST:PORT`` URL, peers (``--vehicle`` of the service,
-  ``--peer`` of the vehicle) ``udpout://HOST:PORT`` URLs; anything else is refused with one
-  line naming the option.
+  ``--peer`` of the vehicle) ``udpout://HOST:PORT`` URLs, or pymavlink's ``udpin:HOST:PORT``
+  and ``udpout:HOST:PORT`` with the same meaning; anything else is refused with one line
+  naming the option.
 * Once bound, a process writes one JSON line to stdout, ``{"event":"listening","host":...,
   "port":...}`` plus its own fields; a parent process reads it to learn the port the OS
   picked.

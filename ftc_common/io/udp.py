@@ -98,7 +98,10 @@ def parse_mavlink_url(url: str) -> MavUrl:
     ----------
     url : str
         ``udpin://[host]:port`` to bind (port 0 lets the OS pick) or ``udpout://[host]:port`` to
-        send to a peer (port 1..65535). A missing host means 127.0.0.1.
+        send to a peer (port 1..65535); a missing host means 127.0.0.1. pymavlink's and
+        MAVProxy's forms ``udpin:host:port`` and ``udpout:host:port`` mean the same (bind, send
+        to); there the host is required, because pymavlink reads a missing one as "every
+        interface".
 
     Returns
     -------
@@ -112,9 +115,13 @@ def parse_mavlink_url(url: str) -> MavUrl:
     what = f"connection URL {url!r}"
     if not isinstance(url, str):
         raise ConfigError(f"connection URL: expected a string, got {type(url).__name__}")
+    scheme, sep, rest = url.partition(":")
+    if scheme in ("udpin", "udpout") and sep and not rest.startswith("//"):
+        return _parse_pymavlink_form(scheme, rest, what)
     parts = urlsplit(url)
     if parts.scheme not in ("udpin", "udpout") or not url.startswith(parts.scheme + "://"):
-        raise ConfigError(f"{what}: expected udpin://host:port or udpout://host:port")
+        raise ConfigError(f"{what}: expected udpin://host:port or udpout://host:port "
+                          "(or pymavlink's udpin:host:port, udpout:host:port)")
     if parts.path or parts.query or parts.fragment or parts.username or parts.password:
         raise ConfigError(f"{what}: expected only host:port after the scheme")
     try:
@@ -127,6 +134,20 @@ def parse_mavlink_url(url: str) -> MavUrl:
         raise ConfigError(f"{what}: a udpout peer needs a port in 1..65535")
     host = _normalise_host(parts.hostname or DEFAULT_HOST, what)
     return MavUrl(mode=parts.scheme, host=host, port=port)  # type: ignore[arg-type]
+
+
+def _parse_pymavlink_form(scheme: str, rest: str, what: str) -> MavUrl:
+    """``host:port`` after pymavlink's ``udpin:`` or ``udpout:`` (as ``mavutil.mavudp`` splits it)."""
+    host, sep, port_text = rest.rpartition(":")
+    if not sep or not host:
+        raise ConfigError(f"{what}: expected {scheme}:HOST:PORT with a host, e.g. "
+                          f"{scheme}:127.0.0.1:14550")
+    if not (port_text.isascii() and port_text.isdigit()) or int(port_text) > 65535:
+        raise ConfigError(f"{what}: expected a port in 0..65535")
+    port = int(port_text)
+    if scheme == "udpout" and port == 0:
+        raise ConfigError(f"{what}: a udpout peer needs a port in 1..65535")
+    return MavUrl(mode=scheme, host=_normalise_host(host, what), port=port)  # type: ignore[arg-type]
 
 
 @dataclass(slots=True)

@@ -45,6 +45,11 @@ class Inbox:
         ("udpin://0.0.0.0:0", MavUrl("udpin", "0.0.0.0", 0)),
         ("udpout://localhost:5760", MavUrl("udpout", "127.0.0.1", 5760)),
         ("udpout://10.0.0.7:14555", MavUrl("udpout", "10.0.0.7", 14555)),
+        # pymavlink's and MAVProxy's forms, with their meaning: udpin binds, udpout sends to.
+        ("udpin:127.0.0.1:14550", MavUrl("udpin", "127.0.0.1", 14550)),
+        ("udpin:0.0.0.0:0", MavUrl("udpin", "0.0.0.0", 0)),
+        ("udpout:localhost:5760", MavUrl("udpout", "127.0.0.1", 5760)),
+        ("udpout:10.0.0.7:14555", MavUrl("udpout", "10.0.0.7", 14555)),
     ],
 )
 def test_parse_url(url: str, expected: MavUrl) -> None:
@@ -57,7 +62,15 @@ def test_parse_url(url: str, expected: MavUrl) -> None:
     [
         "udp://127.0.0.1:14550",
         "tcp://127.0.0.1:5760",
-        "udpin:127.0.0.1:14550",
+        "udp:127.0.0.1:14550",
+        "udpin::14550",               # pymavlink reads a missing host as every interface
+        "udpin:14550",
+        "udpin:127.0.0.1:",
+        "udpin:127.0.0.1:99999",
+        "udpin:127.0.0.1:+1",
+        "udpout:127.0.0.1:0",
+        "udpout:example.com:14550",
+        "udpout:[::1]:14550",
         "udpin://127.0.0.1",
         "udpin://127.0.0.1:99999",
         "udpin://127.0.0.1:port",
@@ -74,6 +87,18 @@ def test_parse_url_rejects(url: str) -> None:
     with pytest.raises(ConfigError) as err:
         parse_mavlink_url(url)
     assert "\n" not in str(err.value)
+
+
+def test_options_take_both_url_forms_and_keep_their_meaning() -> None:
+    from ftc_common.io.endpoint import listen_address, peer_addresses
+
+    assert listen_address("udpin:127.0.0.1:0") == listen_address("udpin://127.0.0.1:0")
+    assert peer_addresses(["udpout:127.0.0.1:14550", "udpout://127.0.0.1:14551"], "--peer") == [
+        ("127.0.0.1", 14550), ("127.0.0.1", 14551)]
+    with pytest.raises(ConfigError, match="--listen udpout:127.0.0.1:14550: expected udpin"):
+        listen_address("udpout:127.0.0.1:14550")
+    with pytest.raises(ConfigError, match="--peer udpin:127.0.0.1:14550: expected udpout"):
+        peer_addresses(["udpin:127.0.0.1:14550"], "--peer")
 
 
 def test_bad_configuration() -> None:

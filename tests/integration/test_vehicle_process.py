@@ -226,7 +226,7 @@ def test_signed_vehicle_ignores_unsigned_writes(tmp_path: Path, procs: list[Any]
 
 def test_real_time_to_a_configured_peer(tmp_path: Path, procs: list[Any]) -> None:
     gcs = Client(0)
-    proc, _ = spawn(tmp_path, "--peer", f"udpout://127.0.0.1:{gcs.port}")
+    proc, _ = spawn(tmp_path, "--peer", f"udpout:127.0.0.1:{gcs.port}")   # pymavlink's form
     procs.append(proc)
     t0 = time.monotonic()
     times: list[int] = []
