@@ -63,14 +63,17 @@ class StreamIntervals:
         """SET_MESSAGE_INTERVAL(``msg_id``, ``interval_us``) from ``link``: (MAV_RESULT, text).
 
         ``interval_us`` -1 turns the message off on this link, 0 restores the default, a
-        positive value sends it at most once per that many µs of simulated time.
+        value in 1..1e9 (rounded to whole µs) sends it at most once per that many µs of
+        simulated time; anything else is denied.
         """
         if not (math.isfinite(msg_id) and math.isfinite(interval_us)):
             return mav.MAV_RESULT_DENIED, "message interval: non-finite parameter"
         mid = self._streamed(msg_id)
         if mid is None:
             return mav.MAV_RESULT_DENIED, not_streamed(msg_id)
-        if not (interval_us == DISABLED or 0 <= interval_us <= 1e9):
+        # A fraction of a µs is not "default": 0 < interval < 1 would round to 0 and silently
+        # mean something else than asked.
+        if not (interval_us in (DISABLED, DEFAULT) or 1 <= interval_us <= 1e9):
             return mav.MAV_RESULT_DENIED, f"message interval: {interval_us:g} us invalid"
         iv = int(round(interval_us))
         table = self._links.get(link)

@@ -15,6 +15,9 @@ Invariants
   answers a sample not yet sent is dropped and counted by reason.
 * When signing is required, every handler that changes state also requires ``frame.signed``
   (defence in depth behind the codec, trap P3); such frames are dropped silently and counted.
+* Every COMMAND_LONG and COMMAND_INT addressed to this vehicle (its sysid or 0, component 1
+  or 0) that passes the signing rule is answered by exactly one COMMAND_ACK; a command
+  addressed elsewhere gets none.
 * Parameter values in force are always finite and in range (see :mod:`sim_vehicle.core.params`).
 * The fault in force is ``FaultSchedule`` of the armed specs: f at substep midpoints, f3 at the
   interval midpoint, exactly as the offline simulator evaluates it.
@@ -55,7 +58,11 @@ _BLOCK = 256                                # intervals of faults/disturbance ev
 _TEXT_LEN = 50                              # STATUSTEXT.text is char[50]
 _PARAM = mav.MAV_PARAM_TYPE_REAL32
 _READS = ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ")
-_WRITES = ("PARAM_SET", "COMMAND_LONG", "SET_ACTUATOR_CONTROL_TARGET")
+_WRITES = ("PARAM_SET", "COMMAND_LONG", "COMMAND_INT", "SET_ACTUATOR_CONTROL_TARGET")
+#: Commands executed when they come as COMMAND_LONG; as COMMAND_INT they are answered
+#: MAV_RESULT_COMMAND_LONG_ONLY, every other command MAV_RESULT_UNSUPPORTED either way.
+_LONG_COMMANDS = frozenset({mav.MAV_CMD_INJECT_FAILURE, mav.MAV_CMD_SET_MESSAGE_INTERVAL,
+                            mav.MAV_CMD_GET_MESSAGE_INTERVAL})
 _NOISE = ("SIM_NOISE_VH", "SIM_NOISE_VV", "SIM_NOISE_TH")
 _CHANNEL = {0: "servo1", 1: "servo2", -1: "motor"}    # delta_c, delta_l, dA = A f3
 
@@ -348,6 +355,12 @@ class Vehicle:
             return self._param_read(msg) if self._for_me(msg) else []
         if name == "COMMAND_LONG":
             return self._command(frame, now_s, link) if self._for_me(msg) else []
+        if name == "COMMAND_INT":
+            if not self._for_me(msg):
+                return []
+            result = (mav.MAV_RESULT_COMMAND_LONG_ONLY if msg.command in _LONG_COMMANDS
+                      else mav.MAV_RESULT_UNSUPPORTED)
+            return [self._ack(msg.command, result, (frame.sys_id, frame.comp_id))]
         return []
 
     def _for_me(self, msg: Any) -> bool:

@@ -75,6 +75,9 @@ def test_a_restart_of_simulated_time_sends_at_once() -> None:
     (ATT, math.inf, "non-finite"),
     (ATT, -2, "invalid"),
     (ATT, 2e9, "invalid"),
+    (ATT, 0.4, "invalid"),          # would round to 0, the default: not what was asked
+    (ATT, 0.999, "invalid"),
+    (ATT, -0.5, "invalid"),
 ])
 def test_bad_requests_are_denied_and_change_nothing(msg_id: float, interval: float, why: str
                                                     ) -> None:

@@ -187,6 +187,36 @@ def test_lockstep_session_with_an_independent_client(tmp_path: Path, procs: list
     assert names[(254, "PARAM_SET")] == 5 and names[(1, "COMMAND_ACK")] == 1
 
 
+def test_every_addressed_command_gets_one_ack_over_the_wire(tmp_path: Path,
+                                                            procs: list[Any]) -> None:
+    """COMMAND_INT and COMMAND_LONG from plain pymavlink: one COMMAND_ACK for each command
+    addressed to the vehicle, none for one addressed elsewhere (checked up to a barrier: the
+    vehicle answers in order, and loopback keeps it)."""
+    proc, port = spawn(tmp_path, "--hold")
+    procs.append(proc)
+    gcs = Client(port)
+    gcs.connect()
+    inject = (mavlink2.FAILURE_UNIT_SYSTEM_SERVO, mavlink2.FAILURE_TYPE_WRONG, 1, 0)
+    gcs.mav.command_int_send(1, 1, mavlink2.MAV_FRAME_GLOBAL, mavlink2.MAV_CMD_INJECT_FAILURE,
+                             0, 0, *inject, 0, 0, 0)
+    gcs.mav.command_int_send(0, 0, mavlink2.MAV_FRAME_GLOBAL, mavlink2.MAV_CMD_DO_REPOSITION,
+                             0, 0, -1, 0, 0, 0, 0, 0, 0)
+    gcs.mav.command_int_send(2, 1, mavlink2.MAV_FRAME_GLOBAL, mavlink2.MAV_CMD_DO_REPOSITION,
+                             0, 0, -1, 0, 0, 0, 0, 0, 0)
+    gcs.mav.command_long_send(1, 2, mavlink2.MAV_CMD_INJECT_FAILURE, 0, *inject, 0, 0, 0)
+    gcs.mav.command_long_send(1, 1, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+    gcs.mav.param_request_read_send(1, 1, b"SIM_RUN", -1)                 # the barrier
+    seen: list[Any] = []
+    gcs.next(lambda m: seen.append(m) or m.get_type() == "PARAM_VALUE")
+    acks = [(m.command, m.result) for m in seen if m.get_type() == "COMMAND_ACK"]
+    assert acks == [(mavlink2.MAV_CMD_INJECT_FAILURE, mavlink2.MAV_RESULT_COMMAND_LONG_ONLY),
+                    (mavlink2.MAV_CMD_DO_REPOSITION, mavlink2.MAV_RESULT_UNSUPPORTED),
+                    (mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, mavlink2.MAV_RESULT_UNSUPPORTED)]
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(TIMEOUT_S) == 0
+    gcs.close()
+
+
 def test_signed_vehicle_ignores_unsigned_writes(tmp_path: Path, procs: list[Any]) -> None:
     key = os.urandom(32)
     key_file = tmp_path / "vehicle.key"

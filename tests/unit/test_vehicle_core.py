@@ -256,6 +256,62 @@ def test_other_commands_unsupported(make: Any, wire: Wire) -> None:
     assert (ack.command, ack.result) == (mav.MAV_CMD_COMPONENT_ARM_DISARM, UNSUPPORTED)
 
 
+_COMMANDS = (mav.MAV_CMD_INJECT_FAILURE, mav.MAV_CMD_SET_MESSAGE_INTERVAL,
+             mav.MAV_CMD_GET_MESSAGE_INTERVAL, mav.MAV_CMD_COMPONENT_ARM_DISARM,
+             mav.MAV_CMD_REQUEST_MESSAGE, mav.MAV_CMD_DO_REPOSITION, 0, 65535)
+_TARGETS = [(1, 1), (0, 0), (1, 0), (0, 1), (2, 1), (1, 2), (2, 0), (0, 2), (255, 255)]
+
+
+def _command_msg(kind: str, command: int, target: tuple[int, int], confirmation: int = 0) -> Any:
+    # Parameters a real GCS might send: a servo fault, message id 30 off, arm.
+    p = (SERVO, WRONG, 1, 0) if command == mav.MAV_CMD_INJECT_FAILURE else (30, -1, 0, 0)
+    if kind == "COMMAND_LONG":
+        return mav.MAVLink_command_long_message(*target, command, confirmation, *p, 0, 0, 0)
+    return mav.MAVLink_command_int_message(*target, mav.MAV_FRAME_GLOBAL, command, 0, 0, *p,
+                                           0, 0, 0.0)
+
+
+@pytest.mark.parametrize("kind", ["COMMAND_LONG", "COMMAND_INT"])
+@pytest.mark.parametrize("target", _TARGETS)
+def test_each_addressed_command_gets_exactly_one_ack(make: Any, wire: Wire, kind: str,
+                                                     target: tuple[int, int]) -> None:
+    """The standard command protocol: one COMMAND_ACK per command addressed to this vehicle
+    (its sysid or 0, component 1 or 0), to the sender, for the command it answers; none for a
+    command addressed to another system or component. COMMAND_INT of a command the vehicle
+    executes as COMMAND_LONG says so (COMMAND_LONG_ONLY)."""
+    v = make()
+    param_set(v, wire, "FLT1_TYPE", 1)
+    v.take_notices()
+    addressed = target[0] in (0, 1) and target[1] in (0, 1)
+    for command in _COMMANDS:
+        for confirmation in (0, 1):                  # a retry is answered too, once
+            out = v.handle(wire.frame(_command_msg(kind, command, target, confirmation)), v.t_s)
+            out += v.take_notices()
+            acks = [m for m in out if m.get_type() == "COMMAND_ACK"]
+            if not addressed:
+                assert out == []
+                continue
+            assert len(acks) == 1, (command, confirmation)
+            ack = acks[0]
+            assert ack.command == command and (ack.target_system, ack.target_component) == GCS
+            if kind == "COMMAND_INT":
+                assert ack.result == (mav.MAV_RESULT_COMMAND_LONG_ONLY if command in _COMMANDS[:3]
+                                      else UNSUPPORTED)
+            elif command not in _COMMANDS[:3]:
+                assert ack.result == UNSUPPORTED
+            else:
+                assert ack.result == ACCEPTED
+
+
+def test_unsigned_command_int_is_dropped_silently_when_signing_required(make: Any, wire: Wire
+                                                                        ) -> None:
+    v = make(signing_required=True, allow_unsigned_read=True)
+    msg = _command_msg("COMMAND_INT", mav.MAV_CMD_INJECT_FAILURE, (1, 1))
+    assert v.handle(wire.frame(msg), 0.0) == [] and v.drops["unsigned"] == 1
+    (ack,) = v.handle(wire.frame(msg, signed=True), 0.0)
+    assert ack.result == mav.MAV_RESULT_COMMAND_LONG_ONLY
+
+
 def test_window_already_ended_is_denied(make: Any, wire: Wire) -> None:
     v = make()
     param_set(v, wire, "FLT1_TYPE", 1)
