@@ -7,7 +7,7 @@ Invariants
   the codec (signing timestamp) and the tlog are context-managed and closed on every exit path.
 * Datagrams go only to configured peers, peers authenticated by a verified signed frame, or
   (signing off) peers learned from a valid HEARTBEAT (trap P5). Replies go to their sender
-  only if it is such a peer.
+  only if it is such a peer; the PARAM_VALUE answering a PARAM_SET goes to every peer.
 * Lockstep: sample k is sent once, then the vehicle waits for its correction or for the
   lockstep timeout, then advances. Real time: interval k ends at ``anchor + (k+1) dt`` on the
   loop clock; a late tick is caught up by stepping and counted as an overrun. Sleeping until
@@ -281,7 +281,9 @@ class _Runner:
                 self.link.learn_peer(addr)
             if not allowed and addr in self.link.allowed_peers:
                 self._heartbeat(addr)     # a new peer need not wait a second to find us
-            for f in self._encode(self.v.handle(frame, self.sim_now(), addr)):
+            replies = v.handle(frame, self.sim_now(), addr)
+            self.broadcast(v.take_notices())    # a PARAM_SET's echo, before the reason why
+            for f in self._encode(replies):
                 self._send([f], addr)
         stepping = v.stepping
         if stepping and not was_stepping:

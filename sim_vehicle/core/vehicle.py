@@ -287,7 +287,9 @@ class Vehicle:
                                              0, 0, state, 3)
 
     def take_notices(self) -> list[Any]:
-        """STATUSTEXTs for every peer (scenario complete), each returned once."""
+        """Messages for every peer, each returned once: the PARAM_VALUE that answers a
+        PARAM_SET (MAVLink broadcasts it, so that every GCS stays in sync) and the "scenario
+        complete" STATUSTEXT. The adapter sends them before the replies of :meth:`handle`."""
         out, self._notices = self._notices, []
         return out
 
@@ -328,7 +330,8 @@ class Vehicle:
     # -- incoming ---------------------------------------------------------------------------
 
     def handle(self, frame: Frame, now_s: float, link: Hashable = None) -> list[Any]:
-        """React to one accepted frame; return the replies for its sender.
+        """React to one accepted frame; return the replies for its sender (what every peer
+        must see, the echo of a PARAM_SET, is queued for :meth:`take_notices`).
 
         Parameters
         ----------
@@ -406,11 +409,13 @@ class Vehicle:
                                     f"PARAM_SET {_name(name)}: unknown parameter")
         value = float(msg.param_value)
         reason = self.params.set(name, value)
+        # The value now in force goes to every peer, written or not (the parameter protocol
+        # broadcasts it); only the sender is told why a write was refused.
+        self._notices.append(self._param_value(name))
         if reason is not None:
-            return [self._param_value(name),
-                    *self._statustext(mav.MAV_SEVERITY_WARNING, f"{name} refused: {reason}")]
+            return self._statustext(mav.MAV_SEVERITY_WARNING, f"{name} refused: {reason}")
         self._apply_param(name)
-        return [self._param_value(name)]
+        return []
 
     def _apply_param(self, name: str) -> None:
         p = self.params

@@ -217,6 +217,31 @@ def test_every_addressed_command_gets_one_ack_over_the_wire(tmp_path: Path,
     gcs.close()
 
 
+def test_a_parameter_write_is_seen_by_every_gcs(tmp_path: Path, procs: list[Any]) -> None:
+    """The PARAM_VALUE answering a PARAM_SET goes to every peer (MAVLink broadcasts it), so a
+    second GCS's parameter list stays in sync; the refusal's reason goes to the writer only."""
+    proc, port = spawn(tmp_path, "--hold")
+    procs.append(proc)
+    writer, other = Client(port), Client(port, sysid=253)
+    writer.connect()
+    other.connect()
+    assert writer.param_set("SIM_NOISE_VH", 0.25).param_value == 0.25
+    assert other.of("PARAM_VALUE", param_id="SIM_NOISE_VH").param_value == 0.25
+    assert writer.param_set("SIM_RATE_HZ", 100).param_value == 250.0     # refused: read-only
+    assert writer.of("STATUSTEXT").text == "SIM_RATE_HZ refused: read-only"
+    seen: list[Any] = []
+    other.mav.param_request_read_send(1, 1, b"SIM_RUN", -1)             # a barrier for "other"
+    other.next(lambda m: seen.append(m) or m.get_type() == "PARAM_VALUE"
+               and m.param_id == "SIM_RUN")
+    assert [(m.param_id, m.param_value) for m in seen if m.get_type() == "PARAM_VALUE"] == [
+        ("SIM_RATE_HZ", 250.0), ("SIM_RUN", 0.0)]
+    assert not [m for m in seen if m.get_type() == "STATUSTEXT"]
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(TIMEOUT_S) == 0
+    writer.close()
+    other.close()
+
+
 def test_signed_vehicle_ignores_unsigned_writes(tmp_path: Path, procs: list[Any]) -> None:
     key = os.urandom(32)
     key_file = tmp_path / "vehicle.key"

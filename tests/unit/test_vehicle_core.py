@@ -72,8 +72,11 @@ def wire() -> Wire:
 
 
 def param_set(v: Vehicle, wire: Wire, name: str, value: float, **kw: Any) -> list[Any]:
+    """What the sender gets, in the order the process sends it: the broadcast echo, then the
+    replies for the sender alone."""
     msg = mav.MAVLink_param_set_message(1, 1, name.encode(), value, REAL32)
-    return v.handle(wire.frame(msg, **kw), v.t_s)
+    replies = v.handle(wire.frame(msg, **kw), v.t_s)
+    return v.take_notices() + replies
 
 
 def inject(v: Vehicle, wire: Wire, unit: float, ftype: float, inst: float, confirmation: int = 0
@@ -159,6 +162,26 @@ def test_param_set_refused_echoes_unchanged_value(make: Any, wire: Wire, name: s
     assert v.params[name] == before
     assert out[1].severity == mav.MAV_SEVERITY_WARNING
     assert out[1].text.startswith(f"{name} refused: {reason}")
+
+
+def test_param_set_echo_goes_to_every_peer_and_the_reason_to_the_sender(make: Any,
+                                                                          wire: Wire) -> None:
+    """MAVLink broadcasts the PARAM_VALUE answering a PARAM_SET, accepted or not, so that
+    every GCS stays in sync; a refusal's reason is for the sender only."""
+    v = make()
+    msg = mav.MAVLink_param_set_message(1, 1, b"SIM_NOISE_VH", 0.1, REAL32)
+    assert v.handle(wire.frame(msg), 0.0) == []
+    (echo,) = v.take_notices()
+    assert (echo.get_type(), echo.param_id, echo.param_value) == ("PARAM_VALUE", "SIM_NOISE_VH",
+                                                                  f32(0.1))
+    msg = mav.MAVLink_param_set_message(1, 1, b"SIM_RATE_HZ", 100.0, REAL32)
+    (why,) = v.handle(wire.frame(msg), 0.0)
+    assert why.get_type() == "STATUSTEXT" and "read-only" in why.text
+    (echo,) = v.take_notices()
+    assert (echo.param_id, echo.param_value) == ("SIM_RATE_HZ", v.rate_hz)
+    # Reads stay replies to the requester.
+    read = mav.MAVLink_param_request_read_message(1, 1, b"SIM_RUN", -1)
+    assert types(v.handle(wire.frame(read), 0.0)) == ["PARAM_VALUE"] and v.take_notices() == []
 
 
 def test_param_set_unknown_gets_statustext_only(make: Any, wire: Wire) -> None:
