@@ -49,7 +49,8 @@ from sim_vehicle.core.streams import StreamIntervals, not_streamed
 if TYPE_CHECKING:      # the adapter's frame type; the state machine needs no codec at run time
     from ftc_common.mavlink.codec import Frame
 
-__all__ = ["Vehicle", "VehicleSettings"]
+__all__ = ["CUSTOM_MODE_CORRECTING", "CUSTOM_MODE_NOMINAL", "CUSTOM_MODE_WATCHDOG", "Vehicle",
+           "VehicleSettings"]
 
 #: The telemetry messages of one sample, in the order they are sent (docs/mavlink.md §3).
 TELEMETRY_IDS = (mav.MAVLINK_MSG_ID_ATTITUDE, mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
@@ -65,6 +66,15 @@ _LONG_COMMANDS = frozenset({mav.MAV_CMD_INJECT_FAILURE, mav.MAV_CMD_SET_MESSAGE_
                             mav.MAV_CMD_GET_MESSAGE_INTERVAL})
 _NOISE = ("SIM_NOISE_VH", "SIM_NOISE_VV", "SIM_NOISE_TH")
 _CHANNEL = {0: "servo1", 1: "servo2", -1: "motor"}    # delta_c, delta_l, dA = A f3
+
+# HEARTBEAT.custom_mode (docs/mavlink.md §3): what flies the vehicle, as its guard sees it.
+CUSTOM_MODE_NOMINAL = 0
+"""No correction accepted yet: the nominal autopilot alone."""
+CUSTOM_MODE_CORRECTING = 1
+"""A correction accepted within SIM_WDOG_MS: the GCS's u_add is in force."""
+CUSTOM_MODE_WATCHDOG = 2
+"""Corrections were accepted, then none for SIM_WDOG_MS: the watchdog returned the vehicle to
+its nominal autopilot (until corrections come back)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -280,11 +290,23 @@ class Vehicle:
         return telemetry_payloads(self.t_us, self.y.tolist(), self.u_mean.tolist(),
                                   self.applied.tolist(), self.q_rad_s)
 
+    @property
+    def custom_mode(self) -> int:
+        """HEARTBEAT.custom_mode at the current sample: NOMINAL, CORRECTING or WATCHDOG."""
+        g = self.guard
+        if g.accepted == 0:
+            return CUSTOM_MODE_NOMINAL
+        return CUSTOM_MODE_CORRECTING if g.fresh(self.t_s) else CUSTOM_MODE_WATCHDOG
+
     def heartbeat(self) -> Any:
-        """HEARTBEAT: ACTIVE while stepping, STANDBY while holding or after the end."""
-        state = mav.MAV_STATE_ACTIVE if self.stepping else mav.MAV_STATE_STANDBY
+        """HEARTBEAT: ACTIVE and armed while stepping, STANDBY and disarmed while holding or
+        after the end; base_mode says that custom_mode (:attr:`custom_mode`) is meaningful."""
+        stepping = self.stepping
+        state = mav.MAV_STATE_ACTIVE if stepping else mav.MAV_STATE_STANDBY
+        base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mav.MAV_MODE_FLAG_SAFETY_ARMED if stepping
+                                                         else 0)
         return mav.MAVLink_heartbeat_message(mav.MAV_TYPE_VTOL_TILTROTOR, mav.MAV_AUTOPILOT_GENERIC,
-                                             0, 0, state, 3)
+                                             base, self.custom_mode, state, 3)
 
     def take_notices(self) -> list[Any]:
         """Messages for every peer, each returned once: the PARAM_VALUE that answers a

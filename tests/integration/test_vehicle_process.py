@@ -130,6 +130,7 @@ def test_lockstep_session_with_an_independent_client(tmp_path: Path, procs: list
     hb = gcs.connect()                              # the vehicle answers at once
     assert (hb.type, hb.autopilot) == (mavlink2.MAV_TYPE_VTOL_TILTROTOR, mavlink2.MAV_AUTOPILOT_GENERIC)
     assert hb.system_status == mavlink2.MAV_STATE_STANDBY
+    assert (hb.base_mode, hb.custom_mode) == (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 0)
     assert (hb.get_srcSystem(), hb.get_srcComponent()) == (1, 1)
 
     gcs.mav.param_request_list_send(1, 1)

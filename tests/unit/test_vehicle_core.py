@@ -476,6 +476,37 @@ def test_watchdog_returns_to_nominal_and_stays_bounded(make: Any, wire: Wire, ga
 # -- telemetry ----------------------------------------------------------------------------
 
 
+def test_heartbeat_mode_says_what_flies_the_vehicle(make: Any, wire: Wire) -> None:
+    """base_mode: custom mode enabled, armed while stepping; custom_mode 0 nominal (no
+    correction yet), 1 correcting, 2 watchdog tripped (corrections stopped), back to 1 when
+    they return."""
+    from sim_vehicle.core.vehicle import (CUSTOM_MODE_CORRECTING, CUSTOM_MODE_NOMINAL,
+                                          CUSTOM_MODE_WATCHDOG)
+
+    enabled, armed = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mav.MAV_MODE_FLAG_SAFETY_ARMED
+    held = make(hold=True).heartbeat()
+    assert (held.base_mode, held.custom_mode, held.system_status) == (
+        enabled, CUSTOM_MODE_NOMINAL, mav.MAV_STATE_STANDBY)
+    v = make()
+    modes = []
+    for k in range(30):
+        if k < 5 or k >= 20:                       # corrections stop for 15 intervals
+            correct(v, wire, v.t_us, [0.1, 0.0])
+        hb = v.heartbeat()
+        assert hb.base_mode == enabled | armed and hb.system_status == mav.MAV_STATE_ACTIVE
+        modes.append(hb.custom_mode)
+        v.advance()
+    # The last correction is for k = 4 and SIM_WDOG_MS is 5 intervals: k = 9 lies on the
+    # boundary, where the guard's own float comparison decides.
+    assert modes[:9] == [CUSTOM_MODE_CORRECTING] * 9
+    assert modes[10:20] == [CUSTOM_MODE_WATCHDOG] * 10
+    assert modes[20:] == [CUSTOM_MODE_CORRECTING] * 10
+    assert make().heartbeat().custom_mode == CUSTOM_MODE_NOMINAL
+    encoded = MavCodec(system_id=1, component_id=1).encode(v.heartbeat())
+    (frame,) = MavCodec(system_id=2, component_id=1).decode(encoded)
+    assert (frame.msg.base_mode, frame.msg.custom_mode) == (enabled | armed, CUSTOM_MODE_CORRECTING)
+
+
 def test_telemetry_fields_and_units(make: Any, gains: Any, config: Any) -> None:
     v = make()
     att, pos, act = v.sample()
