@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import struct
 from dataclasses import dataclass
 from collections.abc import Hashable
 from typing import TYPE_CHECKING, Any, Mapping
@@ -58,7 +59,7 @@ TELEMETRY_IDS = (mav.MAVLINK_MSG_ID_ATTITUDE, mav.MAVLINK_MSG_ID_LOCAL_POSITION_
 _BLOCK = 256                                # intervals of faults/disturbance evaluated at once
 _TEXT_LEN = 50                              # STATUSTEXT.text is char[50]
 _PARAM = mav.MAV_PARAM_TYPE_REAL32
-_READS = ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ")
+_READS = ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "FILE_TRANSFER_PROTOCOL")
 _WRITES = ("PARAM_SET", "COMMAND_LONG", "COMMAND_INT", "SET_ACTUATOR_CONTROL_TARGET")
 #: Commands executed when they come as COMMAND_LONG; as COMMAND_INT they are answered
 #: MAV_RESULT_COMMAND_LONG_ONLY, every other command MAV_RESULT_UNSUPPORTED either way.
@@ -66,6 +67,14 @@ _LONG_COMMANDS = frozenset({mav.MAV_CMD_INJECT_FAILURE, mav.MAV_CMD_SET_MESSAGE_
                             mav.MAV_CMD_GET_MESSAGE_INTERVAL})
 _NOISE = ("SIM_NOISE_VH", "SIM_NOISE_VV", "SIM_NOISE_TH")
 _CHANNEL = {0: "servo1", 1: "servo2", -1: "motor"}    # delta_c, delta_l, dA = A f3
+# MAVLink FTP (the payload of FILE_TRANSFER_PROTOCOL): seq, session, opcode, size, req_opcode,
+# burst_complete, padding, offset; then data. The vehicle has no files: every request is
+# answered NAK UnknownCommand, so that a client (MAVProxy fetching parameters) falls back to
+# the parameter protocol at once instead of waiting for its timeout.
+_FTP_HEADER = struct.Struct("<HBBBBBBI")
+_FTP_PAYLOAD_LEN = 251
+_FTP_ACK, _FTP_NAK = 128, 129
+_FTP_ERR_UNKNOWN_COMMAND = 7
 
 # HEARTBEAT.custom_mode (docs/mavlink.md §3): what flies the vehicle, as its guard sees it.
 CUSTOM_MODE_NOMINAL = 0
@@ -380,6 +389,8 @@ class Vehicle:
             return self._param_read(msg) if self._for_me(msg) else []
         if name == "COMMAND_LONG":
             return self._command(frame, now_s, link) if self._for_me(msg) else []
+        if name == "FILE_TRANSFER_PROTOCOL":
+            return self._ftp_nak(frame) if self._for_me(msg) else []
         if name == "COMMAND_INT":
             if not self._for_me(msg):
                 return []
@@ -387,6 +398,17 @@ class Vehicle:
                       else mav.MAV_RESULT_UNSUPPORTED)
             return [self._ack(msg.command, result, (frame.sys_id, frame.comp_id))]
         return []
+
+    def _ftp_nak(self, frame: Frame) -> list[Any]:
+        """NAK UnknownCommand for any MAVLink FTP request, addressed to its sender; a reply
+        (ACK or NAK) is never answered, so two such servers cannot keep each other busy."""
+        seq, session, opcode = _FTP_HEADER.unpack_from(bytes(frame.msg.payload))[:3]
+        if opcode in (_FTP_ACK, _FTP_NAK):
+            return []
+        head = _FTP_HEADER.pack((seq + 1) & 0xFFFF, session, _FTP_NAK, 1, opcode, 0, 0, 0)
+        data = head + bytes((_FTP_ERR_UNKNOWN_COMMAND,))
+        payload = list(data + bytes(_FTP_PAYLOAD_LEN - len(data)))
+        return [mav.MAVLink_file_transfer_protocol_message(0, frame.sys_id, frame.comp_id, payload)]
 
     def _for_me(self, msg: Any) -> bool:
         # MAVLink routing: 0 is broadcast, as autopilots accept it. Signing, not addressing,

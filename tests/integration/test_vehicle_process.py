@@ -15,6 +15,7 @@ import random
 import select
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import time
@@ -188,11 +189,11 @@ def test_lockstep_session_with_an_independent_client(tmp_path: Path, procs: list
     assert names[(254, "PARAM_SET")] == 5 and names[(1, "COMMAND_ACK")] == 1
 
 
-def test_every_addressed_command_gets_one_ack_over_the_wire(tmp_path: Path,
-                                                            procs: list[Any]) -> None:
+def test_commands_and_ftp_get_one_answer_over_the_wire(tmp_path: Path,
+                                                       procs: list[Any]) -> None:
     """COMMAND_INT and COMMAND_LONG from plain pymavlink: one COMMAND_ACK for each command
-    addressed to the vehicle, none for one addressed elsewhere (checked up to a barrier: the
-    vehicle answers in order, and loopback keeps it)."""
+    addressed to the vehicle, none for one addressed elsewhere; a MAVLink FTP request gets a
+    NAK (checked up to a barrier: the vehicle answers in order, and loopback keeps it)."""
     proc, port = spawn(tmp_path, "--hold")
     procs.append(proc)
     gcs = Client(port)
@@ -206,6 +207,10 @@ def test_every_addressed_command_gets_one_ack_over_the_wire(tmp_path: Path,
                              0, 0, -1, 0, 0, 0, 0, 0, 0)
     gcs.mav.command_long_send(1, 2, mavlink2.MAV_CMD_INJECT_FAILURE, 0, *inject, 0, 0, 0)
     gcs.mav.command_long_send(1, 1, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+    # MAVLink FTP, as MAVProxy opens the parameter file: a NAK comes back at once.
+    name = b"@PARAM/param.pck?withdefaults=1"
+    request = struct.pack("<HBBBBBBI", 9, 2, 4, len(name), 0, 0, 0, 0) + name
+    gcs.mav.file_transfer_protocol_send(0, 1, 1, list(request + bytes(251 - len(request))))
     gcs.mav.param_request_read_send(1, 1, b"SIM_RUN", -1)                 # the barrier
     seen: list[Any] = []
     gcs.next(lambda m: seen.append(m) or m.get_type() == "PARAM_VALUE")
@@ -213,6 +218,9 @@ def test_every_addressed_command_gets_one_ack_over_the_wire(tmp_path: Path,
     assert acks == [(mavlink2.MAV_CMD_INJECT_FAILURE, mavlink2.MAV_RESULT_COMMAND_LONG_ONLY),
                     (mavlink2.MAV_CMD_DO_REPOSITION, mavlink2.MAV_RESULT_UNSUPPORTED),
                     (mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, mavlink2.MAV_RESULT_UNSUPPORTED)]
+    (nak,) = [m for m in seen if m.get_type() == "FILE_TRANSFER_PROTOCOL"]
+    assert (nak.target_system, nak.target_component) == (254, 190)
+    assert struct.unpack("<HBBBBBBI", bytes(nak.payload[:12]))[:5] == (10, 2, 129, 1, 4)
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(TIMEOUT_S) == 0
     gcs.close()

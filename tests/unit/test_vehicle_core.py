@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import struct
 import subprocess
 import sys
 from pathlib import Path
@@ -333,6 +334,39 @@ def test_unsigned_command_int_is_dropped_silently_when_signing_required(make: An
     assert v.handle(wire.frame(msg), 0.0) == [] and v.drops["unsigned"] == 1
     (ack,) = v.handle(wire.frame(msg, signed=True), 0.0)
     assert ack.result == mav.MAV_RESULT_COMMAND_LONG_ONLY
+
+
+def _ftp(target: tuple[int, int], seq: int, session: int, opcode: int, data: bytes = b"") -> Any:
+    head = struct.pack("<HBBBBBBI", seq, session, opcode, len(data), 0, 0, 0, 0)
+    body = head + data
+    return mav.MAVLink_file_transfer_protocol_message(0, *target, list(body + bytes(251 - len(body))))
+
+
+def test_ftp_requests_get_a_nak_at_once(make: Any, wire: Wire) -> None:
+    """MAVProxy asks for parameters over MAVLink FTP first; a NAK to the sender (session and
+    request echoed, seq + 1, as its FTP client matches them) makes it fall back to
+    PARAM_REQUEST_LIST at once instead of after its timeout."""
+    v = make()
+    open_ro = 4
+    (nak,) = v.handle(wire.frame(_ftp((1, 1), 41, 3, open_ro, b"@PARAM/param.pck?withdefaults=1")),
+                      0.0)
+    assert nak.get_type() == "FILE_TRANSFER_PROTOCOL"
+    assert (nak.target_network, nak.target_system, nak.target_component) == (0, *GCS)
+    seq, session, opcode, size, req_opcode, burst, _pad, offset = struct.unpack(
+        "<HBBBBBBI", bytes(nak.payload[:12]))
+    assert (seq, session, opcode, size, req_opcode, burst, offset) == (42, 3, 129, 1, open_ro, 0, 0)
+    assert nak.payload[12] == 7 and not any(nak.payload[13:])          # UnknownCommand
+    (wrap,) = v.handle(wire.frame(_ftp((0, 0), 65535, 0, 2)), 0.0)      # ResetSessions, broadcast
+    assert struct.unpack("<H", bytes(wrap.payload[:2]))[0] == 0
+    for reply in (128, 129):                                           # replies are not answered
+        assert v.handle(wire.frame(_ftp((1, 1), 7, 0, reply)), 0.0) == []
+    assert v.handle(wire.frame(_ftp((2, 1), 7, 0, open_ro)), 0.0) == []  # another vehicle's
+    assert v.handle(wire.frame(_ftp((1, 1), 7, 0, open_ro)), 0.0)[0].get_type() == \
+        "FILE_TRANSFER_PROTOCOL"
+    signed = make(signing_required=True, allow_unsigned_read=True)    # a read, as far as it goes
+    assert len(signed.handle(wire.frame(_ftp((1, 1), 7, 0, open_ro)), 0.0)) == 1
+    strict = make(signing_required=True)
+    assert strict.handle(wire.frame(_ftp((1, 1), 7, 0, open_ro)), 0.0) == []
 
 
 def test_window_already_ended_is_denied(make: Any, wire: Wire) -> None:
