@@ -5,7 +5,8 @@
 * lockstep: wall time of the paper scenario (60 s, synthesized gains, Gamma = 10) in lockstep,
   as a multiple of real time, median of --runs runs: the whole job (processes started, faults
   armed, run, recording read back) and the stepping alone (from the PARAM_SET SIM_RUN = 1 to
-  the last sample, from the vehicle's tlog), with the pair on two CPUs busy-polling
+  the last sample, from the vehicle's tlog, recorded by the wall clock), with the pair on two
+  CPUs busy-polling
   (``--cpus auto``, the ``demo`` default), on one CPU, and unpinned, alternately; and, in the
   same run, the mean round trip
   of a bare asyncio UDP echo between two Python processes, unpinned and pinned to one CPU,
@@ -238,9 +239,11 @@ def bench_lockstep(runs: int, out: Path, duration_s: float) -> dict[str, Any]:
     for i in range(runs):
         for mode, cpus in modes.items():
             run_dir = out / f"lockstep{i}_{mode}"
+            # Wall-clock tlogs: the stepping time is read off them (a lockstep run is
+            # otherwise recorded in simulated time).
             res = asyncio.run(run_live_async(LiveSpec(config=CONFIG, gains=SYNTH, scenario=scen,
                                                       out_dir=str(run_dir), gamma=10.0,
-                                                      cpus=cpus)))
+                                                      cpus=cpus, tlog_clock="wall")))
             walls[mode].append(res.wall_s)
             steps[mode].append(_stepping_s(run_dir / "vehicle.tlog"))
             extra[mode] = {"cpus": res.extra["cpus"], "busy_poll_us": res.extra["busy_poll_us"]}

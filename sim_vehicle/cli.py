@@ -69,6 +69,10 @@ def _build_parser() -> argparse.ArgumentParser:
                    help="with --key-file, accept unsigned PARAM_REQUEST_LIST/READ")
     p.add_argument("--tlog", type=Path, default=None, metavar="PATH",
                    help="record every frame received and sent as a .tlog")
+    p.add_argument("--tlog-clock", choices=("sim", "wall"), default=None,
+                   help="stamp tlog records in simulated time (the wall time at start plus "
+                        "the simulated time; the default with --lockstep) or by the wall "
+                        "clock (the default in real time)")
     p.add_argument("--netem", default=None, metavar="SPEC",
                    help="emulate a bad link on what the vehicle sends, e.g. "
                         "loss=0.1,delay=20ms,jitter=10ms,seed=1")
@@ -87,7 +91,8 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[ProcessOptions, str]:
         busy_poll_us=a.busy_poll_us,
         hold=a.hold, exit_at_end=a.exit_at_end, duration_s=a.duration, scenario=a.scenario,
         seed=a.seed, key_file=a.key_file, signing_ts_file=a.signing_ts_file,
-        allow_unsigned_read=a.allow_unsigned_read, tlog=a.tlog, netem=a.netem)
+        allow_unsigned_read=a.allow_unsigned_read, tlog=a.tlog, tlog_clock=a.tlog_clock,
+        netem=a.netem)
     return opts, a.log_level
 
 

@@ -35,7 +35,7 @@ from ftc_common.errors import ConfigError, LinkError, SigningError
 from ftc_common.model.gains import load_gains
 from ftc_common.mavlink.codec import MavCodec
 from ftc_common.mavlink.signing import SigningConfig, signing_for_key_file
-from ftc_common.mavlink.tlog import TlogWriter
+from ftc_common.mavlink.tlog import TLOG_CLOCKS, TlogWriter
 from ftc_common.io.netem import Netem, NetemSpec
 from ftc_common.io.endpoint import listen_address, peer_addresses, print_listening
 from ftc_common.io.udp import Address, UdpLink, busy_poll_budget_s
@@ -78,6 +78,10 @@ class ProcessOptions:
     signing_ts_file: Path | None = None
     allow_unsigned_read: bool = False
     tlog: Path | None = None
+    tlog_clock: str | None = None
+    """How tlog records are stamped: "sim" (the wall time at start plus the simulated time) or
+    "wall"; None is "sim" in lockstep, so that a player replays the run at the speed of the
+    simulated flight, and "wall" in real time."""
     netem: str | None = None
     """Emulated loss/delay/reordering on what the vehicle sends, e.g. loss=0.1,delay=20ms."""
 
@@ -112,6 +116,9 @@ class _Runner:
         self._deadline = 0.0                # lockstep: loop time to give up waiting for its answer
         self._dt_us = round(vehicle.dt_s * 1e6)
         self._poll_s = busy_poll_budget_s(opts.busy_poll_us) if opts.lockstep else 0.0
+        clock = opts.tlog_clock or ("sim" if opts.lockstep else "wall")
+        self._tlog_sim = clock == "sim"
+        self._tlog_anchor_us = _now_us()    # "sim": unix time of simulated t = 0
         self.exit_status = 0
         self.overruns = 0
         self.lockstep_timeouts = 0
@@ -158,8 +165,11 @@ class _Runner:
     def _record(self, frames: list[bytes]) -> None:
         if self.tlog is None:
             return
+        # In simulated time a record carries the time of the current sample: a correction the
+        # time of the sample it answers, the next sample the next interval's.
+        t_us = self._tlog_anchor_us + self.v.t_us if self._tlog_sim else _now_us()
         try:
-            self.tlog.write_many(frames, t_us=_now_us())
+            self.tlog.write_many(frames, t_us=t_us)
         except LinkError as exc:
             self.tlog_errors += 1
             if self.tlog_errors == 1:
@@ -431,6 +441,9 @@ def _check(opts: ProcessOptions) -> tuple[Address, list[Address]]:
         raise ConfigError(f"--duration: expected 0..1e6 s (0 = forever), got {opts.duration_s:g}")
     if opts.seed is not None and not 0 <= opts.seed <= 1 << 24:
         raise ConfigError(f"--seed: expected 0..{1 << 24} (SIM_SEED is an exact float32), got {opts.seed}")
+    if opts.tlog_clock not in (None, *TLOG_CLOCKS):
+        raise ConfigError(f"--tlog-clock: expected one of {', '.join(TLOG_CLOCKS)}, "
+                          f"got {opts.tlog_clock!r}")
     if opts.netem is not None:
         NetemSpec.parse(opts.netem)          # refuse a bad spec before anything starts
     return listen_address(opts.listen), peer_addresses(opts.peers, "--peer")

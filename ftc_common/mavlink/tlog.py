@@ -11,6 +11,10 @@ Invariants
 * Only whole, length-consistent MAVLink frames are written, so every file this module writes can
   be parsed record by record.
 * Time is passed in by the caller: there is no clock here.
+* A record's stamp is unix µs. A lockstep run is recorded in simulated time (``TLOG_CLOCKS``,
+  ``SampleClock``): the wall time at its start plus the simulated time, so that a tlog
+  player (MAVExplorer, QGroundControl) replays it at the speed of the simulated flight, not
+  at the speed the run happened to go.
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ from typing import BinaryIO
 
 from ftc_common.errors import LinkError
 
-__all__ = ["TlogWriter", "frame_length", "read_tlog"]
+__all__ = ["TLOG_CLOCKS", "SampleClock", "TlogWriter", "frame_length", "read_tlog"]
 
 logger = logging.getLogger(__name__)
 
@@ -34,6 +38,40 @@ _MAGIC_V2 = 0xFD
 _MAGIC_V1 = 0xFE
 _IFLAG_SIGNED = 0x01
 _SIGNATURE_LEN = 13
+
+
+TLOG_CLOCKS = ("sim", "wall")
+"""How records are stamped (``--tlog-clock``): ``sim``, the wall time at the start of the run
+plus the simulated time; ``wall``, the wall clock when the record is written."""
+
+
+class SampleClock:
+    """Tlog stamps in simulated time, read off the samples a ground station receives.
+
+    Before the first sample a stamp is the wall time passed in. The first sample anchors the
+    clock (``anchor = wall - t_sample``, so the stamps go on without a jump); from then on a
+    stamp is ``anchor + the newest sample time seen``. Stamps never go backwards: a sample
+    older than the newest (another vehicle behind, a restarted one) leaves the clock where it
+    is until the samples pass it again. Meant for one vehicle in lockstep.
+    """
+
+    def __init__(self) -> None:
+        self._anchor_us: int | None = None
+        self._newest_us = 0
+
+    def observe(self, t_sample_us: int, wall_us: int) -> None:
+        """A sample of simulated time ``t_sample_us`` arrived at unix time ``wall_us``."""
+        if self._anchor_us is None:
+            self._anchor_us = wall_us - t_sample_us
+            self._newest_us = t_sample_us
+        elif t_sample_us > self._newest_us:
+            self._newest_us = t_sample_us
+
+    def stamp(self, wall_us: int) -> int:
+        """The stamp of a record written now (unix µs; ``wall_us`` is the wall clock)."""
+        if self._anchor_us is None:
+            return wall_us
+        return max(0, self._anchor_us + self._newest_us)
 
 
 def frame_ids(frame: bytes) -> tuple[int, int] | None:

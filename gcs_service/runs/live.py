@@ -84,6 +84,10 @@ class LiveSpec:
     """Lockstep only, see :func:`lockstep_cpus`: None leaves both processes to the scheduler;
     one CPU pins both main threads to it; two pin the vehicle's to the first and the
     service's to the second, and both busy-poll; ``"auto"`` chooses."""
+    tlog_clock: str | None = None
+    """How both tlogs are stamped (``--tlog-clock``): None is simulated time in lockstep (the
+    recordings replay at the speed of the simulated flight) and the wall clock in real time;
+    ``"wall"`` in lockstep records how fast the run went (``bench/bench_live.py``)."""
 
 
 @dataclass
@@ -302,6 +306,8 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
                               "--tlog", str(out / "vehicle.tlog"), *poll)
     if not spec.realtime:
         veh_cmd.append("--lockstep")
+    tlog_clock = spec.tlog_clock or ("wall" if spec.realtime else "sim")
+    veh_cmd += ["--tlog-clock", tlog_clock]
     if spec.seed is not None:
         veh_cmd += ["--seed", str(spec.seed)]
     if spec.netem:
@@ -316,7 +322,8 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
         svc_cmd = service_command(spec.config, spec.gains, [vport],
                                   "--zenoh-listen", "tcp/127.0.0.1:0",
                                   "--alarm-log", str(out / "alarms_service.jsonl"),
-                                  "--tlog", str(out / "service.tlog"), *poll)
+                                  "--tlog", str(out / "service.tlog"),
+                                  "--tlog-clock", tlog_clock, *poll)
         svc_cmd += ["--no-ftc"] if spec.gamma is None else ["--gamma", f"{spec.gamma:g}"]
         if spec.netem:
             svc_cmd += ["--netem", f"{spec.netem},seed=2"]

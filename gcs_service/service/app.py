@@ -32,7 +32,7 @@ from ftc_common.model.gains import GainSet, load_gains
 from ftc_common.mavlink.codec import MavCodec
 from ftc_common.io.netem import Netem, NetemSpec
 from ftc_common.mavlink.signing import signing_for_key_file
-from ftc_common.mavlink.tlog import TlogWriter
+from ftc_common.mavlink.tlog import SampleClock, TlogWriter
 from ftc_common.io.endpoint import listen_address, peer_addresses, print_listening
 from ftc_common.io.udp import Address, UdpLink, busy_poll_budget_s
 
@@ -55,6 +55,10 @@ class ServiceOptions:
     telemetry_timeout_s: float = 0.5
     key_file: Path | None = None
     tlog: Path | None = None
+    tlog_clock: str = "wall"
+    """How tlog records are stamped: "wall" (the wall clock) or "sim" (the simulated time of
+    the samples received, :class:`~ftc_common.mavlink.tlog.SampleClock`: for recording a
+    lockstep vehicle, whose run goes at the pace of the exchange, not of the clock)."""
     zenoh: Any = None
     """A ZenohConfig, or None for no Zenoh."""
     alarm_log: Path | None = None
@@ -88,6 +92,7 @@ class Service:
             now=time.monotonic())
         self.link: UdpLink | None = None
         self._tlog: TlogWriter | None = None
+        self._sample_clock = SampleClock() if opts.tlog_clock == "sim" else None
         self.send_errors = 0
         self._poll_s = busy_poll_budget_s(opts.busy_poll_us)
 
@@ -134,9 +139,16 @@ class Service:
         events = proto.events()
         bus, tlog = self.bus, self.tlog
         if tlog is not None:
+            wall_us = time.time_ns() // 1000
+            clock = self._sample_clock
+            if clock is not None:       # received frames carry the time of their sample
+                for ev in events:
+                    if type(ev) is SampleAnswered:
+                        clock.observe(round(ev.output.t_s * 1e6), wall_us)
+                wall_us = clock.stamp(wall_us)
             for ev in events:
                 if type(ev) is FramesReceived:
-                    tlog.write_many(ev.frames, t_us=time.time_ns() // 1000)
+                    tlog.write_many(ev.frames, t_us=wall_us)
         for data, addr in proto.datagrams_to_send():
             self._send(data, addr)
         if bus is None:
@@ -166,7 +178,9 @@ class Service:
             log.warning("send to %s failed: %s", addr, exc)
             return
         if self.tlog is not None:
-            self.tlog.write(data, t_us=time.time_ns() // 1000)
+            wall_us = time.time_ns() // 1000
+            clock = self._sample_clock
+            self.tlog.write(data, t_us=wall_us if clock is None else clock.stamp(wall_us))
 
     # ------------------------------------------------------------------ timers
 
@@ -224,6 +238,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--telemetry-timeout-ms", type=float, default=500.0)
     p.add_argument("--key-file", type=Path, default=None, help="MAVLink 2 signing key")
     p.add_argument("--tlog", type=Path, default=None, help="record the session as a .tlog")
+    p.add_argument("--tlog-clock", choices=("wall", "sim"), default="wall",
+                   help="stamp tlog records by the wall clock (default) or in the simulated "
+                        "time of the samples received (for a lockstep vehicle, so that a "
+                        "player replays the run at the speed of the simulated flight)")
     p.add_argument("--zenoh-listen", action="append", default=None,
                    help="Zenoh endpoint to listen on (default tcp/127.0.0.1:7447)")
     p.add_argument("--zenoh-connect", action="append", default=[])
@@ -277,7 +295,7 @@ def options_from_args(args: argparse.Namespace) -> ServiceOptions:
     return ServiceOptions(
         listen=listen, vehicles=tuple(vehicles), gamma=_parse_gamma(args.gamma),
         enabled=not args.no_ftc, telemetry_timeout_s=args.telemetry_timeout_ms / 1000.0,
-        key_file=args.key_file, tlog=args.tlog,
+        key_file=args.key_file, tlog=args.tlog, tlog_clock=args.tlog_clock,
         zenoh=None if args.no_zenoh else zenoh_config_from_args(args),
         alarm_log=args.alarm_log, service_name=args.name,
         netem=None if args.netem is None else NetemSpec.parse(args.netem),

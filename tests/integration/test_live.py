@@ -64,6 +64,23 @@ def test_injected_fault_raises_and_clears_alarm_on_zenoh(cfg, tmp_path):
     # While compensating, u_add approaches -f on delta_l.
     sel = (res.t_s > 3.5) & (res.t_s < 4.0)
     assert np.abs(res.u_add[sel, 1] + 0.5).max() < 0.05
+    # Both recordings of the lockstep run are stamped in simulated time: each of the
+    # vehicle's samples at one fixed unix time plus its sample time, so that a tlog player
+    # replays the 10 s flight in 10 s, however fast the run went.
+    for name in ("vehicle.tlog", "service.tlog"):
+        assert len(sample_anchors(tmp_path / name)) == 1, name
+
+
+def sample_anchors(tlog: Path, sysid: int = 1) -> set[int]:
+    """Record stamp less time_usec of every ACTUATOR_CONTROL_TARGET of ``sysid`` in a tlog."""
+    from pymavlink.dialects.v20 import common as m2
+    mav = m2.MAVLink(None)
+    out: set[int] = set()
+    for t_us, raw in read_tlog(tlog):
+        for m in mav.parse_buffer(raw) or []:
+            if m.get_type() == "ACTUATOR_CONTROL_TARGET" and m.get_srcSystem() == sysid:
+                out.add(t_us - int(m.time_usec))
+    return out
 
 
 def test_a_vehicle_refusing_message_intervals_still_runs(cfg, tmp_path, monkeypatch):

@@ -181,12 +181,20 @@ def test_lockstep_session_with_an_independent_client(tmp_path: Path, procs: list
 
     reader = mavlink2.MAVLink(None)
     names: collections.Counter[tuple[int, str]] = collections.Counter()
-    for _, frame in read_tlog(tlog):
+    anchors: set[int] = set()
+    for t_us, frame in read_tlog(tlog):
         for m in reader.parse_buffer(frame) or []:
             names[(m.get_srcSystem(), m.get_type())] += 1
+            if m.get_type() in ("ACTUATOR_CONTROL_TARGET", "SET_ACTUATOR_CONTROL_TARGET"):
+                anchors.add(t_us - m.time_usec)
     assert names[(1, "ACTUATOR_CONTROL_TARGET")] == 51
     assert names[(254, "SET_ACTUATOR_CONTROL_TARGET")] == 50 - len(skip)
     assert names[(254, "PARAM_SET")] == 5 and names[(1, "COMMAND_ACK")] == 1
+    # A lockstep tlog is stamped in simulated time: every sample, and every correction, at one
+    # fixed unix time plus its sample time, though two lockstep timeouts of 200 ms each made
+    # the run last longer than its 0.2 s of simulated time.
+    (anchor,) = anchors
+    assert abs(anchor - time.time() * 1e6) < 120e6
 
 
 def test_commands_and_ftp_get_one_answer_over_the_wire(tmp_path: Path,

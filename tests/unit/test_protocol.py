@@ -201,6 +201,50 @@ def test_the_asyncio_service_is_this_protocol_behind_a_socket(cfg: VehicleConfig
     assert len(svc.link.sent) == 1                         # type: ignore[attr-defined]
 
 
+def test_the_service_records_a_lockstep_run_in_simulated_time(cfg: VehicleConfig,
+                                                               synth: GainSet, tmp_path) -> None:
+    """With ``--tlog-clock sim`` the service's tlog stamps each received sample, and the
+    correction answering it, at one fixed unix time plus the sample's time, however fast the
+    exchange went (here: as fast as memory)."""
+    import argparse
+
+    from ftc_common.mavlink.tlog import TlogWriter, read_tlog
+    from gcs_service.service.app import (
+        Service,
+        ServiceOptions,
+        add_arguments,
+        options_from_args,
+    )
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(["--vehicle", "udpout:127.0.0.1:14560", "--no-zenoh",
+                              "--tlog-clock", "sim"])
+    assert options_from_args(args).tlog_clock == "sim"
+    assert options_from_args(parser.parse_args(["--vehicle", "udpout://127.0.0.1:1",
+                                                "--no-zenoh"])).tlog_clock == "wall"
+
+    svc = Service(ServiceOptions(vehicles=(VEHICLE,), gamma=(10.0, 10.0), tlog_clock="sim"),
+                  cfg, synth)
+
+    class Link:
+        def send(self, data: bytes, addr: object = None) -> int:
+            return 1
+
+    svc.link = Link()  # type: ignore[assignment]
+    ref = Harness(cfg, synth, signed=False)
+    with TlogWriter(tmp_path / "service.tlog") as tlog:
+        svc.tlog = tlog
+        for _ in range(30):
+            svc.handle_datagram(ref.telemetry(), VEHICLE)
+            ref.vehicle.advance()
+    reader = mav.MAVLink(None)
+    anchors = {}
+    for t_us, raw in read_tlog(tmp_path / "service.tlog"):
+        for m in reader.parse_buffer(raw) or []:
+            if m.get_type() in ("ACTUATOR_CONTROL_TARGET", "SET_ACTUATOR_CONTROL_TARGET"):
+                anchors.setdefault(m.get_type(), set()).add(t_us - m.time_usec)
+    assert len(anchors) == 2 and len(set.union(*anchors.values())) == 1
 def test_a_stranger_gets_nothing_and_the_vehicle_its_answers(cfg: VehicleConfig,
                                                               synth: GainSet) -> None:
     """Replaces the process test ``test_service_sends_only_to_configured_peers`` (formerly in

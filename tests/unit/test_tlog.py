@@ -224,3 +224,20 @@ def test_the_vehicle_recording_reads_as_pymavlink_decodes_it(tmp_path: Path) -> 
     ref = _reference_read(path, 1)
     assert len(ref) == 58                      # sample 30 lost its LOCAL_POSITION_NED
     assert np.array_equal(np.column_stack([t, y, u_mean, u_applied]), np.array(ref))
+
+
+def test_sample_clock_stamps_in_simulated_time() -> None:
+    """Before the first sample, the wall clock; then the wall time at that sample plus the
+    simulated time since, whatever the wall clock does; never backwards."""
+    from ftc_common.mavlink.tlog import SampleClock
+
+    c = SampleClock()
+    assert c.stamp(T0_US) == T0_US and c.stamp(T0_US + 5) == T0_US + 5
+    c.observe(8_000, T0_US + 10)                    # first sample: the stamps go on from here
+    assert c.stamp(T0_US + 10) == T0_US + 10
+    c.observe(12_000, T0_US + 11)                   # 4 ms simulated in 1 µs of wall time
+    assert c.stamp(T0_US + 11) == c.stamp(T0_US + 10**9) == T0_US + 10 + 4_000
+    c.observe(4_000, T0_US + 12)                    # older (a restarted vehicle): held
+    assert c.stamp(T0_US + 12) == T0_US + 10 + 4_000
+    c.observe(16_000, T0_US + 13)
+    assert c.stamp(T0_US + 13) == T0_US + 10 + 8_000

@@ -26,7 +26,8 @@ from ftc_common.mavlink.codec import Frame, MavCodec
 from ftc_common.model.discrete import reference
 from ftc_common.model.closed_loop import VehicleDynamics
 from sim_vehicle.core.params import ParamTable, default_params
-from sim_vehicle.core.vehicle import Vehicle, VehicleSettings
+from sim_vehicle.core.vehicle import (CUSTOM_MODE_CORRECTING, CUSTOM_MODE_NOMINAL,
+                                      CUSTOM_MODE_WATCHDOG, Vehicle, VehicleSettings)
 from tolerance import assert_close, magnitude
 from support import f32
 
@@ -514,9 +515,6 @@ def test_heartbeat_mode_says_what_flies_the_vehicle(make: Any, wire: Wire) -> No
     """base_mode: custom mode enabled, armed while stepping; custom_mode 0 nominal (no
     correction yet), 1 correcting, 2 watchdog tripped (corrections stopped), back to 1 when
     they return."""
-    from sim_vehicle.core.vehicle import (CUSTOM_MODE_CORRECTING, CUSTOM_MODE_NOMINAL,
-                                          CUSTOM_MODE_WATCHDOG)
-
     enabled, armed = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mav.MAV_MODE_FLAG_SAFETY_ARMED
     held = make(hold=True).heartbeat()
     assert (held.base_mode, held.custom_mode, held.system_status) == (
