@@ -119,6 +119,7 @@ class _Runner:
         clock = opts.tlog_clock or ("sim" if opts.lockstep else "wall")
         self._tlog_sim = clock == "sim"
         self._tlog_anchor_us = _now_us()    # "sim": unix time of simulated t = 0
+        self._readers_told: set[Address] = set()
         self.exit_status = 0
         self.overruns = 0
         self.lockstep_timeouts = 0
@@ -280,6 +281,8 @@ class _Runner:
         before = (v.running, v.at_end)
         was_stepping = before[0] and not before[1]
         self._record([frame.raw for frame in frames])
+        if self.codec.stale_streams:
+            self._tell_refused(addr)
         for frame in frames:
             allowed = addr in self.link.allowed_peers
             # A signature proves who made a frame, not who sent it: a frame signed for another
@@ -293,6 +296,8 @@ class _Runner:
                 self._heartbeat(addr)     # a new peer need not wait a second to find us
             replies = v.handle(frame, self.sim_now(), addr)
             self.broadcast(v.take_notices())    # a PARAM_SET's echo, before the reason why
+            if replies and not frame.signed and addr not in self.link.allowed_peers:
+                self._unanswered_reader(frame.name, addr)
             for f in self._encode(replies):
                 self._send([f], addr)
         stepping = v.stepping
@@ -310,6 +315,33 @@ class _Runner:
         if v.answered:
             self._wake.set()
         self.broadcast(v.take_notices())
+
+    def _unanswered_reader(self, name: str, addr: Address) -> None:
+        """With signing and ``--allow-unsigned-read``: an unsigned read from an address that
+        is not a peer is let through, but its replies cannot go out (unsigned senders are never
+        learned). Say once per address what would serve it."""
+        if not self.signing or addr in self._readers_told or len(self._readers_told) >= 16:
+            return
+        self._readers_told.add(addr)
+        logger.warning("unsigned %s from %s:%d not answered: with --key-file, replies go only "
+                       "to configured or authenticated peers; to serve this reader, also give "
+                       "--peer udpout://%s:%d", name, addr[0], addr[1], addr[0], addr[1])
+
+    def _tell_refused(self, addr: Address) -> None:
+        """A signed frame from ``addr`` verified but was refused as a stale stream: tell the
+        sender why (at most once a second; it holds the key, though it need not be a peer)."""
+        stale = self.codec.stale_streams[-1]
+        msgs = self.v.signing_refused(stale.behind_s, stale.local_ahead_s > 60.0,
+                                      self.loop.time())
+        frames = self._encode(msgs)
+        if not frames:
+            return
+        try:
+            self.link.send_unlisted(b"".join(frames), addr)
+        except LinkError:
+            self.replies_refused += 1
+            return
+        self._record(frames)
 
     # -- loops ------------------------------------------------------------------------------
 
@@ -492,6 +524,11 @@ async def serve(opts: ProcessOptions, *, announce: Callable[[Address], None] | N
         If the socket cannot be bound or the tlog cannot be opened.
     """
     local, peers = _check(opts)
+    if opts.allow_unsigned_read and opts.key_file is None:
+        logger.warning("--allow-unsigned-read has no effect without --key-file")
+    elif opts.allow_unsigned_read and not peers:
+        logger.warning("--allow-unsigned-read: unsigned readers are answered only at a "
+                       "configured peer (--peer udpout://HOST:PORT), and none is given")
     sock = inherited_socket(opts.listen_fd) if opts.listen_fd is not None else None
     vehicle = build_vehicle(opts)
     signing = _signing(opts)

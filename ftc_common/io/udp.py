@@ -5,7 +5,8 @@ Invariants
 * Datagrams go only to *allowed* peers: those given in configuration, plus those the application
   explicitly authenticated (after a verified signed frame) or, with ``learn_peers``, those that
   sent a valid frame while signing is off. Unlike pymavlink's ``udpin`` (trap P5), a source
-  address never becomes a peer just by sending something.
+  address never becomes a peer just by sending something. The one exception is
+  :meth:`UdpLink.send_unlisted`, for a notice the application rate-limits itself.
 * Sending to an address that is not allowed raises :class:`~ftc_common.errors.LinkError`.
 * An exception raised by ``on_datagram`` is logged and counted, never propagated into the event
   loop; the link keeps serving.
@@ -428,6 +429,28 @@ class UdpLink:
                 netem.send(asyncio.get_running_loop(), self._deferred(data, peer))
         self.counters.sent += len(targets)
         return len(targets)
+
+    def send_unlisted(self, data: bytes, addr: Address) -> None:
+        """Send one datagram to ``addr`` whether or not it is an allowed peer.
+
+        Only for a rare notice that the application bounds itself (at most one a second, say),
+        to a sender that proved who it is but is not allowed, such as one whose signed frame
+        verified and was refused as stale: every other datagram follows the peer policy.
+
+        Raises
+        ------
+        LinkError
+            If the link is not open or ``addr`` is not an IPv4 address.
+        """
+        transport = self._transport
+        if transport is None or transport.is_closing():
+            raise LinkError("UdpLink is not open")
+        try:
+            peer = _normalise(addr, "UdpLink send address")
+        except ConfigError as exc:
+            raise LinkError(str(exc)) from None
+        transport.sendto(data, peer)
+        self.counters.sent += 1
 
     def _deferred(self, data: bytes, peer: Address) -> Callable[[], None]:
         def deliver() -> None:

@@ -14,6 +14,10 @@ Invariants
   its type. MAVLink 1 frames cannot be signed and are dropped.
 * The replay window keyed by ``(sysid, compid, link_id)`` is updated only after the HMAC verified,
   so a forged frame cannot poison it (trap P2).
+* A new stream refused for being more than a minute behind (``stale_stream``) is refused with
+  its cause said: a log line (at most one a second) naming the stream, how far behind it is
+  and which side's timestamp is off, and :attr:`MavCodec.stale_streams` for the adapter, which
+  may tell the sender (its HMAC verified, so it holds the key).
 * ``UNKNOWN_<id>`` messages are counted and never returned (trap P4).
 * ``Frame.signed`` is true only when the signature verified.
 * Non-finite float fields are *not* dropped here: the application decides, using
@@ -49,9 +53,9 @@ from pymavlink.dialects.v20 import common as mavlink2  # type: ignore[import-unt
 
 from ftc_common.mavlink import fast as mavlink_fast
 from ftc_common.errors import ConfigError, LinkError, SigningError
-from ftc_common.mavlink.signing import SigningConfig, SigningState
+from ftc_common.mavlink.signing import SigningConfig, SigningState, unix_us_to_signing_ts
 
-__all__ = ["DropCounters", "Frame", "MavCodec", "UNSIGNED_WHITELIST", "all_finite"]
+__all__ = ["DropCounters", "Frame", "MavCodec", "StaleStream", "UNSIGNED_WHITELIST", "all_finite"]
 
 logger = logging.getLogger(__name__)
 
@@ -59,6 +63,7 @@ UNSIGNED_WHITELIST = frozenset({mavlink2.MAVLINK_MSG_ID_HEARTBEAT, mavlink2.MAVL
 """Message ids that may be accepted unsigned when signing is required (never if badly signed)."""
 
 _STALE_STREAM_TS = 6_000_000  # 60 s in 10 µs units: the spec's "one minute behind local time"
+_STALE_LOG_INTERVAL_US = 1_000_000  # a refused stream is logged at most once a second
 _SIG_LEN = mavlink2.MAVLINK_SIGNATURE_BLOCK_LEN
 _SIG_TRAILER = struct.Struct("<BIH6s")  # link_id, 48-bit timestamp (low 32, high 16), signature
 _PAYLOAD_SPECS: dict[int, tuple[int, bytes]] = {}  # msg id -> full payload length, CRC_EXTRA byte
@@ -92,6 +97,39 @@ class Frame:
     signed: bool
     link_id: int | None
     raw: bytes
+
+
+@dataclass(frozen=True, slots=True)
+class StaleStream:
+    """A frame whose HMAC verified, refused because it opens a new stream more than a minute
+    behind the local signing timestamp (``stale_stream``).
+
+    Attributes
+    ----------
+    sys_id, comp_id, link_id : int
+        The stream (authenticated: the signature verified).
+    behind_s : float
+        How far its timestamp is behind the local one, in s.
+    local_ahead_s : float
+        How far the local timestamp is ahead of the local clock, in s (0 if it is not): more
+        than a minute means the cause is this side (a saved timestamp restored ahead of the
+        clock, or one taken from a peer whose clock was ahead), not the sender's clock.
+    """
+
+    sys_id: int
+    comp_id: int
+    link_id: int
+    behind_s: float
+    local_ahead_s: float
+
+    @property
+    def cause(self) -> str:
+        """One line: which side's timestamp is off."""
+        if self.local_ahead_s * 1e5 > _STALE_STREAM_TS:
+            return (f"this side's signing timestamp is {self.local_ahead_s:.0f} s ahead of its "
+                    "clock (a saved timestamp ahead of the clock, or one followed from a peer "
+                    "whose clock was ahead)")
+        return "the sender's signing clock is behind"
 
 
 # Frame(...) by position, about four times faster than the frozen dataclass's __init__.
@@ -164,6 +202,8 @@ class _VerifyingMAVLink(mavlink2.MAVLink):  # type: ignore[misc]
     """
 
     verdict: str | None = None
+    stale: tuple[int, int, int, int] | None = None
+    """(sysid, compid, link_id, timestamp) of the last stream refused as ``stale_stream``."""
 
     def check_signature(self, msgbuf: bytes | bytearray, srcSystem: int, srcComponent: int) -> bool:  # noqa: N803
         signing = self.signing
@@ -187,6 +227,7 @@ class _VerifyingMAVLink(mavlink2.MAVLink):  # type: ignore[misc]
                 return False
         elif timestamp + _STALE_STREAM_TS < signing.timestamp:
             self.verdict = "stale_stream"
+            self.stale = (srcSystem, srcComponent, link_id, timestamp)
             return False
         stamps[stream] = timestamp
         # As in the spec (and pymavlink): a clock-less side follows the newest verified time.
@@ -246,6 +287,11 @@ class MavCodec:
         self._state: SigningState | None = None
         self._unsigned_cb = self._allow_unsigned  # one bound method, so that it can be compared by identity
         self.counters = DropCounters()
+        self.stale_streams: list[StaleStream] = []
+        """The frames of the last :meth:`decode` refused as ``stale_stream``, in order."""
+        self._stale_logged_us: int | None = None
+        self._stale_unlogged = 0
+        self._decode_now_us = 0
         if signing is not None:
             self._state = SigningState(signing, self._now_us())
             self._mav.signing.secret_key = signing.key
@@ -395,6 +441,9 @@ class MavCodec:
         accepted: list[Frame] = []
         fast_path = False
         now = self._now_us()
+        self._decode_now_us = now
+        if self.stale_streams:
+            self.stale_streams = []
         if self._state is not None:
             self._mav.signing.timestamp = self._state.local_timestamp(now)
         try:
@@ -520,12 +569,35 @@ class MavCodec:
             c.replay += 1
         elif verdict == "stale_stream":
             c.stale_stream += 1
+            self._note_stale_stream()
         elif verdict == "bad_signature":
             c.bad_signature += 1
         elif is_v1:
             c.mavlink1 += 1
         else:
             c.unsigned += 1
+
+    def _note_stale_stream(self) -> None:
+        """Record and log (at most once a second) the stream ``check_signature`` just refused."""
+        mav, now = self._mav, self._decode_now_us
+        if mav.stale is None:
+            return
+        sys_id, comp_id, link_id, timestamp = mav.stale
+        mav.stale = None
+        local = int(mav.signing.timestamp)
+        ahead = max(0, local - unix_us_to_signing_ts(now))
+        info = StaleStream(sys_id, comp_id, link_id, (local - timestamp) * 1e-5, ahead * 1e-5)
+        if len(self.stale_streams) < 16:
+            self.stale_streams.append(info)
+        last = self._stale_logged_us
+        if last is not None and 0 <= now - last < _STALE_LOG_INTERVAL_US:
+            self._stale_unlogged += 1
+            return
+        more = f" ({self._stale_unlogged} more since the last line)" if self._stale_unlogged else ""
+        self._stale_logged_us, self._stale_unlogged = now, 0
+        logger.warning("signing: refused a new stream sysid %d compid %d link %d, its timestamp "
+                       "%.0f s behind this side's: %s; counted as stale_stream%s",
+                       sys_id, comp_id, link_id, info.behind_s, info.cause, more)
 
     def _allow_unsigned(self, _mav: Any, msg_id: int) -> bool:
         # pymavlink also asks this for frames whose signature failed (P3): those are refused.

@@ -186,6 +186,7 @@ class Vehicle:
         self._notices: list[Any] = []
         self._end_noticed = False
         self._text_id = 0
+        self._refused_at_s = -math.inf
         self._last_command: dict[tuple[int, int], tuple[tuple[float, ...], int]] = {}
         self.streams = StreamIntervals(TELEMETRY_IDS, round(self.dt_s * 1e6))
         """Per-link intervals of the telemetry messages (MAV_CMD_SET_MESSAGE_INTERVAL)."""
@@ -341,6 +342,24 @@ class Vehicle:
         self._reported = counts
         text = "drops: " + " ".join(f"{k}={n}" for k, n in counts.items())
         return self._statustext(mav.MAV_SEVERITY_WARNING, text)
+
+    def signing_refused(self, behind_s: float, vehicle_ahead: bool, now_s: float) -> list[Any]:
+        """STATUSTEXT telling a sender why its signed frames are refused (a new stream more
+        than a minute behind the vehicle's signing timestamp), at most once a second.
+
+        Parameters
+        ----------
+        behind_s : how far the sender's timestamp is behind the vehicle's (s).
+        vehicle_ahead : the vehicle's own timestamp is ahead of its clock (a saved timestamp
+            restored ahead of it), rather than the sender's clock behind.
+        now_s : the adapter's clock (s), for the rate limit; any monotonic clock.
+        """
+        if now_s - self._refused_at_s < 1.0:
+            return []
+        self._refused_at_s = now_s
+        cause = " (vehicle's ahead)" if vehicle_ahead else ""
+        return self._statustext(mav.MAV_SEVERITY_WARNING,
+                                f"signing refused: {behind_s:.0f} s behind{cause}")
 
     def _statustext(self, severity: int, text: str) -> list[Any]:
         """One STATUSTEXT, or MAVLink 2 chunks (shared id, chunk_seq) if over 50 characters."""

@@ -132,10 +132,18 @@ def test_exchange_and_peer_policy() -> None:
                 a.revoke_peer(b.local_address)
                 with pytest.raises(LinkError):
                     a.send(b"again", b.local_address)
+                # The one way around the policy, for a notice the application bounds itself;
+                # it adds no peer.
+                a.send_unlisted(b"notice", b.local_address)
+                await inbox_b.wait(2)
+                assert inbox_b.items[1] == (b"notice", a.local_address)
+                assert b.local_address not in a.allowed_peers
                 with pytest.raises(LinkError):
                     b.send(b"x", ("127.0.0.1", 9))  # never configured
         with pytest.raises(LinkError, match="not open"):
             a.send(b"closed")
+        with pytest.raises(LinkError, match="not open"):
+            a.send_unlisted(b"closed", ("127.0.0.1", 9))
 
     asyncio.run(main())
 

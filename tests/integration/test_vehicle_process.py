@@ -12,6 +12,7 @@ import json
 import math
 import os
 import random
+import re
 import select
 import signal
 import socket
@@ -294,6 +295,81 @@ def test_signed_vehicle_ignores_unsigned_writes(tmp_path: Path, procs: list[Any]
     assert saved > (time.time() - SIGNING_EPOCH_S - 120) * 100_000
     for c in (stranger, forger, gcs):
         c.close()
+
+
+def _key_file(tmp_path: Path) -> tuple[bytes, Path]:
+    key = os.urandom(32)
+    key_file = tmp_path / "vehicle.key"
+    key_file.write_text(key.hex() + "\n")
+    key_file.chmod(0o600)
+    return key, key_file
+
+
+def test_a_vehicle_ahead_of_the_clock_says_why_it_refuses_a_gcs(tmp_path: Path,
+                                                                procs: list[Any]) -> None:
+    """Restarted with a saved signing timestamp two hours ahead of the clock, the vehicle
+    refuses a GCS with a correct clock (a new stream more than a minute behind), and says
+    so: a signed STATUSTEXT to the GCS, whose signature verified, a log line naming the
+    cause, the stale_stream counter. Nothing goes to an unsigned or wrongly keyed sender. The
+    GCS's pymavlink then follows the vehicle's newer time (MAVLink's rule) and is accepted."""
+    key, key_file = _key_file(tmp_path)
+    ts_file = tmp_path / "vehicle.ts"
+    ts_file.write_text(f"{int((time.time() - SIGNING_EPOCH_S + 7200) * 100_000)}\n")
+    proc, port = spawn(tmp_path, "--hold", "--key-file", str(key_file),
+                       "--signing-ts-file", str(ts_file))
+    procs.append(proc)
+    stranger, forger = Client(port, sysid=252), Client(port, key=os.urandom(32), sysid=253)
+    gcs = Client(port, key=key)
+    for other in (stranger, forger):
+        other.mav.heartbeat_send(mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        other.mav.param_request_read_send(1, 1, b"SIM_RUN", -1)
+    gcs.mav.param_request_read_send(1, 1, b"SIM_RUN", -1)
+    text = gcs.of("STATUSTEXT")
+    assert text.get_signed() and text.severity == mavlink2.MAV_SEVERITY_WARNING
+    said = re.fullmatch(r"signing refused: (\d+) s behind \(vehicle's ahead\)", text.text)
+    assert said and 7000 < int(said.group(1)) < 7300
+    gcs.mav.param_request_read_send(1, 1, b"SIM_RUN", -1)
+    echo = gcs.of("PARAM_VALUE", param_id="SIM_RUN")
+    assert echo.get_signed() and echo.param_value == 0.0
+    for other in (stranger, forger):
+        other.sock.setblocking(False)
+        with pytest.raises(BlockingIOError):
+            other.sock.recv(65535)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(TIMEOUT_S) == 0
+    log = "".join(f.read_text() for f in tmp_path.glob("stderr-*.txt"))
+    assert "refused a new stream sysid 254 compid 190 link 1" in log
+    assert re.search(r"signing timestamp is 7[12]\d\d s ahead of its clock", log)
+    assert "counted as stale_stream" in log
+    for c in (stranger, forger, gcs):
+        c.close()
+
+
+def test_allow_unsigned_read_serves_a_configured_reader(tmp_path: Path, procs: list[Any]) -> None:
+    """``--allow-unsigned-read`` lets an unsigned reader read, at a configured peer: unsigned
+    senders are never learned, so an unlisted one gets nothing, and the vehicle says why."""
+    key, key_file = _key_file(tmp_path)
+    reader, stranger = Client(0), Client(0, sysid=252)
+    proc, port = spawn(tmp_path, "--hold", "--key-file", str(key_file), "--allow-unsigned-read",
+                       "--peer", f"udpout:127.0.0.1:{reader.port}")
+    procs.append(proc)
+    for c in (reader, stranger):
+        c.vehicle = ("127.0.0.1", port)
+    stranger.mav.param_request_read_send(1, 1, b"SIM_RUN", -1)
+    reader.mav.param_set_send(1, 1, b"SIM_NOISE_VH", 0.5, REAL32)      # a write: dropped
+    reader.mav.param_request_read_send(1, 1, b"SIM_NOISE_VH", -1)
+    value = reader.of("PARAM_VALUE", param_id="SIM_NOISE_VH")
+    assert value.param_value == 0.0            # the write did not land
+    stranger.sock.setblocking(False)
+    with pytest.raises(BlockingIOError):
+        stranger.sock.recv(65535)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(TIMEOUT_S) == 0
+    log = "".join(f.read_text() for f in tmp_path.glob("stderr-*.txt"))
+    assert (f"unsigned PARAM_REQUEST_READ from 127.0.0.1:{stranger.port} not answered" in log
+            and f"--peer udpout://127.0.0.1:{stranger.port}" in log)
+    reader.close()
+    stranger.close()
 
 
 def test_real_time_to_a_configured_peer(tmp_path: Path, procs: list[Any]) -> None:

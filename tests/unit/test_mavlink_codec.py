@@ -187,6 +187,49 @@ def test_new_stream_more_than_a_minute_behind_dropped() -> None:
     assert len(rx.decode(ok.encode(build(ok.mav, "COMMAND_LONG")))) == 1
 
 
+def test_a_refused_stale_stream_says_why(caplog: pytest.LogCaptureFixture) -> None:
+    """A receiver restarted with a saved timestamp an hour ahead of its clock refuses a sender
+    with a correct clock as stale_stream, and says so: the counter, the stream in
+    ``stale_streams`` (for the adapter to answer), and a log line naming the cause, at most
+    one a second."""
+    from ftc_common.mavlink.codec import StaleStream
+
+    clock = FakeClock(T0_US)
+    tx = signed_codec(255, 190, link_id=1, clock=clock)
+    rx = signed_codec(1, 1, clock=clock)
+    rx._state.observe(rx._state.timestamp + 3600 * 100_000)   # as if restored an hour ahead
+    with caplog.at_level("WARNING", logger="ftc_common.mavlink.codec"):
+        for _ in range(3):
+            assert rx.decode(tx.encode(build(tx.mav, "COMMAND_LONG"))) == []
+            (stale,) = rx.stale_streams
+        clock.t_us += 1_000_000
+        assert rx.decode(tx.encode(build(tx.mav, "COMMAND_LONG"))) == []
+    assert rx.counters == DropCounters(stale_stream=4)
+    assert isinstance(stale, StaleStream) and (stale.sys_id, stale.comp_id, stale.link_id) == (
+        255, 190, 1)
+    assert 3599 < stale.behind_s < 3601 and 3599 < stale.local_ahead_s < 3601
+    lines = [r.getMessage() for r in caplog.records]
+    assert len(lines) == 2                                       # one a second
+    assert "sysid 255 compid 190 link 1" in lines[0] and "3600 s behind" in lines[0]
+    assert "this side's signing timestamp is 3600 s ahead of its clock" in lines[0]
+    assert "stale_stream" in lines[0] and "(2 more since the last line)" in lines[1]
+    # A signed HEARTBEAT is judged by its signature too, though HEARTBEAT may come unsigned.
+    assert rx.decode(tx.encode(build(tx.mav, "HEARTBEAT"))) == []
+    assert len(rx.stale_streams) == 1 and rx.counters.stale_stream == 5
+    forged = signed_codec(255, 190, key=OTHER_KEY, link_id=1, clock=clock)
+    assert rx.decode(forged.encode(build(forged.mav, "COMMAND_LONG"))) == []
+    assert rx.stale_streams == []                                # a bad HMAC is not "stale"
+
+
+def test_a_sender_behind_is_named_as_the_cause(caplog: pytest.LogCaptureFixture) -> None:
+    tx = signed_codec(1, 1, clock=FakeClock(T0_US))
+    rx = signed_codec(255, 190, clock=FakeClock(T0_US + 120_000_000))
+    with caplog.at_level("WARNING", logger="ftc_common.mavlink.codec"):
+        assert rx.decode(tx.encode(build(tx.mav, "COMMAND_LONG"))) == []
+    (stale,) = rx.stale_streams
+    assert stale.local_ahead_s == 0 and "sender's signing clock is behind" in caplog.text
+
+
 def test_mavlink1_frame_dropped_when_signing_required() -> None:
     sender = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
     rx = signed_codec(255, 190)

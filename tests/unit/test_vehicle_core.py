@@ -634,6 +634,16 @@ def test_scenario_faults_armed_from_config(make: Any, config: Any) -> None:
     assert sorted(v.armed) == sorted({f.actuator for f in config.scenario.faults})
 
 
+def test_signing_refusal_is_told_at_most_once_a_second(make: Any) -> None:
+    v = make(signing_required=True)
+    (text,) = v.signing_refused(7200.4, True, now_s=10.0)
+    assert text.text == "signing refused: 7200 s behind (vehicle's ahead)" and len(text.text) <= 50
+    assert text.severity == mav.MAV_SEVERITY_WARNING
+    assert v.signing_refused(90.0, False, now_s=10.5) == []
+    (text,) = v.signing_refused(90.0, False, now_s=11.0)
+    assert text.text == "signing refused: 90 s behind"
+
+
 def test_drop_report_only_when_changed(make: Any, wire: Wire) -> None:
     v = make()
     assert v.drop_report({"crc": 0}) == []
