@@ -470,6 +470,7 @@ class FuzzResult:
     barrier_answered: int
     corrections_to_fuzzer: Counter[int]
     from_vehicle_to_fuzzer: int
+    """Datagrams the vehicle sent the fuzzer, less the notice to the stale sentinel's sender."""
     stranger_received: int
     r_samples: int
     s_samples: int
@@ -700,6 +701,13 @@ async def run_signed_fuzz(tmp: Path, settings: FuzzSettings) -> FuzzResult:
                                         and f.msg.time_usec == last * DT_US, FINAL_WAIT_S)
             except AssertionError:
                 errors.append(f"the last barrier sample {last} was not corrected")
+            # The sentinel's HMAC verified: its sender, and only it, is told why it was refused.
+            try:
+                await fuzzer.wait_frame(lambda f: f.name == "STATUSTEXT" and f.sys_id == 1
+                                        and f.msg.text.startswith("signing refused:"),
+                                        FINAL_WAIT_S)
+            except AssertionError:
+                errors.append("the stale sentinel's sender was not told why it was refused")
             report = await cli.wait_text(lambda t: t.startswith("drops: ")
                                          and "stale_stream=1" in t.split(), FINAL_WAIT_S)
             if report is None:
@@ -724,7 +732,9 @@ async def run_signed_fuzz(tmp: Path, settings: FuzzSettings) -> FuzzResult:
             to_fuzzer: Counter[int] = Counter(
                 int(f.msg.target_system) for f in fuzzer.frames
                 if f.name == "SET_ACTUATOR_CONTROL_TARGET")
-            from_vehicle = sum(1 for a, _ in fuzzer.datagrams if a == vaddr)
+            told = sum(1 for f in fuzzer.frames if f.name == "STATUSTEXT" and f.sys_id == 1
+                       and f.msg.text.startswith("signing refused:"))
+            from_vehicle = sum(1 for a, _ in fuzzer.datagrams if a == vaddr) - told
             zenoh_vehicles = {k.split("/")[1] for k, _ in tap.raw if k.startswith("ftc/")}
             expected = dict(baseline, SIM_RUN=0.0, SIM_DURATION=0.0)
             result = FuzzResult(
