@@ -66,7 +66,8 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--signing-ts-file", type=Path, default=None, metavar="PATH",
                    help="persisted signing timestamp (default: <key-file>.ts)")
     p.add_argument("--allow-unsigned-read", action="store_true",
-                   help="with --key-file, accept unsigned PARAM_REQUEST_LIST/READ")
+                   help="with --key-file, accept unsigned PARAM_REQUEST_LIST/READ; the replies "
+                        "go only to peers, so give the reader with --peer")
     p.add_argument("--tlog", type=Path, default=None, metavar="PATH",
                    help="record every frame received and sent as a .tlog")
     p.add_argument("--tlog-clock", choices=("sim", "wall"), default=None,

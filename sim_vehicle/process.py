@@ -7,7 +7,9 @@ Invariants
   the codec (signing timestamp) and the tlog are context-managed and closed on every exit path.
 * Datagrams go only to configured peers, peers authenticated by a verified signed frame, or
   (signing off) peers learned from a valid HEARTBEAT (trap P5). Replies go to their sender
-  only if it is such a peer; the PARAM_VALUE answering a PARAM_SET goes to every peer.
+  only if it is such a peer; the PARAM_VALUE answering a PARAM_SET goes to every peer. The one
+  datagram to another address is the STATUSTEXT telling a sender whose signature verified that
+  its stream is refused as stale, at most one a second.
 * Lockstep: sample k is sent once, then the vehicle waits for its correction or for the
   lockstep timeout, then advances. Real time: interval k ends at ``anchor + (k+1) dt`` on the
   loop clock; a late tick is caught up by stepping and counted as an overrun. Sleeping until
