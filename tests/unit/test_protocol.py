@@ -245,6 +245,8 @@ def test_the_service_records_a_lockstep_run_in_simulated_time(cfg: VehicleConfig
             if m.get_type() in ("ACTUATOR_CONTROL_TARGET", "SET_ACTUATOR_CONTROL_TARGET"):
                 anchors.setdefault(m.get_type(), set()).add(t_us - m.time_usec)
     assert len(anchors) == 2 and len(set.union(*anchors.values())) == 1
+
+
 def test_a_stranger_gets_nothing_and_the_vehicle_its_answers(cfg: VehicleConfig,
                                                               synth: GainSet) -> None:
     """Replaces the process test ``test_service_sends_only_to_configured_peers`` (formerly in
