@@ -348,7 +348,7 @@ def test_a_vehicle_ahead_of_the_clock_says_why_it_refuses_a_gcs(tmp_path: Path,
 def test_allow_unsigned_read_serves_a_configured_reader(tmp_path: Path, procs: list[Any]) -> None:
     """``--allow-unsigned-read`` lets an unsigned reader read, at a configured peer: unsigned
     senders are never learned, so an unlisted one gets nothing, and the vehicle says why."""
-    key, key_file = _key_file(tmp_path)
+    _key, key_file = _key_file(tmp_path)
     reader, stranger = Client(0), Client(0, sysid=252)
     proc, port = spawn(tmp_path, "--hold", "--key-file", str(key_file), "--allow-unsigned-read",
                        "--peer", f"udpout:127.0.0.1:{reader.port}")
