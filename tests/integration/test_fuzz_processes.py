@@ -74,8 +74,9 @@ from gcs_service.runs.live import stop_process, read_vehicle_tlog
 from gcs_service.runs.mavclient import _param_id
 from test_signing_e2e import (CONFIG, INJECT, MOTOR, REAL32, SERVO, TIMEOUT_S, WRONG, Endpoint,
                               SignedClient, ZenohTap, f32, frame_ts, make_key, parse_drops,
-                              reference_outputs, start_service, start_vehicle, telemetry)
+                              reference_outputs, start_service, start_vehicle)
 from support import fix_crc
+from support import telemetry_at_rest as telemetry
 
 DT_US = 4000                                     # 250 Hz in config/vtol.toml
 PROFILES = (("FLT1_TYPE", 1.0), ("FLT1_OFFSET", 0.5), ("FLT2_TYPE", 1.0), ("FLT2_OFFSET", 0.5),
