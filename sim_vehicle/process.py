@@ -7,7 +7,9 @@ Invariants
   the codec (signing timestamp) and the tlog are context-managed and closed on every exit path.
 * Datagrams go only to configured peers, peers authenticated by a verified signed frame, or
   (signing off) peers learned from a valid HEARTBEAT (trap P5). Replies go to their sender
-  only if it is such a peer.
+  only if it is such a peer; the PARAM_VALUE answering a PARAM_SET goes to every peer. The one
+  datagram to another address is the STATUSTEXT telling a sender whose signature verified that
+  its stream is refused as stale, at most one a second.
 * Lockstep: sample k is sent once, then the vehicle waits for its correction or for the
   lockstep timeout, then advances. Real time: interval k ends at ``anchor + (k+1) dt`` on the
   loop clock; a late tick is caught up by stepping and counted as an overrun. Sleeping until
@@ -35,7 +37,7 @@ from ftc_common.errors import ConfigError, LinkError, SigningError
 from ftc_common.model.gains import load_gains
 from ftc_common.mavlink.codec import MavCodec
 from ftc_common.mavlink.signing import SigningConfig, signing_for_key_file
-from ftc_common.mavlink.tlog import TlogWriter
+from ftc_common.mavlink.tlog import TLOG_CLOCKS, TlogWriter
 from ftc_common.io.netem import Netem, NetemSpec
 from ftc_common.io.endpoint import listen_address, peer_addresses, print_listening
 from ftc_common.io.udp import Address, UdpLink, busy_poll_budget_s
@@ -78,6 +80,10 @@ class ProcessOptions:
     signing_ts_file: Path | None = None
     allow_unsigned_read: bool = False
     tlog: Path | None = None
+    tlog_clock: str | None = None
+    """How tlog records are stamped: "sim" (the wall time at start plus the simulated time) or
+    "wall"; None is "sim" in lockstep, so that a player replays the run at the speed of the
+    simulated flight, and "wall" in real time."""
     netem: str | None = None
     """Emulated loss/delay/reordering on what the vehicle sends, e.g. loss=0.1,delay=20ms."""
 
@@ -112,6 +118,10 @@ class _Runner:
         self._deadline = 0.0                # lockstep: loop time to give up waiting for its answer
         self._dt_us = round(vehicle.dt_s * 1e6)
         self._poll_s = busy_poll_budget_s(opts.busy_poll_us) if opts.lockstep else 0.0
+        clock = opts.tlog_clock or ("sim" if opts.lockstep else "wall")
+        self._tlog_sim = clock == "sim"
+        self._tlog_anchor_us = _now_us()    # "sim": unix time of simulated t = 0
+        self._readers_told: set[Address] = set()
         self.exit_status = 0
         self.overruns = 0
         self.lockstep_timeouts = 0
@@ -158,8 +168,11 @@ class _Runner:
     def _record(self, frames: list[bytes]) -> None:
         if self.tlog is None:
             return
+        # In simulated time a record carries the time of the current sample: a correction the
+        # time of the sample it answers, the next sample the next interval's.
+        t_us = self._tlog_anchor_us + self.v.t_us if self._tlog_sim else _now_us()
         try:
-            self.tlog.write_many(frames, t_us=_now_us())
+            self.tlog.write_many(frames, t_us=t_us)
         except LinkError as exc:
             self.tlog_errors += 1
             if self.tlog_errors == 1:
@@ -270,6 +283,8 @@ class _Runner:
         before = (v.running, v.at_end)
         was_stepping = before[0] and not before[1]
         self._record([frame.raw for frame in frames])
+        if self.codec.stale_streams:
+            self._tell_refused(addr)
         for frame in frames:
             allowed = addr in self.link.allowed_peers
             # A signature proves who made a frame, not who sent it: a frame signed for another
@@ -281,7 +296,11 @@ class _Runner:
                 self.link.learn_peer(addr)
             if not allowed and addr in self.link.allowed_peers:
                 self._heartbeat(addr)     # a new peer need not wait a second to find us
-            for f in self._encode(self.v.handle(frame, self.sim_now(), addr)):
+            replies = v.handle(frame, self.sim_now(), addr)
+            self.broadcast(v.take_notices())    # a PARAM_SET's echo, before the reason why
+            if replies and not frame.signed and addr not in self.link.allowed_peers:
+                self._unanswered_reader(frame.name, addr)
+            for f in self._encode(replies):
                 self._send([f], addr)
         stepping = v.stepping
         if stepping and not was_stepping:
@@ -298,6 +317,33 @@ class _Runner:
         if v.answered:
             self._wake.set()
         self.broadcast(v.take_notices())
+
+    def _unanswered_reader(self, name: str, addr: Address) -> None:
+        """With signing and ``--allow-unsigned-read``: an unsigned read from an address that
+        is not a peer is let through, but its replies cannot go out (unsigned senders are never
+        learned). Say once per address what would serve it."""
+        if not self.signing or addr in self._readers_told or len(self._readers_told) >= 16:
+            return
+        self._readers_told.add(addr)
+        logger.warning("unsigned %s from %s:%d not answered: with --key-file, replies go only "
+                       "to configured or authenticated peers; to serve this reader, also give "
+                       "--peer udpout://%s:%d", name, addr[0], addr[1], addr[0], addr[1])
+
+    def _tell_refused(self, addr: Address) -> None:
+        """A signed frame from ``addr`` verified but was refused as a stale stream: tell the
+        sender why (at most once a second; it holds the key, though it need not be a peer)."""
+        stale = self.codec.stale_streams[-1]
+        msgs = self.v.signing_refused(stale.behind_s, stale.local_ahead_s > 60.0,
+                                      self.loop.time())
+        frames = self._encode(msgs)
+        if not frames:
+            return
+        try:
+            self.link.send_unlisted(b"".join(frames), addr)
+        except LinkError:
+            self.replies_refused += 1
+            return
+        self._record(frames)
 
     # -- loops ------------------------------------------------------------------------------
 
@@ -429,6 +475,9 @@ def _check(opts: ProcessOptions) -> tuple[Address, list[Address]]:
         raise ConfigError(f"--duration: expected 0..1e6 s (0 = forever), got {opts.duration_s:g}")
     if opts.seed is not None and not 0 <= opts.seed <= 1 << 24:
         raise ConfigError(f"--seed: expected 0..{1 << 24} (SIM_SEED is an exact float32), got {opts.seed}")
+    if opts.tlog_clock not in (None, *TLOG_CLOCKS):
+        raise ConfigError(f"--tlog-clock: expected one of {', '.join(TLOG_CLOCKS)}, "
+                          f"got {opts.tlog_clock!r}")
     if opts.netem is not None:
         NetemSpec.parse(opts.netem)          # refuse a bad spec before anything starts
     return listen_address(opts.listen), peer_addresses(opts.peers, "--peer")
@@ -477,6 +526,11 @@ async def serve(opts: ProcessOptions, *, announce: Callable[[Address], None] | N
         If the socket cannot be bound or the tlog cannot be opened.
     """
     local, peers = _check(opts)
+    if opts.allow_unsigned_read and opts.key_file is None:
+        logger.warning("--allow-unsigned-read has no effect without --key-file")
+    elif opts.allow_unsigned_read and not peers:
+        logger.warning("--allow-unsigned-read: unsigned readers are answered only at a "
+                       "configured peer (--peer udpout://HOST:PORT), and none is given")
     sock = inherited_socket(opts.listen_fd) if opts.listen_fd is not None else None
     vehicle = build_vehicle(opts)
     signing = _signing(opts)

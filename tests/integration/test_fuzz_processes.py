@@ -74,8 +74,9 @@ from gcs_service.runs.live import stop_process, read_vehicle_tlog
 from gcs_service.runs.mavclient import _param_id
 from test_signing_e2e import (CONFIG, INJECT, MOTOR, REAL32, SERVO, TIMEOUT_S, WRONG, Endpoint,
                               SignedClient, ZenohTap, f32, frame_ts, make_key, parse_drops,
-                              reference_outputs, start_service, start_vehicle, telemetry)
+                              reference_outputs, start_service, start_vehicle)
 from support import fix_crc
+from support import telemetry_at_rest as telemetry
 
 DT_US = 4000                                     # 250 Hz in config/vtol.toml
 PROFILES = (("FLT1_TYPE", 1.0), ("FLT1_OFFSET", 0.5), ("FLT2_TYPE", 1.0), ("FLT2_OFFSET", 0.5),
@@ -470,6 +471,7 @@ class FuzzResult:
     barrier_answered: int
     corrections_to_fuzzer: Counter[int]
     from_vehicle_to_fuzzer: int
+    """Datagrams the vehicle sent the fuzzer, less the notice to the stale sentinel's sender."""
     stranger_received: int
     r_samples: int
     s_samples: int
@@ -700,6 +702,13 @@ async def run_signed_fuzz(tmp: Path, settings: FuzzSettings) -> FuzzResult:
                                         and f.msg.time_usec == last * DT_US, FINAL_WAIT_S)
             except AssertionError:
                 errors.append(f"the last barrier sample {last} was not corrected")
+            # The sentinel's HMAC verified: its sender, and only it, is told why it was refused.
+            try:
+                await fuzzer.wait_frame(lambda f: f.name == "STATUSTEXT" and f.sys_id == 1
+                                        and f.msg.text.startswith("signing refused:"),
+                                        FINAL_WAIT_S)
+            except AssertionError:
+                errors.append("the stale sentinel's sender was not told why it was refused")
             report = await cli.wait_text(lambda t: t.startswith("drops: ")
                                          and "stale_stream=1" in t.split(), FINAL_WAIT_S)
             if report is None:
@@ -724,7 +733,9 @@ async def run_signed_fuzz(tmp: Path, settings: FuzzSettings) -> FuzzResult:
             to_fuzzer: Counter[int] = Counter(
                 int(f.msg.target_system) for f in fuzzer.frames
                 if f.name == "SET_ACTUATOR_CONTROL_TARGET")
-            from_vehicle = sum(1 for a, _ in fuzzer.datagrams if a == vaddr)
+            told = sum(1 for f in fuzzer.frames if f.name == "STATUSTEXT" and f.sys_id == 1
+                       and f.msg.text.startswith("signing refused:"))
+            from_vehicle = sum(1 for a, _ in fuzzer.datagrams if a == vaddr) - told
             zenoh_vehicles = {k.split("/")[1] for k, _ in tap.raw if k.startswith("ftc/")}
             expected = dict(baseline, SIM_RUN=0.0, SIM_DURATION=0.0)
             result = FuzzResult(

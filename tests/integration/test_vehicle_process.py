@@ -12,9 +12,11 @@ import json
 import math
 import os
 import random
+import re
 import select
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import time
@@ -130,6 +132,7 @@ def test_lockstep_session_with_an_independent_client(tmp_path: Path, procs: list
     hb = gcs.connect()                              # the vehicle answers at once
     assert (hb.type, hb.autopilot) == (mavlink2.MAV_TYPE_VTOL_TILTROTOR, mavlink2.MAV_AUTOPILOT_GENERIC)
     assert hb.system_status == mavlink2.MAV_STATE_STANDBY
+    assert (hb.base_mode, hb.custom_mode) == (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 0)
     assert (hb.get_srcSystem(), hb.get_srcComponent()) == (1, 1)
 
     gcs.mav.param_request_list_send(1, 1)
@@ -179,12 +182,82 @@ def test_lockstep_session_with_an_independent_client(tmp_path: Path, procs: list
 
     reader = mavlink2.MAVLink(None)
     names: collections.Counter[tuple[int, str]] = collections.Counter()
-    for _, frame in read_tlog(tlog):
+    anchors: set[int] = set()
+    for t_us, frame in read_tlog(tlog):
         for m in reader.parse_buffer(frame) or []:
             names[(m.get_srcSystem(), m.get_type())] += 1
+            if m.get_type() in ("ACTUATOR_CONTROL_TARGET", "SET_ACTUATOR_CONTROL_TARGET"):
+                anchors.add(t_us - m.time_usec)
     assert names[(1, "ACTUATOR_CONTROL_TARGET")] == 51
     assert names[(254, "SET_ACTUATOR_CONTROL_TARGET")] == 50 - len(skip)
     assert names[(254, "PARAM_SET")] == 5 and names[(1, "COMMAND_ACK")] == 1
+    # A lockstep tlog is stamped in simulated time: every sample, and every correction, at one
+    # fixed unix time plus its sample time, though two lockstep timeouts of 200 ms each made
+    # the run last longer than its 0.2 s of simulated time.
+    (anchor,) = anchors
+    assert abs(anchor - time.time() * 1e6) < 120e6
+
+
+def test_commands_and_ftp_get_one_answer_over_the_wire(tmp_path: Path,
+                                                       procs: list[Any]) -> None:
+    """COMMAND_INT and COMMAND_LONG from plain pymavlink: one COMMAND_ACK for each command
+    addressed to the vehicle, none for one addressed elsewhere; a MAVLink FTP request gets a
+    NAK (checked up to a barrier: the vehicle answers in order, and loopback keeps it)."""
+    proc, port = spawn(tmp_path, "--hold")
+    procs.append(proc)
+    gcs = Client(port)
+    gcs.connect()
+    inject = (mavlink2.FAILURE_UNIT_SYSTEM_SERVO, mavlink2.FAILURE_TYPE_WRONG, 1, 0)
+    gcs.mav.command_int_send(1, 1, mavlink2.MAV_FRAME_GLOBAL, mavlink2.MAV_CMD_INJECT_FAILURE,
+                             0, 0, *inject, 0, 0, 0)
+    gcs.mav.command_int_send(0, 0, mavlink2.MAV_FRAME_GLOBAL, mavlink2.MAV_CMD_DO_REPOSITION,
+                             0, 0, -1, 0, 0, 0, 0, 0, 0)
+    gcs.mav.command_int_send(2, 1, mavlink2.MAV_FRAME_GLOBAL, mavlink2.MAV_CMD_DO_REPOSITION,
+                             0, 0, -1, 0, 0, 0, 0, 0, 0)
+    gcs.mav.command_long_send(1, 2, mavlink2.MAV_CMD_INJECT_FAILURE, 0, *inject, 0, 0, 0)
+    gcs.mav.command_long_send(1, 1, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+    # MAVLink FTP, as MAVProxy opens the parameter file: a NAK comes back at once.
+    name = b"@PARAM/param.pck?withdefaults=1"
+    request = struct.pack("<HBBBBBBI", 9, 2, 4, len(name), 0, 0, 0, 0) + name
+    gcs.mav.file_transfer_protocol_send(0, 1, 1, list(request + bytes(251 - len(request))))
+    gcs.mav.param_request_read_send(1, 1, b"SIM_RUN", -1)                 # the barrier
+    seen: list[Any] = []
+    gcs.next(lambda m: seen.append(m) or m.get_type() == "PARAM_VALUE")
+    acks = [(m.command, m.result) for m in seen if m.get_type() == "COMMAND_ACK"]
+    assert acks == [(mavlink2.MAV_CMD_INJECT_FAILURE, mavlink2.MAV_RESULT_COMMAND_LONG_ONLY),
+                    (mavlink2.MAV_CMD_DO_REPOSITION, mavlink2.MAV_RESULT_UNSUPPORTED),
+                    (mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, mavlink2.MAV_RESULT_UNSUPPORTED)]
+    (nak,) = [m for m in seen if m.get_type() == "FILE_TRANSFER_PROTOCOL"]
+    assert (nak.target_system, nak.target_component) == (254, 190)
+    assert struct.unpack("<HBBBBBBI", bytes(nak.payload[:12]))[:5] == (10, 2, 129, 1, 4)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(TIMEOUT_S) == 0
+    gcs.close()
+
+
+def test_a_parameter_write_is_seen_by_every_gcs(tmp_path: Path, procs: list[Any]) -> None:
+    """The PARAM_VALUE answering a PARAM_SET goes to every peer (MAVLink broadcasts it), so a
+    second GCS's parameter list stays in sync; the refusal's reason goes to the writer only."""
+    proc, port = spawn(tmp_path, "--hold")
+    procs.append(proc)
+    writer, other = Client(port), Client(port, sysid=253)
+    writer.connect()
+    other.connect()
+    assert writer.param_set("SIM_NOISE_VH", 0.25).param_value == 0.25
+    assert other.of("PARAM_VALUE", param_id="SIM_NOISE_VH").param_value == 0.25
+    assert writer.param_set("SIM_RATE_HZ", 100).param_value == 250.0     # refused: read-only
+    assert writer.of("STATUSTEXT").text == "SIM_RATE_HZ refused: read-only"
+    seen: list[Any] = []
+    other.mav.param_request_read_send(1, 1, b"SIM_RUN", -1)             # a barrier for "other"
+    other.next(lambda m: seen.append(m) or m.get_type() == "PARAM_VALUE"
+               and m.param_id == "SIM_RUN")
+    assert [(m.param_id, m.param_value) for m in seen if m.get_type() == "PARAM_VALUE"] == [
+        ("SIM_RATE_HZ", 250.0), ("SIM_RUN", 0.0)]
+    assert not [m for m in seen if m.get_type() == "STATUSTEXT"]
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(TIMEOUT_S) == 0
+    writer.close()
+    other.close()
 
 
 def test_signed_vehicle_ignores_unsigned_writes(tmp_path: Path, procs: list[Any]) -> None:
@@ -224,9 +297,84 @@ def test_signed_vehicle_ignores_unsigned_writes(tmp_path: Path, procs: list[Any]
         c.close()
 
 
+def _key_file(tmp_path: Path) -> tuple[bytes, Path]:
+    key = os.urandom(32)
+    key_file = tmp_path / "vehicle.key"
+    key_file.write_text(key.hex() + "\n")
+    key_file.chmod(0o600)
+    return key, key_file
+
+
+def test_a_vehicle_ahead_of_the_clock_says_why_it_refuses_a_gcs(tmp_path: Path,
+                                                                procs: list[Any]) -> None:
+    """Restarted with a saved signing timestamp two hours ahead of the clock, the vehicle
+    refuses a GCS with a correct clock (a new stream more than a minute behind), and says
+    so: a signed STATUSTEXT to the GCS, whose signature verified, a log line naming the
+    cause, the stale_stream counter. Nothing goes to an unsigned or wrongly keyed sender. The
+    GCS's pymavlink then follows the vehicle's newer time (MAVLink's rule) and is accepted."""
+    key, key_file = _key_file(tmp_path)
+    ts_file = tmp_path / "vehicle.ts"
+    ts_file.write_text(f"{int((time.time() - SIGNING_EPOCH_S + 7200) * 100_000)}\n")
+    proc, port = spawn(tmp_path, "--hold", "--key-file", str(key_file),
+                       "--signing-ts-file", str(ts_file))
+    procs.append(proc)
+    stranger, forger = Client(port, sysid=252), Client(port, key=os.urandom(32), sysid=253)
+    gcs = Client(port, key=key)
+    for other in (stranger, forger):
+        other.mav.heartbeat_send(mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        other.mav.param_request_read_send(1, 1, b"SIM_RUN", -1)
+    gcs.mav.param_request_read_send(1, 1, b"SIM_RUN", -1)
+    text = gcs.of("STATUSTEXT")
+    assert text.get_signed() and text.severity == mavlink2.MAV_SEVERITY_WARNING
+    said = re.fullmatch(r"signing refused: (\d+) s behind \(vehicle's ahead\)", text.text)
+    assert said and 7000 < int(said.group(1)) < 7300
+    gcs.mav.param_request_read_send(1, 1, b"SIM_RUN", -1)
+    echo = gcs.of("PARAM_VALUE", param_id="SIM_RUN")
+    assert echo.get_signed() and echo.param_value == 0.0
+    for other in (stranger, forger):
+        other.sock.setblocking(False)
+        with pytest.raises(BlockingIOError):
+            other.sock.recv(65535)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(TIMEOUT_S) == 0
+    log = "".join(f.read_text() for f in tmp_path.glob("stderr-*.txt"))
+    assert "refused a new stream sysid 254 compid 190 link 1" in log
+    assert re.search(r"signing timestamp is 7[12]\d\d s ahead of its clock", log)
+    assert "counted as stale_stream" in log
+    for c in (stranger, forger, gcs):
+        c.close()
+
+
+def test_allow_unsigned_read_serves_a_configured_reader(tmp_path: Path, procs: list[Any]) -> None:
+    """``--allow-unsigned-read`` lets an unsigned reader read, at a configured peer: unsigned
+    senders are never learned, so an unlisted one gets nothing, and the vehicle says why."""
+    _key, key_file = _key_file(tmp_path)
+    reader, stranger = Client(0), Client(0, sysid=252)
+    proc, port = spawn(tmp_path, "--hold", "--key-file", str(key_file), "--allow-unsigned-read",
+                       "--peer", f"udpout:127.0.0.1:{reader.port}")
+    procs.append(proc)
+    for c in (reader, stranger):
+        c.vehicle = ("127.0.0.1", port)
+    stranger.mav.param_request_read_send(1, 1, b"SIM_RUN", -1)
+    reader.mav.param_set_send(1, 1, b"SIM_NOISE_VH", 0.5, REAL32)      # a write: dropped
+    reader.mav.param_request_read_send(1, 1, b"SIM_NOISE_VH", -1)
+    value = reader.of("PARAM_VALUE", param_id="SIM_NOISE_VH")
+    assert value.param_value == 0.0            # the write did not land
+    stranger.sock.setblocking(False)
+    with pytest.raises(BlockingIOError):
+        stranger.sock.recv(65535)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(TIMEOUT_S) == 0
+    log = "".join(f.read_text() for f in tmp_path.glob("stderr-*.txt"))
+    assert (f"unsigned PARAM_REQUEST_READ from 127.0.0.1:{stranger.port} not answered" in log
+            and f"--peer udpout://127.0.0.1:{stranger.port}" in log)
+    reader.close()
+    stranger.close()
+
+
 def test_real_time_to_a_configured_peer(tmp_path: Path, procs: list[Any]) -> None:
     gcs = Client(0)
-    proc, _ = spawn(tmp_path, "--peer", f"udpout://127.0.0.1:{gcs.port}")
+    proc, _ = spawn(tmp_path, "--peer", f"udpout:127.0.0.1:{gcs.port}")   # pymavlink's form
     procs.append(proc)
     t0 = time.monotonic()
     times: list[int] = []

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import struct
 import subprocess
 import sys
 from pathlib import Path
@@ -25,7 +26,8 @@ from ftc_common.mavlink.codec import Frame, MavCodec
 from ftc_common.model.discrete import reference
 from ftc_common.model.closed_loop import VehicleDynamics
 from sim_vehicle.core.params import ParamTable, default_params
-from sim_vehicle.core.vehicle import Vehicle, VehicleSettings
+from sim_vehicle.core.vehicle import (CUSTOM_MODE_CORRECTING, CUSTOM_MODE_NOMINAL,
+                                      CUSTOM_MODE_WATCHDOG, Vehicle, VehicleSettings)
 from tolerance import assert_close, magnitude
 from support import f32
 
@@ -72,8 +74,11 @@ def wire() -> Wire:
 
 
 def param_set(v: Vehicle, wire: Wire, name: str, value: float, **kw: Any) -> list[Any]:
+    """What the sender gets, in the order the process sends it: the broadcast echo, then the
+    replies for the sender alone."""
     msg = mav.MAVLink_param_set_message(1, 1, name.encode(), value, REAL32)
-    return v.handle(wire.frame(msg, **kw), v.t_s)
+    replies = v.handle(wire.frame(msg, **kw), v.t_s)
+    return v.take_notices() + replies
 
 
 def inject(v: Vehicle, wire: Wire, unit: float, ftype: float, inst: float, confirmation: int = 0
@@ -159,6 +164,26 @@ def test_param_set_refused_echoes_unchanged_value(make: Any, wire: Wire, name: s
     assert v.params[name] == before
     assert out[1].severity == mav.MAV_SEVERITY_WARNING
     assert out[1].text.startswith(f"{name} refused: {reason}")
+
+
+def test_param_set_echo_goes_to_every_peer_and_the_reason_to_the_sender(make: Any,
+                                                                          wire: Wire) -> None:
+    """MAVLink broadcasts the PARAM_VALUE answering a PARAM_SET, accepted or not, so that
+    every GCS stays in sync; a refusal's reason is for the sender only."""
+    v = make()
+    msg = mav.MAVLink_param_set_message(1, 1, b"SIM_NOISE_VH", 0.1, REAL32)
+    assert v.handle(wire.frame(msg), 0.0) == []
+    (echo,) = v.take_notices()
+    assert (echo.get_type(), echo.param_id, echo.param_value) == ("PARAM_VALUE", "SIM_NOISE_VH",
+                                                                  f32(0.1))
+    msg = mav.MAVLink_param_set_message(1, 1, b"SIM_RATE_HZ", 100.0, REAL32)
+    (why,) = v.handle(wire.frame(msg), 0.0)
+    assert why.get_type() == "STATUSTEXT" and "read-only" in why.text
+    (echo,) = v.take_notices()
+    assert (echo.param_id, echo.param_value) == ("SIM_RATE_HZ", v.rate_hz)
+    # Reads stay replies to the requester.
+    read = mav.MAVLink_param_request_read_message(1, 1, b"SIM_RUN", -1)
+    assert types(v.handle(wire.frame(read), 0.0)) == ["PARAM_VALUE"] and v.take_notices() == []
 
 
 def test_param_set_unknown_gets_statustext_only(make: Any, wire: Wire) -> None:
@@ -254,6 +279,95 @@ def test_other_commands_unsupported(make: Any, wire: Wire) -> None:
     msg = mav.MAVLink_command_long_message(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
     (ack,) = v.handle(wire.frame(msg), 0.0)
     assert (ack.command, ack.result) == (mav.MAV_CMD_COMPONENT_ARM_DISARM, UNSUPPORTED)
+
+
+_COMMANDS = (mav.MAV_CMD_INJECT_FAILURE, mav.MAV_CMD_SET_MESSAGE_INTERVAL,
+             mav.MAV_CMD_GET_MESSAGE_INTERVAL, mav.MAV_CMD_COMPONENT_ARM_DISARM,
+             mav.MAV_CMD_REQUEST_MESSAGE, mav.MAV_CMD_DO_REPOSITION, 0, 65535)
+_TARGETS = [(1, 1), (0, 0), (1, 0), (0, 1), (2, 1), (1, 2), (2, 0), (0, 2), (255, 255)]
+
+
+def _command_msg(kind: str, command: int, target: tuple[int, int], confirmation: int = 0) -> Any:
+    # Parameters a real GCS might send: a servo fault, message id 30 off, arm.
+    p = (SERVO, WRONG, 1, 0) if command == mav.MAV_CMD_INJECT_FAILURE else (30, -1, 0, 0)
+    if kind == "COMMAND_LONG":
+        return mav.MAVLink_command_long_message(*target, command, confirmation, *p, 0, 0, 0)
+    return mav.MAVLink_command_int_message(*target, mav.MAV_FRAME_GLOBAL, command, 0, 0, *p,
+                                           0, 0, 0.0)
+
+
+@pytest.mark.parametrize("kind", ["COMMAND_LONG", "COMMAND_INT"])
+@pytest.mark.parametrize("target", _TARGETS)
+def test_each_addressed_command_gets_exactly_one_ack(make: Any, wire: Wire, kind: str,
+                                                     target: tuple[int, int]) -> None:
+    """The standard command protocol: one COMMAND_ACK per command addressed to this vehicle
+    (its sysid or 0, component 1 or 0), to the sender, for the command it answers; none for a
+    command addressed to another system or component. COMMAND_INT of a command the vehicle
+    executes as COMMAND_LONG says so (COMMAND_LONG_ONLY)."""
+    v = make()
+    param_set(v, wire, "FLT1_TYPE", 1)
+    v.take_notices()
+    addressed = target[0] in (0, 1) and target[1] in (0, 1)
+    for command in _COMMANDS:
+        for confirmation in (0, 1):                  # a retry is answered too, once
+            out = v.handle(wire.frame(_command_msg(kind, command, target, confirmation)), v.t_s)
+            out += v.take_notices()
+            acks = [m for m in out if m.get_type() == "COMMAND_ACK"]
+            if not addressed:
+                assert out == []
+                continue
+            assert len(acks) == 1, (command, confirmation)
+            ack = acks[0]
+            assert ack.command == command and (ack.target_system, ack.target_component) == GCS
+            if kind == "COMMAND_INT":
+                assert ack.result == (mav.MAV_RESULT_COMMAND_LONG_ONLY if command in _COMMANDS[:3]
+                                      else UNSUPPORTED)
+            elif command not in _COMMANDS[:3]:
+                assert ack.result == UNSUPPORTED
+            else:
+                assert ack.result == ACCEPTED
+
+
+def test_unsigned_command_int_is_dropped_silently_when_signing_required(make: Any, wire: Wire
+                                                                        ) -> None:
+    v = make(signing_required=True, allow_unsigned_read=True)
+    msg = _command_msg("COMMAND_INT", mav.MAV_CMD_INJECT_FAILURE, (1, 1))
+    assert v.handle(wire.frame(msg), 0.0) == [] and v.drops["unsigned"] == 1
+    (ack,) = v.handle(wire.frame(msg, signed=True), 0.0)
+    assert ack.result == mav.MAV_RESULT_COMMAND_LONG_ONLY
+
+
+def _ftp(target: tuple[int, int], seq: int, session: int, opcode: int, data: bytes = b"") -> Any:
+    head = struct.pack("<HBBBBBBI", seq, session, opcode, len(data), 0, 0, 0, 0)
+    body = head + data
+    return mav.MAVLink_file_transfer_protocol_message(0, *target, list(body + bytes(251 - len(body))))
+
+
+def test_ftp_requests_get_a_nak_at_once(make: Any, wire: Wire) -> None:
+    """MAVProxy asks for parameters over MAVLink FTP first; a NAK to the sender (session and
+    request echoed, seq + 1, as its FTP client matches them) makes it fall back to
+    PARAM_REQUEST_LIST at once instead of after its timeout."""
+    v = make()
+    open_ro = 4
+    (nak,) = v.handle(wire.frame(_ftp((1, 1), 41, 3, open_ro, b"@PARAM/param.pck?withdefaults=1")),
+                      0.0)
+    assert nak.get_type() == "FILE_TRANSFER_PROTOCOL"
+    assert (nak.target_network, nak.target_system, nak.target_component) == (0, *GCS)
+    seq, session, opcode, size, req_opcode, burst, _pad, offset = struct.unpack(
+        "<HBBBBBBI", bytes(nak.payload[:12]))
+    assert (seq, session, opcode, size, req_opcode, burst, offset) == (42, 3, 129, 1, open_ro, 0, 0)
+    assert nak.payload[12] == 7 and not any(nak.payload[13:])          # UnknownCommand
+    (wrap,) = v.handle(wire.frame(_ftp((0, 0), 65535, 0, 2)), 0.0)      # ResetSessions, broadcast
+    assert struct.unpack("<H", bytes(wrap.payload[:2]))[0] == 0
+    for reply in (128, 129):                                           # replies are not answered
+        assert v.handle(wire.frame(_ftp((1, 1), 7, 0, reply)), 0.0) == []
+    assert v.handle(wire.frame(_ftp((2, 1), 7, 0, open_ro)), 0.0) == []  # another vehicle's
+    assert v.handle(wire.frame(_ftp((1, 1), 7, 0, open_ro)), 0.0)[0].get_type() == \
+        "FILE_TRANSFER_PROTOCOL"
+    signed = make(signing_required=True, allow_unsigned_read=True)    # a read, as far as it goes
+    assert len(signed.handle(wire.frame(_ftp((1, 1), 7, 0, open_ro)), 0.0)) == 1
+    strict = make(signing_required=True)
+    assert strict.handle(wire.frame(_ftp((1, 1), 7, 0, open_ro)), 0.0) == []
 
 
 def test_window_already_ended_is_denied(make: Any, wire: Wire) -> None:
@@ -397,6 +511,34 @@ def test_watchdog_returns_to_nominal_and_stays_bounded(make: Any, wire: Wire, ga
 # -- telemetry ----------------------------------------------------------------------------
 
 
+def test_heartbeat_mode_says_what_flies_the_vehicle(make: Any, wire: Wire) -> None:
+    """base_mode: custom mode enabled, armed while stepping; custom_mode 0 nominal (no
+    correction yet), 1 correcting, 2 watchdog tripped (corrections stopped), back to 1 when
+    they return."""
+    enabled, armed = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mav.MAV_MODE_FLAG_SAFETY_ARMED
+    held = make(hold=True).heartbeat()
+    assert (held.base_mode, held.custom_mode, held.system_status) == (
+        enabled, CUSTOM_MODE_NOMINAL, mav.MAV_STATE_STANDBY)
+    v = make()
+    modes = []
+    for k in range(30):
+        if k < 5 or k >= 20:                       # corrections stop for 15 intervals
+            correct(v, wire, v.t_us, [0.1, 0.0])
+        hb = v.heartbeat()
+        assert hb.base_mode == enabled | armed and hb.system_status == mav.MAV_STATE_ACTIVE
+        modes.append(hb.custom_mode)
+        v.advance()
+    # The last correction is for k = 4 and SIM_WDOG_MS is 5 intervals: k = 9 lies on the
+    # boundary, where the guard's own float comparison decides.
+    assert modes[:9] == [CUSTOM_MODE_CORRECTING] * 9
+    assert modes[10:20] == [CUSTOM_MODE_WATCHDOG] * 10
+    assert modes[20:] == [CUSTOM_MODE_CORRECTING] * 10
+    assert make().heartbeat().custom_mode == CUSTOM_MODE_NOMINAL
+    encoded = MavCodec(system_id=1, component_id=1).encode(v.heartbeat())
+    (frame,) = MavCodec(system_id=2, component_id=1).decode(encoded)
+    assert (frame.msg.base_mode, frame.msg.custom_mode) == (enabled | armed, CUSTOM_MODE_CORRECTING)
+
+
 def test_telemetry_fields_and_units(make: Any, gains: Any, config: Any) -> None:
     v = make()
     att, pos, act = v.sample()
@@ -490,6 +632,16 @@ def test_scenario_faults_armed_from_config(make: Any, config: Any) -> None:
     v = make(scenario_faults=True, duration_s=config.scenario.duration_s)
     assert v.params["SIM_DURATION"] == config.scenario.duration_s
     assert sorted(v.armed) == sorted({f.actuator for f in config.scenario.faults})
+
+
+def test_signing_refusal_is_told_at_most_once_a_second(make: Any) -> None:
+    v = make(signing_required=True)
+    (text,) = v.signing_refused(7200.4, True, now_s=10.0)
+    assert text.text == "signing refused: 7200 s behind (vehicle's ahead)" and len(text.text) <= 50
+    assert text.severity == mav.MAV_SEVERITY_WARNING
+    assert v.signing_refused(90.0, False, now_s=10.5) == []
+    (text,) = v.signing_refused(90.0, False, now_s=11.0)
+    assert text.text == "signing refused: 90 s behind"
 
 
 def test_drop_report_only_when_changed(make: Any, wire: Wire) -> None:
