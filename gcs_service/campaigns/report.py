@@ -248,6 +248,8 @@ def figure_tradeoff(curve: Sequence[Mapping[str, Any]], threshold: float) -> Any
         ax.plot([fa[one[0]]], [dl[one[0]]], "o", ms=12, mfc="none", mec="k",
                 label="k = 1: the threshold the service runs with")
     ax.set_xscale("symlog", linthresh=1.0)
+    # Rates are >= 0: no negative decades, and room for the points at 0 and at the largest.
+    ax.set_xlim(-0.3, max([10.0] + [2.0 * v for v in fa]))
     ax.set_xlabel("false-alarm rate [1/h] (per hour of fault-free time)")
     ax.set_ylabel("median detection delay [ms]")
     ax.set_title(f"Threshold trade-off: h = k · h_cal, calibrated h_cal = {threshold:.4g}",
