@@ -146,9 +146,17 @@ def load_key_file(path: str | os.PathLike[str]) -> bytes:
         mode = p.stat().st_mode
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read signing key file ({exc.strerror or type(exc).__name__})") from None
+    key = _parse_key(p, data)
     if mode & 0o077:
         # A readable key is a weak key; warn but do not refuse (containers often lack chmod).
+        # Only a usable key is warned about: a file that is also malformed gets one line, its
+        # error.
         logger.warning("%s: signing key file is accessible by group or others (mode %o)", p, mode & 0o777)
+    return key
+
+
+def _parse_key(p: Path, data: bytes) -> bytes:
+    """The key in a key file's bytes; ConfigError naming the file otherwise."""
     if len(data) == KEY_LEN:
         return data
     text = "".join(chr(b) for b in data if chr(b) not in string.whitespace)
