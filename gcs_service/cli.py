@@ -12,12 +12,14 @@ import json
 import logging
 import sys
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
-from ftc_common.errors import FtcError
+from ftc_common import paths
+from ftc_common.cli_support import (HelpFormatter, add_common_options, add_verbosity,
+                                    configure_logging, log_level)
+from ftc_common.errors import ConfigError, FtcError
 
-DEFAULT_CONFIG = "config/vtol.toml"
-DEFAULT_GAINS = ("config/gains/paper.toml", "config/gains/synth.toml")
+PROG = "gcs-service"
 
 log = logging.getLogger("gcs_service")
 
@@ -28,6 +30,9 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 
     from gcs_service.design.certify import synthesize
 
+    # Where the result goes is checked before the LMIs are solved.
+    paths.refuse_installed(args.out, "--out")
+    paths.check_output_file(args.out, "--out")
     cfg = load_vehicle_config(args.config)
     gains, times = synthesize(cfg, solver=args.solver, name=args.name)
     header = (f"Synthesized by `gcs-service synth --config {args.config} --out {args.out}` "
@@ -77,6 +82,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
     from gcs_service.paper.reproduce import reproduce
 
+    paths.check_output_dir(args.out, "--out")
     cfg = load_vehicle_config(args.config)
     gain_sets = _load_gain_sets(cfg.plant, args.gains)
     out = Path(args.out)
@@ -93,8 +99,12 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 
     from gcs_service.design.calibration import calibrate
 
+    if args.write:      # checked before the runs, which take minutes
+        paths.refuse_installed(args.gains, "--write: --gains")
+        paths.check_output_file(args.gains, "--write: --gains")
     cfg = load_vehicle_config(args.config)
     gains = load_gains(args.gains, cfg.plant)
+    _check_calibration_size(cfg, args.runs, args.duration)
     with Progress(transient=True) as bar:
         task = bar.add_task("fault-free runs", total=args.runs or cfg.detector.calibration_runs)
         cal, table = calibrate(cfg, gains, runs=args.runs, duration_s=args.duration,
@@ -110,58 +120,120 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_calibration_size(cfg: object, runs: int | None, duration_s: float | None) -> None:
+    """One line, before any run, for --runs/--duration that cannot give a threshold."""
+    det = cfg.detector  # type: ignore[attr-defined]
+    if runs is not None and runs < 1:
+        raise ConfigError(f"--runs {runs}: expected an integer >= 1")
+    duration = det.calibration_duration_s if duration_s is None else duration_s
+    if not duration >= det.calibration_segment_s:     # also refuses NaN
+        raise ConfigError(f"--duration {duration:g}: expected at least one detector segment, "
+                          f"detector.calibration_segment_s = {det.calibration_segment_s:g} s "
+                          f"in {cfg.source}")  # type: ignore[attr-defined]
+
+
+def _cmd_init(args: argparse.Namespace) -> int:
+    import shutil
+
+    src = paths.shipped_config_dir()
+    dest = Path(args.dir)
+    paths.refuse_installed(dest, "init")
+    paths.check_output_dir(dest, "init")
+    files = sorted(f.relative_to(src) for f in src.rglob("*")
+                   if f.is_file() and f.suffix in (".toml", ".json5"))
+    if not files:
+        raise ConfigError(f"{src}: no configuration files found; reinstall ftc-gcs")
+    clash = [f for f in files if (dest / f).exists()]
+    if clash and not args.force:
+        more = f" and {len(clash) - 1} more" if len(clash) > 1 else ""
+        raise ConfigError(f"init {dest}: {dest / clash[0]} exists{more}; choose a new "
+                          "directory, or --force to overwrite")
+    for f in files:
+        (dest / f).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(src / f, dest / f)
+    where = dest.resolve()
+    print(f"wrote {len(files)} files into {dest}: {paths.VEHICLE_FILE}, gains/, campaigns/, "
+          "zenoh/")
+    print(f"use them by default:  export {paths.CONFIG_DIR_ENV}={where}")
+    print(f"or name them:         --config {where / paths.VEHICLE_FILE} "
+          f"--gains {where / paths.SYNTH_GAINS}")
+    return 0
+
+
 def _add_config(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", default=DEFAULT_CONFIG, help="vehicle configuration (TOML)")
+    p.add_argument("--config", default=paths.default_config(),
+                   help=f"vehicle configuration (TOML); ${paths.CONFIG_DIR_ENV} changes the "
+                        "default's directory")
+
+
+def _subparser(sub: Any, name: str, help_text: str, **kwargs: Any) -> argparse.ArgumentParser:
+    p: argparse.ArgumentParser = sub.add_parser(name, help=help_text, description=help_text,
+                                                formatter_class=HelpFormatter, **kwargs)
+    add_verbosity(p, suppress=True)
+    return p
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="gcs-service", description=__doc__.splitlines()[0])
-    parser.add_argument("-v", "--verbose", action="count", default=0)
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = argparse.ArgumentParser(
+        prog=PROG, description=__doc__.splitlines()[0], formatter_class=HelpFormatter,
+        epilog=f"Without --config/--gains, the commands read the configuration set in "
+               f"{paths.config_dir()} (${paths.CONFIG_DIR_ENV}, or the one installed with "
+               "the package); `gcs-service init DIR` writes an editable copy.")
+    add_common_options(parser, PROG)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    p = sub.add_parser("synth", help="synthesize and certify a gain set from the LMIs")
+    p = _subparser(sub, "init", "write an editable copy of the configuration set into DIR")
+    p.add_argument("dir", metavar="DIR", help="directory to write (created if missing)")
+    p.add_argument("--force", action="store_true", help="overwrite files that exist in DIR")
+    p.set_defaults(func=_cmd_init)
+
+    p = _subparser(sub, "synth", "synthesize and certify a gain set from the LMIs")
     _add_config(p)
     p.add_argument("--out", required=True, help="gain file to write (TOML)")
-    p.add_argument("--solver", default="CLARABEL", help="cvxpy solver (default CLARABEL)")
+    p.add_argument("--solver", default="CLARABEL", help="cvxpy solver")
     p.add_argument("--name", default="synth", help="name of the gain set")
     p.set_defaults(func=_cmd_synth)
 
-    p = sub.add_parser("certify", help="re-check gain sets against the configuration")
+    p = _subparser(sub, "certify", "re-check gain sets against the configuration")
     _add_config(p)
-    p.add_argument("--gains", nargs="+", default=list(DEFAULT_GAINS))
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--gains", nargs="+", default=paths.default_gains(), help="gain files")
+    p.add_argument("--json", action="store_true", help="one JSON document per gain set")
     p.set_defaults(func=_cmd_certify)
 
-    p = sub.add_parser("reproduce", help="the paper scenario offline: metrics, figures, table")
+    p = _subparser(sub, "reproduce", "the paper scenario offline: metrics, figures, table")
     _add_config(p)
-    p.add_argument("--gains", nargs="+", default=list(DEFAULT_GAINS))
+    p.add_argument("--gains", nargs="+", default=paths.default_gains(), help="gain files")
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--no-figures", action="store_true", help="metrics and table only")
     p.set_defaults(func=_cmd_reproduce)
 
-    p = sub.add_parser("calibrate", help="set the detector threshold from fault-free runs")
+    p = _subparser(sub, "calibrate", "set the detector threshold from fault-free runs")
     _add_config(p)
-    p.add_argument("--gains", default=DEFAULT_GAINS[1])
-    p.add_argument("--runs", type=int, default=None)
-    p.add_argument("--duration", type=float, default=None, help="seconds per run")
-    p.add_argument("--write", action="store_true", help="store the result in the gain file")
+    p.add_argument("--gains", default=paths.default_synth_gains(), help="gain file")
+    p.add_argument("--runs", type=int, default=None,
+                   help="seeded fault-free runs (default: detector.calibration_runs)")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="seconds per run (default: detector.calibration_duration_s)")
+    p.add_argument("--write", action="store_true",
+                   help="store the result in the gain file (not in the installed package: "
+                        "write a copy with `init` first)")
     p.set_defaults(func=_cmd_calibrate)
 
     from gcs_service.campaigns import runner as campaign
     from gcs_service.runs import demo
     from gcs_service.service import app as service
 
-    p = sub.add_parser("run", help="run the service: MAVLink telemetry in, corrections out, "
-                                   "alarms on Zenoh")
+    p = _subparser(sub, "run", "run the service: MAVLink telemetry in, corrections out, "
+                               "alarms on Zenoh")
     service.add_arguments(p)
     p.set_defaults(func=service.command)
 
-    p = sub.add_parser("demo", help="the paper scenario live: vehicle and service processes, "
-                                    "MAVLink and Zenoh")
+    p = _subparser(sub, "demo", "the paper scenario live: vehicle and service processes, "
+                                "MAVLink and Zenoh")
     demo.add_arguments(p)
     p.set_defaults(func=demo.command)
 
-    p = sub.add_parser("campaign", help="scripted MAVLink fault campaign: score, report, resume")
+    p = _subparser(sub, "campaign", "scripted MAVLink fault campaign: score, report, resume")
     campaign.add_arguments(p)
     p.set_defaults(func=campaign.command)
 
@@ -185,17 +257,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         from gcs_service.bus.monitor import main_monitor
 
         return main_monitor(argv[1:])
+    try:
+        paths.check_config_dir()
+    except ConfigError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.WARNING - 10 * min(args.verbose, 2),
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    configure_logging(PROG, log_level(args))
     try:
         return int(args.func(args))
     except FtcError as exc:
-        print(f"gcs-service: error: {exc}", file=sys.stderr)
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("gcs-service: interrupted", file=sys.stderr)
+        print(f"{PROG}: interrupted", file=sys.stderr)
         return 130
 
 

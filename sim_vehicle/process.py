@@ -26,7 +26,7 @@ import signal
 import socket
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
@@ -39,6 +39,7 @@ from ftc_common.mavlink.tlog import TlogWriter
 from ftc_common.io.netem import Netem, NetemSpec
 from ftc_common.io.endpoint import listen_address, peer_addresses, print_listening
 from ftc_common.io.udp import Address, UdpLink, busy_poll_budget_s
+from ftc_common import paths
 
 from sim_vehicle.core.vehicle import Vehicle, VehicleSettings
 
@@ -54,8 +55,9 @@ _MAX_BEHIND_S = 1.0      # real time: further behind than this, re-anchor instea
 class ProcessOptions:
     """Everything ``sim-vehicle`` is started with (the CLI flags, typed)."""
 
-    config_path: Path = Path("config/vtol.toml")
-    gains_path: Path = Path("config/gains/synth.toml")
+    config_path: Path = field(default_factory=lambda: Path(paths.default_config()))
+    """The vehicle file (default: the configuration set's ``vtol.toml``)."""
+    gains_path: Path = field(default_factory=lambda: Path(paths.default_synth_gains()))
     sysid: int = 1
     listen: str = "udpin://127.0.0.1:14560"
     listen_fd: int | None = None

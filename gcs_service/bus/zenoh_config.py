@@ -21,11 +21,14 @@ from typing import Any, Mapping
 import zenoh
 
 from ftc_common.errors import ConfigError
+from ftc_common.paths import resolve_in_file
 
 log = logging.getLogger(__name__)
 
 _MODES = ("peer", "client", "router")
 _CHUNK = re.compile(r"[A-Za-z0-9_.-]+")  # one key-expression chunk without wildcards or '$'
+_FILE_KEYS = ("tls_root_ca", "tls_cert", "tls_key", "password_file", "auth_dictionary_file",
+              "acl_file")
 
 
 def _is_endpoint(value: object) -> bool:
@@ -111,8 +114,12 @@ class ZenohConfig:
             raise bad("mode", f"one of {_MODES}", self.mode)
         for key in ("listen", "connect"):
             value = getattr(self, key)
-            if not isinstance(value, tuple) or not all(_is_endpoint(e) for e in value):
+            if not isinstance(value, tuple):
                 raise bad(key, "a list of '<proto>/<address>' strings", value)
+            for entry in value:     # the entry at fault, not the whole list
+                if not _is_endpoint(entry):
+                    raise bad(key, "endpoints '<proto>/<address>:<port>' such as "
+                              "'tcp/127.0.0.1:7447'", entry)
         for key in ("multicast_scouting", "gossip", "mtls", "adminspace"):
             if not isinstance(getattr(self, key), bool):
                 raise bad(key, "true or false", getattr(self, key))
@@ -195,7 +202,8 @@ class ZenohConfig:
 
 def read_zenoh_table(path: str | Path | None) -> tuple[dict[str, Any], str]:
     """The ``[zenoh]`` table of a TOML file (empty without a file) and the source name to
-    quote in errors; ConfigError naming the file if it cannot be read or parsed."""
+    quote in errors; ConfigError naming the file if it cannot be read or parsed. Relative
+    paths in the table are made relative to the file."""
     import tomllib
 
     if path is None:
@@ -208,4 +216,8 @@ def read_zenoh_table(path: str | Path | None) -> tuple[dict[str, Any], str]:
         raise ConfigError(f"{source}: cannot read: {exc}") from None
     if not isinstance(table, dict):
         raise ConfigError(f"{source}: [zenoh] must be a table")
-    return dict(table), source
+    table = dict(table)
+    for key in _FILE_KEYS:          # paths in the file are relative to the file
+        if isinstance(table.get(key), str):
+            table[key] = resolve_in_file(table[key], source, f"zenoh.{key}")
+    return table, source

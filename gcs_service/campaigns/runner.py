@@ -29,8 +29,10 @@ import numpy as np
 
 from ftc_common.errors import ConfigError, FtcError
 from ftc_common.model.discrete import reference
+from ftc_common.paths import check_output_dir
 
-from gcs_service.campaigns.spec import Campaign, CampaignScenario, as_mapping, fault_free_seconds, load_campaign, run_id
+from gcs_service.campaigns.spec import (Campaign, CampaignScenario, as_mapping, fault_free_seconds,
+                                        load_campaign, locate, run_id)
 
 RESULTS = "results.jsonl"
 INVOCATIONS = "invocations.jsonl"
@@ -265,14 +267,18 @@ def _record(log: ResultLog, rec: dict[str, Any], bar: Any, task: Any, console: A
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("file", help="campaign file (TOML), see docs/campaigns.md")
+    p.add_argument("file", metavar="FILE",
+                   help="campaign file (TOML, docs/campaigns.md), whose paths are relative to "
+                        "it; or the name of one in the configuration set: smoke, paper, "
+                        "sweep, montecarlo")
     p.add_argument("--out", required=True, help="output directory (resumable)")
     p.add_argument("--jobs", type=int, default=1, help="runs in parallel (processes)")
     p.add_argument("--cpus", default="auto", metavar="auto|none|N|V,S",
-                   help="where each run's vehicle and service run (see demo --cpus); default "
-                        "auto: as demo with one job, one CPU per job with several")
+                   help="where each run's vehicle and service run (see demo --cpus; default: "
+                        "auto, as demo with one job, one CPU per job with several)")
     p.add_argument("--limit", type=int, default=None,
-                   help="run at most this many of the remaining runs, then report")
+                   help="run at most this many of the remaining runs, then report "
+                        "(default: all)")
 
 
 def command(args: argparse.Namespace) -> int:
@@ -284,7 +290,8 @@ def command(args: argparse.Namespace) -> int:
     if args.jobs < 1:
         raise ConfigError(f"--jobs {args.jobs}: expected an integer >= 1")
     lockstep_cpus(args.cpus)                # a bad --cpus is refused before anything starts
-    campaign = load_campaign(args.file)
+    check_output_dir(args.out, "--out")     # as is an --out that cannot be a directory
+    campaign = load_campaign(locate(args.file))
     console = Console()
     out = Path(args.out)
     console.print(f"campaign '{campaign.name}': {len(campaign.scenarios)} scenarios, "

@@ -6,6 +6,8 @@ See ``docs/campaigns.md`` for the format. Invariants:
   before the end, one fault per profile slot); a bad file raises one ConfigError line naming
   the file and the key, and nothing starts.
 * Expansion is deterministic: the same file gives the same scenarios, names and seeds.
+* The ``config`` and ``gains`` paths are relative to the campaign file
+  (:func:`ftc_common.paths.resolve_in_file`); left out, they are the configuration set's.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import numpy as np
 from ftc_common.config import (FAULT_KINDS, FaultSpec, Scenario, VehicleConfig, TableReader,
                                load_vehicle_config, parse_fault, read_toml)
 from ftc_common.errors import ConfigError
+from ftc_common.paths import config_dir, default_config, default_synth_gains, resolve_in_file
 
 from gcs_service.runs.injection import injections_for
 
@@ -143,13 +146,26 @@ def _grid_scenarios(r: TableReader) -> list[dict[str, Any]]:
     return out
 
 
+def locate(name: str | Path) -> Path:
+    """The campaign file ``name``: a path, or the bare name of one of the configuration set's
+    campaigns (``smoke`` or ``smoke.toml`` is ``campaigns/smoke.toml`` there)."""
+    path = Path(name)
+    if path.exists() or len(path.parts) != 1:
+        return path
+    in_set = config_dir() / "campaigns" / (path.name if path.suffix else f"{path.name}.toml")
+    return in_set if in_set.is_file() else path
+
+
 def load_campaign(path: str | Path) -> Campaign:
     data = read_toml(path)
     source = str(path)
     root = TableReader(data, source)
     c = root.table("campaign")
-    cfg_path = c.string("config", "config/vtol.toml")
-    gains_path = c.string("gains", "config/gains/synth.toml")
+    # Paths in the file are relative to the file; without them, the configuration set's.
+    cfg_path = (resolve_in_file(c.string("config"), source, c.key("config"))
+                if c.has("config") else default_config())
+    gains_path = (resolve_in_file(c.string("gains"), source, c.key("gains"))
+                  if c.has("gains") else default_synth_gains())
     if not Path(gains_path).is_file():
         raise c.fail("gains", f"an existing gain file, '{gains_path}' not found")
     cfg = load_vehicle_config(cfg_path)

@@ -11,16 +11,19 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import dataclasses
 from pathlib import Path
 from typing import Any
 
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-from ftc_common.config import load_vehicle_config
+from ftc_common.config import VehicleConfig, load_vehicle_config
+from ftc_common.errors import ConfigError
 from ftc_common.model.faults import disturbance
 from ftc_common.model.gains import load_gains
 from ftc_common.model.discrete import reference
+from ftc_common.paths import CONFIG_DIR_ENV, check_output_dir, default_config, default_gains
 
 from gcs_service.paper import figures as report
 from gcs_service.runs.live import LiveSpec, lockstep_cpus, run_live_async
@@ -30,21 +33,42 @@ import numpy as np
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", default="config/vtol.toml")
-    p.add_argument("--gains", nargs="+", default=["config/gains/paper.toml",
-                                                  "config/gains/synth.toml"])
+    p.add_argument("--config", default=default_config(),
+                   help=f"vehicle configuration (TOML); ${CONFIG_DIR_ENV} changes the "
+                        "default's directory")
+    p.add_argument("--gains", nargs="+", default=default_gains(), help="gain files")
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="simulate only the first S seconds of the scenario, with the faults "
+                        "that start before S (default: the scenario's duration_s)")
+    p.add_argument("--no-figures", action="store_true", help="metrics and table only")
     p.add_argument("--cpus", default="auto", metavar="auto|none|N|V,S",
                    help="where each run's vehicle and service run: on two CPUs V and S, each "
                         "busy-polling for the other's datagram, or both on CPU N, or none: left "
-                        "to the scheduler (default auto: the two highest-numbered CPUs this "
+                        "to the scheduler (default: auto, the two highest-numbered CPUs this "
                         "process may use, or its only one)")
 
 
+def shortened(cfg: VehicleConfig, duration_s: float | None) -> VehicleConfig:
+    """The configuration with its scenario cut to ``duration_s`` (None: as it is): faults
+    that start before the end are kept, and end at the end at the latest."""
+    if duration_s is None:
+        return cfg
+    if not 0.0 < duration_s <= cfg.scenario.duration_s:
+        raise ConfigError(f"--duration {duration_s:g}: expected a time in (0, "
+                          f"{cfg.scenario.duration_s:g}] s, the scenario's duration_s")
+    faults = tuple(dataclasses.replace(f, t1_s=min(f.t1_s, duration_s))
+                   for f in cfg.scenario.faults if f.t0_s < duration_s)
+    scenario = dataclasses.replace(cfg.scenario, duration_s=duration_s, faults=faults)
+    return dataclasses.replace(cfg, scenario=scenario)
+
+
 async def _run_all(args: argparse.Namespace, console: Console) -> dict[str, Any]:
-    cfg = load_vehicle_config(args.config)
+    check_output_dir(args.out, "--out")
+    cfg = shortened(load_vehicle_config(args.config), args.duration)
     cpus = lockstep_cpus(args.cpus)          # a bad --cpus is refused before anything starts
+    for gains_path in args.gains:            # as are gain files that do not load
+        load_gains(gains_path, cfg.plant)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     variants: list[float | None] = [None, *cfg.ftc.gammas]
@@ -104,11 +128,12 @@ def command(args: argparse.Namespace) -> int:
     report.write_json(out / "metrics.json", metrics)
     report.print_table(metrics, "Paper scenario, live loop (vehicle + service processes, "
                                 "MAVLink/UDP, Zenoh), RMS of e = r - y", console)
-    worst = max(d for gs in metrics["gain_sets"].values() for w in gs["windows"]
-                for d in w["relative_difference"].values())
+    worst = max((d for gs in metrics["gain_sets"].values() for w in gs["windows"]
+                 for d in w["relative_difference"].values()), default=None)
     speed = min(r["real_time_factor"] for gs in metrics["gain_sets"].values()
                 for r in gs["runs"].values())
-    console.print(f"live vs offline: largest relative RMS difference {worst:.2%}; "
-                  f"slowest run {speed:.1f}x real time")
+    compared = ("no fault window to compare" if worst is None
+                else f"largest relative RMS difference {worst:.2%}")
+    console.print(f"live vs offline: {compared}; slowest run {speed:.1f}x real time")
     console.print(f"wrote {out / 'metrics.json'}, figures and per-run logs under {out / 'runs'}")
     return 0

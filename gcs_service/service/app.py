@@ -17,6 +17,7 @@ import argparse
 import asyncio
 import gc
 import logging
+import re
 import signal
 import sys
 import time
@@ -35,6 +36,8 @@ from ftc_common.mavlink.signing import signing_for_key_file
 from ftc_common.mavlink.tlog import TlogWriter
 from ftc_common.io.endpoint import listen_address, peer_addresses, print_listening
 from ftc_common.io.udp import Address, UdpLink, busy_poll_budget_s
+from ftc_common.paths import (CONFIG_DIR_ENV, check_output_file, default_config,
+                              default_synth_gains)
 
 from gcs_service.core.channel import OUTPUT_NAMES
 from gcs_service.service.mavlink_adapter import GCS_COMPID, GCS_SYSID
@@ -42,6 +45,8 @@ from gcs_service.service.protocol import (AlarmChanged, FramesReceived, GcsProto
                                           SampleAnswered, StatusReport)
 
 log = logging.getLogger(__name__)
+
+_NAME = re.compile(r"[A-Za-z0-9_.-]+")   # one Zenoh key chunk, and a file name
 
 
 @dataclass(frozen=True)
@@ -213,33 +218,61 @@ class Service:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", default="config/vtol.toml")
-    p.add_argument("--gains", default="config/gains/synth.toml")
-    p.add_argument("--listen", default="udpin://127.0.0.1:14550",
+    p.add_argument("--config", default=default_config(),
+                   help=f"vehicle configuration (TOML); ${CONFIG_DIR_ENV} changes the "
+                        "default's directory")
+    p.add_argument("--gains", default=default_synth_gains(), help="gain file (TOML)")
+    p.add_argument("--listen", default="udpin://127.0.0.1:14550", metavar="URL",
                    help="local MAVLink endpoint (port 0: the OS picks)")
     p.add_argument("--vehicle", action="append", default=[], metavar="URL",
-                   help="vehicle endpoint udpout://HOST:PORT (repeatable)")
-    p.add_argument("--gamma", default=None, help="per-input Gamma, e.g. 10 or 10,5")
+                   help="vehicle endpoint udpout://HOST:PORT, repeatable (no default: at "
+                        "least one is needed)")
+    p.add_argument("--gamma", default=None,
+                   help="Gamma of (39), one value or one per input, e.g. 10 or 10,5 "
+                        "(default: ftc.gamma of the configuration)")
     p.add_argument("--no-ftc", action="store_true", help="monitor only: corrections are zero")
-    p.add_argument("--telemetry-timeout-ms", type=float, default=500.0)
-    p.add_argument("--key-file", type=Path, default=None, help="MAVLink 2 signing key")
-    p.add_argument("--tlog", type=Path, default=None, help="record the session as a .tlog")
-    p.add_argument("--zenoh-listen", action="append", default=None,
-                   help="Zenoh endpoint to listen on (default tcp/127.0.0.1:7447)")
-    p.add_argument("--zenoh-connect", action="append", default=[])
-    p.add_argument("--zenoh-mode", default="peer", choices=("peer", "client", "router"))
-    p.add_argument("--zenoh-config", type=Path, default=None,
-                   help="TOML file whose [zenoh] table configures the session")
-    p.add_argument("--no-zenoh", action="store_true")
-    p.add_argument("--alarm-log", type=Path, default=Path("ftc_alarms.jsonl"))
-    p.add_argument("--name", default="gcs", help="service name (liveliness token)")
+    p.add_argument("--telemetry-timeout-ms", type=float, default=500.0, metavar="MS",
+                   help="no telemetry for this long raises the link alarm")
+    p.add_argument("--key-file", type=Path, default=None, metavar="PATH",
+                   help="MAVLink 2 signing key (default: none, unsigned)")
+    p.add_argument("--tlog", type=Path, default=None, metavar="PATH",
+                   help="record the session as a .tlog (default: no recording)")
+    p.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT",
+                   help="Zenoh endpoint to listen on, repeatable (default: tcp/127.0.0.1:7447)")
+    p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
+                   help="Zenoh endpoint to connect to, repeatable (default: none)")
+    p.add_argument("--zenoh-mode", default="peer", choices=("peer", "client", "router"),
+                   help="Zenoh session mode")
+    p.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE",
+                   help="TOML file whose [zenoh] table configures the session; its paths are "
+                        "relative to it (default: none)")
+    p.add_argument("--no-zenoh", action="store_true", help="publish nothing on Zenoh")
+    p.add_argument("--alarm-log", type=Path, default=None, metavar="PATH",
+                   help="durable log of the alarms, one writer at a time (default: "
+                        "alarms-NAME.jsonl in the user's state directory, "
+                        f"{state_dir()})")
+    p.add_argument("--name", default="gcs",
+                   help="service name: liveliness token and default alarm log")
     p.add_argument("--busy-poll-us", type=float, default=0.0, metavar="US",
                    help="after each datagram, poll for the next one for up to US microseconds "
-                        "before sleeping (default 0: off); for a service with a CPU to itself "
+                        "before sleeping (0: off); for a service with a CPU to itself "
                         "serving a lockstep vehicle")
     p.add_argument("--netem", default=None, metavar="SPEC",
                    help="emulate a bad link on what the service sends, e.g. "
-                        "loss=0.1,delay=20ms,jitter=10ms,seed=1")
+                        "loss=0.1,delay=20ms,jitter=10ms,seed=1 (default: none)")
+
+
+def state_dir() -> Path:
+    """The user's state directory of ftc-gcs (``$XDG_STATE_HOME/ftc-gcs`` on Linux)."""
+    import platformdirs
+
+    return Path(platformdirs.user_state_dir("ftc-gcs", appauthor=False))
+
+
+def default_alarm_log(name: str) -> Path:
+    """The alarm log of the service called ``name``: one file per name, so that two services
+    on one host never share one."""
+    return state_dir() / f"alarms-{name}.jsonl"
 
 
 def _parse_gamma(text: str | None) -> tuple[float, ...] | None:
@@ -274,12 +307,21 @@ def options_from_args(args: argparse.Namespace) -> ServiceOptions:
     listen = listen_address(args.listen)
     vehicles = peer_addresses(args.vehicle, "--vehicle", required=True)
     busy_poll_budget_s(args.busy_poll_us)
+    if not _NAME.fullmatch(args.name):
+        raise ConfigError(f"--name {args.name!r}: expected letters, digits, '_', '.' or '-'")
+    alarm_log = args.alarm_log
+    if alarm_log is None and not args.no_zenoh:
+        alarm_log = default_alarm_log(args.name)
+    if alarm_log is not None:
+        check_output_file(alarm_log, "--alarm-log")
+    if args.tlog is not None:
+        check_output_file(args.tlog, "--tlog")
     return ServiceOptions(
         listen=listen, vehicles=tuple(vehicles), gamma=_parse_gamma(args.gamma),
         enabled=not args.no_ftc, telemetry_timeout_s=args.telemetry_timeout_ms / 1000.0,
         key_file=args.key_file, tlog=args.tlog,
         zenoh=None if args.no_zenoh else zenoh_config_from_args(args),
-        alarm_log=args.alarm_log, service_name=args.name,
+        alarm_log=alarm_log, service_name=args.name,
         netem=None if args.netem is None else NetemSpec.parse(args.netem),
         busy_poll_us=args.busy_poll_us)
 
@@ -290,17 +332,20 @@ def run(opts: ServiceOptions, cfg: VehicleConfig, gains: GainSet) -> int:
 
     with ExitStack() as stack:
         bus = None
-        service = Service(opts, cfg, gains)
+        service = Service(opts, cfg, gains)     # reads the signing key: a bad one stops here
         stack.callback(service.codec.close)
+        alarm_log = None
+        if opts.zenoh is not None and opts.alarm_log is not None:
+            # Before any work: a log another service holds is refused in one line.
+            alarm_log = stack.enter_context(_open_alarm_log(opts.alarm_log))
+            print(f"gcs-service: alarm log {opts.alarm_log}", file=sys.stderr, flush=True)
         service.warm_up()
         # Everything allocated so far lives as long as the process: keep it out of the cyclic
         # collector, so that a full collection in the hot path has only the new objects to scan.
         gc.freeze()
         if opts.zenoh is not None:
-            from gcs_service.bus.alarm_log import AlarmLog
             from gcs_service.bus.zenoh_bus import StreamChannels, ZenohBus
 
-            alarm_log = stack.enter_context(AlarmLog(opts.alarm_log)) if opts.alarm_log else None
             bus = stack.enter_context(ZenohBus(
                 opts.zenoh, service_name=opts.service_name, alarm_log=alarm_log,
                 gains_provider=service.gains_document,
@@ -331,7 +376,23 @@ def run(opts: ServiceOptions, cfg: VehicleConfig, gains: GainSet) -> int:
     return 0
 
 
+def _open_alarm_log(path: Path) -> Any:
+    from gcs_service.bus.alarm_log import AlarmLog
+
+    try:
+        return AlarmLog(path)
+    except OSError as exc:
+        if exc.errno is None:   # the log's own reason: another writer holds it
+            raise ConfigError(f"--alarm-log {path}: {exc}; give each service its own "
+                              "--name or --alarm-log") from None
+        raise ConfigError(f"--alarm-log {path}: cannot open: {exc.strerror}") from None
+
+
 def command(args: argparse.Namespace) -> int:
+    opts = options_from_args(args)
     cfg = load_vehicle_config(args.config)
     gains = load_gains(args.gains, cfg.plant)
-    return run(options_from_args(args), cfg, gains)
+    if opts.gamma is not None and len(opts.gamma) not in (1, cfg.plant.m):
+        raise ConfigError(f"--gamma {args.gamma!r}: expected 1 or {cfg.plant.m} values (one "
+                          f"per input), got {len(opts.gamma)}")
+    return run(opts, cfg, gains)

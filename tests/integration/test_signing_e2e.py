@@ -363,7 +363,7 @@ class SignedRun:
 
 @pytest.fixture(scope="module")
 def signed_run(tmp_path_factory: pytest.TempPathFactory) -> SignedRun:
-    """Vehicle (``--log-level DEBUG``) and service (``-v -v``) with the same key file; a signing
+    """Vehicle (``-vv``) and service (``-v -v``) with the same key file; a signing
     client arms a 0.5 bias on delta_l over [2, 4) s (after the service's 2 s alarm warm-up)
     and runs 4 s in lockstep."""
     tmp = tmp_path_factory.mktemp("signed_run")
@@ -372,7 +372,7 @@ def signed_run(tmp_path_factory: pytest.TempPathFactory) -> SignedRun:
     async def scenario() -> SignedRun:
         vehicle, port, _ = await start_vehicle(
             tmp, "vehicle", "--lockstep", "--hold", "--exit-at-end", "--key-file", str(key_file),
-            "--tlog", str(tmp / "vehicle.tlog"), "--log-level", "DEBUG")
+            "--tlog", str(tmp / "vehicle.tlog"), "-vv")
         service = tap = None
         try:
             service, sinfo, _ = await start_service(

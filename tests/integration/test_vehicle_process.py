@@ -303,7 +303,7 @@ def start_lockstep(tmp_path: Path, procs: list[Any], timeout_ms: int, duration_s
                    *args: str) -> tuple[subprocess.Popen[str], Client]:
     """A lockstep vehicle logging at INFO, connected, running for ``duration_s``."""
     proc, port = spawn(tmp_path, "--lockstep", "--hold", "--lockstep-timeout-ms",
-                       str(timeout_ms), "--log-level", "INFO", *args)
+                       str(timeout_ms), "-v", *args)
     procs.append(proc)
     gcs = Client(port)
     gcs.connect()
