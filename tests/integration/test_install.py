@@ -15,7 +15,6 @@ import os
 import shutil
 import site
 import subprocess
-import sys
 import venv
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -39,7 +38,7 @@ class Installed:
 def _run(cmd: list[str | Path], cwd: Path, env: dict[str, str]
          ) -> subprocess.CompletedProcess[str]:
     return subprocess.run([str(c) for c in cmd], cwd=cwd, env=env, capture_output=True,
-                          text=True, timeout=TIMEOUT_S, stdin=subprocess.DEVNULL)
+                          text=True, timeout=TIMEOUT_S, stdin=subprocess.DEVNULL, check=False)
 
 
 @pytest.fixture(scope="module")
