@@ -139,6 +139,8 @@ def _cmd_init(args: argparse.Namespace) -> int:
     dest = Path(args.dir)
     paths.refuse_installed(dest, "init")
     paths.check_output_dir(dest, "init")
+    if dest.resolve() == src.resolve():
+        raise ConfigError(f"init {dest}: is the configuration set itself; choose a new directory")
     files = sorted(f.relative_to(src) for f in src.rglob("*")
                    if f.is_file() and f.suffix in (".toml", ".json5"))
     if not files:

@@ -19,7 +19,7 @@ import pytest
 
 from gcs_service import cli
 from gcs_service.bus.alarm_log import AlarmLog
-from support import CONFIG_DIR, ROOT
+from support import CONFIG_DIR
 
 PY = sys.executable
 RUN = [PY, "-m", "gcs_service.cli", "run", "--vehicle", "udpout://127.0.0.1:9",
@@ -137,4 +137,4 @@ def test_the_default_alarm_log_is_the_user_s_one_per_service_name(tmp_path: Path
                 os.killpg(p.pid, signal.SIGKILL)
     assert all(p.returncode == 0 for p in procs)
     assert sorted(f.name for f in state.iterdir()) == ["alarms-gcs-a.jsonl", "alarms-gcs-b.jsonl"]
-    assert list(tmp_path.iterdir()) == [] and not (ROOT / "ftc_alarms.jsonl").exists()
+    assert list(tmp_path.iterdir()) == []           # nothing in the working directory

@@ -114,6 +114,9 @@ def test_init_writes_an_editable_copy_and_overwrites_nothing(
     assert (dest / "vtol.toml").read_text() == "# edited\n"      # bad input loses nothing
     assert cli.main(["init", str(dest), "--force"]) == 0
     assert (dest / "vtol.toml").read_bytes() == VTOL.read_bytes()
+    capsys.readouterr()
+    assert cli.main(["init", str(CONFIG_DIR), "--force"]) == 2      # not onto itself
+    assert "is the configuration set itself" in capsys.readouterr().err
 
 
 def test_the_copy_s_campaigns_and_zenoh_files_point_into_the_copy(
