@@ -84,6 +84,10 @@ class LiveSpec:
     """Lockstep only, see :func:`lockstep_cpus`: None leaves both processes to the scheduler;
     one CPU pins both main threads to it; two pin the vehicle's to the first and the
     service's to the second, and both busy-poll; ``"auto"`` chooses."""
+    lockstep_timeout_ms: float = 10_000.0
+    """Lockstep: how long the vehicle waits for a sample's correction before stepping on
+    without it. Long, so that a service slowed by a loaded host delays the run instead of
+    changing it; a run whose service died still ends at ``timeout_s``."""
     tlog_clock: str | None = None
     """How both tlogs are stamped (``--tlog-clock``): None is simulated time in lockstep (the
     recordings replay at the speed of the simulated flight) and the wall clock in real time;
@@ -305,7 +309,7 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
                               "--listen-fd", str(vsock.fileno()),
                               "--tlog", str(out / "vehicle.tlog"), *poll)
     if not spec.realtime:
-        veh_cmd.append("--lockstep")
+        veh_cmd += ["--lockstep", "--lockstep-timeout-ms", f"{spec.lockstep_timeout_ms:g}"]
     tlog_clock = spec.tlog_clock or ("wall" if spec.realtime else "sim")
     veh_cmd += ["--tlog-clock", tlog_clock]
     if spec.seed is not None:
