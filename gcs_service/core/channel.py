@@ -10,6 +10,13 @@ Invariants
   alarms are held until the statistic has fallen below the clear level once (the observer has
   converged), at least ``warmup_s`` and at most ``warmup_max_s`` after the start.
 * Non-finite values never leave this module: a correction is finite and within its limits.
+* Operator control (:meth:`VehicleChannel.set_ftc_enabled`, :meth:`~VehicleChannel.set_gamma`,
+  :meth:`~VehicleChannel.acknowledge`) is validated here and raises
+  :class:`~gcs_service.core.control.ControlRefused` without changing anything when refused. With
+  FTC off the channel still answers every sample, with a zero correction: the vehicle's guard
+  ramps its applied u_add down at its rate limit, and its watchdog stays fed.
+* An acknowledgement belongs to one raised alarm: it ends when that alarm clears or is raised
+  anew.
 """
 
 from __future__ import annotations
@@ -24,6 +31,7 @@ from ftc_common.config import DetectorSettings, Plant
 from ftc_common.errors import LinkError
 from ftc_common.model.gains import GainSet
 
+from gcs_service.core.control import ControlRefused, certified_gammas, check_gamma
 from gcs_service.core.detector import DetectorSamples
 from gcs_service.core.ftc import FtcCore
 
@@ -63,11 +71,17 @@ class AlarmEvent:
     statistic: float | None
     threshold: float | None
     channels: tuple[str, ...] = ()
+    reason: str | None = None
+    """Why, when not the detector or the link watch: "restart" (an alarm the service's log
+    left open when it stopped is closed or confirmed when it starts again)."""
 
     def as_dict(self) -> dict[str, Any]:
-        return {"event": self.event, "kind": self.kind, "t_s": self.t_s,
-                "statistic": self.statistic, "threshold": self.threshold,
-                "channels": list(self.channels)}
+        doc = {"event": self.event, "kind": self.kind, "t_s": self.t_s,
+               "statistic": self.statistic, "threshold": self.threshold,
+               "channels": list(self.channels)}
+        if self.reason is not None:
+            doc["reason"] = self.reason
+        return doc
 
 
 @dataclass
@@ -109,6 +123,10 @@ class VehicleChannel:
                  warmup_max_s: float = 10.0, y_abs_max: float = 1e3) -> None:
         self.sys_id = sys_id
         self.dt_s = dt_s
+        self.gain_set = gains.name
+        self.certified_gammas = certified_gammas(gains.certificate, plant.m)
+        self.acknowledged: set[str] = set()
+        """Kinds of the raised alarms an operator has acknowledged."""
         self.core = FtcCore(plant, gains, gamma, dt_s, u_add_limit, enabled=enabled,
                             y_abs_max=y_abs_max)
         samples = DetectorSamples.of(detector, dt_s, plant.p)
@@ -186,6 +204,7 @@ class VehicleChannel:
             self.link_up = True
             if self.link_alarm:
                 self.link_alarm = False
+                self.acknowledged.discard("link")
                 events.append(AlarmEvent("clear", "link", t_s, None, self.telemetry_timeout_s))
         stat = float(self.detector.step(self.core.e_y)[0])
         e_y = self.core.e_y[0]
@@ -202,10 +221,12 @@ class VehicleChannel:
                 self.detector.alarm[0] = False      # held back during warm-up
             else:
                 self.fault_alarm = True
+                self.acknowledged.discard("fault")
                 events.append(AlarmEvent("raise", "fault", t_s, stat, self.threshold,
                                          self._fault_channels(e_y)))
         elif not alarm and self.fault_alarm:
             self.fault_alarm = False
+            self.acknowledged.discard("fault")
             events.append(AlarmEvent("clear", "fault", t_s, stat, self.threshold))
         u = self.core.u_add[0]
         corr = Correction(self.sys_id, sample.t_us, tuple(u.tolist()))
@@ -217,15 +238,65 @@ class VehicleChannel:
         if self.link_up and now_s - self.last_rx_s > self.telemetry_timeout_s:
             self.link_up = False
             self.link_alarm = True
+            self.acknowledged.discard("link")
             t_s = (self._last_t_us or 0) * 1e-6
             events = [AlarmEvent("raise", "link", t_s, now_s - self.last_rx_s,
                                  self.telemetry_timeout_s)]
             if self.fault_alarm:
                 # The detector restarts with the link; its alarm ends here, said explicitly.
                 self.fault_alarm = False
+                self.acknowledged.discard("fault")
                 events.append(AlarmEvent("clear", "fault", t_s, None, self.threshold))
             return events
         return []
+
+    # ------------------------------------------------------------------ operator control
+
+    @property
+    def ftc_enabled(self) -> bool:
+        return self.core.enabled
+
+    @property
+    def gamma(self) -> tuple[float, ...]:
+        """The per-input Gamma in use."""
+        return tuple(float(g) for g in np.diag(self.core.Gamma))
+
+    @property
+    def last_t_s(self) -> float | None:
+        """Time of the last sample accepted (s, vehicle time), None before the first."""
+        return None if self._last_t_us is None else self._last_t_us * 1e-6
+
+    def set_ftc_enabled(self, enabled: bool) -> None:
+        """Turn the correction on or off; off, every following correction is zero."""
+        if not isinstance(enabled, bool):
+            raise ControlRefused(f"FTC on/off: expected true or false, got {enabled!r}")
+        self.core.enabled = enabled
+
+    def set_gamma(self, gamma: tuple[float, ...] | float) -> tuple[float, ...]:
+        """Use another Gamma from the next sample on; only one the gain set's certificate
+        covers (:func:`~gcs_service.core.control.check_gamma`). Returns the Gamma now in use."""
+        values = check_gamma(gamma, self.certified_gammas, self.core.m, self.gain_set)
+        self.core.set_gamma(np.asarray(values))
+        return values
+
+    def acknowledge(self, kind: str | None = None) -> tuple[str, ...]:
+        """Acknowledge the raised alarm of ``kind`` ("fault" | "link"), or every raised alarm
+        (None); the kinds acknowledged. Refused when there is no such raised alarm."""
+        raised = [k for k, on in (("fault", self.fault_alarm), ("link", self.link_alarm)) if on]
+        if kind is not None and kind not in ("fault", "link"):
+            raise ControlRefused(f"acknowledge: kind must be 'fault' or 'link', got {kind!r}")
+        wanted = raised if kind is None else [k for k in raised if k == kind]
+        if not wanted:
+            what = "alarm" if kind is None else f"{kind} alarm"
+            raise ControlRefused(f"acknowledge: no raised {what} on vehicle {self.sys_id}")
+        self.acknowledged.update(wanted)
+        return tuple(wanted)
+
+    def confirm_link_alarm(self) -> None:
+        """Start with the link alarm raised (it was raised, and not cleared, before the
+        service restarted): the first sample then clears it."""
+        if not self.link_up:
+            self.link_alarm = True
 
     def status(self) -> dict[str, Any]:
         return {"sys_id": self.sys_id, "link_up": self.link_up, "link_alarm": self.link_alarm,
@@ -234,4 +305,5 @@ class VehicleChannel:
                 "rejected": dict(self.counters.rejected), "resets": self.counters.resets,
                 "gaps_bridged": self.counters.gaps_bridged,
                 "threshold": self.threshold, "calibrated": self.threshold > 0,
-                "warming_up": self._warm}
+                "warming_up": self._warm, "ftc_enabled": self.ftc_enabled,
+                "gamma": list(self.gamma), "acknowledged": sorted(self.acknowledged)}

@@ -65,17 +65,42 @@ class FtcCore:
     def __init__(self, plant: Plant, gains: GainSet, gamma: float | FloatArray, dt_s: float,
                  u_add_limit: FloatArray | None = None, *, enabled: bool = True,
                  batch: int = 1, y_abs_max: float = 1e6) -> None:
+        n, m, p = plant.n, plant.m, plant.p
+        self.n, self.m, self.p, self.N = n, m, p, batch
+        self.dt_s = float(dt_s)
+        self._enabled = enabled
+        self.y_abs_max = y_abs_max
+        self.C = plant.C
+        self._plant, self._gains = plant, gains
+        self._design(gamma)
+        ix = slice(0, n)
+        ide = slice(n, 2 * n)
+        iyp = slice(2 * n, 2 * n + p)
+        ieyp = slice(2 * n + p, 2 * n + 2 * p)
+        iu = slice(2 * n + 2 * p, 2 * n + 2 * p + m)
+        iy = slice(2 * n + 2 * p + m, 2 * n + 3 * p + m)
+        d_in = 2 * n + 3 * p + m
+        self._sl = (ix, ide, iyp, ieyp, iu, iy)
+        self._s = np.zeros((batch, d_in))
+        self._o = np.zeros((batch, 2 * n + p + m))
+        self.u_add = np.zeros((batch, m))
+        lim = np.full(m, np.inf) if u_add_limit is None else np.asarray(u_add_limit, float)
+        self._lo, self._hi = -lim, lim
+        self._bounds = list(zip((-lim).tolist(), lim.tolist()))  # per input, for N = 1
+        self.e_y = self._o[:, 2 * n:2 * n + p]        # view of the latest residual
+        self._sample = self._s[:, iu.start:iy.stop]   # view of the input columns [u_mean, y]
+        self._y_shapes = frozenset({(p,), (batch, p)})
+        self._u_shapes = frozenset({(m,), (batch, m)})
+        self.t_s: float | None = None
+
+    def _design(self, gamma: float | FloatArray) -> None:
+        """Build the fused step matrix for ``gamma``; the state is not touched."""
+        plant, gains = self._plant, self._gains
         A, B, C = plant.A, plant.B, plant.C
         n, m, p = plant.n, plant.m, plant.p
         L, K = gains.L, gains.K
         G = gamma_matrix(gamma, m)
-        self.n, self.m, self.p, self.N = n, m, p, batch
-        self.dt_s = float(dt_s)
-        self.enabled = enabled
-        self.y_abs_max = y_abs_max
-        self.Gamma = G
-        self._GK = G @ K
-        self.C = C
+        dt_s = self.dt_s
 
         # Observer: x^' = (A - L C) x^ + B u + L y.
         F_o = A - L @ C
@@ -107,18 +132,25 @@ class FtcCore:
         Ua = -GK @ (Ey + C @ Dn)                      # u_add = -Gamma K (e_y + C De_new)
         M = np.vstack([Xn, Dn, Ey, Ua])
         self._W = np.ascontiguousarray(M.T)           # row form: o = s @ W
-        self._sl = (ix, ide, iyp, ieyp, iu, iy)
-        self._s = np.zeros((batch, d_in))
-        self._o = np.zeros((batch, 2 * n + p + m))
-        self.u_add = np.zeros((batch, m))
-        lim = np.full(m, np.inf) if u_add_limit is None else np.asarray(u_add_limit, float)
-        self._lo, self._hi = -lim, lim
-        self._bounds = list(zip((-lim).tolist(), lim.tolist()))  # per input, for N = 1
-        self.e_y = self._o[:, 2 * n:2 * n + p]        # view of the latest residual
-        self._sample = self._s[:, iu.start:iy.stop]   # view of the input columns [u_mean, y]
-        self._y_shapes = frozenset({(p,), (batch, p)})
-        self._u_shapes = frozenset({(m,), (batch, m)})
-        self.t_s: float | None = None
+        self.Gamma = G
+        self._GK = GK
+
+    @property
+    def enabled(self) -> bool:
+        """False: u_add is zero (monitor only); the observer and the filter still run."""
+        return self._enabled
+
+    @enabled.setter
+    def enabled(self, on: bool) -> None:
+        # Switched off, the correction is zero from this moment, not from the next step.
+        self._enabled = bool(on)
+        if not self._enabled:
+            self.u_add[:] = 0.0
+
+    def set_gamma(self, gamma: float | FloatArray) -> None:
+        """Use another Gamma of (39) from the next step on, keeping the observer and filter
+        state: the step matrix is rebuilt (as at construction), nothing else changes."""
+        self._design(gamma)
 
     # -------------------------------------------------------------------- state
 

@@ -8,6 +8,7 @@
         ...
     for event in proto.events():                 # SampleAnswered, AlarmChanged, StatusReport
         ...
+    proto.set_gamma("vehicle1", (1.0, 1.0))       # operator control: a ControlOutcome back
 
 Invariants
 ----------
@@ -19,10 +20,16 @@ Invariants
   foreign and otherwise ignored. Corrections go back to the address the sample came from.
 * ``datagrams_to_send`` and ``events`` hand over what accumulated since the last call, in
   order; a datagram addressed to ``None`` goes to every configured vehicle.
+* Operator control (``set_ftc_enabled``, ``set_gamma``, ``acknowledge``) names a vehicle; the
+  channel validates and applies. A request for a vehicle known by name but not heard from yet
+  is kept and applied to its channel at its first sample (``pending`` in the outcome); an
+  acknowledgement needs a raised alarm, so it needs the channel.
 """
 
 from __future__ import annotations
 
+import re
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -34,6 +41,7 @@ from ftc_common.mavlink.telemetry import telemetry_messages
 from ftc_common.model.gains import GainSet
 
 from gcs_service.core.channel import OUTPUT_NAMES, AlarmEvent, StepOutcome, VehicleChannel
+from gcs_service.core.control import ControlRefused, certified_gammas, check_gamma
 from gcs_service.core.detector import detector_for
 from gcs_service.service.mavlink_adapter import (GCS_COMPID, GCS_SYSID, VEHICLE_COMPID,
                                                  SampleAssembler, encode_correction,
@@ -92,6 +100,41 @@ class FramesReceived:
 
 Event = SampleAnswered | AlarmChanged | StatusReport | FramesReceived
 
+# Unit of every numeric field of a status document the protocol writes ("1": a count or a
+# dimensionless value; for an object of counts, each count). ``sys_id`` is an identifier.
+STATUS_UNITS = {"uptime_s": "s", "threshold": "1", "samples": "1", "corrections": "1",
+                "rejected": "1", "resets": "1", "gaps_bridged": "1", "mavlink_drops": "1",
+                "foreign_datagrams": "1", "incomplete_samples": "1", "non_finite_samples": "1",
+                "gamma": "1"}
+_DEFAULT_NAME = re.compile(r"vehicle([1-9][0-9]{0,2})")
+
+
+@dataclass(frozen=True, slots=True)
+class ControlOutcome:
+    """The answer to one operator request, accepted or refused, with the vehicle's state."""
+
+    vehicle: str
+    action: str
+    """"ftc" (on/off), "gamma" or "ack"."""
+    accepted: bool
+    reason: str | None
+    """Why it was refused (one line); None when accepted."""
+    ftc_enabled: bool | None
+    gamma: tuple[float, ...] | None
+    acknowledged: tuple[str, ...] = ()
+    """Alarm kinds this request acknowledged."""
+    pending: bool = False
+    """The vehicle has not been heard from: applied to its channel at its first sample."""
+    t_s: float | None = None
+    """The vehicle's last sample time (s), None before its first."""
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"action": self.action, "accepted": self.accepted, "reason": self.reason,
+                "ftc_enabled": self.ftc_enabled,
+                "gamma": None if self.gamma is None else list(self.gamma),
+                "acknowledged": list(self.acknowledged), "pending": self.pending,
+                "t_s": self.t_s}
+
 
 class GcsProtocol:
     """The ground station's MAVLink protocol state: codec, sample assembly, one channel per
@@ -123,6 +166,9 @@ class GcsProtocol:
         self.detector = detector_for(cfg, gains)
         g = cfg.ftc.gamma if settings.gamma is None else np.asarray(settings.gamma, float)
         self.gamma = np.broadcast_to(np.asarray(g, float), (cfg.plant.m,)).copy()
+        self.certified_gammas = certified_gammas(gains.certificate, cfg.plant.m)
+        self._pending: dict[str, dict[str, Any]] = {}   # control for vehicles not heard yet
+        self._confirmed_link_alarms: set[str] = set()   # names whose link alarm is still open
         self._out: list[tuple[bytes, Address | None]] = []
         self._events: list[Event] = []
 
@@ -176,22 +222,130 @@ class GcsProtocol:
             for ev in ch.on_tick(now):
                 self._events.append(AlarmChanged(name, ev))
             st = ch.status()
-            st.update({"t_s": (ch._last_t_us or 0) * 1e-6, "uptime_s": now - self.started,
+            st.update({"t_s": ch.last_t_s or 0.0, "uptime_s": now - self.started,
                        "mavlink_drops": self.codec.counters.as_dict(),
                        "foreign_datagrams": self.foreign_datagrams,
                        "incomplete_samples": self.assembler.counters.incomplete_dropped,
                        "non_finite_samples": self.assembler.counters.non_finite,
                        "signing": self.codec.signing_active,
-                       "gamma": self.gamma.tolist(), "ftc_enabled": self.settings.enabled,
-                       "gain_set": self.gains.name, "units": {"uptime_s": "s"}})
+                       "gain_set": self.gains.name, "units": dict(STATUS_UNITS)})
             self._events.append(StatusReport(name, st))
+
+    # ------------------------------------------------------------------ operator control
+
+    def set_ftc_enabled(self, vehicle: str, enabled: bool) -> ControlOutcome:
+        """Turn one vehicle's correction on or off (off: zero corrections from now on)."""
+        return self._control(vehicle, "ftc", lambda ch: ch.set_ftc_enabled(enabled),
+                             lambda: self._pend(vehicle, "enabled", _bool(enabled)))
+
+    def set_gamma(self, vehicle: str, gamma: Sequence[float] | float) -> ControlOutcome:
+        """Use another Gamma for one vehicle; refused unless the certificate covers it."""
+        m = self.cfg.plant.m
+        return self._control(vehicle, "gamma", lambda ch: ch.set_gamma(gamma),
+                             lambda: self._pend(vehicle, "gamma", check_gamma(
+                                 gamma, self.certified_gammas, m, self.gains.name)))
+
+    def acknowledge(self, vehicle: str, kind: str | None = None) -> ControlOutcome:
+        """Acknowledge a raised alarm of one vehicle (``kind`` None: every raised one)."""
+        acked: list[tuple[str, ...]] = []
+
+        def no_channel() -> None:
+            raise ControlRefused(f"acknowledge: no raised alarm on vehicle {vehicle!r} "
+                                 "(not heard from since the service started)")
+
+        return self._control(vehicle, "ack", lambda ch: acked.append(ch.acknowledge(kind)),
+                             no_channel, acked)
+
+    def _control(self, vehicle: str, action: str, apply: Any, pend: Any,
+                 acked: list[tuple[str, ...]] | None = None) -> ControlOutcome:
+        ch = self._channel_named(vehicle)
+        try:
+            if ch is None:
+                self._sys_id_of(vehicle)          # refuses a name no vehicle can have
+                pend()
+            else:
+                apply(ch)
+        except ControlRefused as exc:
+            return self._outcome(vehicle, action, ch, str(exc))
+        return self._outcome(vehicle, action, ch, None, acked[0] if acked else ())
+
+    def _outcome(self, vehicle: str, action: str, ch: VehicleChannel | None, reason: str | None,
+                 acknowledged: tuple[str, ...] = ()) -> ControlOutcome:
+        if ch is not None:
+            return ControlOutcome(vehicle, action, reason is None, reason, ch.ftc_enabled,
+                                  ch.gamma, acknowledged, False, ch.last_t_s)
+        pending = self._pending.get(vehicle, {})
+        gamma = pending.get("gamma", tuple(self.gamma.tolist()))
+        known = vehicle in self._pending or reason is None
+        return ControlOutcome(vehicle, action, reason is None, reason,
+                              pending.get("enabled", self.settings.enabled), tuple(gamma),
+                              acknowledged, known, None)
+
+    def _pend(self, vehicle: str, key: str, value: Any) -> None:
+        self._pending.setdefault(vehicle, {})[key] = value
+
+    def _channel_named(self, vehicle: str) -> VehicleChannel | None:
+        for sys_id, ch in list(self.channels.items()):   # also read from Zenoh's threads
+            if self.vehicle_name(sys_id) == vehicle:
+                return ch
+        return None
+
+    def _sys_id_of(self, vehicle: str) -> int:
+        for sys_id, name in self.settings.vehicle_names.items():
+            if name == vehicle:
+                return sys_id
+        m = _DEFAULT_NAME.fullmatch(vehicle)
+        if m is not None and int(m.group(1)) <= 255 and \
+                int(m.group(1)) not in self.settings.vehicle_names:
+            return int(m.group(1))
+        raise ControlRefused(f"unknown vehicle {vehicle!r}")
+
+    # ------------------------------------------------------------------ restart
+
+    def resume_alarms(self, open_alarms: Iterable[Mapping[str, Any]]) -> None:
+        """Close or confirm the alarms a previous run left raised (from its durable log).
+
+        The service knows nothing of a vehicle before its first sample. A fault alarm is
+        closed (``reason: "restart"``): the detector raises it again, after its warm-up, if the
+        fault is still there. A link alarm is confirmed (raised again, ``reason: "restart"``):
+        nothing has been heard since, and it clears with the vehicle's first sample. A reader
+        that follows only the alarm stream thus ends in the true state.
+        """
+        for doc in open_alarms:
+            name, kind = str(doc.get("vehicle")), doc.get("kind")
+            t_s = doc.get("t_s")
+            t_s = float(t_s) if isinstance(t_s, int | float) else 0.0
+            threshold = doc.get("threshold")
+            threshold = float(threshold) if isinstance(threshold, int | float) else None
+            if kind == "fault":
+                ev = AlarmEvent("clear", "fault", t_s, None, threshold, reason="restart")
+            elif kind == "link":
+                ev = AlarmEvent("raise", "link", t_s, None, self.settings.telemetry_timeout_s,
+                                reason="restart")
+                self._confirmed_link_alarms.add(name)
+                ch = self._channel_named(name)
+                if ch is not None:
+                    ch.confirm_link_alarm()
+            else:
+                continue
+            self._events.append(AlarmChanged(name, ev))
 
     # ------------------------------------------------------------------ helpers
 
     def _new_channel(self, sys_id: int) -> VehicleChannel:
-        return VehicleChannel(sys_id, self.cfg.plant, self.gains, self.detector, self.gamma,
-                              self.cfg.rates.dt_s, self.cfg.ftc.u_add_limit,
-                              enabled=self.settings.enabled,
+        name = self.vehicle_name(sys_id)
+        pending = self._pending.pop(name, {})
+        gamma = pending.get("gamma")
+        ch = self._make_channel(sys_id, self.gamma if gamma is None else np.asarray(gamma),
+                                pending.get("enabled", self.settings.enabled))
+        if name in self._confirmed_link_alarms:
+            self._confirmed_link_alarms.discard(name)
+            ch.confirm_link_alarm()
+        return ch
+
+    def _make_channel(self, sys_id: int, gamma: Any, enabled: bool) -> VehicleChannel:
+        return VehicleChannel(sys_id, self.cfg.plant, self.gains, self.detector, gamma,
+                              self.cfg.rates.dt_s, self.cfg.ftc.u_add_limit, enabled=enabled,
                               telemetry_timeout_s=self.settings.telemetry_timeout_s)
 
     def warm_up(self, samples: int = 3) -> None:
@@ -203,7 +357,7 @@ class GcsProtocol:
         """
         vehicle = MavCodec(system_id=1, component_id=VEHICLE_COMPID)
         gcs = MavCodec(system_id=self.settings.sys_id, component_id=GCS_COMPID)
-        asm, ch = SampleAssembler(), self._new_channel(1)
+        asm, ch = SampleAssembler(), self._make_channel(1, self.gamma, self.settings.enabled)
         dt_us = round(self.cfg.rates.dt_s * 1e6)
         for k in range(1, samples + 1):
             messages = telemetry_messages(k * dt_us, (0.0, 0.0, 0.0), (0.0, 0.0), (0.0, 0.0))
@@ -217,5 +371,16 @@ class GcsProtocol:
         """``ftc.gains/1`` for a vehicle: the gain set, its certificate, this Gamma."""
         doc = self.gains.as_dict()
         doc.pop("detector", None)
-        return {"schema": "ftc.gains/1", "vehicle": vehicle, "gamma": self.gamma.tolist(),
-                "channels": {"y": list(OUTPUT_NAMES), "u": ["delta_c", "delta_l"]}, **doc}
+        ch = self._channel_named(vehicle)
+        gamma = list(ch.gamma) if ch is not None else \
+            list(self._pending.get(vehicle, {}).get("gamma", self.gamma.tolist()))
+        return {"schema": "ftc.gains/1", "vehicle": vehicle, "gamma": gamma,
+                "certified_gamma": [list(g) for g in self.certified_gammas],
+                "channels": {"y": list(OUTPUT_NAMES), "u": ["delta_c", "delta_l"]},
+                "units": {"t_s": "s", "gamma": "1", "certified_gamma": "1"}, **doc}
+
+
+def _bool(value: Any) -> bool:
+    if not isinstance(value, bool):
+        raise ControlRefused(f"FTC on/off: expected true or false, got {value!r}")
+    return value

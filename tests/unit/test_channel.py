@@ -28,6 +28,8 @@ from ftc_common.mavlink.codec import Frame, MavCodec
 from ftc_common.model.discrete import reference
 from gcs_service.core.detector import detector_for
 from gcs_service.core.channel import AlarmEvent, StepOutcome, TelemetrySample, VehicleChannel
+from gcs_service.core.control import ControlRefused
+from gcs_service.core.ftc import FtcCore
 from gcs_service.service.mavlink_adapter import (GCS_COMPID, GCS_SYSID, VEHICLE_COMPID, SampleAssembler,
                                          encode_correction)
 from ftc_common.model.closed_loop import VehicleDynamics
@@ -393,6 +395,94 @@ def test_two_channels_fed_different_faults_keep_independent_state_and_alarms() -
     ev1, ev2 = a.ch.on_tick(now), b.ch.on_tick(now)
     assert [(e.event, e.kind) for e in ev1] == [("raise", "link"), ("clear", "fault")]
     assert ev2 == [] and b.ch.link_up and not a.ch.link_up
+
+
+# -- operator control ---------------------------------------------------------------------------
+
+def test_ftc_off_zeroes_corrections_at_once_and_on_again_resumes_the_same_law() -> None:
+    """Off, the channel answers every sample with a zero correction while its observer and
+    filter run on; on again, its corrections are those of a channel that never stopped."""
+    pair = Pair(fault=Bias(1, 0.5, 0.5))
+    off = new_channel()
+    seen: list[tuple[StepOutcome, StepOutcome]] = []
+    while pair.k < round(3.0 / DT):
+        if pair.k == round(1.0 / DT):
+            off.set_ftc_enabled(False)
+            assert off.core.u_add.tolist() == [[0.0, 0.0]] and not off.status()["ftc_enabled"]
+        if pair.k == round(2.0 / DT):
+            off.set_ftc_enabled(True)
+        s = pair.sample()
+        a, b = pair.deliver(s), off.on_sample(s, pair.t_s)
+        assert a is not None and b is not None
+        seen.append((a, b))
+        pair.advance()
+    for k, (a, b) in enumerate(seen):
+        np.testing.assert_array_equal(a.e_y, b.e_y)
+        assert b.correction is not None
+        if round(1.0 / DT) <= k < round(2.0 / DT):
+            assert b.correction.u_add == (0.0, 0.0)
+        else:
+            assert b.correction.u_add == a.correction.u_add
+    assert np.abs(seen[round(1.0 / DT) - 1][0].u_add[1] + 0.5) < 0.05   # it was compensating
+    with pytest.raises(ControlRefused, match="expected true or false"):
+        off.set_ftc_enabled("off")  # type: ignore[arg-type]
+
+
+def test_set_gamma_keeps_the_state_and_steps_as_a_core_built_with_that_gamma() -> None:
+    pair = Pair(fault=Bias(1, 0.5, 0.5))
+    pair.run(1.0)
+    ch = pair.ch
+    assert ch.gamma == (10.0, 10.0)
+    fresh = FtcCore(CFG.plant, GAINS, np.array([1.0, 1.0]), DT, CFG.ftc.u_add_limit)
+    fresh._s[:] = ch.core._s
+    fresh.t_s = ch.core.t_s
+    memory = ch.core.memory.copy()
+    assert ch.set_gamma(1.0) == (1.0, 1.0)
+    np.testing.assert_array_equal(ch.core.memory, memory)          # the state is kept
+    np.testing.assert_array_equal(ch.core._W, fresh._W)            # the law is Gamma = 1's
+    s = pair.sample()
+    out = pair.deliver(s)
+    fresh.step(s.t_us * 1e-6, s.y, s.u_mean)
+    assert out is not None
+    np.testing.assert_array_equal(out.u_add, fresh.u_add[0])
+    assert ch.status()["gamma"] == [1.0, 1.0]
+
+
+def test_an_uncertified_gamma_is_refused_and_changes_nothing() -> None:
+    pair = Pair()
+    pair.run(0.5)
+    ch = pair.ch
+    before, W = state(ch), ch.core._W.copy()
+    for bad in ((5.0, 5.0), (float("nan"), 10.0), (1.0, 10.0)):
+        with pytest.raises(ControlRefused, match=r"^Gamma \["):
+            ch.set_gamma(bad)
+    assert state(ch) == before and np.array_equal(ch.core._W, W) and ch.gamma == (10.0, 10.0)
+
+
+def test_an_acknowledgement_needs_a_raised_alarm_and_ends_with_it() -> None:
+    pair = Pair(fault=Bias(0, 0.8, 2.5))
+    pair.run(1.0)
+    ch = pair.ch
+    with pytest.raises(ControlRefused, match="no raised alarm on vehicle 1"):
+        ch.acknowledge()
+    assert [(e.event, e.kind) for e in pair.run(4.0)] == [("raise", "fault")]
+    with pytest.raises(ControlRefused, match="no raised link alarm"):
+        ch.acknowledge("link")
+    with pytest.raises(ControlRefused, match="kind must be"):
+        ch.acknowledge("smoke")
+    assert ch.acknowledge() == ("fault",)
+    assert ch.status()["acknowledged"] == ["fault"]
+    events = ch.on_tick(ch.last_rx_s + 1.0)             # link lost: the fault alarm ends too
+    assert [(e.event, e.kind) for e in events] == [("raise", "link"), ("clear", "fault")]
+    assert ch.status()["acknowledged"] == []
+    assert ch.acknowledge("link") == ("link",)
+
+
+def test_a_confirmed_link_alarm_clears_with_the_first_sample() -> None:
+    pair = Pair()
+    pair.ch.confirm_link_alarm()
+    out = pair.deliver()
+    assert out is not None and [(e.event, e.kind) for e in out.events] == [("clear", "link")]
 
 
 # -- SampleAssembler ------------------------------------------------------------------------------

@@ -23,8 +23,9 @@ from ftc_common.mavlink.codec import MavCodec
 from ftc_common.mavlink.signing import SigningConfig
 from ftc_common.model.gains import GainSet
 from gcs_service.service.mavlink_adapter import GCS_COMPID, GCS_SYSID, VEHICLE_COMPID
-from gcs_service.service.protocol import (AlarmChanged, FramesReceived, GcsProtocol, GcsSettings,
-                                          SampleAnswered, StatusReport)
+from gcs_service.service.protocol import (AlarmChanged, ControlOutcome, FramesReceived,
+                                          GcsProtocol, GcsSettings, SampleAnswered,
+                                          StatusReport)
 from sim_vehicle.core.vehicle import Vehicle, VehicleSettings
 from support import telemetry_at_rest
 
@@ -284,3 +285,91 @@ def test_a_signed_protocol_counts_what_it_drops_in_its_status(cfg: VehicleConfig
     assert (drops["unsigned"], drops["bad_signature"], drops["replay"]) == (15, 6, 3)
     assert drops["accepted"] == 33
     assert status["foreign_datagrams"] == 4 and status["corrections"] == 11
+
+
+# -- operator control ----------------------------------------------------------------------------
+
+def _status(h: Harness) -> dict:
+    h.proto.handle_timer(h.t[-1])
+    h.proto.datagrams_to_send()
+    [st] = [e.document for e in h.proto.events() if type(e) is StatusReport]
+    return st
+
+
+def test_operator_control_of_one_vehicle_through_the_protocol(cfg: VehicleConfig,
+                                                              synth: GainSet) -> None:
+    """FTC off: the vehicle gets zero corrections and its applied u_add returns to zero; on
+    again, it compensates again; Gamma only as certified; an alarm acknowledged."""
+    h = Harness(cfg, synth, signed=False)
+    h.inject_bias(1, 0.5, 3.0)
+    steps = round(1.0 / cfg.rates.dt_s)
+    for _ in range(5 * steps):
+        h.step()
+    assert abs(h.u_applied[-1][1] + 0.5) < 0.05
+    out = h.proto.set_ftc_enabled("vehicle1", False)
+    assert (out.accepted, out.ftc_enabled, out.pending, out.reason) == (True, False, False, None)
+    assert out.t_s == pytest.approx(h.t[-1])
+    before = len(h.events)
+    for _ in range(steps):
+        h.step()
+    sent = [e.output.correction.u_add for e in h.events[before:] if type(e) is SampleAnswered]
+    assert len(sent) == steps and set(sent) == {(0.0, 0.0)}   # answered, with zeros
+    assert np.abs(h.u_applied[-1]).max() == 0.0            # ramped to zero by the vehicle
+    assert _status(h)["ftc_enabled"] is False
+    assert h.proto.set_ftc_enabled("vehicle1", True).ftc_enabled is True
+    for _ in range(steps):
+        h.step()
+    assert abs(h.u_applied[-1][1] + 0.5) < 0.05           # compensating again
+
+    refused = h.proto.set_gamma("vehicle1", 5.0)
+    assert not refused.accepted and refused.gamma == (10.0, 10.0)
+    assert refused.reason == ("Gamma [5, 5]: not covered by the certificate of gain set "
+                              "'synth' (certified: diag(1, 1), diag(10, 10))")
+    accepted = h.proto.set_gamma("vehicle1", (1.0, 1.0))
+    assert accepted.accepted and accepted.gamma == (1.0, 1.0)
+    assert _status(h)["gamma"] == [1.0, 1.0]
+    assert h.proto.gains_document("vehicle1")["gamma"] == [1.0, 1.0]
+    assert h.proto.gains_document("vehicle1")["certified_gamma"] == [[1.0, 1.0], [10.0, 10.0]]
+
+    ack = h.proto.acknowledge("vehicle1")
+    assert ack.accepted and ack.acknowledged == ("fault",)
+    assert _status(h)["acknowledged"] == ["fault"]
+    again = h.proto.acknowledge("vehicle1", "link")
+    assert not again.accepted and "no raised link alarm" in str(again.reason)
+    unknown = h.proto.set_ftc_enabled("uav9", False)
+    assert unknown == ControlOutcome("uav9", "ftc", False, "unknown vehicle 'uav9'", True,
+                                     (10.0, 10.0))
+
+
+def test_control_before_the_first_sample_applies_at_it(cfg: VehicleConfig,
+                                                       synth: GainSet) -> None:
+    h = Harness(cfg, synth, signed=False)
+    off = h.proto.set_ftc_enabled("vehicle1", False)
+    assert off.accepted and off.pending and off.ftc_enabled is False and off.t_s is None
+    low = h.proto.set_gamma("vehicle1", 1.0)
+    assert low.accepted and low.pending and low.gamma == (1.0, 1.0)
+    ack = h.proto.acknowledge("vehicle1")
+    assert not ack.accepted and "not heard from" in str(ack.reason)
+    h.inject_bias(1, 0.5, 0.5)
+    for _ in range(round(1.0 / cfg.rates.dt_s)):
+        h.step()
+    ch = h.proto.channels[1]
+    assert (ch.ftc_enabled, ch.gamma) == (False, (1.0, 1.0))
+    assert np.abs(np.array(h.u_applied)).max() == 0.0
+
+
+def test_alarms_left_open_by_a_previous_run_are_closed_or_confirmed(cfg: VehicleConfig,
+                                                                    synth: GainSet) -> None:
+    h = Harness(cfg, synth, signed=False)
+    h.proto.resume_alarms([
+        {"vehicle": "vehicle1", "kind": "fault", "event": "raise", "t_s": 7.5, "threshold": 5.5},
+        {"vehicle": "vehicle1", "kind": "link", "event": "raise", "t_s": 8.0,
+         "statistic": 0.6, "threshold": 0.5}])
+    events = [e for e in h.proto.events() if type(e) is AlarmChanged]
+    assert [(e.vehicle, e.alarm.event, e.alarm.kind, e.alarm.reason, e.alarm.t_s)
+            for e in events] == [("vehicle1", "clear", "fault", "restart", 7.5),
+                                 ("vehicle1", "raise", "link", "restart", 8.0)]
+    assert events[0].alarm.as_dict()["reason"] == "restart"
+    h.step()                                           # the vehicle is heard from again
+    cleared = [(e.alarm.event, e.alarm.kind) for e in h.events if type(e) is AlarmChanged]
+    assert cleared == [("clear", "link")]
