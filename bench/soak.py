@@ -149,7 +149,7 @@ async def soak(hours: float, fault_every_s: float, out: Path) -> dict[str, Any]:
     vehicle, vinfo = await start_process(vcmd, out / "vehicle.log", 30.0)
     port = int(vinfo["port"])
     scmd = service_command(CONFIG, SYNTH, [port], "--gamma", "10",
-                           "--zenoh-listen", "tcp/127.0.0.1:0",
+                           "--zenoh-listen", "tcp/127.0.0.1:0", "--zenoh-adminspace",
                            "--alarm-log", str(out / "alarms.jsonl"))
     service, sinfo = await start_process(scmd, out / "service.log", 60.0)
     alarms = AlarmCounter(sinfo["zenoh"])

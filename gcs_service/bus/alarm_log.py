@@ -12,6 +12,8 @@ Invariants
 - One writer per file, enforced with an exclusive ``flock`` where the platform has one.
 - ``seq`` is per vehicle; :meth:`AlarmLog.last_seq` lets the publisher continue the numbering
   after a restart.
+- Besides alarms (``ftc.alarm/1``) the log holds the operator's actions (``ftc.operator/1``,
+  without ``seq``); :func:`alarms_only` and :func:`open_alarms` read the alarms alone.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ import json
 import logging
 import os
 import threading
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -70,6 +72,29 @@ def replay_file(path: str | os.PathLike[str], since_seq: int | None = None,
         if since_seq is not None and not _seq(doc) > since_seq:
             continue
         yield doc
+
+
+ALARM_SCHEMA = "ftc.alarm/1"
+
+
+def alarms_only(docs: Iterable[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """The alarm documents among logged documents (a document without ``schema`` counts as
+    an alarm: early logs held nothing else)."""
+    return [dict(d) for d in docs if d.get("schema", ALARM_SCHEMA) == ALARM_SCHEMA]
+
+
+def open_alarms(docs: Iterable[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """The alarms still raised at the end of a log, by (vehicle, kind): the last raise of each
+    not followed by a clear, in the order they were raised."""
+    state: dict[tuple[str, str], dict[str, Any]] = {}
+    for doc in alarms_only(docs):
+        key = (str(doc.get("vehicle")), str(doc.get("kind")))
+        if doc.get("event") == "raise":
+            state.pop(key, None)
+            state[key] = doc
+        elif doc.get("event") == "clear":
+            state.pop(key, None)
+    return list(state.values())
 
 
 def _seq(doc: Mapping[str, Any]) -> int:
@@ -164,6 +189,15 @@ class AlarmLog:
         with self._lock:  # read a consistent snapshot, not a line being appended
             docs = list(replay_file(self._path, since_seq, vehicle))
         return iter(docs)
+
+    def vehicles(self) -> list[str]:
+        """Every vehicle with an alarm in the log, sorted."""
+        with self._lock:
+            return sorted(self._last_seq)
+
+    def open_alarms(self) -> list[dict[str, Any]]:
+        """Alarms raised and not cleared in the log (see :func:`open_alarms`)."""
+        return open_alarms(self.replay())
 
     def close(self) -> None:
         """Release the file; further appends raise OSError."""

@@ -15,6 +15,14 @@ Invariants
   built config is never logged.
 - Defaults are secure: peer mode, listening on 127.0.0.1 only, multicast and gossip scouting
   off, admin space off, no credentials.
+- A session that cannot be opened is one :class:`ZenohBusError` line naming the endpoints and
+  the cause (nothing listens there, or it answered and refused the session), without zenoh's
+  Rust source locations.
+- Operator control (``<prefix>/<vehicle>/control/{ftc,gamma,ack}``) is translated here into a
+  :class:`ControlRequest` and nothing more: the service decides. Every request with a concrete
+  vehicle is answered (``ftc.operator/1``: a reply when accepted, an error reply when refused),
+  appended to the alarm log and published on ``<prefix>/<vehicle>/operator``, in that order.
+  The ACL decides who may send them: each action has its own key.
 """
 
 from __future__ import annotations
@@ -23,19 +31,21 @@ import json
 import logging
 import math
 import re
+import socket
 import threading
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import zenoh
 
 from ftc_common.errors import ConfigError, FtcError
-from gcs_service.bus.alarm_log import AlarmLog
+from gcs_service.bus.alarm_log import AlarmLog, alarms_only
 from gcs_service.bus.zenoh_config import ZenohConfig
 
-__all__ = ["ZenohBus", "ZenohBusError", "ZenohConfig", "StreamChannels", "session_locators"]
+__all__ = ["ControlRequest", "ZenohBus", "ZenohBusError", "ZenohConfig", "StreamChannels",
+           "connection_warning", "open_session", "session_locators"]
 
 log = logging.getLogger(__name__)
 
@@ -55,6 +65,143 @@ _MEMORY_HISTORY = 1024  # alarms kept for the history queryable when no AlarmLog
 
 class ZenohBusError(FtcError, ConnectionError):
     """A Zenoh session that cannot be opened (router unreachable, credentials refused)."""
+
+
+# -- opening a session, and saying why it failed ------------------------------------------------
+
+_RUST_LOCATION = re.compile(r"\s*at /\S+?\.rs:\d+\.?")
+_SINGLE = re.compile(r"Single\(([^()]*)\)")
+_PROBED = ("tcp", "tls", "ws")          # transports over TCP: a plain connect tells "reachable"
+_PROBE_TIMEOUT_S = 1.0
+
+
+def zenoh_text(exc: BaseException) -> str:
+    """zenoh's error message without its Rust source locations."""
+    text = _SINGLE.sub(r"\1", _RUST_LOCATION.sub("", str(exc)))
+    return " ".join(text.split()).rstrip(" .!") or type(exc).__name__
+
+
+def probe_endpoint(endpoint: str, timeout_s: float = _PROBE_TIMEOUT_S) -> str | None:
+    """Why ``endpoint`` cannot be reached, or None when something accepts a TCP connection
+    there (or when its transport cannot be probed this way)."""
+    proto, _, rest = endpoint.partition("/")
+    if proto not in _PROBED:
+        return None
+    address = rest.split("#", 1)[0].split("?", 1)[0]
+    host, _, port_text = address.rpartition(":")
+    host = host.strip("[]")
+    try:
+        port = int(port_text)
+    except ValueError:
+        return f"no port in {endpoint!r}"
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s):
+            return None
+    except ConnectionRefusedError:
+        return "connection refused (nothing listens there)"
+    except TimeoutError:
+        return f"no answer within {timeout_s:g} s"
+    except socket.gaierror as exc:
+        return f"unknown host {host!r} ({exc.strerror})"
+    except OSError as exc:
+        return exc.strerror or type(exc).__name__
+
+
+def _credentials(cfg: ZenohConfig) -> str:
+    parts = []
+    if cfg.user is not None:
+        parts.append(f"the user and password (zenoh.user = {cfg.user!r}, zenoh.password_file)")
+    if cfg.tls_cert is not None or cfg.tls_root_ca is not None:
+        parts.append("the TLS certificates (zenoh.tls_*)")
+    if not parts:
+        return "it may require a user and password or TLS, or not be a Zenoh node"
+    return "check " + " and ".join(parts)
+
+
+def explain_open_failure(cfg: ZenohConfig, exc: BaseException) -> str:
+    """One line: which endpoints, and why the session could not be opened."""
+    head = f"cannot open zenoh session (mode {cfg.mode})"
+    if cfg.connect:
+        causes = {e: probe_endpoint(e) for e in cfg.connect}
+        down = [f"{e}: {c}" for e, c in causes.items() if c is not None]
+        reached = [e for e, c in causes.items() if c is None and e.split("/", 1)[0] in _PROBED]
+        if len(down) == len(causes):
+            return f"{head}: unreachable: {'; '.join(down)}"
+        if reached:
+            return (f"{head}: {', '.join(reached)} answered but refused the session; "
+                    f"{_credentials(cfg)}")
+    where = ", ".join(cfg.connect) if cfg.connect else "listen " + ", ".join(cfg.listen)
+    return f"{head} ({where}): {zenoh_text(exc)}"
+
+
+def open_session(cfg: ZenohConfig) -> zenoh.Session:
+    """``zenoh.open`` for ``cfg``; :class:`ZenohBusError` saying where and why on failure."""
+    zcfg = cfg.to_zenoh_config()
+    try:
+        return zenoh.open(zcfg)
+    except zenoh.ZError as exc:  # unreachable router, refused credentials or certificate
+        raise ZenohBusError(explain_open_failure(cfg, exc)) from None
+
+
+def connection_warning(session: zenoh.Session, cfg: ZenohConfig) -> str | None:
+    """A one-line warning when ``cfg.connect`` names endpoints and none is connected (a peer
+    opens even so, and keeps trying); None when connected or nothing to connect to."""
+    if not cfg.connect or session.info.peers_zid() or session.info.routers_zid():
+        return None
+    causes = [f"{e}: {probe_endpoint(e) or 'reached, no session'}" for e in cfg.connect]
+    return f"not connected to {'; '.join(causes)} (zenoh keeps trying)"
+
+
+# -- operator control ---------------------------------------------------------------------------
+
+CONTROL_ACTIONS = ("ftc", "gamma", "ack")
+_CONTROL_PARAMS = {"ftc": ("enabled",), "gamma": ("value",), "ack": ("kind",)}
+_TRUE, _FALSE = ("true", "on", "1"), ("false", "off", "0")
+
+
+@dataclass(frozen=True, slots=True)
+class ControlRequest:
+    """One operator request, from a query on ``<prefix>/<vehicle>/control/<action>``.
+
+    ``action`` "ftc" carries ``enabled``, "gamma" carries ``gamma`` (one value for every input,
+    or one per input), "ack" carries ``kind`` ("fault", "link", or None: every raised alarm).
+    Answer it once with :meth:`ZenohBus.answer_control`, from any thread.
+    """
+
+    vehicle: str
+    action: str
+    parameters: dict[str, str]
+    """The selector's parameters as received, for the record."""
+    enabled: bool | None = None
+    gamma: tuple[float, ...] | None = None
+    kind: str | None = None
+    query: Any = field(default=None, repr=False, compare=False)
+
+
+ControlHandler = Callable[[ControlRequest], None]
+
+
+def parse_control(vehicle: str, action: str, parameters: Mapping[str, str]) -> ControlRequest:
+    """Translate a control query's selector; ValueError (one line) if it cannot be read."""
+    params = dict(parameters)
+    unknown = sorted(set(params) - set(_CONTROL_PARAMS[action]))
+    if unknown:
+        raise ValueError(f"control/{action}: unknown parameter {unknown[0]!r}, expected "
+                         f"{' or '.join(_CONTROL_PARAMS[action])}")
+    if action == "ftc":
+        text = params.get("enabled", "").strip().lower()
+        if text not in _TRUE + _FALSE:
+            raise ValueError(f"control/ftc: enabled must be true or false, got {text!r}")
+        return ControlRequest(vehicle, action, params, enabled=text in _TRUE)
+    if action == "gamma":
+        text = params.get("value", "")
+        try:
+            gamma = tuple(float(v) for v in text.split(","))
+        except ValueError:
+            raise ValueError(f"control/gamma: value must be numbers separated by commas, "
+                             f"got {text!r}") from None
+        return ControlRequest(vehicle, action, params, gamma=gamma)
+    return ControlRequest(vehicle, action, params, kind=params.get("kind") or None)
 
 
 @dataclass(frozen=True, slots=True)
@@ -120,6 +267,7 @@ class _Vehicle:
     u_add: zenoh.Publisher
     residual: zenoh.Publisher
     status: zenoh.Publisher
+    operator: zenoh.Publisher
     u_head: str  # the constant start of every u_add document, built once
     r_head: str
     seq: int = 0
@@ -141,7 +289,11 @@ class ZenohBus:
         ``gains_provider(vehicle) -> dict | None``: the gains document in use, answered on
         ``<prefix>/<vehicle>/gains``. None (or ``KeyError``) means "no gains for that vehicle".
     alarm_log : AlarmLog, optional
-        Durable log every alarm is written to before it is put on Zenoh.
+        Durable log every alarm and operator action is written to before it is put on Zenoh.
+    control_handler : callable, optional
+        ``control_handler(request)``, called on a Zenoh thread for every operator request
+        (:class:`ControlRequest`); it must answer with :meth:`answer_control`, at once or
+        later from another thread. None: no control queryable is declared.
     vehicles : iterable of str
         Vehicles to declare at open; others are declared on their first publication.
     u_add_channels, residual_channels : StreamChannels
@@ -151,7 +303,8 @@ class ZenohBus:
     def __init__(self, cfg: ZenohConfig, *, service_name: str = "gcs",
                  gains_provider: GainsProvider | None = None, alarm_log: AlarmLog | None = None,
                  vehicles: Iterable[str] = (), u_add_channels: StreamChannels = U_ADD_CHANNELS,
-                 residual_channels: StreamChannels = RESIDUAL_CHANNELS) -> None:
+                 residual_channels: StreamChannels = RESIDUAL_CHANNELS,
+                 control_handler: ControlHandler | None = None) -> None:
         if not _CHUNK.fullmatch(service_name):
             raise ConfigError(f"service name {service_name!r}: expected [A-Za-z0-9_.-]+")
         self._cfg = cfg
@@ -162,6 +315,7 @@ class ZenohBus:
         self._initial_vehicles = tuple(vehicles)
         self._u_channels = u_add_channels
         self._r_channels = residual_channels
+        self._control_handler = control_handler
         self._vehicles: dict[str, _Vehicle] = {}
         self._declare_lock = threading.Lock()
         self._history: deque[dict[str, Any]] = deque(maxlen=_MEMORY_HISTORY)
@@ -186,12 +340,7 @@ class ZenohBus:
         self.close()
 
     def _open(self) -> None:
-        zcfg = self._cfg.to_zenoh_config()
-        try:
-            session = zenoh.open(zcfg)
-        except zenoh.ZError as exc:  # unreachable router, refused credentials or certificate
-            raise ZenohBusError(f"cannot open zenoh session (mode={self._cfg.mode}, "
-                                f"connect={list(self._cfg.connect)}): {exc}") from None
+        session = open_session(self._cfg)
         self._session = session
         p = self._prefix
         try:
@@ -200,6 +349,12 @@ class ZenohBus:
                 session.declare_queryable(f"{p}/*/gains", self._on_gains_query),
                 session.declare_queryable(f"{p}/*/alarm/history", self._on_history_query),
             ]
+            if self._control_handler is not None:
+                self._entities.append(session.declare_queryable(f"{p}/*/control/*",
+                                                                self._on_control_query))
+            warning = connection_warning(session, self._cfg)
+            if warning is not None:
+                log.warning("zenoh: %s", warning)
             for vehicle in self._initial_vehicles:
                 self._declare_vehicle(vehicle)
         except BaseException:  # e.g. a bad vehicle name: do not leak an open session
@@ -215,7 +370,7 @@ class ZenohBus:
             entity.undeclare()
         self._entities = []
         for v in self._vehicles.values():
-            for pub in (v.alarm, v.u_add, v.residual, v.status):
+            for pub in (v.alarm, v.u_add, v.residual, v.status, v.operator):
                 pub.undeclare()
         self._vehicles = {}
         session.close()
@@ -246,12 +401,12 @@ class ZenohBus:
                                         congestion_control=zenoh.CongestionControl.DROP)
             streams = {k: s.declare_publisher(f"{base}/{k}", encoding=JSON,
                                               congestion_control=zenoh.CongestionControl.DROP)
-                       for k in ("u_add", "residual", "status")}
+                       for k in ("u_add", "residual", "status", "operator")}
             u_head = self._stream_head("u_add", vehicle, self._u_channels, {})
             r_head = self._stream_head("residual", vehicle, self._r_channels, {"statistic": "1"})
             seq = self._alarm_log.last_seq(vehicle) if self._alarm_log is not None else 0
             entry = _Vehicle(alarm, streams["u_add"], streams["residual"], streams["status"],
-                             u_head, r_head, seq=seq)
+                             streams["operator"], u_head, r_head, seq=seq)
             self._vehicles[vehicle] = entry
             return entry
 
@@ -337,10 +492,65 @@ class ZenohBus:
         doc: dict[str, Any] = {"schema": "ftc.status/1", "vehicle": vehicle, "t_s": float(t_s)}
         doc.update({k: val for k, val in status.items() if k not in doc and k != "units"})
         doc["zenoh"] = {"mode": self._cfg.mode, "router_connected": bool(info.routers_zid()),
-                        "routers": len(info.routers_zid()), "peers": len(info.peers_zid())}
+                        "routers": len(info.routers_zid()), "peers": len(info.peers_zid()),
+                        "service": self._service_name}
         doc["units"] = {"t_s": "s", **dict(status.get("units", {}))}
         v.status.put(_dumps(doc))
         return doc
+
+    def open_alarms(self) -> list[dict[str, Any]]:
+        """Alarms the alarm log holds as raised and not cleared (empty without a log): what a
+        previous run left open when it stopped."""
+        return self._alarm_log.open_alarms() if self._alarm_log is not None else []
+
+    # -- operator control ------------------------------------------------------------------------
+
+    def answer_control(self, request: ControlRequest, outcome: Mapping[str, Any]) -> dict[str, Any]:
+        """Log, publish and answer one operator request; return the ``ftc.operator/1`` sent.
+
+        ``outcome`` holds ``accepted`` (bool), ``reason`` (str or None), and the vehicle's state
+        after it: ``ftc_enabled``, ``gamma``, ``acknowledged``, ``pending``, ``t_s``. Callable
+        from any thread; the query is answered once, also when logging fails.
+        """
+        t_s = outcome.get("t_s")
+        doc: dict[str, Any] = {
+            "schema": "ftc.operator/1", "vehicle": request.vehicle,
+            "t_s": t_s if isinstance(t_s, int | float) and math.isfinite(t_s) else None,
+            "action": request.action, "parameters": dict(request.parameters),
+            "accepted": bool(outcome.get("accepted")), "reason": outcome.get("reason"),
+            "ftc_enabled": outcome.get("ftc_enabled"),
+            "gamma": None if outcome.get("gamma") is None else list(outcome["gamma"]),
+            "acknowledged": list(outcome.get("acknowledged", ())),
+            "pending": bool(outcome.get("pending", False)),
+            "units": {"t_s": "s", "gamma": "1"}}
+        payload = _dumps(doc)
+        try:
+            if self._alarm_log is not None:
+                try:
+                    self._alarm_log.append(doc)
+                except OSError as exc:   # still answer and publish: the action was taken
+                    log.error("alarm log %s: %s", self._alarm_log.path, exc)
+            log.info("operator %s on %s: %s", request.action, request.vehicle,
+                     "accepted" if doc["accepted"] else f"refused: {doc['reason']}")
+            self._vehicle(request.vehicle).operator.put(payload)
+        finally:
+            self._reply_control(request, payload, doc["accepted"])
+        return doc
+
+    def _reply_control(self, request: ControlRequest, payload: bytes, ok: bool) -> None:
+        query = request.query
+        if query is None:
+            return
+        try:
+            key = f"{self._prefix}/{request.vehicle}/control/{request.action}"
+            if ok:
+                query.reply(key, payload, encoding=JSON)
+            else:
+                query.reply_err(payload, encoding=JSON)
+        except Exception:  # noqa: BLE001 - the querier may be gone; the record stands
+            log.warning("could not answer %s on %s", request.action, request.vehicle)
+        finally:
+            query.drop()
 
     # -- supervision -----------------------------------------------------------------------------
 
@@ -376,10 +586,11 @@ class ZenohBus:
 
     # -- queryables (run on zenoh's threads: never raise, always finalise the query) -------------
 
-    def _queried_vehicles(self, query: zenoh.Query, suffix: str) -> list[str]:
+    def _queried_vehicles(self, query: zenoh.Query, suffix: str,
+                          known: Iterable[str] = ()) -> list[str]:
         chunks = str(query.key_expr).split("/")
         with self._declare_lock:  # the publishing thread may be adding a vehicle
-            names = set(self._vehicles)
+            names = set(self._vehicles) | set(known)
         depth = len(self._prefix.split("/"))
         if len(chunks) > depth and _CHUNK.fullmatch(chunks[depth]):
             names.add(chunks[depth])  # a concrete name: answer even before its first sample
@@ -414,9 +625,13 @@ class ZenohBus:
                 except ValueError:
                     query.reply_err(f"since_seq must be an integer, got {raw!r}")
                     return
-                for vehicle in self._queried_vehicles(query, "alarm/history"):
+                # Every vehicle of the log, not only those published since this start.
+                logged = self._alarm_log.vehicles() if self._alarm_log is not None else \
+                    {d["vehicle"] for d in list(self._history)}
+                for vehicle in self._queried_vehicles(query, "alarm/history", logged):
                     if self._alarm_log is not None:
-                        alarms = list(self._alarm_log.replay(since_seq=since, vehicle=vehicle))
+                        alarms = alarms_only(self._alarm_log.replay(since_seq=since,
+                                                                    vehicle=vehicle))
                     else:
                         alarms = [d for d in list(self._history)
                                   if d["vehicle"] == vehicle and d["seq"] > since]
@@ -429,6 +644,37 @@ class ZenohBus:
             except Exception as exc:
                 log.exception("history query %s failed", query.selector)
                 query.reply_err(f"history query failed: {type(exc).__name__}")
+
+    def _on_control_query(self, query: zenoh.Query) -> None:
+        # Not ``with query``: the answer may come later, from the service's thread.
+        chunks = str(query.key_expr).split("/")
+        depth = len(self._prefix.split("/"))
+        vehicle, action = (chunks[depth], chunks[depth + 2]) if len(chunks) == depth + 3 \
+            else ("", "")
+        if not _CHUNK.fullmatch(vehicle) or vehicle in _RESERVED_VEHICLES or \
+                action not in CONTROL_ACTIONS:
+            try:
+                query.reply_err(f"control: expected {self._prefix}/<vehicle>/control/<action> "
+                                f"with one vehicle and an action of {', '.join(CONTROL_ACTIONS)}")
+            finally:
+                query.drop()
+            return
+        params = {str(k): str(v) for k, v in query.parameters}
+        try:
+            request = parse_control(vehicle, action, params)
+        except ValueError as exc:
+            self.answer_control(ControlRequest(vehicle, action, params, query=query),
+                                {"accepted": False, "reason": str(exc)})
+            return
+        request = ControlRequest(request.vehicle, request.action, request.parameters,
+                                 request.enabled, request.gamma, request.kind, query)
+        try:
+            assert self._control_handler is not None
+            self._control_handler(request)
+        except Exception as exc:  # an exception must not escape into zenoh's thread
+            log.exception("control query %s failed", query.selector)
+            self.answer_control(request, {"accepted": False,
+                                          "reason": f"internal error: {type(exc).__name__}"})
 
     def _last_t_s(self, vehicle: str) -> float | None:
         entry = self._vehicles.get(vehicle)

@@ -314,7 +314,7 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
     alarms: list[dict[str, Any]] = []
     try:
         svc_cmd = service_command(spec.config, spec.gains, [vport],
-                                  "--zenoh-listen", "tcp/127.0.0.1:0",
+                                  "--zenoh-listen", "tcp/127.0.0.1:0", "--zenoh-adminspace",
                                   "--alarm-log", str(out / "alarms_service.jsonl"),
                                   "--tlog", str(out / "service.tlog"), *poll)
         svc_cmd += ["--no-ftc"] if spec.gamma is None else ["--gamma", f"{spec.gamma:g}"]

@@ -9,6 +9,8 @@ Invariants
   telemetry from any other address is dropped and counted.
 * One ``asyncio.run``; the heartbeat/status task and the receive path live under one
   TaskGroup and end together on SIGINT/SIGTERM.
+* Operator requests arrive on Zenoh's threads and are handed to the event loop
+  (``call_soon_threadsafe``): the protocol is only ever touched from the loop's thread.
 """
 
 from __future__ import annotations
@@ -67,6 +69,8 @@ class ServiceOptions:
     """After a datagram, poll the socket for the next one for up to this long (µs) before
     sleeping in the event loop; 0 = off. For a service with a CPU to itself, serving a
     lockstep vehicle that answers within microseconds."""
+    operator_control: bool = True
+    """Answer operator requests on ``<prefix>/<vehicle>/control/*`` (who may: the ACL)."""
 
 
 class Service:
@@ -90,6 +94,7 @@ class Service:
         self._tlog: TlogWriter | None = None
         self.send_errors = 0
         self._poll_s = busy_poll_budget_s(opts.busy_poll_us)
+        self._loop: asyncio.AbstractEventLoop | None = None
 
     # The protocol's state, as the service's (tests and the status document read these).
     codec = property(lambda self: self.protocol.codec)
@@ -168,6 +173,40 @@ class Service:
         if self.tlog is not None:
             self.tlog.write(data, t_us=time.time_ns() // 1000)
 
+    # ------------------------------------------------------------------ operator control
+
+    def submit_control(self, request: Any) -> None:
+        """Called on a Zenoh thread with a :class:`~gcs_service.bus.zenoh_bus.ControlRequest`:
+        hand it to the event loop, which alone touches the protocol."""
+        loop = self._loop
+        if loop is None:
+            self.bus.answer_control(request, {"accepted": False,
+                                              "reason": "the service is not running yet"})
+            return
+        loop.call_soon_threadsafe(self.handle_control, request)
+
+    def handle_control(self, request: Any) -> None:
+        """Carry out one operator request through the protocol, then log, publish and answer
+        it (the bus does the three)."""
+        proto = self.protocol
+        if request.action == "ftc":
+            out = proto.set_ftc_enabled(request.vehicle, bool(request.enabled))
+        elif request.action == "gamma":
+            out = proto.set_gamma(request.vehicle, request.gamma)
+        else:
+            out = proto.acknowledge(request.vehicle, request.kind)
+        self.bus.answer_control(request, out.as_dict())
+
+    def resume_alarms(self) -> None:
+        """Close or confirm what the alarm log holds as still raised (a crash, a kill): see
+        :meth:`GcsProtocol.resume_alarms`. Before the link is open: only events go out."""
+        if self.bus is None:
+            return
+        self.protocol.resume_alarms(self.bus.open_alarms())
+        for ev in self.protocol.events():
+            if type(ev) is AlarmChanged:
+                self._publish_alarm(ev.vehicle, ev.alarm.as_dict())
+
     # ------------------------------------------------------------------ timers
 
     def tick(self) -> None:
@@ -184,6 +223,7 @@ class Service:
             link.netem = Netem(self.opts.netem)
         async with link:
             self.link = link
+            self._loop = asyncio.get_running_loop()
             self.protocol.vehicles = link.allowed_peers     # as the link resolved them
             # The first tick (heartbeat to every configured vehicle) goes out before the
             # service says it is listening: whoever starts a vehicle's scenario on that word
@@ -199,6 +239,7 @@ class Service:
                     await stop.wait()
             finally:
                 self.link = None
+                self._loop = None
 
     async def _ticker(self, stop: asyncio.Event) -> None:
         """Tick once a second after the first (which :meth:`run` does itself)."""
@@ -230,6 +271,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--zenoh-mode", default="peer", choices=("peer", "client", "router"))
     p.add_argument("--zenoh-config", type=Path, default=None,
                    help="TOML file whose [zenoh] table configures the session")
+    p.add_argument("--zenoh-adminspace", action="store_true",
+                   help="turn Zenoh's admin space on (read-only), e.g. so that the listening "
+                        "line reports the port picked for a port-0 --zenoh-listen")
+    p.add_argument("--no-operator-control", action="store_true",
+                   help="answer no operator request (FTC on/off, Gamma, acknowledge) on Zenoh")
     p.add_argument("--no-zenoh", action="store_true")
     p.add_argument("--alarm-log", type=Path, default=Path("ftc_alarms.jsonl"))
     p.add_argument("--name", default="gcs", help="service name (liveliness token)")
@@ -265,8 +311,8 @@ def zenoh_config_from_args(args: argparse.Namespace) -> Any:
     if args.zenoh_connect:
         table["connect"] = args.zenoh_connect
     table.setdefault("mode", args.zenoh_mode)
-    if any(str(e).endswith(":0") for e in table.get("listen", [])):
-        table.setdefault("adminspace", True)   # so the bound port can be reported
+    if args.zenoh_adminspace:
+        table["adminspace"] = True
     return ZenohConfig.from_mapping(table, source=source)
 
 
@@ -281,7 +327,7 @@ def options_from_args(args: argparse.Namespace) -> ServiceOptions:
         zenoh=None if args.no_zenoh else zenoh_config_from_args(args),
         alarm_log=args.alarm_log, service_name=args.name,
         netem=None if args.netem is None else NetemSpec.parse(args.netem),
-        busy_poll_us=args.busy_poll_us)
+        busy_poll_us=args.busy_poll_us, operator_control=not args.no_operator_control)
 
 
 def run(opts: ServiceOptions, cfg: VehicleConfig, gains: GainSet) -> int:
@@ -305,8 +351,10 @@ def run(opts: ServiceOptions, cfg: VehicleConfig, gains: GainSet) -> int:
                 opts.zenoh, service_name=opts.service_name, alarm_log=alarm_log,
                 gains_provider=service.gains_document,
                 u_add_channels=StreamChannels(("delta_c", "delta_l"), ("1", "1")),
-                residual_channels=StreamChannels(OUTPUT_NAMES, ("m/s", "m/s", "rad"))))
+                residual_channels=StreamChannels(OUTPUT_NAMES, ("m/s", "m/s", "rad")),
+                control_handler=service.submit_control if opts.operator_control else None))
             service.bus = bus
+            service.resume_alarms()
         if opts.tlog is not None:
             service.tlog = stack.enter_context(TlogWriter(opts.tlog))
 
@@ -322,6 +370,9 @@ def run(opts: ServiceOptions, cfg: VehicleConfig, gains: GainSet) -> int:
                     try:
                         info["zenoh"] = bus.local_endpoints()
                     except ConfigError:
+                        log.warning("zenoh: the port picked for %s is not reported without "
+                                    "the admin space (--zenoh-adminspace)",
+                                    ", ".join(opts.zenoh.listen))
                         info["zenoh"] = list(opts.zenoh.listen)
                 print_listening(sys.stdout, addr, **info)
 

@@ -598,7 +598,8 @@ async def run_signed_fuzz(tmp: Path, settings: FuzzSettings) -> FuzzResult:
             # -- phase S: the service joins; both ports fuzzed -------------------------------
             service, sinfo, slog = await start_service(
                 tmp, "service", [vport, fuzzer.address[1]], "--key-file", str(key_file),
-                "--gamma", "10", "--tlog", str(stlog), "--zenoh-listen", "tcp/127.0.0.1:0")
+                "--gamma", "10", "--tlog", str(stlog), "--zenoh-listen", "tcp/127.0.0.1:0",
+                "--zenoh-adminspace")
             saddr = ("127.0.0.1", int(sinfo["port"]))
             tap = ZenohTap(sinfo["zenoh"])
             sm = Mix(service_target(), random.Random(rng.random()), wrong, names)

@@ -123,7 +123,7 @@ async def _vehicle(tmp: Path, *extra: str, sysid: int = 1) -> tuple[Any, int]:
 
 async def _service(tmp: Path, ports: list[int], tag: str = "svc") -> tuple[Any, dict]:
     cmd = service_command(CONFIG, SYNTH, ports, "--zenoh-listen", "tcp/127.0.0.1:0",
-                          "--alarm-log", str(tmp / f"{tag}_alarms.jsonl"), "--gamma", "10")
+                          "--zenoh-adminspace", "--alarm-log", str(tmp / f"{tag}_alarms.jsonl"), "--gamma", "10")
     return await start_process(cmd, tmp / f"{tag}.log", 60.0)
 
 

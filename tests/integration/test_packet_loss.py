@@ -225,7 +225,7 @@ async def run_realtime(tmp: Path, vehicle_netem: str | None, service_netem: str 
     vehicle, vinfo = await start_process(veh_cmd, tmp / "vehicle.log", 30.0)
     port = int(vinfo["port"])
     svc_cmd = service_command(CONFIG, SYNTH, [port], "--gamma", "10",
-                              "--zenoh-listen", "tcp/127.0.0.1:0",
+                              "--zenoh-listen", "tcp/127.0.0.1:0", "--zenoh-adminspace",
                               "--alarm-log", str(tmp / "alarms.jsonl"))
     if service_netem:
         svc_cmd += ["--netem", service_netem]

@@ -378,7 +378,8 @@ def signed_run(tmp_path_factory: pytest.TempPathFactory) -> SignedRun:
         try:
             service, sinfo, _ = await start_service(
                 tmp, "service", [port], "--key-file", str(key_file), "--gamma", "10",
-                "--tlog", str(tmp / "service.tlog"), "--zenoh-listen", "tcp/127.0.0.1:0")
+                "--tlog", str(tmp / "service.tlog"), "--zenoh-listen", "tcp/127.0.0.1:0",
+                "--zenoh-adminspace")
             tap = ZenohTap(sinfo["zenoh"])
             async with SignedClient(("127.0.0.1", port), key=key) as cli:
                 await cli.connect()

@@ -20,7 +20,8 @@ import zenoh
 
 from ftc_common.errors import ConfigError
 from gcs_service.bus.alarm_log import AlarmLog
-from gcs_service.bus.zenoh_bus import ZenohBus, ZenohBusError, ZenohConfig, session_locators
+from gcs_service.bus.zenoh_bus import (ControlRequest, ZenohBus, ZenohBusError, ZenohConfig,
+                                       session_locators)
 
 TIMEOUT_S = 5.0
 GAINS = {"Kx": [[-1.0, 0.5, 0.0, 2.0], [0.1, -0.2, 0.3, 0.0]], "certificate": {"stable": True}}
@@ -248,7 +249,8 @@ def test_status_carries_zenoh_block(bus: ZenohBus, peer: zenoh.Session) -> None:
                                     "units": {"age_s": "s"}, "age_s": 0.01})
         [(_, _, doc)] = inbox.wait(1)
     assert doc["schema"] == "ftc.status/1" and doc["link"] == "ok"
-    assert doc["zenoh"] == {"mode": "peer", "router_connected": False, "routers": 0, "peers": 1}
+    assert doc["zenoh"] == {"mode": "peer", "router_connected": False, "routers": 0, "peers": 1,
+                            "service": "gcs"}
     assert doc["units"] == {"t_s": "s", "age_s": "s"}
     assert bus.router_connected() is False
     with pytest.raises(ValueError, match="t_s"):
@@ -261,6 +263,64 @@ def test_seq_continues_across_restarts_with_the_log(tmp_path: Path) -> None:
         assert [bus.publish_alarm("uav1", FAULT)["seq"] for _ in range(2)] == [1, 2]
     with AlarmLog(tmp_path / "a.jsonl") as log, ZenohBus.open(cfg, alarm_log=log) as bus:
         assert bus.publish_alarm("uav1", FAULT)["seq"] == 3
+
+
+def test_after_a_restart_the_wildcard_history_answers_for_every_logged_vehicle(
+        tmp_path: Path) -> None:
+    cfg = ZenohConfig(listen=())
+    with AlarmLog(tmp_path / "a.jsonl") as log, ZenohBus.open(cfg, alarm_log=log) as bus:
+        raised = bus.publish_alarm("uav1", FAULT)
+        bus.publish_alarm("uav2", {**FAULT, "kind": "link"})
+        bus.publish_alarm("uav2", {**FAULT, "kind": "link", "event": "clear"})
+    with AlarmLog(tmp_path / "a.jsonl") as log, ZenohBus.open(cfg, alarm_log=log) as bus:
+        found = replies(bus.session, "ftc/*/alarm/history")     # nothing published yet
+        assert sorted((k, len(d["alarms"])) for k, d in found) == [("ftc/uav1/alarm/history", 1),
+                                                            ("ftc/uav2/alarm/history", 2)]
+        assert bus.open_alarms() == [raised]                    # what a restart must close
+
+
+# -- operator control, translated ------------------------------------------------------------------
+
+def test_control_queries_are_translated_answered_logged_and_published(tmp_path: Path) -> None:
+    requests: list[ControlRequest] = []
+    holder: list[ZenohBus] = []
+
+    def handler(req: ControlRequest) -> None:            # stands in for the service
+        requests.append(req)
+        ok = req.action != "gamma" or req.gamma == (1.0,)
+        holder[0].answer_control(req, {"accepted": ok, "reason": None if ok else "not certified",
+                                       "ftc_enabled": req.enabled, "gamma": [10.0, 10.0],
+                                       "t_s": 3.5})
+
+    inbox = Inbox()
+    with AlarmLog(tmp_path / "alarms.jsonl") as log, \
+            ZenohBus.open(ZenohConfig(adminspace=True), alarm_log=log,
+                          control_handler=handler) as bus:
+        holder.append(bus)
+        with zenoh.open(ZenohConfig(listen=(), connect=tuple(bus.local_endpoints()))
+                        .to_zenoh_config()) as peer, \
+                peer.declare_subscriber("ftc/*/operator", inbox):
+            assert bus.wait_for_subscriber("uav1", "operator", TIMEOUT_S)
+            [(key, off)] = replies(peer, "ftc/uav1/control/ftc?enabled=off")
+            [(err, refused)] = replies(peer, "ftc/uav1/control/gamma?value=5,5")
+            [(bad, unread)] = replies(peer, "ftc/uav1/control/ftc?enabled=maybe")
+            [(wild, message)] = replies(peer, "ftc/*/control/ack")
+            published = [d for _, _, d in inbox.wait(3)]
+        logged = [d for d in log.replay() if d["schema"] == "ftc.operator/1"]
+    assert key == "ftc/uav1/control/ftc" and off["schema"] == "ftc.operator/1"
+    assert (off["action"], off["accepted"], off["ftc_enabled"], off["parameters"], off["t_s"]) \
+        == ("ftc", True, False, {"enabled": "off"}, 3.5)
+    assert err == "error" and json.loads(refused)["reason"] == "not certified"
+    assert bad == "error" and "enabled must be true or false" in json.loads(unread)["reason"]
+    assert wild == "error" and "one vehicle" in message
+    assert [(r.action, r.enabled, r.gamma) for r in requests] == [("ftc", False, None),
+                                                                  ("gamma", None, (5.0, 5.0))]
+    assert [d["accepted"] for d in published] == [True, False, False]
+    assert logged == published
+
+
+def test_no_control_queryable_without_a_handler(bus: ZenohBus, peer: zenoh.Session) -> None:
+    assert replies(peer, "ftc/uav1/control/ftc?enabled=false") == []
 
 
 def test_port_zero_needs_the_admin_space_to_be_reported() -> None:
@@ -282,14 +342,19 @@ ACL = """{
       messages: ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
                  "liveliness_token", "liveliness_query", "declare_liveliness_subscriber"] },
     { id: "read", permission: "allow", flows: ["ingress", "egress"], key_exprs: ["ftc/**"],
-      messages: ["declare_subscriber", "query", "liveliness_query",
-                 "declare_liveliness_subscriber"] },
+      messages: ["declare_subscriber", "liveliness_query", "declare_liveliness_subscriber"] },
+    { id: "ask", permission: "allow", flows: ["ingress"],
+      key_exprs: ["ftc/*/gains", "ftc/*/alarm/history"], messages: ["query"] },
+    { id: "control", permission: "allow", flows: ["ingress"], key_exprs: ["ftc/*/control/*"],
+      messages: ["query"] },
     { id: "deliver", permission: "allow", flows: ["egress"], key_exprs: ["ftc/**"],
       messages: ["put", "reply", "liveliness_token", "declare_queryable"] },
   ],
-  subjects: [ { id: "gcs", usernames: ["gcs"] }, { id: "viewer", usernames: ["viewer"] } ],
+  subjects: [ { id: "gcs", usernames: ["gcs"] }, { id: "operator", usernames: ["operator"] },
+              { id: "viewer", usernames: ["viewer"] } ],
   policies: [ { rules: ["service"], subjects: ["gcs"] },
-              { rules: ["read", "deliver"], subjects: ["viewer"] } ],
+              { rules: ["read", "ask", "control", "deliver"], subjects: ["operator"] },
+              { rules: ["read", "ask", "deliver"], subjects: ["viewer"] } ],
 }"""
 
 
@@ -297,7 +362,7 @@ class Router:
     """A zenoh-python session in router mode with a password dictionary and the ACL above."""
 
     def __init__(self, tmp: Path, listen: tuple[str, ...] = ("tcp/127.0.0.1:0",)) -> None:
-        (tmp / "users").write_text("gcs:gcs-pw\nviewer:viewer-pw\n")
+        (tmp / "users").write_text("gcs:gcs-pw\noperator:operator-pw\nviewer:viewer-pw\n")
         (tmp / "acl.json5").write_text(ACL)
         self.tmp = tmp
         cfg = ZenohConfig(mode="router", listen=listen, adminspace=True,
@@ -334,11 +399,53 @@ def test_client_with_the_right_password_publishes_through_the_router(router: Rou
 
 
 def test_wrong_or_missing_password_is_refused(router: Router) -> None:
-    with pytest.raises(ZenohBusError, match="cannot open zenoh session"):
+    [endpoint] = router.endpoints
+    with pytest.raises(ZenohBusError) as err:
         ZenohBus.open(router.client("gcs", "wrong-pw"))
+    assert str(err.value) == (
+        f"cannot open zenoh session (mode client): {endpoint} answered but refused the "
+        "session; check the user and password (zenoh.user = 'gcs', zenoh.password_file)")
     anonymous = ZenohConfig(mode="client", listen=(), connect=router.endpoints)
-    with pytest.raises(ZenohBusError):
+    with pytest.raises(ZenohBusError, match="answered but refused the session; it may require"):
         ZenohBus.open(anonymous)
+
+
+def test_an_unreachable_router_is_told_apart_from_a_refusal(tmp_path: Path) -> None:
+    import socket
+
+    with socket.socket() as hold:           # bound, not listening: connecting is refused
+        hold.bind(("127.0.0.1", 0))
+        endpoint = f"tcp/127.0.0.1:{hold.getsockname()[1]}"
+        pw = tmp_path / "pw"
+        pw.write_text("gcs-pw")
+        pw.chmod(0o600)
+        cfg = ZenohConfig(mode="client", listen=(), connect=(endpoint,), user="gcs",
+                          password_file=str(pw))
+        with pytest.raises(ZenohBusError) as err:
+            ZenohBus.open(cfg)
+        assert str(err.value) == (f"cannot open zenoh session (mode client): unreachable: "
+                                  f"{endpoint}: connection refused (nothing listens there)")
+        # A peer opens all the same, and keeps trying: the bus says so.
+        from gcs_service.bus.zenoh_bus import connection_warning
+
+        with zenoh.open(ZenohConfig(listen=(), connect=(endpoint,)).to_zenoh_config()) as s:
+            assert connection_warning(s, ZenohConfig(listen=(), connect=(endpoint,))) == (
+                f"not connected to {endpoint}: connection refused (nothing listens there) "
+                "(zenoh keeps trying)")
+
+
+def test_a_listener_that_cannot_bind_names_the_endpoint_without_rust_paths() -> None:
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        endpoint = f"tcp/127.0.0.1:{taken.getsockname()[1]}"
+        with pytest.raises(ZenohBusError) as err:
+            ZenohBus.open(ZenohConfig(listen=(endpoint,)))
+    message = str(err.value)
+    assert message.startswith(f"cannot open zenoh session (mode peer) (listen {endpoint}): ")
+    assert "Address already in use" in message and ".rs:" not in message and "\n" not in message
 
 
 def test_forged_alarm_from_an_unauthorised_user_is_dropped(router: Router) -> None:
@@ -355,6 +462,30 @@ def test_forged_alarm_from_an_unauthorised_user_is_dropped(router: Router) -> No
         sent = bus.publish_alarm("uav1", FAULT)
         [(_, _, first)] = inbox.wait(1)
         assert first == sent
+
+
+def test_the_acl_lets_the_operator_control_and_not_the_viewer(router: Router) -> None:
+    """Control keys are queried by the operator and answered; the viewer's control query is
+    dropped at the router (no reply, the service never sees it), its reads still answered."""
+    requests: list[ControlRequest] = []
+    holder: list[ZenohBus] = []
+
+    def handler(req: ControlRequest) -> None:
+        requests.append(req)
+        holder[0].answer_control(req, {"accepted": True, "reason": None, "ftc_enabled": False})
+
+    with ZenohBus.open(router.client("gcs", "gcs-pw"), gains_provider=gains_provider,
+                       control_handler=handler) as bus, \
+            zenoh.open(router.client("operator", "operator-pw").to_zenoh_config()) as operator, \
+            zenoh.open(router.client("viewer", "viewer-pw").to_zenoh_config()) as viewer:
+        holder.append(bus)
+        assert replies(viewer, "ftc/uav1/control/ftc?enabled=false") == []
+        assert replies(viewer, "ftc/**") == []                  # not around the rule either
+        assert replies(viewer, "ftc/uav1/gains")[0][0] == "ftc/uav1/gains"
+        assert requests == []
+        [(key, doc)] = replies(operator, "ftc/uav1/control/ftc?enabled=false")
+        assert key == "ftc/uav1/control/ftc" and doc["accepted"] is True
+        assert [(r.vehicle, r.action, r.enabled) for r in requests] == [("uav1", "ftc", False)]
 
 
 def test_router_loss_is_seen_and_alarms_stay_in_the_log(tmp_path: Path) -> None:

@@ -108,3 +108,21 @@ def test_append_after_close_raises(tmp_path: Path) -> None:
     log.close()  # idempotent
     with pytest.raises(OSError, match="closed"):
         log.append(alarm("uav1", 1))
+
+
+def test_open_alarms_are_the_raises_not_cleared_by_vehicle_and_kind(tmp_path: Path) -> None:
+    from gcs_service.bus.alarm_log import alarms_only, open_alarms
+
+    link = {**alarm("uav2", 1), "kind": "link"}
+    operator = {"schema": "ftc.operator/1", "vehicle": "uav1", "action": "ack"}
+    docs = [alarm("uav1", 1), link, operator, alarm("uav1", 2, "clear"), alarm("uav1", 3),
+            {**alarm("uav1", 4), "kind": "link"}, {**alarm("uav1", 5, "clear"), "kind": "link"}]
+    assert open_alarms(docs) == [link, alarm("uav1", 3)]
+    assert operator not in alarms_only(docs) and len(alarms_only(docs)) == 6
+    with AlarmLog(tmp_path / "a.jsonl") as log:
+        for doc in docs:
+            log.append(doc)
+    with AlarmLog(tmp_path / "a.jsonl") as log:       # what a restarted service finds
+        assert log.open_alarms() == [link, alarm("uav1", 3)]
+        assert log.vehicles() == ["uav1", "uav2"]
+        assert log.last_seq("uav1") == 5

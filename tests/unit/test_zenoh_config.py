@@ -32,3 +32,20 @@ def test_bad_files_are_one_line_naming_the_file(tmp_path: Path, body: str, needl
     assert str(f) in str(err.value) and "\n" not in str(err.value)
     with pytest.raises(ConfigError, match="cannot read"):
         read_zenoh_table(tmp_path / "missing.toml")
+
+
+def test_the_service_admin_space_is_off_unless_asked_for() -> None:
+    """A port-0 listener does not turn the admin space on; --zenoh-adminspace does."""
+    import argparse
+
+    from gcs_service.service.app import add_arguments, zenoh_config_from_args
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    default = zenoh_config_from_args(parser.parse_args([]))
+    assert default.listen == ("tcp/127.0.0.1:7447",) and default.adminspace is False
+    port0 = zenoh_config_from_args(parser.parse_args(["--zenoh-listen", "tcp/127.0.0.1:0"]))
+    assert port0.listen == ("tcp/127.0.0.1:0",) and port0.adminspace is False
+    asked = zenoh_config_from_args(parser.parse_args(["--zenoh-listen", "tcp/127.0.0.1:0",
+                                                      "--zenoh-adminspace"]))
+    assert asked.adminspace is True
