@@ -170,7 +170,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=campaign.command)
 
     p = sub.add_parser("monitor", add_help=False,
-                       help="live view of alarms, status and u_add on Zenoh (--help for options)")
+                       help="live view of alarms, status and u_add on Zenoh, and operator "
+                            "control (--help for options)")
     p.add_argument("rest", nargs=argparse.REMAINDER)
     p.set_defaults(func=_cmd_monitor)
     return parser

@@ -44,7 +44,7 @@ from ftc_common.errors import ConfigError, FtcError
 from gcs_service.bus.alarm_log import AlarmLog, alarms_only
 from gcs_service.bus.zenoh_config import ZenohConfig
 
-__all__ = ["ControlRequest", "ZenohBus", "ZenohBusError", "ZenohConfig", "StreamChannels",
+__all__ = ["ControlRequest", "StreamChannels", "ZenohBus", "ZenohBusError", "ZenohConfig",
            "connection_warning", "open_session", "session_locators"]
 
 log = logging.getLogger(__name__)
@@ -494,7 +494,7 @@ class ZenohBus:
         doc["zenoh"] = {"mode": self._cfg.mode, "router_connected": bool(info.routers_zid()),
                         "routers": len(info.routers_zid()), "peers": len(info.peers_zid()),
                         "service": self._service_name}
-        doc["units"] = {"t_s": "s", **dict(status.get("units", {}))}
+        doc["units"] = {"t_s": "s", "zenoh": "1", **dict(status.get("units", {}))}
         v.status.put(_dumps(doc))
         return doc
 

@@ -251,7 +251,7 @@ def test_status_carries_zenoh_block(bus: ZenohBus, peer: zenoh.Session) -> None:
     assert doc["schema"] == "ftc.status/1" and doc["link"] == "ok"
     assert doc["zenoh"] == {"mode": "peer", "router_connected": False, "routers": 0, "peers": 1,
                             "service": "gcs"}
-    assert doc["units"] == {"t_s": "s", "age_s": "s"}
+    assert doc["units"] == {"t_s": "s", "zenoh": "1", "age_s": "s"}
     assert bus.router_connected() is False
     with pytest.raises(ValueError, match="t_s"):
         bus.publish_status("uav1", {"link": "ok"})

@@ -7,12 +7,7 @@ import math
 import pytest
 
 from ftc_common.model.gains import GainSet
-from gcs_service.core.control import (
-    ControlRefused,
-    certified_gammas,
-    check_gamma,
-    gamma_label,
-)
+from gcs_service.core.control import ControlRefused, certified_gammas, check_gamma, gamma_label
 
 
 def test_the_shipped_synthesized_certificate_covers_gamma_1_and_10(synth: GainSet) -> None:
