@@ -42,7 +42,7 @@ import zenoh
 
 from ftc_common.errors import ConfigError, FtcError
 from gcs_service.bus.alarm_log import AlarmLog, alarms_only
-from gcs_service.bus.zenoh_config import ZenohConfig
+from gcs_service.bus.zenoh_config import ZenohConfig, zenoh_text
 
 __all__ = ["ControlRequest", "StreamChannels", "ZenohBus", "ZenohBusError", "ZenohConfig",
            "connection_warning", "open_session", "session_locators"]
@@ -69,16 +69,8 @@ class ZenohBusError(FtcError, ConnectionError):
 
 # -- opening a session, and saying why it failed ------------------------------------------------
 
-_RUST_LOCATION = re.compile(r"\s*at /\S+?\.rs:\d+\.?")
-_SINGLE = re.compile(r"Single\(([^()]*)\)")
 _PROBED = ("tcp", "tls", "ws")          # transports over TCP: a plain connect tells "reachable"
 _PROBE_TIMEOUT_S = 1.0
-
-
-def zenoh_text(exc: BaseException) -> str:
-    """zenoh's error message without its Rust source locations."""
-    text = _SINGLE.sub(r"\1", _RUST_LOCATION.sub("", str(exc)))
-    return " ".join(text.split()).rstrip(" .!") or type(exc).__name__
 
 
 def probe_endpoint(endpoint: str, timeout_s: float = _PROBE_TIMEOUT_S) -> str | None:

@@ -28,6 +28,16 @@ _MODES = ("peer", "client", "router")
 _CHUNK = re.compile(r"[A-Za-z0-9_.-]+")  # one key-expression chunk without wildcards or '$'
 
 
+_RUST_LOCATION = re.compile(r"\s*at /\S+?\.rs:\d+\.?")
+_SINGLE = re.compile(r"Single\(([^()]*)\)")
+
+
+def zenoh_text(exc: BaseException) -> str:
+    """zenoh's error message on one line, without its Rust source locations."""
+    text = _SINGLE.sub(r"\1", _RUST_LOCATION.sub("", str(exc)))
+    return " ".join(text.split()).rstrip(" .!") or type(exc).__name__
+
+
 def _is_endpoint(value: object) -> bool:
     return isinstance(value, str) and "/" in value and all(value.split("/", 1))
 
@@ -150,7 +160,7 @@ class ZenohConfig:
                 config.insert_json5(key, json5_text)
             except zenoh.ZError as exc:  # e.g. an ACL block with an unknown field
                 raise ConfigError(f"{self.source}: key 'zenoh.{name}': rejected by zenoh: "
-                                  f"{exc}") from None
+                                  f"{zenoh_text(exc)}") from None
 
         def put(key: str, value: Any, name: str) -> None:
             insert(key, json.dumps(value), name)

@@ -148,8 +148,9 @@ def test_tls_and_acl_keys(tmp_path: Path) -> None:
     assert tls["enable_mtls"] is True
     assert generated["access_control"]["enabled"] is True
     acl.write_text("{ enabled: true, nonsense: 1 }")
-    with pytest.raises(ConfigError, match="'zenoh.acl_file': rejected by zenoh"):
+    with pytest.raises(ConfigError, match="'zenoh.acl_file': rejected by zenoh") as err:
         cfg.to_zenoh_config()
+    assert ".rs:" not in str(err.value) and "\n" not in str(err.value)
 
 
 # -- publication and queries on a peer-to-peer pair ----------------------------------------------
