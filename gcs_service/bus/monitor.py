@@ -622,37 +622,49 @@ def send_command(cfg: ZenohConfig, command: Command, *, timeout_s: float = 5.0,
     return 1
 
 
-def main_monitor(argv: Sequence[str] | None = None) -> int:
-    """Parse ``gcs-service monitor`` arguments and run the monitor (or send one request)."""
+def build_parser() -> argparse.ArgumentParser:
+    """The ``gcs-service monitor`` command line."""
+    from ftc_common.cli_support import HelpFormatter
+
     parser = argparse.ArgumentParser(
-        prog="gcs-service monitor",
+        prog="gcs-service monitor", formatter_class=HelpFormatter,
         description="Live view of FTC alarms, status, residual statistic and u_add on Zenoh; "
                     "with --set-ftc, --set-gamma or --ack, one operator request instead.",
         epilog=f"In a terminal: {KEY_HELP}.")
     parser.add_argument("--zenoh-config", metavar="FILE",
-                        help="TOML file whose [zenoh] table configures the session")
+                        help="TOML file whose [zenoh] table configures the session (default: "
+                             "none)")
     parser.add_argument("--config", dest="legacy_config", metavar="FILE",
                         help=argparse.SUPPRESS)
     parser.add_argument("--connect", action="append", metavar="ENDPOINT",
-                        help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    parser.add_argument("--mode", choices=("peer", "client"), help="session mode (default peer)")
+                        help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; "
+                             "default: none)")
+    parser.add_argument("--mode", choices=("peer", "client"),
+                        help="session mode (default: peer, or the --zenoh-config file's)")
     parser.add_argument("--vehicle", default="*", help="vehicle name (default: all)")
-    parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
-    parser.add_argument("--count", type=int, metavar="N", help="stop after N documents")
-    parser.add_argument("--json", action="store_true", help="print one JSON line per document")
+    parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: run until q or Ctrl-C)")
+    parser.add_argument("--count", type=int, metavar="N", help="stop after N documents (default: no limit)")
+    parser.add_argument("--json", action="store_true", help="print one JSON line per document (default: the live table)")
     parser.add_argument("--stale-after", type=float, default=STALE_AFTER_S, metavar="S",
-                        help=f"show a vehicle stale after S seconds without a document "
-                             f"(default {STALE_AFTER_S:g})")
+                        help="show a vehicle stale after S seconds without a document")
     action = parser.add_mutually_exclusive_group()
     action.add_argument("--set-ftc", choices=("on", "off"),
-                        help="turn FTC on or off for --vehicle, print the answer, exit")
+                        help="turn FTC on or off for --vehicle, print the answer, exit "
+                             "(default: no request, the live view)")
     action.add_argument("--set-gamma", metavar="G",
                         help="set Gamma for --vehicle (one value, or one per input: 10,10); "
-                             "only values the gain set's certificate covers are accepted")
+                             "only values the gain set's certificate covers are accepted "
+                             "(default: no request)")
     action.add_argument("--ack", nargs="?", const="", choices=("", "fault", "link"),
                         metavar="KIND", help="acknowledge the raised alarms of --vehicle "
-                                             "(or only KIND: fault, link)")
-    args = parser.parse_args(argv)
+                                             "(or only KIND: fault, link; default: no "
+                                             "request)")
+    return parser
+
+
+def main_monitor(argv: Sequence[str] | None = None) -> int:
+    """Parse ``gcs-service monitor`` arguments and run the monitor (or send one request)."""
+    args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     config_file = args.zenoh_config
     if args.legacy_config is not None:

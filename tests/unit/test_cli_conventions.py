@@ -12,6 +12,7 @@ import pytest
 
 from ftc_common.cli_support import HelpFormatter, log_level
 from gcs_service import cli as gcs_cli
+from gcs_service.bus import monitor
 from sim_vehicle import cli as sim_cli
 
 _FLAGS = (argparse._StoreTrueAction, argparse._StoreFalseAction, argparse._CountAction,
@@ -25,6 +26,7 @@ def _parsers() -> dict[str, argparse.ArgumentParser]:
     for name, parser in sub.choices.items():
         if name != "monitor":          # the monitor parses its own arguments
             out[f"gcs-service {name}"] = parser
+    out["gcs-service monitor"] = monitor.build_parser()
     return out
 
 
@@ -46,8 +48,8 @@ def test_every_option_has_help_with_its_default() -> None:
         assert parser.formatter_class is HelpFormatter, name
         formatter = parser._get_formatter()
         for action in parser._actions:
-            if isinstance(action, argparse._SubParsersAction):
-                continue
+            if isinstance(action, argparse._SubParsersAction) or action.help == argparse.SUPPRESS:
+                continue                   # a deprecated spelling, hidden from the help
             what = f"{name} {'/'.join(action.option_strings) or action.dest}"
             assert action.help, f"{what}: no help"
             if not action.option_strings or isinstance(action, _FLAGS) or action.required:
