@@ -8,7 +8,10 @@ Invariants
 * Datagrams go only to configured peers, peers authenticated by a verified signed frame, or
   (signing off) peers learned from a valid HEARTBEAT (trap P5). An added peer expires after
   ``peer_timeout_ms`` without such a frame (signing off: without any valid frame), checked
-  once a second; its message intervals and reply budget go with it.
+  once a second; its message intervals and reply budget go with it. Replies go to their sender
+  only if it is such a peer; the PARAM_VALUE answering a PARAM_SET goes to every peer. The one
+  datagram to another address is the STATUSTEXT telling a sender whose signature verified that
+  its stream is refused as stale, at most one a second.
 * A frame from a sender that is not a peer is not acted upon and not answered. The work per
   datagram is bounded (the codec looks at 16 frames at most) and so are the replies per peer
   (:class:`~sim_vehicle.core.requests.RequestGate`). Replies leave through a queue drained a
@@ -32,7 +35,7 @@ import socket
 import sys
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
@@ -41,10 +44,11 @@ from ftc_common.errors import ConfigError, LinkError, SigningError
 from ftc_common.model.gains import load_gains
 from ftc_common.mavlink.codec import MavCodec
 from ftc_common.mavlink.signing import SigningConfig, signing_for_key_file
-from ftc_common.mavlink.tlog import TlogWriter
+from ftc_common.mavlink.tlog import TLOG_CLOCKS, TlogWriter
 from ftc_common.io.netem import Netem, NetemSpec
 from ftc_common.io.endpoint import listen_address, peer_addresses, print_listening
 from ftc_common.io.udp import DEFAULT_MAX_PEERS, Address, UdpLink, busy_poll_budget_s
+from ftc_common import paths
 
 from sim_vehicle.core.requests import RequestGate, RequestLimits
 from sim_vehicle.core.vehicle import Vehicle, VehicleSettings
@@ -56,6 +60,7 @@ logger = logging.getLogger(__name__)
 _TICK_S = 1.0            # heartbeat (real time / holding) and drop-report period, wall clock
 _MAX_BEHIND_S = 1.0      # real time: further behind than this, re-anchor instead of bursting
 _REPLY_CHUNK = 8         # reply frames sent per event-loop callback
+_READS = ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ")   # what --allow-unsigned-read lets through
 _MAX_QUEUED_REPLIES = 4096  # beyond this, replies are dropped (the budgets keep it far away)
 
 
@@ -63,8 +68,9 @@ _MAX_QUEUED_REPLIES = 4096  # beyond this, replies are dropped (the budgets keep
 class ProcessOptions:
     """Everything ``sim-vehicle`` is started with (the CLI flags, typed)."""
 
-    config_path: Path = Path("config/vtol.toml")
-    gains_path: Path = Path("config/gains/synth.toml")
+    config_path: Path = field(default_factory=lambda: Path(paths.default_config()))
+    """The vehicle file (default: the configuration set's ``vtol.toml``)."""
+    gains_path: Path = field(default_factory=lambda: Path(paths.default_synth_gains()))
     sysid: int = 1
     listen: str = "udpin://127.0.0.1:14560"
     listen_fd: int | None = None
@@ -87,6 +93,10 @@ class ProcessOptions:
     signing_ts_file: Path | None = None
     allow_unsigned_read: bool = False
     tlog: Path | None = None
+    tlog_clock: str | None = None
+    """How tlog records are stamped: "sim" (the wall time at start plus the simulated time) or
+    "wall"; None is "sim" in lockstep, so that a player replays the run at the speed of the
+    simulated flight, and "wall" in real time."""
     netem: str | None = None
     """Emulated loss/delay/reordering on what the vehicle sends, e.g. loss=0.1,delay=20ms."""
     max_peers: int = DEFAULT_MAX_PEERS
@@ -129,6 +139,10 @@ class _Runner:
         self._deadline = 0.0                # lockstep: loop time to give up waiting for its answer
         self._dt_us = round(vehicle.dt_s * 1e6)
         self._poll_s = busy_poll_budget_s(opts.busy_poll_us) if opts.lockstep else 0.0
+        clock = opts.tlog_clock or ("sim" if opts.lockstep else "wall")
+        self._tlog_sim = clock == "sim"
+        self._tlog_anchor_us = _now_us()    # "sim": unix time of simulated t = 0
+        self._readers_told: set[Address] = set()
         self.exit_status = 0
         self.overruns = 0
         self.lockstep_timeouts = 0
@@ -176,8 +190,11 @@ class _Runner:
     def _record(self, frames: list[bytes]) -> None:
         if self.tlog is None:
             return
+        # In simulated time a record carries the time of the current sample: a correction the
+        # time of the sample it answers, the next sample the next interval's.
+        t_us = self._tlog_anchor_us + self.v.t_us if self._tlog_sim else _now_us()
         try:
-            self.tlog.write_many(frames, t_us=_now_us())
+            self.tlog.write_many(frames, t_us=t_us)
         except LinkError as exc:
             self.tlog_errors += 1
             if self.tlog_errors == 1:
@@ -311,6 +328,8 @@ class _Runner:
         before = (v.running, v.at_end)
         was_stepping = before[0] and not before[1]
         self._record([frame.raw for frame in frames])
+        if self.codec.stale_streams:
+            self._tell_refused(addr)
         link, gate = self.link, self.gate
         now = self.loop.time()
         for frame in frames:
@@ -329,10 +348,15 @@ class _Runner:
             if not allowed and peer:
                 self._heartbeat(addr)     # a new peer need not wait a second to find us
             if not gate.admit(frame, addr, peer=peer, now_s=now):
+                if not peer and not frame.signed and frame.name in _READS:
+                    self._unanswered_reader(frame.name, addr)
                 continue                  # not a peer, or over its reply budget
-            replies = self.v.handle(frame, self.sim_now(), addr)
+            replies = v.handle(frame, self.sim_now(), addr)
+            notices = v.take_notices()          # a PARAM_SET's echo, to every peer
+            if replies or notices:
+                gate.spend(addr, len(replies) + len(notices), now)
+            self.broadcast(notices)             # before the reason why, if any
             if replies:
-                gate.spend(addr, len(replies), now)
                 self._reply(replies, addr)
         stepping = v.stepping
         if stepping and not was_stepping:
@@ -349,6 +373,33 @@ class _Runner:
         if v.answered:
             self._wake.set()
         self.broadcast(v.take_notices())
+
+    def _unanswered_reader(self, name: str, addr: Address) -> None:
+        """With signing and ``--allow-unsigned-read``: an unsigned read from an address that
+        is not a peer is let through, but its replies cannot go out (unsigned senders are never
+        learned). Say once per address what would serve it."""
+        if not self.signing or addr in self._readers_told or len(self._readers_told) >= 16:
+            return
+        self._readers_told.add(addr)
+        logger.warning("unsigned %s from %s:%d not answered: with --key-file, replies go only "
+                       "to configured or authenticated peers; to serve this reader, also give "
+                       "--peer udpout://%s:%d", name, addr[0], addr[1], addr[0], addr[1])
+
+    def _tell_refused(self, addr: Address) -> None:
+        """A signed frame from ``addr`` verified but was refused as a stale stream: tell the
+        sender why (at most once a second; it holds the key, though it need not be a peer)."""
+        stale = self.codec.stale_streams[-1]
+        msgs = self.v.signing_refused(stale.behind_s, stale.local_ahead_s > 60.0,
+                                      self.loop.time())
+        frames = self._encode(msgs)
+        if not frames:
+            return
+        try:
+            self.link.send_unlisted(b"".join(frames), addr)
+        except LinkError:
+            self.replies_refused += 1
+            return
+        self._record(frames)
 
     # -- loops ------------------------------------------------------------------------------
 
@@ -492,6 +543,9 @@ def _check(opts: ProcessOptions) -> tuple[Address, list[Address]]:
         raise ConfigError(f"--duration: expected 0..1e6 s (0 = forever), got {opts.duration_s:g}")
     if opts.seed is not None and not 0 <= opts.seed <= 1 << 24:
         raise ConfigError(f"--seed: expected 0..{1 << 24} (SIM_SEED is an exact float32), got {opts.seed}")
+    if opts.tlog_clock not in (None, *TLOG_CLOCKS):
+        raise ConfigError(f"--tlog-clock: expected one of {', '.join(TLOG_CLOCKS)}, "
+                          f"got {opts.tlog_clock!r}")
     if opts.netem is not None:
         NetemSpec.parse(opts.netem)          # refuse a bad spec before anything starts
     if isinstance(opts.max_peers, bool) or not isinstance(opts.max_peers, int) \
@@ -546,6 +600,11 @@ async def serve(opts: ProcessOptions, *, announce: Callable[[Address], None] | N
         If the socket cannot be bound or the tlog cannot be opened.
     """
     local, peers = _check(opts)
+    if opts.allow_unsigned_read and opts.key_file is None:
+        logger.warning("--allow-unsigned-read has no effect without --key-file")
+    elif opts.allow_unsigned_read and not peers:
+        logger.warning("--allow-unsigned-read: unsigned readers are answered only at a "
+                       "configured peer (--peer udpout://HOST:PORT), and none is given")
     sock = inherited_socket(opts.listen_fd) if opts.listen_fd is not None else None
     vehicle = build_vehicle(opts)
     signing = _signing(opts)

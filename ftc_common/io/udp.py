@@ -5,7 +5,8 @@ Invariants
 * Datagrams go only to *allowed* peers: those given in configuration, plus those the application
   explicitly authenticated (after a verified signed frame) or, with ``learn_peers``, those that
   sent a valid frame while signing is off. Unlike pymavlink's ``udpin`` (trap P5), a source
-  address never becomes a peer just by sending something.
+  address never becomes a peer just by sending something. The one exception is
+  :meth:`UdpLink.send_unlisted`, for a notice the application rate-limits itself.
 * Added peers are bounded (``max_peers``) and expire: one not heard from (authenticated, learned
   or touched again) for ``peer_timeout_s`` is forgotten by :meth:`UdpLink.expire_peers`, and at
   once when the table is full and a new peer is to be added. Configured peers never expire.
@@ -108,7 +109,10 @@ def parse_mavlink_url(url: str) -> MavUrl:
     ----------
     url : str
         ``udpin://[host]:port`` to bind (port 0 lets the OS pick) or ``udpout://[host]:port`` to
-        send to a peer (port 1..65535). A missing host means 127.0.0.1.
+        send to a peer (port 1..65535); a missing host means 127.0.0.1. pymavlink's and
+        MAVProxy's forms ``udpin:host:port`` and ``udpout:host:port`` mean the same (bind, send
+        to); there the host is required, because pymavlink reads a missing one as "every
+        interface".
 
     Returns
     -------
@@ -122,9 +126,13 @@ def parse_mavlink_url(url: str) -> MavUrl:
     what = f"connection URL {url!r}"
     if not isinstance(url, str):
         raise ConfigError(f"connection URL: expected a string, got {type(url).__name__}")
+    scheme, sep, rest = url.partition(":")
+    if scheme in ("udpin", "udpout") and sep and not rest.startswith("//"):
+        return _parse_pymavlink_form(scheme, rest, what)
     parts = urlsplit(url)
     if parts.scheme not in ("udpin", "udpout") or not url.startswith(parts.scheme + "://"):
-        raise ConfigError(f"{what}: expected udpin://host:port or udpout://host:port")
+        raise ConfigError(f"{what}: expected udpin://host:port or udpout://host:port "
+                          "(or pymavlink's udpin:host:port, udpout:host:port)")
     if parts.path or parts.query or parts.fragment or parts.username or parts.password:
         raise ConfigError(f"{what}: expected only host:port after the scheme")
     try:
@@ -137,6 +145,20 @@ def parse_mavlink_url(url: str) -> MavUrl:
         raise ConfigError(f"{what}: a udpout peer needs a port in 1..65535")
     host = _normalise_host(parts.hostname or DEFAULT_HOST, what)
     return MavUrl(mode=parts.scheme, host=host, port=port)  # type: ignore[arg-type]
+
+
+def _parse_pymavlink_form(scheme: str, rest: str, what: str) -> MavUrl:
+    """``host:port`` after pymavlink's ``udpin:`` or ``udpout:`` (as ``mavutil.mavudp`` splits it)."""
+    host, sep, port_text = rest.rpartition(":")
+    if not sep or not host:
+        raise ConfigError(f"{what}: expected {scheme}:HOST:PORT with a host, e.g. "
+                          f"{scheme}:127.0.0.1:14550")
+    if not (port_text.isascii() and port_text.isdigit()) or int(port_text) > 65535:
+        raise ConfigError(f"{what}: expected a port in 0..65535")
+    port = int(port_text)
+    if scheme == "udpout" and port == 0:
+        raise ConfigError(f"{what}: a udpout peer needs a port in 1..65535")
+    return MavUrl(mode=scheme, host=_normalise_host(host, what), port=port)  # type: ignore[arg-type]
 
 
 class PeerTable:
@@ -522,6 +544,28 @@ class UdpLink:
                 netem.send(asyncio.get_running_loop(), self._deferred(data, peer))
         self.counters.sent += len(targets)
         return len(targets)
+
+    def send_unlisted(self, data: bytes, addr: Address) -> None:
+        """Send one datagram to ``addr`` whether or not it is an allowed peer.
+
+        Only for a rare notice that the application bounds itself (at most one a second, say),
+        to a sender that proved who it is but is not allowed, such as one whose signed frame
+        verified and was refused as stale: every other datagram follows the peer policy.
+
+        Raises
+        ------
+        LinkError
+            If the link is not open or ``addr`` is not an IPv4 address.
+        """
+        transport = self._transport
+        if transport is None or transport.is_closing():
+            raise LinkError("UdpLink is not open")
+        try:
+            peer = _normalise(addr, "UdpLink send address")
+        except ConfigError as exc:
+            raise LinkError(str(exc)) from None
+        transport.sendto(data, peer)
+        self.counters.sent += 1
 
     def _deferred(self, data: bytes, peer: Address) -> Callable[[], None]:
         def deliver() -> None:

@@ -7,7 +7,12 @@ A certificate records, for a gain set and a vehicle configuration:
 * the spectral radius of A + B Kx sampled with a zero-order hold at the autopilot rate;
 * the spectral radius of the whole sampled loop (vehicle, autopilot, observer, Delta-e filter
   and correction, at the telemetry rate) for every Gamma, obtained by probing the very step
-  functions the simulator and the processes run.
+  functions the simulator and the processes run;
+* the gain of the autopilot loop from the actuator faults, and from the disturbance, to the
+  tracking error e = r - y, as it runs (ZOH at the autopilot rate, or in continuous time): its
+  peak over a frequency grid, refined around the peak, and its DC value. For a gain set
+  designed in discrete time the disturbance's peak must stay below the bound its LMI
+  certified.
 
 A gain set passes when every one of these says "stable". Invariant: no I/O here.
 """
@@ -19,6 +24,8 @@ from typing import Any, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
+import scipy.linalg as sla
+from scipy.optimize import minimize_scalar
 
 from ftc_common.config import Plant, Rates, VehicleConfig
 from ftc_common.errors import SynthesisError
@@ -61,9 +68,137 @@ def sampled_loop_matrix(plant: Plant, gains: GainSet, rates: Rates, gamma: Float
     return nxt.T   # column form: z_next = M z
 
 
+def sampled_loop_matrix_f3(plant: Plant, gains: GainSet, rates: Rates, gamma: FloatArray,
+                           f3: float) -> FloatArray:
+    """:func:`sampled_loop_matrix` with the plant under the parameter fault ``f3``
+    (dA = A f3; the service keeps the nominal model)."""
+    n, m, p = plant.n, plant.m, plant.p
+    dim = n + 2 * n + 2 * p + m
+    basis = np.eye(dim)
+    veh = VehicleDynamics(plant, gains.Kx, gains.Kr, np.zeros(p), rates, gains.autopilot,
+                          basis[:, :n])
+    core = FtcCore(plant, gains, gamma, rates.dt_s, None, batch=dim)
+    core.memory[:] = basis[:, n:n + 2 * n + 2 * p]
+    core.t_s = 0.0
+    d = plant.D.shape[1]
+    veh.advance(basis[:, -m:].copy(), np.zeros((dim, veh.n_sub * (m + d))),
+                np.full(dim, float(f3)))
+    core.step(rates.dt_s, veh.output(), veh.u_mean)
+    return np.hstack([veh.x, core.memory, core.u_add]).T
+
+
+def delayed_loop_matrix(M0: FloatArray, m: int, delay: int) -> FloatArray:
+    """The loop of ``M0`` (:func:`sampled_loop_matrix`, state [s, u]) with the correction
+    held back ``delay`` telemetry intervals: the u_add computed from sample k is applied over
+    (t_{k+d}, t_{k+d+1}].
+
+    With ``M0 = [[A_s, B_s], [C_s, D_s]]`` (s the plant and service state, u the correction
+    applied over the next interval) the state becomes [s, u_0 ... u_d], u_j to be applied j
+    intervals from now, and one interval maps s' = A_s s + B_s u_0, u_j' = u_{j+1} (j < d),
+    u_d' = C_s s + D_s u_0. ``delay = 0`` gives ``M0``.
+    """
+    k = M0.shape[0] - m
+    dim = k + m * (delay + 1)
+    M = np.zeros((dim, dim))
+    M[:k, :k] = M0[:k, :k]
+    M[:k, k:k + m] = M0[:k, k:]
+    for j in range(delay):
+        M[k + j * m:k + (j + 1) * m, k + (j + 1) * m:k + (j + 2) * m] = np.eye(m)
+    M[dim - m:, :k] = M0[k:, :k]
+    M[dim - m:, k:k + m] = M0[k:, k:]
+    return M
+
+
+def delay_margin(plant: Plant, gains: GainSet, rates: Rates, gamma: FloatArray, *,
+                 sweep_s: float = 0.3, f3_values: Sequence[float] = (0.0, 0.15, 0.3)
+                 ) -> dict[str, Any]:
+    """The largest correction delay d (telemetry intervals) such that the delayed loop is
+    stable, rho(M(d')) < 1, for every d' <= d and every parameter fault in ``f3_values``.
+
+    Swept from 0 to ``sweep_s`` (rounded down to intervals); ``bounded`` says whether an
+    unstable delay was found inside the sweep. If not, the margin is at least the sweep.
+    """
+    h = rates.dt_s
+    top = int(np.floor(sweep_s / h + 1e-9))
+    loops = {f: sampled_loop_matrix_f3(plant, gains, rates, gamma, f) for f in f3_values}
+    worst: list[float] = []
+    first_unstable: int | None = None
+    for delay in range(top + 1):
+        worst.append(max(float(np.abs(sla.eigvals(delayed_loop_matrix(M0, plant.m, delay),
+                                                   overwrite_a=True, check_finite=False)).max())
+                         for M0 in loops.values()))
+        if not worst[-1] < 1.0:
+            first_unstable = delay
+            break
+    margin = (first_unstable - 1) if first_unstable is not None else top
+    return {"samples": margin, "ms": margin * h * 1e3, "bounded": first_unstable is not None,
+            "sweep_samples": top, "sweep_ms": top * h * 1e3,
+            "f3_covered": [float(f) for f in f3_values],
+            "rho_at_margin": worst[margin] if margin >= 0 else None,
+            "rho_first_unstable": worst[-1] if first_unstable is not None else None}
+
+
+def _perturbation_model(plant: Plant, gains: GainSet, rates: Rates, channel: str
+                        ) -> tuple[FloatArray, FloatArray, FloatArray, float | None]:
+    """(A_cl, B_p, C_z, h) of the autopilot loop from the actuator faults f (``channel``
+    "fault") or the disturbance w ("disturbance") to y: discrete (ZOH at the autopilot rate,
+    h its interval) or continuous (h None)."""
+    m = plant.m
+    cols = slice(0, m) if channel == "fault" else slice(m, None)
+    if gains.autopilot == "discrete":
+        h = 1.0 / rates.autopilot_rate_hz
+        d = zoh(plant.A, np.hstack([plant.B, plant.D]), h)
+        return d.Phi + d.Gamma[:, :m] @ gains.Kx, d.Gamma[:, cols], plant.C, h
+    return (plant.A + plant.B @ gains.Kx, np.hstack([plant.B, plant.D])[:, cols], plant.C,
+            None)
+
+
+def peak_gain(Acl: FloatArray, Bp: FloatArray, Cz: FloatArray, h: float | None,
+              points: int = 4000) -> dict[str, float]:
+    """Largest singular value of Cz (zI - Acl)^-1 Bp over z = exp(j w h) (discrete, interval h)
+    or of Cz (jw I - Acl)^-1 Bp (continuous, h None), and where it peaks.
+
+    Evaluated on ``points`` log-spaced frequencies from 1e-3 rad/s to the Nyquist frequency
+    (1e4 rad/s in continuous time), and at 0; then refined between the grid's neighbours of
+    the peak. The result is a lower bound of the H-infinity norm, exact to the refinement's
+    tolerance when the peak is where the grid found it.
+    """
+    n = Acl.shape[0]
+    top = np.pi / h if h is not None else 1e4
+
+    def sigma(w: FloatArray) -> FloatArray:
+        s = np.exp(1j * w * h) if h is not None else 1j * w
+        M = s[:, None, None] * np.eye(n) - Acl[None]
+        H = Cz[None] @ np.linalg.solve(M, np.broadcast_to(Bp, (w.size, *Bp.shape)))
+        return np.linalg.svd(H, compute_uv=False)[:, 0]
+
+    grid = np.concatenate([[0.0], np.logspace(-3, np.log10(top), points)])
+    vals = sigma(grid)
+    i = int(np.argmax(vals))
+    lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, grid.size - 1)]
+    peak, at = float(vals[i]), float(grid[i])
+    if hi > lo:
+        res = minimize_scalar(lambda w: -float(sigma(np.array([w]))[0]), bounds=(lo, hi),
+                              method="bounded", options={"xatol": 1e-9 * max(hi, 1.0)})
+        if -res.fun > peak:
+            peak, at = float(-res.fun), float(res.x)
+    return {"peak": peak, "at_rad_s": at, "dc": float(vals[0]), "grid_points": points}
+
+
+def perturbation_gain(plant: Plant, gains: GainSet, rates: Rates, channel: str,
+                      points: int = 4000) -> dict[str, float]:
+    """:func:`peak_gain` of the autopilot loop as it runs, from the actuator faults
+    (``channel`` "fault") or the disturbance ("disturbance") to e = r - y."""
+    return peak_gain(*_perturbation_model(plant, gains, rates, channel), points)
+
+
 def certify(gains: GainSet, cfg: VehicleConfig, lmi_records: Sequence[syn.LmiRecord] = (),
-            gammas: Sequence[FloatArray] | None = None) -> dict[str, Any]:
-    """Build the certificate of ``gains`` for ``cfg``; ``passed`` says whether it holds."""
+            gammas: Sequence[FloatArray] | None = None, *,
+            delay_sweep_s: float | None = None) -> dict[str, Any]:
+    """Build the certificate of ``gains`` for ``cfg``; ``passed`` says whether it holds.
+
+    With ``delay_sweep_s``, each Gamma's entry also holds its :func:`delay_margin` over that
+    sweep (information, not a check: the margin says which delays the loop survives)."""
     P, rates = cfg.plant, cfg.rates
     m = P.m
     if gammas is None:
@@ -96,6 +231,19 @@ def certify(gains: GainSet, cfg: VehicleConfig, lmi_records: Sequence[syn.LmiRec
         # Reported for information: why this gain set needs a continuous autopilot.
         d = zoh(P.A, P.B, 1.0 / rates.autopilot_rate_hz)
         cert["rho_autopilot_zoh_if_discrete"] = spectral_radius(d.Phi + d.Gamma @ gains.Kx)
+    if checks["A + BKx Hurwitz"] and (gains.autopilot != "discrete"
+                                      or checks["autopilot loop stable at its rate"]):
+        gains_to_e = {ch: perturbation_gain(P, gains, rates, ch)
+                      for ch in ("fault", "disturbance")}
+        # The design LMI's bound: from this solve, or as stored with the gain set (re-checked).
+        stored = (gains.certificate or {}).get("lmi", {}).get("discrete", {})
+        bound = lmis.get("discrete", stored).get("objective")
+        if bound is not None:
+            w = gains_to_e["disturbance"]
+            w["lmi_bound"] = bound
+            checks["disturbance-to-error gain within its LMI bound"] = (
+                w["peak"] <= bound * (1 + 1e-6))
+        cert["gain_to_error"] = gains_to_e
     per_gamma = {}
     for key, G in uniq.items():
         label = "diag(" + ", ".join(f"{g:g}" for g in key) + ")"
@@ -103,6 +251,9 @@ def certify(gains: GainSet, cfg: VehicleConfig, lmi_records: Sequence[syn.LmiRec
         rho_loop = spectral_radius(sampled_loop_matrix(P, gains, rates, G))
         per_gamma[label] = {"eig_A_minus_B_GammaI_KC": _eigs(filt),
                             "rho_sampled_loop": rho_loop}
+        if delay_sweep_s is not None and rho_loop < 1:
+            per_gamma[label]["delay_margin"] = delay_margin(P, gains, rates, G,
+                                                            sweep_s=delay_sweep_s)
         checks[f"filter Gamma={label} Hurwitz"] = spectral_abscissa(filt) < 0
         checks[f"sampled loop Gamma={label} stable"] = rho_loop < 1
     cert["gamma"] = per_gamma
@@ -111,8 +262,8 @@ def certify(gains: GainSet, cfg: VehicleConfig, lmi_records: Sequence[syn.LmiRec
     return cert
 
 
-def synthesize(cfg: VehicleConfig, *, solver: str = "CLARABEL", name: str = "synth"
-               ) -> tuple[GainSet, dict[str, float]]:
+def synthesize(cfg: VehicleConfig, *, solver: str = "CLARABEL", name: str = "synth",
+               delay_sweep_s: float | None = None) -> tuple[GainSet, dict[str, float]]:
     """L (10'), Kx (region or (12)), Kr (17), K (28)/(34) for ``cfg``; certified or refused.
 
     Returns the certified gain set and the solve time of each stage in seconds.
@@ -123,7 +274,12 @@ def synthesize(cfg: VehicleConfig, *, solver: str = "CLARABEL", name: str = "syn
     L, rec_l = syn.observer_gain(P.A, P.C, s.Q, s.R, solver=solver)
     times["L"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    if s.kx_profile == "region":
+    if s.kx_profile == "discrete":
+        d = zoh(P.A, np.hstack([P.B, P.D]), 1.0 / cfg.rates.autopilot_rate_hz)
+        Kx, rec_kx = syn.state_feedback_discrete(
+            d.Phi, d.Gamma[:, :P.m], d.Gamma[:, P.m:], P.C, disk_center=s.disk_center,
+            disk_radius=s.disk_radius, max_gain_norm=s.kx_max_norm, solver=solver)
+    elif s.kx_profile == "region":
         Kx, rec_kx = syn.state_feedback_region(
             P.A, P.B, decay_rad_s=s.region_decay_rad_s, radius_rad_s=s.region_radius_rad_s,
             damping_deg=s.region_damping_deg, max_gain_norm=s.max_gain_norm, solver=solver)
@@ -141,7 +297,7 @@ def synthesize(cfg: VehicleConfig, *, solver: str = "CLARABEL", name: str = "syn
     times["K"] = time.perf_counter() - t0
     gains = GainSet(name=name, L=L, Kx=Kx, Kr=Kr, K=K, autopilot="discrete")
     t0 = time.perf_counter()
-    cert = certify(gains, cfg, [rec_l, rec_kx, rec_k], gammas)
+    cert = certify(gains, cfg, [rec_l, rec_kx, rec_k], gammas, delay_sweep_s=delay_sweep_s)
     times["certify"] = time.perf_counter() - t0
     cert["solver"] = solver
     if not cert["passed"]:

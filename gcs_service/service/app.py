@@ -9,6 +9,8 @@ Invariants
   telemetry from any other address is dropped and counted.
 * One ``asyncio.run``; the heartbeat/status task and the receive path live under one
   TaskGroup and end together on SIGINT/SIGTERM.
+* Operator requests arrive on Zenoh's threads and are handed to the event loop
+  (``call_soon_threadsafe``): the protocol is only ever touched from the loop's thread.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import argparse
 import asyncio
 import gc
 import logging
+import re
 import signal
 import sys
 import time
@@ -32,9 +35,11 @@ from ftc_common.model.gains import GainSet, load_gains
 from ftc_common.mavlink.codec import MavCodec
 from ftc_common.io.netem import Netem, NetemSpec
 from ftc_common.mavlink.signing import load_key_file, signing_for_key_file
-from ftc_common.mavlink.tlog import TlogWriter
+from ftc_common.mavlink.tlog import SampleClock, TlogWriter
 from ftc_common.io.endpoint import listen_address, peer_addresses, print_listening
 from ftc_common.io.udp import Address, UdpLink, busy_poll_budget_s
+from ftc_common.paths import (CONFIG_DIR_ENV, check_output_file, default_config,
+                              default_synth_gains)
 
 from gcs_service.core.channel import OUTPUT_NAMES
 from gcs_service.service.mavlink_adapter import GCS_COMPID, GCS_SYSID
@@ -45,6 +50,9 @@ log = logging.getLogger(__name__)
 
 MAX_FRAMES_PER_DATAGRAM = 16
 """Frames of one datagram the service looks at, at most (the vehicle sends three)."""
+
+_NAME = re.compile(r"[A-Za-z0-9_.-]+")   # one Zenoh key chunk, and a file name
+_SYSID_PREFIX = re.compile(r"\s*[^=:/]*=")  # "SYSID=" before a URL (a URL has no "=" first)
 
 
 @dataclass(frozen=True)
@@ -58,6 +66,10 @@ class ServiceOptions:
     telemetry_timeout_s: float = 0.5
     key_file: Path | None = None
     tlog: Path | None = None
+    tlog_clock: str = "wall"
+    """How tlog records are stamped: "wall" (the wall clock) or "sim" (the simulated time of
+    the samples received, :class:`~ftc_common.mavlink.tlog.SampleClock`: for recording a
+    lockstep vehicle, whose run goes at the pace of the exchange, not of the clock)."""
     zenoh: Any = None
     """A ZenohConfig, or None for no Zenoh."""
     alarm_log: Path | None = None
@@ -70,6 +82,8 @@ class ServiceOptions:
     """After a datagram, poll the socket for the next one for up to this long (µs) before
     sleeping in the event loop; 0 = off. For a service with a CPU to itself, serving a
     lockstep vehicle that answers within microseconds."""
+    operator_control: bool = True
+    """Answer operator requests on ``<prefix>/<vehicle>/control/*`` (who may: the ACL)."""
     bindings: dict[int, Address] = field(default_factory=dict)
     """Sysids pinned to their vehicle's address (``--vehicle SYSID=udpout://...``)."""
     vehicle_keys: dict[int, Path] = field(default_factory=dict)
@@ -101,8 +115,10 @@ class Service:
             codec=codec(signing), vehicle_codecs=own, now=time.monotonic())
         self.link: UdpLink | None = None
         self._tlog: TlogWriter | None = None
+        self._sample_clock = SampleClock() if opts.tlog_clock == "sim" else None
         self.send_errors = 0
         self._poll_s = busy_poll_budget_s(opts.busy_poll_us)
+        self._loop: asyncio.AbstractEventLoop | None = None
 
     # The protocol's state, as the service's (tests and the status document read these).
     codec = property(lambda self: self.protocol.codec)
@@ -147,9 +163,16 @@ class Service:
         events = proto.events()
         bus, tlog = self.bus, self.tlog
         if tlog is not None:
+            wall_us = time.time_ns() // 1000
+            clock = self._sample_clock
+            if clock is not None:       # received frames carry the time of their sample
+                for ev in events:
+                    if type(ev) is SampleAnswered:
+                        clock.observe(round(ev.output.t_s * 1e6), wall_us)
+                wall_us = clock.stamp(wall_us)
             for ev in events:
                 if type(ev) is FramesReceived:
-                    tlog.write_many(ev.frames, t_us=time.time_ns() // 1000)
+                    tlog.write_many(ev.frames, t_us=wall_us)
         for data, addr in proto.datagrams_to_send():
             self._send(data, addr)
         if bus is None:
@@ -179,7 +202,43 @@ class Service:
             log.warning("send to %s failed: %s", addr, exc)
             return
         if self.tlog is not None:
-            self.tlog.write(data, t_us=time.time_ns() // 1000)
+            wall_us = time.time_ns() // 1000
+            clock = self._sample_clock
+            self.tlog.write(data, t_us=wall_us if clock is None else clock.stamp(wall_us))
+
+    # ------------------------------------------------------------------ operator control
+
+    def submit_control(self, request: Any) -> None:
+        """Called on a Zenoh thread with a :class:`~gcs_service.bus.zenoh_bus.ControlRequest`:
+        hand it to the event loop, which alone touches the protocol."""
+        loop = self._loop
+        if loop is None:
+            self.bus.answer_control(request, {"accepted": False,
+                                              "reason": "the service is not running yet"})
+            return
+        loop.call_soon_threadsafe(self.handle_control, request)
+
+    def handle_control(self, request: Any) -> None:
+        """Carry out one operator request through the protocol, then log, publish and answer
+        it (the bus does the three)."""
+        proto = self.protocol
+        if request.action == "ftc":
+            out = proto.set_ftc_enabled(request.vehicle, bool(request.enabled))
+        elif request.action == "gamma":
+            out = proto.set_gamma(request.vehicle, request.gamma)
+        else:
+            out = proto.acknowledge(request.vehicle, request.kind)
+        self.bus.answer_control(request, out.as_dict())
+
+    def resume_alarms(self) -> None:
+        """Close or confirm what the alarm log holds as still raised (a crash, a kill): see
+        :meth:`GcsProtocol.resume_alarms`. Before the link is open: only events go out."""
+        if self.bus is None:
+            return
+        self.protocol.resume_alarms(self.bus.open_alarms())
+        for ev in self.protocol.events():
+            if type(ev) is AlarmChanged:
+                self._publish_alarm(ev.vehicle, ev.alarm.as_dict())
 
     # ------------------------------------------------------------------ timers
 
@@ -197,6 +256,7 @@ class Service:
             link.netem = Netem(self.opts.netem)
         async with link:
             self.link = link
+            self._loop = asyncio.get_running_loop()
             self.protocol.vehicles = link.allowed_peers     # as the link resolved them
             # The first tick (heartbeat to every configured vehicle) goes out before the
             # service says it is listening: whoever starts a vehicle's scenario on that word
@@ -212,6 +272,7 @@ class Service:
                     await stop.wait()
             finally:
                 self.link = None
+                self._loop = None
 
     async def _ticker(self, stop: asyncio.Event) -> None:
         """Tick once a second after the first (which :meth:`run` does itself)."""
@@ -226,38 +287,75 @@ class Service:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", default="config/vtol.toml")
-    p.add_argument("--gains", default="config/gains/synth.toml")
-    p.add_argument("--listen", default="udpin://127.0.0.1:14550",
+    p.add_argument("--config", default=default_config(),
+                   help=f"vehicle configuration (TOML); ${CONFIG_DIR_ENV} changes the "
+                        "default's directory")
+    p.add_argument("--gains", default=default_synth_gains(), help="gain file (TOML)")
+    p.add_argument("--listen", default="udpin://127.0.0.1:14550", metavar="URL",
                    help="local MAVLink endpoint (port 0: the OS picks)")
     p.add_argument("--vehicle", action="append", default=[], metavar="[SYSID=]URL",
-                   help="vehicle endpoint udpout://HOST:PORT (repeatable); with SYSID=, that "
-                        "system id is bound to this address only (otherwise to the first "
-                        "address it is authenticated from)")
+                   help="vehicle endpoint udpout://HOST:PORT, repeatable (no default: at "
+                        "least one is needed); with SYSID=, that system id is bound to this "
+                        "address only (otherwise to the first address it is authenticated from)")
     p.add_argument("--vehicle-key", action="append", default=[], metavar="SYSID=PATH",
-                   help="the signing key of vehicle SYSID alone (repeatable): its frames must "
-                        "be signed with it, and what is sent to it is; others use --key-file")
-    p.add_argument("--gamma", default=None, help="per-input Gamma, e.g. 10 or 10,5")
+                   help="the signing key of vehicle SYSID alone, repeatable (default: none, "
+                        "every vehicle uses --key-file): its frames must be signed with it, "
+                        "and what is sent to it is")
+    p.add_argument("--gamma", default=None,
+                   help="Gamma of (39), one value or one per input, e.g. 10 or 10,5 "
+                        "(default: ftc.gamma of the configuration)")
     p.add_argument("--no-ftc", action="store_true", help="monitor only: corrections are zero")
-    p.add_argument("--telemetry-timeout-ms", type=float, default=500.0)
-    p.add_argument("--key-file", type=Path, default=None, help="MAVLink 2 signing key")
-    p.add_argument("--tlog", type=Path, default=None, help="record the session as a .tlog")
-    p.add_argument("--zenoh-listen", action="append", default=None,
-                   help="Zenoh endpoint to listen on (default tcp/127.0.0.1:7447)")
-    p.add_argument("--zenoh-connect", action="append", default=[])
-    p.add_argument("--zenoh-mode", default="peer", choices=("peer", "client", "router"))
-    p.add_argument("--zenoh-config", type=Path, default=None,
-                   help="TOML file whose [zenoh] table configures the session")
-    p.add_argument("--no-zenoh", action="store_true")
-    p.add_argument("--alarm-log", type=Path, default=Path("ftc_alarms.jsonl"))
-    p.add_argument("--name", default="gcs", help="service name (liveliness token)")
+    p.add_argument("--telemetry-timeout-ms", type=float, default=500.0, metavar="MS",
+                   help="no telemetry for this long raises the link alarm")
+    p.add_argument("--key-file", type=Path, default=None, metavar="PATH",
+                   help="MAVLink 2 signing key (default: none, unsigned)")
+    p.add_argument("--tlog", type=Path, default=None, metavar="PATH",
+                   help="record the session as a .tlog (default: no recording)")
+    p.add_argument("--tlog-clock", choices=("wall", "sim"), default="wall",
+                   help="stamp tlog records by the wall clock or in the simulated time of the "
+                        "samples received (for a lockstep vehicle, so that a player replays "
+                        "the run at the speed of the simulated flight)")
+    p.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT",
+                   help="Zenoh endpoint to listen on, repeatable (default: tcp/127.0.0.1:7447)")
+    p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
+                   help="Zenoh endpoint to connect to, repeatable (default: none)")
+    p.add_argument("--zenoh-mode", default="peer", choices=("peer", "client", "router"),
+                   help="Zenoh session mode")
+    p.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE",
+                   help="TOML file whose [zenoh] table configures the session; its paths are "
+                        "relative to it (default: none)")
+    p.add_argument("--zenoh-adminspace", action="store_true",
+                   help="turn Zenoh's admin space on (read-only), e.g. so that the listening "
+                        "line reports the port picked for a port-0 --zenoh-listen")
+    p.add_argument("--no-operator-control", action="store_true",
+                   help="answer no operator request (FTC on/off, Gamma, acknowledge) on Zenoh")
+    p.add_argument("--no-zenoh", action="store_true", help="publish nothing on Zenoh")
+    p.add_argument("--alarm-log", type=Path, default=None, metavar="PATH",
+                   help="durable log of the alarms, one writer at a time (default: "
+                        "alarms-NAME.jsonl in the user's state directory, "
+                        f"{state_dir()})")
+    p.add_argument("--name", default="gcs",
+                   help="service name: liveliness token and default alarm log")
     p.add_argument("--busy-poll-us", type=float, default=0.0, metavar="US",
                    help="after each datagram, poll for the next one for up to US microseconds "
-                        "before sleeping (default 0: off); for a service with a CPU to itself "
+                        "before sleeping (0: off); for a service with a CPU to itself "
                         "serving a lockstep vehicle")
     p.add_argument("--netem", default=None, metavar="SPEC",
                    help="emulate a bad link on what the service sends, e.g. "
-                        "loss=0.1,delay=20ms,jitter=10ms,seed=1")
+                        "loss=0.1,delay=20ms,jitter=10ms,seed=1 (default: none)")
+
+
+def state_dir() -> Path:
+    """The user's state directory of ftc-gcs (``$XDG_STATE_HOME/ftc-gcs`` on Linux)."""
+    import platformdirs
+
+    return Path(platformdirs.user_state_dir("ftc-gcs", appauthor=False))
+
+
+def default_alarm_log(name: str) -> Path:
+    """The alarm log of the service called ``name``: one file per name, so that two services
+    on one host never share one."""
+    return state_dir() / f"alarms-{name}.jsonl"
 
 
 def _parse_gamma(text: str | None) -> tuple[float, ...] | None:
@@ -283,8 +381,8 @@ def zenoh_config_from_args(args: argparse.Namespace) -> Any:
     if args.zenoh_connect:
         table["connect"] = args.zenoh_connect
     table.setdefault("mode", args.zenoh_mode)
-    if any(str(e).endswith(":0") for e in table.get("listen", [])):
-        table.setdefault("adminspace", True)   # so the bound port can be reported
+    if args.zenoh_adminspace:
+        table["adminspace"] = True
     return ZenohConfig.from_mapping(table, source=source)
 
 
@@ -300,7 +398,7 @@ def vehicle_endpoints(values: list[str]) -> tuple[list[Address], dict[int, Addre
     """``--vehicle`` values as (addresses, sysids pinned to their address)."""
     urls, pinned = [], {}
     for value in values:
-        if "://" in value and "=" in value.split("://", 1)[0]:
+        if _SYSID_PREFIX.match(value):
             sys_id, url = _sysid_prefixed(value, "--vehicle", "udpout://HOST:PORT")
             if sys_id in pinned:
                 raise ConfigError(f"--vehicle {value}: sysid {sys_id} is bound twice")
@@ -329,15 +427,24 @@ def options_from_args(args: argparse.Namespace) -> ServiceOptions:
     vehicles, pinned = vehicle_endpoints(args.vehicle)
     keys = vehicle_keys(args.vehicle_key)
     busy_poll_budget_s(args.busy_poll_us)
+    if not _NAME.fullmatch(args.name):
+        raise ConfigError(f"--name {args.name!r}: expected letters, digits, '_', '.' or '-'")
+    alarm_log = args.alarm_log
+    if alarm_log is None and not args.no_zenoh:
+        alarm_log = default_alarm_log(args.name)
+    if alarm_log is not None:
+        check_output_file(alarm_log, "--alarm-log")
+    if args.tlog is not None:
+        check_output_file(args.tlog, "--tlog")
     return ServiceOptions(
         bindings=pinned, vehicle_keys=keys,
         listen=listen, vehicles=tuple(vehicles), gamma=_parse_gamma(args.gamma),
         enabled=not args.no_ftc, telemetry_timeout_s=args.telemetry_timeout_ms / 1000.0,
-        key_file=args.key_file, tlog=args.tlog,
+        key_file=args.key_file, tlog=args.tlog, tlog_clock=args.tlog_clock,
         zenoh=None if args.no_zenoh else zenoh_config_from_args(args),
-        alarm_log=args.alarm_log, service_name=args.name,
+        alarm_log=alarm_log, service_name=args.name,
         netem=None if args.netem is None else NetemSpec.parse(args.netem),
-        busy_poll_us=args.busy_poll_us)
+        busy_poll_us=args.busy_poll_us, operator_control=not args.no_operator_control)
 
 
 def run(opts: ServiceOptions, cfg: VehicleConfig, gains: GainSet) -> int:
@@ -346,25 +453,30 @@ def run(opts: ServiceOptions, cfg: VehicleConfig, gains: GainSet) -> int:
 
     with ExitStack() as stack:
         bus = None
-        service = Service(opts, cfg, gains)
+        service = Service(opts, cfg, gains)     # reads the signing key: a bad one stops here
         stack.callback(service.codec.close)
         for own in service.protocol.vehicle_codecs.values():
             stack.callback(own.close)
+        alarm_log = None
+        if opts.zenoh is not None and opts.alarm_log is not None:
+            # Before any work: a log another service holds is refused in one line.
+            alarm_log = stack.enter_context(_open_alarm_log(opts.alarm_log))
+            print(f"gcs-service: alarm log {opts.alarm_log}", file=sys.stderr, flush=True)
         service.warm_up()
         # Everything allocated so far lives as long as the process: keep it out of the cyclic
         # collector, so that a full collection in the hot path has only the new objects to scan.
         gc.freeze()
         if opts.zenoh is not None:
-            from gcs_service.bus.alarm_log import AlarmLog
             from gcs_service.bus.zenoh_bus import StreamChannels, ZenohBus
 
-            alarm_log = stack.enter_context(AlarmLog(opts.alarm_log)) if opts.alarm_log else None
             bus = stack.enter_context(ZenohBus(
                 opts.zenoh, service_name=opts.service_name, alarm_log=alarm_log,
                 gains_provider=service.gains_document,
                 u_add_channels=StreamChannels(("delta_c", "delta_l"), ("1", "1")),
-                residual_channels=StreamChannels(OUTPUT_NAMES, ("m/s", "m/s", "rad"))))
+                residual_channels=StreamChannels(OUTPUT_NAMES, ("m/s", "m/s", "rad")),
+                control_handler=service.submit_control if opts.operator_control else None))
             service.bus = bus
+            service.resume_alarms()
         if opts.tlog is not None:
             service.tlog = stack.enter_context(TlogWriter(opts.tlog))
 
@@ -380,6 +492,9 @@ def run(opts: ServiceOptions, cfg: VehicleConfig, gains: GainSet) -> int:
                     try:
                         info["zenoh"] = bus.local_endpoints()
                     except ConfigError:
+                        log.warning("zenoh: the port picked for %s is not reported without "
+                                    "the admin space (--zenoh-adminspace)",
+                                    ", ".join(opts.zenoh.listen))
                         info["zenoh"] = list(opts.zenoh.listen)
                 print_listening(sys.stdout, addr, **info)
 
@@ -389,7 +504,23 @@ def run(opts: ServiceOptions, cfg: VehicleConfig, gains: GainSet) -> int:
     return 0
 
 
+def _open_alarm_log(path: Path) -> Any:
+    from gcs_service.bus.alarm_log import AlarmLog
+
+    try:
+        return AlarmLog(path)
+    except OSError as exc:
+        if exc.errno is None:   # the log's own reason: another writer holds it
+            raise ConfigError(f"--alarm-log {path}: {exc}; give each service its own "
+                              "--name or --alarm-log") from None
+        raise ConfigError(f"--alarm-log {path}: cannot open: {exc.strerror}") from None
+
+
 def command(args: argparse.Namespace) -> int:
+    opts = options_from_args(args)
     cfg = load_vehicle_config(args.config)
     gains = load_gains(args.gains, cfg.plant)
-    return run(options_from_args(args), cfg, gains)
+    if opts.gamma is not None and len(opts.gamma) not in (1, cfg.plant.m):
+        raise ConfigError(f"--gamma {args.gamma!r}: expected 1 or {cfg.plant.m} values (one "
+                          f"per input), got {len(opts.gamma)}")
+    return run(opts, cfg, gains)

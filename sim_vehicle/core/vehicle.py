@@ -15,6 +15,9 @@ Invariants
   answers a sample not yet sent is dropped and counted by reason.
 * When signing is required, every handler that changes state also requires ``frame.signed``
   (defence in depth behind the codec, trap P3); such frames are dropped silently and counted.
+* Every COMMAND_LONG and COMMAND_INT addressed to this vehicle (its sysid or 0, component 1
+  or 0) that passes the signing rule is answered by exactly one COMMAND_ACK; a command
+  addressed elsewhere gets none.
 * Parameter values in force are always finite and in range (see :mod:`sim_vehicle.core.params`).
 * The fault in force is ``FaultSchedule`` of the armed specs: f at substep midpoints, f3 at the
   interval midpoint, exactly as the offline simulator evaluates it.
@@ -24,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import struct
 from dataclasses import dataclass
 from collections.abc import Hashable
 from typing import TYPE_CHECKING, Any, Mapping
@@ -46,7 +50,8 @@ from sim_vehicle.core.streams import StreamIntervals, not_streamed
 if TYPE_CHECKING:      # the adapter's frame type; the state machine needs no codec at run time
     from ftc_common.mavlink.codec import Frame
 
-__all__ = ["Vehicle", "VehicleSettings"]
+__all__ = ["CUSTOM_MODE_CORRECTING", "CUSTOM_MODE_NOMINAL", "CUSTOM_MODE_WATCHDOG", "Vehicle",
+           "VehicleSettings"]
 
 #: The telemetry messages of one sample, in the order they are sent (docs/mavlink.md §3).
 TELEMETRY_IDS = (mav.MAVLINK_MSG_ID_ATTITUDE, mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
@@ -54,10 +59,31 @@ TELEMETRY_IDS = (mav.MAVLINK_MSG_ID_ATTITUDE, mav.MAVLINK_MSG_ID_LOCAL_POSITION_
 _BLOCK = 256                                # intervals of faults/disturbance evaluated at once
 _TEXT_LEN = 50                              # STATUSTEXT.text is char[50]
 _PARAM = mav.MAV_PARAM_TYPE_REAL32
-_READS = ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ")
-_WRITES = ("PARAM_SET", "COMMAND_LONG", "SET_ACTUATOR_CONTROL_TARGET")
+_READS = ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "FILE_TRANSFER_PROTOCOL")
+_WRITES = ("PARAM_SET", "COMMAND_LONG", "COMMAND_INT", "SET_ACTUATOR_CONTROL_TARGET")
+#: Commands executed when they come as COMMAND_LONG; as COMMAND_INT they are answered
+#: MAV_RESULT_COMMAND_LONG_ONLY, every other command MAV_RESULT_UNSUPPORTED either way.
+_LONG_COMMANDS = frozenset({mav.MAV_CMD_INJECT_FAILURE, mav.MAV_CMD_SET_MESSAGE_INTERVAL,
+                            mav.MAV_CMD_GET_MESSAGE_INTERVAL})
 _NOISE = ("SIM_NOISE_VH", "SIM_NOISE_VV", "SIM_NOISE_TH")
 _CHANNEL = {0: "servo1", 1: "servo2", -1: "motor"}    # delta_c, delta_l, dA = A f3
+# MAVLink FTP (the payload of FILE_TRANSFER_PROTOCOL): seq, session, opcode, size, req_opcode,
+# burst_complete, padding, offset; then data. The vehicle has no files: every request is
+# answered NAK UnknownCommand, so that a client (MAVProxy fetching parameters) falls back to
+# the parameter protocol at once instead of waiting for its timeout.
+_FTP_HEADER = struct.Struct("<HBBBBBBI")
+_FTP_PAYLOAD_LEN = 251
+_FTP_ACK, _FTP_NAK = 128, 129
+_FTP_ERR_UNKNOWN_COMMAND = 7
+
+# HEARTBEAT.custom_mode (docs/mavlink.md §3): what flies the vehicle, as its guard sees it.
+CUSTOM_MODE_NOMINAL = 0
+"""No correction accepted yet: the nominal autopilot alone."""
+CUSTOM_MODE_CORRECTING = 1
+"""A correction accepted within SIM_WDOG_MS: the GCS's u_add is in force."""
+CUSTOM_MODE_WATCHDOG = 2
+"""Corrections were accepted, then none for SIM_WDOG_MS: the watchdog returned the vehicle to
+its nominal autopilot (until corrections come back)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -160,6 +186,7 @@ class Vehicle:
         self._notices: list[Any] = []
         self._end_noticed = False
         self._text_id = 0
+        self._refused_at_s = -math.inf
         self._last_command: dict[tuple[int, int], tuple[tuple[float, ...], int]] = {}
         self.streams = StreamIntervals(TELEMETRY_IDS, round(self.dt_s * 1e6))
         """Per-link intervals of the telemetry messages (MAV_CMD_SET_MESSAGE_INTERVAL)."""
@@ -273,14 +300,28 @@ class Vehicle:
         return telemetry_payloads(self.t_us, self.y.tolist(), self.u_mean.tolist(),
                                   self.applied.tolist(), self.q_rad_s)
 
+    @property
+    def custom_mode(self) -> int:
+        """HEARTBEAT.custom_mode at the current sample: NOMINAL, CORRECTING or WATCHDOG."""
+        g = self.guard
+        if g.accepted == 0:
+            return CUSTOM_MODE_NOMINAL
+        return CUSTOM_MODE_CORRECTING if g.fresh(self.t_s) else CUSTOM_MODE_WATCHDOG
+
     def heartbeat(self) -> Any:
-        """HEARTBEAT: ACTIVE while stepping, STANDBY while holding or after the end."""
-        state = mav.MAV_STATE_ACTIVE if self.stepping else mav.MAV_STATE_STANDBY
+        """HEARTBEAT: ACTIVE and armed while stepping, STANDBY and disarmed while holding or
+        after the end; base_mode says that custom_mode (:attr:`custom_mode`) is meaningful."""
+        stepping = self.stepping
+        state = mav.MAV_STATE_ACTIVE if stepping else mav.MAV_STATE_STANDBY
+        base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mav.MAV_MODE_FLAG_SAFETY_ARMED if stepping
+                                                         else 0)
         return mav.MAVLink_heartbeat_message(mav.MAV_TYPE_VTOL_TILTROTOR, mav.MAV_AUTOPILOT_GENERIC,
-                                             0, 0, state, 3)
+                                             base, self.custom_mode, state, 3)
 
     def take_notices(self) -> list[Any]:
-        """STATUSTEXTs for every peer (scenario complete), each returned once."""
+        """Messages for every peer, each returned once: the PARAM_VALUE that answers a
+        PARAM_SET (MAVLink broadcasts it, so that every GCS stays in sync) and the "scenario
+        complete" STATUSTEXT. The adapter sends them before the replies of :meth:`handle`."""
         out, self._notices = self._notices, []
         return out
 
@@ -302,6 +343,24 @@ class Vehicle:
         text = "drops: " + " ".join(f"{k}={n}" for k, n in counts.items())
         return self._statustext(mav.MAV_SEVERITY_WARNING, text)
 
+    def signing_refused(self, behind_s: float, vehicle_ahead: bool, now_s: float) -> list[Any]:
+        """STATUSTEXT telling a sender why its signed frames are refused (a new stream more
+        than a minute behind the vehicle's signing timestamp), at most once a second.
+
+        Parameters
+        ----------
+        behind_s : how far the sender's timestamp is behind the vehicle's (s).
+        vehicle_ahead : the vehicle's own timestamp is ahead of its clock (a saved timestamp
+            restored ahead of it), rather than the sender's clock behind.
+        now_s : the adapter's clock (s), for the rate limit; any monotonic clock.
+        """
+        if now_s - self._refused_at_s < 1.0:
+            return []
+        self._refused_at_s = now_s
+        cause = " (vehicle's ahead)" if vehicle_ahead else ""
+        return self._statustext(mav.MAV_SEVERITY_WARNING,
+                                f"signing refused: {behind_s:.0f} s behind{cause}")
+
     def _statustext(self, severity: int, text: str) -> list[Any]:
         """One STATUSTEXT, or MAVLink 2 chunks (shared id, chunk_seq) if over 50 characters."""
         data = _printable(text).encode("ascii")
@@ -321,7 +380,8 @@ class Vehicle:
     # -- incoming ---------------------------------------------------------------------------
 
     def handle(self, frame: Frame, now_s: float, link: Hashable = None) -> list[Any]:
-        """React to one accepted frame; return the replies for its sender.
+        """React to one accepted frame; return the replies for its sender (what every peer
+        must see, the echo of a PARAM_SET, is queued for :meth:`take_notices`).
 
         Parameters
         ----------
@@ -348,7 +408,26 @@ class Vehicle:
             return self._param_read(msg) if self._for_me(msg) else []
         if name == "COMMAND_LONG":
             return self._command(frame, now_s, link) if self._for_me(msg) else []
+        if name == "FILE_TRANSFER_PROTOCOL":
+            return self._ftp_nak(frame) if self._for_me(msg) else []
+        if name == "COMMAND_INT":
+            if not self._for_me(msg):
+                return []
+            result = (mav.MAV_RESULT_COMMAND_LONG_ONLY if msg.command in _LONG_COMMANDS
+                      else mav.MAV_RESULT_UNSUPPORTED)
+            return [self._ack(msg.command, result, (frame.sys_id, frame.comp_id))]
         return []
+
+    def _ftp_nak(self, frame: Frame) -> list[Any]:
+        """NAK UnknownCommand for any MAVLink FTP request, addressed to its sender; a reply
+        (ACK or NAK) is never answered, so two such servers cannot keep each other busy."""
+        seq, session, opcode = _FTP_HEADER.unpack_from(bytes(frame.msg.payload))[:3]
+        if opcode in (_FTP_ACK, _FTP_NAK):
+            return []
+        head = _FTP_HEADER.pack((seq + 1) & 0xFFFF, session, _FTP_NAK, 1, opcode, 0, 0, 0)
+        data = head + bytes((_FTP_ERR_UNKNOWN_COMMAND,))
+        payload = list(data + bytes(_FTP_PAYLOAD_LEN - len(data)))
+        return [mav.MAVLink_file_transfer_protocol_message(0, frame.sys_id, frame.comp_id, payload)]
 
     def _for_me(self, msg: Any) -> bool:
         # MAVLink routing: 0 is broadcast, as autopilots accept it. Signing, not addressing,
@@ -393,11 +472,13 @@ class Vehicle:
                                     f"PARAM_SET {_name(name)}: unknown parameter")
         value = float(msg.param_value)
         reason = self.params.set(name, value)
+        # The value now in force goes to every peer, written or not (the parameter protocol
+        # broadcasts it); only the sender is told why a write was refused.
+        self._notices.append(self._param_value(name))
         if reason is not None:
-            return [self._param_value(name),
-                    *self._statustext(mav.MAV_SEVERITY_WARNING, f"{name} refused: {reason}")]
+            return self._statustext(mav.MAV_SEVERITY_WARNING, f"{name} refused: {reason}")
         self._apply_param(name)
-        return [self._param_value(name)]
+        return []
 
     def _apply_param(self, name: str) -> None:
         p = self.params

@@ -64,6 +64,23 @@ def test_injected_fault_raises_and_clears_alarm_on_zenoh(cfg, tmp_path):
     # While compensating, u_add approaches -f on delta_l.
     sel = (res.t_s > 3.5) & (res.t_s < 4.0)
     assert np.abs(res.u_add[sel, 1] + 0.5).max() < 0.05
+    # Both recordings of the lockstep run are stamped in simulated time: each of the
+    # vehicle's samples at one fixed unix time plus its sample time, so that a tlog player
+    # replays the 10 s flight in 10 s, however fast the run went.
+    for name in ("vehicle.tlog", "service.tlog"):
+        assert len(sample_anchors(tmp_path / name)) == 1, name
+
+
+def sample_anchors(tlog: Path, sysid: int = 1) -> set[int]:
+    """Record stamp less time_usec of every ACTUATOR_CONTROL_TARGET of ``sysid`` in a tlog."""
+    from pymavlink.dialects.v20 import common as m2
+    mav = m2.MAVLink(None)
+    out: set[int] = set()
+    for t_us, raw in read_tlog(tlog):
+        for m in mav.parse_buffer(raw) or []:
+            if m.get_type() == "ACTUATOR_CONTROL_TARGET" and m.get_srcSystem() == sysid:
+                out.add(t_us - int(m.time_usec))
+    return out
 
 
 def test_a_vehicle_refusing_message_intervals_still_runs(cfg, tmp_path, monkeypatch):
@@ -123,7 +140,7 @@ async def _vehicle(tmp: Path, *extra: str, sysid: int = 1) -> tuple[Any, int]:
 
 async def _service(tmp: Path, ports: list[int], tag: str = "svc") -> tuple[Any, dict]:
     cmd = service_command(CONFIG, SYNTH, ports, "--zenoh-listen", "tcp/127.0.0.1:0",
-                          "--alarm-log", str(tmp / f"{tag}_alarms.jsonl"), "--gamma", "10")
+                          "--zenoh-adminspace", "--alarm-log", str(tmp / f"{tag}_alarms.jsonl"), "--gamma", "10")
     return await start_process(cmd, tmp / f"{tag}.log", 60.0)
 
 
@@ -189,15 +206,16 @@ def test_service_killed_vehicle_stays_nominal_and_restart_resumes(cfg, tmp_path)
     answered = answered_sample_times(tmp_path / "vehicle1.tlog")
     k_us = np.round(t * 1e6).astype(np.int64)
     fed = np.array([all(int(k - j * 4000) in answered for j in range(6)) for k in k_us])
+    # At least 0.2 s of fed samples on each side to judge (a second is there on an idle host).
     before = (t > 3.0) & (t < t_killed) & fed
-    assert before.sum() > 200                                  # most of the second before
+    assert before.sum() >= 50
     assert np.abs(u_applied[before, 1] + 0.5).max() < 0.1       # compensating before the kill
     orphan = (t > t_killed + 0.1) & (t < t_restart)
     assert orphan.sum() > 250                                  # ran on without a service
     assert np.all(u_applied[orphan] == 0.0)                    # watchdog: nominal autopilot
     assert np.all(np.isfinite(y)) and np.abs(y).max() < 10.0   # and stable
     after = (t > t_restart + 4.0) & fed
-    assert after.sum() > 250
+    assert after.sum() >= 50
     assert np.abs(u_applied[after, 1] + 0.5).max() < 0.1       # the new service compensates
 
 

@@ -24,8 +24,9 @@ from ftc_common.mavlink.codec import MavCodec
 from ftc_common.mavlink.signing import SigningConfig
 from ftc_common.model.gains import GainSet
 from gcs_service.service.mavlink_adapter import GCS_COMPID, GCS_SYSID, VEHICLE_COMPID
-from gcs_service.service.protocol import (AlarmChanged, FramesReceived, GcsProtocol, GcsSettings,
-                                          SampleAnswered, StatusReport)
+from gcs_service.service.protocol import (AlarmChanged, ControlOutcome, FramesReceived,
+                                          GcsProtocol, GcsSettings, SampleAnswered,
+                                          StatusReport)
 from sim_vehicle.core.vehicle import Vehicle, VehicleSettings
 from support import telemetry_at_rest, telemetry_frames
 
@@ -200,6 +201,225 @@ def test_the_asyncio_service_is_this_protocol_behind_a_socket(cfg: VehicleConfig
     ref.proto.receive_datagram(data, VEHICLE, 0.0)
     assert svc.link.sent == ref.proto.datagrams_to_send()  # type: ignore[attr-defined]
     assert len(svc.link.sent) == 1                         # type: ignore[attr-defined]
+
+
+def test_the_service_records_a_lockstep_run_in_simulated_time(cfg: VehicleConfig,
+                                                               synth: GainSet, tmp_path) -> None:
+    """With ``--tlog-clock sim`` the service's tlog stamps each received sample, and the
+    correction answering it, at one fixed unix time plus the sample's time, however fast the
+    exchange went (here: as fast as memory)."""
+    import argparse
+
+    from ftc_common.mavlink.tlog import TlogWriter, read_tlog
+    from gcs_service.service.app import (
+        Service,
+        ServiceOptions,
+        add_arguments,
+        options_from_args,
+    )
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(["--vehicle", "udpout:127.0.0.1:14560", "--no-zenoh",
+                              "--tlog-clock", "sim"])
+    assert options_from_args(args).tlog_clock == "sim"
+    assert options_from_args(parser.parse_args(["--vehicle", "udpout://127.0.0.1:1",
+                                                "--no-zenoh"])).tlog_clock == "wall"
+
+    svc = Service(ServiceOptions(vehicles=(VEHICLE,), gamma=(10.0, 10.0), tlog_clock="sim"),
+                  cfg, synth)
+
+    class Link:
+        def send(self, data: bytes, addr: object = None) -> int:
+            return 1
+
+    svc.link = Link()  # type: ignore[assignment]
+    ref = Harness(cfg, synth, signed=False)
+    with TlogWriter(tmp_path / "service.tlog") as tlog:
+        svc.tlog = tlog
+        for _ in range(30):
+            svc.handle_datagram(ref.telemetry(), VEHICLE)
+            ref.vehicle.advance()
+    reader = mav.MAVLink(None)
+    anchors = {}
+    for t_us, raw in read_tlog(tmp_path / "service.tlog"):
+        for m in reader.parse_buffer(raw) or []:
+            if m.get_type() in ("ACTUATOR_CONTROL_TARGET", "SET_ACTUATOR_CONTROL_TARGET"):
+                anchors.setdefault(m.get_type(), set()).add(t_us - m.time_usec)
+    assert len(anchors) == 2 and len(set.union(*anchors.values())) == 1
+
+
+def test_a_stranger_gets_nothing_and_the_vehicle_its_answers(cfg: VehicleConfig,
+                                                              synth: GainSet) -> None:
+    """Replaces the process test ``test_service_sends_only_to_configured_peers`` (formerly in
+    ``tests/integration/test_packet_loss.py``): a stranger sending heartbeats and complete
+    samples with the sysid of a real vehicle and valid CRCs is answered nothing, not even by
+    the heartbeat, which goes to the configured vehicles (``None``; the link's peer policy
+    that resolves it is ``tests/integration/test_udp.py::test_exchange_and_peer_policy``),
+    while the configured vehicle, interleaved with it, gets a correction echoing each of its
+    samples and nothing else."""
+    h = Harness(cfg, synth, signed=False)
+    proto = h.proto
+    tx = MavCodec(system_id=1, component_id=VEHICLE_COMPID)
+    stranger = ("127.0.0.1", 40001)
+    beat = tx.encode(tx.mav.heartbeat_encode(mav.MAV_TYPE_VTOL_TILTROTOR,
+                                             mav.MAV_AUTOPILOT_GENERIC, 0, 0,
+                                             mav.MAV_STATE_ACTIVE))
+    for k in range(100):
+        proto.receive_datagram(beat + telemetry_at_rest(tx, k), stranger, 0.004 * k)
+    assert proto.datagrams_to_send() == [] and proto.events() == []
+    assert proto.foreign_datagrams == 100 and proto.channels == {}
+    out = []
+    for k in range(100, 150):
+        proto.receive_datagram(beat + telemetry_at_rest(tx, k), VEHICLE, 0.004 * k)
+        proto.receive_datagram(beat + telemetry_at_rest(tx, k + 1000), stranger, 0.004 * k)
+        out += proto.datagrams_to_send()
+    proto.handle_timer(0.6)
+    out += proto.datagrams_to_send()
+    assert {to for _, to in out} == {VEHICLE, None}
+    frames = [(f.name, to) for data, to in out for f in h.vcodec.decode(data)]
+    assert ("HEARTBEAT", None) in frames
+    echoed = [f.msg.time_usec for data, to in out if to == VEHICLE
+              for f in h.vcodec.decode(data)]
+    assert echoed == [4000 * k for k in range(100, 150)]
+    assert proto.foreign_datagrams == 150
+
+
+def test_a_signed_protocol_counts_what_it_drops_in_its_status(cfg: VehicleConfig,
+                                                               synth: GainSet) -> None:
+    """Replaces the process test ``test_signed_service_drops_and_counts_unsigned_telemetry``
+    (``tests/integration/test_signing_e2e.py``), sample for sample: signed telemetry is
+    answered with signed corrections; unsigned and wrong-key telemetry from the vehicle's
+    address, a byte-identical replay, and telemetry from a stranger get none; the status
+    document counts each by reason (``mavlink_drops``), the stranger's as foreign, and says
+    ``"signing": true``. (That the bus publishes this document is held by the Zenoh tests.)"""
+    h = Harness(cfg, synth, signed=True)
+    proto = h.proto
+    signed = MavCodec(system_id=1, component_id=1, signing=SigningConfig(key=KEY, link_id=0),
+                      now_us=clock)
+    plain = MavCodec(system_id=1, component_id=1)
+    forger = MavCodec(system_id=1, component_id=1,
+                      signing=SigningConfig(key=random.Random(98).randbytes(32), link_id=0))
+    stranger = ("127.0.0.1", 40002)
+    answered: list[int] = []
+
+    def send(data: bytes, addr: tuple[str, int], k: int) -> None:
+        proto.receive_datagram(data, addr, 0.004 * k)
+        for out, to in proto.datagrams_to_send():
+            assert to == VEHICLE
+            for f in h.vcodec.decode(out):
+                assert f.name == "SET_ACTUATOR_CONTROL_TARGET" and f.signed and f.sys_id == 255
+                answered.append(int(f.msg.time_usec) // 4000)
+
+    kept = {}
+    for k in range(10):                                   # signed: answered
+        kept[k] = telemetry_at_rest(signed, k)
+        send(kept[k], VEHICLE, k)
+    for k in range(10, 15):
+        send(telemetry_at_rest(plain, k), VEHICLE, k)     # 5 x 3 unsigned
+    for k in range(15, 17):
+        send(telemetry_at_rest(forger, k), VEHICLE, k)    # 2 x 3 bad_signature
+    send(kept[5], VEHICLE, 17)                            # 3 replay
+    for k in range(17, 20):
+        send(telemetry_at_rest(plain, k), stranger, k)    # 3 foreign
+    send(kept[6], stranger, 20)                           # 1 foreign
+    send(telemetry_at_rest(signed, 20), VEHICLE, 20)      # answered
+    assert answered == [*range(10), 20]
+    proto.handle_timer(0.1)
+    [status] = [e.document for e in proto.events() if type(e) is StatusReport]
+    assert status["signing"] is True and status["samples"] == 11
+    drops = status["mavlink_drops"]
+    assert (drops["unsigned"], drops["bad_signature"], drops["replay"]) == (15, 6, 3)
+    assert drops["accepted"] == 33
+    assert status["foreign_datagrams"] == 4 and status["corrections"] == 11
+
+
+# -- operator control ----------------------------------------------------------------------------
+
+def _status(h: Harness) -> dict:
+    h.proto.handle_timer(h.t[-1])
+    h.proto.datagrams_to_send()
+    [st] = [e.document for e in h.proto.events() if type(e) is StatusReport]
+    return st
+
+
+def test_operator_control_of_one_vehicle_through_the_protocol(cfg: VehicleConfig,
+                                                              synth: GainSet) -> None:
+    """FTC off: the vehicle gets zero corrections and its applied u_add returns to zero; on
+    again, it compensates again; Gamma only as certified; an alarm acknowledged."""
+    h = Harness(cfg, synth, signed=False)
+    h.inject_bias(1, 0.5, 3.0)
+    steps = round(1.0 / cfg.rates.dt_s)
+    for _ in range(5 * steps):
+        h.step()
+    assert abs(h.u_applied[-1][1] + 0.5) < 0.05
+    out = h.proto.set_ftc_enabled("vehicle1", False)
+    assert (out.accepted, out.ftc_enabled, out.pending, out.reason) == (True, False, False, None)
+    assert out.t_s == pytest.approx(h.t[-1])
+    before = len(h.events)
+    for _ in range(steps):
+        h.step()
+    sent = [e.output.correction.u_add for e in h.events[before:] if type(e) is SampleAnswered]
+    assert len(sent) == steps and set(sent) == {(0.0, 0.0)}   # answered, with zeros
+    assert np.abs(h.u_applied[-1]).max() == 0.0            # ramped to zero by the vehicle
+    assert _status(h)["ftc_enabled"] is False
+    assert h.proto.set_ftc_enabled("vehicle1", True).ftc_enabled is True
+    for _ in range(steps):
+        h.step()
+    assert abs(h.u_applied[-1][1] + 0.5) < 0.05           # compensating again
+
+    refused = h.proto.set_gamma("vehicle1", 5.0)
+    assert not refused.accepted and refused.gamma == (10.0, 10.0)
+    assert refused.reason == ("Gamma [5, 5]: not covered by the certificate of gain set "
+                              "'synth' (certified: diag(1, 1), diag(10, 10))")
+    accepted = h.proto.set_gamma("vehicle1", (1.0, 1.0))
+    assert accepted.accepted and accepted.gamma == (1.0, 1.0)
+    assert _status(h)["gamma"] == [1.0, 1.0]
+    assert h.proto.gains_document("vehicle1")["gamma"] == [1.0, 1.0]
+    assert h.proto.gains_document("vehicle1")["certified_gamma"] == [[1.0, 1.0], [10.0, 10.0]]
+
+    ack = h.proto.acknowledge("vehicle1")
+    assert ack.accepted and ack.acknowledged == ("fault",)
+    assert _status(h)["acknowledged"] == ["fault"]
+    again = h.proto.acknowledge("vehicle1", "link")
+    assert not again.accepted and "no raised link alarm" in str(again.reason)
+    unknown = h.proto.set_ftc_enabled("uav9", False)
+    assert unknown == ControlOutcome("uav9", "ftc", False, "unknown vehicle 'uav9'", True,
+                                     (10.0, 10.0))
+
+
+def test_control_before_the_first_sample_applies_at_it(cfg: VehicleConfig,
+                                                       synth: GainSet) -> None:
+    h = Harness(cfg, synth, signed=False)
+    off = h.proto.set_ftc_enabled("vehicle1", False)
+    assert off.accepted and off.pending and off.ftc_enabled is False and off.t_s is None
+    low = h.proto.set_gamma("vehicle1", 1.0)
+    assert low.accepted and low.pending and low.gamma == (1.0, 1.0)
+    ack = h.proto.acknowledge("vehicle1")
+    assert not ack.accepted and "not heard from" in str(ack.reason)
+    h.inject_bias(1, 0.5, 0.5)
+    for _ in range(round(1.0 / cfg.rates.dt_s)):
+        h.step()
+    ch = h.proto.channels[1]
+    assert (ch.ftc_enabled, ch.gamma) == (False, (1.0, 1.0))
+    assert np.abs(np.array(h.u_applied)).max() == 0.0
+
+
+def test_alarms_left_open_by_a_previous_run_are_closed_or_confirmed(cfg: VehicleConfig,
+                                                                    synth: GainSet) -> None:
+    h = Harness(cfg, synth, signed=False)
+    h.proto.resume_alarms([
+        {"vehicle": "vehicle1", "kind": "fault", "event": "raise", "t_s": 7.5, "threshold": 5.5},
+        {"vehicle": "vehicle1", "kind": "link", "event": "raise", "t_s": 8.0,
+         "statistic": 0.6, "threshold": 0.5}])
+    events = [e for e in h.proto.events() if type(e) is AlarmChanged]
+    assert [(e.vehicle, e.alarm.event, e.alarm.kind, e.alarm.reason, e.alarm.t_s)
+            for e in events] == [("vehicle1", "clear", "fault", "restart", 7.5),
+                                 ("vehicle1", "raise", "link", "restart", 8.0)]
+    assert events[0].alarm.as_dict()["reason"] == "restart"
+    h.step()                                           # the vehicle is heard from again
+    cleared = [(e.alarm.event, e.alarm.kind) for e in h.events if type(e) is AlarmChanged]
+    assert cleared == [("clear", "link")]
 
 
 # -- each sysid bound to its address; per-vehicle keys -------------------------------------
