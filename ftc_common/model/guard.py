@@ -23,9 +23,15 @@ FloatArray = NDArray[np.float64]
 
 def limit_step(applied: FloatArray, target: FloatArray, limit: FloatArray, max_step: FloatArray
                ) -> FloatArray:
-    """Clamp ``target`` to +/- limit, then move ``applied`` towards it by at most ``max_step``."""
+    """Clamp ``target`` to +/- limit, then move ``applied`` towards it by at most ``max_step``.
+
+    A target within reach is taken as it is: ``applied + (clamped - applied)`` can differ from
+    ``clamped`` by an ulp, which may lie beyond the limit.
+    """
     clamped = np.clip(target, -limit, limit)
-    return applied + np.clip(clamped - applied, -max_step, max_step)
+    delta = clamped - applied
+    return np.where(np.abs(delta) <= max_step, clamped,
+                    applied + np.clip(delta, -max_step, max_step))
 
 
 @dataclass
@@ -99,6 +105,7 @@ class CorrectionGuard:
                                        self.rate_limit_per_s.tolist()):
             step = rate * dt_s
             tgt = min(max(tgt, -lim), lim)
-            out.append(cur + min(max(tgt - cur, -step), step))
+            delta = tgt - cur
+            out.append(tgt if -step <= delta <= step else cur + (step if delta > 0 else -step))
         self.applied = np.array(out)
         return self.applied

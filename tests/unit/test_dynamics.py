@@ -315,3 +315,17 @@ def test_disturbance_formula() -> None:
     np.testing.assert_allclose(w[:, 0], 0.1 * np.sin(1.3 * t + 0.5) + 0.05 * np.sin(5.1 * t + 0.2))
     np.testing.assert_allclose(w[:, 1], 0.1 * np.sin(1.3 * t) + 0.05 * np.sin(5.1 * t + 1.2))
     assert np.all(disturbance((), t) == 0.0)
+
+
+def test_a_target_within_reach_is_taken_exactly_never_an_ulp_beyond_the_limit() -> None:
+    """From 0.8 to the clamped -1.0 with a step larger than the distance: 0.8 + (-l - 0.8) is
+    an ulp beyond -l for this l; the guard and limit_step give -l itself."""
+    lim = 0.8231213657503434
+    g = make_guard(lim, 200.0, timeout=10.0)
+    g.offer(0.0, 1, np.array([0.8, 0.0]))
+    g.apply(0.0, 0.02)
+    g.offer(0.02, 20_001, np.array([-1.0, 0.0]))
+    out = g.apply(0.02, 0.02)
+    assert out[0] == -lim and np.all(np.abs(out) <= lim)
+    step = limit_step(np.array([0.8]), np.array([-1.0]), np.array([lim]), np.array([4.0]))
+    assert step[0] == -lim
