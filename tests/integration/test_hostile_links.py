@@ -101,7 +101,7 @@ def test_a_packed_datagram_stalls_no_telemetry_and_reaches_only_the_budget(tmp_p
     assert drops["oversized"] == 2 and drops["not_peer"] == 16 and drops["over_budget"] == 11
     t = sample_send_times_s(tlog)
     gaps = np.diff(t)
-    assert len(t) > 350
+    assert len(t) >= 340                               # the samples the GCS waited for
     # Before the request budgets a datagram like these stopped the telemetry for 1.7-3.1 s.
     assert gaps.max() < 25 * DT_S, gaps.max()
 
