@@ -647,7 +647,7 @@ async def run(tmp: Path, st: Settings) -> dict[str, Any]:
     try:
         service, sinfo, slog = await start_service(
             tmp, "service", [vport, fport], "--key-file", str(key_file), "--tlog", str(stlog),
-            "--zenoh-listen", "tcp/127.0.0.1:0", "--gamma", "10")
+            "--zenoh-listen", "tcp/127.0.0.1:0", "--zenoh-adminspace", "--gamma", "10")
         saddr = ("127.0.0.1", int(sinfo["port"]))
         tap = StatusTap(sinfo["zenoh"])
         async with SignedClient(vaddr, key=key) as cli:
