@@ -45,7 +45,8 @@ memory growth        resident set size (MB) at the end of the flood minus just b
 drops by reason      the vehicle's "drops:" report and the service's Zenoh status, read after a
                      stale-stream sentinel (a frame only the key holder can make, sent last).
 
-Progress every --progress-s. Exit status 1 if anything escaped, was acted upon, or a target was
+The generators are in ``bench/fuzz_frames.py``, the tlog audit and the gap statistics in
+``bench/fuzz_audit.py``. Progress every --progress-s. Exit status 1 if anything escaped, was acted upon, or a target was
 missed (gap p99.9 > 2 or max > 5 intervals in the flood, > 2 in the probe; growth >= 5 MB).
 """
 
@@ -59,13 +60,12 @@ import os
 import random
 import shutil
 import socket
-import struct
 import sys
 import tempfile
 import time
-from collections import Counter, deque
+from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -78,21 +78,20 @@ sys.path.insert(0, str(ROOT / "tests" / "integration"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _machine import print_machine  # noqa: E402
-from pymavlink.dialects.v10 import common as mavlink1  # noqa: E402
+from fuzz_audit import (TlogTail, applied_u_add_max, audit, gap_stats,  # noqa: E402
+                        ids_of, read_all)
+from fuzz_frames import (SERVICE_MESSAGES, VEHICLE_MESSAGES, Generator, Target,  # noqa: E402
+                         now_us)
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
-from support import fix_crc  # noqa: E402
 from test_signing_e2e import (SignedClient, make_key, parse_drops, start_service,  # noqa: E402
                               start_vehicle)
 
 from ftc_common.mavlink.codec import MavCodec  # noqa: E402
 from ftc_common.mavlink.signing import SigningConfig  # noqa: E402
-from ftc_common.mavlink.tlog import frame_length  # noqa: E402
 from gcs_service.runs.live import stop_process  # noqa: E402
 from gcs_service.runs.mavclient import _param_id  # noqa: E402
 
-DT_S = 0.004                                    # 250 Hz in config/vtol.toml
 MB = 1 << 20
-REAL32 = mavlink2.MAV_PARAM_TYPE_REAL32
 PROFILES = (("FLT1_TYPE", 1.0), ("FLT1_OFFSET", 0.5), ("FLT2_TYPE", 1.0), ("FLT2_OFFSET", 0.5),
             ("FLT3_GAIN", 0.5))
 UADD_ACTED = 0.25                               # |u_add| beyond this: a bias or a forgery landed
@@ -101,407 +100,6 @@ GROWTH_TARGET_MB = 5.0
 MAX_BEHIND_S = 0.02        # the fuzzer never bursts more than this much of its schedule
 VEHICLE_IDS, SERVICE_IDS, CLIENT_IDS = (1, 1), (255, 190), (254, 190)
 VEHICLE_STREAM, SERVICE_STREAM, CLIENT_STREAM = (1, 1, 0), (255, 190, 1), (254, 190, 2)
-HOSTILE_FLOATS = (math.nan, math.inf, -math.inf, 3.4e38, -3.4e38, 1e-45, -0.0, 1e6, -1e6, 65535.0)
-DAY_US = 86_400 * 1_000_000
-INJECT, SET_IV, GET_IV = (mavlink2.MAV_CMD_INJECT_FAILURE, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL,
-                          mavlink2.MAV_CMD_GET_MESSAGE_INTERVAL)
-VEHICLE_MESSAGES = ("HEARTBEAT", "RADIO_STATUS", "PARAM_SET", "PARAM_REQUEST_LIST",
-                    "PARAM_REQUEST_READ", "COMMAND_LONG", "COMMAND_INT",
-                    "SET_ACTUATOR_CONTROL_TARGET")
-SERVICE_MESSAGES = ("HEARTBEAT", "RADIO_STATUS", "ATTITUDE", "LOCAL_POSITION_NED",
-                    "ACTUATOR_CONTROL_TARGET", "COMMAND_LONG", "PARAM_SET", "STATUSTEXT")
-PARAM_NAMES = ("SIM_RUN", "SIM_WDOG_MS", "UADD_LIM_C", "FLT1_TYPE", "FLT1_OFFSET", "SIM_DURATION",
-               "SIM_NOISE_VH", "SIM_SEED")
-
-
-def now_us() -> int:
-    return time.time_ns() // 1000
-
-
-# -- structure-aware frames ------------------------------------------------------------------
-
-
-def _cls(name: str) -> Any:
-    return getattr(mavlink2, f"MAVLink_{name.lower()}_message")
-
-
-def _array_len(cls: Any, field_name: str) -> int:
-    return int(cls.array_lengths[cls.ordered_fieldnames.index(field_name)])
-
-
-def _hostile_value(rng: random.Random, ftype: str, n: int) -> Any:
-    """A hostile value for a field of C type ``ftype`` (``n`` > 0: an array or char[n])."""
-    if ftype == "char":
-        size = rng.randrange(0, n + 1)
-        return bytes(rng.randrange(1, 256) if rng.random() < 0.5 else rng.randrange(32, 127)
-                     for _ in range(size))
-    if ftype in ("float", "double"):
-        def one() -> Any:
-            return rng.choice(HOSTILE_FLOATS) if rng.random() < 0.6 else rng.uniform(-1e3, 1e3)
-    else:
-        bits = int("".join(c for c in ftype if c.isdigit()) or 8)
-        lo, hi = (-(1 << (bits - 1)), (1 << (bits - 1)) - 1) if not ftype.startswith("u") \
-            else (0, (1 << bits) - 1)
-
-        def one() -> Any:
-            return rng.choice((lo, hi, 0, 1, rng.randint(lo, hi)))
-    return [one() for _ in range(n)] if n else one()
-
-
-def plausible(name: str, rng: random.Random, t_us: int) -> dict[str, Any]:
-    """Field values a GCS (or, for telemetry, the vehicle) would send now."""
-    ts, tc = rng.choice(((1, 1), (0, 0), (1, 0)))
-    t = t_us if rng.random() < 0.7 else rng.choice((t_us + 4000, 0, rng.randrange(0, 1 << 40),
-                                                     (1 << 64) - 1))
-    t_ms = (t // 1000) & 0xFFFFFFFF
-    if name == "HEARTBEAT":
-        return {"type": 6, "autopilot": 8, "base_mode": 0, "custom_mode": 0,
-                "system_status": 4, "mavlink_version": 3}
-    if name == "RADIO_STATUS":
-        return {"rssi": 200, "remrssi": 190, "txbuf": 100, "noise": 50, "remnoise": 50,
-                "rxerrors": 0, "fixed": 0}
-    if name == "PARAM_SET":
-        return {"target_system": ts, "target_component": tc,
-                "param_id": rng.choice(PARAM_NAMES).encode(),
-                "param_value": rng.uniform(-10, 10), "param_type": REAL32}
-    if name == "PARAM_REQUEST_LIST":
-        return {"target_system": ts, "target_component": tc}
-    if name == "PARAM_REQUEST_READ":
-        return {"target_system": ts, "target_component": tc,
-                "param_id": rng.choice(PARAM_NAMES).encode(),
-                "param_index": rng.choice((-1, 0, 34))}
-    if name in ("COMMAND_LONG", "COMMAND_INT"):
-        cmd = rng.choice((INJECT, INJECT, SET_IV, GET_IV, rng.randrange(0, 65536)))
-        p = [0.0] * 7
-        if cmd == INJECT:
-            p[:3] = [rng.choice((mavlink2.FAILURE_UNIT_SYSTEM_SERVO,
-                                 mavlink2.FAILURE_UNIT_SYSTEM_MOTOR)),
-                     rng.choice((mavlink2.FAILURE_TYPE_WRONG, mavlink2.FAILURE_TYPE_OK)),
-                     rng.choice((0, 1, 2))]
-        elif cmd in (SET_IV, GET_IV):
-            p[:2] = [rng.choice((30, 32, 140)), rng.choice((-1, 0, 1e6, 0.5))]
-        common = {"target_system": ts, "target_component": tc, "command": cmd,
-                  "param1": p[0], "param2": p[1], "param3": p[2], "param4": p[3]}
-        if name == "COMMAND_LONG":
-            return {**common, "confirmation": rng.randrange(0, 4), "param5": p[4],
-                    "param6": p[5], "param7": p[6]}
-        return {**common, "frame": 0, "current": 0, "autocontinue": 0, "x": 0, "y": 0, "z": 0.0}
-    if name == "SET_ACTUATOR_CONTROL_TARGET":
-        return {"time_usec": t, "group_mlx": 0, "target_system": 1, "target_component": 1,
-                "controls": [0.3, -0.3] + [0.0] * 6}
-    if name == "ATTITUDE":
-        return {"time_boot_ms": t_ms, "roll": 0.0, "pitch": rng.uniform(-1, 1), "yaw": 0.0,
-                "rollspeed": 0.0, "pitchspeed": rng.uniform(-1, 1), "yawspeed": 0.0}
-    if name == "LOCAL_POSITION_NED":
-        return {"time_boot_ms": t_ms, "x": 0.0, "y": 0.0, "z": 0.0, "vx": rng.uniform(-5, 5),
-                "vy": 0.0, "vz": rng.uniform(-5, 5)}
-    if name == "ACTUATOR_CONTROL_TARGET":
-        return {"time_usec": t, "group_mlx": 0, "controls": [rng.uniform(-1, 1) for _ in range(8)]}
-    if name == "STATUSTEXT":
-        return {"severity": 4, "text": b"drops: none", "id": 0, "chunk_seq": 0}
-    raise KeyError(name)
-
-
-def fields(name: str, rng: random.Random, t_us: int, mutate: bool = True) -> dict[str, Any]:
-    """``name``'s fields, plausible, 1-3 of them (mostly) made hostile."""
-    cls = _cls(name)
-    values = plausible(name, rng, t_us)
-    if mutate and rng.random() < 0.8:
-        for fname in rng.sample(cls.fieldnames, min(len(cls.fieldnames), rng.randint(1, 3))):
-            ftype = cls.fieldtypes[cls.fieldnames.index(fname)]
-            values[fname] = _hostile_value(rng, ftype, _array_len(cls, fname))
-    return values
-
-
-def payload(name: str, values: dict[str, Any]) -> bytes:
-    """``values`` packed in wire order at full length, as ``MavCodec.encode_payload`` takes
-    them (struct.error if one does not fit its type)."""
-    cls = _cls(name)
-    flat: list[Any] = []
-    for fname, n in zip(cls.ordered_fieldnames, cls.array_lengths):
-        v = values[fname]
-        if n and cls.fieldtypes[cls.fieldnames.index(fname)] != "char":
-            v = list(v)[:n] + [0] * max(0, n - len(v))
-            flat.extend(v)
-        else:
-            flat.append(v)
-    return cls.unpacker.pack(*flat)
-
-
-MSG_IDS = {name: _cls(name).id for name in set(VEHICLE_MESSAGES + SERVICE_MESSAGES)}
-
-
-def _graft(frame: bytes, trailer: bytes) -> bytes:
-    """``frame`` (unsigned MAVLink 2) with the signed flag and ``trailer`` (13 bytes), CRC fixed."""
-    b = bytearray(frame)
-    b[2] |= 0x01
-    fix_crc(b)
-    return bytes(b) + trailer
-
-
-@dataclass
-class Target:
-    """One port under fuzz: what it handles, whom it trusts, what it sent itself."""
-
-    name: str
-    messages: tuple[str, ...]
-    impostor_ids: tuple[tuple[int, int], ...]
-    replay: deque[bytes] = field(default_factory=lambda: deque(maxlen=400))
-    """Authentic frames the target has processed already: their only fault is their age."""
-    own: deque[bytes] = field(default_factory=lambda: deque(maxlen=200))
-    """Frames the target sent itself."""
-    t_us: int = 0
-    """The target stream's current sample time, for timely forgeries."""
-
-
-class Generator:
-    """Seeded hostile datagrams for one target (module docstring); counts them by category."""
-
-    STRUCTURE = (("unsigned", 14), ("wrong_key", 14), ("junk_block", 5), ("borrowed_sig", 4),
-                 ("real_mutated", 8), ("replay", 8), ("reflected", 4), ("mavlink1", 5),
-                 ("sample", 4))
-    RANDOM = (("random", 12), ("magic_random", 6), ("truncated", 6), ("multi", 5),
-              ("packed", 0.02), ("huge_random", 0.05))
-
-    def __init__(self, target: Target, rng: random.Random) -> None:
-        self.t, self.rng = target, rng
-        wrong = rng.randbytes(32)
-        offsets = (0, -120_000_000, DAY_US, None)
-        self.plain = [MavCodec(system_id=s, component_id=c) for s, c in target.impostor_ids]
-        self.forgers = []
-        for s, c in target.impostor_ids:
-            for off in offsets:
-                clock = ((lambda: (1 << 48) * 10 + 1_420_070_400_000_000) if off is None
-                         else (lambda off=off: now_us() + off))
-                self.forgers.append(MavCodec(system_id=s, component_id=c, now_us=clock,
-                                             signing=SigningConfig(key=wrong,
-                                                                   link_id=rng.randrange(256))))
-        self.v1 = [mavlink1.MAVLink(None, srcSystem=s, srcComponent=c)
-                   for s, c in target.impostor_ids]
-        cats = self.STRUCTURE + self.RANDOM
-        self._cats = [c for c, _ in cats]
-        self._weights = [w for _, w in cats]
-        self.sent: Counter[str] = Counter()
-        self.datagrams = 0
-        self.bytes = 0
-        self.recent: deque[bytes] = deque(maxlen=256)
-        """The last structure-aware frames made, for multi-frame datagrams."""
-
-    def _frame(self, signing: str | None = None) -> bytes:
-        rng, t = self.rng, self.t
-        name = rng.choice(t.messages)
-        if signing is None:
-            signing = rng.choice(("unsigned", "wrong_key", "junk_block", "mavlink1"))
-        if signing == "mavlink1":
-            try:
-                m1 = getattr(mavlink1, f"MAVLink_{name.lower()}_message")
-                return bytes(m1(**plausible(name, rng, t.t_us)).pack(rng.choice(self.v1)))
-            except Exception:     # noqa: BLE001 - not in MAVLink 1, or a field that does not fit
-                signing = "unsigned"
-        codec = rng.choice(self.forgers if signing == "wrong_key" else self.plain)
-        frame = self._encode(codec, name, t.t_us, mutate=True)
-        self.recent.append(frame)
-        if signing == "junk_block":
-            return _graft(frame, rng.randbytes(13))
-        if signing == "borrowed_sig" and t.replay:
-            real = rng.choice(t.replay)
-            if real[2] & 0x01:
-                return _graft(frame, real[-13:])
-        return frame
-
-    def _encode(self, codec: MavCodec, name: str, t_us: int, mutate: bool) -> bytes:
-        """One frame of ``name`` (fields from :func:`fields`), packed with struct and framed
-        by ``codec``; a value that does not fit its type is drawn again."""
-        msg_id = MSG_IDS[name]
-        for _ in range(5):
-            try:
-                return codec.encode_payload(msg_id, payload(name, fields(name, self.rng, t_us,
-                                                                         mutate)))
-            except (struct.error, OverflowError, TypeError, ValueError):
-                continue
-        return codec.encode_payload(msg_id, payload(name, fields(name, self.rng, t_us, False)))
-
-    def _sample(self) -> bytes:
-        """A whole telemetry sample (three frames) claiming a real or a new system id."""
-        rng = self.rng
-        codec = rng.choice(self.plain + self.forgers)
-        t_us = self.t.t_us + rng.choice((0, 4000, 10**12))
-        return b"".join(self._encode(codec, n, t_us, rng.random() < 0.3)
-                        for n in ("ATTITUDE", "LOCAL_POSITION_NED", "ACTUATOR_CONTROL_TARGET"))
-
-    def item(self, cat: str) -> bytes:
-        rng, t = self.rng, self.t
-        if cat in ("unsigned", "wrong_key", "junk_block", "borrowed_sig", "mavlink1"):
-            return self._frame(cat)
-        if cat == "real_mutated" and t.replay:
-            b = bytearray(rng.choice(t.replay))
-            where = rng.choice(("payload", "block", "header"))
-            i = {"payload": lambda: rng.randrange(10, max(11, len(b) - 15)),
-                 "block": lambda: rng.randrange(max(0, len(b) - 13), len(b)),
-                 "header": lambda: rng.randrange(1, 10)}[where]()
-            b[i] ^= rng.randrange(1, 256)
-            fix_crc(b)
-            return bytes(b)
-        if cat == "replay" and t.replay:
-            return rng.choice(t.replay)
-        if cat == "reflected" and t.own:
-            return rng.choice(t.own)
-        if cat == "sample":
-            return self._sample()
-        if cat == "random":
-            return rng.randbytes(rng.choice((rng.randrange(1, 64), rng.randrange(64, 600),
-                                             rng.randrange(600, 2100))))
-        if cat == "magic_random":
-            return bytes((rng.choice((0xFD, 0xFE)),)) + rng.randbytes(rng.randrange(0, 300))
-        if cat == "huge_random":
-            return rng.randbytes(rng.randrange(8000, 65000))
-        if cat == "truncated":
-            f = self._frame()
-            return f[:rng.randrange(1, len(f))]
-        if cat == "multi":               # recent frames, replays and samples, 2-20 frames
-            pools = [p for p in (self.recent, t.replay) if p]
-            if not pools:
-                return self._frame()
-            return b"".join(rng.choice(rng.choice(pools)) for _ in range(rng.randint(2, 20)))
-        if cat == "packed":
-            codec = rng.choice(self.plain)
-            f = codec.encode(codec.mav.param_request_list_encode(1, 1))
-            return f * (65000 // len(f))
-        return self._frame()      # a pool still empty
-
-    def next(self) -> bytes:
-        cat = self.rng.choices(self._cats, self._weights)[0]
-        data = self.item(cat)
-        self.sent[cat] += 1
-        self.datagrams += 1
-        self.bytes += len(data)
-        return data
-
-
-# -- recordings ----------------------------------------------------------------------------
-
-
-class TlogTail:
-    """New records of a .tlog that a process is still writing (a partial tail waits)."""
-
-    def __init__(self, path: Path) -> None:
-        self.path, self.offset = path, 0
-
-    def poll(self) -> list[tuple[int, bytes]]:
-        try:
-            with open(self.path, "rb") as f:
-                f.seek(self.offset)
-                data = f.read()
-        except FileNotFoundError:
-            return []
-        out, pos = [], 0
-        while len(data) - pos >= 11:
-            try:
-                n = frame_length(data[pos + 8:pos + 11])
-            except Exception:     # noqa: BLE001 - cannot happen in a tlog this project wrote
-                break
-            if len(data) - pos < 8 + n:
-                break
-            out.append((struct.unpack_from(">Q", data, pos)[0], data[pos + 8:pos + 8 + n]))
-            pos += 8 + n
-        self.offset += pos
-        return out
-
-
-def read_all(path: Path) -> list[tuple[int, bytes]]:
-    return TlogTail(path).poll()
-
-
-def ids_of(raw: bytes) -> tuple[int, int, int] | None:
-    """(sysid, compid, msgid) of a MAVLink 2 frame."""
-    if len(raw) < 12 or raw[0] != 0xFD:
-        return None
-    return raw[5], raw[6], raw[7] | (raw[8] << 8) | (raw[9] << 16)
-
-
-def signing_ts(raw: bytes) -> int:
-    return int.from_bytes(raw[-12:-6], "little")
-
-
-@dataclass
-class Audit:
-    """Frames a process's codec accepted (its tlog), judged independently of the codec."""
-
-    accepted: Counter[str] = field(default_factory=Counter)
-    allowed_unsigned: Counter[str] = field(default_factory=Counter)
-    forged: list[str] = field(default_factory=list)
-    replayed: list[str] = field(default_factory=list)
-
-
-def audit(records: list[tuple[int, bytes]], key: bytes, own: tuple[int, int],
-          legit: set[tuple[int, int, int]], unsigned_ok: set[str] | None) -> Audit:
-    """``unsigned_ok``: the messages that may be accepted unsigned (None: all)."""
-    import hashlib
-
-    out = Audit()
-    parser = mavlink2.MAVLink(None)
-    parser.robust_parsing = True
-    last: dict[tuple[int, int, int], int] = {}
-    for _t, raw in records:
-        ids = ids_of(raw)
-        if ids is not None and ids[:2] == own:
-            continue                                  # sent by the process itself
-        msgs = [m for m in parser.parse_buffer(raw) or [] if m.get_type() != "BAD_DATA"]
-        if not msgs:
-            out.forged.append(f"undecodable {raw[:12].hex()}")
-            continue
-        m = msgs[0]
-        name = m.get_type()
-        out.accepted[name] += 1
-        src = (m.get_srcSystem(), m.get_srcComponent())
-        if not (raw[0] == 0xFD and raw[2] & 0x01):
-            if unsigned_ok is None or name in unsigned_ok:
-                out.allowed_unsigned[name] += 1
-            else:
-                out.forged.append(f"unsigned {name} from {src}")
-            continue
-        stream = (*src, raw[-13])
-        if stream not in legit or hashlib.sha256(key + raw[:-6]).digest()[:6] != raw[-6:]:
-            out.forged.append(f"{name} from {stream}: not authentic")
-            continue
-        ts = signing_ts(raw)
-        if stream in last and ts <= last[stream]:
-            out.replayed.append(f"{name} from {stream} at {ts} <= {last[stream]}")
-        last[stream] = ts
-    return out
-
-
-def applied_u_add_max(records: list[tuple[int, bytes]], t0_s: float, t1_s: float) -> float:
-    """The largest |u_add| the vehicle reported applying (ACTUATOR_CONTROL_TARGET
-    controls[2:4]) in samples it sent between wall-clock times ``t0_s`` and ``t1_s``: from the
-    probe on, after the service's start-up transient."""
-    parser = mavlink2.MAVLink(None)
-    act = mavlink2.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET
-    worst = 0.0
-    for t_us, raw in records:
-        if ids_of(raw) != (1, 1, act) or not t0_s <= t_us * 1e-6 < t1_s:
-            continue
-        msg = parser.decode(bytearray(raw))
-        worst = max(worst, abs(msg.controls[2]), abs(msg.controls[3]))
-    return worst
-
-
-def gap_stats(times_s: np.ndarray, windows: dict[str, tuple[float, float]]
-              ) -> dict[str, dict[str, float]]:
-    """Gaps between consecutive sample times, in sample intervals, per window (a gap belongs
-    to the window its second sample falls in)."""
-    out = {}
-    gaps = np.diff(times_s) / DT_S
-    ends = times_s[1:]
-    for name, (a, b) in windows.items():
-        g = gaps[(ends >= a) & (ends < b)]
-        if len(g) == 0:
-            out[name] = {"n": 0}
-            continue
-        out[name] = {"n": len(g), "p50": float(np.percentile(g, 50)),
-                     "p99": float(np.percentile(g, 99)), "p99.9": float(np.percentile(g, 99.9)),
-                     "max": float(g.max())}
-    return out
 
 
 def cpu_s(pid: int) -> float:

@@ -1,4 +1,5 @@
-"""The generators of bench/bench_fuzz.py make what its docstring claims (seeded, no process).
+"""The fuzz bench's generators (bench/fuzz_frames.py) make what they claim, and its gap
+statistics (bench/fuzz_audit.py) count in sample intervals: seeded, no process.
 
 A fuzz that silently stopped producing some message, or a signing block, would still report
 "0 acted upon"; these checks keep the bench honest.
@@ -16,7 +17,8 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
 
-import bench_fuzz as bf  # noqa: E402
+import fuzz_audit  # noqa: E402
+import fuzz_frames as bf  # noqa: E402
 
 from ftc_common.mavlink.codec import MavCodec  # noqa: E402
 
@@ -64,6 +66,6 @@ def test_gap_statistics_are_in_sample_intervals() -> None:
     import numpy as np
 
     t = np.concatenate([np.arange(100) * 0.004, [0.396 + 0.012], 0.408 + np.arange(1, 50) * 0.004])
-    stats = bf.gap_stats(t, {"all": (0.0, 10.0), "none": (20.0, 30.0)})
+    stats = fuzz_audit.gap_stats(t, {"all": (0.0, 10.0), "none": (20.0, 30.0)})
     assert stats["all"]["max"] == pytest.approx(3.0) and stats["all"]["p50"] == pytest.approx(1.0)
     assert stats["none"] == {"n": 0}
