@@ -45,8 +45,11 @@ def _eigs(M: FloatArray) -> list[list[float]]:
     return [[float(v.real), float(v.imag)] for v in ev]
 
 
-def sampled_loop_matrix(plant: Plant, gains: GainSet, rates: Rates, gamma: FloatArray) -> FloatArray:
-    """The linear map of one telemetry interval of the closed loop, with r = 0, f = 0, w = 0.
+def sampled_loop_matrix(plant: Plant, gains: GainSet, rates: Rates, gamma: FloatArray,
+                        f3: float = 0.0) -> FloatArray:
+    """The linear map of one telemetry interval of the closed loop, with r = 0, f = 0, w = 0,
+    and the plant under the parameter fault ``f3`` (dA = A f3; the service keeps the nominal
+    model).
 
     The state is [x (n), service memory (2n + 2p), u_add (m)]. It is probed through
     ``VehicleDynamics.advance`` and ``FtcCore.step`` with one batch column per state entry, so
@@ -62,29 +65,10 @@ def sampled_loop_matrix(plant: Plant, gains: GainSet, rates: Rates, gamma: Float
     core.t_s = 0.0
     u_add = basis[:, -m:].copy()
     d = plant.D.shape[1]
-    veh.advance(u_add, np.zeros((dim, veh.n_sub * (m + d))), np.zeros(dim))
+    veh.advance(u_add, np.zeros((dim, veh.n_sub * (m + d))), np.full(dim, float(f3)))
     core.step(rates.dt_s, veh.output(), veh.u_mean)
     nxt = np.hstack([veh.x, core.memory, core.u_add])
     return nxt.T   # column form: z_next = M z
-
-
-def sampled_loop_matrix_f3(plant: Plant, gains: GainSet, rates: Rates, gamma: FloatArray,
-                           f3: float) -> FloatArray:
-    """:func:`sampled_loop_matrix` with the plant under the parameter fault ``f3``
-    (dA = A f3; the service keeps the nominal model)."""
-    n, m, p = plant.n, plant.m, plant.p
-    dim = n + 2 * n + 2 * p + m
-    basis = np.eye(dim)
-    veh = VehicleDynamics(plant, gains.Kx, gains.Kr, np.zeros(p), rates, gains.autopilot,
-                          basis[:, :n])
-    core = FtcCore(plant, gains, gamma, rates.dt_s, None, batch=dim)
-    core.memory[:] = basis[:, n:n + 2 * n + 2 * p]
-    core.t_s = 0.0
-    d = plant.D.shape[1]
-    veh.advance(basis[:, -m:].copy(), np.zeros((dim, veh.n_sub * (m + d))),
-                np.full(dim, float(f3)))
-    core.step(rates.dt_s, veh.output(), veh.u_mean)
-    return np.hstack([veh.x, core.memory, core.u_add]).T
 
 
 def delayed_loop_matrix(M0: FloatArray, m: int, delay: int) -> FloatArray:
@@ -120,7 +104,7 @@ def delay_margin(plant: Plant, gains: GainSet, rates: Rates, gamma: FloatArray, 
     """
     h = rates.dt_s
     top = int(np.floor(sweep_s / h + 1e-9))
-    loops = {f: sampled_loop_matrix_f3(plant, gains, rates, gamma, f) for f in f3_values}
+    loops = {f: sampled_loop_matrix(plant, gains, rates, gamma, f) for f in f3_values}
     worst: list[float] = []
     first_unstable: int | None = None
     for delay in range(top + 1):

@@ -16,8 +16,7 @@ from ftc_common.config import VehicleConfig
 from ftc_common.model.closed_loop import VehicleDynamics
 from ftc_common.model.gains import GainSet
 from gcs_service.core.ftc import FtcCore, gamma_matrix
-from gcs_service.design.certify import (delay_margin, delayed_loop_matrix, sampled_loop_matrix,
-                                        sampled_loop_matrix_f3)
+from gcs_service.design.certify import delay_margin, delayed_loop_matrix, sampled_loop_matrix
 
 F3 = (0.0, 0.15, 0.3)
 
@@ -47,7 +46,7 @@ def simulate_delayed(cfg: VehicleConfig, gains: GainSet, gamma: float, delay: in
 def test_no_delay_is_the_sampled_loop(cfg: VehicleConfig, synth: GainSet) -> None:
     G = gamma_matrix(10.0, cfg.plant.m)
     M0 = sampled_loop_matrix(cfg.plant, synth, cfg.rates, G)
-    assert np.array_equal(sampled_loop_matrix_f3(cfg.plant, synth, cfg.rates, G, 0.0), M0)
+    assert np.array_equal(sampled_loop_matrix(cfg.plant, synth, cfg.rates, G, 0.0), M0)
     assert np.array_equal(delayed_loop_matrix(M0, cfg.plant.m, 0), M0)
     # d = 3: three more corrections in flight, and the plant sees the oldest.
     M3 = delayed_loop_matrix(M0, cfg.plant.m, 3)
