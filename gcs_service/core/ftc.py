@@ -48,6 +48,18 @@ def gamma_matrix(gamma: float | FloatArray, m: int) -> FloatArray:
     return g
 
 
+def _layout(n: int, p: int, m: int) -> tuple[slice, ...]:
+    """Columns of the step input s = [x^, De, y_prev, ey_prev, u_mean, y]: the slices
+    (ix, ide, iyp, ieyp, iu, iy); the last one ends at the width of s."""
+    ix = slice(0, n)
+    ide = slice(n, 2 * n)
+    iyp = slice(2 * n, 2 * n + p)
+    ieyp = slice(2 * n + p, 2 * n + 2 * p)
+    iu = slice(2 * n + 2 * p, 2 * n + 2 * p + m)
+    iy = slice(2 * n + 2 * p + m, 2 * n + 3 * p + m)
+    return ix, ide, iyp, ieyp, iu, iy
+
+
 class FtcCore:
     """Observer, Delta-e filter and additive correction for N vehicles or scenarios.
 
@@ -72,15 +84,10 @@ class FtcCore:
         self.y_abs_max = y_abs_max
         self.C = plant.C
         self._plant, self._gains = plant, gains
+        self._sl = _layout(n, p, m)
         self._design(gamma)
-        ix = slice(0, n)
-        ide = slice(n, 2 * n)
-        iyp = slice(2 * n, 2 * n + p)
-        ieyp = slice(2 * n + p, 2 * n + 2 * p)
-        iu = slice(2 * n + 2 * p, 2 * n + 2 * p + m)
-        iy = slice(2 * n + 2 * p + m, 2 * n + 3 * p + m)
-        d_in = 2 * n + 3 * p + m
-        self._sl = (ix, ide, iyp, ieyp, iu, iy)
+        iu, iy = self._sl[4], self._sl[5]
+        d_in = iy.stop
         self._s = np.zeros((batch, d_in))
         self._o = np.zeros((batch, 2 * n + p + m))
         self.u_add = np.zeros((batch, m))
@@ -115,13 +122,8 @@ class FtcCore:
 
         # Fused step: input s = [x^, De, y_prev, ey_prev, u_mean, y], output
         # o = [x^_new, De_new, e_y, u_add_raw], o = M s (column form).
-        ix = slice(0, n)
-        ide = slice(n, 2 * n)
-        iyp = slice(2 * n, 2 * n + p)
-        ieyp = slice(2 * n + p, 2 * n + 2 * p)
-        iu = slice(2 * n + 2 * p, 2 * n + 2 * p + m)
-        iy = slice(2 * n + 2 * p + m, 2 * n + 3 * p + m)
-        d_in = 2 * n + 3 * p + m
+        ix, ide, iyp, ieyp, iu, iy = self._sl
+        d_in = iy.stop
         Xn = np.zeros((n, d_in))                      # x^_new
         Xn[:, ix], Xn[:, iyp], Xn[:, iu], Xn[:, iy] = Phi, H0, Gu, H1
         Ey = -C @ Xn                                  # e_y = y - C x^_new
