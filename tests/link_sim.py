@@ -3,14 +3,8 @@ the project's seeded link emulator (``ftc_common.io.netem``) on a simulated cloc
 are ``tests/unit/test_lossy_link.py``; ``tests/integration/test_packet_loss.py`` uses the
 lossless run as its reference.
 
-This replaces the comparisons of ``tests/integration/test_packet_loss.py`` that need two runs
-of the same scenario, lossless and lossy (``test_rms_error_in_the_fault_window_is_within_a_
-factor_of_the_lossless_run``, the envelope in ``test_loop_stays_stable_and_bounded_under_loss``,
-the lossless halves of ``test_default_watchdog_rejects_a_40_ms_round_trip`` and
-``test_service_bridges_gaps_and_rejects_reordered_telemetry``), and holds every other
-assertion of that module a second time with exact counts instead of counts replayed from a
-tlog. The process test keeps one real-time lossy run: real sockets, a wall clock, the
-``--netem`` option of both programs.
+The scenario below is the one ``tests/integration/test_packet_loss.py`` runs through the
+processes; both modules take it from here.
 
 The model of real time: sample k is sent at t_k = k dt; a datagram arrives ``delay +/-
 jitter`` later unless the emulator drops it (the same ``Netem`` object, and so the same
@@ -44,8 +38,13 @@ DURATION_S = 12.0
 FAULT = (1, 0.5, 4.0)            # delta_l, bias 0.5, onset t = 4 s (until the end)
 WDOG_AT_S = 2.0                  # SIM_WDOG_MS raised from 20 ms to WDOG_MS here
 WDOG_MS = 150.0
-LOSSY = NetemSpec(loss=0.1, delay_s=0.020, jitter_s=0.010)
+LOSSY = "loss=0.1,delay=20ms,jitter=10ms"   # the --netem of both programs, less the seed
 VEHICLE_SEED, SERVICE_SEED = 11, 12
+
+
+def lossy(seed: int) -> NetemSpec:
+    """The lossy link's emulator for one direction, as ``--netem`` parses it."""
+    return NetemSpec.parse(f"{LOSSY},seed={seed}")
 
 
 class SimLoop:

@@ -48,6 +48,8 @@ from ftc_common.mavlink.tlog import read_tlog
 from gcs_service.runs.live import start_process, stop_process, read_vehicle_tlog, service_command, vehicle_command
 from gcs_service.runs.mavclient import InjectionError, MavClient
 from gcs_service.bus.zenoh_config import ZenohConfig
+from link_sim import (DURATION_S, FAULT, LOSSY, SERVICE_SEED,  # the scenario, defined once
+                      VEHICLE_SEED, WDOG_AT_S, WDOG_MS, run_link)
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG = str(ROOT / "config" / "vtol.toml")
@@ -55,12 +57,6 @@ SYNTH = str(ROOT / "config" / "gains" / "synth.toml")
 CFG = load_vehicle_config(CONFIG)
 R = reference(CFG.plant, CFG.scenario.u_ref)
 
-DURATION_S = 12.0
-FAULT = (1, 0.5, 4.0)            # delta_l, bias 0.5, onset t = 4 s (until the end)
-WDOG_AT_S = 2.0                  # SIM_WDOG_MS raised from 20 ms to WDOG_MS here
-WDOG_MS = 150.0
-LOSSY = "loss=0.1,delay=20ms,jitter=10ms"
-VEHICLE_SEED, SERVICE_SEED = 11, 12
 
 
 async def retry(call: Callable[[], Awaitable[Any]], tries: int = 5) -> Any:
@@ -342,8 +338,6 @@ def test_rms_error_in_the_fault_window_is_within_a_factor_of_the_lossless_run(
     The lossless reference is the in-memory run of the same scenario
     (``tests/unit/test_lossy_link.py``): on an idle loopback a correction reaches the vehicle
     within the sample interval it answers, which is what that run models."""
-    from link_sim import run_link
-
     lossless = run_link(cfg, synth, None, None)
     rms = lambda run, t0: float(np.sqrt(np.mean((R[None] - run.y[run.t >= t0]) ** 2)))
     lossy = runs["lossy"].rms(FAULT[2], DURATION_S)

@@ -10,12 +10,7 @@ assertion of that module a second time with exact counts instead of counts repla
 tlog. The process test keeps one real-time lossy run: real sockets, a wall clock, the
 ``--netem`` option of both programs.
 
-The model of real time: sample k is sent at t_k = k dt; a datagram arrives ``delay +/-
-jitter`` later unless the emulator drops it (the same ``Netem`` object, and so the same
-draws for a seed, as the processes use, with a simulated event loop in place of asyncio's);
-the vehicle judges a correction at its arrival time and holds what it accepted before t_{k+1}
-over the next interval, as ``sim_vehicle/process.py`` does between ticks. Processing takes no
-time here, which is what the processes approach on an idle host.
+The model of real time is described in ``tests/link_sim.py``.
 """
 
 from __future__ import annotations
@@ -24,16 +19,14 @@ import numpy as np
 import pytest
 
 from ftc_common.config import VehicleConfig
-from ftc_common.io.netem import NetemSpec
 from ftc_common.model.gains import GainSet
-from link_sim import (DURATION_S, FAULT, LOSSY, SERVICE_SEED, VEHICLE_SEED, WDOG_AT_S, Run,
+from link_sim import (DURATION_S, FAULT, SERVICE_SEED, VEHICLE_SEED, WDOG_AT_S, Run, lossy,
                       run_link)
 
 
 @pytest.fixture(scope="module")
 def runs(cfg: VehicleConfig, synth: GainSet) -> dict[str, Run]:
-    lossy_v = NetemSpec(LOSSY.loss, LOSSY.delay_s, LOSSY.jitter_s, VEHICLE_SEED)
-    lossy_s = NetemSpec(LOSSY.loss, LOSSY.delay_s, LOSSY.jitter_s, SERVICE_SEED)
+    lossy_v, lossy_s = lossy(VEHICLE_SEED), lossy(SERVICE_SEED)
     return {"lossless": run_link(cfg, synth, None, None),
             "lossy": run_link(cfg, synth, lossy_v, lossy_s)}
 
@@ -52,8 +45,7 @@ def test_the_emulated_link_is_what_it_claims(runs: dict[str, Run]) -> None:
 
 def test_the_same_seeds_give_the_same_run(cfg: VehicleConfig, synth: GainSet,
                                           runs: dict[str, Run]) -> None:
-    again = run_link(cfg, synth, NetemSpec(0.1, 0.020, 0.010, VEHICLE_SEED),
-                     NetemSpec(0.1, 0.020, 0.010, SERVICE_SEED))
+    again = run_link(cfg, synth, lossy(VEHICLE_SEED), lossy(SERVICE_SEED))
     first = runs["lossy"]
     assert np.array_equal(again.y, first.y) and np.array_equal(again.u_applied, first.u_applied)
     assert again.vehicle_drops == first.vehicle_drops and again.alarms == first.alarms
