@@ -260,11 +260,24 @@ def test_a_parameter_write_is_seen_by_every_gcs(tmp_path: Path, procs: list[Any]
     other.close()
 
 
-def test_signed_vehicle_ignores_unsigned_writes(tmp_path: Path, procs: list[Any]) -> None:
+def _key_file(tmp_path: Path) -> tuple[bytes, Path]:
     key = os.urandom(32)
     key_file = tmp_path / "vehicle.key"
     key_file.write_text(key.hex() + "\n")
     key_file.chmod(0o600)
+    return key, key_file
+
+
+def _assert_sent_nothing_to(*clients: Any) -> None:
+    """Nothing is waiting on these clients' sockets: the vehicle sent them nothing."""
+    for other in clients:
+        other.sock.setblocking(False)
+        with pytest.raises(BlockingIOError):
+            other.sock.recv(65535)
+
+
+def test_signed_vehicle_ignores_unsigned_writes(tmp_path: Path, procs: list[Any]) -> None:
+    key, key_file = _key_file(tmp_path)
     proc, port = spawn(tmp_path, "--lockstep", "--hold", "--key-file", str(key_file))
     procs.append(proc)
     stranger = Client(port)
@@ -285,24 +298,13 @@ def test_signed_vehicle_ignores_unsigned_writes(tmp_path: Path, procs: list[Any]
                       and "bad_signature=1" in m.text)
     assert report.text.startswith("drops: ")
     # The vehicle never sent anything to the unauthenticated senders (P5).
-    for other in (stranger, forger):
-        other.sock.setblocking(False)
-        with pytest.raises(BlockingIOError):
-            other.sock.recv(65535)
+    _assert_sent_nothing_to(stranger, forger)
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(TIMEOUT_S) == 0
     saved = int((tmp_path / "vehicle.key.ts").read_text())
     assert saved > (time.time() - SIGNING_EPOCH_S - 120) * 100_000
     for c in (stranger, forger, gcs):
         c.close()
-
-
-def _key_file(tmp_path: Path) -> tuple[bytes, Path]:
-    key = os.urandom(32)
-    key_file = tmp_path / "vehicle.key"
-    key_file.write_text(key.hex() + "\n")
-    key_file.chmod(0o600)
-    return key, key_file
 
 
 def test_a_vehicle_ahead_of_the_clock_says_why_it_refuses_a_gcs(tmp_path: Path,
@@ -331,10 +333,7 @@ def test_a_vehicle_ahead_of_the_clock_says_why_it_refuses_a_gcs(tmp_path: Path,
     gcs.mav.param_request_read_send(1, 1, b"SIM_RUN", -1)
     echo = gcs.of("PARAM_VALUE", param_id="SIM_RUN")
     assert echo.get_signed() and echo.param_value == 0.0
-    for other in (stranger, forger):
-        other.sock.setblocking(False)
-        with pytest.raises(BlockingIOError):
-            other.sock.recv(65535)
+    _assert_sent_nothing_to(stranger, forger)
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(TIMEOUT_S) == 0
     log = "".join(f.read_text() for f in tmp_path.glob("stderr-*.txt"))
@@ -360,9 +359,7 @@ def test_allow_unsigned_read_serves_a_configured_reader(tmp_path: Path, procs: l
     reader.mav.param_request_read_send(1, 1, b"SIM_NOISE_VH", -1)
     value = reader.of("PARAM_VALUE", param_id="SIM_NOISE_VH")
     assert value.param_value == 0.0            # the write did not land
-    stranger.sock.setblocking(False)
-    with pytest.raises(BlockingIOError):
-        stranger.sock.recv(65535)
+    _assert_sent_nothing_to(stranger)
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(TIMEOUT_S) == 0
     log = "".join(f.read_text() for f in tmp_path.glob("stderr-*.txt"))
