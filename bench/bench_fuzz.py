@@ -2,7 +2,8 @@
 requirement 4 and the telemetry-gap targets of docs/reliability.md §4-5.
 
     python bench/bench_fuzz.py [--count 1000000] [--rate 5000] [--max-seconds 900] [--seed 1]
-                               [--allow-unsigned-read] [--nice 10] [--progress-s 10] [--json PATH]
+                               [--allow-unsigned-read] [--sched idle|normal] [--nice 10]
+                               [--progress-s 10] [--json PATH]
                                [--keep DIR]
 
 A signed deployment on 127.0.0.1: ``sim-vehicle`` in real time (250 Hz) and ``gcs-service run``
@@ -216,6 +217,7 @@ class Settings:
     allow_unsigned_read: bool
     progress_s: float
     nice: int = 10
+    sched: str = "idle"
     baseline_s: float = 3.0
     probe_s: float = 2.0
     cooldown_s: float = 2.0
@@ -281,9 +283,13 @@ async def run(tmp: Path, st: Settings) -> dict[str, Any]:
             tails = {"vehicle": TlogTail(vtlog), "service": TlogTail(stlog)}
             rss["vehicle"].append((time.time(), rss_mb(vehicle.pid)))
             rss["service"].append((time.time(), rss_mb(service.pid)))
-            if st.nice:
-                # On one machine with the processes under test, the fuzzer stands for a sender
-                # elsewhere: it takes the CPU they leave.
+            # On one machine with the processes under test, the fuzzer stands for a sender
+            # elsewhere: it takes the CPU they leave. SCHED_IDLE says exactly that (it runs
+            # only on a CPU nobody else wants, and a waking process preempts it at once);
+            # "normal" with --nice only weighs it down, so it still delays them on a busy CPU.
+            if st.sched == "idle":
+                os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+            elif st.nice:
                 os.nice(st.nice)
             cpu0 = {"vehicle": cpu_s(vehicle.pid), "service": cpu_s(service.pid),
                     "bench": time.process_time()}
@@ -527,9 +533,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--allow-unsigned-read", action="store_true",
                     help="start the vehicle with --allow-unsigned-read")
     ap.add_argument("--progress-s", type=float, default=10.0)
+    ap.add_argument("--sched", choices=("idle", "normal"), default="idle",
+                    help="the fuzzer's scheduling class for the flood: idle (SCHED_IDLE, the "
+                         "default: it gets only the CPU the processes under test leave, as a "
+                         "sender on another machine would) or normal (with --nice)")
     ap.add_argument("--nice", type=int, default=10,
-                    help="niceness the fuzzer adds to itself for the flood, so that the "
-                         "processes under test get the CPU first (default 10; 0: none)")
+                    help="with --sched normal: niceness the fuzzer adds to itself for the "
+                         "flood (default 10; 0: none)")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--keep", type=Path, default=None, help="keep logs and tlogs in this dir")
     args = ap.parse_args(argv)
@@ -541,7 +551,7 @@ def main(argv: list[str] | None = None) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="bench_fuzz_")) if args.keep is None else args.keep
     tmp.mkdir(parents=True, exist_ok=True)
     st = Settings(args.count, args.rate, args.max_seconds, args.seed, args.allow_unsigned_read,
-                  args.progress_s, args.nice)
+                  args.progress_s, args.nice, args.sched)
     try:
         print(f"\nseed {args.seed}, --count {args.count} per port at --rate {args.rate:g}/s, "
               f"--max-seconds {args.max_seconds:g}"
