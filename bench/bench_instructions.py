@@ -14,6 +14,10 @@ Variants (the same work as ``bench/bench_core_step.py``):
 
 * ``core``: ``FtcCore.step``;
 * ``channel``: ``VehicleChannel.on_sample`` (checks, core, detector, alarms, correction);
+* ``lockstep``: one lockstep round trip of the paper scenario with the vehicle and the
+  service on one event loop in one process, over real UDP sockets on 127.0.0.1, no Zenoh
+  (``_one_process_lockstep`` of the tree's own ``bench/bench_live.py``): the Python work of
+  the live loop, both sides, per sample;
 * ``path_<codec>_<signing>``: decode the telemetry datagram + assemble + ``on_sample`` +
   encode the correction, with ``<codec>`` one of ``fast`` (the fast path), ``pymavlink``
   (pymavlink alone), ``decode`` (fast decoder, pymavlink encoder), ``encode`` (pymavlink
@@ -39,7 +43,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 KEY = bytes(range(32))
 T0_US = 1_700_000_000_000_000
-VARIANTS = ("core", "channel",
+VARIANTS = ("core", "channel", "lockstep",
             "path_fast_unsigned", "path_pymavlink_unsigned", "path_decode_unsigned",
             "path_encode_unsigned",
             "path_fast_signed", "path_pymavlink_signed", "path_decode_signed", "path_encode_signed")
@@ -86,6 +90,19 @@ def _imports() -> dict[str, Any]:
 def _child(tree: Path, variant: str, count: int, prepare: int) -> int:
     """Run ``count`` samples of one variant, with inputs prepared for ``prepare`` samples."""
     sys.path.insert(0, str(tree))
+    if variant == "lockstep":
+        import asyncio
+        import importlib.util
+
+        spec = importlib.util.spec_from_file_location("tree_bench_live",
+                                                      tree / "bench" / "bench_live.py")
+        assert spec is not None and spec.loader is not None
+        sys.path.insert(0, str(tree / "bench"))
+        live = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(live)
+        rate = 250.0  # the paper scenario's telemetry rate (config/vtol.toml)
+        asyncio.run(live._one_process_lockstep(count / rate))
+        return 0
     import numpy as np
 
     names = _imports()
