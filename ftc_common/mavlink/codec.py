@@ -35,9 +35,9 @@ By default (``fast=True``) a datagram made only of well-formed MAVLink 2 frames 
 good CRCs is framed by :mod:`ftc_common.mavlink.fast` instead of pymavlink's byte parser; the
 signature, replay-window and whitelist decisions below are the same code and update the same
 counters and pymavlink signing state. Any other datagram (MAVLink 1, garbage, truncated, unknown
-id, bad CRC...) is parsed by pymavlink as a whole. ``encode`` packs with a precompiled plan and
-falls back to ``msg.pack`` for classes without one and to obtain pymavlink's own errors.
-``fast=False`` forces the pymavlink path everywhere (the reference the tests compare against).
+id, bad CRC...) is parsed by pymavlink as a whole. ``encode`` packs messages with pymavlink's
+``msg.pack``; ``encode_payload(s)`` frames payloads the caller packed (the per-sample path).
+``fast=False`` forces pymavlink's parser everywhere (the reference the tests compare against).
 """
 
 from __future__ import annotations
@@ -259,7 +259,7 @@ class MavCodec:
         Returns unix time in microseconds; defaults to the system clock. Tests pass a fake.
     fast : bool
         Use the fast framing of :mod:`ftc_common.mavlink.fast` where it applies (the default);
-        False parses and packs every frame with pymavlink. Results and counters are identical.
+        False parses every frame with pymavlink. Results and counters are identical.
     max_frames : int or None
         Look at no more than this many frames of one datagram (None: no bound). A process
         facing the network sets it, so that one 64 KB datagram packed with thousands of frames
@@ -422,12 +422,6 @@ class MavCodec:
         return buf
 
     def _pack(self, msg: Any) -> bytes:
-        plan = mavlink_fast.plan_for(type(msg)) if self._fast else None
-        if plan is not None:
-            try:
-                return plan.encode(msg, self._mav)  # type: ignore[no-any-return]  # mavlink_fast.pack_frame
-            except Exception:  # pack_frame raises before it changes any state:
-                pass  # let pymavlink raise its own error (or succeed) below
         return bytes(msg.pack(self._mav))
 
     # -- decode ----------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""Fast MAVLink 2 framing for :class:`~ftc_common.mavlink.codec.MavCodec`: CRC, scan, build, pack.
+"""Fast MAVLink 2 framing for :class:`~ftc_common.mavlink.codec.MavCodec`: CRC, scan, build, payload framing.
 
 pymavlink's parser spends most of its time on per-byte bookkeeping and on constructing objects it
 then overwrites. This module does the same work with ``struct``, ``binascii.crc_hqx`` and one
@@ -15,11 +15,13 @@ Invariants
   ``MAVLink.decode`` returns: same class, same attributes in the same order with the same values
   (field order, ``controls[8]``-style lists, NUL-stripped and decoded char arrays, zero-padding of
   truncated payloads, ``_header``, ``_crc``, ``_msgbuf``, ``_payload``, ``_signed``, ``_link_id``).
-* :func:`pack_frame` returns the bytes ``msg.pack(mav)`` would and leaves the same state behind on
-  the message and on ``mav.signing`` (the timestamp is incremented after signing).
+* :func:`pack_payload` returns the bytes ``msg.pack(mav)`` would for a message whose payload the
+  caller packed, and leaves the same state behind on ``mav.signing`` (the timestamp is
+  incremented after signing). Messages themselves are packed by pymavlink: a compiled packer
+  per class saved nothing on the per-sample path, which frames payloads (docs/performance.md).
 * Plans are compiled from the class metadata by the rules of pymavlink's generator
   (``mavgen_python``) and decoder, then checked against pymavlink itself on probe frames before
-  first use: attribute by attribute and in order, for decoding, and byte for byte, for packing. A
+  first use, attribute by attribute and in order. A
   class whose generated constructor does anything else is built by calling that constructor; a
   class that still differs gets no plan and always takes the pymavlink path.
 """
@@ -35,7 +37,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2  # type: ignore[import-untyped]
 
-__all__ = ["MessagePlan", "ScannedFrame", "build_message", "message_state", "pack_frame", "pack_payload",
+__all__ = ["MessagePlan", "ScannedFrame", "build_message", "message_state", "pack_payload",
            "plan_for", "scan", "signing_block", "slots_constructor", "x25_crc"]
 
 # -- CRC-16/MCRF4XX (the "X.25" checksum of MAVLink) ------------------------------------------
@@ -97,8 +99,6 @@ class MessagePlan:
         The CRC_EXTRA byte bit-reversed, ready to feed ``crc_hqx``.
     build : callable
         ``build(frame, data, signed, msgbuf)``: see :func:`build_message`.
-    encode : callable
-        ``encode(msg, mav)``: see :func:`pack_frame`.
     """
 
     cls: Any
@@ -106,7 +106,6 @@ class MessagePlan:
     crc_extra: int
     rextra: bytes
     build: Any
-    encode: Any
 
 
 _PLANS: dict[type, MessagePlan | None] = {}
@@ -161,35 +160,10 @@ def _frame_body(mav: Any, msg_id: int, extra: bytes, body: bytes) -> bytes:
     return frame
 
 
-# Every plan's encode(m, mav): the class's own pack() arguments ({args}), _frame_body, then the
-# attributes MAVLink_message._pack leaves on the message. Nothing changes before the last
-# possible exception, which _frame_body raises before it changes anything.
-_ENCODER = (
-    "def f(m, mav):\n"
-    "    payload = pack({args})\n"
-    "    body = payload.rstrip(b'\\x00') or payload[:1]\n"  # MAVLink 2 truncation keeps 1 byte
-    "    msg_id = m._header.msgId\n"
-    "    seq = mav.seq\n"
-    "    sysid = mav.srcSystem\n"
-    "    compid = mav.srcComponent\n"
-    "    frame = frame_body(mav, msg_id, extra, body)\n"
-    "    mlen = len(body)\n"
-    "    iflags = frame[2]\n"
-    "    cflags = 0\n"
-) + _header_source() + (
-    "    m._payload = body\n"
-    "    m._header = h\n"
-    "    m._crc = frame[10 + mlen] | (frame[11 + mlen] << 8)\n"
-    "    m._msgbuf = bytearray(frame)\n"
-    "    return frame\n"
-)
-
-
 def pack_payload(mav: Any, msg_id: int, extra: bytes, payload: bytes) -> bytes:
     """The frame ``msg.pack(mav)`` returns for a message whose full payload (every field, wire
     order) is ``payload``, with the same state left on ``mav.signing``; ``extra`` is the
-    class's CRC_EXTRA as one byte. The per-class encoders do the same after packing the
-    message's attributes; this one is for callers that pack the payload themselves."""
+    class's CRC_EXTRA as one byte; for callers that pack the payload themselves."""
     return _frame_body(mav, msg_id, extra, payload.rstrip(b"\x00") or payload[:1])
 
 
@@ -277,20 +251,6 @@ def _eval_args(args: list[str], t: tuple[Any, ...]) -> tuple[Any, ...]:
     return _compile(f"def f(t):\n    return ({', '.join(args)},)\n", {})(t)  # type: ignore[no-any-return]
 
 
-def _pack_exprs(cls: Any) -> list[str]:
-    """The arguments of the generated ``pack()``, by the rules of ``mavgen_python``."""
-    types = dict(zip(cls.fieldnames, cls.fieldtypes, strict=True))
-    exprs = []
-    for name, n in zip(cls.ordered_fieldnames, cls.array_lengths, strict=True):
-        if types[name] == "char":
-            exprs.append(f"m._{name}_raw")
-        elif n == 0:
-            exprs.append(f"m.{name}")
-        else:
-            exprs.extend(f"m.{name}[{i}]" for i in range(n))
-    return exprs
-
-
 def _probe_payloads(size: int) -> list[bytes]:
     # Bytes below 64 keep every float and double finite; two patterns tell fields apart.
     return [bytes((i * 37 + 11) % 64 for i in range(size)), bytes((i * 11 + 5) % 61 for i in range(size))]
@@ -303,8 +263,6 @@ def _build_plan(cls: Any) -> MessagePlan | None:
     unpacker = cls.unpacker
     size = unpacker.size
     args = _arg_exprs(cls, unpacker.unpack(bytes(size)))
-    encode = _compile(_ENCODER.format(args=", ".join(_pack_exprs(cls))), {
-        "pack": unpacker.pack, "extra": bytes((cls.crc_extra,)), "frame_body": _frame_body})
     env = {"cls": cls, "size": size, "zeros": bytes(size), "unpack": unpacker.unpack,
            "unpack_from": unpacker.unpack_from}
     try:
@@ -320,7 +278,6 @@ def _build_plan(cls: Any) -> MessagePlan | None:
             crc_extra=cls.crc_extra,
             rextra=bytes((_REV8[cls.crc_extra],)),
             build=_compile(_PROLOGUE + body[0], {**env, **body[1]}),
-            encode=encode,
         )
         if _agrees_with_pymavlink(plan):
             return plan
@@ -328,7 +285,7 @@ def _build_plan(cls: Any) -> MessagePlan | None:
 
 
 def _agrees_with_pymavlink(plan: MessagePlan) -> bool:
-    """Decode and re-pack probe frames both ways; any difference rejects the plan."""
+    """Decode probe frames both ways; any difference rejects the plan."""
     msg_id = plan.cls.id
     try:
         for payload in [*_probe_payloads(plan.size), b"\x01"]:  # b"\x01": a truncated payload
@@ -337,9 +294,6 @@ def _agrees_with_pymavlink(plan: MessagePlan) -> bool:
             ref = mavlink2.MAVLink(None).decode(bytearray(frame))
             mine = build_message((plan, 0, len(frame), 0, 0, len(payload), 7, 42, 43, msg_id), frame, False)
             if type(mine) is not type(ref) or message_state(mine) != message_state(ref):
-                return False
-            a, b = mavlink2.MAVLink(None, 5, 6), mavlink2.MAVLink(None, 5, 6)
-            if pack_frame(plan, mine, a) != ref.pack(b) or message_state(mine) != message_state(ref):
                 return False
         return True
     except Exception:  # a class this module cannot mirror: leave it to pymavlink
@@ -504,15 +458,3 @@ def slots_constructor(cls: type) -> Any:
     args = ", ".join(f"a{i}" for i in range(len(flds)))
     body = "".join(f"    s{i}(o, a{i})\n" for i in range(len(flds)))
     return _compile(f"def f({args}):\n    o = new(cls)\n{body}    return o\n", {"cls": cls, **setters})
-
-
-# -- encode ------------------------------------------------------------------------------------
-
-
-def pack_frame(plan: MessagePlan, msg: Any, mav: Any) -> bytes:
-    """Do what ``msg.pack(mav)`` does for MAVLink 2, faster: ``plan.encode(msg, mav)``.
-
-    Every step that can raise comes before the first change of state, so a caller may retry
-    with ``msg.pack(mav)`` to obtain pymavlink's own exception.
-    """
-    return plan.encode(msg, mav)  # type: ignore[no-any-return]

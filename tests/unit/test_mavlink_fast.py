@@ -407,38 +407,8 @@ def test_forged_future_frame_does_not_poison_the_fast_path() -> None:
     assert [f.signed for f in frames] == [True]
 
 
-# -- encode --------------------------------------------------------------------------------
-
-
-@pytest.mark.parametrize("mode", ["plain", "required"])
-def test_encode_sequence_numbers_and_timestamps_like_pymavlink(mode: str) -> None:
-    clock = FakeClock()
-    tx_fast, tx_ref = pair(mode, sys_id=1, comp_id=1, clock=clock)
-    for i in range(300):  # wraps the 8-bit sequence number
-        if i % 100 == 99:
-            clock.t_us += 61_000_000
-        assert_same_encode(tx_fast, tx_ref, lambda m: m.heartbeat_encode(2, 12, 0, 0, 4))
-    assert tx_fast.mav.seq == 300 % 256
-
-
-def _with(msg: Any, **attrs: Any) -> Any:
-    for k, v in attrs.items():
-        setattr(msg, k, v)
-    return msg
-
-
-def test_encode_errors_like_pymavlink_and_change_nothing() -> None:
-    tx_fast, tx_ref = pair("required", sys_id=1, comp_id=1)
-    cases = [
-        lambda m: m.heartbeat_encode(300, 0, 0, 0, 0),  # uint8 overflow
-        lambda m: m.attitude_encode(1, 1e300, 0, 0, 0, 0, 0),  # float32 overflow
-        lambda m: m.set_actuator_control_target_encode(1, 0, 1, 1, [0.0] * 7),  # short array
-        lambda m: _with(m.param_set_encode(1, 1, b"FTC_GAIN", 0.5, 9), _param_id_raw="FTC_GAIN"),  # str, not bytes
-        lambda m: _with(m.command_long_encode(1, 1, 400, 0, 0, 0, 0, 0, 0, 0, 0), param7=None),
-    ]
-    for build in cases:
-        assert assert_same_encode(tx_fast, tx_ref, build) is None
-    assert tx_fast.mav.seq == 0 and tx_fast.mav.signing.timestamp == tx_ref.mav.signing.timestamp
+# -- encode: messages are packed by pymavlink itself; framing a packed payload (the per-sample
+# path) is compared with pymavlink in test_payload_encode.py ------------------------------
 
 
 def test_encode_of_a_foreign_object_is_a_link_error_in_both_paths() -> None:
@@ -520,15 +490,6 @@ def test_a_pymavlink_callback_disables_the_fast_path() -> None:
         rx.mav.set_callback(lambda m: seen.append(m.get_type()))
         assert [f.name for f in rx.decode(raw)] == ["HEARTBEAT"]
     assert seen == ["HEARTBEAT", "HEARTBEAT"]
-
-
-def test_subclass_of_a_message_is_packed_by_pymavlink() -> None:
-    class Custom(CLASSES["HEARTBEAT"]):  # type: ignore[misc, valid-type]
-        pass
-
-    assert mavlink_fast.plan_for(Custom) is None
-    tx_fast, tx_ref = pair("plain", sys_id=1, comp_id=1)
-    assert assert_same_encode(tx_fast, tx_ref, lambda _m: Custom(2, 12, 0, 0, 4, 3)) is not None
 
 
 def test_one_new_plan_per_datagram(monkeypatch: pytest.MonkeyPatch) -> None:
