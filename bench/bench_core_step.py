@@ -139,12 +139,20 @@ def main(argv: list[str] | None = None) -> int:
             corr.t_us, 0, corr.sys_id, VEHICLE_COMPID, controls))
 
     def service_path(datagrams: list[bytes], signing: SigningConfig | None,
-                     fast: bool = True) -> Callable[[int], None]:
-        encode = encode_correction if fast else pymavlink_correction
+                     fast: bool = True, fast_encode: bool | None = None) -> Callable[[int], None]:
+        """The whole path; ``fast`` decides the decoder, ``fast_encode`` (default: the same) the
+        encoder, so that each part of the fast path can be measured on its own."""
+        fast_encode = fast if fast_encode is None else fast_encode
+        encode = encode_correction if fast_encode else pymavlink_correction
 
         def run(count: int) -> None:
             codec = MavCodec(system_id=GCS_SYSID, component_id=GCS_COMPID, signing=signing,
                              now_us=lambda: T0_US, fast=fast)
+            if fast_encode != fast:  # a second codec, with its own signing state, to encode
+                enc_codec = MavCodec(system_id=GCS_SYSID, component_id=GCS_COMPID,
+                                     signing=signing, now_us=lambda: T0_US, fast=fast_encode)
+            else:
+                enc_codec = codec
             asm = SampleAssembler()
             ch = VehicleChannel(1, cfg.plant, gains, det_cfg, 10.0, dt, cfg.ftc.u_add_limit)
             for k in range(count):
@@ -153,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
                     if sample is not None:
                         out = ch.on_sample(sample, k * dt)
                         if out is not None and out.correction is not None:
-                            encode(codec, out.correction)
+                            encode(enc_codec, out.correction)
             assert ch.counters.corrections == count, "the bench lost samples"
         return run
 
@@ -167,7 +175,9 @@ def main(argv: list[str] | None = None) -> int:
 
     rows: dict[str, list[float]] = {k: [] for k in
                                     ("core", "detector", "channel", "service_unsigned", "service_signed",
-                                     "pymavlink_unsigned", "pymavlink_signed")}
+                                     "pymavlink_unsigned", "pymavlink_signed",
+                                     "decode_only_unsigned", "decode_only_signed",
+                                     "encode_only_unsigned", "encode_only_signed")}
     timed: dict[str, float] = {}
     for run in range(args.runs):
         rows["core"].append(_per_call_us(core_step, n))
@@ -180,6 +190,11 @@ def main(argv: list[str] | None = None) -> int:
         rows["pymavlink_unsigned"].append(_per_call_us(service_path(plain, None, fast=False), n))
         rows["pymavlink_signed"].append(_per_call_us(
             service_path(signed, SigningConfig(key=KEY), fast=False), n))
+        for sg, dgs, cfg_sg in (("unsigned", plain, None), ("signed", signed, SigningConfig(key=KEY))):
+            rows[f"decode_only_{sg}"].append(_per_call_us(
+                service_path(dgs, cfg_sg, fast=True, fast_encode=False), n))
+            rows[f"encode_only_{sg}"].append(_per_call_us(
+                service_path(dgs, cfg_sg, fast=False, fast_encode=True), n))
         print(f"run {run + 1}/{args.runs} done", file=sys.stderr)
     med = {k: statistics.median(v) for k, v in rows.items()}
     labels = {
@@ -190,6 +205,10 @@ def main(argv: list[str] | None = None) -> int:
         "service_signed": "decode + assemble + on_sample + encode, signed",
         "pymavlink_unsigned": "the same through pymavlink alone, unsigned",
         "pymavlink_signed": "the same through pymavlink alone, signed",
+        "decode_only_unsigned": "fast decoder, pymavlink encoder, unsigned",
+        "decode_only_signed": "fast decoder, pymavlink encoder, signed",
+        "encode_only_unsigned": "pymavlink decoder, fast encoder, unsigned",
+        "encode_only_signed": "pymavlink decoder, fast encoder, signed",
     }
     print(f"\nper-sample cost, median of {args.runs} runs x {n} samples (CPU µs)")
     for k, label in labels.items():
@@ -203,11 +222,17 @@ def main(argv: list[str] | None = None) -> int:
     ratios = {sg: med[f"pymavlink_{sg}"] / med[f"service_{sg}"] for sg in ("unsigned", "signed")}
     print(f"  fast path saves {ratios['unsigned']:.2f}x unsigned, {ratios['signed']:.2f}x signed "
           f"on the whole per-sample path (pymavlink's CRC: {crc_impl})")
+    parts = {f"{part}_{sg}": med[f"pymavlink_{sg}"] / med[f"{part}_only_{sg}"]
+             for part in ("decode", "encode") for sg in ("unsigned", "signed")}
+    print(f"  its decoder alone saves {parts['decode_unsigned']:.2f}x / {parts['decode_signed']:.2f}x, "
+          f"its encoder alone {parts['encode_unsigned']:.2f}x / {parts['encode_signed']:.2f}x "
+          f"(unsigned / signed)")
     if args.json:
         args.json.write_text(json.dumps({"machine": machine, "runs": args.runs, "samples": n,
                                          "median_us": med, "all_us": rows,
                                          "signing_overhead_us": overhead,
-                                         "fast_path_ratio": ratios, "pymavlink_crc": crc_impl},
+                                         "fast_path_ratio": ratios, "fast_part_ratio": parts,
+                                         "pymavlink_crc": crc_impl},
                                         indent=2))
     return 0
 
