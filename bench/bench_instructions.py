@@ -31,6 +31,7 @@ variant a tree cannot run (no ``fast=`` switch) is reported as such.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import re
@@ -87,6 +88,14 @@ def _imports() -> dict[str, Any]:
             "VehicleDynamics": VehicleDynamics}
 
 
+def _settle() -> None:
+    """As both processes do once started: what exists now lives as long as the process, so it
+    leaves the cyclic collector, and no full collection over a start-up-sized heap (whose size
+    differs between trees) falls into one count and not the other."""
+    gc.collect()
+    gc.freeze()
+
+
 def _child(tree: Path, variant: str, count: int, prepare: int) -> int:
     """Run ``count`` samples of one variant, with inputs prepared for ``prepare`` samples."""
     sys.path.insert(0, str(tree))
@@ -127,6 +136,7 @@ def _child(tree: Path, variant: str, count: int, prepare: int) -> int:
     if variant == "core":
         core = names["FtcCore"](P, gains, 10.0, dt, cfg.ftc.u_add_limit)
         core.reset(0.0, ys[0])
+        _settle()
         for k in range(count):
             core.step((k + 1) * dt, ys[k + 1], us[k + 1])
         return 0
@@ -134,6 +144,7 @@ def _child(tree: Path, variant: str, count: int, prepare: int) -> int:
         ch = names["VehicleChannel"](1, P, gains, det_cfg, 10.0, dt, cfg.ftc.u_add_limit)
         samples = [names["TelemetrySample"](1, (k + 1) * dt_us, ys[k + 1], us[k + 1], np.zeros(2))
                    for k in range(prepare)]
+        _settle()
         for k in range(count):
             ch.on_sample(samples[k], k * dt)
         return 0
@@ -166,6 +177,7 @@ def _child(tree: Path, variant: str, count: int, prepare: int) -> int:
     encode = adapter.encode_correction if fast_encode else pymavlink_correction
     asm = adapter.SampleAssembler()
     ch = names["VehicleChannel"](1, P, gains, det_cfg, 10.0, dt, cfg.ftc.u_add_limit)
+    _settle()
     for k in range(count):
         for frame in dec.decode(datagrams[k]):
             sample = asm.feed(frame)
