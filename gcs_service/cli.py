@@ -99,7 +99,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     gain_sets = _load_gain_sets(cfg.plant, args.gains)
     out = Path(args.out)
     reproduce(cfg, gain_sets, out, figures=not args.no_figures)  # type: ignore[arg-type]
-    print(f"wrote {out / 'metrics.json'} and figures")
+    print(f"wrote {out / 'metrics.json'}" + ("" if args.no_figures else " and figures"))
     return 0
 
 

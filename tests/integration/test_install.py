@@ -103,6 +103,7 @@ def test_reproduce_demo_and_a_campaign_run_from_an_empty_directory(
     done = _run([gcs, "reproduce", "--out", out / "reproduce", "--no-figures"], empty,
                 installed.env)
     assert done.returncode == 0, done.stderr
+    assert "figures" not in done.stdout and not list((out / "reproduce").glob("*.png"))
     metrics = json.loads((out / "reproduce" / "metrics.json").read_text())
     assert set(metrics["gain_sets"]) == {"paper", "synth"}
     # The live loop: the vehicle and the service find the configuration by themselves.
