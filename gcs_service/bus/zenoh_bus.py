@@ -42,6 +42,7 @@ import zenoh
 
 from ftc_common.errors import ConfigError, FtcError
 from gcs_service.bus.alarm_log import AlarmLog, alarms_only
+from gcs_service.bus.alarm_log import open_alarms as _open_alarms
 from gcs_service.bus.zenoh_config import ZenohConfig, zenoh_text
 
 __all__ = ["ControlRequest", "StreamChannels", "ZenohBus", "ZenohBusError", "ZenohConfig",
@@ -494,6 +495,80 @@ class ZenohBus:
         """Alarms the alarm log holds as raised and not cleared (empty without a log): what a
         previous run left open when it stopped."""
         return self._alarm_log.open_alarms() if self._alarm_log is not None else []
+
+    # -- hot standby: the owner's alarms, recorded as this instance's own -------------------------
+
+    @property
+    def service_name(self) -> str:
+        return self._service_name
+
+    @property
+    def key_prefix(self) -> str:
+        return self._prefix
+
+    def alarm_seq(self, vehicle: str) -> int:
+        """The last ``seq`` of ``vehicle``'s alarms, published or mirrored (0: none)."""
+        entry = self._vehicles.get(vehicle)
+        if entry is not None:
+            return entry.seq
+        return self._alarm_log.last_seq(vehicle) if self._alarm_log is not None else 0
+
+    def mirror_alarm(self, doc: Mapping[str, Any], *, force: bool = False) -> int:
+        """Record an alarm another instance published for a vehicle this one does not own, as
+        if published here: it goes to the log (or the in-memory history) and the vehicle's
+        ``seq`` moves to it, so that this instance's next alarm continues the numbering.
+
+        Returns the number of alarms missing before it: 0 when it was recorded in order, -1
+        when this ``seq`` is already recorded (this instance's own, or a repeat), N > 0 when N
+        are missing: then nothing is recorded unless ``force`` (fetch them first,
+        :meth:`fetch_history`, and mirror them in order).
+        """
+        v = self._vehicle(str(doc["vehicle"]))
+        seq = int(doc["seq"])
+        if seq <= v.seq:
+            return -1
+        missing = seq - v.seq - 1
+        if missing and not force:
+            return missing
+        v.seq = seq
+        t_s = doc.get("t_s")
+        if isinstance(t_s, int | float) and math.isfinite(t_s):
+            v.last_t_s = float(t_s)
+        if self._alarm_log is not None:
+            self._alarm_log.append(dict(doc))
+        else:
+            self._history.append(dict(doc))
+        return missing
+
+    def fetch_history(self, vehicle: str, since_seq: int, timeout_s: float = 1.0
+                      ) -> list[dict[str, Any]]:
+        """Ask the group's history queryables for ``vehicle``'s alarms after ``since_seq``
+        (blocking, up to ``timeout_s``); the longest answer, oldest first."""
+        best: list[dict[str, Any]] = []
+        selector = f"{self._prefix}/{vehicle}/alarm/history?since_seq={int(since_seq)}"
+        for reply in self.session.get(selector, timeout=timeout_s):
+            if reply.ok is None:
+                continue
+            try:
+                alarms = json.loads(reply.ok.payload.to_bytes()).get("alarms", [])
+            except (ValueError, AttributeError):
+                continue
+            if isinstance(alarms, list) and len(alarms) > len(best):
+                best = [a for a in alarms if isinstance(a, dict)]
+        return best
+
+    def raised_alarms(self, vehicle: str) -> set[str]:
+        """The kinds of ``vehicle``'s alarms raised and not cleared, as recorded here
+        (published or mirrored)."""
+        docs = self._alarm_log.replay(vehicle=vehicle) if self._alarm_log is not None else \
+            [d for d in list(self._history) if d.get("vehicle") == vehicle]
+        return {str(d.get("kind")) for d in _open_alarms(docs)}
+
+    def drop_control(self, request: ControlRequest) -> None:
+        """Finish an operator request without answering it (a standby applies it silently:
+        the owner answers)."""
+        if request.query is not None:
+            request.query.drop()
 
     # -- operator control ------------------------------------------------------------------------
 

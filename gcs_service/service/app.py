@@ -22,6 +22,7 @@ import logging
 import re
 import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,9 +43,11 @@ from ftc_common.paths import (CONFIG_DIR_ENV, check_output_file, default_config,
                               default_synth_gains)
 
 from gcs_service.core.channel import OUTPUT_NAMES
+from gcs_service.core.ownership import OwnershipSettings
 from gcs_service.service.mavlink_adapter import GCS_COMPID, GCS_SYSID
 from gcs_service.service.protocol import (AlarmChanged, FramesReceived, GcsProtocol, GcsSettings,
                                           SampleAnswered, StatusReport)
+from gcs_service.service.standby import HotStandby
 
 log = logging.getLogger(__name__)
 
@@ -88,6 +91,11 @@ class ServiceOptions:
     """Sysids pinned to their vehicle's address (``--vehicle SYSID=udpout://...``)."""
     vehicle_keys: dict[int, Path] = field(default_factory=dict)
     """A vehicle's own signing key file, by sysid (``--vehicle-key SYSID=PATH``)."""
+    hot_standby: bool = False
+    """Take part in a standby group (``--hot-standby``): correct only the vehicles this
+    instance owns (``docs/zenoh.md``, "Hot standby"); needs Zenoh."""
+    discovery_s: float = 0.5
+    """Hot standby: wait this long (s) after meeting a vehicle before claiming it."""
 
 
 class Service:
@@ -119,6 +127,15 @@ class Service:
         self.send_errors = 0
         self._poll_s = busy_poll_budget_s(opts.busy_poll_us)
         self._loop: asyncio.AbstractEventLoop | None = None
+        self.standby: HotStandby | None = None
+        self.standby_link: Any = None
+        """The group's tokens and alarm mirror (:class:`~gcs_service.bus.standby.StandbyLink`)."""
+        self._standby_timer: asyncio.TimerHandle | None = None
+        self._early: list[tuple[Any, tuple[Any, ...]]] = []
+        self._early_lock = threading.Lock()
+        if opts.hot_standby:
+            self.standby = HotStandby(self.protocol,
+                                      OwnershipSettings(opts.service_name, opts.discovery_s))
 
     # The protocol's state, as the service's (tests and the status document read these).
     codec = property(lambda self: self.protocol.codec)
@@ -177,6 +194,8 @@ class Service:
             self._send(data, addr)
         if bus is None:
             return
+        if self.standby is not None:
+            events = self._standby_filter(events)
         for ev in events:
             if type(ev) is SampleAnswered:
                 out = ev.output
@@ -206,6 +225,114 @@ class Service:
             clock = self._sample_clock
             self.tlog.write(data, t_us=wall_us if clock is None else clock.stamp(wall_us))
 
+    # ------------------------------------------------------------------ hot standby
+
+    def _standby_filter(self, events: list[Any]) -> list[Any]:
+        """Meet new vehicles; keep the events of the vehicles this instance owns."""
+        hs = self.standby
+        assert hs is not None
+        kept = []
+        for ev in events:
+            vehicle = getattr(ev, "vehicle", None)
+            if vehicle is None:
+                continue
+            if not hs.knows(vehicle):
+                self._standby_do(hs.meet(vehicle, time.monotonic()))
+            if hs.publishes(vehicle):
+                kept.append(ev)
+        return kept
+
+    def _standby_do(self, actions: list[Any]) -> None:
+        """Carry out the group's decisions: tokens, corrections on or off, takeover alarms."""
+        from gcs_service.core.ownership import Claim, DeclareCandidate, Release
+
+        hs, link = self.standby, self.standby_link
+        assert hs is not None
+        for action in actions:
+            if isinstance(action, DeclareCandidate):
+                if link is not None:
+                    link.declare_candidate(action.vehicle)
+                continue
+            raised: set[str] = set()
+            if isinstance(action, Claim):
+                if self.bus is not None:
+                    raised = self.bus.raised_alarms(action.vehicle)
+                if link is not None:
+                    link.declare_owner(action.vehicle)
+                log.warning("hot standby: %s now corrects %s", hs.name, action.vehicle)
+            elif isinstance(action, Release):
+                if link is not None:
+                    link.undeclare_owner(action.vehicle)
+                log.warning("hot standby: %s released %s: %s", hs.name, action.vehicle,
+                            action.reason)
+            for ev in hs.apply(action, raised):
+                if self.bus is not None:
+                    self._publish_alarm(action.vehicle, ev.as_dict())
+        self._standby_schedule()
+
+    def _standby_schedule(self) -> None:
+        """Tick the group when its next discovery wait ends."""
+        hs, loop = self.standby, self._loop
+        if hs is None or loop is None:
+            return
+        deadline = hs.next_deadline()
+        if self._standby_timer is not None:
+            self._standby_timer.cancel()
+            self._standby_timer = None
+        if deadline is not None:
+            delay = max(0.0, deadline - time.monotonic())
+            self._standby_timer = loop.call_later(delay, self._standby_tick)
+
+    def _standby_tick(self) -> None:
+        self._standby_timer = None
+        if self.standby is not None:
+            self._standby_do(self.standby.tick(time.monotonic()))
+
+    def _to_loop(self, callback: Any, *args: Any) -> None:
+        """Run ``callback(*args)`` on the event loop; before it runs, keep it for then (the
+        liveliness history arrives as soon as the subscriber is declared)."""
+        with self._early_lock:
+            loop = self._loop
+            if loop is None:
+                self._early.append((callback, args))
+                return
+        loop.call_soon_threadsafe(callback, *args)
+
+    def _run_early(self) -> None:
+        with self._early_lock:
+            early, self._early = self._early, []
+        for callback, args in early:
+            callback(*args)
+
+    def standby_token(self, vehicle: str, kind: str, name: str, alive: bool) -> None:
+        """A liveliness event, from a Zenoh thread: handed to the event loop."""
+        self._to_loop(self._on_token, vehicle, kind, name, alive)
+
+    def _on_token(self, vehicle: str, kind: str, name: str, alive: bool) -> None:
+        if self.standby is not None:
+            self._standby_do(self.standby.token(vehicle, kind, name, alive, time.monotonic()))
+
+    def standby_alarm(self, doc: dict[str, Any]) -> None:
+        """An alarm document seen on the bus, from a Zenoh thread: handed to the event loop."""
+        self._to_loop(self._on_mirror, doc)
+
+    def _on_mirror(self, doc: dict[str, Any]) -> None:
+        hs, bus = self.standby, self.bus
+        if hs is None or bus is None or hs.publishes(str(doc["vehicle"])):
+            return                  # an owner's own alarms are already recorded
+        try:
+            missing = bus.mirror_alarm(doc)
+            if missing > 0:
+                # Alarms were missed (a late start, a lost sample): fetch them from the
+                # history before recording this one; a history that cannot fill the gap is
+                # recorded with it.
+                since = bus.alarm_seq(str(doc["vehicle"]))
+                for old in bus.fetch_history(str(doc["vehicle"]), since):
+                    bus.mirror_alarm(old)
+                bus.mirror_alarm(doc, force=True)
+        except OSError as exc:
+            log.error("alarm log write failed: %s", exc)
+
     # ------------------------------------------------------------------ operator control
 
     def submit_control(self, request: Any) -> None:
@@ -228,6 +355,9 @@ class Service:
             out = proto.set_gamma(request.vehicle, request.gamma)
         else:
             out = proto.acknowledge(request.vehicle, request.kind)
+        if self.standby is not None and not self.standby.publishes(request.vehicle):
+            self.bus.drop_control(request)   # applied here too, answered by the owner
+            return
         self.bus.answer_control(request, out.as_dict())
 
     def resume_alarms(self) -> None:
@@ -256,7 +386,9 @@ class Service:
             link.netem = Netem(self.opts.netem)
         async with link:
             self.link = link
-            self._loop = asyncio.get_running_loop()
+            with self._early_lock:
+                self._loop = asyncio.get_running_loop()
+            self._run_early()
             self.protocol.vehicles = link.allowed_peers     # as the link resolved them
             # The first tick (heartbeat to every configured vehicle) goes out before the
             # service says it is listening: whoever starts a vehicle's scenario on that word
@@ -271,8 +403,12 @@ class Service:
                     tg.create_task(self._ticker(stop))
                     await stop.wait()
             finally:
+                if self._standby_timer is not None:
+                    self._standby_timer.cancel()
+                    self._standby_timer = None
                 self.link = None
-                self._loop = None
+                with self._early_lock:
+                    self._loop = None
 
     async def _ticker(self, stop: asyncio.Event) -> None:
         """Tick once a second after the first (which :meth:`run` does itself)."""
@@ -336,6 +472,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         f"{state_dir()})")
     p.add_argument("--name", default="gcs",
                    help="service name: liveliness token and default alarm log")
+    p.add_argument("--hot-standby", action="store_true",
+                   help="take part in a standby group of services with distinct --name and "
+                        "--sysid on one Zenoh network: correct only the vehicles this one "
+                        "owns, keep the others' observers warm, take over when their owner "
+                        "dies (docs/zenoh.md, \"Hot standby\")")
+    p.add_argument("--discovery-ms", type=float, default=500.0, metavar="MS",
+                   help="hot standby: after meeting a vehicle, wait this long before claiming "
+                        "it (time to learn the group's tokens)")
+    p.add_argument("--sysid", type=int, default=GCS_SYSID, metavar="SYSID",
+                   help="the service's own MAVLink system id; each service of a standby "
+                        "group needs its own")
     p.add_argument("--busy-poll-us", type=float, default=0.0, metavar="US",
                    help="after each datagram, poll for the next one for up to US microseconds "
                         "before sleeping (0: off); for a service with a CPU to itself "
@@ -436,7 +583,14 @@ def options_from_args(args: argparse.Namespace) -> ServiceOptions:
         check_output_file(alarm_log, "--alarm-log")
     if args.tlog is not None:
         check_output_file(args.tlog, "--tlog")
+    if not 1 <= args.sysid <= 255:
+        raise ConfigError(f"--sysid {args.sysid}: expected 1..255")
+    if args.hot_standby and args.no_zenoh:
+        raise ConfigError("--hot-standby needs Zenoh (the group's tokens): drop --no-zenoh")
+    if not (np.isfinite(args.discovery_ms) and 0 <= args.discovery_ms <= 60_000):
+        raise ConfigError(f"--discovery-ms {args.discovery_ms:g}: expected 0..60000")
     return ServiceOptions(
+        hot_standby=args.hot_standby, discovery_s=args.discovery_ms / 1000.0, sys_id=args.sysid,
         bindings=pinned, vehicle_keys=keys,
         listen=listen, vehicles=tuple(vehicles), gamma=_parse_gamma(args.gamma),
         enabled=not args.no_ftc, telemetry_timeout_s=args.telemetry_timeout_ms / 1000.0,
@@ -476,7 +630,15 @@ def run(opts: ServiceOptions, cfg: VehicleConfig, gains: GainSet) -> int:
                 residual_channels=StreamChannels(OUTPUT_NAMES, ("m/s", "m/s", "rad")),
                 control_handler=service.submit_control if opts.operator_control else None))
             service.bus = bus
-            service.resume_alarms()
+            if service.standby is not None:
+                # A group member takes over the stream from its owner, not from its own log:
+                # the takeover alarms replace the restart ones (docs/zenoh.md, "Hot standby").
+                from gcs_service.bus.standby import StandbyLink
+
+                service.standby_link = stack.enter_context(
+                    StandbyLink(bus, service.standby_token, service.standby_alarm))
+            else:
+                service.resume_alarms()
         if opts.tlog is not None:
             service.tlog = stack.enter_context(TlogWriter(opts.tlog))
 

@@ -37,7 +37,7 @@ Invariants
 from __future__ import annotations
 
 import re
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -190,6 +190,10 @@ class GcsProtocol:
         self._confirmed_link_alarms: set[str] = set()   # names whose link alarm is still open
         self._out: list[tuple[bytes, Address | None]] = []
         self._events: list[Event] = []
+        self.may_correct: Callable[[int], bool] | None = None
+        """Whether a sysid's corrections are sent (hot standby: only the vehicles this
+        instance owns, :mod:`gcs_service.service.standby`); None: every vehicle's. The
+        channel steps either way: a standby's observer stays warm."""
 
     # ------------------------------------------------------------------ what goes out
 
@@ -243,7 +247,8 @@ class GcsProtocol:
             out = ch.on_sample(sample, now)
             if out is None:
                 continue
-            if out.correction is not None:
+            gate = self.may_correct
+            if out.correction is not None and (gate is None or gate(sys_id)):
                 self._out.append((encode_correction(self.codec_of(sys_id), out.correction),
                                   addr))
             name = self.vehicle_name(sys_id)

@@ -181,7 +181,12 @@ class Vehicle:
         """Time of the current sample in µs (exact for rates that divide 1e6), kept with k."""
         self.applied = np.zeros(plant.m)             # u_add held over (t_{k-1}, t_k]
         self.answered = False                        # a correction for t_k has arrived
-        self.drops = {"unsigned": 0, "wrong_target": 0, "wrong_group": 0, "future": 0}
+        self.drops = {"unsigned": 0, "wrong_target": 0, "wrong_group": 0, "future": 0,
+                      "not_in_control": 0}
+        self.gcs_in_control: tuple[int, int] | None = None
+        """(sysid, compid) of the GCS whose corrections fly the vehicle (docs/mavlink.md,
+        "One ground station at a time"); None before the first accepted correction."""
+        self.control_switches = 0
         self._reported: dict[str, int] = {}
         self._notices: list[Any] = []
         self._end_noticed = False
@@ -398,7 +403,7 @@ class Vehicle:
                 return []
         msg = frame.msg
         if name == "SET_ACTUATOR_CONTROL_TARGET":
-            self._correction(msg, now_s)
+            self._correction(msg, now_s, (frame.sys_id, frame.comp_id))
             return []
         if name == "PARAM_SET":
             return self._param_set(msg) if self._for_me(msg) else []
@@ -435,7 +440,7 @@ class Vehicle:
         return (msg.target_system in (0, self.settings.sysid)
                 and msg.target_component in (0, self.settings.compid))
 
-    def _correction(self, msg: Any, now_s: float) -> None:
+    def _correction(self, msg: Any, now_s: float, source: tuple[int, int] = (0, 0)) -> None:
         s = self.settings
         if msg.target_system != s.sysid or msg.target_component != s.compid:
             self.drops["wrong_target"] += 1
@@ -455,7 +460,20 @@ class Vehicle:
             # as out of order until simulated time caught up.
             self.drops["future"] += 1
             return
-        self.guard.offer(now_s, sample_us, np.array(controls[:2]))
+        holder = self.gcs_in_control
+        if holder is not None and source != holder and self.guard.fresh(now_s):
+            # One ground station at a time: another one's corrections count only once the
+            # one in control has gone silent for SIM_WDOG_MS (its last one is stale).
+            self.drops["not_in_control"] += 1
+            return
+        if self.guard.offer(now_s, sample_us, np.array(controls[:2])) is None and \
+                source != holder:
+            self.gcs_in_control = source
+            if holder is not None:      # a handover, told to every peer
+                self.control_switches += 1
+                self._notices += self._statustext(
+                    mav.MAV_SEVERITY_NOTICE,
+                    f"control: GCS {source[0]}/{source[1]} t={now_s:.3f}")
 
     def _param_read(self, msg: Any) -> list[Any]:
         index = int(msg.param_index)
