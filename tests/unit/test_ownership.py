@@ -12,8 +12,15 @@ from pymavlink.dialects.v20 import common as mav  # type: ignore[import-untyped]
 
 from ftc_common.errors import ConfigError
 from ftc_common.mavlink.codec import MavCodec
-from gcs_service.core.ownership import (CANDIDATE, OWNER, Claim, DeclareCandidate,
-                                        OwnershipSettings, Release, StandbyGroup)
+from gcs_service.core.ownership import (
+    CANDIDATE,
+    OWNER,
+    Claim,
+    DeclareCandidate,
+    OwnershipSettings,
+    Release,
+    StandbyGroup,
+)
 from sim_vehicle.core.vehicle import Vehicle, VehicleSettings
 
 D = 0.5   # discovery_s

@@ -19,8 +19,14 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mav  # type: ignore[import-untyped]
 
 from ftc_common.mavlink.codec import MavCodec
-from gcs_service.core.ownership import (CANDIDATE, OWNER, Claim, DeclareCandidate,
-                                        OwnershipSettings, Release)
+from gcs_service.core.ownership import (
+    CANDIDATE,
+    OWNER,
+    Claim,
+    DeclareCandidate,
+    OwnershipSettings,
+    Release,
+)
 from gcs_service.service.mavlink_adapter import GCS_COMPID, VEHICLE_COMPID
 from gcs_service.service.protocol import AlarmChanged, GcsProtocol, GcsSettings
 from gcs_service.service.standby import HotStandby
