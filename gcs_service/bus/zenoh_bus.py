@@ -540,6 +540,15 @@ class ZenohBus:
             self._history.append(dict(doc))
         return missing
 
+    def mirror_alarms(self, history: Iterable[Mapping[str, Any]], doc: Mapping[str, Any]
+                      ) -> None:
+        """Record the alarms fetched to fill a gap (:meth:`fetch_history`), in ``seq`` order,
+        then ``doc`` itself even if a gap remains before it."""
+        for old in sorted(history, key=lambda d: int(d.get("seq", 0))):
+            if old.get("vehicle") == doc["vehicle"] and int(old.get("seq", 0)) < int(doc["seq"]):
+                self.mirror_alarm(old, force=True)
+        self.mirror_alarm(doc, force=True)
+
     def fetch_history(self, vehicle: str, since_seq: int, timeout_s: float = 1.0
                       ) -> list[dict[str, Any]]:
         """Ask the group's history queryables for ``vehicle``'s alarms after ``since_seq``

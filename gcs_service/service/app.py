@@ -322,14 +322,30 @@ class Service:
             return                  # an owner's own alarms are already recorded
         try:
             missing = bus.mirror_alarm(doc)
-            if missing > 0:
-                # Alarms were missed (a late start, a lost sample): fetch them from the
-                # history before recording this one; a history that cannot fill the gap is
-                # recorded with it.
-                since = bus.alarm_seq(str(doc["vehicle"]))
-                for old in bus.fetch_history(str(doc["vehicle"]), since):
-                    bus.mirror_alarm(old)
-                bus.mirror_alarm(doc, force=True)
+        except OSError as exc:
+            log.error("alarm log write failed: %s", exc)
+            return
+        loop = self._loop
+        if missing > 0 and loop is not None:
+            # Alarms were missed (a late start, a lost sample): fetch them from the group's
+            # history on a worker thread (the loop goes on serving), then record them and
+            # this one in order; what the history cannot fill stays a gap.
+            vehicle = str(doc["vehicle"])
+            fetch = loop.run_in_executor(None, bus.fetch_history, vehicle,
+                                         bus.alarm_seq(vehicle))
+            fetch.add_done_callback(lambda done: self._fill_gap(done, doc))
+
+    def _fill_gap(self, done: Any, doc: dict[str, Any]) -> None:
+        bus = self.bus
+        if bus is None:
+            return
+        try:
+            history = done.result()
+        except Exception as exc:  # noqa: BLE001 - the query failed: record what we have
+            log.warning("alarm history of %s: %s", doc.get("vehicle"), exc)
+            history = []
+        try:
+            bus.mirror_alarms(history, doc)
         except OSError as exc:
             log.error("alarm log write failed: %s", exc)
 
