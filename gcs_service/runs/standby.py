@@ -192,6 +192,8 @@ async def run_standby(spec: StandbySpec) -> StandbyResult:
             return _is_link_raise(key, doc) and doc.get("t_s", 0.0) >= end_s
 
         await asyncio.to_thread(tap.wait_for, ended, 10.0)
+        await asyncio.to_thread(tap.wait_for, lambda key, doc: key.endswith("/status")
+                                and doc.get("link_up") is False, 10.0)
     finally:
         if tap is not None:
             tap.close()

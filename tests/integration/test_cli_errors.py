@@ -25,6 +25,7 @@ PY = sys.executable
 RUN = [PY, "-m", "gcs_service.cli", "run", "--vehicle", "udpout://127.0.0.1:9",
        "--listen", "udpin://127.0.0.1:0", "--zenoh-listen", "tcp/127.0.0.1:0"]
 TIMEOUT_S = 120
+RUN_ARGS = RUN[3:]                           # the same, as cli.main's arguments
 
 
 def _one_error_line(err: str, prog: str = "gcs-service") -> str:
@@ -90,6 +91,9 @@ def test_commands_refuse_bad_input_in_one_line(tmp_path: Path, regular: Path,
           str(regular / "d")], "regular is not a directory"),
         (["reproduce", "--out", str(regular)], "exists and is not a directory"),
         (["demo", "--out", str(tmp_path / "d"), "--duration", "61"], "--duration 61"),
+        ([*RUN_ARGS, "--hot-standby", "--no-zenoh"], "--hot-standby needs Zenoh"),
+        ([*RUN_ARGS, "--no-zenoh", "--sysid", "0"], "--sysid 0: expected 1..255"),
+        ([*RUN_ARGS, "--no-zenoh", "--discovery-ms", "-1"], "--discovery-ms -1: expected"),
     ]
     for argv, cause in cases:
         assert cli.main(argv) == 2, argv

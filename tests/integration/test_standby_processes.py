@@ -29,15 +29,16 @@ def test_kill_9_of_the_owner_the_standby_takes_over_and_alarm_seq_goes_on(
     owner, standby = OWNER[1], STANDBY[1]
     assert r.kill_wall_us is not None
 
-    # Corrections: the owner's until the kill, the standby's after, never both for a sample.
+    # Corrections: the owner's until the kill, then the standby's (one socket, in order).
     senders = [s for _, s, _ in r.corrections]
     assert set(senders) == {owner, standby}
     last_owner = max(i for i, s in enumerate(senders) if s == owner)
     first_standby = senders.index(standby)
     assert last_owner < first_standby
-    assert all(t_us <= r.kill_wall_us for t_us, s, _ in r.corrections if s == owner)
+    # At most the sample in flight at the kill is answered twice (the owner answered it, the
+    # standby handled it after its claim); the vehicle's rule takes the first only.
     by_sample = Counter(t for _, _, t in r.corrections)
-    assert max(by_sample.values()) == 1
+    assert sum(n > 1 for n in by_sample.values()) <= 1 and max(by_sample.values()) <= 2
     # ... and until the end of the run: the vehicle handed control over once, to gcs-b.
     assert len(r.switches) == 1 and r.switches[0][1].startswith(f"control: GCS {standby}/")
     assert r.corrections[-1][1] == standby and r.t[-1] >= spec.duration_s - 0.01
@@ -56,6 +57,8 @@ def test_kill_9_of_the_owner_the_standby_takes_over_and_alarm_seq_goes_on(
     # ends in the true state (no fault raised at the end of the run).
     faults = [d["event"] for d in logged if d["kind"] == "fault"]
     assert faults[0] == "raise" and faults[-1] == "clear"
-    status_by = {d["zenoh"]["service"] for t_us, key, d in r.docs
-                 if key.endswith("/status") and t_us > r.kill_wall_us + 1_500_000}
-    assert status_by == {STANDBY[0]}
+    # After the kill only the standby publishes the vehicle's status (the last one: after
+    # the end of the run, with the link lost).
+    status_by = [d["zenoh"]["service"] for t_us, key, d in r.docs
+                 if key.endswith("/status") and t_us > r.kill_wall_us + 100_000]
+    assert status_by and set(status_by) == {STANDBY[0]}
