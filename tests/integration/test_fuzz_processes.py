@@ -890,9 +890,12 @@ def test_forged_writes_and_commands_do_not_land(fuzz: FuzzResult) -> None:
     assert fuzz.final_params == fuzz.expected_params
     assert len(fuzz.final_params) == len(fuzz.names)
     assert fuzz.unexpected_replies == []
-    others = [t for t in fuzz.texts
-              if not t.startswith("drops: ") and not t.startswith("scenario complete")]
+    others = [t for t in fuzz.texts if not t.startswith("drops: ")
+              and not t.startswith("scenario complete") and not t.startswith("control: GCS ")]
     assert others == []
+    # The one handover: from the client's signed corrections (phase R) to the service's.
+    handovers = [t.split(" t=")[0] for t in fuzz.texts if t.startswith("control: GCS ")]
+    assert handovers == [f"control: GCS {SERVICE_IDS[0]}/{SERVICE_IDS[1]}"]
 
 
 def test_no_fault_armed_and_no_forged_correction_applied(fuzz: FuzzResult) -> None:
