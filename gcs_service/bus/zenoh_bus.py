@@ -549,13 +549,17 @@ class ZenohBus:
                 self.mirror_alarm(old, force=True)
         self.mirror_alarm(doc, force=True)
 
-    def fetch_history(self, vehicle: str, since_seq: int, timeout_s: float = 1.0
+    def fetch_history(self, vehicle: str, since_seq: int, timeout_s: float = 2.0
                       ) -> list[dict[str, Any]]:
         """Ask the group's history queryables for ``vehicle``'s alarms after ``since_seq``
-        (blocking, up to ``timeout_s``); the longest answer, oldest first."""
+        (blocking, up to ``timeout_s``); the longest answer, oldest first.
+
+        Every instance answers on the same key, and Zenoh's default consolidation would keep
+        one of the replies, possibly this instance's own (empty) one: all are asked for."""
         best: list[dict[str, Any]] = []
         selector = f"{self._prefix}/{vehicle}/alarm/history?since_seq={int(since_seq)}"
-        for reply in self.session.get(selector, timeout=timeout_s):
+        for reply in self.session.get(selector, timeout=timeout_s,
+                                      consolidation=zenoh.ConsolidationMode.NONE):
             if reply.ok is None:
                 continue
             try:
