@@ -22,7 +22,6 @@ import logging
 import re
 import signal
 import sys
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,7 +46,7 @@ from gcs_service.core.ownership import OwnershipSettings
 from gcs_service.service.mavlink_adapter import GCS_COMPID, GCS_SYSID
 from gcs_service.service.protocol import (AlarmChanged, FramesReceived, GcsProtocol, GcsSettings,
                                           SampleAnswered, StatusReport)
-from gcs_service.service.standby import HotStandby
+from gcs_service.service.standby_adapter import StandbyAdapter
 
 log = logging.getLogger(__name__)
 
@@ -127,15 +126,11 @@ class Service:
         self.send_errors = 0
         self._poll_s = busy_poll_budget_s(opts.busy_poll_us)
         self._loop: asyncio.AbstractEventLoop | None = None
-        self.standby: HotStandby | None = None
-        self.standby_link: Any = None
-        """The group's tokens and alarm mirror (:class:`~gcs_service.bus.standby.StandbyLink`)."""
-        self._standby_timer: asyncio.TimerHandle | None = None
-        self._early: list[tuple[Any, tuple[Any, ...]]] = []
-        self._early_lock = threading.Lock()
+        self.standby: StandbyAdapter | None = None
+        """Hot standby (``--hot-standby``): this instance's membership of its group."""
         if opts.hot_standby:
-            self.standby = HotStandby(self.protocol,
-                                      OwnershipSettings(opts.service_name, opts.discovery_s))
+            self.standby = StandbyAdapter(self, OwnershipSettings(opts.service_name,
+                                                                  opts.discovery_s))
 
     # The protocol's state, as the service's (tests and the status document read these).
     codec = property(lambda self: self.protocol.codec)
@@ -195,7 +190,7 @@ class Service:
         if bus is None:
             return
         if self.standby is not None:
-            events = self._standby_filter(events)
+            events = self.standby.filter(events)
         for ev in events:
             if type(ev) is SampleAnswered:
                 out = ev.output
@@ -225,130 +220,6 @@ class Service:
             clock = self._sample_clock
             self.tlog.write(data, t_us=wall_us if clock is None else clock.stamp(wall_us))
 
-    # ------------------------------------------------------------------ hot standby
-
-    def _standby_filter(self, events: list[Any]) -> list[Any]:
-        """Meet new vehicles; keep the events of the vehicles this instance owns."""
-        hs = self.standby
-        assert hs is not None
-        kept = []
-        for ev in events:
-            vehicle = getattr(ev, "vehicle", None)
-            if vehicle is None:
-                continue
-            if not hs.knows(vehicle):
-                self._standby_do(hs.meet(vehicle, time.monotonic()))
-            if hs.publishes(vehicle):
-                kept.append(ev)
-        return kept
-
-    def _standby_do(self, actions: list[Any]) -> None:
-        """Carry out the group's decisions: tokens, corrections on or off, takeover alarms."""
-        from gcs_service.core.ownership import Claim, DeclareCandidate, Release
-
-        hs, link = self.standby, self.standby_link
-        assert hs is not None
-        for action in actions:
-            if isinstance(action, DeclareCandidate):
-                if link is not None:
-                    link.declare_candidate(action.vehicle)
-                continue
-            raised: set[str] = set()
-            if isinstance(action, Claim):
-                if self.bus is not None:
-                    raised = self.bus.raised_alarms(action.vehicle)
-                if link is not None:
-                    link.declare_owner(action.vehicle)
-                log.warning("hot standby: %s now corrects %s", hs.name, action.vehicle)
-            elif isinstance(action, Release):
-                if link is not None:
-                    link.undeclare_owner(action.vehicle)
-                log.warning("hot standby: %s released %s: %s", hs.name, action.vehicle,
-                            action.reason)
-            for ev in hs.apply(action, raised):
-                if self.bus is not None:
-                    self._publish_alarm(action.vehicle, ev.as_dict())
-        self._standby_schedule()
-
-    def _standby_schedule(self) -> None:
-        """Tick the group when its next discovery wait ends."""
-        hs, loop = self.standby, self._loop
-        if hs is None or loop is None:
-            return
-        deadline = hs.next_deadline()
-        if self._standby_timer is not None:
-            self._standby_timer.cancel()
-            self._standby_timer = None
-        if deadline is not None:
-            delay = max(0.0, deadline - time.monotonic())
-            self._standby_timer = loop.call_later(delay, self._standby_tick)
-
-    def _standby_tick(self) -> None:
-        self._standby_timer = None
-        if self.standby is not None:
-            self._standby_do(self.standby.tick(time.monotonic()))
-
-    def _to_loop(self, callback: Any, *args: Any) -> None:
-        """Run ``callback(*args)`` on the event loop; before it runs, keep it for then (the
-        liveliness history arrives as soon as the subscriber is declared)."""
-        with self._early_lock:
-            loop = self._loop
-            if loop is None:
-                self._early.append((callback, args))
-                return
-        loop.call_soon_threadsafe(callback, *args)
-
-    def _run_early(self) -> None:
-        with self._early_lock:
-            early, self._early = self._early, []
-        for callback, args in early:
-            callback(*args)
-
-    def standby_token(self, vehicle: str, kind: str, name: str, alive: bool) -> None:
-        """A liveliness event, from a Zenoh thread: handed to the event loop."""
-        self._to_loop(self._on_token, vehicle, kind, name, alive)
-
-    def _on_token(self, vehicle: str, kind: str, name: str, alive: bool) -> None:
-        if self.standby is not None:
-            self._standby_do(self.standby.token(vehicle, kind, name, alive, time.monotonic()))
-
-    def standby_alarm(self, doc: dict[str, Any]) -> None:
-        """An alarm document seen on the bus, from a Zenoh thread: handed to the event loop."""
-        self._to_loop(self._on_mirror, doc)
-
-    def _on_mirror(self, doc: dict[str, Any]) -> None:
-        hs, bus = self.standby, self.bus
-        if hs is None or bus is None or hs.publishes(str(doc["vehicle"])):
-            return                  # an owner's own alarms are already recorded
-        try:
-            missing = bus.mirror_alarm(doc)
-        except OSError as exc:
-            log.error("alarm log write failed: %s", exc)
-            return
-        loop = self._loop
-        if missing > 0 and loop is not None:
-            # Alarms were missed (a late start, a lost sample): fetch them from the group's
-            # history on a worker thread (the loop goes on serving), then record them and
-            # this one in order; what the history cannot fill stays a gap.
-            vehicle = str(doc["vehicle"])
-            fetch = loop.run_in_executor(None, bus.fetch_history, vehicle,
-                                         bus.alarm_seq(vehicle))
-            fetch.add_done_callback(lambda done: self._fill_gap(done, doc))
-
-    def _fill_gap(self, done: Any, doc: dict[str, Any]) -> None:
-        bus = self.bus
-        if bus is None:
-            return
-        try:
-            history = done.result()
-        except Exception as exc:  # noqa: BLE001 - the query failed: record what we have
-            log.warning("alarm history of %s: %s", doc.get("vehicle"), exc)
-            history = []
-        try:
-            bus.mirror_alarms(history, doc)
-        except OSError as exc:
-            log.error("alarm log write failed: %s", exc)
-
     # ------------------------------------------------------------------ operator control
 
     def submit_control(self, request: Any) -> None:
@@ -371,7 +242,7 @@ class Service:
             out = proto.set_gamma(request.vehicle, request.gamma)
         else:
             out = proto.acknowledge(request.vehicle, request.kind)
-        if self.standby is not None and not self.standby.publishes(request.vehicle):
+        if self.standby is not None and not self.standby.answers(request.vehicle):
             self.bus.drop_control(request)   # applied here too, answered by the owner
             return
         self.bus.answer_control(request, out.as_dict())
@@ -402,9 +273,9 @@ class Service:
             link.netem = Netem(self.opts.netem)
         async with link:
             self.link = link
-            with self._early_lock:
-                self._loop = asyncio.get_running_loop()
-            self._run_early()
+            self._loop = asyncio.get_running_loop()
+            if self.standby is not None:
+                self.standby.attach(self._loop)
             self.protocol.vehicles = link.allowed_peers     # as the link resolved them
             # The first tick (heartbeat to every configured vehicle) goes out before the
             # service says it is listening: whoever starts a vehicle's scenario on that word
@@ -419,12 +290,10 @@ class Service:
                     tg.create_task(self._ticker(stop))
                     await stop.wait()
             finally:
-                if self._standby_timer is not None:
-                    self._standby_timer.cancel()
-                    self._standby_timer = None
+                if self.standby is not None:
+                    self.standby.detach()
                 self.link = None
-                with self._early_lock:
-                    self._loop = None
+                self._loop = None
 
     async def _ticker(self, stop: asyncio.Event) -> None:
         """Tick once a second after the first (which :meth:`run` does itself)."""
@@ -651,8 +520,8 @@ def run(opts: ServiceOptions, cfg: VehicleConfig, gains: GainSet) -> int:
                 # the takeover alarms replace the restart ones (docs/zenoh.md, "Hot standby").
                 from gcs_service.bus.standby import StandbyLink
 
-                service.standby_link = stack.enter_context(
-                    StandbyLink(bus, service.standby_token, service.standby_alarm))
+                service.standby.link = stack.enter_context(
+                    StandbyLink(bus, service.standby.token, service.standby.alarm))
             else:
                 service.resume_alarms()
         if opts.tlog is not None:

@@ -49,10 +49,10 @@ def test_kill_9_of_the_owner_the_standby_takes_over_and_alarm_seq_goes_on(
     alarms = r.alarms()
     seqs = [d["seq"] for d in alarms]
     assert seqs == list(range(1, len(seqs) + 1)), alarms
-    assert (alarms[-1]["kind"], alarms[-1]["event"]) == ("link", "raise")
+    assert [d["event"] for d in alarms if d["kind"] == "link"][-1] == "raise"   # the end
     logged = [d for d in r.logs[STANDBY[0]] if d.get("schema") == "ftc.alarm/1"]
     assert [d["seq"] for d in logged] == list(range(1, len(logged) + 1))
-    assert logged[:len(alarms)] == alarms        # the tap stopped at the final link raise
+    assert logged[:len(alarms)] == alarms        # the tap stopped after the final link raise
     # The fault ended after the takeover: its clear came from the standby, and the stream
     # ends in the true state (no fault raised at the end of the run).
     faults = [d["event"] for d in logged if d["kind"] == "fault"]

@@ -64,7 +64,8 @@ def service(cfg: Any, gains: Any, name: str, bus: FakeBus) -> tuple[Service, Fak
     svc = Service(ServiceOptions(vehicles=(VEHICLE,), gamma=(10.0, 10.0), hot_standby=True,
                                  service_name=name, discovery_s=0.0), cfg, gains, bus=bus)
     tokens, udp = FakeTokens(), Udp()
-    svc.standby_link, svc.link = tokens, udp  # type: ignore[assignment]
+    assert svc.standby is not None
+    svc.standby.link, svc.link = tokens, udp  # type: ignore[assignment]
     return svc, tokens, udp
 
 
@@ -80,8 +81,9 @@ def test_a_standby_corrects_and_publishes_nothing_until_it_takes_over(cfg: Any,
     vcodec = MavCodec(system_id=1, component_id=VEHICLE_COMPID)
     bus = FakeBus(raised={"fault"})            # the owner had raised a fault
     svc, tokens, udp = service(cfg, synth, "gcs-b", bus)
-    svc._on_token("vehicle1", "candidate", "gcs-a", True)
-    svc._on_token("vehicle1", "owner", "gcs-a", True)
+    assert svc.standby is not None
+    svc.standby.on_token("vehicle1", "candidate", "gcs-a", True)
+    svc.standby.on_token("vehicle1", "owner", "gcs-a", True)
 
     def sample() -> int:
         svc.handle_datagram(b"".join(vcodec.encode_payloads(v.sample_payloads())), VEHICLE)
@@ -94,7 +96,7 @@ def test_a_standby_corrects_and_publishes_nothing_until_it_takes_over(cfg: Any,
     assert svc.protocol.channels[1].counters.samples == 20   # but the observer is stepped
 
     # The owner's alarms are recorded; an operator request is applied here, answered there.
-    svc._on_mirror({"vehicle": "vehicle1", "seq": 1, "kind": "fault", "event": "raise"})
+    svc.standby.on_mirror({"vehicle": "vehicle1", "seq": 1, "kind": "fault", "event": "raise"})
     assert bus.names() == ["mirror_alarm"]
     svc.handle_control(ControlRequest("vehicle1", "gamma", {"value": "1"}, gamma=(1.0,)))
     assert bus.names()[-1] == "drop_control"
@@ -102,9 +104,9 @@ def test_a_standby_corrects_and_publishes_nothing_until_it_takes_over(cfg: Any,
 
     # The owner dies: both its tokens vanish; the standby claims, declares its owner token,
     # closes the fault its own (warm, fault-free) detector does not see, and corrects.
-    svc._on_token("vehicle1", "owner", "gcs-a", False)
+    svc.standby.on_token("vehicle1", "owner", "gcs-a", False)
     assert tokens.calls[-1] == ("candidate", "vehicle1")      # the candidate still there
-    svc._on_token("vehicle1", "candidate", "gcs-a", False)
+    svc.standby.on_token("vehicle1", "candidate", "gcs-a", False)
     assert tokens.calls[-1] == ("owner", "vehicle1")
     [(_, (vehicle, alarm))] = [c for c in bus.calls if c[0] == "publish_alarm"]
     assert (vehicle, alarm["kind"], alarm["event"], alarm["reason"]) == \
@@ -113,7 +115,7 @@ def test_a_standby_corrects_and_publishes_nothing_until_it_takes_over(cfg: Any,
     assert "publish_u_add" in bus.names()
     # The mirror now ignores what is published: this instance's own alarms are its own.
     n = len(bus.calls)
-    svc._on_mirror({"vehicle": "vehicle1", "seq": 2, "kind": "fault", "event": "raise"})
+    svc.standby.on_mirror({"vehicle": "vehicle1", "seq": 2, "kind": "fault", "event": "raise"})
     assert len(bus.calls) == n
 
 
