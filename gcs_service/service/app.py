@@ -42,9 +42,11 @@ from ftc_common.paths import (CONFIG_DIR_ENV, check_output_file, default_config,
                               default_synth_gains)
 
 from gcs_service.core.channel import OUTPUT_NAMES
+from gcs_service.core.ownership import OwnershipSettings
 from gcs_service.service.mavlink_adapter import GCS_COMPID, GCS_SYSID
 from gcs_service.service.protocol import (AlarmChanged, FramesReceived, GcsProtocol, GcsSettings,
                                           SampleAnswered, StatusReport)
+from gcs_service.service.standby_adapter import StandbyAdapter
 
 log = logging.getLogger(__name__)
 
@@ -88,6 +90,11 @@ class ServiceOptions:
     """Sysids pinned to their vehicle's address (``--vehicle SYSID=udpout://...``)."""
     vehicle_keys: dict[int, Path] = field(default_factory=dict)
     """A vehicle's own signing key file, by sysid (``--vehicle-key SYSID=PATH``)."""
+    hot_standby: bool = False
+    """Take part in a standby group (``--hot-standby``): correct only the vehicles this
+    instance owns (``docs/zenoh.md``, "Hot standby"); needs Zenoh."""
+    discovery_s: float = 0.5
+    """Hot standby: wait this long (s) after meeting a vehicle before claiming it."""
 
 
 class Service:
@@ -119,6 +126,11 @@ class Service:
         self.send_errors = 0
         self._poll_s = busy_poll_budget_s(opts.busy_poll_us)
         self._loop: asyncio.AbstractEventLoop | None = None
+        self.standby: StandbyAdapter | None = None
+        """Hot standby (``--hot-standby``): this instance's membership of its group."""
+        if opts.hot_standby:
+            self.standby = StandbyAdapter(self, OwnershipSettings(opts.service_name,
+                                                                  opts.discovery_s))
 
     # The protocol's state, as the service's (tests and the status document read these).
     codec = property(lambda self: self.protocol.codec)
@@ -177,6 +189,8 @@ class Service:
             self._send(data, addr)
         if bus is None:
             return
+        if self.standby is not None:
+            events = self.standby.filter(events)
         for ev in events:
             if type(ev) is SampleAnswered:
                 out = ev.output
@@ -228,6 +242,9 @@ class Service:
             out = proto.set_gamma(request.vehicle, request.gamma)
         else:
             out = proto.acknowledge(request.vehicle, request.kind)
+        if self.standby is not None and not self.standby.answers(request.vehicle):
+            self.bus.drop_control(request)   # applied here too, answered by the owner
+            return
         self.bus.answer_control(request, out.as_dict())
 
     def resume_alarms(self) -> None:
@@ -257,6 +274,8 @@ class Service:
         async with link:
             self.link = link
             self._loop = asyncio.get_running_loop()
+            if self.standby is not None:
+                self.standby.attach(self._loop)
             self.protocol.vehicles = link.allowed_peers     # as the link resolved them
             # The first tick (heartbeat to every configured vehicle) goes out before the
             # service says it is listening: whoever starts a vehicle's scenario on that word
@@ -271,6 +290,8 @@ class Service:
                     tg.create_task(self._ticker(stop))
                     await stop.wait()
             finally:
+                if self.standby is not None:
+                    self.standby.detach()
                 self.link = None
                 self._loop = None
 
@@ -336,6 +357,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         f"{state_dir()})")
     p.add_argument("--name", default="gcs",
                    help="service name: liveliness token and default alarm log")
+    p.add_argument("--hot-standby", action="store_true",
+                   help="take part in a standby group of services with distinct --name and "
+                        "--sysid on one Zenoh network: correct only the vehicles this one "
+                        "owns, keep the others' observers warm, take over when their owner "
+                        "dies (docs/zenoh.md, \"Hot standby\")")
+    p.add_argument("--discovery-ms", type=float, default=500.0, metavar="MS",
+                   help="hot standby: after meeting a vehicle, wait this long before claiming "
+                        "it (time to learn the group's tokens)")
+    p.add_argument("--sysid", type=int, default=GCS_SYSID, metavar="SYSID",
+                   help="the service's own MAVLink system id; each service of a standby "
+                        "group needs its own")
     p.add_argument("--busy-poll-us", type=float, default=0.0, metavar="US",
                    help="after each datagram, poll for the next one for up to US microseconds "
                         "before sleeping (0: off); for a service with a CPU to itself "
@@ -436,7 +468,14 @@ def options_from_args(args: argparse.Namespace) -> ServiceOptions:
         check_output_file(alarm_log, "--alarm-log")
     if args.tlog is not None:
         check_output_file(args.tlog, "--tlog")
+    if not 1 <= args.sysid <= 255:
+        raise ConfigError(f"--sysid {args.sysid}: expected 1..255")
+    if args.hot_standby and args.no_zenoh:
+        raise ConfigError("--hot-standby needs Zenoh (the group's tokens): drop --no-zenoh")
+    if not (np.isfinite(args.discovery_ms) and 0 <= args.discovery_ms <= 60_000):
+        raise ConfigError(f"--discovery-ms {args.discovery_ms:g}: expected 0..60000")
     return ServiceOptions(
+        hot_standby=args.hot_standby, discovery_s=args.discovery_ms / 1000.0, sys_id=args.sysid,
         bindings=pinned, vehicle_keys=keys,
         listen=listen, vehicles=tuple(vehicles), gamma=_parse_gamma(args.gamma),
         enabled=not args.no_ftc, telemetry_timeout_s=args.telemetry_timeout_ms / 1000.0,
@@ -476,7 +515,15 @@ def run(opts: ServiceOptions, cfg: VehicleConfig, gains: GainSet) -> int:
                 residual_channels=StreamChannels(OUTPUT_NAMES, ("m/s", "m/s", "rad")),
                 control_handler=service.submit_control if opts.operator_control else None))
             service.bus = bus
-            service.resume_alarms()
+            if service.standby is not None:
+                # A group member takes over the stream from its owner, not from its own log:
+                # the takeover alarms replace the restart ones (docs/zenoh.md, "Hot standby").
+                from gcs_service.bus.standby import StandbyLink
+
+                service.standby.link = stack.enter_context(
+                    StandbyLink(bus, service.standby.token, service.standby.alarm))
+            else:
+                service.resume_alarms()
         if opts.tlog is not None:
             service.tlog = stack.enter_context(TlogWriter(opts.tlog))
 
