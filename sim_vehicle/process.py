@@ -16,6 +16,8 @@ Invariants
   datagram is bounded (the codec looks at 16 frames at most) and so are the replies per peer
   (:class:`~sim_vehicle.core.requests.RequestGate`). Replies leave through a queue drained a
   few frames per event-loop callback, so that a sample due meanwhile is sent between them.
+* The fault state goes to every peer on change and once per simulated second while stepping
+  (the vehicle core queues it), once per wall-clock second otherwise (the ticker).
 * Lockstep: sample k is sent once, then the vehicle waits for its correction or for the
   lockstep timeout, then advances. Real time: interval k ends at ``anchor + (k+1) dt`` on the
   loop clock; a late tick is caught up by stepping and counted as an overrun. Sleeping until
@@ -482,6 +484,8 @@ class _Runner:
             self.expire_peers()
             if self.loop.time() - self._last_beat >= 0.9 * _TICK_S:
                 self._heartbeat()
+            if not self.v.stepping:       # stepping, the vehicle sends it each simulated second
+                self.broadcast(self.v.fault_report())
             self.broadcast(self.v.drop_report(self._link_drops()))
             next_tick += _TICK_S
             await asyncio.sleep(max(0.0, next_tick - self.loop.time()))

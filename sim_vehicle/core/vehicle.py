@@ -21,6 +21,10 @@ Invariants
 * Parameter values in force are always finite and in range (see :mod:`sim_vehicle.core.params`).
 * The fault in force is ``FaultSchedule`` of the armed specs: f at substep midpoints, f3 at the
   interval midpoint, exactly as the offline simulator evaluates it.
+* The fault state (:mod:`ftc_common.mavlink.fault_state`) goes to every peer as a notice when
+  what is armed changes or a fault window opens or closes, and with the first sample of every
+  simulated second; :meth:`Vehicle.fault_report` gives it on demand (the adapter's 1 Hz while
+  the vehicle is not stepping).
 """
 
 from __future__ import annotations
@@ -40,6 +44,7 @@ from ftc_common.errors import ConfigError
 from ftc_common.model.faults import FaultSchedule, disturbance
 from ftc_common.model.gains import GainSet
 from ftc_common.model.discrete import reference
+from ftc_common.mavlink.fault_state import FaultState, fault_state_message, kind_code
 from ftc_common.mavlink.telemetry import telemetry_messages, telemetry_payloads
 
 from ftc_common.model.closed_loop import VehicleDynamics
@@ -187,6 +192,7 @@ class Vehicle:
         self._end_noticed = False
         self._text_id = 0
         self._refused_at_s = -math.inf
+        self._fault_key: tuple[Any, ...] | None = None   # the fault state last broadcast
         self._last_command: dict[tuple[int, int], tuple[tuple[float, ...], int]] = {}
         self.streams = StreamIntervals(TELEMETRY_IDS, round(self.dt_s * 1e6))
         """Per-link intervals of the telemetry messages (MAV_CMD_SET_MESSAGE_INTERVAL)."""
@@ -241,6 +247,7 @@ class Vehicle:
         self.answered = False
         self._measure()
         self._check_end()
+        self._fault_notice(force=self.t_us % 1_000_000 < round(self.dt_s * 1e6))
 
     def _inputs(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """fw (1, n_sub (m + d)) and f3 (1,) of interval (t_k, t_{k+1}].
@@ -317,6 +324,49 @@ class Vehicle:
                                                          else 0)
         return mav.MAVLink_heartbeat_message(mav.MAV_TYPE_VTOL_TILTROTOR, mav.MAV_AUTOPILOT_GENERIC,
                                              base, self.custom_mode, state, 3)
+
+    def fault_state(self) -> FaultState:
+        """The faults armed and in force at the current sample (``docs/mavlink.md`` §3)."""
+        t = self.t_s
+        f, f3 = self.fault_at(t)
+        active, kind, t0, t1 = [False] * 3, [0] * 3, [-1.0] * 3, [-1.0] * 3
+        for ch, specs in self.armed.items():
+            slot = 2 if ch < 0 else ch
+            if not specs:
+                continue
+            spec = specs[0]
+            active[slot] = any(s.t0_s <= t < s.t1_s for s in specs)
+            kind[slot] = kind_code(spec.kind)
+            t0[slot] = spec.t0_s
+            t1[slot] = spec.t1_s if math.isfinite(spec.t1_s) else -1.0
+        return FaultState(self.t_us, (float(f[0]), float(f[1]), f3), tuple(active),  # type: ignore[arg-type]
+                          tuple(kind), tuple(t0), tuple(t1))  # type: ignore[arg-type]
+
+    def fault_report(self) -> list[Any]:
+        """The fault state as one DEBUG_FLOAT_ARRAY, whatever changed."""
+        state = self.fault_state()
+        self._fault_key = state.change_key()
+        return [fault_state_message(state)]
+
+    def _fault_notice(self, *, force: bool = False, compare: bool = False) -> None:
+        """Queue the fault state for every peer if it changed (or ``force``). Unless
+        ``compare``, only a window that opened or closed at this sample counts as a change."""
+        if not (force or compare or self._fault_key is None or self._windows_changed()):
+            return
+        state = self.fault_state()
+        key = state.change_key()
+        if force or key != self._fault_key:
+            self._fault_key = key
+            self._notices.append(fault_state_message(state))
+
+    def _windows_changed(self) -> bool:
+        """A cheap test run every sample: did a window open or close at this sample?"""
+        t, prev = self.t_s, (self.k - 1) * self.dt_s
+        for specs in self.armed.values():
+            for s in specs:
+                if (s.t0_s <= t < s.t1_s) != (s.t0_s <= prev < s.t1_s):
+                    return True
+        return False
 
     def take_notices(self) -> list[Any]:
         """Messages for every peer, each returned once: the PARAM_VALUE that answers a
@@ -510,6 +560,8 @@ class Vehicle:
             return [self._ack(msg.command, last[1], sender)]
         result, text = self.inject_failure(*args, now_s=now_s)
         self._last_command[sender] = (args, result)
+        if result == mav.MAV_RESULT_ACCEPTED:
+            self._fault_notice(compare=True)
         severity = mav.MAV_SEVERITY_INFO if result == mav.MAV_RESULT_ACCEPTED else mav.MAV_SEVERITY_WARNING
         return [self._ack(msg.command, result, sender), *self._statustext(severity, text)]
 

@@ -621,7 +621,9 @@ def test_hold_run_and_duration(make: Any, wire: Wire) -> None:
     while v.stepping:
         v.advance()
     assert v.t_us == 20_000 and v.at_end
-    (note,) = v.take_notices()
+    # The first sample's fault state (none armed), then the end.
+    faults, note = v.take_notices()
+    assert faults.get_type() == "DEBUG_FLOAT_ARRAY" and faults.time_usec == 4_000
     assert note.text == "scenario complete t=0.020" and v.take_notices() == []
     assert v.heartbeat().system_status == mav.MAV_STATE_STANDBY
     param_set(v, wire, "SIM_DURATION", 0)
@@ -708,3 +710,62 @@ def test_any_well_formed_message_keeps_the_invariants(config: Any, gains: Any,
             assert d.check(v.params[d.name]) is None
         assert np.all(np.abs(v.applied) <= v.guard.limit + 1e-12)
         assert np.all(np.isfinite(v.dynamics.x))
+
+
+# -- fault state broadcast (docs/mavlink.md §3, "Fault state") ---------------------------------
+
+
+def _fault_notices(v: Vehicle) -> list[Any]:
+    from ftc_common.mavlink.fault_state import read_fault_state
+
+    return [read_fault_state(m) for m in v.take_notices() if m.get_type() == "DEBUG_FLOAT_ARRAY"]
+
+
+def test_the_fault_state_goes_out_on_change_and_every_simulated_second(make: Any,
+                                                                        wire: Wire) -> None:
+    v = make(lockstep=True)
+    rate = round(v.rate_hz)
+    for name, value in (("FLT2_TYPE", 1), ("FLT2_OFFSET", 0.5), ("FLT2_START", 0.5),
+                        ("FLT2_STOP", 1.5)):
+        param_set(v, wire, name, value)
+    v.advance()
+    [first] = _fault_notices(v)                      # the first sample: nothing armed
+    assert first.kind == (0, 0, 0) and not any(first.active)
+    inject(v, wire, mav.FAILURE_UNIT_SYSTEM_SERVO, mav.FAILURE_TYPE_WRONG, 2)
+    [armed] = _fault_notices(v)                      # armed, its window not open yet
+    assert armed.kind == (0, 1, 0) and armed.active == (False, False, False)
+    assert armed.t0_s == (-1.0, 0.5, -1.0) and armed.t1_s == (-1.0, 1.5, -1.0)
+    seen: dict[int, Any] = {}
+    for _ in range(2 * rate):
+        v.advance()
+        for state in _fault_notices(v):
+            seen[state.t_us] = state
+    dt_us = 1_000_000 // rate
+    # The window opened at 0.5 s and closed at 1.5 s; each whole second was reported once.
+    assert sorted(seen) == [500_000, 1_000_000, 1_500_000, 2_000_000]
+    assert all(seen[t].t_us % dt_us == 0 for t in seen)
+    assert seen[500_000].active == (False, True, False)
+    assert seen[500_000].value[1] == pytest.approx(0.5, abs=1e-6)   # float32 on the wire
+    assert seen[1_000_000].active == (False, True, False)
+    assert seen[1_500_000].active == (False, False, False) and seen[1_500_000].value[1] == 0.0
+    inject(v, wire, mav.FAILURE_UNIT_SYSTEM_SERVO, mav.FAILURE_TYPE_OK, 2)
+    [cleared] = _fault_notices(v)
+    assert cleared.kind == (0, 0, 0)
+    [report] = [m for m in v.fault_report()]          # on demand: the same state
+    assert report.name == "FTC_FAULTS" and report.array_id == 1
+
+
+def test_the_fault_state_round_trips_through_the_codec(make: Any, wire: Wire) -> None:
+    from ftc_common.mavlink.fault_state import read_fault_state
+
+    v = make(scenario_faults=True)
+    v.k, v.t_us = 12_500, 50_000_000          # t = 50 s: f1 = 1 + 0.05 sin 2t in force
+    [msg] = v.fault_report()
+    (frame,) = wire.tx.decode(wire.rx.encode(msg))
+    state = read_fault_state(frame.msg)
+    assert state is not None
+    # The paper scenario (41)-(43): f1 from 45 s, f2 on [8, 20) s, f3 on [30, 40) s.
+    assert state.t_us == 50_000_000 and state.kind_names == ("sinusoid", "sinusoid", "parameter")
+    assert state.active == (True, False, False)
+    assert state.t0_s == (45.0, 8.0, 30.0) and state.t1_s == (60.0, 20.0, 40.0)
+    assert state.value[0] == pytest.approx(1 + 0.05 * math.sin(100.0), abs=1e-6)
