@@ -35,7 +35,8 @@ __all__ = ["SCHEMAS", "load_schema", "missing_units", "render_markdown", "undecl
            "validate"]
 
 SCHEMAS = ("ftc.alarm/1", "ftc.u_add/1", "ftc.residual/1", "ftc.status/1", "ftc.gains/1",
-           "ftc.alarm_history/1", "ftc.operator/1")
+           "ftc.alarm_history/1", "ftc.operator/1", "ftc.output/1", "ftc.error/1",
+           "ftc.u_applied/1", "ftc.fault/1")
 """Every document the service sends, by its ``schema`` value."""
 
 _URN = "urn:ftc-gcs:schema:"

@@ -41,6 +41,7 @@ from typing import Any
 import zenoh
 
 from ftc_common.errors import ConfigError, FtcError
+from gcs_service.bus import documents
 from gcs_service.bus.alarm_log import AlarmLog, alarms_only
 from gcs_service.bus.zenoh_config import ZenohConfig, zenoh_text
 
@@ -61,6 +62,8 @@ _ALARM_UNITS = {
     "link": {"t_s": "s", "statistic": "s", "threshold": "s"},
 }
 _MEMORY_HISTORY = 1024  # alarms kept for the history queryable when no AlarmLog is given
+SAMPLE_KEYS = ("output", "error", "u_applied", "fault")
+"""The keys of :meth:`ZenohBus.publish_sample` and :meth:`ZenohBus.publish_fault`."""
 
 
 class ZenohBusError(FtcError, ConnectionError):
@@ -266,6 +269,9 @@ class _Vehicle:
     u_count: int = 0
     r_count: int = 0
     last_t_s: float | None = None
+    samples: dict[str, zenoh.Publisher] = field(default_factory=dict)
+    """output, error, u_applied and fault (gcs_service.bus.documents)."""
+    s_count: int = 0
 
 
 class ZenohBus:
@@ -362,7 +368,7 @@ class ZenohBus:
             entity.undeclare()
         self._entities = []
         for v in self._vehicles.values():
-            for pub in (v.alarm, v.u_add, v.residual, v.status, v.operator):
+            for pub in (v.alarm, v.u_add, v.residual, v.status, v.operator, *v.samples.values()):
                 pub.undeclare()
         self._vehicles = {}
         session.close()
@@ -399,6 +405,9 @@ class ZenohBus:
             seq = self._alarm_log.last_seq(vehicle) if self._alarm_log is not None else 0
             entry = _Vehicle(alarm, streams["u_add"], streams["residual"], streams["status"],
                              streams["operator"], u_head, r_head, seq=seq)
+            entry.samples = {k: s.declare_publisher(f"{base}/{k}", encoding=JSON,
+                                                    congestion_control=zenoh.CongestionControl.DROP)
+                             for k in SAMPLE_KEYS}
             self._vehicles[vehicle] = entry
             return entry
 
@@ -434,6 +443,25 @@ class ZenohBus:
         v.residual.put(f'{v.r_head}{_num(t_s)},"values":{_nums(values)},'
                        f'"statistic":{_num(statistic)}}}')
         return True
+
+    def publish_sample(self, vehicle: str, t_s: float, y: Sequence[float], r: Sequence[float],
+                       u_mean: Sequence[float], u_add_applied: Sequence[float]) -> bool:
+        """Publish ``ftc.output/1`` (y, r), ``ftc.error/1`` (e = r - y) and ``ftc.u_applied/1``
+        of one sample, every ``decimation``-th sample; True unless decimated."""
+        v = self._vehicle(vehicle)
+        n, v.s_count = v.s_count, v.s_count + 1
+        if n % self._cfg.decimation:
+            return False
+        pubs = v.samples
+        pubs["output"].put(_dumps(documents.output_doc(vehicle, t_s, y, r)))
+        pubs["error"].put(_dumps(documents.error_doc(vehicle, t_s, y, r)))
+        pubs["u_applied"].put(_dumps(documents.u_applied_doc(vehicle, t_s, u_mean,
+                                                             u_add_applied)))
+        return True
+
+    def publish_fault(self, vehicle: str, doc: Mapping[str, Any]) -> None:
+        """Publish a ``ftc.fault/1`` document (every one: they come on change and at 1 Hz)."""
+        self._vehicle(vehicle).samples["fault"].put(_dumps(doc))
 
     def publish_alarm(self, vehicle: str, event: Mapping[str, Any]) -> dict[str, Any]:
         """Log durably, then publish, one alarm; return the document sent (with its ``seq``).

@@ -31,6 +31,7 @@ import numpy as np
 
 from ftc_common.config import VehicleConfig, load_vehicle_config
 from ftc_common.errors import ConfigError
+from ftc_common.model.discrete import reference
 from ftc_common.model.gains import GainSet, load_gains
 from ftc_common.mavlink.codec import MavCodec
 from ftc_common.io.netem import Netem, NetemSpec
@@ -43,8 +44,9 @@ from ftc_common.paths import (CONFIG_DIR_ENV, check_output_file, default_config,
 
 from gcs_service.core.channel import OUTPUT_NAMES
 from gcs_service.service.mavlink_adapter import GCS_COMPID, GCS_SYSID
-from gcs_service.service.protocol import (AlarmChanged, FramesReceived, GcsProtocol, GcsSettings,
-                                          SampleAnswered, StatusReport)
+from gcs_service.bus.documents import fault_doc
+from gcs_service.service.protocol import (AlarmChanged, FaultStateReported, FramesReceived,
+                                          GcsProtocol, GcsSettings, SampleAnswered, StatusReport)
 
 log = logging.getLogger(__name__)
 
@@ -119,6 +121,8 @@ class Service:
         self.send_errors = 0
         self._poll_s = busy_poll_budget_s(opts.busy_poll_us)
         self._loop: asyncio.AbstractEventLoop | None = None
+        self._r = reference(cfg.plant, cfg.scenario.u_ref).tolist()
+        """The reference r the vehicle tracks (the configuration's, as the vehicle's own)."""
 
     # The protocol's state, as the service's (tests and the status document read these).
     codec = property(lambda self: self.protocol.codec)
@@ -177,15 +181,21 @@ class Service:
             self._send(data, addr)
         if bus is None:
             return
+        r = self._r
         for ev in events:
             if type(ev) is SampleAnswered:
                 out = ev.output
                 bus.publish_u_add(ev.vehicle, out.t_s, out.u_add)
                 bus.publish_residual(ev.vehicle, out.t_s, out.e_y, out.statistic)
+                s = ev.sample
+                if s is not None:
+                    bus.publish_sample(ev.vehicle, out.t_s, s.y, r, s.u_mean, s.u_add_applied)
             elif type(ev) is AlarmChanged:
                 self._publish_alarm(ev.vehicle, ev.alarm.as_dict())
             elif type(ev) is StatusReport:
                 bus.publish_status(ev.vehicle, ev.document)
+            elif type(ev) is FaultStateReported:
+                bus.publish_fault(ev.vehicle, fault_doc(ev.vehicle, ev.state))
 
     def _publish_alarm(self, name: str, event: dict[str, Any]) -> None:
         try:

@@ -6,8 +6,8 @@
     proto.handle_timer(now)                      # once a second: heartbeat, link watch, status
     for data, to in proto.datagrams_to_send():   # corrections and heartbeats out
         ...
-    for event in proto.events():                 # SampleAnswered, AlarmChanged, StatusReport
-        ...
+    for event in proto.events():                 # SampleAnswered, AlarmChanged, StatusReport,
+        ...                                      # FaultStateReported
     proto.set_gamma("vehicle1", (1.0, 1.0))       # operator control: a ControlOutcome back
 
 Invariants
@@ -45,11 +45,14 @@ import numpy as np
 
 from ftc_common.config import VehicleConfig
 from ftc_common.mavlink.codec import MavCodec
+from ftc_common.mavlink.fault_state import MSG_ID as FAULT_STATE_ID
+from ftc_common.mavlink.fault_state import FaultState, read_fault_state
 from ftc_common.mavlink.telemetry import telemetry_messages
 from ftc_common.model.gains import GainSet
 
 from gcs_service.core.binding import SysidBindings
-from gcs_service.core.channel import OUTPUT_NAMES, AlarmEvent, StepOutcome, VehicleChannel
+from gcs_service.core.channel import (OUTPUT_NAMES, AlarmEvent, StepOutcome, TelemetrySample,
+                                      VehicleChannel)
 from gcs_service.core.control import ControlRefused, certified_gammas, check_gamma
 from gcs_service.core.detector import detector_for
 from gcs_service.service.mavlink_adapter import (GCS_COMPID, GCS_SYSID, VEHICLE_COMPID,
@@ -84,6 +87,17 @@ class SampleAnswered:
 
     vehicle: str
     output: StepOutcome
+    sample: TelemetrySample | None = None
+    """The sample answered: y and the input the vehicle applied (for recording and viewing)."""
+
+
+@dataclass(frozen=True, slots=True)
+class FaultStateReported:
+    """A vehicle's fault state (DEBUG_FLOAT_ARRAY ``FTC_FAULTS``, docs/mavlink.md §3), from
+    the address its samples come from."""
+
+    vehicle: str
+    state: FaultState
 
 
 @dataclass(frozen=True, slots=True)
@@ -109,7 +123,7 @@ class FramesReceived:
     frames: list[bytes]
 
 
-Event = SampleAnswered | AlarmChanged | StatusReport | FramesReceived
+Event = SampleAnswered | AlarmChanged | StatusReport | FramesReceived | FaultStateReported
 
 # Unit of every numeric field of a status document the protocol writes ("1": a count or a
 # dimensionless value; for an object of counts, each count). ``sys_id`` is an identifier.
@@ -232,6 +246,12 @@ class GcsProtocol:
             frames = self.codec.decode(data)
         if self.record_frames:
             self._events.append(FramesReceived([frame.raw for frame in frames]))
+        for frame in frames:
+            if frame.msg_id == FAULT_STATE_ID and self.address_of.get(frame.sys_id) == addr:
+                state = read_fault_state(frame.msg)
+                if state is not None:
+                    self._events.append(FaultStateReported(self.vehicle_name(frame.sys_id),
+                                                           state))
         for sample in self.assembler.feed_datagram(frames, addr):
             sys_id = sample.sys_id
             if not self.bindings.accept(sys_id, addr, now, proven=sys_id in own):
@@ -249,7 +269,7 @@ class GcsProtocol:
             name = self.vehicle_name(sys_id)
             for ev in out.events:
                 self._events.append(AlarmChanged(name, ev))
-            self._events.append(SampleAnswered(name, out))
+            self._events.append(SampleAnswered(name, out, sample))
 
     def handle_timer(self, now: float) -> None:
         """Once a second: a heartbeat to every vehicle, link supervision, a status per vehicle."""

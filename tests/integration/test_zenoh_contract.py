@@ -162,10 +162,27 @@ def test_every_document_of_a_live_run_keeps_the_contract(tmp_path: Path) -> None
     # Every published document keeps the contract; every kind was seen.
     kinds = {check(doc, encoding) for _, encoding, doc in docs}
     assert kinds == {"ftc.alarm/1", "ftc.u_add/1", "ftc.residual/1", "ftc.status/1",
-                     "ftc.operator/1"}
+                     "ftc.operator/1", "ftc.output/1", "ftc.error/1", "ftc.u_applied/1",
+                     "ftc.fault/1"}
     replied = [(ok, doc) for replies in answers.values() for ok, encoding, doc in replies
                if check(doc, encoding)]
     assert {d["schema"] for _, d in replied} | kinds == set(SCHEMAS)
+
+    # The sample documents are published for the same samples as u_add, with y and r from
+    # one sample and e = r - y; the fault state is the vehicle's: armed at once, active from
+    # its onset at 2.5 s.
+    by_kind: dict[str, list[Any]] = {}
+    for _, _, doc in docs:
+        by_kind.setdefault(doc["schema"], []).append(doc)
+    t_u = [d["t_s"] for d in by_kind["ftc.u_add/1"]]
+    for kind in ("ftc.output/1", "ftc.error/1", "ftc.u_applied/1"):
+        assert [d["t_s"] for d in by_kind[kind]] == t_u, kind
+    for out, err in zip(by_kind["ftc.output/1"], by_kind["ftc.error/1"]):
+        assert err["values"] == [r - y for r, y in zip(out["r"], out["y"])]
+    faults = by_kind["ftc.fault/1"]
+    assert all(f["kind"] == ["none", "bias", "none"] and f["t0_s"][1] == 2.5 for f in faults)
+    assert [f["active"][1] for f in faults] == sorted(f["active"][1] for f in faults)
+    assert any(f["active"][1] and f["value"][1] == 0.5 for f in faults)
 
     # Operator requests: each answered once (an error reply when refused), as published
     # and as logged.

@@ -104,3 +104,34 @@ def test_the_command_line_validates_json_lines(capsys: pytest.CaptureFixture[str
     monkeypatch.setattr("sys.stdin", io.StringIO(json.dumps(STATUS) + "\n"))
     assert main(["validate"]) == 0
     assert main([]) == 2
+
+
+def test_the_sample_and_fault_documents_keep_the_contract() -> None:
+    """The builders the bus, the recording and the live view share
+    (:mod:`gcs_service.bus.documents`): valid, every numeric field with a unit, nothing
+    undeclared; non-finite values become null; e = r - y."""
+    from ftc_common.mavlink.fault_state import FaultState
+    from gcs_service.bus import documents as d
+
+    y, r = [3.61, float("nan"), 0.031], [3.6, -0.4, 0.03]
+    state = FaultState(46_000_000, (1.0485, 0.0, 0.0), (True, False, False), (2, 0, 5),
+                       (45.0, -1.0, 30.0), (-1.0, -1.0, 40.0))
+    docs = [d.output_doc("uav1", 1.0, y, r), d.error_doc("uav1", 1.0, y, r),
+            d.u_applied_doc("uav1", 1.0, [0.1, 0.9], [-0.5, 0.0]),
+            d.u_add_doc("uav1", 1.0, [-0.5, 0.0]),
+            d.residual_doc("uav1", 1.0, [0.0, 0.1, 0.2], 3.0, threshold=40.0),
+            d.residual_doc("uav1", 1.0, [0.0, 0.1, 0.2], float("inf")),
+            d.fault_doc("uav1", state),
+            d.alarm_doc("uav1", {"event": "raise", "kind": "fault", "t_s": 1.0,
+                                 "statistic": 50.0, "threshold": 40.0, "channels": ["Vv"]}, 1)]
+    for doc in docs:
+        validate(doc)
+        assert missing_units(doc) == [] and undeclared_fields(doc) == [], doc["schema"]
+    assert docs[0]["y"][1] is None and docs[1]["values"][1] is None
+    assert docs[1]["values"][0] == pytest.approx(3.6 - 3.61, rel=1e-12)
+    assert docs[5]["statistic"] is None and "threshold" not in docs[5]
+    fault = docs[6]
+    assert fault["kind"] == ["sinusoid", "none", "parameter"] and fault["t_s"] == 46.0
+    assert fault["t0_s"] == [45.0, None, 30.0] and fault["t1_s"] == [None, None, 40.0]
+    with pytest.raises(ValueError, match="active"):
+        validate({**fault, "active": [1, 0, 0]})
