@@ -259,12 +259,37 @@ def build_parser() -> argparse.ArgumentParser:
     campaign.add_arguments(p)
     p.set_defaults(func=campaign.command)
 
+    p = _subparser(sub, "export", "write a run's MCAP recording as CSV, one file per channel")
+    p.add_argument("run", metavar="RUN", help="an .mcap recording, or a run directory holding "
+                                              "run.mcap")
+    p.add_argument("--csv", required=True, metavar="DIR", help="directory to write")
+    p.set_defaults(func=_cmd_export)
+
+    from gcs_service.runs import sitl
+
+    p = _subparser(sub, "sitl", "one command for a simulated session: vehicle(s), service, and "
+                                "optionally the monitor or the Foxglove view")
+    sitl.add_arguments(p)
+    p.set_defaults(func=sitl.command)
+
     p = sub.add_parser("monitor", add_help=False,
                        help="live view of alarms, status and u_add on Zenoh, and operator "
                             "control (--help for options)")
     p.add_argument("rest", nargs=argparse.REMAINDER)
     p.set_defaults(func=_cmd_monitor)
     return parser
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from gcs_service.viz import require
+
+    require("mcap", "export")
+    from gcs_service.viz.export import export_csv
+
+    written = export_csv(args.run, args.csv)
+    print(f"wrote {len(written)} CSV files into {args.csv}: "
+          + ", ".join(f"{name} ({n} rows)" for name, n in sorted(written.items())))
+    return 0
 
 
 def _cmd_monitor(args: argparse.Namespace) -> int:

@@ -44,6 +44,7 @@ from ftc_common.mavlink.tlog import frame_ids, read_tlog
 
 from gcs_service.runs.injection import injections_for
 from gcs_service.runs.mavclient import InjectionError, MavClient
+from gcs_service.viz import available as viz_available
 
 FloatArray = NDArray[np.float64]
 
@@ -51,6 +52,9 @@ FloatArray = NDArray[np.float64]
 #: Busy-polling budget of a lockstep pair on two CPUs (µs): far above a round trip (about
 #: 0.1 ms), so that each waits spinning, well below anything a person would notice at the end.
 BUSY_POLL_US = 2000.0
+
+#: The MCAP recording of a run, in its directory (when recorded, :attr:`LiveSpec.record`).
+RECORDING = "run.mcap"
 
 #: Interval of the run's progress (ACTUATOR_CONTROL_TARGET on the scripted client's link), µs.
 PROGRESS_INTERVAL_US = 1_000_000
@@ -92,6 +96,9 @@ class LiveSpec:
     """How both tlogs are stamped (``--tlog-clock``): None is simulated time in lockstep (the
     recordings replay at the speed of the simulated flight) and the wall clock in real time;
     ``"wall"`` in lockstep records how fast the run went (``bench/bench_live.py``)."""
+    record: bool | None = None
+    """The service records the run as ``run.mcap`` in ``out_dir`` (``--record``); None: when
+    the ``[viz]`` extra (``mcap``) is installed."""
 
 
 @dataclass
@@ -295,7 +302,8 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
                          ) -> LiveResult:
     out = Path(spec.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    for stale in ("vehicle.tlog", "service.tlog", "alarms.jsonl", "alarms_service.jsonl"):
+    for stale in ("vehicle.tlog", "service.tlog", "alarms.jsonl", "alarms_service.jsonl",
+                  RECORDING):
         # A run directory holds one run: recordings of an earlier attempt are replaced.
         (out / stale).unlink(missing_ok=True)
     cpus = None if spec.realtime else lockstep_cpus(spec.cpus)
@@ -329,6 +337,8 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
                                   "--tlog", str(out / "service.tlog"),
                                   "--tlog-clock", tlog_clock, *poll)
         svc_cmd += ["--no-ftc"] if spec.gamma is None else ["--gamma", f"{spec.gamma:g}"]
+        if spec.record or (spec.record is None and viz_available("mcap")):
+            svc_cmd += ["--record", str(out / RECORDING)]
         if spec.netem:
             svc_cmd += ["--netem", f"{spec.netem},seed=2"]
         service = await _spawn(svc_cmd, out / "service.log")

@@ -90,6 +90,11 @@ class ServiceOptions:
     """Sysids pinned to their vehicle's address (``--vehicle SYSID=udpout://...``)."""
     vehicle_keys: dict[int, Path] = field(default_factory=dict)
     """A vehicle's own signing key file, by sysid (``--vehicle-key SYSID=PATH``)."""
+    record: Path | None = None
+    """Record the run as MCAP (``--record``; the ``[viz]`` extra)."""
+    foxglove: tuple[str, int] | None = None
+    """Serve the Foxglove WebSocket protocol there (``--foxglove``; the ``[viz]`` extra)."""
+    foxglove_decimation: int = 5
 
 
 class Service:
@@ -123,6 +128,9 @@ class Service:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._r = reference(cfg.plant, cfg.scenario.u_ref).tolist()
         """The reference r the vehicle tracks (the configuration's, as the vehicle's own)."""
+        self.sinks: list[Any] = []
+        """Recording and viewing (:mod:`gcs_service.viz.sink`): each gets every batch of
+        events and the datagrams sent."""
 
     # The protocol's state, as the service's (tests and the status document read these).
     codec = property(lambda self: self.protocol.codec)
@@ -141,7 +149,12 @@ class Service:
     @tlog.setter
     def tlog(self, writer: TlogWriter | None) -> None:
         self._tlog = writer
-        self.protocol.record_frames = writer is not None
+        self.protocol.record_frames = writer is not None or bool(self.sinks)
+
+    def add_sink(self, sink: Any) -> None:
+        """Hand every batch of events, received frames included, to ``sink.consume``."""
+        self.sinks.append(sink)
+        self.protocol.record_frames = True
 
     def warm_up(self, samples: int = 3) -> None:
         """See :meth:`GcsProtocol.warm_up`."""
@@ -177,8 +190,11 @@ class Service:
             for ev in events:
                 if type(ev) is FramesReceived:
                     tlog.write_many(ev.frames, t_us=wall_us)
-        for data, addr in proto.datagrams_to_send():
+        sent = proto.datagrams_to_send()
+        for data, addr in sent:
             self._send(data, addr)
+        for sink in self.sinks:
+            sink.consume(events, sent)
         if bus is None:
             return
         r = self._r
@@ -321,6 +337,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="MAVLink 2 signing key (default: none, unsigned)")
     p.add_argument("--tlog", type=Path, default=None, metavar="PATH",
                    help="record the session as a .tlog (default: no recording)")
+    p.add_argument("--record", type=Path, default=None, metavar="FILE",
+                   help="record the run as MCAP: every document of every vehicle and the raw "
+                        "MAVLink frames, in the vehicle's time (default: none; needs the [viz] "
+                        "extra)")
+    p.add_argument("--foxglove", nargs="?", const="127.0.0.1:8765", default=None,
+                   metavar="HOST:PORT",
+                   help="serve the live view to Foxglove over its WebSocket protocol (default "
+                        "when given: 127.0.0.1:8765; port 0: the OS picks; needs the [viz] "
+                        "extra)")
+    p.add_argument("--foxglove-decimation", type=int, default=5, metavar="N",
+                   help="send every N-th sample to Foxglove (alarms, status and faults: "
+                        "every one)")
     p.add_argument("--tlog-clock", choices=("wall", "sim"), default="wall",
                    help="stamp tlog records by the wall clock or in the simulated time of the "
                         "samples received (for a lockstep vehicle, so that a player replays "
@@ -446,7 +474,23 @@ def options_from_args(args: argparse.Namespace) -> ServiceOptions:
         check_output_file(alarm_log, "--alarm-log")
     if args.tlog is not None:
         check_output_file(args.tlog, "--tlog")
+    foxglove = None
+    if args.record is not None:
+        from gcs_service.viz import require
+
+        require("mcap", "--record")
+        check_output_file(args.record, "--record")
+    if args.foxglove is not None:
+        from gcs_service.viz import require
+        from gcs_service.viz.address import parse_address
+
+        require("foxglove", "--foxglove")
+        foxglove = parse_address(args.foxglove)
+    if args.foxglove_decimation < 1:
+        raise ConfigError(f"--foxglove-decimation {args.foxglove_decimation}: expected an "
+                          "integer >= 1")
     return ServiceOptions(
+        record=args.record, foxglove=foxglove, foxglove_decimation=args.foxglove_decimation,
         bindings=pinned, vehicle_keys=keys,
         listen=listen, vehicles=tuple(vehicles), gamma=_parse_gamma(args.gamma),
         enabled=not args.no_ftc, telemetry_timeout_s=args.telemetry_timeout_ms / 1000.0,
@@ -489,6 +533,11 @@ def run(opts: ServiceOptions, cfg: VehicleConfig, gains: GainSet) -> int:
             service.resume_alarms()
         if opts.tlog is not None:
             service.tlog = stack.enter_context(TlogWriter(opts.tlog))
+        viz_info: dict[str, Any] = {}
+        if opts.record is not None or opts.foxglove is not None:
+            from gcs_service.viz.attach import attach
+
+            viz_info = attach(service, opts, stack)
 
         async def main() -> None:
             stop = asyncio.Event()
@@ -506,7 +555,7 @@ def run(opts: ServiceOptions, cfg: VehicleConfig, gains: GainSet) -> int:
                                     "the admin space (--zenoh-adminspace)",
                                     ", ".join(opts.zenoh.listen))
                         info["zenoh"] = list(opts.zenoh.listen)
-                print_listening(sys.stdout, addr, **info)
+                print_listening(sys.stdout, addr, **info, **viz_info)
 
             await service.run(stop, ready)
 

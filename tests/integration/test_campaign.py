@@ -174,6 +174,22 @@ def test_small_campaign_end_to_end(tmp_path):
         y_free = z["y"]
     k = np.searchsorted(t, 5.996)
     assert np.allclose(y[k] - y_free[k], shift, atol=0.02 * np.abs(shift).max())
+    # Every score again, from each run's MCAP recording alone (its y, reference, applied
+    # u_add and alarms), by the campaign's own rules: equal to the scores of the live run.
+    from gcs_service.campaigns.spec import fault_free_seconds
+    from gcs_service.viz.replay import read_run
+
+    for rid, record in records.items():
+        name, variant = rid.split("/")
+        recorded = read_run(out / "runs" / name / variant / "run.mcap")
+        scenario = next(s.scenario for s in camp.scenarios if s.name == name)
+        again = score_run(scenario, recorded.t_s, recorded.y, recorded.r, recorded.u_add,
+                          recorded.alarms, tolerance=camp.tolerance,
+                          grace_s=camp.detection_grace_s, settle_s=camp.settle_s,
+                          warmup_s=camp.warmup_s,
+                          fault_free_s=fault_free_seconds(scenario, camp.settle_s,
+                                                          camp.warmup_s))
+        assert again == record["scores"], rid
     # Recorded artefacts: standard tlogs and the alarms received on Zenoh.
     run = out / "runs" / "bias" / "gamma_10"
     assert (run / "vehicle.tlog").stat().st_size > 0 and (run / "service.tlog").stat().st_size > 0

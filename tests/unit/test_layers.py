@@ -27,7 +27,7 @@ def lint(config: Path) -> tuple[int, str]:
 def test_every_layer_contract_is_kept() -> None:
     code, text = lint(ROOT / "pyproject.toml")
     assert code == 0, text
-    assert "5 kept, 0 broken" in text, text
+    assert "6 kept, 0 broken" in text, text
 
 
 def test_a_broken_contract_is_reported(tmp_path: Path) -> None:
