@@ -645,6 +645,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: run until q or Ctrl-C)")
     parser.add_argument("--count", type=int, metavar="N", help="stop after N documents (default: no limit)")
     parser.add_argument("--json", action="store_true", help="print one JSON line per document (default: the live table)")
+    parser.add_argument("--foxglove", nargs="?", const="127.0.0.1:8765", default=None,
+                        metavar="HOST:PORT",
+                        help="serve the documents to Foxglove over its WebSocket protocol "
+                             "instead of the table (default when given: 127.0.0.1:8765; port "
+                             "0: the OS picks; needs the [viz] extra)")
     parser.add_argument("--stale-after", type=float, default=STALE_AFTER_S, metavar="S",
                         help="show a vehicle stale after S seconds without a document")
     action = parser.add_mutually_exclusive_group()
@@ -686,11 +691,26 @@ def main_monitor(argv: Sequence[str] | None = None) -> int:
         if args.stale_after <= 0:
             raise ConfigError(f"--stale-after {args.stale_after:g}: expected seconds > 0")
         command = _command_of(args)
+        foxglove = None
+        if args.foxglove is not None:
+            from gcs_service.viz import require
+            from gcs_service.viz.address import parse_address
+
+            require("foxglove", "--foxglove")
+            foxglove = parse_address(args.foxglove)
     except (OSError, tomllib.TOMLDecodeError, ConfigError) as exc:
         print(f"gcs-service monitor: {exc}", file=sys.stderr)
         return 2
     if command is not None:
         return send_command(cfg, command)
+    if foxglove is not None:
+        from ftc_common.io.endpoint import print_listening
+        from gcs_service.viz.bridge import run_bridge
+
+        return run_bridge(cfg, foxglove, vehicles=args.vehicle, duration_s=args.duration,
+                          ready=lambda url: print_listening(
+                              sys.stdout, (foxglove[0], int(url.rsplit(":", 1)[1])),
+                              foxglove=url))
     return run_monitor(cfg, vehicles=args.vehicle, duration_s=args.duration,
                        json_lines=args.json, max_documents=args.count,
                        stale_after_s=args.stale_after)

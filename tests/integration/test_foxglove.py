@@ -138,3 +138,56 @@ def test_a_foxglove_client_subscribes_and_receives_every_channel_of_a_lockstep_r
     assert 3.0 <= raised[0]["t_s"] < 3.5
     fault = [doc for _, doc in got["/vehicle1/fault"]]
     assert fault[0]["kind"][1] == "bias" and any(f["active"][1] for f in fault)
+
+
+def test_the_monitor_bridges_the_zenoh_documents_to_foxglove(tmp_path: Any) -> None:
+    """``monitor --foxglove``: a Zenoh bus publishes a vehicle's documents; the bridge serves
+    each on its channel, the residual with the status' threshold, in the vehicle's time."""
+    from ftc_common.mavlink.fault_state import FaultState
+    from gcs_service.bus import documents as d
+    from gcs_service.bus.zenoh_bus import ZenohBus, ZenohConfig
+    from gcs_service.viz.bridge import run_bridge
+
+    subs = Subscriptions()
+    urls: list[str] = []
+    ready, stop = threading.Event(), threading.Event()
+    with ZenohBus.open(ZenohConfig(adminspace=True, decimation=1)) as bus:
+        cfg = ZenohConfig(listen=(), connect=tuple(bus.local_endpoints()))
+        thread = threading.Thread(target=run_bridge, args=(cfg, ("127.0.0.1", 0)),
+                                  kwargs={"ready": lambda url: (urls.append(url), ready.set()),
+                                          "stop": stop, "listener": subs}, daemon=True)
+        thread.start()
+        assert ready.wait(TIMEOUT_S)
+        assert bus.wait_for_subscriber("uav1", "u_add", TIMEOUT_S)
+        status = {"t_s": 1.0, "threshold": 40.0, "units": {"threshold": "1"}}
+        bus.publish_status("uav1", status)           # declares the vehicle's channels
+        client = FoxgloveClient("127.0.0.1", int(urls[0].rsplit(":", 1)[1]), TIMEOUT_S)
+        try:
+            channels = client.wait_for_channels({f"/uav1/{k}" for k in KINDS})
+            by_sub = client.subscribe([int(ch["id"]) for ch in channels.values()])
+            with subs.cond:
+                assert subs.cond.wait_for(lambda: len(subs.topics) == len(KINDS), TIMEOUT_S)
+            bus.publish_status("uav1", {**status, "t_s": 2.0})
+            bus.publish_u_add("uav1", 2.004, [0.1, -0.2])
+            bus.publish_residual("uav1", 2.004, [0.0, 0.1, 0.2], 3.5)
+            bus.publish_sample("uav1", 2.004, [1.0, 2.0, 3.0], [1.5, 2.0, 3.0],
+                               [0.3, 0.4], [0.1, -0.2])
+            bus.publish_fault("uav1", d.fault_doc("uav1", FaultState(
+                2_000_000, (0.0, 0.5, 0.0), (False, True, False), (0, 1, 0),
+                (-1.0, 1.0, -1.0), (-1.0, -1.0, -1.0))))
+            bus.publish_alarm("uav1", {"event": "raise", "kind": "fault", "t_s": 2.004,
+                                       "statistic": 50.0, "threshold": 40.0})
+            got: dict[str, tuple[int, dict[str, Any]]] = {}
+            while len(got) < len(KINDS):
+                sid, t_ns, payload = client.next_message()
+                got[client.channels[by_sub[sid]]["topic"]] = (t_ns, json.loads(payload))
+        finally:
+            client.close()
+            stop.set()
+            thread.join(TIMEOUT_S)
+    for name, (t_ns, doc) in got.items():
+        if name != "/uav1/status":      # this test's status is a stub; the run above has real ones
+            jsonschema.Draft202012Validator(json.loads(channels[name]["schema"])).validate(doc)
+        assert t_ns == round(doc["t_s"] * 1e9)
+    assert got["/uav1/residual"][1]["threshold"] == 40.0
+    assert got["/uav1/error"][1]["values"] == [0.5, 0.0, 0.0]
