@@ -50,6 +50,10 @@ from gcs_service.service.protocol import (AlarmChanged, FaultStateReported, Fram
 
 log = logging.getLogger(__name__)
 
+DEFAULT_LISTEN_PORT = 14540
+"""The service's default MAVLink port: where PX4's SITL sends to an offboard program (MAVSDK's
+default), leaving 14550 to QGroundControl and MAVProxy (``gcs-service sitl --out``)."""
+
 MAX_FRAMES_PER_DATAGRAM = 16
 """Frames of one datagram the service looks at, at most (the vehicle sends three)."""
 
@@ -317,8 +321,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"vehicle configuration (TOML); ${CONFIG_DIR_ENV} changes the "
                         "default's directory")
     p.add_argument("--gains", default=default_synth_gains(), help="gain file (TOML)")
-    p.add_argument("--listen", default="udpin://127.0.0.1:14550", metavar="URL",
-                   help="local MAVLink endpoint (port 0: the OS picks)")
+    p.add_argument("--listen", default=f"udpin://127.0.0.1:{DEFAULT_LISTEN_PORT}", metavar="URL",
+                   help="local MAVLink endpoint (port 0: the OS picks); not 14550, which is "
+                        "QGroundControl's")
     p.add_argument("--vehicle", action="append", default=[], metavar="[SYSID=]URL",
                    help="vehicle endpoint udpout://HOST:PORT, repeatable (no default: at "
                         "least one is needed); with SYSID=, that system id is bound to this "
