@@ -262,7 +262,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = _subparser(sub, "export", "write a run's MCAP recording as CSV, one file per channel")
     p.add_argument("run", metavar="RUN", help="an .mcap recording, or a run directory holding "
                                               "run.mcap")
-    p.add_argument("--csv", required=True, metavar="DIR", help="directory to write")
+    p.add_argument("--csv", required=True, metavar="DIR",
+                   help="directory to write (created if missing)")
     p.set_defaults(func=_cmd_export)
 
     from gcs_service.runs import sitl

@@ -55,7 +55,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "default's directory")
     p.add_argument("--gains", default=default_synth_gains(), help="gain file (TOML)")
     p.add_argument("--vehicles", type=int, default=1, metavar="N",
-                   help="vehicles to start, system ids 1..N")
+                   help="vehicles to start, system ids 1..N (default: 1)")
     p.add_argument("--out", action="append", default=None, metavar="udp:HOST:PORT",
                    help=f"forward each vehicle's MAVLink there, repeatable (default: "
                         f"{DEFAULT_OUT}, QGroundControl's port); udpout:HOST:PORT and "
@@ -64,8 +64,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", action="store_true",
                    help="arm the configuration's [[scenario.faults]] and stop the vehicles "
                         "after its duration_s (default: no fault, run until Ctrl-C)")
-    p.add_argument("--gamma", default=None, help="Gamma of the service (default: the "
-                                                 "configuration's ftc.gamma)")
+    p.add_argument("--gamma", default=None,
+                   help="Gamma of the service (default: the configuration's ftc.gamma)")
     p.add_argument("--no-ftc", action="store_true", help="monitor only: corrections are zero")
     p.add_argument("--monitor", action="store_true",
                    help="run the terminal monitor in the foreground (quitting it ends the "
@@ -75,13 +75,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="the service serves the Foxglove live view there (default when given: "
                         "127.0.0.1:8765; needs the [viz] extra)")
     p.add_argument("--record", type=Path, default=None, metavar="FILE",
-                   help="the service records the session as MCAP (needs the [viz] extra)")
+                   help="the service records the session as MCAP (default: no recording; needs the [viz] extra)")
     p.add_argument("--zenoh-listen", default="tcp/127.0.0.1:7447", metavar="ENDPOINT",
-                   help="the service's Zenoh endpoint (port 0: the OS picks)")
+                   help="the service's Zenoh endpoint (default: tcp/127.0.0.1:7447; port 0: "
+                        "the OS picks)")
     p.add_argument("--no-zenoh", action="store_true",
                    help="the service publishes nothing on Zenoh (no --monitor then)")
-    p.add_argument("--name", default="sitl", help="service name (its alarm log is "
-                                                  "alarms-NAME.jsonl)")
+    p.add_argument("--name", default="sitl",
+                   help="service name (default: sitl; its alarm log is alarms-NAME.jsonl)")
 
 
 @dataclass(frozen=True)

@@ -322,8 +322,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "default's directory")
     p.add_argument("--gains", default=default_synth_gains(), help="gain file (TOML)")
     p.add_argument("--listen", default=f"udpin://127.0.0.1:{DEFAULT_LISTEN_PORT}", metavar="URL",
-                   help="local MAVLink endpoint (port 0: the OS picks); not 14550, which is "
-                        "QGroundControl's")
+                   help="local MAVLink endpoint (port 0: the OS picks)")
     p.add_argument("--vehicle", action="append", default=[], metavar="[SYSID=]URL",
                    help="vehicle endpoint udpout://HOST:PORT, repeatable (no default: at "
                         "least one is needed); with SYSID=, that system id is bound to this "
@@ -352,8 +351,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "when given: 127.0.0.1:8765; port 0: the OS picks; needs the [viz] "
                         "extra)")
     p.add_argument("--foxglove-decimation", type=int, default=5, metavar="N",
-                   help="send every N-th sample to Foxglove (alarms, status and faults: "
-                        "every one)")
+                   help="send every N-th sample to Foxglove (default: 5; alarms, status and "
+                        "faults: every one)")
     p.add_argument("--tlog-clock", choices=("wall", "sim"), default="wall",
                    help="stamp tlog records by the wall clock or in the simulated time of the "
                         "samples received (for a lockstep vehicle, so that a player replays "

@@ -58,7 +58,7 @@ def test_every_option_has_help_with_its_default() -> None:
             assert text.count("default") >= 1, f"{what}: the help does not give the default"
             assert text.count("(default") <= 1, f"{what}: the default is given twice"
     help_text = parsers["gcs-service run"].format_help()
-    assert "(default: udpin://127.0.0.1:14550)" in help_text
+    assert "(default: udpin://127.0.0.1:14540)" in help_text
     assert "(default: 500.0)" in help_text
 
 
