@@ -23,10 +23,14 @@ class FoxgloveClient:
     def __init__(self, host: str, port: int, timeout_s: float = 10.0) -> None:
         self.sock = socket.create_connection((host, port), timeout=timeout_s)
         key = base64.b64encode(os.urandom(16)).decode()
-        self.sock.sendall((f"GET / HTTP/1.1\r\nHost: {host}:{port}\r\nUpgrade: websocket\r\n"
-                           f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
-                           f"Sec-WebSocket-Version: 13\r\n"
-                           f"Sec-WebSocket-Protocol: {SUBPROTOCOL}\r\n\r\n").encode())
+        self.sock.sendall(
+            (
+                f"GET / HTTP/1.1\r\nHost: {host}:{port}\r\nUpgrade: websocket\r\n"
+                f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
+                f"Sec-WebSocket-Version: 13\r\n"
+                f"Sec-WebSocket-Protocol: {SUBPROTOCOL}\r\n\r\n"
+            ).encode()
+        )
         head = b""
         while b"\r\n\r\n" not in head:
             chunk = self.sock.recv(4096)
@@ -37,8 +41,14 @@ class FoxgloveClient:
         lines = head.decode().split("\r\n")
         if not lines[0].startswith("HTTP/1.1 101"):
             raise ConnectionError(f"upgrade refused: {lines[0]}")
-        self.protocol = next((ln.split(":", 1)[1].strip() for ln in lines
-                              if ln.lower().startswith("sec-websocket-protocol:")), None)
+        self.protocol = next(
+            (
+                ln.split(":", 1)[1].strip()
+                for ln in lines
+                if ln.lower().startswith("sec-websocket-protocol:")
+            ),
+            None,
+        )
         self.channels: dict[int, dict[str, Any]] = {}
         self.ops: list[dict[str, Any]] = []
 
@@ -111,13 +121,24 @@ class FoxgloveClient:
     def wait_for_channels(self, topics: set[str]) -> dict[str, dict[str, Any]]:
         while not topics <= {ch["topic"] for ch in self.channels.values()}:
             self.next_op()
-        return {ch["topic"]: ch for ch in self.channels.values() if ch["topic"] in topics}
+        return {
+            ch["topic"]: ch for ch in self.channels.values() if ch["topic"] in topics
+        }
 
     def subscribe(self, channel_ids: list[int]) -> dict[int, int]:
         """Subscribe to the channels; subscription id -> channel id."""
         subs = {i + 1: cid for i, cid in enumerate(channel_ids)}
-        self._send_frame(0x1, json.dumps({"op": "subscribe", "subscriptions": [
-            {"id": sid, "channelId": cid} for sid, cid in subs.items()]}).encode())
+        self._send_frame(
+            0x1,
+            json.dumps(
+                {
+                    "op": "subscribe",
+                    "subscriptions": [
+                        {"id": sid, "channelId": cid} for sid, cid in subs.items()
+                    ],
+                }
+            ).encode(),
+        )
         return subs
 
     def next_message(self) -> tuple[int, int, bytes]:

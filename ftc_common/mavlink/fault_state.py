@@ -42,10 +42,12 @@ MSG_ID = mav.MAVLINK_MSG_ID_DEBUG_FLOAT_ARRAY
 PARAMETER_CODE = 5
 """The kind code of slot 3 when a parameter fault is armed."""
 SLOTS = ("delta_c", "delta_l", "f3")
-_LEN = 58                                  # DEBUG_FLOAT_ARRAY.data is float[58]
+_LEN = 58  # DEBUG_FLOAT_ARRAY.data is float[58]
 _KIND = {**TYPE_CODES, "step": TYPE_CODES["bias"], "parameter": PARAMETER_CODE}
-_KIND_NAME = {code: kind for kind, code in TYPE_CODES.items()} | {PARAMETER_CODE: "parameter",
-                                                                   0: "none"}
+_KIND_NAME = {code: kind for kind, code in TYPE_CODES.items()} | {
+    PARAMETER_CODE: "parameter",
+    0: "none",
+}
 
 
 @dataclass(frozen=True, slots=True)
@@ -87,12 +89,17 @@ def _time(t: float) -> float:
 
 def fault_state_message(state: FaultState) -> Any:
     """The DEBUG_FLOAT_ARRAY carrying ``state``."""
-    data = [*state.value, *(1.0 if a else 0.0 for a in state.active),
-            *(float(k) for k in state.kind), *(_time(t) for t in state.t0_s),
-            *(_time(t) for t in state.t1_s)]
+    data = [
+        *state.value,
+        *(1.0 if a else 0.0 for a in state.active),
+        *(float(k) for k in state.kind),
+        *(_time(t) for t in state.t0_s),
+        *(_time(t) for t in state.t1_s),
+    ]
     data += [0.0] * (_LEN - len(data))
-    return mav.MAVLink_debug_float_array_message(state.t_us, NAME.encode("ascii"), ARRAY_ID,
-                                                 data)
+    return mav.MAVLink_debug_float_array_message(
+        state.t_us, NAME.encode("ascii"), ARRAY_ID, data
+    )
 
 
 def read_fault_state(msg: Any) -> FaultState | None:
@@ -106,7 +113,11 @@ def read_fault_state(msg: Any) -> FaultState | None:
     d = [float(v) for v in msg.data[:15]]
     if not all(math.isfinite(v) for v in d):
         return None
-    return FaultState(int(msg.time_usec), (d[0], d[1], d[2]),
-                      (d[3] != 0.0, d[4] != 0.0, d[5] != 0.0),
-                      (int(d[6]), int(d[7]), int(d[8])), (d[9], d[10], d[11]),
-                      (d[12], d[13], d[14]))
+    return FaultState(
+        int(msg.time_usec),
+        (d[0], d[1], d[2]),
+        (d[3] != 0.0, d[4] != 0.0, d[5] != 0.0),
+        (int(d[6]), int(d[7]), int(d[8])),
+        (d[9], d[10], d[11]),
+        (d[12], d[13], d[14]),
+    )

@@ -31,6 +31,7 @@ import os
 import signal
 import socket
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -38,7 +39,6 @@ from typing import Any
 from ftc_common.errors import ConfigError
 from ftc_common.io.endpoint import peer_addresses, print_listening
 from ftc_common.paths import CONFIG_DIR_ENV, default_config, default_synth_gains
-
 from gcs_service.runs.live import _listening
 
 Address = tuple[str, int]
@@ -50,39 +50,83 @@ _PR_SET_PDEATHSIG = 1
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", default=default_config(),
-                   help=f"vehicle configuration (TOML); ${CONFIG_DIR_ENV} changes the "
-                        "default's directory")
+    p.add_argument(
+        "--config",
+        default=default_config(),
+        help=f"vehicle configuration (TOML); ${CONFIG_DIR_ENV} changes the "
+        "default's directory",
+    )
     p.add_argument("--gains", default=default_synth_gains(), help="gain file (TOML)")
-    p.add_argument("--vehicles", type=int, default=1, metavar="N",
-                   help="vehicles to start, system ids 1..N (default: 1)")
-    p.add_argument("--out", action="append", default=None, metavar="udp:HOST:PORT",
-                   help=f"forward each vehicle's MAVLink there, repeatable (default: "
-                        f"{DEFAULT_OUT}, QGroundControl's port); udpout:HOST:PORT and "
-                        "udpout://HOST:PORT mean the same")
+    p.add_argument(
+        "--vehicles",
+        type=int,
+        default=1,
+        metavar="N",
+        help="vehicles to start, system ids 1..N (default: 1)",
+    )
+    p.add_argument(
+        "--out",
+        action="append",
+        default=None,
+        metavar="udp:HOST:PORT",
+        help=f"forward each vehicle's MAVLink there, repeatable (default: "
+        f"{DEFAULT_OUT}, QGroundControl's port); udpout:HOST:PORT and "
+        "udpout://HOST:PORT mean the same",
+    )
     p.add_argument("--no-out", action="store_true", help="forward nowhere")
-    p.add_argument("--scenario", action="store_true",
-                   help="arm the configuration's [[scenario.faults]] and stop the vehicles "
-                        "after its duration_s (default: no fault, run until Ctrl-C)")
-    p.add_argument("--gamma", default=None,
-                   help="Gamma of the service (default: the configuration's ftc.gamma)")
-    p.add_argument("--no-ftc", action="store_true", help="monitor only: corrections are zero")
-    p.add_argument("--monitor", action="store_true",
-                   help="run the terminal monitor in the foreground (quitting it ends the "
-                        "session)")
-    p.add_argument("--foxglove", nargs="?", const="127.0.0.1:8765", default=None,
-                   metavar="HOST:PORT",
-                   help="the service serves the Foxglove live view there (default when given: "
-                        "127.0.0.1:8765; needs the [viz] extra)")
-    p.add_argument("--record", type=Path, default=None, metavar="FILE",
-                   help="the service records the session as MCAP (default: no recording; needs the [viz] extra)")
-    p.add_argument("--zenoh-listen", default="tcp/127.0.0.1:7447", metavar="ENDPOINT",
-                   help="the service's Zenoh endpoint (default: tcp/127.0.0.1:7447; port 0: "
-                        "the OS picks)")
-    p.add_argument("--no-zenoh", action="store_true",
-                   help="the service publishes nothing on Zenoh (no --monitor then)")
-    p.add_argument("--name", default="sitl",
-                   help="service name (default: sitl; its alarm log is alarms-NAME.jsonl)")
+    p.add_argument(
+        "--scenario",
+        action="store_true",
+        help="arm the configuration's [[scenario.faults]] and stop the vehicles "
+        "after its duration_s (default: no fault, run until Ctrl-C)",
+    )
+    p.add_argument(
+        "--gamma",
+        default=None,
+        help="Gamma of the service (default: the configuration's ftc.gamma)",
+    )
+    p.add_argument(
+        "--no-ftc", action="store_true", help="monitor only: corrections are zero"
+    )
+    p.add_argument(
+        "--monitor",
+        action="store_true",
+        help="run the terminal monitor in the foreground (quitting it ends the "
+        "session)",
+    )
+    p.add_argument(
+        "--foxglove",
+        nargs="?",
+        const="127.0.0.1:8765",
+        default=None,
+        metavar="HOST:PORT",
+        help="the service serves the Foxglove live view there (default when given: "
+        "127.0.0.1:8765; needs the [viz] extra)",
+    )
+    p.add_argument(
+        "--record",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="the service records the session as MCAP (default: no recording; needs the [viz] extra)",
+    )
+    p.add_argument(
+        "--zenoh-listen",
+        default="tcp/127.0.0.1:7447",
+        metavar="ENDPOINT",
+        help="the service's Zenoh endpoint (default: tcp/127.0.0.1:7447; port 0: "
+        "the OS picks)",
+    )
+    p.add_argument(
+        "--no-zenoh",
+        action="store_true",
+        help="the service publishes nothing on Zenoh (no --monitor then)",
+    )
+    p.add_argument(
+        "--name",
+        default="sitl",
+        help="service name (default: sitl; its alarm log is alarms-NAME.jsonl)",
+    )
 
 
 @dataclass(frozen=True)
@@ -103,12 +147,14 @@ def parse_out(values: list[str] | None, none: bool) -> tuple[Address, ...]:
         return ()
     out = []
     for value in values or [DEFAULT_OUT]:
-        url = "udpout:" + value[len("udp:"):] if value.startswith("udp:") else value
+        url = "udpout:" + value[len("udp:") :] if value.startswith("udp:") else value
         try:
             out += peer_addresses([url], "--out")
         except ConfigError:
-            raise ConfigError(f"--out {value}: expected udp:HOST:PORT (as MAVProxy's --out), "
-                              "udpout:HOST:PORT or udpout://HOST:PORT") from None
+            raise ConfigError(
+                f"--out {value}: expected udp:HOST:PORT (as MAVProxy's --out), "
+                "udpout:HOST:PORT or udpout://HOST:PORT"
+            ) from None
     return tuple(out)
 
 
@@ -116,7 +162,9 @@ def options_from_args(args: argparse.Namespace) -> SitlOptions:
     if not 1 <= args.vehicles <= 32:
         raise ConfigError(f"--vehicles {args.vehicles}: expected 1..32")
     if args.monitor and args.no_zenoh:
-        raise ConfigError("--monitor reads the service's Zenoh documents: drop --no-zenoh")
+        raise ConfigError(
+            "--monitor reads the service's Zenoh documents: drop --no-zenoh"
+        )
     extra: list[str] = ["--name", args.name]
     if args.no_zenoh:
         extra.append("--no-zenoh")
@@ -135,10 +183,16 @@ def options_from_args(args: argparse.Namespace) -> SitlOptions:
         extra += ["--foxglove", f"{host}:{port}"]
     if args.record is not None:
         extra += ["--record", str(args.record)]
-    return SitlOptions(config=str(args.config), gains=str(args.gains), vehicles=args.vehicles,
-                       outs=parse_out(args.out, args.no_out), scenario=args.scenario,
-                       service_args=tuple(extra), monitor=args.monitor,
-                       zenoh=not args.no_zenoh)
+    return SitlOptions(
+        config=str(args.config),
+        gains=str(args.gains),
+        vehicles=args.vehicles,
+        outs=parse_out(args.out, args.no_out),
+        scenario=args.scenario,
+        service_args=tuple(extra),
+        monitor=args.monitor,
+        zenoh=not args.no_zenoh,
+    )
 
 
 class Forwarder(asyncio.DatagramProtocol):
@@ -187,13 +241,22 @@ class Session:
 
     children: list[asyncio.subprocess.Process] = field(default_factory=list)
 
-    async def start(self, cmd: list[str], *, stdout: Any = asyncio.subprocess.PIPE,
-                    stdin: Any = asyncio.subprocess.DEVNULL, stderr: Any = None
-                    ) -> asyncio.subprocess.Process:
+    async def start(
+        self,
+        cmd: list[str],
+        *,
+        stdout: Any = asyncio.subprocess.PIPE,
+        stdin: Any = asyncio.subprocess.DEVNULL,
+        stderr: Any = None,
+    ) -> asyncio.subprocess.Process:
         proc = await asyncio.create_subprocess_exec(
-            *cmd, stdout=stdout, stdin=stdin, stderr=stderr,
+            *cmd,
+            stdout=stdout,
+            stdin=stdin,
+            stderr=stderr,
             env={**os.environ, "PYTHONUNBUFFERED": "1"},
-            preexec_fn=_die_with_parent if sys.platform == "linux" else None)
+            preexec_fn=_die_with_parent if sys.platform == "linux" else None,
+        )
         self.children.append(proc)
         return proc
 
@@ -229,32 +292,69 @@ async def run_async(opts: SitlOptions, stop: asyncio.Event | None = None) -> int
             sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             sock.bind(("127.0.0.1", 0))
             fwd = Forwarder(opts.outs)
-            transport, _ = await loop.create_datagram_endpoint(lambda f=fwd: f, sock=sock)
+            transport, _ = await loop.create_datagram_endpoint(_factory(fwd), sock=sock)
             transports.append(transport)
             forwarders.append(fwd)
         vehicles = []
         for sysid, fwd in enumerate(forwarders, start=1):
             port = transport_port(transports[sysid - 1])
-            cmd = [sys.executable, "-m", "sim_vehicle.cli", "--config", opts.config,
-                   "--gains", opts.gains, "--listen", "udpin://127.0.0.1:0",
-                   "--sysid", str(sysid), "--peer", f"udpout://127.0.0.1:{port}"]
-            cmd += ["--scenario", "--exit-at-end"] if opts.scenario else ["--duration", "0"]
+            cmd = [
+                sys.executable,
+                "-m",
+                "sim_vehicle.cli",
+                "--config",
+                opts.config,
+                "--gains",
+                opts.gains,
+                "--listen",
+                "udpin://127.0.0.1:0",
+                "--sysid",
+                str(sysid),
+                "--peer",
+                f"udpout://127.0.0.1:{port}",
+            ]
+            cmd += (
+                ["--scenario", "--exit-at-end"]
+                if opts.scenario
+                else ["--duration", "0"]
+            )
             proc = await session.start(cmd)
             info = await _listening(proc, cmd, Path(os.devnull), START_TIMEOUT_S)
             fwd.vehicle = ("127.0.0.1", int(info["port"]))
-            vehicles.append({"sysid": sysid, "port": int(info["port"]), "pid": proc.pid,
-                             "forward_port": port})
-        svc_cmd = [sys.executable, "-m", "gcs_service.cli", "run", "--config", opts.config,
-                   "--gains", opts.gains, "--listen", "udpin://127.0.0.1:0"]
+            vehicles.append(
+                {
+                    "sysid": sysid,
+                    "port": int(info["port"]),
+                    "pid": proc.pid,
+                    "forward_port": port,
+                }
+            )
+        svc_cmd = [
+            sys.executable,
+            "-m",
+            "gcs_service.cli",
+            "run",
+            "--config",
+            opts.config,
+            "--gains",
+            opts.gains,
+            "--listen",
+            "udpin://127.0.0.1:0",
+        ]
         for v in vehicles:
             svc_cmd += ["--vehicle", f"{v['sysid']}=udpout://127.0.0.1:{v['port']}"]
         svc_cmd += list(opts.service_args)
         service = await session.start(svc_cmd)
         sinfo = await _listening(service, svc_cmd, Path(os.devnull), START_TIMEOUT_S)
-        line: dict[str, Any] = {"vehicles": vehicles,
-                                "service": {"port": sinfo["port"], "pid": service.pid,
-                                            "zenoh": sinfo.get("zenoh", [])},
-                                "out": [f"{h}:{p}" for h, p in opts.outs]}
+        line: dict[str, Any] = {
+            "vehicles": vehicles,
+            "service": {
+                "port": sinfo["port"],
+                "pid": service.pid,
+                "zenoh": sinfo.get("zenoh", []),
+            },
+            "out": [f"{h}:{p}" for h, p in opts.outs],
+        }
         if "foxglove" in sinfo:
             line["foxglove"] = sinfo["foxglove"]
         monitor = None
@@ -269,15 +369,18 @@ async def run_async(opts: SitlOptions, stop: asyncio.Event | None = None) -> int
         _tell(opts, line)
         waiters = [asyncio.ensure_future(p.wait()) for p in session.children]
         stopper = asyncio.ensure_future(stop.wait())
-        done, _ = await asyncio.wait([stopper, *waiters], return_when=asyncio.FIRST_COMPLETED)
+        await asyncio.wait([stopper, *waiters], return_when=asyncio.FIRST_COMPLETED)
         ended = [p for p in session.children if p.returncode is not None]
         if not stopper.done():
             stopper.cancel()
             for p in ended:
                 if p is not monitor and not (opts.scenario and p.returncode == 0):
                     status = 1
-                    print(f"gcs-service sitl: process {p.pid} exited with {p.returncode}; "
-                          "stopping the session", file=sys.stderr)
+                    print(
+                        f"gcs-service sitl: process {p.pid} exited with {p.returncode}; "
+                        "stopping the session",
+                        file=sys.stderr,
+                    )
         for w in waiters:
             w.cancel()
     finally:
@@ -290,6 +393,10 @@ async def run_async(opts: SitlOptions, stop: asyncio.Event | None = None) -> int
     return status
 
 
+def _factory(fwd: Forwarder) -> Callable[[], Forwarder]:
+    return lambda: fwd
+
+
 def transport_port(transport: asyncio.DatagramTransport) -> int:
     return int(transport.get_extra_info("sockname")[1])
 
@@ -297,16 +404,25 @@ def transport_port(transport: asyncio.DatagramTransport) -> int:
 def _tell(opts: SitlOptions, line: dict[str, Any]) -> None:
     err = sys.stderr
     for v in line["vehicles"]:
-        print(f"gcs-service sitl: vehicle {v['sysid']} on udp 127.0.0.1:{v['port']}", file=err)
+        print(
+            f"gcs-service sitl: vehicle {v['sysid']} on udp 127.0.0.1:{v['port']}",
+            file=err,
+        )
     for out in line["out"]:
-        print(f"gcs-service sitl: forwarding MAVLink to udp {out} (QGroundControl listens on "
-              f"14550; MAVProxy: mavproxy.py --master=udp:{out})", file=err)
+        print(
+            f"gcs-service sitl: forwarding MAVLink to udp {out} (QGroundControl listens on "
+            f"14550; MAVProxy: mavproxy.py --master=udp:{out})",
+            file=err,
+        )
     if line["service"]["zenoh"]:
         eps = " ".join(f"--connect {ep}" for ep in line["service"]["zenoh"])
         print(f"gcs-service sitl: Zenoh: gcs-service monitor {eps}", file=err)
     if "foxglove" in line:
-        print(f"gcs-service sitl: Foxglove: open {line['foxglove']} (layout "
-              "config/foxglove/ftc.json)", file=err)
+        print(
+            f"gcs-service sitl: Foxglove: open {line['foxglove']} (layout "
+            "config/foxglove/ftc.json)",
+            file=err,
+        )
     print("gcs-service sitl: Ctrl-C stops everything", file=err)
 
 

@@ -19,8 +19,10 @@ EXTRA_HINT = "pip install 'ftc-gcs[viz]'"
 def require(module: str, option: str) -> None:
     """Raise ConfigError, in one line naming ``option``, if ``module`` is not installed."""
     if importlib.util.find_spec(module) is None:
-        raise ConfigError(f"{option} needs the optional package {module!r} of the [viz] "
-                          f"extra: {EXTRA_HINT}")
+        raise ConfigError(
+            f"{option} needs the optional package {module!r} of the [viz] "
+            f"extra: {EXTRA_HINT}"
+        )
 
 
 def available(module: str) -> bool:

@@ -18,5 +18,7 @@ def parse_address(text: str, option: str = "--foxglove") -> Address:
     if host == "localhost":
         host = "127.0.0.1"
     if not port.isdigit() or not 0 <= int(port) <= 65535 or not host:
-        raise ConfigError(f"{option} {text}: expected HOST:PORT, e.g. 127.0.0.1:{DEFAULT_PORT}")
+        raise ConfigError(
+            f"{option} {text}: expected HOST:PORT, e.g. 127.0.0.1:{DEFAULT_PORT}"
+        )
     return host, int(port)

@@ -27,8 +27,9 @@ from typing import Any
 
 from ftc_common.errors import ConfigError
 from gcs_service.bus.zenoh_bus import ZenohBusError, ZenohConfig, open_session
+from gcs_service.viz.address import Address
 from gcs_service.viz.channels import KINDS, topic
-from gcs_service.viz.live import Address, FoxgloveLive
+from gcs_service.viz.live import FoxgloveLive
 
 _QUEUE_SIZE = 10_000
 _POLL_S = 0.25
@@ -41,7 +42,9 @@ class BridgeCounts:
     dropped: int = 0
 
 
-def _check(key: str, payload: bytes, prefix: str) -> tuple[str, str, dict[str, Any]] | None:
+def _check(
+    key: str, payload: bytes, prefix: str
+) -> tuple[str, str, dict[str, Any]] | None:
     parts = key.split("/")
     if len(parts) != len(prefix.split("/")) + 2:
         return None
@@ -52,8 +55,11 @@ def _check(key: str, payload: bytes, prefix: str) -> tuple[str, str, dict[str, A
         doc = json.loads(payload)
     except (UnicodeDecodeError, ValueError):
         return None
-    if not isinstance(doc, dict) or doc.get("schema") != f"ftc.{kind}/1" \
-            or doc.get("vehicle") != vehicle:
+    if (
+        not isinstance(doc, dict)
+        or doc.get("schema") != f"ftc.{kind}/1"
+        or doc.get("vehicle") != vehicle
+    ):
         return None
     t = doc.get("t_s")
     if isinstance(t, bool) or not isinstance(t, int | float) or not math.isfinite(t):
@@ -61,12 +67,20 @@ def _check(key: str, payload: bytes, prefix: str) -> tuple[str, str, dict[str, A
     return vehicle, kind, doc
 
 
-def run_bridge(cfg: ZenohConfig, address: Address, *, vehicles: str = "*",
-               duration_s: float | None = None,
-               ready: Callable[[str], None] | None = None,
-               stop: threading.Event | None = None, listener: Any = None) -> int:
+def run_bridge(
+    cfg: ZenohConfig,
+    address: Address,
+    *,
+    vehicles: str = "*",
+    duration_s: float | None = None,
+    ready: Callable[[str], None] | None = None,
+    stop: threading.Event | None = None,
+    listener: Any = None,
+    forwarded: Callable[[str, str], None] | None = None,
+) -> int:
     """Forward the service's documents from Zenoh to a Foxglove server until ``duration_s``,
-    ``stop``, SIGINT or SIGTERM (``listener``: the server's ``foxglove.ServerListener``);
+    ``stop``, SIGINT or SIGTERM (``listener``: the server's ``foxglove.ServerListener``; ``forwarded(vehicle, kind)``:
+    called after each document, for tests and embedding);
     0, 1 when the session cannot be opened, 2 when the server
     cannot listen there."""
     inbox: queue.Queue[tuple[str, bytes]] = queue.Queue(maxsize=_QUEUE_SIZE)
@@ -90,19 +104,25 @@ def run_bridge(cfg: ZenohConfig, address: Address, *, vehicles: str = "*",
             installed.append((sig, signal.signal(sig, lambda *_: stop.set())))
     thresholds: dict[str, float | None] = {}
     try:
-        live = FoxgloveLive(address, name="ftc-gcs-monitor", listener=listener).__enter__()
+        live = FoxgloveLive(
+            address, name="ftc-gcs-monitor", listener=listener
+        ).__enter__()
     except ConfigError as exc:
         session.close()
         print(f"gcs-service monitor: {exc}", file=sys.stderr)
         return 2
     try:
         with live:
-            sub = session.declare_subscriber(f"{cfg.key_prefix}/{vehicles}/*", on_sample)
+            sub = session.declare_subscriber(
+                f"{cfg.key_prefix}/{vehicles}/*", on_sample
+            )
             try:
                 if ready is not None:
                     ready(live.url)
                 deadline = None if duration_s is None else time.monotonic() + duration_s
-                while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+                while not stop.is_set() and (
+                    deadline is None or time.monotonic() < deadline
+                ):
                     try:
                         key, payload = inbox.get(timeout=_POLL_S)
                     except queue.Empty:
@@ -119,12 +139,17 @@ def run_bridge(cfg: ZenohConfig, address: Address, *, vehicles: str = "*",
                         doc.setdefault("units", {})["threshold"] = "1"
                     live.write(topic(vehicle, kind), kind, doc, round(doc["t_s"] * 1e9))
                     counts.forwarded += 1
+                    if forwarded is not None:
+                        forwarded(vehicle, kind)
             finally:
                 sub.undeclare()
     finally:
         session.close()
         for sig, old in installed:
             signal.signal(sig, old)
-    print(f"gcs-service monitor: forwarded {counts.forwarded} documents to Foxglove, "
-          f"rejected {counts.rejected}, dropped {counts.dropped}", file=sys.stderr)
+    print(
+        f"gcs-service monitor: forwarded {counts.forwarded} documents to Foxglove, "
+        f"rejected {counts.rejected}, dropped {counts.dropped}",
+        file=sys.stderr,
+    )
     return 0

@@ -21,7 +21,16 @@ from typing import Any
 from gcs_service.bus import documents as d
 from gcs_service.bus.contract import load_schema
 
-KINDS = ("output", "error", "u_add", "u_applied", "residual", "alarm", "status", "fault")
+KINDS = (
+    "output",
+    "error",
+    "u_add",
+    "u_applied",
+    "residual",
+    "alarm",
+    "status",
+    "fault",
+)
 """The document kinds of a vehicle, each one channel ``/<vehicle>/<kind>``."""
 MAVLINK_RX, MAVLINK_TX = "/mavlink/rx", "/mavlink/tx"
 """The raw MAVLink 2 frames received and the datagrams sent, one message each."""
@@ -71,8 +80,14 @@ class DocumentStream:
     decimation : every n-th sample's documents (alarms, status, faults: every one).
     """
 
-    def __init__(self, r: Sequence[float], threshold: float | None, write: Write,
-                 write_raw: WriteRaw | None = None, decimation: int = 1) -> None:
+    def __init__(
+        self,
+        r: Sequence[float],
+        threshold: float | None,
+        write: Write,
+        write_raw: WriteRaw | None = None,
+        decimation: int = 1,
+    ) -> None:
         self.r = [float(v) for v in r]
         self.threshold = threshold
         self.write = write
@@ -93,14 +108,40 @@ class DocumentStream:
         w = self.write
         if sample is not None:
             y = sample.y.tolist()
-            w(topic(vehicle, "output"), "output", d.output_doc(vehicle, t_s, y, self.r), t_ns)
-            w(topic(vehicle, "error"), "error", d.error_doc(vehicle, t_s, y, self.r), t_ns)
-            w(topic(vehicle, "u_applied"), "u_applied",
-              d.u_applied_doc(vehicle, t_s, sample.u_mean.tolist(),
-                              sample.u_add_applied.tolist()), t_ns)
-        w(topic(vehicle, "u_add"), "u_add", d.u_add_doc(vehicle, t_s, out.u_add.tolist()), t_ns)
-        w(topic(vehicle, "residual"), "residual",
-          d.residual_doc(vehicle, t_s, out.e_y.tolist(), out.statistic, self.threshold), t_ns)
+            w(
+                topic(vehicle, "output"),
+                "output",
+                d.output_doc(vehicle, t_s, y, self.r),
+                t_ns,
+            )
+            w(
+                topic(vehicle, "error"),
+                "error",
+                d.error_doc(vehicle, t_s, y, self.r),
+                t_ns,
+            )
+            w(
+                topic(vehicle, "u_applied"),
+                "u_applied",
+                d.u_applied_doc(
+                    vehicle, t_s, sample.u_mean.tolist(), sample.u_add_applied.tolist()
+                ),
+                t_ns,
+            )
+        w(
+            topic(vehicle, "u_add"),
+            "u_add",
+            d.u_add_doc(vehicle, t_s, out.u_add.tolist()),
+            t_ns,
+        )
+        w(
+            topic(vehicle, "residual"),
+            "residual",
+            d.residual_doc(
+                vehicle, t_s, out.e_y.tolist(), out.statistic, self.threshold
+            ),
+            t_ns,
+        )
 
     def on_document(self, vehicle: str, kind: str, doc: dict[str, Any]) -> None:
         """An alarm, status or fault document (as published, or built here without a bus)."""

@@ -57,8 +57,10 @@ def recording_of(run: str | Path) -> Path:
     if path.is_dir():
         path = path / "run.mcap"
     if not path.is_file():
-        raise ConfigError(f"export {run}: no recording there (expected an .mcap file or a run "
-                          "directory holding run.mcap)")
+        raise ConfigError(
+            f"export {run}: no recording there (expected an .mcap file or a run "
+            "directory holding run.mcap)"
+        )
     return path
 
 
@@ -71,10 +73,14 @@ def export_csv(run: str | Path, out: str | Path) -> dict[str, int]:
         if encoding == "json":
             row = {"log_time_ns": t_ns, **flatten(json.loads(data))}
         else:
-            row = {"log_time_ns": t_ns, "sys_id": data[5] if len(data) > 5 else "",
-                   "comp_id": data[6] if len(data) > 6 else "",
-                   "msg_id": int.from_bytes(data[7:10], "little") if len(data) > 9 else "",
-                   "length": len(data), "hex": data.hex()}
+            row = {
+                "log_time_ns": t_ns,
+                "sys_id": data[5] if len(data) > 5 else "",
+                "comp_id": data[6] if len(data) > 6 else "",
+                "msg_id": int.from_bytes(data[7:10], "little") if len(data) > 9 else "",
+                "length": len(data),
+                "hex": data.hex(),
+            }
         rows.setdefault(topic, []).append(row)
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -24,14 +24,28 @@ INPUTS = ("delta_c", "delta_l")
 
 
 def _path(value: str, label: str) -> dict[str, Any]:
-    return {"value": value, "enabled": True, "timestampMethod": "receiveTime", "label": label}
+    return {
+        "value": value,
+        "enabled": True,
+        "timestampMethod": "receiveTime",
+        "label": label,
+    }
 
 
 def _plot(title: str, paths: list[dict[str, Any]], y_label: str) -> dict[str, Any]:
-    return {"title": title, "paths": paths, "showXAxisLabels": True, "showYAxisLabels": True,
-            "showLegend": True, "legendDisplay": "floating", "showPlotValuesInLegend": False,
-            "isSynced": True, "xAxisVal": "timestamp", "sidebarDimension": 240,
-            "yAxisLabel": y_label}
+    return {
+        "title": title,
+        "paths": paths,
+        "showXAxisLabels": True,
+        "showYAxisLabels": True,
+        "showLegend": True,
+        "legendDisplay": "floating",
+        "showPlotValuesInLegend": False,
+        "isSynced": True,
+        "xAxisVal": "timestamp",
+        "sidebarDimension": 240,
+        "yAxisLabel": y_label,
+    }
 
 
 def _split(direction: str, items: list[Any]) -> Any:
@@ -39,47 +53,86 @@ def _split(direction: str, items: list[Any]) -> Any:
     if len(items) == 1:
         return items[0]
     half = len(items) // 2
-    return {"direction": direction, "first": _split(direction, items[:half]),
-            "second": _split(direction, items[half:]),
-            "splitPercentage": 100.0 * half / len(items)}
+    return {
+        "direction": direction,
+        "first": _split(direction, items[:half]),
+        "second": _split(direction, items[half:]),
+        "splitPercentage": 100.0 * half / len(items),
+    }
 
 
 def layout(vehicle: str = "vehicle1") -> dict[str, Any]:
     v = f"/{vehicle}"
     panels: dict[str, dict[str, Any]] = {
-        "Plot!fig3": _plot("Fig. 3: additive control u_add [1]", [
-            *(_path(f"{v}/u_add.values[{i}]", f"u_add {n}") for i, n in enumerate(INPUTS)),
-            *(_path(f"{v}/u_applied.u_add[{i}]", f"applied {n}")
-              for i, n in enumerate(INPUTS))], "u_add [1]"),
-        "Plot!fig4": _plot("Fig. 4: outputs y and reference r [m/s, m/s, rad]", [
-            p for i, n in enumerate(OUTPUTS)
-            for p in (_path(f"{v}/output.y[{i}]", f"y {n}"), _path(f"{v}/output.r[{i}]", f"r {n}"))],
-            "y, r"),
-        "Plot!fig5": _plot("Fig. 5: tracking error e = r - y [m/s, m/s, rad]", [
-            _path(f"{v}/error.values[{i}]", f"e {n}") for i, n in enumerate(OUTPUTS)], "e"),
-        "Plot!detector": _plot("Residual statistic and threshold [1]", [
-            _path(f"{v}/residual.statistic", "statistic"),
-            _path(f"{v}/residual.threshold", "threshold")], "chi-square [1]"),
+        "Plot!fig3": _plot(
+            "Fig. 3: additive control u_add [1]",
+            [
+                *(
+                    _path(f"{v}/u_add.values[{i}]", f"u_add {n}")
+                    for i, n in enumerate(INPUTS)
+                ),
+                *(
+                    _path(f"{v}/u_applied.u_add[{i}]", f"applied {n}")
+                    for i, n in enumerate(INPUTS)
+                ),
+            ],
+            "u_add [1]",
+        ),
+        "Plot!fig4": _plot(
+            "Fig. 4: outputs y and reference r [m/s, m/s, rad]",
+            [
+                p
+                for i, n in enumerate(OUTPUTS)
+                for p in (
+                    _path(f"{v}/output.y[{i}]", f"y {n}"),
+                    _path(f"{v}/output.r[{i}]", f"r {n}"),
+                )
+            ],
+            "y, r",
+        ),
+        "Plot!fig5": _plot(
+            "Fig. 5: tracking error e = r - y [m/s, m/s, rad]",
+            [_path(f"{v}/error.values[{i}]", f"e {n}") for i, n in enumerate(OUTPUTS)],
+            "e",
+        ),
+        "Plot!detector": _plot(
+            "Residual statistic and threshold [1]",
+            [
+                _path(f"{v}/residual.statistic", "statistic"),
+                _path(f"{v}/residual.threshold", "threshold"),
+            ],
+            "chi-square [1]",
+        ),
         "StateTransitions!alarms": {
             "title": "Alarms (markers), faults and link",
-            "paths": [_path(f"{v}/alarm.event", "alarm (raise/clear)"),
-                      _path(f"{v}/alarm.kind", "alarm kind"),
-                      _path(f"{v}/fault.active[0]", "fault delta_c"),
-                      _path(f"{v}/fault.active[1]", "fault delta_l"),
-                      _path(f"{v}/fault.active[2]", "fault f3"),
-                      _path(f"{v}/status.link_up", "link up")],
-            "isSynced": True},
+            "paths": [
+                _path(f"{v}/alarm.event", "alarm (raise/clear)"),
+                _path(f"{v}/alarm.kind", "alarm kind"),
+                _path(f"{v}/fault.active[0]", "fault delta_c"),
+                _path(f"{v}/fault.active[1]", "fault delta_l"),
+                _path(f"{v}/fault.active[2]", "fault f3"),
+                _path(f"{v}/status.link_up", "link up"),
+            ],
+            "isSynced": True,
+        },
     }
-    return {"configById": panels, "globalVariables": {}, "userNodes": {},
-            "linkedGlobalVariables": [],
-            "playbackConfig": {"speed": 1, "messageOrder": "receiveTime"},
-            "layout": _split("column", list(panels))}
+    return {
+        "configById": panels,
+        "globalVariables": {},
+        "userNodes": {},
+        "linkedGlobalVariables": [],
+        "playbackConfig": {"speed": 1, "messageOrder": "receiveTime"},
+        "layout": _split("column", list(panels)),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else argv
     if not 1 <= len(args) <= 2:
-        print("usage: python -m gcs_service.viz.layout FILE.json [VEHICLE]", file=sys.stderr)
+        print(
+            "usage: python -m gcs_service.viz.layout FILE.json [VEHICLE]",
+            file=sys.stderr,
+        )
         return 2
     text = json.dumps(layout(*args[1:]), indent=2) + "\n"
     Path(args[0]).write_text(text, encoding="utf-8")

@@ -27,8 +27,12 @@ from gcs_service.viz.channels import KINDS, schema_of, split_topic
 class FoxgloveLive:
     """A Foxglove WebSocket server; :meth:`write` is a DocumentStream's writer."""
 
-    def __init__(self, address: Address = ("127.0.0.1", DEFAULT_PORT),
-                 name: str = "ftc-gcs", listener: Any = None) -> None:
+    def __init__(
+        self,
+        address: Address = ("127.0.0.1", DEFAULT_PORT),
+        name: str = "ftc-gcs",
+        listener: Any = None,
+    ) -> None:
         self.address = address
         self.name = name
         self.listener = listener
@@ -41,11 +45,17 @@ class FoxgloveLive:
         self.context = foxglove.Context()
         host, port = self.address
         try:
-            self.server = foxglove.start_server(name=self.name, host=host, port=port,
-                                                context=self.context,
-                                                server_listener=self.listener)
+            self.server = foxglove.start_server(
+                name=self.name,
+                host=host,
+                port=port,
+                context=self.context,
+                server_listener=self.listener,
+            )
         except Exception as exc:  # noqa: BLE001 - the SDK raises RuntimeError with its cause
-            raise ConfigError(f"--foxglove {host}:{port}: cannot serve: {exc}") from None
+            raise ConfigError(
+                f"--foxglove {host}:{port}: cannot serve: {exc}"
+            ) from None
         return self
 
     def __exit__(self, *_exc: object) -> None:
@@ -74,13 +84,19 @@ class FoxgloveLive:
         if ch is not None:
             return ch
         parsed = split_topic(topic)
-        wanted = [(topic, kind)] if parsed is None else \
-            [(f"/{parsed[0]}/{k}", k) for k in KINDS]
+        wanted = (
+            [(topic, kind)]
+            if parsed is None
+            else [(f"/{parsed[0]}/{k}", k) for k in KINDS]
+        )
         for name, k in wanted:
             if name not in self._channels:
                 self._channels[name] = foxglove.Channel(
-                    name, schema=schema_of(k), context=self.context,
-                    metadata={"schema": f"ftc.{k}/1"})
+                    name,
+                    schema=schema_of(k),
+                    context=self.context,
+                    metadata={"schema": f"ftc.{k}/1"},
+                )
         return self._channels[topic]
 
     def write(self, topic: str, kind: str, doc: dict[str, Any], t_ns: int) -> None:

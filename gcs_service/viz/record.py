@@ -41,7 +41,9 @@ class McapRecorder:
     """An MCAP file being written; :meth:`write` and :meth:`write_raw` are the writers of a
     :class:`~gcs_service.viz.channels.DocumentStream`."""
 
-    def __init__(self, path: str | Path, metadata: Mapping[str, str] | None = None) -> None:
+    def __init__(
+        self, path: str | Path, metadata: Mapping[str, str] | None = None
+    ) -> None:
         self.path = Path(path)
         self.metadata = dict(metadata or {})
         self._fh: IO[bytes] | None = None
@@ -55,7 +57,9 @@ class McapRecorder:
         try:
             self._fh = open(self.path, "wb")
         except OSError as exc:
-            raise ConfigError(f"--record {self.path}: cannot open: {exc.strerror}") from None
+            raise ConfigError(
+                f"--record {self.path}: cannot open: {exc.strerror}"
+            ) from None
         self._writer = Writer(self._fh)
         self._writer.start(profile=PROFILE, library=LIBRARY)
         if self.metadata:
@@ -84,7 +88,8 @@ class McapRecorder:
             sid = self._schemas.get(kind)
             if sid is None:
                 sid = self._schemas[kind] = self._writer.register_schema(
-                    f"ftc.{kind}/1", "jsonschema", schema_bytes(kind))
+                    f"ftc.{kind}/1", "jsonschema", schema_bytes(kind)
+                )
             cid = self._writer.register_channel(topic, "json", sid)
         self._channels[topic] = cid
         return cid
@@ -93,12 +98,15 @@ class McapRecorder:
         assert self._writer is not None
         seq = self._seq.get(cid, 0)
         self._seq[cid] = seq + 1
-        self._writer.add_message(cid, log_time=t_ns, data=data, publish_time=wall_ns(),
-                                 sequence=seq)
+        self._writer.add_message(
+            cid, log_time=t_ns, data=data, publish_time=wall_ns(), sequence=seq
+        )
         self.messages += 1
 
     def write(self, topic: str, kind: str, doc: dict[str, Any], t_ns: int) -> None:
-        data = json.dumps(doc, separators=(",", ":"), allow_nan=False, default=_json).encode()
+        data = json.dumps(
+            doc, separators=(",", ":"), allow_nan=False, default=_json
+        ).encode()
         self._add(self._channel(topic, kind), data, t_ns)
 
     def write_raw(self, topic: str, frame: bytes, t_ns: int) -> None:
@@ -113,7 +121,12 @@ def iter_messages(path: str | Path) -> Iterator[tuple[str, str, int, bytes]]:
     with open(path, "rb") as fh:
         reader = make_reader(fh)
         for _schema, channel, message in reader.iter_messages(log_time_order=True):
-            yield channel.topic, channel.message_encoding, message.log_time, message.data
+            yield (
+                channel.topic,
+                channel.message_encoding,
+                message.log_time,
+                message.data,
+            )
 
 
 def read_documents(path: str | Path) -> dict[str, list[dict[str, Any]]]:

@@ -43,7 +43,9 @@ class ServiceSink:
             elif kind is AlarmChanged:
                 stream.on_alarm(ev.vehicle, ev.alarm.as_dict())
             elif kind is StatusReport:
-                stream.on_document(ev.vehicle, "status", status_doc(ev.vehicle, ev.document))
+                stream.on_document(
+                    ev.vehicle, "status", status_doc(ev.vehicle, ev.document)
+                )
             elif kind is FaultStateReported:
                 stream.on_document(ev.vehicle, "fault", fault_doc(ev.vehicle, ev.state))
         if sent:

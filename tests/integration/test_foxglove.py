@@ -18,13 +18,13 @@ from typing import Any
 
 import jsonschema
 import pytest
+from foxglove_client import SUBPROTOCOL, FoxgloveClient
 from pymavlink.dialects.v20 import common as mav  # type: ignore[import-untyped]
 
 from ftc_common.config import VehicleConfig
 from ftc_common.mavlink.codec import MavCodec
 from ftc_common.model.discrete import reference
 from ftc_common.model.gains import GainSet
-from foxglove_client import SUBPROTOCOL, FoxgloveClient
 from gcs_service.service.mavlink_adapter import GCS_COMPID, GCS_SYSID, VEHICLE_COMPID
 from gcs_service.service.protocol import GcsProtocol, GcsSettings
 from gcs_service.viz.channels import KINDS, DocumentStream
@@ -58,9 +58,12 @@ class LockstepRun:
     def __init__(self, cfg: VehicleConfig, gains: GainSet, sink: ServiceSink) -> None:
         self.v = Vehicle(cfg, gains, VehicleSettings(lockstep=True))
         self.vcodec = MavCodec(system_id=1, component_id=VEHICLE_COMPID)
-        self.proto = GcsProtocol(cfg, gains, GcsSettings(vehicles=(VEHICLE,), gamma=(10.0, 10.0),
-                                                        record_frames=True),
-                                 codec=MavCodec(system_id=GCS_SYSID, component_id=GCS_COMPID))
+        self.proto = GcsProtocol(
+            cfg,
+            gains,
+            GcsSettings(vehicles=(VEHICLE,), gamma=(10.0, 10.0), record_frames=True),
+            codec=MavCodec(system_id=GCS_SYSID, component_id=GCS_COMPID),
+        )
         self.sink = sink
 
     def _to_vehicle(self, now: float) -> list[tuple[bytes, Any]]:
@@ -74,37 +77,47 @@ class LockstepRun:
         v, proto = self.v, self.proto
         while v.t_s < t_s:
             now = v.t_s
-            proto.receive_datagram(b"".join(self.vcodec.encode_payloads(v.sample_payloads())),
-                                   VEHICLE, now)
-            for msg in v.take_notices():               # the fault state, to every peer
+            proto.receive_datagram(
+                b"".join(self.vcodec.encode_payloads(v.sample_payloads())), VEHICLE, now
+            )
+            for msg in v.take_notices():  # the fault state, to every peer
                 proto.receive_datagram(self.vcodec.encode(msg), VEHICLE, now)
             if v.t_us % 1_000_000 == 0:
-                proto.handle_timer(now)               # heartbeat, link watch, status
+                proto.handle_timer(now)  # heartbeat, link watch, status
             sent = self._to_vehicle(now)
             self.sink.consume(proto.events(), sent)
             v.advance()
 
     def inject_bias(self, actuator: int, offset: float, t0_s: float) -> None:
-        for name, value in ((f"FLT{actuator + 1}_TYPE", 1.0), (f"FLT{actuator + 1}_OFFSET", offset),
-                            (f"FLT{actuator + 1}_START", t0_s)):
+        for name, value in (
+            (f"FLT{actuator + 1}_TYPE", 1.0),
+            (f"FLT{actuator + 1}_OFFSET", offset),
+            (f"FLT{actuator + 1}_START", t0_s),
+        ):
             assert self.v.params.set(name, value) is None
-        result, _ = self.v.inject_failure(mav.FAILURE_UNIT_SYSTEM_SERVO, mav.FAILURE_TYPE_WRONG,
-                                          actuator + 1, now_s=self.v.t_s)
+        result, _ = self.v.inject_failure(
+            mav.FAILURE_UNIT_SYSTEM_SERVO,
+            mav.FAILURE_TYPE_WRONG,
+            actuator + 1,
+            now_s=self.v.t_s,
+        )
         assert result == mav.MAV_RESULT_ACCEPTED
 
 
 def test_a_foxglove_client_subscribes_and_receives_every_channel_of_a_lockstep_run(
-        cfg: VehicleConfig, synth: GainSet) -> None:
+    cfg: VehicleConfig, synth: GainSet
+) -> None:
     subs = Subscriptions()
     r = reference(cfg.plant, cfg.scenario.u_ref).tolist()
     with FoxgloveLive(("127.0.0.1", 0), listener=subs) as live:
-        run = LockstepRun(cfg, synth, ServiceSink(DocumentStream(
-            r, None, live.write, decimation=5)))
+        run = LockstepRun(
+            cfg, synth, ServiceSink(DocumentStream(r, None, live.write, decimation=5))
+        )
         run.sink.stream.threshold = float(run.proto.detector.threshold)
-        run.proto.handle_timer(0.0)                      # the service's first heartbeat
+        run.proto.handle_timer(0.0)  # the service's first heartbeat
         run._to_vehicle(0.0)
-        run.inject_bias(1, 0.5, 3.0)                     # onset after the client subscribed
-        run.run_until(1.5)                               # every channel exists by now
+        run.inject_bias(1, 0.5, 3.0)  # onset after the client subscribed
+        run.run_until(1.5)  # every channel exists by now
         client = FoxgloveClient("127.0.0.1", live.port, timeout_s=TIMEOUT_S)
         try:
             assert client.protocol == SUBPROTOCOL
@@ -118,7 +131,7 @@ def test_a_foxglove_client_subscribes_and_receives_every_channel_of_a_lockstep_r
             by_sub = client.subscribe([int(ch["id"]) for ch in channels.values()])
             with subs.cond:
                 assert subs.cond.wait_for(lambda: TOPICS <= subs.topics, TIMEOUT_S)
-            run.run_until(4.5)                           # the fault, its alarm, two statuses
+            run.run_until(4.5)  # the fault, its alarm, two statuses
             got: dict[str, list[tuple[int, dict[str, Any]]]] = {}
             while set(got) != TOPICS:
                 sid, t_ns, payload = client.next_message()
@@ -130,8 +143,11 @@ def test_a_foxglove_client_subscribes_and_receives_every_channel_of_a_lockstep_r
         check = jsonschema.Draft202012Validator(json.loads(channels[topic]["schema"]))
         for t_ns, doc in messages:
             check.validate(doc)
-            assert doc["vehicle"] == "vehicle1" and doc["schema"] == channels[topic]["schemaName"]
-            assert t_ns == round(doc["t_s"] * 1e9)                 # the vehicle's time
+            assert (
+                doc["vehicle"] == "vehicle1"
+                and doc["schema"] == channels[topic]["schemaName"]
+            )
+            assert t_ns == round(doc["t_s"] * 1e9)  # the vehicle's time
             assert 1.5 <= doc["t_s"] <= 4.5
     raised = [doc for _, doc in got["/vehicle1/alarm"]]
     assert raised[0]["event"] == "raise" and raised[0]["kind"] == "fault"
@@ -150,33 +166,66 @@ def test_the_monitor_bridges_the_zenoh_documents_to_foxglove(tmp_path: Any) -> N
 
     subs = Subscriptions()
     urls: list[str] = []
-    ready, stop = threading.Event(), threading.Event()
+    ready, stop, first = threading.Event(), threading.Event(), threading.Event()
     with ZenohBus.open(ZenohConfig(adminspace=True, decimation=1)) as bus:
         cfg = ZenohConfig(listen=(), connect=tuple(bus.local_endpoints()))
-        thread = threading.Thread(target=run_bridge, args=(cfg, ("127.0.0.1", 0)),
-                                  kwargs={"ready": lambda url: (urls.append(url), ready.set()),
-                                          "stop": stop, "listener": subs}, daemon=True)
+        thread = threading.Thread(
+            target=run_bridge,
+            args=(cfg, ("127.0.0.1", 0)),
+            kwargs={
+                "ready": lambda url: (urls.append(url), ready.set()),
+                "stop": stop,
+                "listener": subs,
+                "forwarded": lambda vehicle, kind: first.set(),
+            },
+            daemon=True,
+        )
         thread.start()
         assert ready.wait(TIMEOUT_S)
         assert bus.wait_for_subscriber("uav1", "u_add", TIMEOUT_S)
         status = {"t_s": 1.0, "threshold": 40.0, "units": {"threshold": "1"}}
-        bus.publish_status("uav1", status)           # declares the vehicle's channels
+        bus.publish_status("uav1", status)  # declares the vehicle's channels
+        # The client connects once the bridge has declared them (the SDK may miss a
+        # subscription to a channel that is being added while the client subscribes).
+        assert first.wait(TIMEOUT_S)
         client = FoxgloveClient("127.0.0.1", int(urls[0].rsplit(":", 1)[1]), TIMEOUT_S)
         try:
             channels = client.wait_for_channels({f"/uav1/{k}" for k in KINDS})
             by_sub = client.subscribe([int(ch["id"]) for ch in channels.values()])
             with subs.cond:
-                assert subs.cond.wait_for(lambda: len(subs.topics) == len(KINDS), TIMEOUT_S)
+                assert subs.cond.wait_for(
+                    lambda: len(subs.topics) == len(KINDS), TIMEOUT_S
+                ), (sorted(subs.topics), sorted(channels), by_sub)
             bus.publish_status("uav1", {**status, "t_s": 2.0})
             bus.publish_u_add("uav1", 2.004, [0.1, -0.2])
             bus.publish_residual("uav1", 2.004, [0.0, 0.1, 0.2], 3.5)
-            bus.publish_sample("uav1", 2.004, [1.0, 2.0, 3.0], [1.5, 2.0, 3.0],
-                               [0.3, 0.4], [0.1, -0.2])
-            bus.publish_fault("uav1", d.fault_doc("uav1", FaultState(
-                2_000_000, (0.0, 0.5, 0.0), (False, True, False), (0, 1, 0),
-                (-1.0, 1.0, -1.0), (-1.0, -1.0, -1.0))))
-            bus.publish_alarm("uav1", {"event": "raise", "kind": "fault", "t_s": 2.004,
-                                       "statistic": 50.0, "threshold": 40.0})
+            bus.publish_sample(
+                "uav1", 2.004, [1.0, 2.0, 3.0], [1.5, 2.0, 3.0], [0.3, 0.4], [0.1, -0.2]
+            )
+            bus.publish_fault(
+                "uav1",
+                d.fault_doc(
+                    "uav1",
+                    FaultState(
+                        2_000_000,
+                        (0.0, 0.5, 0.0),
+                        (False, True, False),
+                        (0, 1, 0),
+                        (-1.0, 1.0, -1.0),
+                        (-1.0, -1.0, -1.0),
+                    ),
+                ),
+            )
+            bus.publish_alarm(
+                "uav1",
+                {
+                    "event": "raise",
+                    "kind": "fault",
+                    "t_s": 2.004,
+                    "statistic": 50.0,
+                    "threshold": 40.0,
+                },
+            )
             got: dict[str, tuple[int, dict[str, Any]]] = {}
             while len(got) < len(KINDS):
                 sid, t_ns, payload = client.next_message()
@@ -186,8 +235,12 @@ def test_the_monitor_bridges_the_zenoh_documents_to_foxglove(tmp_path: Any) -> N
             stop.set()
             thread.join(TIMEOUT_S)
     for name, (t_ns, doc) in got.items():
-        if name != "/uav1/status":      # this test's status is a stub; the run above has real ones
-            jsonschema.Draft202012Validator(json.loads(channels[name]["schema"])).validate(doc)
+        if (
+            name != "/uav1/status"
+        ):  # this test's status is a stub; the run above has real ones
+            jsonschema.Draft202012Validator(
+                json.loads(channels[name]["schema"])
+            ).validate(doc)
         assert t_ns == round(doc["t_s"] * 1e9)
     assert got["/uav1/residual"][1]["threshold"] == 40.0
     assert got["/uav1/error"][1]["values"] == [0.5, 0.0, 0.0]

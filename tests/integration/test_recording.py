@@ -28,15 +28,41 @@ from gcs_service.viz.replay import demo_metrics, read_run
 ROOT = Path(__file__).resolve().parents[2]
 SYNTH = str(ROOT / "config" / "gains" / "synth.toml")
 VARIANTS = ("none", "gamma_1", "gamma_10")
-DOC_TOPICS = {f"/vehicle1/{k}" for k in ("output", "error", "u_add", "u_applied", "residual",
-                                         "alarm", "status", "fault")}
+DOC_TOPICS = {
+    f"/vehicle1/{k}"
+    for k in (
+        "output",
+        "error",
+        "u_add",
+        "u_applied",
+        "residual",
+        "alarm",
+        "status",
+        "fault",
+    )
+}
 
 
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("demo") / "out"
-    assert cli.main(["demo", "--gains", SYNTH, "--duration", "9", "--no-figures",
-                     "--cpus", "none", "--out", str(out)]) == 0
+    assert (
+        cli.main(
+            [
+                "demo",
+                "--gains",
+                SYNTH,
+                "--duration",
+                "9",
+                "--no-figures",
+                "--cpus",
+                "none",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     return out
 
 
@@ -48,12 +74,18 @@ def test_the_recording_holds_every_channel_and_message_of_the_run(demo: Path) ->
     for kind in ("output", "error", "u_add", "u_applied", "residual"):
         assert counts[f"/vehicle1/{kind}"] == len(t) == 9 * 250 + 1, kind
     # The raw frames are the service's tlog: a record per frame received, per datagram sent.
-    assert counts["/mavlink/rx"] + counts["/mavlink/tx"] == sum(1 for _ in read_tlog(
-        run / "service.tlog"))
+    assert counts["/mavlink/rx"] + counts["/mavlink/tx"] == sum(
+        1 for _ in read_tlog(run / "service.tlog")
+    )
     docs = read_documents(run / "run.mcap")
-    logged = [json.loads(x) for x in (run / "alarms_service.jsonl").read_text().splitlines()]
-    assert [(a["event"], a["kind"], a["t_s"]) for a in docs["/vehicle1/alarm"]] == \
-        [(a["event"], a["kind"], a["t_s"]) for a in logged if a["schema"] == "ftc.alarm/1"]
+    logged = [
+        json.loads(x) for x in (run / "alarms_service.jsonl").read_text().splitlines()
+    ]
+    assert [(a["event"], a["kind"], a["t_s"]) for a in docs["/vehicle1/alarm"]] == [
+        (a["event"], a["kind"], a["t_s"])
+        for a in logged
+        if a["schema"] == "ftc.alarm/1"
+    ]
     meta = read_metadata(run / "run.mcap")
     assert meta["gain_set"] == "synth" and json.loads(meta["gamma"]) == [10.0, 10.0]
     # Every document keeps the schema of its channel, with its units, nothing undeclared.
@@ -65,20 +97,24 @@ def test_the_recording_holds_every_channel_and_message_of_the_run(demo: Path) ->
         for doc in items[:: max(1, len(items) // 50)]:
             check.validate(doc)
             assert missing_units(doc) == [] and undeclared_fields(doc) == [], topic
-        if kind != "status":              # a status without a bus has no zenoh block
+        if kind != "status":  # a status without a bus has no zenoh block
             validate(items[0])
     times = [d["t_s"] for d in docs["/vehicle1/output"]]
     assert times == sorted(times) and times[0] == 0.0
 
 
 def test_the_demo_metrics_and_traces_are_recomputed_from_the_recordings_alone(
-        demo: Path) -> None:
+    demo: Path,
+) -> None:
     metrics = json.loads((demo / "metrics.json").read_text())["gain_sets"]["synth"]
     runs = {k: read_run(demo / "runs" / f"synth_{k}" / "run.mcap") for k in VARIANTS}
     again = demo_metrics(runs)
     # The windows are the faults the vehicle reported: f2 on [8, 9) s of the cut scenario.
-    assert [(w["name"], w["t0_s"], w["t1_s"]) for w in again["windows"]] == \
-        [(w["name"], w["t0_s"], w["t1_s"]) for w in metrics["windows"]] == [("f2", 8.0, 9.0)]
+    assert (
+        [(w["name"], w["t0_s"], w["t1_s"]) for w in again["windows"]]
+        == [(w["name"], w["t0_s"], w["t1_s"]) for w in metrics["windows"]]
+        == [("f2", 8.0, 9.0)]
+    )
     for mine, theirs in zip(again["windows"], metrics["windows"]):
         for k in VARIANTS:
             assert_close(mine["rms_error"][k], theirs["rms_error"][k], rel=1e-12)
@@ -94,8 +130,9 @@ def test_the_demo_metrics_and_traces_are_recomputed_from_the_recordings_alone(
     assert runs["gamma_10"].alarms[0]["kind"] == "fault"
 
 
-def test_export_writes_one_csv_per_channel(demo: Path, tmp_path: Path,
-                                           capsys: pytest.CaptureFixture[str]) -> None:
+def test_export_writes_one_csv_per_channel(
+    demo: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     run = demo / "runs" / "synth_gamma_1"
     assert cli.main(["export", str(run), "--csv", str(tmp_path / "csv")]) == 0
     assert "wrote 10 CSV files" in capsys.readouterr().out

@@ -19,8 +19,8 @@ from typing import Any
 
 import pytest
 
-from gcs_service.runs.sitl import Forwarder, parse_out
 from ftc_common.errors import ConfigError
+from gcs_service.runs.sitl import Forwarder, parse_out
 
 ROOT = Path(__file__).resolve().parents[2]
 TIMEOUT_S = 30.0
@@ -41,17 +41,34 @@ def _line(proc: subprocess.Popen[str]) -> dict[str, Any]:
     return json.loads(proc.stdout.readline())  # type: ignore[no-any-return]
 
 
-def test_sitl_forwards_to_out_and_ctrl_c_leaves_no_process(tmp_path: Path) -> None:
-    os.environ.setdefault("MAVLINK20", "1")
+def test_sitl_forwards_to_out_and_ctrl_c_leaves_no_process(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("MAVLINK20", "1")  # MAVLink 2 from the first frame (trap P1)
     from pymavlink import mavutil
 
     client = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=254)
     port = client.port.getsockname()[1]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "gcs_service.cli", "sitl", "--out", f"udp:127.0.0.1:{port}",
-         "--zenoh-listen", "tcp/127.0.0.1:0", "--name", "sitl-test"],
-        stdout=subprocess.PIPE, stderr=open(tmp_path / "sitl.log", "w"), text=True,
-        stdin=subprocess.DEVNULL, cwd=tmp_path)
+    with open(tmp_path / "sitl.log", "w") as log:
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "gcs_service.cli",
+                "sitl",
+                "--out",
+                f"udp:127.0.0.1:{port}",
+                "--zenoh-listen",
+                "tcp/127.0.0.1:0",
+                "--name",
+                "sitl-test",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=log,
+            text=True,
+            stdin=subprocess.DEVNULL,
+            cwd=tmp_path,
+        )
     pids: list[int] = []
     try:
         line = _line(proc)
@@ -63,20 +80,46 @@ def test_sitl_forwards_to_out_and_ctrl_c_leaves_no_process(tmp_path: Path) -> No
         assert hb.type == mavutil.mavlink.MAV_TYPE_VTOL_TILTROTOR
         att = client.recv_match(type="ATTITUDE", blocking=True, timeout=TIMEOUT_S)
         assert att is not None
-        faults = client.recv_match(type="DEBUG_FLOAT_ARRAY", blocking=True, timeout=TIMEOUT_S)
+        faults = client.recv_match(
+            type="DEBUG_FLOAT_ARRAY", blocking=True, timeout=TIMEOUT_S
+        )
         assert faults is not None and faults.name == "FTC_FAULTS"
         # A parameter set through the forwarder: its echo carries the name and the new value.
-        client.mav.param_set_send(1, 1, b"SIM_NOISE_VH", 0.02,
-                                  mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
-        echo = client.recv_match(type="PARAM_VALUE", blocking=True, timeout=TIMEOUT_S,
-                                 condition="PARAM_VALUE.param_id == 'SIM_NOISE_VH'")
+        # Telemetry on this link at 5 Hz (it is per link: the service's keeps every sample),
+        # so that a test process starved of CPU on a loaded host does not overflow its socket
+        # buffer. Then a parameter set through the forwarder, resent until echoed (as the
+        # parameter protocol has a GCS do): the echo carries the name and the new value.
+        m = mavutil.mavlink
+        for msg_id in (
+            m.MAVLINK_MSG_ID_ATTITUDE,
+            m.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+            m.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET,
+        ):
+            client.mav.command_long_send(
+                1, 1, m.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, 200_000, 0, 0, 0, 0, 0
+            )
+        echo = None
+        for _ in range(5):
+            client.mav.param_set_send(
+                1, 1, b"SIM_NOISE_VH", 0.02, m.MAV_PARAM_TYPE_REAL32
+            )
+            echo = client.recv_match(
+                type="PARAM_VALUE",
+                blocking=True,
+                timeout=TIMEOUT_S / 5,
+                condition="PARAM_VALUE.param_id == 'SIM_NOISE_VH'",
+            )
+            if echo is not None:
+                break
         assert echo is not None and echo.param_value == pytest.approx(0.02, rel=1e-6)
-        proc.send_signal(signal.SIGINT)                      # Ctrl-C
+        proc.send_signal(signal.SIGINT)  # Ctrl-C
         assert proc.wait(TIMEOUT_S) == 0
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+        assert proc.stdout is not None
+        proc.stdout.close()
         client.close()
     assert pids and not [p for p in pids if _alive(p)], "a child outlived sitl"
     assert "Ctrl-C stops everything" in (tmp_path / "sitl.log").read_text()
@@ -99,15 +142,25 @@ def test_the_forwarder_talks_only_to_its_vehicle_and_the_out_endpoints() -> None
     fwd.datagram_received(b"telemetry", ("127.0.0.1", 14560))
     fwd.datagram_received(b"param set", ("127.0.0.1", 14551))
     fwd.datagram_received(b"stranger", ("127.0.0.1", 9999))
-    assert t.sent == [(b"telemetry", outs[0]), (b"telemetry", outs[1]),
-                      (b"param set", ("127.0.0.1", 14560))]
-    assert fwd.forwarded == {"to_out": 1, "to_vehicle": 1, "refused": 1, "send_errors": 0}
+    assert t.sent == [
+        (b"telemetry", outs[0]),
+        (b"telemetry", outs[1]),
+        (b"param set", ("127.0.0.1", 14560)),
+    ]
+    assert fwd.forwarded == {
+        "to_out": 1,
+        "to_vehicle": 1,
+        "refused": 1,
+        "send_errors": 0,
+    }
 
 
 def test_out_takes_mavproxy_and_url_forms_and_refuses_others() -> None:
     assert parse_out(None, False) == (("127.0.0.1", 14550),)
-    assert parse_out(["udp:127.0.0.1:14551", "udpout://127.0.0.1:14552"], False) == \
-        (("127.0.0.1", 14551), ("127.0.0.1", 14552))
+    assert parse_out(["udp:127.0.0.1:14551", "udpout://127.0.0.1:14552"], False) == (
+        ("127.0.0.1", 14551),
+        ("127.0.0.1", 14552),
+    )
     assert parse_out(["udp:127.0.0.1:14551"], True) == ()
     with pytest.raises(ConfigError, match="--out"):
         parse_out(["tcp:127.0.0.1:5760"], False)

@@ -24,8 +24,15 @@ print(json.dumps(sorted(m for m in sys.modules if m.split(".")[0] in ("mcap", "f
 
 
 def test_the_core_import_path_needs_no_viz_extra() -> None:
-    proc = subprocess.run([sys.executable, "-c", PROBE], cwd=ROOT, capture_output=True,
-                          text=True, timeout=120, stdin=subprocess.DEVNULL)
+    proc = subprocess.run(
+        [sys.executable, "-c", PROBE],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        stdin=subprocess.DEVNULL,
+        check=False,
+    )
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout) == []
 
@@ -43,8 +50,18 @@ type = "forbidden"
 source_modules = ["gcs_service.viz"]
 forbidden_modules = ["mcap", "foxglove"]
 """)
-    proc = subprocess.run([str(LINT), "--config", str(config), "--no-cache"], cwd=ROOT,
-                          capture_output=True, text=True, timeout=300, stdin=subprocess.DEVNULL)
+    proc = subprocess.run(
+        [str(LINT), "--config", str(config), "--no-cache"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        stdin=subprocess.DEVNULL,
+        check=False,
+    )
     text = proc.stdout + proc.stderr
     assert proc.returncode == 1, text
-    assert "gcs_service.viz.record -> mcap" in text and "gcs_service.viz.live -> foxglove" in text
+    assert (
+        "gcs_service.viz.record -> mcap" in text
+        and "gcs_service.viz.live -> foxglove" in text
+    )
