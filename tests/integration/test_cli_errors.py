@@ -90,6 +90,16 @@ def test_commands_refuse_bad_input_in_one_line(tmp_path: Path, regular: Path,
           str(regular / "d")], "regular is not a directory"),
         (["reproduce", "--out", str(regular)], "exists and is not a directory"),
         (["demo", "--out", str(tmp_path / "d"), "--duration", "61"], "--duration 61"),
+        (["run", "--vehicle", "udpout://127.0.0.1:9", "--record", str(regular / "r.mcap")],
+         "regular is not a directory"),
+        (["run", "--vehicle", "udpout://127.0.0.1:9", "--foxglove", "127.0.0.1:99999"],
+         "--foxglove 127.0.0.1:99999: expected HOST:PORT"),
+        (["run", "--vehicle", "udpout://127.0.0.1:9", "--foxglove-decimation", "0"],
+         "--foxglove-decimation 0: expected an integer >= 1"),
+        (["sitl", "--out", "tcp:127.0.0.1:5760"], "--out tcp:127.0.0.1:5760: expected udp:"),
+        (["sitl", "--vehicles", "0"], "--vehicles 0: expected 1..32"),
+        (["sitl", "--monitor", "--no-zenoh"], "--monitor reads the service's Zenoh"),
+        (["export", str(tmp_path), "--csv", str(tmp_path / "csv")], "no recording there"),
     ]
     for argv, cause in cases:
         assert cli.main(argv) == 2, argv

@@ -1,6 +1,8 @@
-"""``gcs-service sitl``: one command starts the vehicle and the service; a raw pymavlink client
-on the ``--out`` port sees HEARTBEAT, telemetry and the fault state, and sets a parameter
-through the forwarder; SIGINT (Ctrl-C) stops everything and leaves no process behind.
+"""``gcs-service sitl``: one command starts the vehicle and the service (with its Foxglove view,
+which a client written against the Foxglove protocol finds with every channel of the vehicle);
+a raw pymavlink client on the ``--out`` port sees HEARTBEAT, telemetry and the fault state,
+and sets a parameter through the forwarder; SIGINT (Ctrl-C) stops everything and leaves no
+process behind.
 
 Real processes on 127.0.0.1 with ports the OS picks (the client's port is bound first and
 given as ``--out``); waiting is on the listening line and on MAVLink messages, with timeouts.
@@ -18,9 +20,11 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from foxglove_client import FoxgloveClient
 
 from ftc_common.errors import ConfigError
 from gcs_service.runs.sitl import Forwarder, parse_out
+from gcs_service.viz.channels import KINDS
 
 ROOT = Path(__file__).resolve().parents[2]
 TIMEOUT_S = 30.0
@@ -62,6 +66,8 @@ def test_sitl_forwards_to_out_and_ctrl_c_leaves_no_process(
                 "tcp/127.0.0.1:0",
                 "--name",
                 "sitl-test",
+                "--foxglove",
+                "127.0.0.1:0",
             ],
             stdout=subprocess.PIPE,
             stderr=log,
@@ -78,6 +84,14 @@ def test_sitl_forwards_to_out_and_ctrl_c_leaves_no_process(
         hb = client.recv_match(type="HEARTBEAT", blocking=True, timeout=TIMEOUT_S)
         assert hb is not None and hb.get_srcSystem() == 1
         assert hb.type == mavutil.mavlink.MAV_TYPE_VTOL_TILTROTOR
+        # The service's Foxglove view (run --foxglove) advertises the vehicle's channels.
+        host, _, fport = line["foxglove"].removeprefix("ws://").rpartition(":")
+        viewer = FoxgloveClient(host, int(fport), TIMEOUT_S)
+        try:
+            assert viewer.next_op()["op"] == "serverInfo"
+            viewer.wait_for_channels({f"/vehicle1/{k}" for k in KINDS})
+        finally:
+            viewer.close()
         att = client.recv_match(type="ATTITUDE", blocking=True, timeout=TIMEOUT_S)
         assert att is not None
         faults = client.recv_match(
