@@ -244,3 +244,34 @@ def test_the_monitor_bridges_the_zenoh_documents_to_foxglove(tmp_path: Any) -> N
         assert t_ns == round(doc["t_s"] * 1e9)
     assert got["/uav1/residual"][1]["threshold"] == 40.0
     assert got["/uav1/error"][1]["values"] == [0.5, 0.0, 0.0]
+
+
+def test_monitor_foxglove_on_the_command_line(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """``gcs-service monitor --connect EP --foxglove 127.0.0.1:0``: one listening line with the
+    server's URL on stdout, the end's counts on stderr; a bad address is one line, status 2."""
+    from gcs_service import cli
+    from gcs_service.bus.zenoh_bus import ZenohBus, ZenohConfig
+
+    with ZenohBus.open(ZenohConfig(adminspace=True)) as bus:
+        ep = bus.local_endpoints()[0]
+        argv = [
+            "monitor",
+            "--connect",
+            ep,
+            "--foxglove",
+            "127.0.0.1:0",
+            "--duration",
+            "0.5",
+        ]
+        assert cli.main(argv) == 0
+    out, err = capsys.readouterr()
+    line = json.loads(out.splitlines()[0])
+    assert (
+        line["event"] == "listening"
+        and line["foxglove"] == f"ws://127.0.0.1:{line['port']}"
+    )
+    assert line["port"] > 0 and "forwarded 0 documents to Foxglove" in err
+    assert cli.main(["monitor", "--foxglove", "127.0.0.1:x"]) == 2
+    assert "--foxglove 127.0.0.1:x: expected HOST:PORT" in capsys.readouterr().err
