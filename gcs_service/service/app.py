@@ -31,6 +31,7 @@ import numpy as np
 
 from ftc_common.config import VehicleConfig, load_vehicle_config
 from ftc_common.errors import ConfigError
+from ftc_common.model.discrete import reference
 from ftc_common.model.gains import GainSet, load_gains
 from ftc_common.mavlink.codec import MavCodec
 from ftc_common.io.netem import Netem, NetemSpec
@@ -44,11 +45,16 @@ from ftc_common.paths import (CONFIG_DIR_ENV, check_output_file, default_config,
 from gcs_service.core.channel import OUTPUT_NAMES
 from gcs_service.core.ownership import OwnershipSettings
 from gcs_service.service.mavlink_adapter import GCS_COMPID, GCS_SYSID
-from gcs_service.service.protocol import (AlarmChanged, FramesReceived, GcsProtocol, GcsSettings,
-                                          SampleAnswered, StatusReport)
+from gcs_service.bus.documents import fault_doc
+from gcs_service.service.protocol import (AlarmChanged, FaultStateReported, FramesReceived,
+                                          GcsProtocol, GcsSettings, SampleAnswered, StatusReport)
 from gcs_service.service.standby_adapter import StandbyAdapter
 
 log = logging.getLogger(__name__)
+
+DEFAULT_LISTEN_PORT = 14540
+"""The service's default MAVLink port: where PX4's SITL sends to an offboard program (MAVSDK's
+default), leaving 14550 to QGroundControl and MAVProxy (``gcs-service sitl --out``)."""
 
 MAX_FRAMES_PER_DATAGRAM = 16
 """Frames of one datagram the service looks at, at most (the vehicle sends three)."""
@@ -95,6 +101,11 @@ class ServiceOptions:
     instance owns (``docs/zenoh.md``, "Hot standby"); needs Zenoh."""
     discovery_s: float = 0.5
     """Hot standby: wait this long (s) after meeting a vehicle before claiming it."""
+    record: Path | None = None
+    """Record the run as MCAP (``--record``; the ``[viz]`` extra)."""
+    foxglove: tuple[str, int] | None = None
+    """Serve the Foxglove WebSocket protocol there (``--foxglove``; the ``[viz]`` extra)."""
+    foxglove_decimation: int = 5
 
 
 class Service:
@@ -131,6 +142,11 @@ class Service:
         if opts.hot_standby:
             self.standby = StandbyAdapter(self, OwnershipSettings(opts.service_name,
                                                                   opts.discovery_s))
+        self._r = reference(cfg.plant, cfg.scenario.u_ref).tolist()
+        """The reference r the vehicle tracks (the configuration's, as the vehicle's own)."""
+        self.sinks: list[Any] = []
+        """Recording and viewing (:mod:`gcs_service.viz.sink`): each gets every batch of
+        events and the datagrams sent."""
 
     # The protocol's state, as the service's (tests and the status document read these).
     codec = property(lambda self: self.protocol.codec)
@@ -149,7 +165,12 @@ class Service:
     @tlog.setter
     def tlog(self, writer: TlogWriter | None) -> None:
         self._tlog = writer
-        self.protocol.record_frames = writer is not None
+        self.protocol.record_frames = writer is not None or bool(self.sinks)
+
+    def add_sink(self, sink: Any) -> None:
+        """Hand every batch of events, received frames included, to ``sink.consume``."""
+        self.sinks.append(sink)
+        self.protocol.record_frames = True
 
     def warm_up(self, samples: int = 3) -> None:
         """See :meth:`GcsProtocol.warm_up`."""
@@ -185,21 +206,30 @@ class Service:
             for ev in events:
                 if type(ev) is FramesReceived:
                     tlog.write_many(ev.frames, t_us=wall_us)
-        for data, addr in proto.datagrams_to_send():
+        sent = proto.datagrams_to_send()
+        for data, addr in sent:
             self._send(data, addr)
+        for sink in self.sinks:
+            sink.consume(events, sent)
         if bus is None:
             return
         if self.standby is not None:
             events = self.standby.filter(events)
+        r = self._r
         for ev in events:
             if type(ev) is SampleAnswered:
                 out = ev.output
                 bus.publish_u_add(ev.vehicle, out.t_s, out.u_add)
                 bus.publish_residual(ev.vehicle, out.t_s, out.e_y, out.statistic)
+                s = ev.sample
+                if s is not None:
+                    bus.publish_sample(ev.vehicle, out.t_s, s.y, r, s.u_mean, s.u_add_applied)
             elif type(ev) is AlarmChanged:
                 self._publish_alarm(ev.vehicle, ev.alarm.as_dict())
             elif type(ev) is StatusReport:
                 bus.publish_status(ev.vehicle, ev.document)
+            elif type(ev) is FaultStateReported:
+                bus.publish_fault(ev.vehicle, fault_doc(ev.vehicle, ev.state))
 
     def _publish_alarm(self, name: str, event: dict[str, Any]) -> None:
         try:
@@ -312,7 +342,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"vehicle configuration (TOML); ${CONFIG_DIR_ENV} changes the "
                         "default's directory")
     p.add_argument("--gains", default=default_synth_gains(), help="gain file (TOML)")
-    p.add_argument("--listen", default="udpin://127.0.0.1:14550", metavar="URL",
+    p.add_argument("--listen", default=f"udpin://127.0.0.1:{DEFAULT_LISTEN_PORT}", metavar="URL",
                    help="local MAVLink endpoint (port 0: the OS picks)")
     p.add_argument("--vehicle", action="append", default=[], metavar="[SYSID=]URL",
                    help="vehicle endpoint udpout://HOST:PORT, repeatable (no default: at "
@@ -332,6 +362,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="MAVLink 2 signing key (default: none, unsigned)")
     p.add_argument("--tlog", type=Path, default=None, metavar="PATH",
                    help="record the session as a .tlog (default: no recording)")
+    p.add_argument("--record", type=Path, default=None, metavar="FILE",
+                   help="record the run as MCAP: every document of every vehicle and the raw "
+                        "MAVLink frames, in the vehicle's time (default: none; needs the [viz] "
+                        "extra)")
+    p.add_argument("--foxglove", nargs="?", const="127.0.0.1:8765", default=None,
+                   metavar="HOST:PORT",
+                   help="serve the live view to Foxglove over its WebSocket protocol (default "
+                        "when given: 127.0.0.1:8765; port 0: the OS picks; needs the [viz] "
+                        "extra)")
+    p.add_argument("--foxglove-decimation", type=int, default=5, metavar="N",
+                   help="send every N-th sample to Foxglove (default: 5; alarms, status and "
+                        "faults: every one)")
     p.add_argument("--tlog-clock", choices=("wall", "sim"), default="wall",
                    help="stamp tlog records by the wall clock or in the simulated time of the "
                         "samples received (for a lockstep vehicle, so that a player replays "
@@ -474,8 +516,24 @@ def options_from_args(args: argparse.Namespace) -> ServiceOptions:
         raise ConfigError("--hot-standby needs Zenoh (the group's tokens): drop --no-zenoh")
     if not (np.isfinite(args.discovery_ms) and 0 <= args.discovery_ms <= 60_000):
         raise ConfigError(f"--discovery-ms {args.discovery_ms:g}: expected 0..60000")
+    foxglove = None
+    if args.record is not None:
+        from gcs_service.viz import require
+
+        require("mcap", "--record")
+        check_output_file(args.record, "--record")
+    if args.foxglove is not None:
+        from gcs_service.viz import require
+        from gcs_service.viz.address import parse_address
+
+        require("foxglove", "--foxglove")
+        foxglove = parse_address(args.foxglove)
+    if args.foxglove_decimation < 1:
+        raise ConfigError(f"--foxglove-decimation {args.foxglove_decimation}: expected an "
+                          "integer >= 1")
     return ServiceOptions(
         hot_standby=args.hot_standby, discovery_s=args.discovery_ms / 1000.0, sys_id=args.sysid,
+        record=args.record, foxglove=foxglove, foxglove_decimation=args.foxglove_decimation,
         bindings=pinned, vehicle_keys=keys,
         listen=listen, vehicles=tuple(vehicles), gamma=_parse_gamma(args.gamma),
         enabled=not args.no_ftc, telemetry_timeout_s=args.telemetry_timeout_ms / 1000.0,
@@ -526,6 +584,11 @@ def run(opts: ServiceOptions, cfg: VehicleConfig, gains: GainSet) -> int:
                 service.resume_alarms()
         if opts.tlog is not None:
             service.tlog = stack.enter_context(TlogWriter(opts.tlog))
+        viz_info: dict[str, Any] = {}
+        if opts.record is not None or opts.foxglove is not None:
+            from gcs_service.viz.attach import attach
+
+            viz_info = attach(service, opts, stack)
 
         async def main() -> None:
             stop = asyncio.Event()
@@ -543,7 +606,7 @@ def run(opts: ServiceOptions, cfg: VehicleConfig, gains: GainSet) -> int:
                                     "the admin space (--zenoh-adminspace)",
                                     ", ".join(opts.zenoh.listen))
                         info["zenoh"] = list(opts.zenoh.listen)
-                print_listening(sys.stdout, addr, **info)
+                print_listening(sys.stdout, addr, **info, **viz_info)
 
             await service.run(stop, ready)
 

@@ -130,8 +130,9 @@ def test_the_vehicle_takes_corrections_from_one_gcs_until_it_goes_silent(cfg: An
     v.handle(_correction(b, rx, v.t_us, 0.2), v.t_s)        # A silent: B takes over
     assert v.gcs_in_control == (254, 190) and v.control_switches == 1
     assert v.guard.target[0] == pytest.approx(0.2)
-    [notice] = v.take_notices()
-    assert notice.get_type() == "STATUSTEXT" and notice.text.startswith("control: GCS 254/190")
+    # (the vehicle's fault-state broadcasts, DEBUG_FLOAT_ARRAY, go out beside it)
+    [notice] = [n for n in v.take_notices() if n.get_type() == "STATUSTEXT"]
+    assert notice.text.startswith("control: GCS 254/190")
     # And now A is the one refused while B is fresh.
     v.advance()
     v.handle(_correction(a, rx, v.t_us, 0.3), v.t_s)
