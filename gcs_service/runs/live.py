@@ -90,8 +90,9 @@ class LiveSpec:
     service's to the second, and both busy-poll; ``"auto"`` chooses."""
     lockstep_timeout_ms: float = 10_000.0
     """Lockstep: how long the vehicle waits for a sample's correction before stepping on
-    without it. Long, so that a service slowed by a loaded host delays the run instead of
-    changing it; a run whose service died still ends at ``timeout_s``."""
+    without it, and the service's telemetry timeout. Long, so that a service or vehicle
+    slowed by a loaded host delays the run instead of changing it; a run whose service died
+    still ends at ``timeout_s``."""
     tlog_clock: str | None = None
     """How both tlogs are stamped (``--tlog-clock``): None is simulated time in lockstep (the
     recordings replay at the speed of the simulated flight) and the wall clock in real time;
@@ -337,6 +338,11 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
                                   "--tlog", str(out / "service.tlog"),
                                   "--tlog-clock", tlog_clock, *poll)
         svc_cmd += ["--no-ftc"] if spec.gamma is None else ["--gamma", f"{spec.gamma:g}"]
+        if not spec.realtime:
+            # In lockstep a silence on the local clock is the host's load, not the link: the
+            # service's link timeout waits as long as the vehicle does for a correction, so
+            # that a loaded host slows the run instead of resetting its observer.
+            svc_cmd += ["--telemetry-timeout-ms", f"{spec.lockstep_timeout_ms:g}"]
         if spec.record or (spec.record is None and viz_available("mcap")):
             svc_cmd += ["--record", str(out / RECORDING)]
         if spec.netem:
