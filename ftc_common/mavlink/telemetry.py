@@ -26,26 +26,39 @@ _ACT = mav.MAVLink_actuator_control_target_message.unpacker  # time_usec, contro
 #: Where each quantity sits in the unpacked payloads (the tuples of the layouts above), for
 #: readers that unpack payloads without building messages (the tlog reader): Vh = vx and
 #: Vv = vz of LOCAL_POSITION_NED, theta = pitch of ATTITUDE, and controls[0:4] of
-#: ACTUATOR_CONTROL_TARGET = u_mean (2), then u_add applied (2). tests/unit/test_telemetry.py
-#: holds these, the message fields and the packers to one another.
+#: ACTUATOR_CONTROL_TARGET = u_mean (2), then u_add applied (2); controls[4] the age of the
+#: applied correction (ms, -1 none), controls[5] corrections rejected, controls[6] of them stale.
+#: tests/unit/test_telemetry.py holds these, the message fields and the packers to one another.
 ATT_PITCH = 2
 POS_VX, POS_VZ = 4, 6
 ACT_U_MEAN = (1, 2)
 ACT_U_APPLIED = (3, 4)
+ACT_AGE, ACT_REJECTED, ACT_STALE = 5, 6, 7
+
+NO_CORRECTION = -1.0
+"""controls[4] when no correction is in force (none accepted yet, or the watchdog tripped)."""
+COUNT_WRAP = 1 << 24
+"""The counts of controls[5:7] travel modulo this: a float32 holds every smaller integer."""
 
 
 def telemetry_messages(t_us: int, y: Sequence[float], u_mean: Sequence[float],
-                       u_applied: Sequence[float], q_rad_s: float = 0.0) -> list[Any]:
+                       u_applied: Sequence[float], q_rad_s: float = 0.0, *,
+                       age_ms: float = NO_CORRECTION, rejected: int = 0, stale: int = 0
+                       ) -> list[Any]:
     """ATTITUDE, LOCAL_POSITION_NED and ACTUATOR_CONTROL_TARGET of the sample at ``t_us``.
 
     ``y`` = [Vh, Vv, theta] (m/s, m/s positive down, rad); ``u_mean`` is the mean input
     commanded over the interval ending at ``t_us`` and ``u_applied`` the u_add applied over
     it, both [delta_c, delta_l]; ``q_rad_s`` is the pitch rate (not used by the service).
+    ``age_ms`` is the age of the correction in force over that interval at its start (the
+    interval's start minus the sample time the correction answers), -1 for none; ``rejected``
+    and ``stale`` count the corrections the vehicle refused so far, and the stale ones among
+    them (modulo :data:`COUNT_WRAP`).
     """
     ms = t_us // 1000
     vh, vv, theta = (float(v) for v in y)
     controls = [float(u_mean[0]), float(u_mean[1]), float(u_applied[0]), float(u_applied[1]),
-                0.0, 0.0, 0.0, 0.0]
+                float(age_ms), float(rejected % COUNT_WRAP), float(stale % COUNT_WRAP), 0.0]
     return [
         mav.MAVLink_attitude_message(ms, 0.0, theta, 0.0, 0.0, float(q_rad_s), 0.0),
         mav.MAVLink_local_position_ned_message(ms, 0.0, 0.0, 0.0, vh, 0.0, vv),
@@ -54,7 +67,8 @@ def telemetry_messages(t_us: int, y: Sequence[float], u_mean: Sequence[float],
 
 
 def telemetry_payloads(t_us: int, y: Sequence[float], u_mean: Sequence[float],
-                       u_applied: Sequence[float], q_rad_s: float = 0.0
+                       u_applied: Sequence[float], q_rad_s: float = 0.0, *,
+                       age_ms: float = NO_CORRECTION, rejected: int = 0, stale: int = 0
                        ) -> tuple[tuple[int, bytes], tuple[int, bytes], tuple[int, bytes]]:
     """The payloads of :func:`telemetry_messages`, packed directly: ``(msg_id, payload)``
     each, for :meth:`~ftc_common.mavlink.codec.MavCodec.encode_payload`, which frames them
@@ -73,6 +87,6 @@ def telemetry_payloads(t_us: int, y: Sequence[float], u_mean: Sequence[float],
                 (mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, _POS.pack(ms, 0.0, 0.0, 0.0, vh, 0.0, vv)),
                 (mav.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET,
                  _ACT.pack(t_us, u_mean[0], u_mean[1], u_applied[0], u_applied[1],
-                           0.0, 0.0, 0.0, 0.0, 0)))
+                           age_ms, rejected % COUNT_WRAP, stale % COUNT_WRAP, 0.0, 0)))
     except (struct.error, OverflowError, TypeError) as exc:
         raise LinkError(f"cannot pack telemetry at t = {t_us} us: {exc}") from None

@@ -38,6 +38,7 @@ FAULT_TYPES = KIND_OF_TYPE
 
 _MAX_TIME_S = 1e6        # fault windows and durations: about 11.6 days of simulated time
 _MAG = 100.0             # "magnitudes within +/-100": offsets, amplitudes, omega
+MAX_CORR_DELAY_N = 2500  # SIM_CORR_DELAY_N at most: 10 s at 250 Hz
 
 
 def _f32(value: float) -> float:
@@ -219,6 +220,10 @@ def default_params(*, rate_hz: float, lockstep: bool, hold: bool, duration_s: fl
         P(q + "GAIN", 0, -0.9, 5, "", "parameter fault f3: dA = A * f3"),
         P(q + "START", -1, 0, _MAX_TIME_S, "s", "onset (-1 = when injected)", sentinel=-1.0),
         P(q + "STOP", -1, 0, _MAX_TIME_S, "s", "end (-1 = until cleared)", sentinel=-1.0),
+        # Last, so that adding it moved no other parameter's index.
+        P("SIM_CORR_DELAY_N", 0, 0, MAX_CORR_DELAY_N, "samples",
+          "hold each correction this many samples of simulated time before the guard sees it",
+          integer=True),
     ]
     return defs
 

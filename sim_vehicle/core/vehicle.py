@@ -21,6 +21,14 @@ Invariants
 * Parameter values in force are always finite and in range (see :mod:`sim_vehicle.core.params`).
 * The fault in force is ``FaultSchedule`` of the armed specs: f at substep midpoints, f3 at the
   interval midpoint, exactly as the offline simulator evaluates it.
+* ``SIM_CORR_DELAY_N`` = N > 0 holds every correction that passed the checks of arrival
+  (addressing, finiteness, not from the future) for N samples of simulated time: one that
+  arrives while the vehicle is at sample k reaches the guard at t_{k+N}, and the guard judges
+  it then, as if the link had carried it for N intervals. N = 0 offers it on arrival, as
+  without the parameter. Lockstep still waits for each sample's correction, so a lockstep run
+  with N reproduces a round trip of N intervals deterministically.
+* Each sample reports the age of the correction in force over its interval (controls[4]) and
+  the corrections refused so far (controls[5], the stale ones in controls[6]).
 """
 
 from __future__ import annotations
@@ -28,6 +36,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import struct
+from collections import deque
 from dataclasses import dataclass
 from collections.abc import Hashable
 from typing import TYPE_CHECKING, Any, Mapping
@@ -40,7 +49,7 @@ from ftc_common.errors import ConfigError
 from ftc_common.model.faults import FaultSchedule, disturbance
 from ftc_common.model.gains import GainSet
 from ftc_common.model.discrete import reference
-from ftc_common.mavlink.telemetry import telemetry_messages, telemetry_payloads
+from ftc_common.mavlink.telemetry import NO_CORRECTION, telemetry_messages, telemetry_payloads
 
 from ftc_common.model.closed_loop import VehicleDynamics
 from sim_vehicle.core.params import ArmingDenied, ParamTable, actuator_fault, default_params, parameter_fault
@@ -67,6 +76,9 @@ _LONG_COMMANDS = frozenset({mav.MAV_CMD_INJECT_FAILURE, mav.MAV_CMD_SET_MESSAGE_
                             mav.MAV_CMD_GET_MESSAGE_INTERVAL})
 _NOISE = ("SIM_NOISE_VH", "SIM_NOISE_VV", "SIM_NOISE_TH")
 _CHANNEL = {0: "servo1", 1: "servo2", -1: "motor"}    # delta_c, delta_l, dA = A f3
+#: Corrections held back by SIM_CORR_DELAY_N at most, beyond the N + 1 a lockstep run holds:
+#: a flood of them is dropped ("delay_overflow") instead of growing the queue.
+_HELD_SPARE = 64
 # MAVLink FTP (the payload of FILE_TRANSFER_PROTOCOL): seq, session, opcode, size, req_opcode,
 # burst_complete, padding, offset; then data. The vehicle has no files: every request is
 # answered NAK UnknownCommand, so that a client (MAVProxy fetching parameters) falls back to
@@ -181,7 +193,12 @@ class Vehicle:
         """Time of the current sample in µs (exact for rates that divide 1e6), kept with k."""
         self.applied = np.zeros(plant.m)             # u_add held over (t_{k-1}, t_k]
         self.answered = False                        # a correction for t_k has arrived
-        self.drops = {"unsigned": 0, "wrong_target": 0, "wrong_group": 0, "future": 0}
+        self.drops = {"unsigned": 0, "wrong_target": 0, "wrong_group": 0, "future": 0,
+                      "delay_overflow": 0}
+        self.held: deque[tuple[int, int, np.ndarray]] = deque()
+        """Corrections held back by SIM_CORR_DELAY_N: (release k, sample time µs, values)."""
+        self.applied_age_ms = NO_CORRECTION
+        """Age of the correction in force over (t_{k-1}, t_k] at t_{k-1} (ms), -1 none."""
         self._reported: dict[str, int] = {}
         self._notices: list[Any] = []
         self._end_noticed = False
@@ -232,7 +249,12 @@ class Vehicle:
         midpoint.
         """
         t0 = self.t_s
+        if self.held:
+            self._release()
         u_add = self.guard.apply(t0, self.dt_s).copy()
+        g = self.guard
+        self.applied_age_ms = ((self.t_us - g.last_sample_us) / 1000.0
+                               if g.accepted and g.fresh(t0) else NO_CORRECTION)
         fw, f3 = self._inputs(self.k)
         self.dynamics.advance(u_add[None], fw, f3)
         self.k += 1
@@ -241,6 +263,22 @@ class Vehicle:
         self.answered = False
         self._measure()
         self._check_end()
+
+    def _release(self) -> None:
+        """Offer the held corrections whose SIM_CORR_DELAY_N samples are over to the guard,
+        judged at the current sample time."""
+        held, k, now = self.held, self.k, self.t_s
+        while held and held[0][0] <= k:
+            _, sample_us, values = held.popleft()
+            self.guard.offer(now, sample_us, values)
+
+    @property
+    def corrections_refused(self) -> tuple[int, int]:
+        """Corrections refused so far, all reasons (addressing to another vehicle aside), and
+        the stale ones among them: controls[5] and controls[6] of the telemetry."""
+        d, g = self.drops, self.guard.drops       # every sample: no dict is built
+        return (d["future"] + d["wrong_group"] + d["delay_overflow"] + sum(g.values()),
+                g["stale"])
 
     def _inputs(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """fw (1, n_sub (m + d)) and f3 (1,) of interval (t_k, t_{k+1}].
@@ -286,7 +324,9 @@ class Vehicle:
 
     def sample(self) -> list[Any]:
         """Telemetry of the current sample: ATTITUDE, LOCAL_POSITION_NED, ACTUATOR_CONTROL_TARGET."""
-        return telemetry_messages(self.t_us, self.y, self.u_mean, self.applied, self.q_rad_s)
+        rejected, stale = self.corrections_refused
+        return telemetry_messages(self.t_us, self.y, self.u_mean, self.applied, self.q_rad_s,
+                                  age_ms=self.applied_age_ms, rejected=rejected, stale=stale)
 
     def sample_payloads(self) -> tuple[tuple[int, bytes], ...]:
         """:meth:`sample` as packed ``(msg_id, payload)`` pairs, the form the adapter sends
@@ -297,8 +337,10 @@ class Vehicle:
         LinkError
             If a value does not fit its wire type (|y| beyond the float32 range).
         """
+        rejected, stale = self.corrections_refused
         return telemetry_payloads(self.t_us, self.y.tolist(), self.u_mean.tolist(),
-                                  self.applied.tolist(), self.q_rad_s)
+                                  self.applied.tolist(), self.q_rad_s,
+                                  age_ms=self.applied_age_ms, rejected=rejected, stale=stale)
 
     @property
     def custom_mode(self) -> int:
@@ -455,7 +497,13 @@ class Vehicle:
             # as out of order until simulated time caught up.
             self.drops["future"] += 1
             return
-        self.guard.offer(now_s, sample_us, np.array(controls[:2]))
+        n = int(self.params["SIM_CORR_DELAY_N"])
+        if n == 0:
+            self.guard.offer(now_s, sample_us, np.array(controls[:2]))
+        elif len(self.held) >= n + 1 + _HELD_SPARE:
+            self.drops["delay_overflow"] += 1
+        else:
+            self.held.append((self.k + n, sample_us, np.array(controls[:2])))
 
     def _param_read(self, msg: Any) -> list[Any]:
         index = int(msg.param_index)

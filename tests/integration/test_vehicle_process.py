@@ -138,7 +138,7 @@ def test_lockstep_session_with_an_independent_client(tmp_path: Path, procs: list
     gcs.mav.param_request_list_send(1, 1)
     values = [gcs.of("PARAM_VALUE") for _ in range(35)]
     assert sorted(v.param_index for v in values) == list(range(35))
-    assert {v.param_count for v in values} == {35} and {v.param_type for v in values} == {REAL32}
+    assert {v.param_count for v in values} == {36} and {v.param_type for v in values} == {REAL32}
     table = {v.param_id: v.param_value for v in values}
     assert table["SIM_RUN"] == 0.0 and table["SIM_LOCKSTEP"] == 1.0 and table["SIM_RATE_HZ"] == 250.0
 

@@ -105,9 +105,9 @@ def types(msgs: list[Any]) -> list[str]:
 def test_param_list_is_complete_and_indexed(make: Any, wire: Wire) -> None:
     v = make()
     out = v.handle(wire.frame(mav.MAVLink_param_request_list_message(1, 1)), 0.0)
-    assert len(out) == len(v.params) == 35
-    assert [m.param_index for m in out] == list(range(35))
-    assert {m.param_count for m in out} == {35} and {m.param_type for m in out} == {REAL32}
+    assert len(out) == len(v.params) == 36
+    assert [m.param_index for m in out] == list(range(36))
+    assert {m.param_count for m in out} == {36} and {m.param_type for m in out} == {REAL32}
     names = [m.param_id for m in out]
     assert names[:5] == ["SIM_RUN", "SIM_DURATION", "SIM_RATE_HZ", "SIM_LOCKSTEP", "SIM_WDOG_MS"]
     assert "FLT3_GAIN" in names and "UADD_RATE_L" in names
@@ -201,7 +201,7 @@ def test_param_set_for_other_system_is_ignored(make: Any, wire: Wire) -> None:
 def test_param_table_rejects_bad_defaults() -> None:
     kw = dict(rate_hz=250.0, lockstep=False, hold=False, duration_s=0.0, seed=0,
               noise_std=[0, 0, 0], u_add_limit=[3, 3], u_add_rate_limit_per_s=[200, 200])
-    assert len(ParamTable(default_params(**kw))) == 35  # type: ignore[arg-type]
+    assert len(ParamTable(default_params(**kw))) == 36  # type: ignore[arg-type]
     for bad in (dict(u_add_limit=[300, 3]), dict(noise_std=[0, 2, 0]), dict(duration_s=-1.0),
                 dict(seed=1 << 30)):
         with pytest.raises(ConfigError):
@@ -229,7 +229,7 @@ def test_unsigned_writes_dropped_silently_when_signing_required(make: Any, wire:
     assert v.drops["unsigned"] == 3 and v.params["SIM_NOISE_VH"] == 0.0
     assert types(param_set(v, wire, "SIM_NOISE_VH", 0.5, signed=True)) == ["PARAM_VALUE"]
     lenient = make(signing_required=True, allow_unsigned_read=True)
-    assert len(lenient.handle(read, 0.0)) == 35
+    assert len(lenient.handle(read, 0.0)) == 36
     assert param_set(lenient, wire, "SIM_NOISE_VH", 0.5) == []
 
 
@@ -547,7 +547,8 @@ def test_telemetry_fields_and_units(make: Any, gains: Any, config: Any) -> None:
     r = reference(config.plant, config.scenario.u_ref)
     assert act.time_usec == 0 and att.time_boot_ms == 0 and pos.time_boot_ms == 0
     assert act.controls[:2] == pytest.approx(list(gains.Kx @ x0 + gains.Kr @ r))
-    assert act.controls[2:] == [0.0] * 6
+    # Nothing applied, no correction in force (age -1), nothing refused.
+    assert act.controls[2:] == [0.0, 0.0, -1.0, 0.0, 0.0, 0.0]
     codec = MavCodec(system_id=1, component_id=1)
     for k in range(1, 6):
         v.advance()
@@ -558,7 +559,7 @@ def test_telemetry_fields_and_units(make: Any, gains: Any, config: Any) -> None:
         assert (pos.vx, pos.vz, att.pitch, att.pitchspeed) == (x[0], x[1], x[3], x[2])
         assert (pos.x, pos.y, pos.z, pos.vy, att.roll, att.yaw, att.rollspeed, att.yawspeed) == (0,) * 8
         assert act.group_mlx == 0 and act.controls[:2] == list(v.dynamics.u_mean[0])
-        assert act.controls[4:] == [0.0] * 4
+        assert act.controls[4:] == [-1.0, 0.0, 0.0, 0.0]   # no correction in force
         data = b"".join(codec.encode(m) for m in (att, pos, act))     # fits the wire types
         assert len(MavCodec(system_id=9, component_id=9).decode(data)) == 3
 

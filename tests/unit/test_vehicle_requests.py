@@ -27,7 +27,7 @@ from sim_vehicle.process import ProcessOptions, _Runner, build_vehicle
 KEY = bytes(range(32))
 STRANGER = ("127.0.0.1", 40001)
 GCS = ("127.0.0.1", 40002)
-N_PARAMS = 35
+N_PARAMS = 36
 SET_INTERVAL = mav.MAV_CMD_SET_MESSAGE_INTERVAL
 
 
@@ -55,14 +55,14 @@ def test_strangers_are_refused_and_counted_heartbeats_aside() -> None:
 
 def test_a_peer_budget_pays_replies_and_refills() -> None:
     limits = RequestLimits(burst_frames=100.0, rate_frames_per_s=10.0)
-    gate = RequestGate(limits, N_PARAMS)
+    gate = RequestGate(limits, 35)                 # a table of 35 parameters
     listing = frame_of(mav.MAVLink_param_request_list_message(1, 1))
     read = frame_of(mav.MAVLink_param_request_read_message(1, 1, b"SIM_RUN", -1))
     correction = frame_of(mav.MAVLink_set_actuator_control_target_message(0, 0, 1, 1, [0.0] * 8))
     assert (gate.estimate(listing), gate.estimate(read), gate.estimate(correction)) == (35, 1, 0)
     granted = 0
     while gate.admit(listing, GCS, peer=True, now_s=0.0):
-        gate.spend(GCS, N_PARAMS, now_s=0.0)
+        gate.spend(GCS, 35, now_s=0.0)
         granted += 1
     assert granted == 2 and gate.tokens(GCS, 0.0) == 30.0    # 100 = 2 x 35 + 30
     assert gate.drops["over_budget"] == 1
@@ -183,7 +183,7 @@ def test_a_packed_datagram_from_a_stranger_costs_16_frames_and_gets_nothing(
 
 def test_a_packed_datagram_from_a_peer_is_answered_within_its_budget() -> None:
     """From a peer (its HEARTBEAT first, in the same datagram): 15 lists looked at, 5 answered
-    (the burst of 200 reply frames pays 5 x 35), 10 refused; the replies leave 8 per round of
+    (the burst of 200 reply frames pays 5 x 36), 10 refused; the replies leave 8 per round of
     the event loop."""
     async def test(runner: _Runner, sent: Sent) -> None:
         handled = count_handled(runner)
