@@ -59,24 +59,60 @@ def _cmd_certify(args: argparse.Namespace) -> int:
         sweep = args.delay_sweep_ms / 1e3 if args.delay_sweep_ms > 0 else None
         cert = certify(gains, cfg, delay_sweep_s=sweep)
         failed = [k for k, ok in cert["checks"].items() if not ok]
+        if args.write and not failed:
+            _store_delay_margins(path, gains, cert)
         if args.json:
             print(json.dumps({"gains": path, **cert}))
         else:
             print(f"{path}: {'PASSED' if not failed else 'FAILED: ' + ', '.join(failed)}")
             for label, g in cert["gamma"].items():
                 print(f"  Gamma={label}: sampled-loop spectral radius {g['rho_sampled_loop']:.6f}")
-                dm = g.get("delay_margin")
-                if dm is not None:
+                for key, how in (("delay_margin", "without"),
+                                 ("delay_margin_predicted", "with")):
+                    dm = g.get(key)
+                    if dm is None:
+                        continue
                     covered = ", ".join(f"{f:g}" for f in dm["f3_covered"])
                     held = (f"{dm['samples']} samples = {dm['ms']:.0f} ms" if dm["bounded"] else
                             f">= {dm['ms']:.0f} ms ({dm['samples']} samples, the sweep's limit)")
-                    print(f"    correction delay margin {held}, for f3 in {{{covered}}}")
+                    print(f"    correction delay margin {how} the predictor {held}, for the "
+                          f"nominal plant and f3 in {{{covered}}}")
             for channel, g in cert.get("gain_to_error", {}).items():
                 bound = (f", certified bound {g['lmi_bound']:.4g}" if "lmi_bound" in g else "")
                 print(f"  {channel} -> e: peak gain {g['peak']:.4g} at {g['at_rad_s']:.3g} rad/s, "
                       f"DC {g['dc']:.4g}{bound}")
         status = status or (1 if failed else 0)
     return status
+
+
+def _store_delay_margins(path: str, gains: object, cert: dict[str, object]) -> None:
+    """Write the delay margins of a passed certificate into the gain file's stored one (the
+    service schedules Gamma from them); nothing else of the file changes."""
+    import dataclasses
+
+    from ftc_common.model.gains import GainSet, write_gains
+
+    assert isinstance(gains, GainSet)
+    stored = dict(gains.certificate or {})
+    per_gamma = {k: dict(v) for k, v in dict(stored.get("gamma", {})).items()}
+    for label, g in dict(cert["gamma"]).items():  # type: ignore[call-overload]
+        for key in ("delay_margin", "delay_margin_predicted"):
+            if key in g and label in per_gamma:
+                per_gamma[label][key] = g[key]
+    if not any(k in g for g in per_gamma.values()
+               for k in ("delay_margin", "delay_margin_predicted")):
+        print(f"  {path} stores no certificate per Gamma: no delay margins written")
+        return
+    stored["gamma"] = per_gamma
+    head = []
+    for line in Path(path).read_text(encoding="utf-8").splitlines():
+        if not line.startswith("#"):
+            break
+        head.append(line[2:] if line.startswith("# ") else line[1:])
+    note = f"Delay margins written by `gcs-service certify --gains {path} --write`."
+    header = "\n".join([h for h in head if not h.startswith("Delay margins written")] + [note])
+    write_gains(path, dataclasses.replace(gains, certificate=stored), header)
+    print(f"  wrote the delay margins into {path}")
 
 
 def _load_gain_sets(cfg_plant: object, paths: Sequence[str]) -> dict[str, object]:
@@ -219,6 +255,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config(p)
     p.add_argument("--gains", nargs="+", default=paths.default_gains(), help="gain files")
     p.add_argument("--json", action="store_true", help="one JSON document per gain set")
+    p.add_argument("--write", action="store_true",
+                   help="store the delay margins (with and without the predictor) in each "
+                        "gain file whose certificate passed: the service schedules Gamma "
+                        "from them")
     _add_delay_sweep(p)
     p.set_defaults(func=_cmd_certify)
 

@@ -81,6 +81,9 @@ class VehicleView:
     last_seen_s: float | None = None
     last_seq: int = 0
     missed_alarms: int = 0
+    delay: str | None = None
+    """The loop as the status reports it: delay, jitter, loss, refusals, margin, predictor."""
+    monitor_only: str | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -196,12 +199,36 @@ def _apply_status(view: VehicleView, doc: Mapping[str, Any]) -> VehicleView:
     router = zenoh_info.get("router_connected")
     service = zenoh_info.get("service")
     threshold = _number(doc.get("threshold"))
-    return replace(view, link=link, alarm=alarm,
+    held = doc.get("monitor_only")
+    return replace(view, link=link, alarm=alarm, delay=_delay_text(doc),
+                   monitor_only=held if isinstance(held, str) else None,
                    drops=drops if type(drops) is int else view.drops,
                    router_connected=router if isinstance(router, bool) else view.router_connected,
                    service=service if isinstance(service, str) else view.service,
                    threshold=threshold if threshold else view.threshold,
                    **_control_state(view, doc))
+
+
+def _delay_text(doc: Mapping[str, Any]) -> str | None:
+    """"100 ms ±1.2 (max 104, margin 300) pred, loss 1%/0%, refused 3 (stale 0)": the loop
+    delay of a status document, None when it reports none."""
+    if "delay_ms" not in doc:
+        return None
+    delay, jitter, dmax = (_number(doc.get(k)) for k in ("delay_ms", "jitter_ms", "delay_max_ms"))
+    margin = _number(doc.get("delay_margin_ms"))
+    text = "-" if delay is None else f"{delay:.0f} ms ±{jitter or 0.0:.1f}"
+    if dmax is not None:
+        text += f" (max {dmax:.0f}, margin {_fmt(margin)})"
+    if doc.get("predicting") is True:
+        text += " pred"
+    down, up = _number(doc.get("loss_down")), _number(doc.get("loss_up"))
+    if down is not None or up is not None:
+        text += (f", loss {'-' if down is None else f'{down:.0%}'}"
+                 f"/{'-' if up is None else f'{up:.0%}'}")
+    rejected, stale = doc.get("vehicle_rejected"), doc.get("vehicle_stale")
+    if type(rejected) is int and rejected:
+        text += f", refused {rejected} (stale {stale})"
+    return text
 
 
 def _control_state(view: VehicleView, doc: Mapping[str, Any]) -> dict[str, Any]:
@@ -376,7 +403,8 @@ def render_table(state: MonitorState, now_s: float | None = None, *,
         caption.append(KEY_HELP)
     table = Table(title="FTC ground station", caption=Text("\n".join(caption)))
     for column in ("vehicle", "state", "age [s]", "link", "alarm", "last alarm t [s]",
-                   "statistic / threshold [1]", "u_add", "FTC", "drops", "missed alarms"):
+                   "statistic / threshold [1]", "u_add", "FTC", "delay / loss [down/up]",
+                   "drops", "missed alarms"):
         table.add_column(Text(column))
     for name in sorted(state.vehicles):
         v = state.vehicles[name]
@@ -388,12 +416,15 @@ def render_table(state: MonitorState, now_s: float | None = None, *,
         age = "-" if now_s is None or v.last_seen_s is None else f"{now_s - v.last_seen_s:.1f}"
         ftc = "-" if v.ftc_enabled is None else \
             f"{'on' if v.ftc_enabled else 'off'} {_gamma_text(v.gamma)}"
+        if v.monitor_only:
+            ftc += " (monitor only: delay beyond margin)"
         marker = "> " if interactive and name == state.selected else ""
         table.add_row(Text(marker + name),
                       Text(where, style="" if where == "live" else "bold yellow"),
                       Text(age), Text(link), alarm, Text(_fmt(v.last_alarm_t_s)),
                       Text(f"{_fmt(v.statistic)} / {_fmt(v.threshold)}"), Text(_u_add_text(v)),
-                      Text(ftc), Text("-" if v.drops is None else str(v.drops)),
+                      Text(ftc), Text(v.delay or "-"),
+                      Text("-" if v.drops is None else str(v.drops)),
                       Text(str(v.missed_alarms)))
     return table
 

@@ -23,6 +23,14 @@ Invariants
   ramps its applied u_add down at its rate limit, and its watchdog stays fed.
 * An acknowledgement belongs to one raised alarm: it ends when that alarm clears or is raised
   anew.
+* The link as it is (:mod:`~gcs_service.core.link_estimate`): the delay with which corrections
+  are applied is estimated from the vehicle's reports. Above 0 the state predictor
+  (:mod:`~gcs_service.core.predictor`) computes each correction for the moment it will be
+  applied; at 0 the path is the one without it. Gamma follows the certified schedule
+  (:mod:`~gcs_service.core.delay_schedule`) unless the operator chose one. A delay beyond the
+  certified margin of the Gamma in force puts the channel in monitor-only and raises a link
+  alarm naming the delay and the margin, at the sample that shows it; a delay near the
+  vehicle's SIM_WDOG_MS, or corrections it reports stale, raise a link alarm naming both.
 """
 
 from __future__ import annotations
@@ -33,17 +41,23 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ftc_common.config import DetectorSettings, Plant
+from ftc_common.config import DetectorSettings, Plant, Rates
 from ftc_common.errors import LinkError
 from ftc_common.model.gains import GainSet
 
-from gcs_service.core.control import ControlRefused, certified_gammas, check_gamma
+from gcs_service.core.control import ControlRefused, certified_gammas, check_gamma, gamma_label
+from gcs_service.core.delay_schedule import delay_margins
 from gcs_service.core.detector import DetectorSamples
 from gcs_service.core.ftc import FtcCore
+from gcs_service.core.link_estimate import LinkEstimate
+from gcs_service.core.predictor import DelayPredictor, predictor_model
 
 FloatArray = NDArray[np.float64]
 
 OUTPUT_NAMES = ("Vh", "Vv", "theta")
+
+WATCHDOG_NEAR = 0.8
+"""A measured delay at or above this fraction of the vehicle's SIM_WDOG_MS raises the link alarm."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -59,6 +73,12 @@ class TelemetrySample:
     """Mean commanded input over the interval ending at t_us."""
     u_add_applied: FloatArray
     """The u_add the vehicle actually applied over that interval."""
+    age_ms: float = -1.0
+    """Age of the correction in force over that interval at its start (ms), -1: none."""
+    rejected: int = 0
+    """Corrections the vehicle refused so far."""
+    stale: int = 0
+    """Of them, stale (older than its SIM_WDOG_MS)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -78,8 +98,12 @@ class AlarmEvent:
     threshold: float | None
     channels: tuple[str, ...] = ()
     reason: str | None = None
-    """Why, when not the detector or the link watch: "restart" (an alarm the service's log
-    left open when it stopped is closed or confirmed when it starts again)."""
+    """Why, when not the detector or the telemetry timeout: "restart" (an alarm the service's
+    log left open when it stopped is closed or confirmed when it starts again),
+    "delay_beyond_margin" (statistic the delay, threshold the certified margin, s) or
+    "delay_near_watchdog" (statistic the delay, threshold the vehicle's SIM_WDOG_MS, s)."""
+    detail: str | None = None
+    """One line for the operator naming the quantities of ``reason``."""
 
     def as_dict(self) -> dict[str, Any]:
         doc = {"event": self.event, "kind": self.kind, "t_s": self.t_s,
@@ -87,6 +111,8 @@ class AlarmEvent:
                "channels": list(self.channels)}
         if self.reason is not None:
             doc["reason"] = self.reason
+        if self.detail is not None:
+            doc["detail"] = self.detail
         return doc
 
 
@@ -126,13 +152,20 @@ class VehicleChannel:
         way) is held back until confirmed; None: the telemetry timeout, or the bridged gap
         if that is longer.
     jump_confirm : consecutive, mutually continuing far samples that move the stream.
+    rates : the telemetry and autopilot rates; with them the state predictor is built (its
+        model needs the autopilot rate), without them the channel never predicts.
+    predictor : predict corrections over the measured delay (needs ``rates``).
+    gamma_schedule : choose Gamma from the certified delay schedule (``gamma`` is the largest
+        allowed); False keeps ``gamma`` whatever the delay.
     """
 
     def __init__(self, sys_id: int, plant: Plant, gains: GainSet, detector: DetectorSettings,
                  gamma: FloatArray, dt_s: float, u_add_limit: FloatArray, *, enabled: bool = True,
                  telemetry_timeout_s: float = 0.5, max_gap: int = 25, warmup_s: float = 2.0,
                  warmup_max_s: float = 10.0, y_abs_max: float = 1e3,
-                 max_jump_s: float | None = None, jump_confirm: int = 3) -> None:
+                 max_jump_s: float | None = None, jump_confirm: int = 3,
+                 rates: Rates | None = None, predictor: bool = True,
+                 gamma_schedule: bool = False) -> None:
         self.sys_id = sys_id
         self.dt_s = dt_s
         self.gain_set = gains.name
@@ -166,6 +199,22 @@ class VehicleChannel:
         self.jump_confirm = jump_confirm
         self._far_t_us: int | None = None     # the last held-back far sample's time
         self._far_n = 0                       # how many in a row continue one another
+        # The link as it is: delay estimate, predictor, certified schedule, link alarms.
+        self.link = LinkEstimate(dt_s, window=max(1, round(1.0 / dt_s)))
+        self.predictor = (DelayPredictor(predictor_model(plant, gains, rates), dt_s,
+                                         u_add_limit) if predictor and rates is not None
+                          else None)
+        self._predicting = False
+        self.margins = delay_margins(gains.certificate, self.certified_gammas, dt_s)
+        self.gamma_schedule = gamma_schedule
+        self._gamma_max = tuple(float(g) for g in np.diag(self.core.Gamma))
+        self._ftc_wanted = enabled
+        self.monitor_only: str | None = None
+        """Why the link holds the channel in monitor-only (the alarm's detail), or None."""
+        self.watchdog_ms: float | None = None
+        """The vehicle's SIM_WDOG_MS as last read from it, None until then."""
+        self.watchdog_alarm: str | None = None
+        self._stale_seen = 0
 
     def _reset(self, sample: TelemetrySample) -> None:
         self.core.t_s = None
@@ -174,6 +223,10 @@ class VehicleChannel:
         self._started_t_s = sample.t_us * 1e-6
         self._warm = True
         self.counters.resets += 1
+        self.link.reset()
+        if self.predictor is not None:
+            self.predictor.reset()
+        self._predicting = False
 
     def _fault_channels(self, e_y: FloatArray) -> tuple[str, ...]:
         contrib = e_y * (self._sig @ e_y)
@@ -214,6 +267,7 @@ class VehicleChannel:
                 int(round((sample.t_us - self._last_t_us) * 1e-6 / self.dt_s))
             if self._last_t_us is None or not self.link_up or gap > self.max_gap or moved:
                 self._reset(sample)
+                gap = 1                       # a new session: nothing counted as missing
             else:
                 if gap > 1:
                     # Checked before anything steps: bridging steps the core on interpolated
@@ -266,10 +320,71 @@ class VehicleChannel:
             self.fault_alarm = False
             self.acknowledged.discard("fault")
             events.append(AlarmEvent("clear", "fault", t_s, stat, self.threshold))
+        self.link.on_sample(sample.t_us, gap, sample.age_ms, sample.rejected, sample.stale)
+        if self.link.delay_max_samples is not None or self._stale_seen != sample.stale:
+            events += self._watch_link(t_s, sample.stale)
         u = self.core.u_add[0]
+        d = self.link.delay_samples
+        if d and self.predictor is not None and self.core.enabled:
+            if not self._predicting:
+                self.predictor.reset()
+                self._predicting = True
+            u = self.predictor.step(sample.t_us, u, d)
+        else:
+            self._predicting = False
+        self.link.on_sent(True)
         corr = Correction(self.sys_id, sample.t_us, tuple(u.tolist()))
         self.counters.corrections += 1
         return StepOutcome(corr, tuple(events), t_s, u, e_y, stat)
+
+    def _watch_link(self, t_s: float, stale: int) -> list[AlarmEvent]:
+        """Schedule Gamma for the measured delay, hold the channel in monitor-only beyond the
+        certified margin, and watch the vehicle's watchdog; the alarm events of the changes."""
+        events: list[AlarmEvent] = []
+        dmax = self.link.delay_max_samples
+        pred = self.predictor is not None
+        if dmax is not None:
+            if self.gamma_schedule:
+                g = self.margins.schedule(self._gamma_max, dmax, pred)
+                if g is not None and g != self.gamma:
+                    self.core.set_gamma(np.asarray(g))
+            margin = self.margins.margin(self.gamma, pred)
+            if dmax > margin and self.monitor_only is None:
+                delay_s, margin_s = dmax * self.dt_s, margin * self.dt_s
+                self.monitor_only = (
+                    f"delay {delay_s * 1e3:.0f} ms ({dmax} samples) beyond the certified margin "
+                    f"{self.margins.describe(self.gamma, pred)}: monitor only")
+                self._apply_enabled()
+                events.append(AlarmEvent("raise", "link", t_s, delay_s, margin_s,
+                                         reason="delay_beyond_margin", detail=self.monitor_only))
+            elif dmax <= margin and self.monitor_only is not None:
+                self.monitor_only = None
+                self._apply_enabled()
+                events.append(AlarmEvent("clear", "link", t_s, dmax * self.dt_s,
+                                         margin * self.dt_s, reason="delay_beyond_margin"))
+        wdog = self.watchdog_ms
+        if wdog is not None:
+            delay_ms = None if dmax is None else dmax * self.dt_s * 1e3
+            newly_stale = stale > self._stale_seen
+            near = (delay_ms is not None and delay_ms >= WATCHDOG_NEAR * wdog) or newly_stale
+            if near and self.watchdog_alarm is None:
+                shown = "unknown" if delay_ms is None else f"{delay_ms:.0f} ms"
+                what = "; the vehicle reports stale corrections" if newly_stale else ""
+                self.watchdog_alarm = (f"delay {shown} approaches the vehicle's SIM_WDOG_MS "
+                                       f"{wdog:.0f} ms{what}")
+                events.append(AlarmEvent("raise", "link", t_s,
+                                         None if delay_ms is None else delay_ms / 1e3,
+                                         wdog / 1e3, reason="delay_near_watchdog",
+                                         detail=self.watchdog_alarm))
+            elif not near and self.watchdog_alarm is not None and delay_ms is not None:
+                self.watchdog_alarm = None
+                events.append(AlarmEvent("clear", "link", t_s, delay_ms / 1e3, wdog / 1e3,
+                                         reason="delay_near_watchdog"))
+        self._stale_seen = stale
+        return events
+
+    def _apply_enabled(self) -> None:
+        self.core.enabled = self._ftc_wanted and self.monitor_only is None
 
     def on_tick(self, now_s: float) -> list[AlarmEvent]:
         """Link supervision on the local clock."""
@@ -292,7 +407,8 @@ class VehicleChannel:
 
     @property
     def ftc_enabled(self) -> bool:
-        return self.core.enabled
+        """The operator's choice (the link may still hold the channel in monitor-only)."""
+        return self._ftc_wanted
 
     @property
     def gamma(self) -> tuple[float, ...]:
@@ -308,13 +424,16 @@ class VehicleChannel:
         """Turn the correction on or off; off, every following correction is zero."""
         if not isinstance(enabled, bool):
             raise ControlRefused(f"FTC on/off: expected true or false, got {enabled!r}")
-        self.core.enabled = enabled
+        self._ftc_wanted = enabled
+        self._apply_enabled()
 
     def set_gamma(self, gamma: tuple[float, ...] | float) -> tuple[float, ...]:
         """Use another Gamma from the next sample on; only one the gain set's certificate
         covers (:func:`~gcs_service.core.control.check_gamma`). Returns the Gamma now in use."""
         values = check_gamma(gamma, self.certified_gammas, self.core.m, self.gain_set)
         self.core.set_gamma(np.asarray(values))
+        self.gamma_schedule = False          # the operator's Gamma holds whatever the delay
+        self._gamma_max = values
         return values
 
     def acknowledge(self, kind: str | None = None) -> tuple[str, ...]:
@@ -344,4 +463,10 @@ class VehicleChannel:
                 "gaps_bridged": self.counters.gaps_bridged,
                 "threshold": self.threshold, "calibrated": self.threshold > 0,
                 "warming_up": self._warm, "ftc_enabled": self.ftc_enabled,
-                "gamma": list(self.gamma), "acknowledged": sorted(self.acknowledged)}
+                "gamma": list(self.gamma), "acknowledged": sorted(self.acknowledged),
+                **self.link.as_dict(), "predictor": self.predictor is not None,
+                "predicting": self._predicting, "gamma_schedule": self.gamma_schedule,
+                "delay_margin_ms": self.margins.margin(self.gamma, self.predictor is not None)
+                * self.dt_s * 1e3,
+                "monitor_only": self.monitor_only, "watchdog_ms": self.watchdog_ms,
+                "watchdog_alarm": self.watchdog_alarm}

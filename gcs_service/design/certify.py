@@ -35,6 +35,7 @@ from ftc_common.model.closed_loop import VehicleDynamics
 
 from gcs_service.design import synthesis as syn
 from gcs_service.core.ftc import FtcCore, gamma_matrix
+from gcs_service.core.predictor import PredictorModel, predictor_model
 
 FloatArray = NDArray[np.float64]
 
@@ -93,11 +94,61 @@ def delayed_loop_matrix(M0: FloatArray, m: int, delay: int) -> FloatArray:
     return M
 
 
+def predicted_loop_matrix(M0: FloatArray, m: int, delay: int, model: PredictorModel
+                          ) -> FloatArray:
+    """:func:`delayed_loop_matrix` with the corrections computed by the state predictor
+    (:class:`~gcs_service.core.predictor.DelayPredictor`, without limits) for the moment they
+    are applied. ``delay = 0`` gives ``M0`` (the predictor is not used without delay).
+
+    State [s, q_0 ... q_d, dx, u^_prev]: q_j the correction applied j intervals from now,
+    dx the predictor's displacement, u^_prev the law's correction of the previous sample.
+    One interval maps (docs/mathematics.md):
+
+        s'  = A_s s + B_s q_0
+        u^' = C_s s + D_s q_0                       (the law (39) at the new sample)
+        dx' = Phi dx + Gamma_u (q_0 - u^_prev)
+        q_j' = q_{j+1}  (j < d),   q_d' = u^' - K_c (Phi^d dx' + H_d [q_1 ... q_d] - S_d u^')
+        u^_prev' = u^'
+    """
+    if delay == 0:
+        return M0.copy()
+    k = M0.shape[0] - m
+    n = model.n
+    As, Bs, Cs, Ds = M0[:k, :k], M0[:k, k:], M0[k:, :k], M0[k:, k:]
+    Pd, H, S = model.horizon(delay)
+    iq = k                                   # q_0 at iq, q_j at iq + j m
+    ix = k + m * (delay + 1)
+    iu = ix + n
+    dim = iu + m
+    M = np.zeros((dim, dim))
+    M[:k, :k] = As
+    M[:k, iq:iq + m] = Bs
+    for j in range(delay):
+        M[iq + j * m:iq + (j + 1) * m, iq + (j + 1) * m:iq + (j + 2) * m] = np.eye(m)
+    # u^' and dx' as rows over the old state
+    U = np.zeros((m, dim))
+    U[:, :k] = Cs
+    U[:, iq:iq + m] = Ds
+    X = np.zeros((n, dim))
+    X[:, ix:ix + n] = model.Phi
+    X[:, iq:iq + m] = model.Gu
+    X[:, iu:iu + m] = -model.Gu
+    M[ix:ix + n] = X
+    M[iu:iu + m] = U
+    # q_d' = u^' - K_c (Phi^d dx' + H_d [q_1..q_d] - S_d u^')
+    pred = Pd @ X - S @ U
+    pred[:, iq + m:iq + m * (delay + 1)] += H
+    M[iq + delay * m:iq + (delay + 1) * m] = U - model.Kc @ pred
+    return M
+
+
 def delay_margin(plant: Plant, gains: GainSet, rates: Rates, gamma: FloatArray, *,
-                 sweep_s: float = 0.3, f3_values: Sequence[float] = (0.0, 0.15, 0.3)
-                 ) -> dict[str, Any]:
+                 sweep_s: float = 0.3, f3_values: Sequence[float] = (0.0, 0.15, 0.3),
+                 predictor: PredictorModel | None = None) -> dict[str, Any]:
     """The largest correction delay d (telemetry intervals) such that the delayed loop is
-    stable, rho(M(d')) < 1, for every d' <= d and every parameter fault in ``f3_values``.
+    stable, rho(M(d')) < 1, for every d' <= d and every parameter fault in ``f3_values``;
+    with ``predictor``, the loop whose corrections come from the state predictor
+    (:func:`predicted_loop_matrix`).
 
     Swept from 0 to ``sweep_s`` (rounded down to intervals); ``bounded`` says whether an
     unstable delay was found inside the sweep. If not, the margin is at least the sweep.
@@ -105,11 +156,17 @@ def delay_margin(plant: Plant, gains: GainSet, rates: Rates, gamma: FloatArray, 
     h = rates.dt_s
     top = int(np.floor(sweep_s / h + 1e-9))
     loops = {f: sampled_loop_matrix(plant, gains, rates, gamma, f) for f in f3_values}
+
+    def loop(M0: FloatArray, delay: int) -> FloatArray:
+        if predictor is None:
+            return delayed_loop_matrix(M0, plant.m, delay)
+        return predicted_loop_matrix(M0, plant.m, delay, predictor)
+
     worst: list[float] = []
     first_unstable: int | None = None
     for delay in range(top + 1):
-        worst.append(max(float(np.abs(sla.eigvals(delayed_loop_matrix(M0, plant.m, delay),
-                                                   overwrite_a=True, check_finite=False)).max())
+        worst.append(max(float(np.abs(sla.eigvals(loop(M0, delay), overwrite_a=True,
+                                                   check_finite=False)).max())
                          for M0 in loops.values()))
         if not worst[-1] < 1.0:
             first_unstable = delay
@@ -118,6 +175,7 @@ def delay_margin(plant: Plant, gains: GainSet, rates: Rates, gamma: FloatArray, 
     return {"samples": margin, "ms": margin * h * 1e3, "bounded": first_unstable is not None,
             "sweep_samples": top, "sweep_ms": top * h * 1e3,
             "f3_covered": [float(f) for f in f3_values],
+            "predictor": predictor is not None,
             "rho_at_margin": worst[margin] if margin >= 0 else None,
             "rho_first_unstable": worst[-1] if first_unstable is not None else None}
 
@@ -182,7 +240,9 @@ def certify(gains: GainSet, cfg: VehicleConfig, lmi_records: Sequence[syn.LmiRec
     """Build the certificate of ``gains`` for ``cfg``; ``passed`` says whether it holds.
 
     With ``delay_sweep_s``, each Gamma's entry also holds its :func:`delay_margin` over that
-    sweep (information, not a check: the margin says which delays the loop survives)."""
+    sweep, without the predictor (``delay_margin``) and with it (``delay_margin_predicted``):
+    information, not a check. The margins say which delays the loop survives; the service
+    schedules Gamma from them and goes to monitor-only beyond the largest."""
     P, rates = cfg.plant, cfg.rates
     m = P.m
     if gammas is None:
@@ -229,6 +289,7 @@ def certify(gains: GainSet, cfg: VehicleConfig, lmi_records: Sequence[syn.LmiRec
                 w["peak"] <= bound * (1 + 1e-6))
         cert["gain_to_error"] = gains_to_e
     per_gamma = {}
+    model: PredictorModel | None = None
     for key, G in uniq.items():
         label = "diag(" + ", ".join(f"{g:g}" for g in key) + ")"
         filt = P.A - P.B @ (G - np.eye(m)) @ gains.K @ P.C
@@ -238,6 +299,10 @@ def certify(gains: GainSet, cfg: VehicleConfig, lmi_records: Sequence[syn.LmiRec
         if delay_sweep_s is not None and rho_loop < 1:
             per_gamma[label]["delay_margin"] = delay_margin(P, gains, rates, G,
                                                             sweep_s=delay_sweep_s)
+            if model is None:
+                model = predictor_model(P, gains, rates)
+            per_gamma[label]["delay_margin_predicted"] = delay_margin(
+                P, gains, rates, G, sweep_s=delay_sweep_s, predictor=model)
         checks[f"filter Gamma={label} Hurwitz"] = spectral_abscissa(filt) < 0
         checks[f"sampled loop Gamma={label} stable"] = rho_loop < 1
     cert["gamma"] = per_gamma

@@ -103,11 +103,18 @@ class SampleAssembler:
             self.counters.non_finite += 1
             return None
         self.counters.samples += 1
+        # The vehicle's report on the corrections (docs/mavlink.md §3): the age of the one in
+        # force (-1: none) and the refusals. A value that is not a finite, non-negative count
+        # is taken as "none" / unchanged: it only feeds the link estimate, never an actuator.
+        age, rej, stale = c[4], c[5], c[6]
         return TelemetrySample(
             sys_id=sys_id, t_us=int(act.time_usec),
             y=np.array([pos.vx, pos.vz, att.pitch], dtype=float),
             u_mean=np.array([c[0], c[1]], dtype=float),
-            u_add_applied=np.array([c[2], c[3]], dtype=float))
+            u_add_applied=np.array([c[2], c[3]], dtype=float),
+            age_ms=age if 0.0 <= age <= 1e7 else -1.0,
+            rejected=int(rej) if 0.0 <= rej < 1e8 else 0,
+            stale=int(stale) if 0.0 <= stale < 1e8 else 0)
 
 
 def encode_correction(codec: MavCodec, corr: Correction) -> bytes:

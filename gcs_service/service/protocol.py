@@ -76,6 +76,8 @@ class GcsSettings:
     """Emit :class:`FramesReceived` for every datagram, for the adapter's recording."""
     bindings: dict[int, Address] = field(default_factory=dict)
     """Sysids pinned to their configured address (each among ``vehicles``)."""
+    predictor: bool = True
+    """Predict corrections over the measured loop delay (docs/mathematics.md)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -117,7 +119,11 @@ STATUS_UNITS = {"uptime_s": "s", "threshold": "1", "samples": "1", "corrections"
                 "rejected": "1", "resets": "1", "gaps_bridged": "1", "mavlink_drops": "1",
                 "foreign_datagrams": "1", "incomplete_samples": "1", "non_finite_samples": "1",
                 "gamma": "1", "wrong_address": "1", "wrong_address_samples": "1",
-                "wrong_key_frames": "1"}
+                "wrong_key_frames": "1", "delay_ms": "ms", "delay_samples": "1",
+                "delay_max_ms": "ms", "jitter_ms": "ms", "applied_age_ms": "ms",
+                "loss_down": "1", "loss_up": "1", "vehicle_rejected": "1",
+                "vehicle_stale": "1", "delay_margin_ms": "ms", "watchdog_ms": "ms"}
+_WDOG = "SIM_WDOG_MS"
 _DEFAULT_NAME = re.compile(r"vehicle([1-9][0-9]{0,2})")
 
 
@@ -232,6 +238,7 @@ class GcsProtocol:
             frames = self.codec.decode(data)
         if self.record_frames:
             self._events.append(FramesReceived([frame.raw for frame in frames]))
+        self._param_values(frames, addr)
         for sample in self.assembler.feed_datagram(frames, addr):
             sys_id = sample.sys_id
             if not self.bindings.accept(sys_id, addr, now, proven=sys_id in own):
@@ -274,6 +281,28 @@ class GcsProtocol:
                        "gain_set": self.gains.name, "units": dict(STATUS_UNITS)})
             self._events.append(StatusReport(name, st))
 
+    def _beat(self, codec: MavCodec) -> bytes:
+        """A HEARTBEAT; while a vehicle heard from has not told its SIM_WDOG_MS, followed in
+        the same datagram by a PARAM_REQUEST_READ of it (to whichever vehicle is there:
+        target 0). The service reads that safety limit and never writes it."""
+        beat = encode_heartbeat(codec)
+        if any(ch.watchdog_ms is None for ch in list(self.channels.values())):
+            beat += codec.encode(codec.mav.param_request_read_encode(0, VEHICLE_COMPID,
+                                                                     _WDOG.encode(), -1))
+        return beat
+
+    def _param_values(self, frames: Sequence[Any], addr: Address) -> None:
+        """SIM_WDOG_MS in a PARAM_VALUE (our read's answer, or the broadcast echo of anyone's
+        PARAM_SET) from a vehicle's bound address: its channel's watchdog."""
+        for frame in frames:
+            if frame.name != "PARAM_VALUE" or frame.msg.param_id != _WDOG:
+                continue
+            ch = self.channels.get(frame.sys_id)
+            value = float(frame.msg.param_value)
+            if ch is not None and self.address_of.get(frame.sys_id) == addr and \
+                    0.0 < value < 1e7:
+                ch.watchdog_ms = value
+
     def drop_counts(self) -> dict[str, int]:
         """The drop counters of every codec, summed by reason."""
         total = self.codec.counters.as_dict()
@@ -289,7 +318,7 @@ class GcsProtocol:
         the one it can verify, and learns the service from it)."""
         own = self.vehicle_codecs
         if not own:
-            return [(encode_heartbeat(self.codec), None)]
+            return [(self._beat(self.codec), None)]
         unbound = [c for s, c in own.items() if self.bindings.address(s) is None]
         out: list[tuple[bytes, Address | None]] = []
         for addr in sorted(self.vehicles):
@@ -299,7 +328,7 @@ class GcsProtocol:
                 c = own.get(s, self.codec)
                 if c not in codecs:
                     codecs.append(c)
-            out += [(encode_heartbeat(c), addr) for c in codecs]
+            out += [(self._beat(c), addr) for c in codecs]
         return out
 
     # ------------------------------------------------------------------ operator control
@@ -409,6 +438,8 @@ class GcsProtocol:
         gamma = pending.get("gamma")
         ch = self._make_channel(sys_id, self.gamma if gamma is None else np.asarray(gamma),
                                 pending.get("enabled", self.settings.enabled))
+        if gamma is not None:
+            ch.gamma_schedule = False          # the operator's Gamma holds whatever the delay
         if name in self._confirmed_link_alarms:
             self._confirmed_link_alarms.discard(name)
             ch.confirm_link_alarm()
@@ -417,7 +448,9 @@ class GcsProtocol:
     def _make_channel(self, sys_id: int, gamma: Any, enabled: bool) -> VehicleChannel:
         return VehicleChannel(sys_id, self.cfg.plant, self.gains, self.detector, gamma,
                               self.cfg.rates.dt_s, self.cfg.ftc.u_add_limit, enabled=enabled,
-                              telemetry_timeout_s=self.settings.telemetry_timeout_s)
+                              telemetry_timeout_s=self.settings.telemetry_timeout_s,
+                              rates=self.cfg.rates, predictor=self.settings.predictor,
+                              gamma_schedule=self.settings.gamma is None)
 
     def warm_up(self, samples: int = 3) -> None:
         """Take a few synthetic samples through throwaway codecs, assembler and channel.

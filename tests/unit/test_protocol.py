@@ -144,8 +144,10 @@ def test_link_supervision_runs_on_the_protocol_timer(cfg: VehicleConfig, synth: 
     proto.handle_timer(last + 0.1)
     out = proto.datagrams_to_send()
     assert [to for _, to in out] == [None]                 # a heartbeat for every vehicle
-    [beat] = h.vcodec.decode(out[0][0])
+    # The heartbeat, and (SIM_WDOG_MS not heard yet) the read of the vehicle's watchdog.
+    beat, read = h.vcodec.decode(out[0][0])
     assert beat.name == "HEARTBEAT" and beat.msg.type == mav.MAV_TYPE_GCS
+    assert read.name == "PARAM_REQUEST_READ" and read.msg.param_id == "SIM_WDOG_MS"
     status = [e for e in proto.events() if type(e) is StatusReport]
     assert len(status) == 1 and status[0].document["link_up"] is True
     assert status[0].document["samples"] == 50
@@ -565,8 +567,9 @@ def test_a_vehicle_with_its_own_key(cfg: VehicleConfig, synth: GainSet) -> None:
     beats = proto.datagrams_to_send()
     assert sorted(to for _, to in beats) == [V1, V2]           # bound: one key each
     for data, to in beats:
-        [frame] = fleet.codecs[1 if to == V1 else 2].decode(data)
-        assert frame.signed                                     # verified with the right key
+        frames = fleet.codecs[1 if to == V1 else 2].decode(data)
+        assert [f.name for f in frames] == ["HEARTBEAT", "PARAM_REQUEST_READ"]
+        assert all(f.signed for f in frames)                    # verified with the right key
     # Vehicle 1 signs from V2 now (its port changed): its own key proves it, at once.
     fleet.addr[1] = V2
     fleet.step(1)

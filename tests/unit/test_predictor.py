@@ -1,0 +1,109 @@
+"""The state predictor for delayed corrections (gcs_service.core.predictor) against a reference
+simulation of the delayed loop.
+
+The reference steps the vehicle's dynamics, the service's core and the predictor themselves,
+with a queue that holds each correction back d intervals, exactly as the live loop does with
+SIM_CORR_DELAY_N = d in lockstep. It checks the derivation twice: the certificate's loop matrix
+with the predictor (``predicted_loop_matrix``) is that simulation, step for step; and the
+predictor makes the paper scenario's error smaller than the same delay without it."""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+import pytest
+from tolerance import assert_close, magnitude
+
+from ftc_common.config import VehicleConfig
+from ftc_common.model.closed_loop import VehicleDynamics
+from ftc_common.model.gains import GainSet
+from gcs_service.core.ftc import FtcCore, gamma_matrix
+from gcs_service.core.predictor import DelayPredictor, predictor_model
+from gcs_service.design.certify import predicted_loop_matrix, sampled_loop_matrix
+from gcs_service.sim.delayed import delayed_scenario
+
+
+def stepped(cfg: VehicleConfig, gains: GainSet, gamma: float, delay: int, f3: float,
+            steps: int, seed: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """Trajectory of [x, core memory] from a random state, r = f = w = 0, no limits; and the
+    same state's initial vector in the layout of ``predicted_loop_matrix``."""
+    P, rates = cfg.plant, cfg.rates
+    rng = np.random.default_rng(seed)
+    x0 = rng.standard_normal(P.n)
+    veh = VehicleDynamics(P, gains.Kx, gains.Kr, np.zeros(P.p), rates, gains.autopilot,
+                          x0[None])
+    core = FtcCore(P, gains, gamma_matrix(gamma, P.m), rates.dt_s, None, y_abs_max=1e300)
+    mem0 = rng.standard_normal(core.memory.shape[1])
+    core.memory[:] = mem0
+    core.t_s = 0.0
+    model = predictor_model(P, gains, rates)
+    pred = DelayPredictor(model, rates.dt_s, None, max_delay=delay)
+    # Corrections in flight at the start: q_0 .. q_d, the last one "computed from sample 0".
+    q0 = rng.standard_normal((delay + 1, P.m))
+    queue = deque(q0)
+    dx0 = rng.standard_normal(P.n)
+    uprev0 = rng.standard_normal(P.m)
+    pred.dx[:] = dx0
+    pred._uhat_prev = uprev0.copy()
+    pred._k = 0
+    dt_us = round(rates.dt_s * 1e6)
+    for j in range(delay + 1):                  # q_j was sent for sample j - d
+        pred._ring[(j - delay) % pred._ring.shape[0]] = q0[j]
+    fw = np.zeros((1, veh.n_sub * (P.m + P.D.shape[1])))
+    traj = np.empty((steps, P.n + core.memory.shape[1]))
+    for k in range(steps):
+        applied = queue.popleft()
+        veh.advance(applied[None], fw, np.array([f3]))
+        u_hat = core.step((k + 1) * rates.dt_s, veh.output(), veh.u_mean)[0].copy()
+        queue.append(pred.step((k + 1) * dt_us, u_hat, delay))
+        traj[k] = np.concatenate([veh.x[0], core.memory[0]])
+    z0 = np.concatenate([x0, mem0, q0.ravel(), dx0, uprev0])
+    return traj, z0
+
+
+@pytest.mark.parametrize("delay,f3", [(1, 0.0), (6, 0.3)])
+def test_the_certificate_matrix_is_the_stepped_loop(cfg: VehicleConfig, synth: GainSet,
+                                                    delay: int, f3: float) -> None:
+    G = gamma_matrix(10.0, cfg.plant.m)
+    M0 = sampled_loop_matrix(cfg.plant, synth, cfg.rates, G, f3)
+    model = predictor_model(cfg.plant, synth, cfg.rates)
+    M = predicted_loop_matrix(M0, cfg.plant.m, delay, model)
+    steps = 40
+    traj, z = stepped(cfg, synth, 10.0, delay, f3, steps)
+    k = traj.shape[1]
+    want = np.empty_like(traj)
+    for i in range(steps):
+        z = M @ z
+        want[i] = z[:k]
+    assert_close(traj, want, rel=1e-9, scale=magnitude(traj, want))
+
+
+def test_without_delay_the_matrix_is_the_sampled_loop(cfg: VehicleConfig, synth: GainSet
+                                                      ) -> None:
+    M0 = sampled_loop_matrix(cfg.plant, synth, cfg.rates, gamma_matrix(10.0, cfg.plant.m))
+    model = predictor_model(cfg.plant, synth, cfg.rates)
+    np.testing.assert_array_equal(predicted_loop_matrix(M0, cfg.plant.m, 0, model), M0)
+
+
+def test_the_predictor_loop_has_the_lqr_poles_on_the_nominal_plant(cfg: VehicleConfig,
+                                                                  synth: GainSet) -> None:
+    """Smith-predictor form: on the nominal model the displacement's loop closes without delay.
+    Its eigenvalues are those of Phi - Gamma_u K_c, inside the unit circle, and faster than the
+    autopilot's own Phi."""
+    model = predictor_model(cfg.plant, synth, cfg.rates)
+    rho_cl = np.abs(np.linalg.eigvals(model.Phi - model.Gu @ model.Kc)).max()
+    rho_ol = np.abs(np.linalg.eigvals(model.Phi)).max()
+    assert rho_cl < rho_ol < 1.0
+
+
+def test_the_predictor_makes_the_delayed_error_smaller(cfg: VehicleConfig, synth: GainSet
+                                                       ) -> None:
+    """The paper scenario's f2 window (8-20 s) with a 100 ms loop delay (25 intervals at
+    250 Hz), the vehicle's limits on u_add, Gamma = 10: the RMS error per window with the
+    predictor is below the error without it, and neither is below the run without delay."""
+    res = delayed_scenario(cfg, synth, delays=(0, 25), predictor=(False, True), t_end_s=20.0,
+                           gamma=10.0)
+    base, plain, pred = (res.rms("f2", d, p) for d, p in ((0, False), (25, False), (25, True)))
+    assert base < pred < plain, (base, pred, plain)
+    assert pred < 0.75 * plain
