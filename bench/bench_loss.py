@@ -1,15 +1,24 @@
 """The paper scenario live, in real time, under packet loss, delay and reordering.
 
-    python bench/bench_loss.py [--gamma 10] [--json PATH] [--settings "loss=0.1,delay=20ms,jitter=10ms" ...]
+    python bench/bench_loss.py [--gamma 10] [--json PATH] [--compare-predictor]
+        [--settings "loss=0.1,delay=20ms,jitter=10ms" ...] [--config config/vtol_50hz.toml
+        --gains config/gains/discrete_50hz.toml]
 
-Each setting runs the whole paper scenario (60 s, synthesized gains) through real
-``sim-vehicle`` and ``gcs-service run`` processes in REAL-TIME mode, with the seeded netem shim
-(``--netem``) on both send paths (vehicle seed 1, service seed 2). The vehicle's correction
-watchdog SIM_WDOG_MS is raised to 150 ms in every run, the lossless one included, because the
-default (5 telemetry intervals, 20 ms) rejects every correction once the round trip exceeds it.
-The table gives the RMS tracking error per fault window (e = r - y over the three outputs,
-from the vehicle's tlog) and its ratio to the lossless run measured in the same invocation,
-and the stability envelope (max |y|).
+Each setting runs the whole paper scenario (60 s) through real ``sim-vehicle`` and
+``gcs-service run`` processes in REAL-TIME mode, with the seeded netem shim (``--netem``) on
+both send paths (vehicle seed 1, service seed 2). The vehicle's correction watchdog
+SIM_WDOG_MS is raised to 1000 ms in every run, the lossless one included, so that the
+watchdog does not decide. Gamma is the service's certified schedule from ``--gamma`` down
+(``--fixed-gamma``: that Gamma whatever the delay).
+
+The table gives, per fault window, the RMS tracking error (e = r - y over the three outputs,
+from the vehicle's tlog), its ratio to the lossless run measured in the same invocation, the
+causal floor of the setting and the ratio's ratio to it, and the target cap where the
+setting is one of the targets (MET / NOT MET). The causal floor is the lossless run's error
+everywhere except over the first round trip (twice the one-way delay) after each onset,
+where it is the error of the run without compensation (also measured here): no information
+about the fault can have arrived and acted there. It is optimistic (after the blind interval
+the state is still displaced).
 """
 
 from __future__ import annotations
@@ -27,60 +36,117 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _machine import print_machine  # noqa: E402
+from _machine import print_machine
 
-from ftc_common.config import load_vehicle_config  # noqa: E402
-from ftc_common.model.discrete import reference  # noqa: E402
-from gcs_service.paper import figures as report  # noqa: E402
-from gcs_service.runs.live import LiveSpec, run_live_async  # noqa: E402
+from ftc_common.config import load_vehicle_config
+from ftc_common.io.netem import NetemSpec
+from ftc_common.model.discrete import reference
+from gcs_service.paper import figures as report
+from gcs_service.runs.live import LiveSpec, run_live_async
+from gcs_service.sim.delayed import causal_floor
 
 CONFIG = str(ROOT / "config" / "vtol.toml")
 SYNTH = str(ROOT / "config" / "gains" / "synth.toml")
-DEFAULT_SETTINGS = ("loss=0.05,delay=10ms,jitter=5ms", "loss=0.1,delay=20ms,jitter=10ms",
-                    "loss=0.2,delay=20ms,jitter=10ms")
-WDOG_MS = 150.0
+DEFAULT_SETTINGS = ("loss=0,delay=50ms,jitter=5ms", "loss=0,delay=100ms,jitter=5ms",
+                    "loss=0.1,delay=20ms,jitter=10ms")
+WDOG_MS = 1000.0
+#: The issue's target caps on the ratio, every window, by (telemetry rate, setting).
+CAPS = {(250.0, "loss=0,delay=50ms,jitter=5ms"): 1.5,
+        (250.0, "loss=0,delay=100ms,jitter=5ms"): 3.0,
+        (250.0, "loss=0.1,delay=20ms,jitter=10ms"): 1.3,
+        (50.0, "loss=0,delay=100ms,jitter=5ms"): 3.0}
+
+
+def _rms(t: np.ndarray, e: np.ndarray, windows: list[tuple[str, float, float]]
+         ) -> dict[str, float]:
+    out = {}
+    for name, t0, t1 in windows:
+        sel = (t >= t0) & (t <= t1)
+        out[name] = float(np.sqrt(np.mean(e[sel] ** 2)))
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--gamma", type=float, default=10.0)
+    ap.add_argument("--fixed-gamma", action="store_true",
+                    help="pass --gamma to the service (no schedule)")
+    ap.add_argument("--config", default=CONFIG)
+    ap.add_argument("--gains", default=SYNTH)
     ap.add_argument("--settings", nargs="+", default=list(DEFAULT_SETTINGS))
+    ap.add_argument("--compare-predictor", action="store_true",
+                    help="run every setting also with --no-predictor")
+    ap.add_argument("--wdog-ms", type=float, default=WDOG_MS)
     ap.add_argument("--out", type=Path, default=None, help="keep the runs here (default: a temp dir)")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
     machine = print_machine("pymavlink")
-    cfg = load_vehicle_config(CONFIG)
+    cfg = load_vehicle_config(args.config)
+    rate = cfg.rates.telemetry_rate_hz
     r = reference(cfg.plant, cfg.scenario.u_ref)
     out = args.out or Path(tempfile.mkdtemp(prefix="bench_loss_"))
     windows = report.fault_windows(cfg.scenario)
+    onsets = [t0 for _, t0, _ in windows]
+    runs: list[tuple[str, str | None, bool, float | None]] = [
+        ("lossless", None, True, args.gamma), ("no FTC", None, True, None)]
+    for setting in args.settings:
+        runs.append((setting, setting, True, args.gamma))
+        if args.compare_predictor:
+            runs.append((setting + " (no predictor)", setting, False, args.gamma))
+    traces: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     rows: dict[str, dict[str, object]] = {}
-    for setting in ["lossless", *args.settings]:
-        spec = LiveSpec(config=CONFIG, gains=SYNTH, scenario=cfg.scenario,
-                        out_dir=str(out / setting.replace("=", "").replace(",", "_")),
-                        gamma=args.gamma, realtime=True,
-                        netem=None if setting == "lossless" else setting,
-                        params=(("SIM_WDOG_MS", WDOG_MS),), timeout_s=cfg.scenario.duration_s + 120)
+    for label, netem, predictor, gamma in runs:
+        spec = LiveSpec(config=args.config, gains=args.gains, scenario=cfg.scenario,
+                        out_dir=str(out / label.replace("=", "").replace(",", "_")
+                                    .replace(" ", "_").replace("(", "").replace(")", "")),
+                        gamma=gamma, realtime=True, netem=netem,
+                        scheduled=not args.fixed_gamma, predictor=predictor,
+                        params=(("SIM_WDOG_MS", args.wdog_ms),),
+                        timeout_s=cfg.scenario.duration_s + 120)
         res = asyncio.run(run_live_async(spec))
         e = r[None] - res.y
-        rms = {}
-        for name, t0, t1 in windows:
-            sel = (res.t_s >= t0) & (res.t_s <= t1)
-            rms[name] = float(np.sqrt(np.mean(e[sel] ** 2)))
-        rows[setting] = {"rms_error": rms, "max_abs_y": float(np.abs(res.y).max()),
-                         "samples": res.samples, "wall_s": res.wall_s,
-                         "finite": bool(np.isfinite(res.y).all())}
-        print(f"{setting}: done ({res.samples} samples, {res.wall_s:.0f} s)", file=sys.stderr)
+        traces[label] = (res.t_s, e)
+        rows[label] = {"setting": netem, "predictor": predictor, "rms_error": _rms(res.t_s, e, windows),
+                       "max_abs_y": float(np.abs(res.y).max()), "samples": res.samples,
+                       "wall_s": res.wall_s, "finite": bool(np.isfinite(res.y).all())}
+        print(f"{label}: done ({res.samples} samples, {res.wall_s:.0f} s)", file=sys.stderr)
+    t_b, e_b = traces["lossless"]
+    t_o, e_o = traces["no FTC"]
+    n = min(len(t_b), len(t_o))
     base = rows["lossless"]["rms_error"]
     names = [w[0] for w in windows]
-    print(f"\npaper scenario, real time, Gamma = {args.gamma:g}, SIM_WDOG_MS = {WDOG_MS:g}")
-    print(f"{'setting':<34}" + "".join(f"{'RMS ' + n:>11}{'ratio':>7}" for n in names) + f"{'max|y|':>9}")
-    for setting, row in rows.items():
+    for label, netem, _, _ in runs[2:]:
+        assert netem is not None
+        rtt_s = 2 * NetemSpec.parse(netem).delay_s
+        floor_e = causal_floor(t_b[:n], e_b[:n], e_o[:n], onsets, rtt_s)
+        floor = _rms(t_b[:n], floor_e, windows)
+        rows[label]["floor_ratio"] = {k: floor[k] / base[k] for k in names}  # type: ignore[index]
+    mode = "fixed" if args.fixed_gamma else "as scheduled from"
+    print(f"\npaper scenario, real time, {rate:g} Hz, {Path(args.gains).name}, Gamma {mode} "
+          f"{args.gamma:g}, SIM_WDOG_MS = {args.wdog_ms:g}")
+    head = "".join(f"{'RMS ' + k:>11}{'ratio':>7}{'floor':>7}{'/floor':>7}" for k in names)
+    print(f"{'setting':<44}{head}{'cap':>6}{'target':>9}{'max|y|':>9}")
+    for label, row in rows.items():
         rms = row["rms_error"]
-        cells = "".join(f"{rms[n]:>11.5f}{rms[n] / base[n]:>7.2f}" for n in names)  # type: ignore[index]
-        print(f"{setting:<34}{cells}{row['max_abs_y']:>9.3f}")
+        fr = row.get("floor_ratio") or {}
+        cells = ""
+        ratios = []
+        for k in names:
+            ratio = rms[k] / base[k]  # type: ignore[index]
+            ratios.append(ratio)
+            f = fr.get(k)  # type: ignore[union-attr]
+            cells += (f"{rms[k]:>11.5f}{ratio:>7.2f}"  # type: ignore[index]
+                      + (f"{f:>7.2f}{ratio / f:>7.2f}" if f else f"{'':>7}{'':>7}"))
+        cap = CAPS.get((rate, str(row["setting"]))) if row["predictor"] else None
+        verdict = "" if cap is None else ("MET" if max(ratios) <= cap else "NOT MET")
+        row["cap"], row["target"] = cap, verdict or None
+        print(f"{label:<44}{cells}{'' if cap is None else f'{cap:g}':>6}{verdict:>9}"
+              f"{row['max_abs_y']:>9.3f}")
     if args.json:
         args.json.write_text(json.dumps({"machine": machine, "gamma": args.gamma,
-                                         "wdog_ms": WDOG_MS, "rows": rows}, indent=2))
+                                         "scheduled": not args.fixed_gamma,
+                                         "config": args.config, "gains": args.gains,
+                                         "wdog_ms": args.wdog_ms, "rows": rows}, indent=2))
     return 0
 
 

@@ -9,8 +9,9 @@ sweep's limit and no further.
 
 Invariants
 ----------
-* Only certified points are used: a Gamma without a stored margin is certified for no delay
-  but 0 (its sampled-loop certificate), and nothing beyond a margin is ever accepted.
+* Only certified points are used: a Gamma without a stored margin, or with margins certified
+  at another telemetry rate, is certified for no delay but 0 (its sampled-loop certificate),
+  and nothing beyond a margin is ever accepted.
 * The schedule picks, among the certified Gammas no larger (entry by entry) than the one
   configured, the largest whose margin covers the delay; None when there is none.
 """
@@ -65,12 +66,16 @@ def delay_margins(certificate: Mapping[str, Any] | None, certified: Sequence[tup
     """The stored margins of the ``certified`` Gammas (:func:`~gcs_service.core.control.
     certified_gammas`), read from the certificate."""
     per_gamma = (certificate or {}).get("gamma") or {}
+    rate = (certificate or {}).get("telemetry_rate_hz")
+    # Margins count intervals of the rate they were certified at; at another rate they say
+    # nothing (the sampled loop is another one), and none is used.
+    same_rate = isinstance(rate, int | float) and abs(rate * dt_s - 1.0) < 1e-9
     plain: dict[tuple[float, ...], int] = {}
     pred: dict[tuple[float, ...], int] = {}
     for g in certified:
         entry = per_gamma.get(gamma_label(g))
         plain[g] = pred[g] = 0
-        if not isinstance(entry, Mapping):
+        if not isinstance(entry, Mapping) or not same_rate:
             continue
         for key, table in (("delay_margin", plain), ("delay_margin_predicted", pred)):
             dm = entry.get(key)

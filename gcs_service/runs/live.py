@@ -92,6 +92,11 @@ class LiveSpec:
     """How both tlogs are stamped (``--tlog-clock``): None is simulated time in lockstep (the
     recordings replay at the speed of the simulated flight) and the wall clock in real time;
     ``"wall"`` in lockstep records how fast the run went (``bench/bench_live.py``)."""
+    scheduled: bool = False
+    """With ``gamma`` set: no ``--gamma``, the service's certified schedule chooses (from the
+    configuration's ftc.gamma down)."""
+    predictor: bool = True
+    """False: the service runs with ``--no-predictor``."""
 
 
 @dataclass
@@ -328,7 +333,12 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
                                   "--alarm-log", str(out / "alarms_service.jsonl"),
                                   "--tlog", str(out / "service.tlog"),
                                   "--tlog-clock", tlog_clock, *poll)
-        svc_cmd += ["--no-ftc"] if spec.gamma is None else ["--gamma", f"{spec.gamma:g}"]
+        if spec.gamma is None:
+            svc_cmd += ["--no-ftc"]
+        elif not spec.scheduled:
+            svc_cmd += ["--gamma", f"{spec.gamma:g}"]
+        if not spec.predictor:
+            svc_cmd += ["--no-predictor"]
         if spec.netem:
             svc_cmd += ["--netem", f"{spec.netem},seed=2"]
         service = await _spawn(svc_cmd, out / "service.log")

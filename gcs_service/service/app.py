@@ -60,7 +60,9 @@ class ServiceOptions:
     listen: Address = ("127.0.0.1", 0)
     vehicles: tuple[Address, ...] = ()
     gamma: tuple[float, ...] | None = None
-    """Per-input Gamma; None uses the configuration's ftc.gamma."""
+    """Per-input Gamma; None uses the configuration's ftc.gamma, scheduled for the delay."""
+    predictor: bool = True
+    """Predict corrections over the measured loop delay (``--no-predictor``: off)."""
     enabled: bool = True
     """False: monitor only, corrections are zero."""
     telemetry_timeout_s: float = 0.5
@@ -111,7 +113,8 @@ class Service:
             cfg, gains,
             GcsSettings(vehicles=opts.vehicles, gamma=opts.gamma, enabled=opts.enabled,
                         telemetry_timeout_s=opts.telemetry_timeout_s, sys_id=opts.sys_id,
-                        vehicle_names=opts.vehicle_names, bindings=dict(opts.bindings)),
+                        vehicle_names=opts.vehicle_names, bindings=dict(opts.bindings),
+                        predictor=opts.predictor),
             codec=codec(signing), vehicle_codecs=own, now=time.monotonic())
         self.link: UdpLink | None = None
         self._tlog: TlogWriter | None = None
@@ -302,9 +305,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "every vehicle uses --key-file): its frames must be signed with it, "
                         "and what is sent to it is")
     p.add_argument("--gamma", default=None,
-                   help="Gamma of (39), one value or one per input, e.g. 10 or 10,5 "
-                        "(default: ftc.gamma of the configuration)")
+                   help="Gamma of (39), one value or one per input, e.g. 10 or 10,5; it "
+                        "turns the certified delay schedule off (default: ftc.gamma of the "
+                        "configuration, the largest the schedule may choose)")
     p.add_argument("--no-ftc", action="store_true", help="monitor only: corrections are zero")
+    p.add_argument("--no-predictor", action="store_true",
+                   help="send the law's correction as it is, without predicting it over the "
+                        "measured loop delay (docs/mathematics.md)")
     p.add_argument("--telemetry-timeout-ms", type=float, default=500.0, metavar="MS",
                    help="no telemetry for this long raises the link alarm")
     p.add_argument("--key-file", type=Path, default=None, metavar="PATH",
@@ -439,7 +446,8 @@ def options_from_args(args: argparse.Namespace) -> ServiceOptions:
     return ServiceOptions(
         bindings=pinned, vehicle_keys=keys,
         listen=listen, vehicles=tuple(vehicles), gamma=_parse_gamma(args.gamma),
-        enabled=not args.no_ftc, telemetry_timeout_s=args.telemetry_timeout_ms / 1000.0,
+        enabled=not args.no_ftc, predictor=not args.no_predictor,
+        telemetry_timeout_s=args.telemetry_timeout_ms / 1000.0,
         key_file=args.key_file, tlog=args.tlog, tlog_clock=args.tlog_clock,
         zenoh=None if args.no_zenoh else zenoh_config_from_args(args),
         alarm_log=alarm_log, service_name=args.name,

@@ -262,6 +262,7 @@ class GcsProtocol:
         """Once a second: a heartbeat to every vehicle, link supervision, a status per vehicle."""
         self.bindings.release_stale(now)
         self._out.extend(self._heartbeats())
+        self._out.extend(self._watchdog_reads())
         drops = self.drop_counts()
         for sys_id, ch in self.channels.items():
             name = self.vehicle_name(sys_id)
@@ -281,15 +282,18 @@ class GcsProtocol:
                        "gain_set": self.gains.name, "units": dict(STATUS_UNITS)})
             self._events.append(StatusReport(name, st))
 
-    def _beat(self, codec: MavCodec) -> bytes:
-        """A HEARTBEAT; while a vehicle heard from has not told its SIM_WDOG_MS, followed in
-        the same datagram by a PARAM_REQUEST_READ of it (to whichever vehicle is there:
-        target 0). The service reads that safety limit and never writes it."""
-        beat = encode_heartbeat(codec)
-        if any(ch.watchdog_ms is None for ch in list(self.channels.values())):
-            beat += codec.encode(codec.mav.param_request_read_encode(0, VEHICLE_COMPID,
-                                                                     _WDOG.encode(), -1))
-        return beat
+    def _watchdog_reads(self) -> list[tuple[bytes, Address | None]]:
+        """A PARAM_REQUEST_READ of SIM_WDOG_MS, in a datagram of its own (one frame per
+        datagram, as every recording expects), to each vehicle heard from that has not told
+        it yet. The service reads that safety limit and never writes it."""
+        out: list[tuple[bytes, Address | None]] = []
+        for sys_id, ch in list(self.channels.items()):
+            addr = self.address_of.get(sys_id)
+            if ch.watchdog_ms is None and addr is not None:
+                codec = self.codec_of(sys_id)
+                out.append((codec.encode(codec.mav.param_request_read_encode(
+                    sys_id, VEHICLE_COMPID, _WDOG.encode(), -1)), addr))
+        return out
 
     def _param_values(self, frames: Sequence[Any], addr: Address) -> None:
         """SIM_WDOG_MS in a PARAM_VALUE (our read's answer, or the broadcast echo of anyone's
@@ -318,7 +322,7 @@ class GcsProtocol:
         the one it can verify, and learns the service from it)."""
         own = self.vehicle_codecs
         if not own:
-            return [(self._beat(self.codec), None)]
+            return [(encode_heartbeat(self.codec), None)]
         unbound = [c for s, c in own.items() if self.bindings.address(s) is None]
         out: list[tuple[bytes, Address | None]] = []
         for addr in sorted(self.vehicles):
@@ -328,7 +332,7 @@ class GcsProtocol:
                 c = own.get(s, self.codec)
                 if c not in codecs:
                     codecs.append(c)
-            out += [(self._beat(c), addr) for c in codecs]
+            out += [(encode_heartbeat(c), addr) for c in codecs]
         return out
 
     # ------------------------------------------------------------------ operator control

@@ -24,7 +24,12 @@ from ftc_common.model.discrete import reference
 from ftc_common.model.gains import GainSet
 from gcs_service.core.link_estimate import LinkEstimate
 from gcs_service.service.mavlink_adapter import GCS_COMPID, GCS_SYSID, VEHICLE_COMPID
-from gcs_service.service.protocol import AlarmChanged, GcsProtocol, GcsSettings, StatusReport
+from gcs_service.service.protocol import (
+    AlarmChanged,
+    GcsProtocol,
+    GcsSettings,
+    StatusReport,
+)
 from sim_vehicle.core.vehicle import Vehicle, VehicleSettings
 
 VEHICLE = ("127.0.0.1", 14560)

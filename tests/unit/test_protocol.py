@@ -35,6 +35,21 @@ KEY = bytes(range(32))
 T0_US = 1_800_000_000_000_000          # a fixed signing clock (µs since 1970)
 
 
+
+def without_watchdog_reads(out: list[tuple[bytes, Any]]) -> list[tuple[bytes, Any]]:
+    """The datagrams less the service's PARAM_REQUEST_READ of SIM_WDOG_MS (one frame each,
+    to a vehicle whose watchdog it has not read yet), checked to be exactly that."""
+    rx = MavCodec(system_id=1, component_id=VEHICLE_COMPID)
+    kept = []
+    for data, to in out:
+        frames = rx.decode(data)
+        if len(frames) == 1 and frames[0].name == "PARAM_REQUEST_READ":
+            assert frames[0].msg.param_id == "SIM_WDOG_MS" and to is not None
+            continue
+        kept.append((data, to))
+    return kept
+
+
 def clock() -> int:
     return T0_US
 
@@ -142,12 +157,10 @@ def test_link_supervision_runs_on_the_protocol_timer(cfg: VehicleConfig, synth: 
     last = h.t[-1]
     proto = h.proto
     proto.handle_timer(last + 0.1)
-    out = proto.datagrams_to_send()
+    out = without_watchdog_reads(proto.datagrams_to_send())
     assert [to for _, to in out] == [None]                 # a heartbeat for every vehicle
-    # The heartbeat, and (SIM_WDOG_MS not heard yet) the read of the vehicle's watchdog.
-    beat, read = h.vcodec.decode(out[0][0])
+    [beat] = h.vcodec.decode(out[0][0])
     assert beat.name == "HEARTBEAT" and beat.msg.type == mav.MAV_TYPE_GCS
-    assert read.name == "PARAM_REQUEST_READ" and read.msg.param_id == "SIM_WDOG_MS"
     status = [e for e in proto.events() if type(e) is StatusReport]
     assert len(status) == 1 and status[0].document["link_up"] is True
     assert status[0].document["samples"] == 50
@@ -277,7 +290,7 @@ def test_a_stranger_gets_nothing_and_the_vehicle_its_answers(cfg: VehicleConfig,
         proto.receive_datagram(beat + telemetry_at_rest(tx, k + 1000), stranger, 0.004 * k)
         out += proto.datagrams_to_send()
     proto.handle_timer(0.6)
-    out += proto.datagrams_to_send()
+    out += without_watchdog_reads(proto.datagrams_to_send())
     assert {to for _, to in out} == {VEHICLE, None}
     frames = [(f.name, to) for data, to in out for f in h.vcodec.decode(data)]
     assert ("HEARTBEAT", None) in frames
@@ -537,7 +550,8 @@ def test_a_learned_binding_is_released_after_the_telemetry_timeout(cfg: VehicleC
     assert proto.bindings.address(1) is None
     proto.receive_datagram(telemetry_at_rest(moved, 3), V2, 1.7)
     assert proto.address_of[1] == V2 and proto.bindings.address(1) == V2
-    assert [to for _, to in proto.datagrams_to_send() if to is not None] == [V1, V2]
+    assert [to for _, to in without_watchdog_reads(proto.datagrams_to_send())
+            if to is not None] == [V1, V2]
 
 
 def test_a_vehicle_with_its_own_key(cfg: VehicleConfig, synth: GainSet) -> None:
@@ -564,12 +578,11 @@ def test_a_vehicle_with_its_own_key(cfg: VehicleConfig, synth: GainSet) -> None:
     assert proto.wrong_key_frames == 3 and proto.datagrams_to_send() == []
     assert proto.channels[1].counters.rejected["time_jump"] == 0
     proto.handle_timer(fleet.now)
-    beats = proto.datagrams_to_send()
+    beats = without_watchdog_reads(proto.datagrams_to_send())
     assert sorted(to for _, to in beats) == [V1, V2]           # bound: one key each
     for data, to in beats:
-        frames = fleet.codecs[1 if to == V1 else 2].decode(data)
-        assert [f.name for f in frames] == ["HEARTBEAT", "PARAM_REQUEST_READ"]
-        assert all(f.signed for f in frames)                    # verified with the right key
+        [frame] = fleet.codecs[1 if to == V1 else 2].decode(data)
+        assert frame.signed                                     # verified with the right key
     # Vehicle 1 signs from V2 now (its port changed): its own key proves it, at once.
     fleet.addr[1] = V2
     fleet.step(1)
