@@ -137,7 +137,9 @@ def test_commands_that_write_refuse_the_installed_package_and_init_gives_a_copy(
     assert done.returncode == 0 and f"FTC_GCS_CONFIG_DIR={mine}" in done.stdout, done.stderr
     # Pointed at the copy, the commands read it (and may write it).
     env = {**installed.env, "FTC_GCS_CONFIG_DIR": str(mine)}
-    done = _run([gcs, "certify", "--json"], empty, env)
+    # A short delay sweep: the margins are the unit tests' (test_delay_margin, test_predictor);
+    # here what matters is which files the installed command reads.
+    done = _run([gcs, "certify", "--json", "--delay-sweep-ms", "40"], empty, env)
     assert done.returncode == 0, done.stderr
     checked = [json.loads(line)["gains"] for line in done.stdout.splitlines()]
     assert checked == [str(mine / "gains" / "paper.toml"), str(mine / "gains" / "synth.toml")]
