@@ -215,6 +215,7 @@ class VehicleChannel:
         """The vehicle's SIM_WDOG_MS as last read from it, None until then."""
         self.watchdog_alarm: str | None = None
         self._stale_seen = 0
+        self._watched: tuple[int | None, int, float | None] = (None, 0, None)
 
     def _reset(self, sample: TelemetrySample) -> None:
         self.core.t_s = None
@@ -227,6 +228,7 @@ class VehicleChannel:
         if self.predictor is not None:
             self.predictor.reset()
         self._predicting = False
+        self._watched = (None, self._stale_seen, self.watchdog_ms)
 
     def _fault_channels(self, e_y: FloatArray) -> tuple[str, ...]:
         contrib = e_y * (self._sig @ e_y)
@@ -320,8 +322,13 @@ class VehicleChannel:
             self.fault_alarm = False
             self.acknowledged.discard("fault")
             events.append(AlarmEvent("clear", "fault", t_s, stat, self.threshold))
-        self.link.on_sample(sample.t_us, gap, sample.age_ms, sample.rejected, sample.stale)
-        if self.link.delay_max_samples is not None or self._stale_seen != sample.stale:
+        link = self.link
+        link.on_sample(sample.t_us, gap, sample.age_ms, sample.rejected, sample.stale)
+        watch = (link.delay_max_samples, sample.stale, self.watchdog_ms)
+        if watch != self._watched:
+            # Only a change of the delay's maximum, of the stale count or of the watchdog
+            # can change the schedule or an alarm: the same state costs one comparison.
+            self._watched = watch
             events += self._watch_link(t_s, sample.stale)
         u = self.core.u_add[0]
         d = self.link.delay_samples
