@@ -173,6 +173,10 @@ def _apply_alarm(view: VehicleView, doc: Mapping[str, Any]) -> VehicleView | Non
     view = replace(view, last_seq=seq, missed_alarms=missed,
                    last_alarm_t_s=_number(doc.get("t_s")),
                    acknowledged=tuple(k for k in view.acknowledged if k != kind))
+    if kind == "link" and doc.get("reason") in ("delay_beyond_margin", "delay_near_watchdog"):
+        # Telemetry still arrives: the link is slow, not lost; the detail says how slow.
+        detail = doc.get("detail")
+        return replace(view, link=("delay: " + str(detail)) if event == "raise" else "ok")
     if kind == "link":
         return replace(view, link="lost" if event == "raise" else "ok")
     threshold = _number(doc.get("threshold"))

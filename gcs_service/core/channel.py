@@ -45,7 +45,7 @@ from ftc_common.config import DetectorSettings, Plant, Rates
 from ftc_common.errors import LinkError
 from ftc_common.model.gains import GainSet
 
-from gcs_service.core.control import ControlRefused, certified_gammas, check_gamma, gamma_label
+from gcs_service.core.control import ControlRefused, certified_gammas, check_gamma
 from gcs_service.core.delay_schedule import delay_margins
 from gcs_service.core.detector import DetectorSamples
 from gcs_service.core.ftc import FtcCore

@@ -327,3 +327,24 @@ def test_keys_in_the_live_monitor_send_the_operator_request(control_bus) -> None
     assert rc == [0]
     assert [(r.vehicle, r.action, r.enabled) for r in requests] == [("uav1", "ftc", False)]
     assert states[-1].message == "uav1: FTC off"
+
+
+def test_the_link_delay_and_its_alarm_are_shown() -> None:
+    """A delay beyond the margin is a link alarm of its own: the link column says why (the
+    telemetry still arrives), the delay column what was measured."""
+    raised = {**alarm(1, kind="link"), "reason": "delay_beyond_margin",
+              "detail": "delay 320 ms (80 samples) beyond the certified margin 300 ms"}
+    s = apply_event(MonitorState(), "ftc/uav1/alarm", raised)
+    assert s.vehicles["uav1"].link.startswith("delay: delay 320 ms")
+    s = apply_event(s, "ftc/uav1/status", status(
+        delay_ms=100.0, jitter_ms=1.5, delay_max_ms=104.0, delay_margin_ms=300.0,
+        predicting=True, loss_down=0.01, loss_up=0.02, vehicle_rejected=3, vehicle_stale=1,
+        monitor_only="delay 320 ms beyond the certified margin 300 ms"))
+    v = s.vehicles["uav1"]
+    assert v.delay == ("100 ms ±1.5 (max 104, margin 300) pred, loss 1%/2%, "
+                       "refused 3 (stale 1)")
+    out = io.StringIO()
+    Console(file=out, width=400).print(render_table(s))
+    assert "monitor only" in out.getvalue() and "margin 300" in out.getvalue()
+    cleared = {**alarm(2, "clear", kind="link"), "reason": "delay_beyond_margin"}
+    assert apply_event(s, "ftc/uav1/alarm", cleared).vehicles["uav1"].link == "ok"
