@@ -11,6 +11,12 @@ SIM_WDOG_MS is raised to 1000 ms in every run, the lossless one included, so tha
 watchdog does not decide. Gamma is the service's certified schedule from ``--gamma`` down
 (``--fixed-gamma``: that Gamma whatever the delay).
 
+``--lockstep`` runs the same processes in LOCKSTEP instead, with no netem and the vehicle's
+SIM_CORR_DELAY_N = ceil(round trip / T) (round trip = twice the one-way delay): the correction
+delay of the setting in simulated time, deterministic and independent of the host's load,
+without its jitter; settings with loss are skipped (in lockstep a lost sample would be waited
+for).
+
 The table gives, per fault window, the RMS tracking error (e = r - y over the three outputs,
 from the vehicle's tlog), its ratio to the lossless run measured in the same invocation, the
 causal floor of the setting and the ratio's ratio to it, and the target cap where the
@@ -77,6 +83,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--compare-predictor", action="store_true",
                     help="run every setting also with --no-predictor")
     ap.add_argument("--wdog-ms", type=float, default=WDOG_MS)
+    ap.add_argument("--lockstep", action="store_true",
+                    help="lockstep with SIM_CORR_DELAY_N for the round trip, no netem")
     ap.add_argument("--out", type=Path, default=None, help="keep the runs here (default: a temp dir)")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
@@ -90,18 +98,25 @@ def main(argv: list[str] | None = None) -> int:
     runs: list[tuple[str, str | None, bool, float | None]] = [
         ("lossless", None, True, args.gamma), ("no FTC", None, True, None)]
     for setting in args.settings:
+        if args.lockstep and NetemSpec.parse(setting).loss > 0:
+            print(f"{setting}: skipped in lockstep (loss)", file=sys.stderr)
+            continue
         runs.append((setting, setting, True, args.gamma))
         if args.compare_predictor:
             runs.append((setting + " (no predictor)", setting, False, args.gamma))
     traces: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     rows: dict[str, dict[str, object]] = {}
     for label, netem, predictor, gamma in runs:
+        params: tuple[tuple[str, float], ...] = (("SIM_WDOG_MS", args.wdog_ms),)
+        if args.lockstep and netem is not None:
+            d = int(np.ceil(2 * NetemSpec.parse(netem).delay_s * rate - 1e-9))
+            params += (("SIM_CORR_DELAY_N", float(d)),)
         spec = LiveSpec(config=args.config, gains=args.gains, scenario=cfg.scenario,
                         out_dir=str(out / label.replace("=", "").replace(",", "_")
                                     .replace(" ", "_").replace("(", "").replace(")", "")),
-                        gamma=gamma, realtime=True, netem=netem,
-                        scheduled=not args.fixed_gamma, predictor=predictor,
-                        params=(("SIM_WDOG_MS", args.wdog_ms),),
+                        gamma=gamma, realtime=not args.lockstep,
+                        netem=None if args.lockstep else netem,
+                        scheduled=not args.fixed_gamma, predictor=predictor, params=params,
                         timeout_s=cfg.scenario.duration_s + 120)
         res = asyncio.run(run_live_async(spec))
         e = r[None] - res.y
@@ -122,7 +137,8 @@ def main(argv: list[str] | None = None) -> int:
         floor = _rms(t_b[:n], floor_e, windows)
         rows[label]["floor_ratio"] = {k: floor[k] / base[k] for k in names}  # type: ignore[index]
     mode = "fixed" if args.fixed_gamma else "as scheduled from"
-    print(f"\npaper scenario, real time, {rate:g} Hz, {Path(args.gains).name}, Gamma {mode} "
+    how = "lockstep, SIM_CORR_DELAY_N = round trip" if args.lockstep else "real time"
+    print(f"\npaper scenario, {how}, {rate:g} Hz, {Path(args.gains).name}, Gamma {mode} "
           f"{args.gamma:g}, SIM_WDOG_MS = {args.wdog_ms:g}")
     head = "".join(f"{'RMS ' + k:>11}{'ratio':>7}{'floor':>7}{'/floor':>7}" for k in names)
     print(f"{'setting':<44}{head}{'cap':>6}{'target':>9}{'max|y|':>9}")
@@ -145,6 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         args.json.write_text(json.dumps({"machine": machine, "gamma": args.gamma,
                                          "scheduled": not args.fixed_gamma,
+                                         "lockstep": args.lockstep,
                                          "config": args.config, "gains": args.gains,
                                          "wdog_ms": args.wdog_ms, "rows": rows}, indent=2))
     return 0
