@@ -124,6 +124,8 @@ STATUS_UNITS = {"uptime_s": "s", "threshold": "1", "samples": "1", "corrections"
                 "loss_down": "1", "loss_up": "1", "vehicle_rejected": "1",
                 "vehicle_stale": "1", "delay_margin_ms": "ms", "watchdog_ms": "ms"}
 _WDOG = "SIM_WDOG_MS"
+WATCHDOG_REREAD = 10
+"""Timer ticks (s) between reads of a vehicle's SIM_WDOG_MS once it is known."""
 _DEFAULT_NAME = re.compile(r"vehicle([1-9][0-9]{0,2})")
 
 
@@ -196,6 +198,7 @@ class GcsProtocol:
         self._confirmed_link_alarms: set[str] = set()   # names whose link alarm is still open
         self._out: list[tuple[bytes, Address | None]] = []
         self._events: list[Event] = []
+        self._ticks = 0
 
     # ------------------------------------------------------------------ what goes out
 
@@ -284,12 +287,17 @@ class GcsProtocol:
 
     def _watchdog_reads(self) -> list[tuple[bytes, Address | None]]:
         """A PARAM_REQUEST_READ of SIM_WDOG_MS, in a datagram of its own (one frame per
-        datagram, as every recording expects), to each vehicle heard from that has not told
-        it yet. The service reads that safety limit and never writes it."""
+        datagram, as every recording expects), to each vehicle heard from whose value is due.
+        The service reads that safety limit and never writes it."""
         out: list[tuple[bytes, Address | None]] = []
+        self._ticks += 1
         for sys_id, ch in list(self.channels.items()):
             addr = self.address_of.get(sys_id)
-            if ch.watchdog_ms is None and addr is not None:
+            # Read until known, then every WATCHDOG_REREAD ticks and every tick while its
+            # alarm is raised: a PARAM_SET's broadcast echo may have been lost on the link.
+            due = (ch.watchdog_ms is None or ch.watchdog_alarm is not None
+                   or self._ticks % WATCHDOG_REREAD == 0)
+            if due and addr is not None:
                 codec = self.codec_of(sys_id)
                 out.append((codec.encode(codec.mav.param_request_read_encode(
                     sys_id, VEHICLE_COMPID, _WDOG.encode(), -1)), addr))

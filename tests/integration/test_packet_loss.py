@@ -395,7 +395,11 @@ def test_service_bridges_gaps_and_rejects_reordered_telemetry(runs: dict[str, Ru
 def test_loss_raises_no_false_link_alarm_and_the_fault_is_still_detected(
         runs: dict[str, Run]) -> None:
     for name, run in runs.items():
-        alarms = [(a["event"], a["kind"], a["t_s"]) for a in run.extra["alarms"]]
+        # The telemetry watch's alarms; those of the delay watch (reason "delay_near_watchdog":
+        # before SIM_WDOG_MS is raised every correction on the lossy link is stale, and the
+        # service says so) are true alarms about the watchdog, not about lost telemetry.
+        alarms = [(a["event"], a["kind"], a["t_s"]) for a in run.extra["alarms"]
+                  if a.get("reason") is None]
         link = [a for a in alarms if a[1] == "link"]
         # The only link alarm is the end of the scenario (telemetry stops at t = 12 s).
         assert [(e, k) for e, k, _ in link] == [("raise", "link")], (name, alarms)
