@@ -362,11 +362,13 @@ class VehicleChannel:
                     f"delay {delay_s * 1e3:.0f} ms ({dmax} samples) beyond the certified margin "
                     f"{self.margins.describe(self.gamma, pred)}: monitor only")
                 self._apply_enabled()
+                self.acknowledged.discard("link")
                 events.append(AlarmEvent("raise", "link", t_s, delay_s, margin_s,
                                          reason="delay_beyond_margin", detail=self.monitor_only))
             elif dmax <= margin and self.monitor_only is not None:
                 self.monitor_only = None
                 self._apply_enabled()
+                self.acknowledged.discard("link")
                 events.append(AlarmEvent("clear", "link", t_s, dmax * self.dt_s,
                                          margin * self.dt_s, reason="delay_beyond_margin"))
         wdog = self.watchdog_ms
@@ -379,16 +381,23 @@ class VehicleChannel:
                 what = "; the vehicle reports stale corrections" if newly_stale else ""
                 self.watchdog_alarm = (f"delay {shown} approaches the vehicle's SIM_WDOG_MS "
                                        f"{wdog:.0f} ms{what}")
+                self.acknowledged.discard("link")
                 events.append(AlarmEvent("raise", "link", t_s,
                                          None if delay_ms is None else delay_ms / 1e3,
                                          wdog / 1e3, reason="delay_near_watchdog",
                                          detail=self.watchdog_alarm))
             elif not near and self.watchdog_alarm is not None and delay_ms is not None:
                 self.watchdog_alarm = None
+                self.acknowledged.discard("link")
                 events.append(AlarmEvent("clear", "link", t_s, delay_ms / 1e3, wdog / 1e3,
                                          reason="delay_near_watchdog"))
         self._stale_seen = stale
         return events
+
+    @property
+    def any_link_alarm(self) -> bool:
+        """A link alarm is raised: the telemetry timeout's, or the delay watch's."""
+        return self.link_alarm or self.monitor_only is not None or self.watchdog_alarm is not None
 
     def _apply_enabled(self) -> None:
         self.core.enabled = self._ftc_wanted and self.monitor_only is None
@@ -446,7 +455,8 @@ class VehicleChannel:
     def acknowledge(self, kind: str | None = None) -> tuple[str, ...]:
         """Acknowledge the raised alarm of ``kind`` ("fault" | "link"), or every raised alarm
         (None); the kinds acknowledged. Refused when there is no such raised alarm."""
-        raised = [k for k, on in (("fault", self.fault_alarm), ("link", self.link_alarm)) if on]
+        raised = [k for k, on in (("fault", self.fault_alarm), ("link", self.any_link_alarm))
+                  if on]
         if kind is not None and kind not in ("fault", "link"):
             raise ControlRefused(f"acknowledge: kind must be 'fault' or 'link', got {kind!r}")
         wanted = raised if kind is None else [k for k in raised if k == kind]
@@ -463,7 +473,7 @@ class VehicleChannel:
             self.link_alarm = True
 
     def status(self) -> dict[str, Any]:
-        return {"sys_id": self.sys_id, "link_up": self.link_up, "link_alarm": self.link_alarm,
+        return {"sys_id": self.sys_id, "link_up": self.link_up, "link_alarm": self.any_link_alarm,
                 "fault_alarm": self.fault_alarm, "samples": self.counters.samples,
                 "corrections": self.counters.corrections,
                 "rejected": dict(self.counters.rejected), "resets": self.counters.resets,

@@ -196,3 +196,24 @@ def test_the_link_estimate_counts_loss_both_ways() -> None:
     assert est.delay_samples in (3, 5) and est.delay_max_samples == 5
     assert d["jitter_ms"] == 4.0 and d["vehicle_rejected"] == 10
     assert 0.0 < d["loss_up"] < 1.0
+
+
+def test_a_delay_alarm_is_a_link_alarm_the_operator_can_acknowledge(cfg: VehicleConfig,
+                                                                    synth: GainSet) -> None:
+    v = Vehicle(cfg, synth, VehicleSettings())
+    proto = GcsProtocol(cfg, synth, GcsSettings(vehicles=(VEHICLE,)))
+    vcodec = MavCodec(system_id=1, component_id=VEHICLE_COMPID)
+    assert v.params.set("SIM_CORR_DELAY_N", 80.0) is None and v.params.set("SIM_WDOG_MS", 1000.0) is None
+    v.guard.timeout_s = 1.0
+    for _ in range(100):
+        proto.receive_datagram(b"".join(vcodec.encode_payloads(v.sample_payloads())), VEHICLE,
+                               v.t_s)
+        for data, _to in proto.datagrams_to_send():
+            for frame in vcodec.decode(data):
+                v.handle(frame, v.t_s, VEHICLE)
+        v.advance()
+    ch = proto.channels[1]
+    assert ch.monitor_only is not None and ch.status()["link_alarm"] is True
+    assert ch.link_up and not ch.link_alarm             # the telemetry itself arrives
+    out = proto.acknowledge("vehicle1", "link")
+    assert out.accepted and out.acknowledged == ("link",)
