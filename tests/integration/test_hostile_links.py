@@ -25,7 +25,7 @@ from ftc_common.mavlink.tlog import frame_ids, read_tlog
 from gcs_service.runs.live import stop_process
 
 DT_S = 0.004                                       # 250 Hz in config/vtol.toml
-N_PARAMS = 35
+N_PARAMS = 36
 ATTITUDE = mavlink2.MAVLINK_MSG_ID_ATTITUDE
 TIMEOUT_S = 20.0
 

@@ -56,7 +56,7 @@ TIMEOUT_S = 20.0
 SERVO, MOTOR = mavlink2.FAILURE_UNIT_SYSTEM_SERVO, mavlink2.FAILURE_UNIT_SYSTEM_MOTOR
 WRONG, OK = mavlink2.FAILURE_TYPE_WRONG, mavlink2.FAILURE_TYPE_OK
 INJECT = mavlink2.MAV_CMD_INJECT_FAILURE
-N_PARAMS = 35
+N_PARAMS = 36
 
 
 def make_key(tmp: Path, seed: int, name: str = "mav.key") -> tuple[bytes, Path]:

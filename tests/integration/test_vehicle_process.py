@@ -136,8 +136,8 @@ def test_lockstep_session_with_an_independent_client(tmp_path: Path, procs: list
     assert (hb.get_srcSystem(), hb.get_srcComponent()) == (1, 1)
 
     gcs.mav.param_request_list_send(1, 1)
-    values = [gcs.of("PARAM_VALUE") for _ in range(35)]
-    assert sorted(v.param_index for v in values) == list(range(35))
+    values = [gcs.of("PARAM_VALUE") for _ in range(36)]
+    assert sorted(v.param_index for v in values) == list(range(36))
     assert {v.param_count for v in values} == {36} and {v.param_type for v in values} == {REAL32}
     table = {v.param_id: v.param_value for v in values}
     assert table["SIM_RUN"] == 0.0 and table["SIM_LOCKSTEP"] == 1.0 and table["SIM_RATE_HZ"] == 250.0
@@ -173,7 +173,11 @@ def test_lockstep_session_with_an_independent_client(tmp_path: Path, procs: list
     assert [s.time_usec for s in samples] == [4000 * k for k in range(51)]    # each sent once
     assert samples[0].controls[2:4] == [0.0, 0.0]
     assert all(s.controls[2:4] == [f32(0.1), f32(-0.1)] for s in samples[1:])
-    assert all(s.controls[4:] == [0.0] * 4 for s in samples)
+    # controls[4]: the age of the correction in force (-1 before the first; a skipped answer
+    # leaves the one before in force, an interval older); nothing refused (controls[5:7]).
+    assert samples[0].controls[4] == -1.0
+    assert all(s.controls[4] >= 0.0 and s.controls[4] % 4.0 == 0.0 for s in samples[1:])
+    assert all(s.controls[5:] == [0.0] * 3 for s in samples)
     telemetry = [d for d in gcs.datagrams if "ACTUATOR_CONTROL_TARGET" in d]
     assert telemetry and all(d == ["ATTITUDE", "LOCAL_POSITION_NED", "ACTUATOR_CONTROL_TARGET"]
                              for d in telemetry)
