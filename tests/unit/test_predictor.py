@@ -107,3 +107,16 @@ def test_the_predictor_makes_the_delayed_error_smaller(cfg: VehicleConfig, synth
     base, plain, pred = (res.rms("f2", d, p) for d, p in ((0, False), (25, False), (25, True)))
     assert base < pred < plain, (base, pred, plain)
     assert pred < 0.75 * plain
+
+
+def test_certify_prints_both_margins_with_their_plant_set(capsys: pytest.CaptureFixture[str]
+                                                         ) -> None:
+    from gcs_service.cli import main
+    from support import GAINS_DIR, VTOL
+
+    assert main(["certify", "--config", str(VTOL), "--gains", str(GAINS_DIR / "synth.toml"),
+                 "--delay-sweep-ms", "8"]) == 0
+    out = capsys.readouterr().out
+    for how in ("without", "with"):
+        assert (f"correction delay margin {how} the predictor >= 8 ms (2 samples, the sweep's "
+                "limit), for the nominal plant and f3 in {0, 0.15, 0.3}") in out
