@@ -100,6 +100,11 @@ class LiveSpec:
     record: bool | None = None
     """The service records the run as ``run.mcap`` in ``out_dir`` (``--record``); None: when
     the ``[viz]`` extra (``mcap``) is installed."""
+    scheduled: bool = False
+    """With ``gamma`` set: no ``--gamma``, the service's certified schedule chooses (from the
+    configuration's ftc.gamma down)."""
+    predictor: bool = True
+    """False: the service runs with ``--no-predictor``."""
 
 
 @dataclass
@@ -337,7 +342,6 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
                                   "--alarm-log", str(out / "alarms_service.jsonl"),
                                   "--tlog", str(out / "service.tlog"),
                                   "--tlog-clock", tlog_clock, *poll)
-        svc_cmd += ["--no-ftc"] if spec.gamma is None else ["--gamma", f"{spec.gamma:g}"]
         if not spec.realtime:
             # In lockstep a silence on the local clock is the host's load, not the link: the
             # service's link timeout waits as long as the vehicle does for a correction, so
@@ -345,6 +349,12 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
             svc_cmd += ["--telemetry-timeout-ms", f"{spec.lockstep_timeout_ms:g}"]
         if spec.record or (spec.record is None and viz_available("mcap")):
             svc_cmd += ["--record", str(out / RECORDING)]
+        if spec.gamma is None:
+            svc_cmd += ["--no-ftc"]
+        elif not spec.scheduled:
+            svc_cmd += ["--gamma", f"{spec.gamma:g}"]
+        if not spec.predictor:
+            svc_cmd += ["--no-predictor"]
         if spec.netem:
             svc_cmd += ["--netem", f"{spec.netem},seed=2"]
         service = await _spawn(svc_cmd, out / "service.log")

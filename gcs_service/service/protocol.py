@@ -79,6 +79,8 @@ class GcsSettings:
     """Emit :class:`FramesReceived` for every datagram, for the adapter's recording."""
     bindings: dict[int, Address] = field(default_factory=dict)
     """Sysids pinned to their configured address (each among ``vehicles``)."""
+    predictor: bool = True
+    """Predict corrections over the measured loop delay (docs/mathematics.md)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -131,7 +133,13 @@ STATUS_UNITS = {"uptime_s": "s", "threshold": "1", "samples": "1", "corrections"
                 "rejected": "1", "resets": "1", "gaps_bridged": "1", "mavlink_drops": "1",
                 "foreign_datagrams": "1", "incomplete_samples": "1", "non_finite_samples": "1",
                 "gamma": "1", "wrong_address": "1", "wrong_address_samples": "1",
-                "wrong_key_frames": "1"}
+                "wrong_key_frames": "1", "delay_ms": "ms", "delay_samples": "1",
+                "delay_max_ms": "ms", "jitter_ms": "ms", "applied_age_ms": "ms",
+                "loss_down": "1", "loss_up": "1", "vehicle_rejected": "1",
+                "vehicle_stale": "1", "delay_margin_ms": "ms", "watchdog_ms": "ms"}
+_WDOG = "SIM_WDOG_MS"
+WATCHDOG_REREAD = 10
+"""Timer ticks (s) between reads of a vehicle's SIM_WDOG_MS once it is known."""
 _DEFAULT_NAME = re.compile(r"vehicle([1-9][0-9]{0,2})")
 
 
@@ -208,6 +216,7 @@ class GcsProtocol:
         """Whether a sysid's corrections are sent (hot standby: only the vehicles this
         instance owns, :mod:`gcs_service.service.standby`); None: every vehicle's. The
         channel steps either way: a standby's observer stays warm."""
+        self._ticks = 0
 
     # ------------------------------------------------------------------ what goes out
 
@@ -256,6 +265,7 @@ class GcsProtocol:
                 if state is not None:
                     self._events.append(FaultStateReported(self.vehicle_name(frame.sys_id),
                                                            state))
+        self._param_values(frames, addr)
         for sample in self.assembler.feed_datagram(frames, addr):
             sys_id = sample.sys_id
             if not self.bindings.accept(sys_id, addr, now, proven=sys_id in own):
@@ -280,6 +290,7 @@ class GcsProtocol:
         """Once a second: a heartbeat to every vehicle, link supervision, a status per vehicle."""
         self.bindings.release_stale(now)
         self._out.extend(self._heartbeats())
+        self._out.extend(self._watchdog_reads())
         drops = self.drop_counts()
         for sys_id, ch in self.channels.items():
             name = self.vehicle_name(sys_id)
@@ -298,6 +309,36 @@ class GcsProtocol:
                        "own_key": sys_id in self.vehicle_codecs,
                        "gain_set": self.gains.name, "units": dict(STATUS_UNITS)})
             self._events.append(StatusReport(name, st))
+
+    def _watchdog_reads(self) -> list[tuple[bytes, Address | None]]:
+        """A PARAM_REQUEST_READ of SIM_WDOG_MS, in a datagram of its own (one frame per
+        datagram, as every recording expects), to each vehicle heard from whose value is due.
+        The service reads that safety limit and never writes it."""
+        out: list[tuple[bytes, Address | None]] = []
+        self._ticks += 1
+        for sys_id, ch in list(self.channels.items()):
+            addr = self.address_of.get(sys_id)
+            # Read until known, then every WATCHDOG_REREAD ticks and every tick while its
+            # alarm is raised: a PARAM_SET's broadcast echo may have been lost on the link.
+            due = (ch.watchdog_ms is None or ch.watchdog_alarm is not None
+                   or self._ticks % WATCHDOG_REREAD == 0)
+            if due and addr is not None:
+                codec = self.codec_of(sys_id)
+                out.append((codec.encode(codec.mav.param_request_read_encode(
+                    sys_id, VEHICLE_COMPID, _WDOG.encode(), -1)), addr))
+        return out
+
+    def _param_values(self, frames: Sequence[Any], addr: Address) -> None:
+        """SIM_WDOG_MS in a PARAM_VALUE (our read's answer, or the broadcast echo of anyone's
+        PARAM_SET) from a vehicle's bound address: its channel's watchdog."""
+        for frame in frames:
+            if frame.name != "PARAM_VALUE" or frame.msg.param_id != _WDOG:
+                continue
+            ch = self.channels.get(frame.sys_id)
+            value = float(frame.msg.param_value)
+            if ch is not None and self.address_of.get(frame.sys_id) == addr and \
+                    0.0 < value < 1e7:
+                ch.watchdog_ms = value
 
     def drop_counts(self) -> dict[str, int]:
         """The drop counters of every codec, summed by reason."""
@@ -434,6 +475,8 @@ class GcsProtocol:
         gamma = pending.get("gamma")
         ch = self._make_channel(sys_id, self.gamma if gamma is None else np.asarray(gamma),
                                 pending.get("enabled", self.settings.enabled))
+        if gamma is not None:
+            ch.gamma_schedule = False          # the operator's Gamma holds whatever the delay
         if name in self._confirmed_link_alarms:
             self._confirmed_link_alarms.discard(name)
             ch.confirm_link_alarm()
@@ -442,7 +485,9 @@ class GcsProtocol:
     def _make_channel(self, sys_id: int, gamma: Any, enabled: bool) -> VehicleChannel:
         return VehicleChannel(sys_id, self.cfg.plant, self.gains, self.detector, gamma,
                               self.cfg.rates.dt_s, self.cfg.ftc.u_add_limit, enabled=enabled,
-                              telemetry_timeout_s=self.settings.telemetry_timeout_s)
+                              telemetry_timeout_s=self.settings.telemetry_timeout_s,
+                              rates=self.cfg.rates, predictor=self.settings.predictor,
+                              gamma_schedule=self.settings.gamma is None)
 
     def warm_up(self, samples: int = 3) -> None:
         """Take a few synthetic samples through throwaway codecs, assembler and channel.

@@ -25,6 +25,14 @@ Invariants
   what is armed changes or a fault window opens or closes, and with the first sample of every
   simulated second; :meth:`Vehicle.fault_report` gives it on demand (the adapter's 1 Hz while
   the vehicle is not stepping).
+* ``SIM_CORR_DELAY_N`` = N > 0 holds every correction that passed the checks of arrival
+  (addressing, finiteness, not from the future) for N samples of simulated time: one that
+  arrives while the vehicle is at sample k reaches the guard at t_{k+N}, and the guard judges
+  it then, as if the link had carried it for N intervals. N = 0 offers it on arrival, as
+  without the parameter. Lockstep still waits for each sample's correction, so a lockstep run
+  with N reproduces a round trip of N intervals deterministically.
+* Each sample reports the age of the correction in force over its interval (controls[4]) and
+  the corrections refused so far (controls[5], the stale ones in controls[6]).
 """
 
 from __future__ import annotations
@@ -32,6 +40,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import struct
+from collections import deque
 from dataclasses import dataclass
 from collections.abc import Hashable
 from typing import TYPE_CHECKING, Any, Mapping
@@ -45,7 +54,7 @@ from ftc_common.model.faults import FaultSchedule, disturbance
 from ftc_common.model.gains import GainSet
 from ftc_common.model.discrete import reference
 from ftc_common.mavlink.fault_state import FaultState, fault_state_message, kind_code
-from ftc_common.mavlink.telemetry import telemetry_messages, telemetry_payloads
+from ftc_common.mavlink.telemetry import NO_CORRECTION, telemetry_messages, telemetry_payloads
 
 from ftc_common.model.closed_loop import VehicleDynamics
 from sim_vehicle.core.params import ArmingDenied, ParamTable, actuator_fault, default_params, parameter_fault
@@ -72,6 +81,9 @@ _LONG_COMMANDS = frozenset({mav.MAV_CMD_INJECT_FAILURE, mav.MAV_CMD_SET_MESSAGE_
                             mav.MAV_CMD_GET_MESSAGE_INTERVAL})
 _NOISE = ("SIM_NOISE_VH", "SIM_NOISE_VV", "SIM_NOISE_TH")
 _CHANNEL = {0: "servo1", 1: "servo2", -1: "motor"}    # delta_c, delta_l, dA = A f3
+#: Corrections held back by SIM_CORR_DELAY_N at most, beyond the N + 1 a lockstep run holds:
+#: a flood of them is dropped ("delay_overflow") instead of growing the queue.
+_HELD_SPARE = 64
 # MAVLink FTP (the payload of FILE_TRANSFER_PROTOCOL): seq, session, opcode, size, req_opcode,
 # burst_complete, padding, offset; then data. The vehicle has no files: every request is
 # answered NAK UnknownCommand, so that a client (MAVProxy fetching parameters) falls back to
@@ -187,11 +199,16 @@ class Vehicle:
         self.applied = np.zeros(plant.m)             # u_add held over (t_{k-1}, t_k]
         self.answered = False                        # a correction for t_k has arrived
         self.drops = {"unsigned": 0, "wrong_target": 0, "wrong_group": 0, "future": 0,
-                      "not_in_control": 0}
+                      "not_in_control": 0, "delay_overflow": 0}
         self.gcs_in_control: tuple[int, int] | None = None
         """(sysid, compid) of the GCS whose corrections fly the vehicle (docs/mavlink.md,
         "One ground station at a time"); None before the first accepted correction."""
         self.control_switches = 0
+        self.held: deque[tuple[int, int, np.ndarray, tuple[int, int]]] = deque()
+        """Corrections held back by SIM_CORR_DELAY_N: (release k, sample time µs, values,
+        the sender's (sysid, compid))."""
+        self.applied_age_ms = NO_CORRECTION
+        """Age of the correction in force over (t_{k-1}, t_k] at t_{k-1} (ms), -1 none."""
         self._reported: dict[str, int] = {}
         self._notices: list[Any] = []
         self._end_noticed = False
@@ -243,7 +260,12 @@ class Vehicle:
         midpoint.
         """
         t0 = self.t_s
+        if self.held:
+            self._release()
         u_add = self.guard.apply(t0, self.dt_s).copy()
+        g = self.guard
+        self.applied_age_ms = ((self.t_us - g.last_sample_us) / 1000.0
+                               if g.accepted and g.fresh(t0) else NO_CORRECTION)
         fw, f3 = self._inputs(self.k)
         self.dynamics.advance(u_add[None], fw, f3)
         self.k += 1
@@ -253,6 +275,22 @@ class Vehicle:
         self._measure()
         self._check_end()
         self._fault_notice(force=self.t_us % 1_000_000 < round(self.dt_s * 1e6))
+
+    def _release(self) -> None:
+        """Offer the held corrections whose SIM_CORR_DELAY_N samples are over to the guard,
+        judged at the current sample time."""
+        held, k, now = self.held, self.k, self.t_s
+        while held and held[0][0] <= k:
+            _, sample_us, values, source = held.popleft()
+            self._offer(now, sample_us, values, source)
+
+    @property
+    def corrections_refused(self) -> tuple[int, int]:
+        """Corrections refused so far, all reasons (addressing to another vehicle aside), and
+        the stale ones among them: controls[5] and controls[6] of the telemetry."""
+        d, g = self.drops, self.guard.drops       # every sample: no dict is built
+        return (d["future"] + d["wrong_group"] + d["delay_overflow"] + sum(g.values()),
+                g["stale"])
 
     def _inputs(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """fw (1, n_sub (m + d)) and f3 (1,) of interval (t_k, t_{k+1}].
@@ -298,7 +336,9 @@ class Vehicle:
 
     def sample(self) -> list[Any]:
         """Telemetry of the current sample: ATTITUDE, LOCAL_POSITION_NED, ACTUATOR_CONTROL_TARGET."""
-        return telemetry_messages(self.t_us, self.y, self.u_mean, self.applied, self.q_rad_s)
+        rejected, stale = self.corrections_refused
+        return telemetry_messages(self.t_us, self.y, self.u_mean, self.applied, self.q_rad_s,
+                                  age_ms=self.applied_age_ms, rejected=rejected, stale=stale)
 
     def sample_payloads(self) -> tuple[tuple[int, bytes], ...]:
         """:meth:`sample` as packed ``(msg_id, payload)`` pairs, the form the adapter sends
@@ -309,8 +349,10 @@ class Vehicle:
         LinkError
             If a value does not fit its wire type (|y| beyond the float32 range).
         """
+        rejected, stale = self.corrections_refused
         return telemetry_payloads(self.t_us, self.y.tolist(), self.u_mean.tolist(),
-                                  self.applied.tolist(), self.q_rad_s)
+                                  self.applied.tolist(), self.q_rad_s,
+                                  age_ms=self.applied_age_ms, rejected=rejected, stale=stale)
 
     @property
     def custom_mode(self) -> int:
@@ -516,10 +558,22 @@ class Vehicle:
             # one in control has gone silent for SIM_WDOG_MS (its last one is stale).
             self.drops["not_in_control"] += 1
             return
-        if self.guard.offer(now_s, sample_us, np.array(controls[:2])) is None and \
-                source != holder:
+        n = int(self.params["SIM_CORR_DELAY_N"])
+        if n == 0:
+            self._offer(now_s, sample_us, np.array(controls[:2]), source)
+        elif len(self.held) >= n + 1 + _HELD_SPARE:
+            self.drops["delay_overflow"] += 1
+        else:
+            self.held.append((self.k + n, sample_us, np.array(controls[:2]), source))
+
+    def _offer(self, now_s: float, sample_us: int, values: np.ndarray,
+               source: tuple[int, int]) -> None:
+        """The guard judges a correction; one it accepts from a GCS other than the one in
+        control makes its sender the one in control (a handover, told to every peer)."""
+        holder = self.gcs_in_control
+        if self.guard.offer(now_s, sample_us, values) is None and source != holder:
             self.gcs_in_control = source
-            if holder is not None:      # a handover, told to every peer
+            if holder is not None:
                 self.control_switches += 1
                 self._notices += self._statustext(
                     mav.MAV_SEVERITY_NOTICE,
