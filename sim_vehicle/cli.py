@@ -54,6 +54,12 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--peer-timeout-ms", type=float, default=5000.0, metavar="MS",
                    help="an added peer not heard from for MS is forgotten: no more telemetry "
                         "to it (default: 5000, five missed 1 Hz heartbeats)")
+    p.add_argument("--fleet", type=int, default=None, metavar="N",
+                   help="host N vehicles in this process, as multi-instance SITL: vehicle i "
+                        "has sysid --sysid + i, listens on the --listen port + i (port 0: "
+                        "each one the OS picks), draws noise from --seed + i; {sysid} in "
+                        "--tlog, --key-file and --signing-ts-file names its own file "
+                        "(default: one vehicle)")
     p.add_argument("--lockstep", action="store_true",
                    help="advance one interval per answered sample (without it: real time)")
     p.add_argument("--lockstep-timeout-ms", type=float, default=1000.0, metavar="MS",
@@ -113,7 +119,8 @@ def _options(a: argparse.Namespace) -> tuple[ProcessOptions, str]:
         hold=a.hold, exit_at_end=a.exit_at_end, duration_s=a.duration, scenario=a.scenario,
         seed=a.seed, key_file=a.key_file, signing_ts_file=a.signing_ts_file,
         allow_unsigned_read=a.allow_unsigned_read, tlog=a.tlog, tlog_clock=a.tlog_clock,
-        netem=a.netem, max_peers=a.max_peers, peer_timeout_ms=a.peer_timeout_ms)
+        netem=a.netem, max_peers=a.max_peers, peer_timeout_ms=a.peer_timeout_ms,
+        fleet=a.fleet)
     level = a.log_level or logging.getLevelName(log_level(a))
     return opts, level
 

@@ -103,6 +103,8 @@ class ProcessOptions:
     """Peers the vehicle adds (authenticated or learned) at most, besides ``peers``."""
     peer_timeout_ms: float = 5000.0
     """An added peer not heard from for this long (ms, wall clock) is forgotten."""
+    fleet: int | None = None
+    """Host this many vehicles (``--fleet``, :mod:`sim_vehicle.fleet`); None: one vehicle."""
 
 
 def _now_us() -> int:
@@ -150,6 +152,9 @@ class _Runner:
         self.replies_refused = 0
         self.replies_dropped = 0
         self.tlog_errors = 0
+        self.fleet: Any = None
+        """The :class:`sim_vehicle.fleet.FleetStepper` that steps this vehicle with others
+        (``--fleet``), or None: this runner steps its vehicle itself."""
 
     # -- sending ----------------------------------------------------------------------------
 
@@ -361,7 +366,10 @@ class _Runner:
         stepping = v.stepping
         if stepping and not was_stepping:
             self._anchor = self.loop.time() - v.t_s    # real time resumes from here
-        if v.answered and self._sample_pending():
+        if self.fleet is not None:
+            if v.answered:
+                self.fleet.answered()     # the fleet steps every vehicle together
+        elif v.answered and self._sample_pending():
             # Lockstep: the answer to the current sample is here, so step and send the next
             # sample now, without a round through the event loop to the stepper task (which
             # keeps waiting, and only acts on a timeout, a mode change or the end).
@@ -599,6 +607,11 @@ async def serve(opts: ProcessOptions, *, announce: Callable[[Address], None] | N
     LinkError
         If the socket cannot be bound or the tlog cannot be opened.
     """
+    if opts.fleet is not None:
+        from sim_vehicle.fleet import serve_fleet
+
+        return await serve_fleet(opts, stop=stop,
+                                 announce=None if announce is None else lambda a: announce(a[0]))
     local, peers = _check(opts)
     if opts.allow_unsigned_read and opts.key_file is None:
         logger.warning("--allow-unsigned-read has no effect without --key-file")

@@ -156,6 +156,26 @@ class VehicleDynamics:
         # Mean commanded input over the interval: Kx mean(x) + Kr r + u_add.
         self.u_mean = self._out[:, n:] @ self.Kx.T + self._u_ff
 
+    def advance_rows(self, rows: NDArray[np.intp], u_add: FloatArray, fw: FloatArray,
+                     f3: FloatArray) -> None:
+        """Advance the copies ``rows`` (distinct indices) by one telemetry interval; the
+        others keep their state. The arguments are those of :meth:`advance` for these rows.
+
+        This is how several vehicles hosted by one process (``sim-vehicle --fleet``) step
+        together while one of them holds: the same interval maps, applied to a subset.
+        """
+        n = self.plant.n
+        u_ref = self.u_ref if self.u_ref.ndim == 1 else self.u_ref[rows]
+        u_ff = u_add + u_ref
+        x = self.x[rows]
+        out = np.empty((len(rows), 2 * n))
+        for value in np.unique(f3):
+            idx = np.flatnonzero(f3 == value)
+            mp = self._map(float(value))
+            out[idx] = x[idx] @ mp.Mx + u_ff[idx] @ mp.Mu + fw[idx] @ mp.Mfw
+        self.x[rows] = out[:, :n]
+        self.u_mean[rows] = out[:, n:] @ self.Kx.T + u_ff
+
     def _advance_one(self, u_add: FloatArray, fw: FloatArray, f3: float) -> None:
         """One copy: ``[x_next | u_mean] = [x | u_ff | fw] @ W`` in one product, W the
         interval map stacked, with u_mean = Kx x_mean + u_ff folded into its last columns."""

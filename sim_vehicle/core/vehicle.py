@@ -140,7 +140,8 @@ class Vehicle:
     """
 
     def __init__(self, config: VehicleConfig, gains: GainSet,
-                 settings: VehicleSettings = VehicleSettings()) -> None:
+                 settings: VehicleSettings = VehicleSettings(), *,
+                 dynamics: VehicleDynamics | None = None) -> None:
         plant = config.plant
         if (plant.n, plant.m, plant.p) != (4, 2, 3):
             raise ConfigError(f"{config.source}: sim-vehicle maps x = [Vh, Vv, q, theta], "
@@ -160,8 +161,10 @@ class Vehicle:
                 u_add_rate_limit_per_s=config.ftc.u_add_rate_limit_per_s))
         except ConfigError as exc:
             raise ConfigError(f"{config.source}: {exc}") from None
-        self.dynamics = VehicleDynamics(plant, gains.Kx, gains.Kr, reference(plant, sc.u_ref),
-                                        config.rates, gains.autopilot, sc.x0[None])
+        # A fleet (sim_vehicle.core.fleet) passes a view of its row of the batched dynamics.
+        self.dynamics = dynamics if dynamics is not None else VehicleDynamics(
+            plant, gains.Kx, gains.Kr, reference(plant, sc.u_ref), config.rates,
+            gains.autopilot, sc.x0[None])
         self.guard = CorrectionGuard(config.ftc.u_add_limit.copy(),
                                      config.ftc.u_add_rate_limit_per_s.copy(),
                                      self.params["SIM_WDOG_MS"] * 1e-3)
@@ -231,10 +234,20 @@ class Vehicle:
         by the watchdog); f and w are taken at the substep midpoints, f3 at the interval
         midpoint.
         """
-        t0 = self.t_s
-        u_add = self.guard.apply(t0, self.dt_s).copy()
-        fw, f3 = self._inputs(self.k)
+        u_add, fw, f3 = self.interval_inputs()
         self.dynamics.advance(u_add[None], fw, f3)
+        self.advanced(u_add)
+
+    def interval_inputs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What drives the interval (t_k, t_{k+1}]: u_add (m,) from the guard, fw (1, K) and
+        f3 (1,); the first half of :meth:`advance`, for a fleet that steps the dynamics of
+        all its vehicles in one call and then calls :meth:`advanced` on each."""
+        u_add = self.guard.apply(self.t_s, self.dt_s).copy()
+        fw, f3 = self._inputs(self.k)
+        return u_add, fw, f3
+
+    def advanced(self, u_add: np.ndarray) -> None:
+        """The dynamics went through the interval with ``u_add``: move to sample k + 1."""
         self.k += 1
         self.t_us = int(round(self.k * 1_000_000 / self.rate_hz))
         self.applied = u_add
