@@ -58,7 +58,7 @@ from ftc_common.mavlink import fast as mavlink_fast
 from ftc_common.errors import ConfigError, LinkError, SigningError
 from ftc_common.mavlink.signing import SigningConfig, SigningState, unix_us_to_signing_ts
 
-__all__ = ["DropCounters", "Frame", "MavCodec", "StaleStream", "UNSIGNED_WHITELIST", "all_finite"]
+__all__ = ["DropCounters", "Frame", "MavCodec", "RawFrame", "StaleStream", "UNSIGNED_WHITELIST", "all_finite"]
 
 logger = logging.getLogger(__name__)
 
@@ -139,6 +139,11 @@ class StaleStream:
 
 # Frame(...) by position, about four times faster than the frozen dataclass's __init__.
 _new_frame = mavlink_fast.slots_constructor(Frame)
+
+RawFrame = tuple[mavlink_fast.ScannedFrame, bool, bytes]
+"""An accepted frame of :meth:`MavCodec.decode_raw`: the fast framing's scan of it (its
+``[7]``, ``[8]``, ``[9]`` are sysid, compid and message id), whether its signature verified,
+and its bytes (the payload is ``raw[10:10 + raw[1]]``, MAVLink 2 trailing zeros cut)."""
 
 
 @dataclass(slots=True)
@@ -485,6 +490,65 @@ class MavCodec:
         self._assert_signing()
         return accepted
 
+    def decode_raw(self, datagram: bytes) -> list[RawFrame] | None:
+        """:meth:`decode` without building messages, for a hot path that unpacks payloads
+        itself: the accepted frames as :data:`RawFrame` ``(scanned, signed, raw)``.
+
+        The same decisions, counters and signing state as :meth:`decode`, for a datagram the
+        fast framing vets whole. For any other (and with ``fast=False``) it returns None and
+        changes nothing: the caller then calls :meth:`decode`. :meth:`frames_of` turns raw
+        frames into :class:`Frame` objects when the caller needs them after all.
+
+        Raises
+        ------
+        SigningError
+            As :meth:`decode`.
+        """
+        mav = self._mav
+        if not (self._fast and mav.robust_parsing and mav.callback is None
+                and not mavlink2.MAVLINK_IGNORE_CRC and type(datagram) is bytes):
+            return None
+        limit = self._max_frames
+        scanned = mavlink_fast.scan(datagram, limit)
+        if scanned is None:
+            return None
+        accepted: list[Any] = []
+        now = self._now_us()
+        self._decode_now_us = now
+        if self.stale_streams:
+            self.stale_streams = []
+        if self._state is not None:
+            mav.signing.timestamp = self._state.local_timestamp(now)
+        try:
+            self._parse_fast(datagram, scanned, accepted, build=False)
+            if limit is not None and scanned and scanned[-1][2] < len(datagram):
+                self.counters.oversized += 1
+        except Exception:  # never let hostile input raise through
+            self.counters.internal_error += 1
+            logger.warning("internal error while admitting a datagram", exc_info=True)
+        if self._state is not None:
+            self._state.observe(mav.signing.timestamp)
+            self._state.maybe_save(now)
+        self._assert_signing()
+        return accepted
+
+    def frames_of(self, datagram: bytes, raw: Sequence[RawFrame]) -> list[Frame]:
+        """The :class:`Frame` objects of frames :meth:`decode_raw` accepted from ``datagram``
+        (no decision is taken again); a frame whose message cannot be built is counted as
+        ``bad_data`` and left out, as :meth:`decode` would."""
+        out = []
+        for scanned, signed, frame_raw in raw:
+            plan = scanned[0]
+            try:
+                m = plan.build(scanned, datagram, signed, bytearray(frame_raw))
+            except Exception:  # pymavlink: "Unable to instantiate ..." -> BAD_DATA
+                self.counters.bad_data += 1
+                self.counters.accepted -= 1
+                continue
+            out.append(_new_frame(m, scanned[9], plan.cls.msgname, scanned[7], scanned[8], signed,
+                                  frame_raw[-_SIG_LEN] if signed else None, frame_raw))
+        return out
+
     def _parse(self, data: bytes, out: list[Frame]) -> None:
         mav = self._mav
         mav.buf.extend(data)                     # what parse_char(data) does first
@@ -530,8 +594,10 @@ class MavCodec:
         self.counters.bad_data += 1
         return True
 
-    def _parse_fast(self, data: bytes, frames: list[mavlink_fast.ScannedFrame], out: list[Frame]) -> None:
-        """Decode frames that :func:`mavlink_fast.scan` vetted, as ``MAVLink.decode`` would."""
+    def _parse_fast(self, data: bytes, frames: list[mavlink_fast.ScannedFrame], out: list[Any],
+                    build: bool = True) -> None:
+        """Decode frames that :func:`mavlink_fast.scan` vetted, as ``MAVLink.decode`` would;
+        without ``build``, append :data:`RawFrame` tuples instead of :class:`Frame` objects."""
         mav = self._mav
         signing = mav.signing
         admit = self._admit
@@ -541,7 +607,6 @@ class MavCodec:
             mav.verdict = None
             mav.total_packets_received += 1
             raw = data[start:end]
-            msgbuf = bytearray(raw)
             if signing.secret_key is None:  # pymavlink only counts signatures then
                 sig_ok = False
                 if iflags:
@@ -553,8 +618,13 @@ class MavCodec:
                     mav.total_receive_errors += 1
                     self._count_signature_drop(mav.verdict, False)
                     continue
+            if not build:
+                signed = self._policy(msg_id, sig_ok, False, sys_id, comp_id)
+                if signed is not None:
+                    out.append((frame, signed, raw))
+                continue
             try:
-                m = plan.build(frame, data, sig_ok, msgbuf)  # mavlink_fast.build_message
+                m = plan.build(frame, data, sig_ok, bytearray(raw))  # mavlink_fast.build_message
             except Exception:  # pymavlink: "Unable to instantiate ..." -> BAD_DATA
                 mav.total_receive_errors += 1
                 self.counters.bad_data += 1
@@ -586,6 +656,15 @@ class MavCodec:
     def _admit(self, m: Any, msg_id: int, name: str, msg_signed: bool, raw: bytes, is_v1: bool, sys_id: int,
                comp_id: int) -> Frame | None:
         """Policy for a message that pymavlink (or its mirror) decoded; both paths end here."""
+        signed = self._policy(msg_id, msg_signed, is_v1, sys_id, comp_id)
+        if signed is None:
+            return None
+        return _new_frame(m, msg_id, name, sys_id, comp_id, signed, raw[-_SIG_LEN] if signed else None, raw)
+
+    def _policy(self, msg_id: int, msg_signed: bool, is_v1: bool, sys_id: int, comp_id: int
+                ) -> bool | None:
+        """Whether a decoded frame is accepted (counted either way): None if dropped, else
+        whether it is signed (its signature verified)."""
         c = self.counters
         if sys_id == self._sys_id and comp_id == self._comp_id:
             # P5: a frame with our own ids is one we sent, reflected back by someone. Its
@@ -607,7 +686,7 @@ class MavCodec:
             c.unsigned += 1
             return None
         c.accepted += 1
-        return _new_frame(m, msg_id, name, sys_id, comp_id, signed, raw[-_SIG_LEN] if signed else None, raw)
+        return signed
 
     def _count_signature_drop(self, verdict: str | None, is_v1: bool) -> None:
         c = self.counters

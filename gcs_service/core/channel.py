@@ -39,11 +39,13 @@ from ftc_common.model.gains import GainSet
 
 from gcs_service.core.control import ControlRefused, certified_gammas, check_gamma
 from gcs_service.core.detector import DetectorSamples
-from gcs_service.core.ftc import FtcCore
+from gcs_service.core.ftc import FtcCore, gamma_matrix
 
 FloatArray = NDArray[np.float64]
 
 OUTPUT_NAMES = ("Vh", "Vv", "theta")
+Y_ABS_MAX = 1e3
+"""A sample value beyond this magnitude is rejected (the channel's default)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -131,16 +133,24 @@ class VehicleChannel:
     def __init__(self, sys_id: int, plant: Plant, gains: GainSet, detector: DetectorSettings,
                  gamma: FloatArray, dt_s: float, u_add_limit: FloatArray, *, enabled: bool = True,
                  telemetry_timeout_s: float = 0.5, max_gap: int = 25, warmup_s: float = 2.0,
-                 warmup_max_s: float = 10.0, y_abs_max: float = 1e3,
-                 max_jump_s: float | None = None, jump_confirm: int = 3) -> None:
+                 warmup_max_s: float = 10.0, y_abs_max: float = Y_ABS_MAX,
+                 max_jump_s: float | None = None, jump_confirm: int = 3,
+                 core: FtcCore | None = None) -> None:
         self.sys_id = sys_id
         self.dt_s = dt_s
         self.gain_set = gains.name
         self.certified_gammas = certified_gammas(gains.certificate, plant.m)
         self.acknowledged: set[str] = set()
         """Kinds of the raised alarms an operator has acknowledged."""
-        self.core = FtcCore(plant, gains, gamma, dt_s, u_add_limit, enabled=enabled,
-                            y_abs_max=y_abs_max)
+        if core is None:
+            core = FtcCore(plant, gains, gamma, dt_s, u_add_limit, enabled=enabled,
+                           y_abs_max=y_abs_max)
+        else:
+            # A row of a fleet's batch core (FtcCore.row), built with the fleet's defaults.
+            if not np.array_equal(core.Gamma, gamma_matrix(gamma, plant.m)):
+                core.set_gamma(gamma)
+            core.enabled = enabled
+        self.core = core
         samples = DetectorSamples.of(detector, dt_s, plant.p)
         self.threshold = detector.threshold
         self.detector = samples.detector()
@@ -194,7 +204,6 @@ class VehicleChannel:
 
     def on_sample(self, sample: TelemetrySample, now_s: float) -> StepOutcome | None:
         """Step the core with one sample; None when the sample is rejected."""
-        events: list[AlarmEvent] = []
         t_s = sample.t_us * 1e-6
         moved = False
         if self.link_up and self._last_t_us is not None:
@@ -233,9 +242,38 @@ class VehicleChannel:
         except LinkError:
             self.counters.rejected["non_finite_or_range"] += 1
             return None
-        self._last_t_us = sample.t_us
+        events, stat = self.stepped(sample.t_us, sample.y, now_s)
+        u = self.core.u_add[0]
+        corr = Correction(self.sys_id, sample.t_us, tuple(u.tolist()))
+        return StepOutcome(corr, tuple(events), t_s, u, self.core.e_y[0], stat)
+
+    def plain(self, t_us: int) -> bool:
+        """Whether a sample at ``t_us`` (µs) would be one ordinary step of the core: the link
+        is up and the sample continues its stream (after the last one, within the jump bound,
+        no interval missing). A fleet's hot path steps such samples of many vehicles in one
+        batched core call and then calls :meth:`stepped`; any other sample goes through
+        :meth:`on_sample`, which decides exactly as for a plain one."""
+        last = self._last_t_us
+        if not self.link_up or last is None:
+            return False
+        d_us = t_us - last
+        if d_us <= 0 or d_us > self._jump_us:
+            return False
+        return round(d_us * 1e-6 / self.dt_s) <= min(1, self.max_gap)
+
+    def rejected_by_core(self) -> None:
+        """Count a plain sample the batched core step rejected (non-finite or out of range)."""
+        self.counters.rejected["non_finite_or_range"] += 1
+
+    def stepped(self, t_us: int, y: FloatArray, now_s: float) -> tuple[list[AlarmEvent], float]:
+        """The core has stepped with the sample at ``t_us`` (alone, or in a fleet's batch):
+        link state, detector, warm-up and alarms; returns the alarm events and the statistic.
+        The correction is ``self.core.u_add[0]``, answering ``t_us``."""
+        events: list[AlarmEvent] = []
+        t_s = t_us * 1e-6
+        self._last_t_us = t_us
         self._far_t_us, self._far_n = None, 0
-        self._last_y[:] = sample.y
+        self._last_y[:] = y
         self.last_rx_s = now_s
         self.counters.samples += 1
         if not self.link_up:
@@ -266,10 +304,8 @@ class VehicleChannel:
             self.fault_alarm = False
             self.acknowledged.discard("fault")
             events.append(AlarmEvent("clear", "fault", t_s, stat, self.threshold))
-        u = self.core.u_add[0]
-        corr = Correction(self.sys_id, sample.t_us, tuple(u.tolist()))
         self.counters.corrections += 1
-        return StepOutcome(corr, tuple(events), t_s, u, e_y, stat)
+        return events, stat
 
     def on_tick(self, now_s: float) -> list[AlarmEvent]:
         """Link supervision on the local clock."""

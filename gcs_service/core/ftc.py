@@ -7,6 +7,11 @@ Invariants
   constructor; a step is one matrix product into preallocated buffers and allocates nothing.
 * Batch-polymorphic: state arrays have shape (N, .); the live service uses N = 1.
 * A rejected sample (non-finite, out of range, out of order) leaves the state untouched.
+* Rows of one core can also be stepped apart (a fleet of vehicles, each on its own clock):
+  :meth:`FtcCore.row` is an N = 1 core on one row of the buffers, with its own time, Gamma and
+  on/off state, and ``step(t_s, y, u_mean, rows=...)`` steps any set of rows in one product,
+  with a time per row; a rejected row is reported in the returned mask and changes nothing,
+  the other rows step. A row's result is the same arithmetic whichever rows share its step.
 
 Equations (Allous & Zanzouri), with the corrections stated
 ----------------------------------------------------------
@@ -26,6 +31,9 @@ exact matrix exponentials.
 """
 
 from __future__ import annotations
+
+import math
+from typing import overload
 
 import numpy as np
 from numpy.typing import NDArray
@@ -99,9 +107,20 @@ class FtcCore:
         self._y_shapes = frozenset({(p,), (batch, p)})
         self._u_shapes = frozenset({(m,), (batch, m)})
         self.t_s: float | None = None
+        # Per-row state for stepping rows apart (``row``, ``step(..., rows=...)``): the time
+        # of each row's last step (NaN: none), its on/off state and its step matrix.
+        self._t_row = np.full(batch, np.nan)
+        self._en_row = np.full(batch, bool(enabled))
+        self._W_row: list[FloatArray] = [self._W] * batch
+        self.rejected = np.zeros(0, dtype=bool)
+        """The rows rejected by the last ``step(..., rows=...)``, in the order of ``rows``."""
 
     def _design(self, gamma: float | FloatArray) -> None:
         """Build the fused step matrix for ``gamma``; the state is not touched."""
+        self._W, self.Gamma, self._GK = self._matrices(gamma)
+
+    def _matrices(self, gamma: float | FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """The fused step matrix (row form), Gamma and Gamma K for ``gamma``."""
         plant, gains = self._plant, self._gains
         A, B, C = plant.A, plant.B, plant.C
         n, m, p = plant.n, plant.m, plant.p
@@ -133,9 +152,7 @@ class FtcCore:
         Dn[:, ieyp] += J0
         Ua = -GK @ (Ey + C @ Dn)                      # u_add = -Gamma K (e_y + C De_new)
         M = np.vstack([Xn, Dn, Ey, Ua])
-        self._W = np.ascontiguousarray(M.T)           # row form: o = s @ W
-        self.Gamma = G
-        self._GK = GK
+        return np.ascontiguousarray(M.T), G, GK       # row form: o = s @ W
 
     @property
     def enabled(self) -> bool:
@@ -153,6 +170,32 @@ class FtcCore:
         """Use another Gamma of (39) from the next step on, keeping the observer and filter
         state: the step matrix is rebuilt (as at construction), nothing else changes."""
         self._design(gamma)
+
+    def row(self, r: int) -> FtcCore:
+        """An N = 1 core whose state is row ``r`` of this core's buffers (views, not copies).
+
+        Stepping it alone (``step(t_s, y, u_mean)``, as a single vehicle's core) and stepping
+        this core with ``rows`` containing ``r`` move the same numbers. Its time, its Gamma
+        (:meth:`set_gamma`) and its on/off state are the row's own; it starts with this core's
+        Gamma and on/off state.
+        """
+        if not 0 <= r < self.N:
+            raise IndexError(f"row {r} of a core with {self.N} rows")
+        core = _RowCore.__new__(_RowCore)
+        core.__dict__.update(self.__dict__)
+        core._parent, core._r = self, r
+        core.N = 1
+        p, m = self.p, self.m
+        core._s = self._s[r:r + 1]
+        core._o = self._o[r:r + 1]
+        core.u_add = self.u_add[r:r + 1]
+        n, iu, iy = self.n, self._sl[4], self._sl[5]
+        core.e_y = core._o[:, 2 * n:2 * n + p]
+        core._sample = core._s[:, iu.start:iy.stop]
+        core._y_shapes = frozenset({(p,), (1, p)})
+        core._u_shapes = frozenset({(m,), (1, m)})
+        core.t_s = None
+        return core
 
     # -------------------------------------------------------------------- state
 
@@ -202,12 +245,31 @@ class FtcCore:
 
     # -------------------------------------------------------------------- step
 
-    def step(self, t_s: float, y: FloatArray, u_mean: FloatArray) -> FloatArray:
+    @overload
+    def step(self, t_s: float, y: FloatArray, u_mean: FloatArray) -> FloatArray: ...
+
+    @overload
+    def step(self, t_s: FloatArray, y: FloatArray, u_mean: FloatArray, *,
+             rows: NDArray[np.intp]) -> NDArray[np.bool_]: ...
+
+    def step(self, t_s: float | FloatArray, y: FloatArray, u_mean: FloatArray, *,
+             rows: NDArray[np.intp] | None = None) -> FloatArray | NDArray[np.bool_]:
         """Advance by one telemetry interval ending at ``t_s``; return u_add (N, m).
 
         ``y`` is y(t_s) and ``u_mean`` the mean input applied over (t_s - T, t_s]. The returned
         array is an internal buffer, overwritten by the next step.
+
+        With ``rows`` (B distinct row indices), only those rows step, each on its own time:
+        ``t_s`` (B,), ``y`` (B, p) and ``u_mean`` (B, m) are per row, each row uses its own
+        Gamma and on/off state, and nothing raises for a bad row. A row whose time is not
+        after its last one, or whose values are non-finite or out of range, is left untouched
+        and marked in the returned mask (B,) of rejected rows (also ``self.rejected``); the
+        corrections of the others are ``self.u_add[rows]``.
         """
+        if rows is not None:
+            return self._step_rows(np.asarray(t_s, dtype=float), y, u_mean,
+                                   np.asarray(rows, dtype=np.intp))
+        t_s = float(t_s)
         if self.t_s is not None and not t_s > self.t_s:
             raise LinkError(f"sample rejected: time {t_s:.6f} s is not after {self.t_s:.6f} s")
         s, o = self._s, self._o
@@ -242,3 +304,83 @@ class FtcCore:
                 np.clip(o[:, -self.m:], self._lo, self._hi, out=self.u_add)
         self.t_s = float(t_s)
         return self.u_add
+
+    def _step_rows(self, t: FloatArray, y: FloatArray, u_mean: FloatArray,
+                   rows: NDArray[np.intp]) -> NDArray[np.bool_]:
+        B = rows.shape[0]
+        p, m, n2 = self.p, self.m, 2 * self.n
+        if t.shape != (B,) or np.shape(y) != (B, p) or np.shape(u_mean) != (B, m):
+            raise LinkError(f"batch step: t_s {t.shape}, y {np.shape(y)} and u_mean "
+                            f"{np.shape(u_mean)} for {B} rows, expected ({B},), ({B}, {p}) "
+                            f"and ({B}, {m})")
+        s, o = self._s, self._o
+        _, _, iyp, ieyp, iu, iy = self._sl
+        s[rows, iu] = u_mean
+        s[rows, iy] = y
+        lim = self.y_abs_max
+        # NaN fails every comparison: a non-finite value, or time, rejects its row; a row
+        # never stepped (NaN time) accepts any finite time.
+        ok = np.abs(s[rows, iu.start:iy.stop]).max(axis=1) <= lim
+        ok &= np.isfinite(t)
+        ok &= ~(t <= self._t_row[rows])
+        self.rejected = ~ok
+        good = rows[ok] if not ok.all() else rows
+        if good.shape[0] == 0:
+            return self.rejected
+        S = s[good]
+        Ws = self._W_row
+        w0 = Ws[good[0]]
+        if all(Ws[r] is w0 for r in good.tolist()):
+            O = S @ w0
+        else:
+            O = np.empty((good.shape[0], o.shape[1]))
+            groups: dict[int, list[int]] = {}
+            for j, r in enumerate(good.tolist()):
+                groups.setdefault(id(Ws[r]), []).append(j)
+            for js in groups.values():
+                O[js] = S[js] @ Ws[good[js[0]]]
+        o[good] = O
+        s[good, :n2] = O[:, :n2]
+        s[good, iyp] = y[ok]
+        s[good, ieyp] = O[:, n2:n2 + p]
+        en = self._en_row[good]
+        ua = np.clip(O[:, -m:], self._lo, self._hi)
+        if en.all():
+            self.u_add[good] = ua
+        else:
+            self.u_add[good[en]] = ua[en]
+        self._t_row[good] = t[ok]
+        return self.rejected
+
+
+class _RowCore(FtcCore):
+    """:meth:`FtcCore.row`: one row of a batch core; its time, on/off state and step matrix
+    are held in the batch core's per-row arrays, where a batched step finds them."""
+
+    _parent: FtcCore
+    _r: int
+
+    @property
+    def t_s(self) -> float | None:
+        t = float(self._parent._t_row[self._r])
+        return None if math.isnan(t) else t
+
+    @t_s.setter
+    def t_s(self, value: float | None) -> None:
+        self._parent._t_row[self._r] = np.nan if value is None else value
+
+    @property
+    def _enabled(self) -> bool:
+        return bool(self._parent._en_row[self._r])
+
+    @_enabled.setter
+    def _enabled(self, on: bool) -> None:
+        self._parent._en_row[self._r] = on
+
+    @property
+    def _W(self) -> FloatArray:
+        return self._parent._W_row[self._r]
+
+    @_W.setter
+    def _W(self, W: FloatArray) -> None:
+        self._parent._W_row[self._r] = W

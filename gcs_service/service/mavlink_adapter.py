@@ -17,6 +17,7 @@ import math
 import struct
 from collections import OrderedDict
 from dataclasses import dataclass, field
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -50,6 +51,11 @@ class SampleAssembler:
     max_pending: int = 16
     counters: AssemblerCounters = field(default_factory=AssemblerCounters)
     _pending: "OrderedDict[tuple[Any, int, int], dict[str, Any]]" = field(default_factory=OrderedDict)
+
+    @property
+    def pending(self) -> bool:
+        """Some sample is partly assembled (then every frame takes the message path)."""
+        return bool(self._pending)
 
     def feed(self, frame: Frame, source: Any = None) -> TelemetrySample | None:
         """One frame from ``source`` (any hashable: the protocol passes the sender's address);
@@ -110,15 +116,66 @@ class SampleAssembler:
             u_add_applied=np.array([c[2], c[3]], dtype=float))
 
 
+_TELEMETRY_IDS = (mavlink2.MAVLINK_MSG_ID_ATTITUDE, mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+                  mavlink2.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET)
+_TELEMETRY_CLASSES = (mavlink2.MAVLink_attitude_message, mavlink2.MAVLink_local_position_ned_message,
+                      mavlink2.MAVLink_actuator_control_target_message)
+# The wire layouts unpacked below, as the dialect defines them; another dialect's would
+# switch the raw path off (every datagram then takes the message path).
+_RAW_LAYOUT = (["time_boot_ms", "roll", "pitch", "yaw", "rollspeed", "pitchspeed", "yawspeed"],
+               ["time_boot_ms", "x", "y", "z", "vx", "vy", "vz"],
+               ["time_usec", "controls", "group_mlx"])
+_RAW_OK = [c.ordered_fieldnames for c in _TELEMETRY_CLASSES] == list(_RAW_LAYOUT) and \
+    [c.unpacker.format for c in _TELEMETRY_CLASSES] == ["<Iffffff", "<Iffffff", "<Q8fB"]
+_ATT = struct.Struct("<I4xf")                 # ATTITUDE: time_boot_ms, pitch
+_POS = struct.Struct("<I12xf4xf")             # LOCAL_POSITION_NED: time_boot_ms, vx, vz
+_ACT = struct.Struct("<Q4f")                  # ACTUATOR_CONTROL_TARGET: time_usec, controls[0:4]
+_PAD = bytes(41)
+NON_FINITE = -1
+"""What :func:`raw_telemetry` returns for a complete sample with a non-finite value."""
+
+
+def raw_telemetry(raw: list[Any]) -> tuple[int, int, float, float, float, float, float, float,
+                                           float] | int | None:
+    """The sample of one datagram of raw frames (:meth:`MavCodec.decode_raw`) without
+    building messages: ``(sys_id, t_us, vh, vv, theta, u0, u1, u_add0, u_add1)`` when it is
+    exactly ATTITUDE, LOCAL_POSITION_NED and ACTUATOR_CONTROL_TARGET of one sysid and one
+    time (what :meth:`SampleAssembler.feed_datagram` assembles at once), :data:`NON_FINITE`
+    for such a sample with a non-finite value, and None for anything else (the caller then
+    takes the message path). The same values, bit for bit, as the message path's."""
+    if len(raw) != 3 or not _RAW_OK:
+        return None
+    (fa, _, a), (fp, _, p), (fc, _, c) = raw
+    if (fa[9], fp[9], fc[9]) != _TELEMETRY_IDS or not fa[7] == fp[7] == fc[7]:
+        return None
+    # MAVLink 2 cuts a payload's trailing zeros: pad each back to the length read.
+    t_att, pitch = _ATT.unpack_from(a[10:10 + a[1]] + _PAD if a[1] < 12 else a, 0 if a[1] < 12 else 10)
+    t_pos, vx, vz = _POS.unpack_from(p[10:10 + p[1]] + _PAD if p[1] < 28 else p, 0 if p[1] < 28 else 10)
+    t_us, c0, c1, c2, c3 = _ACT.unpack_from(c[10:10 + c[1]] + _PAD if c[1] < 24 else c,
+                                            0 if c[1] < 24 else 10)
+    if not t_att == t_pos == t_us // 1000:
+        return None
+    if not math.isfinite(vx + vz + pitch + c0 + c1 + c2 + c3):
+        return NON_FINITE
+    return fa[7], t_us, vx, vz, pitch, c0, c1, c2, c3
+
+
 def encode_correction(codec: MavCodec, corr: Correction) -> bytes:
     """SET_ACTUATOR_CONTROL_TARGET: time_usec echoes the sample, controls[0:2] = u_add.
 
     Packed in the class's wire order (time_usec, controls[8], group_mlx, target_system,
     target_component) and framed by the codec: the same bytes as encoding the message.
     """
-    controls = (*corr.u_add, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)[:8]
+    return encode_correction_values(codec, corr.sys_id, corr.t_us, corr.u_add)
+
+
+def encode_correction_values(codec: MavCodec, sys_id: int, t_us: int,
+                             u_add: Sequence[float]) -> bytes:
+    """:func:`encode_correction` from its values, without a :class:`Correction` (the
+    batched hot path); the same bytes."""
+    controls = (*u_add, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)[:8]
     try:
-        payload = _SET_ACT.pack(corr.t_us, *controls, 0, corr.sys_id, VEHICLE_COMPID)
+        payload = _SET_ACT.pack(t_us, *controls, 0, sys_id, VEHICLE_COMPID)
     except (struct.error, OverflowError, TypeError) as exc:
         raise LinkError(f"cannot pack SET_ACTUATOR_CONTROL_TARGET: {exc}") from None
     return codec.encode_payload(_SET_ACT_ID, payload)

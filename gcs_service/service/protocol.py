@@ -48,15 +48,21 @@ from ftc_common.mavlink.codec import MavCodec
 from ftc_common.mavlink.telemetry import telemetry_messages
 from ftc_common.model.gains import GainSet
 
+from ftc_common.errors import LinkError
 from gcs_service.core.binding import SysidBindings
-from gcs_service.core.channel import OUTPUT_NAMES, AlarmEvent, StepOutcome, VehicleChannel
+from gcs_service.core.channel import (OUTPUT_NAMES, Y_ABS_MAX, AlarmEvent, StepOutcome,
+                                      TelemetrySample, VehicleChannel)
+from gcs_service.core.ftc import FtcCore
 from gcs_service.core.control import ControlRefused, certified_gammas, check_gamma
 from gcs_service.core.detector import detector_for
-from gcs_service.service.mavlink_adapter import (GCS_COMPID, GCS_SYSID, VEHICLE_COMPID,
-                                                 SampleAssembler, encode_correction,
-                                                 encode_heartbeat)
+from gcs_service.service.mavlink_adapter import (GCS_COMPID, GCS_SYSID, NON_FINITE,
+                                                 VEHICLE_COMPID, SampleAssembler,
+                                                 encode_correction, encode_correction_values,
+                                                 encode_heartbeat, raw_telemetry)
 
 Address = tuple[str, int]
+MAX_CHANNELS = 256
+"""Vehicles one protocol serves at most: one per sysid, 0..255."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -109,7 +115,24 @@ class FramesReceived:
     frames: list[bytes]
 
 
-Event = SampleAnswered | AlarmChanged | StatusReport | FramesReceived
+@dataclass(frozen=True, slots=True)
+class SamplesAnswered:
+    """The samples one batched step answered (:meth:`GcsProtocol.receive_datagrams`): row j
+    is vehicle ``vehicles[j]``'s sample at ``t_s[j]``, in arrays rather than one object per
+    sample (its correction is queued)."""
+
+    vehicles: tuple[str, ...]
+    t_s: np.ndarray
+    """(B,) sample times (s)."""
+    u_add: np.ndarray
+    """(B, m) the corrections."""
+    e_y: np.ndarray
+    """(B, p) the output residuals."""
+    statistic: np.ndarray
+    """(B,) the detector statistics."""
+
+
+Event = SampleAnswered | SamplesAnswered | AlarmChanged | StatusReport | FramesReceived
 
 # Unit of every numeric field of a status document the protocol writes ("1": a count or a
 # dimensionless value; for an object of counts, each count). ``sys_id`` is an identifier.
@@ -117,7 +140,7 @@ STATUS_UNITS = {"uptime_s": "s", "threshold": "1", "samples": "1", "corrections"
                 "rejected": "1", "resets": "1", "gaps_bridged": "1", "mavlink_drops": "1",
                 "foreign_datagrams": "1", "incomplete_samples": "1", "non_finite_samples": "1",
                 "gamma": "1", "wrong_address": "1", "wrong_address_samples": "1",
-                "wrong_key_frames": "1"}
+                "wrong_key_frames": "1", "unknown_sysid_samples": "1"}
 _DEFAULT_NAME = re.compile(r"vehicle([1-9][0-9]{0,2})")
 
 
@@ -190,6 +213,14 @@ class GcsProtocol:
         self._confirmed_link_alarms: set[str] = set()   # names whose link alarm is still open
         self._out: list[tuple[bytes, Address | None]] = []
         self._events: list[Event] = []
+        # Every channel's core is a row of this one, so that the vehicles whose samples are
+        # ready together step in one product (receive_datagrams); alone, a row steps as an
+        # N = 1 core, with the same arithmetic as a core of its own.
+        self._core = FtcCore(cfg.plant, gains, self.gamma, cfg.rates.dt_s, cfg.ftc.u_add_limit,
+                             enabled=settings.enabled, batch=MAX_CHANNELS, y_abs_max=Y_ABS_MAX)
+        self.unknown_sysid_samples = 0
+        """Samples of a sysid not pinned, from an address pinned to other sysids, dropped."""
+        self._pinned_addrs = frozenset(settings.bindings.values())
 
     # ------------------------------------------------------------------ what goes out
 
@@ -213,6 +244,160 @@ class GcsProtocol:
         """The codec that verifies ``sys_id``'s frames and signs what is sent to it."""
         return self.vehicle_codecs.get(sys_id, self.codec)
 
+    def receive_datagrams(self, datagrams: Sequence[tuple[bytes, Address]], now: float) -> None:
+        """Every datagram that was ready at one wake-up, received at local time ``now`` (s).
+
+        The same decisions as :meth:`receive_datagram` on each in turn, with the hot path
+        batched: a datagram that is one whole sample is decoded without building messages,
+        and the samples that are one ordinary step of their vehicle's channel
+        (:meth:`VehicleChannel.plain`) step in one core call; each then goes through its
+        channel (:meth:`VehicleChannel.stepped`), and one :class:`SamplesAnswered` carries
+        them. A vehicle's second sample in the same wake-up steps after its first. Anything
+        else (a first sample, a gap, another message, a partial sample) takes the path of
+        :meth:`receive_datagram`.
+        """
+        batch = _Batch()
+        own = self.vehicle_codecs
+        for data, addr in datagrams:
+            if addr not in self.vehicles:
+                self.foreign_datagrams += 1
+                continue
+            codec = own.get(data[5], self.codec) if own and len(data) > 5 and data[0] == 0xFD \
+                else self.codec
+            raw = None if self.assembler.pending else codec.decode_raw(data)
+            if raw is None:
+                self._flush_batch(batch, now)
+                self._receive_frames(self._decode(codec, data), addr, now)
+                continue
+            if own:
+                kept = [f for f in raw if own.get(f[0][7], self.codec) is codec]
+                self.wrong_key_frames += len(raw) - len(kept)
+                raw = kept
+            if self.record_frames:
+                self._events.append(FramesReceived([f[2] for f in raw]))
+            tel = raw_telemetry(raw)
+            if tel is None:
+                self._flush_batch(batch, now)
+                self._receive_frames(codec.frames_of(data, raw), addr, now, recorded=True)
+                continue
+            if tel == NON_FINITE:
+                self.assembler.counters.non_finite += 1
+                continue
+            assert not isinstance(tel, int)
+            self.assembler.counters.samples += 1
+            sys_id, t_us = tel[0], tel[1]
+            if not self._admit_sysid(sys_id, addr, now):
+                continue                  # bound to another address, or unknown there
+            ch = self._channel(sys_id)
+            if ch is None:
+                continue
+            self.address_of[sys_id] = addr
+            if sys_id in batch.sysids:
+                self._flush_batch(batch, now)   # its earlier sample steps first
+            if ch.plain(t_us):
+                batch.add(ch, addr, t_us, tel[2:5], tel[5:7])
+                continue
+            self._answer(ch, TelemetrySample(sys_id, t_us, np.array(tel[2:5]),
+                                             np.array(tel[5:7]), np.array(tel[7:9])), addr, now)
+        self._flush_batch(batch, now)
+
+    def _flush_batch(self, b: _Batch, now: float) -> None:
+        """Step the batched samples in one core call, then each through its channel."""
+        B = len(b.channels)
+        if B == 0:
+            return
+        core = self._core
+        t_us = b.t_us
+        if B == 1:
+            # One vehicle: its row steps as an N = 1 core, exactly as a core of its own.
+            ch = b.channels[0]
+            try:
+                ch.core.step(t_us[0] * 1e-6, np.array(b.y[0]), np.array(b.u[0]))
+                rejected = [False]
+            except LinkError:
+                rejected = [True]
+        else:
+            rows = np.array(b.rows, dtype=np.intp)
+            rejected = core.step(np.array(t_us, dtype=float) * 1e-6, np.array(b.y),
+                                 np.array(b.u), rows=rows).tolist()
+        names, good, stats = [], [], []
+        for j, ch in enumerate(b.channels):
+            if rejected[j]:
+                ch.rejected_by_core()
+                continue
+            events, stat = ch.stepped(t_us[j], np.array(b.y[j]), now)
+            sys_id = ch.sys_id
+            self._out.append((encode_correction_values(self.codec_of(sys_id), sys_id, t_us[j],
+                                                       ch.core.u_add[0].tolist()), b.addrs[j]))
+            name = self.vehicle_name(sys_id)
+            for ev in events:
+                self._events.append(AlarmChanged(name, ev))
+            names.append(name)
+            good.append(j)
+            stats.append(stat)
+        if good:
+            rows = np.array([b.rows[j] for j in good], dtype=np.intp)
+            n, p = self.cfg.plant.n, self.cfg.plant.p
+            self._events.append(SamplesAnswered(
+                tuple(names), np.array([t_us[j] for j in good], dtype=float) * 1e-6,
+                core.u_add[rows], core._o[rows, 2 * n:2 * n + p], np.array(stats)))
+        b.clear()
+
+    def _decode(self, codec: MavCodec, data: bytes) -> list[Any]:
+        frames = codec.decode(data)
+        own = self.vehicle_codecs
+        if own:
+            kept = [f for f in frames if own.get(f.sys_id, self.codec) is codec]
+            self.wrong_key_frames += len(frames) - len(kept)
+            frames = kept
+        return frames
+
+    def _admit_sysid(self, sys_id: int, addr: Address, now: float) -> bool:
+        """Whether a sample of ``sys_id`` from ``addr`` may be used: refused if the sysid is
+        bound to another address (:class:`SysidBindings`), or if ``addr`` is the pinned
+        address of other sysids only (an address pinned to a vehicle speaks for it alone;
+        counted as ``unknown_sysid_samples``)."""
+        if addr in self._pinned_addrs and sys_id not in self.settings.bindings:
+            self.unknown_sysid_samples += 1
+            return False
+        return self.bindings.accept(sys_id, addr, now, proven=sys_id in self.vehicle_codecs)
+
+    def _channel(self, sys_id: int) -> VehicleChannel | None:
+        ch = self.channels.get(sys_id)
+        if ch is None:
+            if len(self.channels) >= MAX_CHANNELS:     # cannot happen: sysids are 8 bits
+                return None
+            ch = self.channels[sys_id] = self._new_channel(sys_id)
+        return ch
+
+    def _receive_frames(self, frames: list[Any], addr: Address, now: float,
+                        recorded: bool = False) -> None:
+        """The accepted frames of one datagram: recorded, assembled, each sample answered."""
+        if self.record_frames and not recorded:
+            self._events.append(FramesReceived([frame.raw for frame in frames]))
+        for sample in self.assembler.feed_datagram(frames, addr):
+            sys_id = sample.sys_id
+            if not self._admit_sysid(sys_id, addr, now):
+                continue                  # bound to another address, or unknown there
+            ch = self._channel(sys_id)
+            if ch is None:
+                continue
+            self.address_of[sys_id] = addr
+            self._answer(ch, sample, addr, now)
+
+    def _answer(self, ch: VehicleChannel, sample: TelemetrySample, addr: Address,
+                now: float) -> None:
+        out = ch.on_sample(sample, now)
+        if out is None:
+            return
+        sys_id = sample.sys_id
+        if out.correction is not None:
+            self._out.append((encode_correction(self.codec_of(sys_id), out.correction), addr))
+        name = self.vehicle_name(sys_id)
+        for ev in out.events:
+            self._events.append(AlarmChanged(name, ev))
+        self._events.append(SampleAnswered(name, out))
+
     def receive_datagram(self, data: bytes, addr: Address, now: float) -> None:
         """One datagram from ``addr``, received at local time ``now`` (s)."""
         if addr not in self.vehicles:
@@ -230,26 +415,7 @@ class GcsProtocol:
             frames = kept
         else:
             frames = self.codec.decode(data)
-        if self.record_frames:
-            self._events.append(FramesReceived([frame.raw for frame in frames]))
-        for sample in self.assembler.feed_datagram(frames, addr):
-            sys_id = sample.sys_id
-            if not self.bindings.accept(sys_id, addr, now, proven=sys_id in own):
-                continue                  # that sysid is bound to another address
-            ch = self.channels.get(sys_id)
-            if ch is None:
-                ch = self.channels[sys_id] = self._new_channel(sys_id)
-            self.address_of[sys_id] = addr
-            out = ch.on_sample(sample, now)
-            if out is None:
-                continue
-            if out.correction is not None:
-                self._out.append((encode_correction(self.codec_of(sys_id), out.correction),
-                                  addr))
-            name = self.vehicle_name(sys_id)
-            for ev in out.events:
-                self._events.append(AlarmChanged(name, ev))
-            self._events.append(SampleAnswered(name, out))
+        self._receive_frames(frames, addr, now)
 
     def handle_timer(self, now: float) -> None:
         """Once a second: a heartbeat to every vehicle, link supervision, a status per vehicle."""
@@ -267,6 +433,7 @@ class GcsProtocol:
                        "wrong_address": self.bindings.refused.get(sys_id, 0),
                        "wrong_address_samples": self.bindings.refused_total,
                        "wrong_key_frames": self.wrong_key_frames,
+                       "unknown_sysid_samples": self.unknown_sysid_samples,
                        "incomplete_samples": self.assembler.counters.incomplete_dropped,
                        "non_finite_samples": self.assembler.counters.non_finite,
                        "signing": self.codec_of(sys_id).signing_active,
@@ -408,16 +575,20 @@ class GcsProtocol:
         pending = self._pending.pop(name, {})
         gamma = pending.get("gamma")
         ch = self._make_channel(sys_id, self.gamma if gamma is None else np.asarray(gamma),
-                                pending.get("enabled", self.settings.enabled))
+                                pending.get("enabled", self.settings.enabled),
+                                row=len(self.channels))
         if name in self._confirmed_link_alarms:
             self._confirmed_link_alarms.discard(name)
             ch.confirm_link_alarm()
         return ch
 
-    def _make_channel(self, sys_id: int, gamma: Any, enabled: bool) -> VehicleChannel:
+    def _make_channel(self, sys_id: int, gamma: Any, enabled: bool, *,
+                      row: int | None = None) -> VehicleChannel:
         return VehicleChannel(sys_id, self.cfg.plant, self.gains, self.detector, gamma,
                               self.cfg.rates.dt_s, self.cfg.ftc.u_add_limit, enabled=enabled,
-                              telemetry_timeout_s=self.settings.telemetry_timeout_s)
+                              telemetry_timeout_s=self.settings.telemetry_timeout_s,
+                              y_abs_max=Y_ABS_MAX,
+                              core=None if row is None else self._core.row(row))
 
     def warm_up(self, samples: int = 3) -> None:
         """Take a few synthetic samples through throwaway codecs, assembler and channel.
@@ -449,6 +620,36 @@ class GcsProtocol:
                 "certified_gamma": [list(g) for g in self.certified_gammas],
                 "channels": {"y": list(OUTPUT_NAMES), "u": ["delta_c", "delta_l"]},
                 "units": {"t_s": "s", "gamma": "1", "certified_gamma": "1"}, **doc}
+
+
+class _Batch:
+    """The plain samples of one wake-up, waiting for their batched core step."""
+
+    __slots__ = ("addrs", "channels", "rows", "sysids", "t_us", "u", "y")
+
+    def __init__(self) -> None:
+        self.channels: list[VehicleChannel] = []
+        self.rows: list[int] = []
+        self.addrs: list[Address] = []
+        self.t_us: list[int] = []
+        self.y: list[tuple[float, ...]] = []
+        self.u: list[tuple[float, ...]] = []
+        self.sysids: set[int] = set()
+
+    def add(self, ch: VehicleChannel, addr: Address, t_us: int, y: tuple[float, ...],
+            u: tuple[float, ...]) -> None:
+        self.channels.append(ch)
+        self.rows.append(ch.core._r)  # type: ignore[attr-defined]
+        self.addrs.append(addr)
+        self.t_us.append(t_us)
+        self.y.append(y)
+        self.u.append(u)
+        self.sysids.add(ch.sys_id)
+
+    def clear(self) -> None:
+        for part in (self.channels, self.rows, self.addrs, self.t_us, self.y, self.u):
+            part.clear()
+        self.sysids.clear()
 
 
 def _bool(value: Any) -> bool:
