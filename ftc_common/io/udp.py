@@ -273,6 +273,10 @@ class UdpLink:
     on_datagram : callable
         ``on_datagram(data, addr)`` called for every received datagram, allowed peer or not (the
         application needs unknown senders' frames to authenticate them).
+    on_datagrams : callable or None
+        If given, called instead of ``on_datagram`` with every datagram ready at one wake-up
+        of the event loop, ``[(data, addr), ...]`` in arrival order (at most ``max_batch``):
+        a service with many peers then does its per-wake-up work once, not per datagram.
     local : (str, int)
         Address to bind; port 0 lets the OS pick (see :attr:`local_address`).
     peers : iterable of (str, int)
@@ -307,8 +311,12 @@ class UdpLink:
         peer_timeout_s: float | None = DEFAULT_PEER_TIMEOUT_S,
         clock: Callable[[], float] = time.monotonic,
         sock: socket.socket | None = None,
+        on_datagrams: Callable[[list[tuple[bytes, Address]]], None] | None = None,
+        max_batch: int = 256,
     ) -> None:
         self._on_datagram = on_datagram
+        self._on_datagrams = on_datagrams
+        self._max_batch = max_batch
         self._sock = sock
         if sock is not None:
             if sock.family != socket.AF_INET or sock.type != socket.SOCK_DGRAM:
@@ -576,7 +584,37 @@ class UdpLink:
 
     # -- protocol callbacks ----------------------------------------------------------------
 
+    def _drain(self, data: bytes, addr: Address) -> list[tuple[bytes, Address]]:
+        """The datagram the event loop delivered and every other one ready on the socket now
+        (at most ``max_batch`` in all), without waiting."""
+        batch = [(data, addr)]
+        sock = self._sock
+        if sock is None:
+            return batch
+        recvfrom = sock.recvfrom
+        for _ in range(self._max_batch - 1):
+            try:
+                data, a = recvfrom(_MAX_DATAGRAM)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as exc:        # e.g. an ICMP port unreachable for an earlier send
+                self._socket_error(exc)
+                break
+            batch.append((data, (a[0], a[1])))
+        return batch
+
     def _deliver(self, data: bytes, addr: Address) -> None:
+        if self._on_datagrams is not None:
+            batch = self._drain(data, addr)
+            self.counters.received += len(batch)
+            try:
+                self._on_datagrams(batch)
+            except Exception:
+                self.counters.callback_errors += 1
+                n = self.counters.callback_errors
+                if n <= _LOG_FIRST_ERRORS or n % _LOG_EVERY == 0:
+                    logger.exception("UdpLink: on_datagrams raised (%d so far)", n)
+            return
         self.counters.received += 1
         try:
             self._on_datagram(data, addr)

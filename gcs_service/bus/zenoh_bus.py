@@ -435,6 +435,30 @@ class ZenohBus:
                        f'"statistic":{_num(statistic)}}}')
         return True
 
+    def publish_streams(self, vehicles: Sequence[str], t_s: Any, u_add: Any, e_y: Any,
+                        statistic: Any) -> int:
+        """:meth:`publish_u_add` and :meth:`publish_residual` for a batch of samples (row j is
+        ``vehicles[j]``'s; arrays ``t_s`` (B,), ``u_add`` (B, m), ``e_y`` (B, p),
+        ``statistic`` (B,)), at the configured decimation: only the rows published are
+        converted to Python values. Returns how many rows were published."""
+        dec = self._cfg.decimation
+        published = 0
+        for j, vehicle in enumerate(vehicles):
+            v = self._vehicles.get(vehicle) or self._declare_vehicle(vehicle)
+            n, r = v.u_count, v.r_count
+            v.u_count, v.r_count = n + 1, r + 1
+            t = float(t_s[j])
+            v.last_t_s = t
+            if n % dec and r % dec:
+                continue
+            if n % dec == 0:
+                v.u_add.put(f'{v.u_head}{_num(t)},"values":{_nums(u_add[j].tolist())}}}')
+            if r % dec == 0:
+                v.residual.put(f'{v.r_head}{_num(t)},"values":{_nums(e_y[j].tolist())},'
+                               f'"statistic":{_num(float(statistic[j]))}}}')
+            published += 1
+        return published
+
     def publish_alarm(self, vehicle: str, event: Mapping[str, Any]) -> dict[str, Any]:
         """Log durably, then publish, one alarm; return the document sent (with its ``seq``).
 

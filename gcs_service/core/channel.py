@@ -38,7 +38,7 @@ from ftc_common.errors import LinkError
 from ftc_common.model.gains import GainSet
 
 from gcs_service.core.control import ControlRefused, certified_gammas, check_gamma
-from gcs_service.core.detector import DetectorSamples
+from gcs_service.core.detector import DetectorSamples, ResidualDetector
 from gcs_service.core.ftc import FtcCore, gamma_matrix
 
 FloatArray = NDArray[np.float64]
@@ -135,7 +135,8 @@ class VehicleChannel:
                  telemetry_timeout_s: float = 0.5, max_gap: int = 25, warmup_s: float = 2.0,
                  warmup_max_s: float = 10.0, y_abs_max: float = Y_ABS_MAX,
                  max_jump_s: float | None = None, jump_confirm: int = 3,
-                 core: FtcCore | None = None) -> None:
+                 core: FtcCore | None = None, detector_row: ResidualDetector | None = None
+                 ) -> None:
         self.sys_id = sys_id
         self.dt_s = dt_s
         self.gain_set = gains.name
@@ -153,7 +154,8 @@ class VehicleChannel:
         self.core = core
         samples = DetectorSamples.of(detector, dt_s, plant.p)
         self.threshold = detector.threshold
-        self.detector = samples.detector()
+        # A fleet passes a row of its batch detector (ResidualDetector.row), of these settings.
+        self.detector = samples.detector() if detector_row is None else detector_row
         self._sig = samples.sigma_inv
         self.telemetry_timeout_s = telemetry_timeout_s
         self.max_gap = max_gap
@@ -265,10 +267,12 @@ class VehicleChannel:
         """Count a plain sample the batched core step rejected (non-finite or out of range)."""
         self.counters.rejected["non_finite_or_range"] += 1
 
-    def stepped(self, t_us: int, y: FloatArray, now_s: float) -> tuple[list[AlarmEvent], float]:
+    def stepped(self, t_us: int, y: FloatArray, now_s: float, statistic: float | None = None
+                ) -> tuple[list[AlarmEvent], float]:
         """The core has stepped with the sample at ``t_us`` (alone, or in a fleet's batch):
         link state, detector, warm-up and alarms; returns the alarm events and the statistic.
-        The correction is ``self.core.u_add[0]``, answering ``t_us``."""
+        The correction is ``self.core.u_add[0]``, answering ``t_us``. ``statistic``: the
+        detector was stepped already (a fleet's batched detector step), with this result."""
         events: list[AlarmEvent] = []
         t_s = t_us * 1e-6
         self._last_t_us = t_us
@@ -282,7 +286,7 @@ class VehicleChannel:
                 self.link_alarm = False
                 self.acknowledged.discard("link")
                 events.append(AlarmEvent("clear", "link", t_s, None, self.telemetry_timeout_s))
-        stat = float(self.detector.step(self.core.e_y)[0])
+        stat = float(self.detector.step(self.core.e_y)[0]) if statistic is None else statistic
         e_y = self.core.e_y[0]
         if self._warm and self._started_t_s is not None:
             age = t_s - self._started_t_s

@@ -67,6 +67,61 @@ class ResidualDetector:
         self._hysteresis = Hysteresis(self.threshold, self.clear_level, self.raise_hold,
                                       self.clear_hold, batch)
         self._row = np.zeros((1, batch), dtype=bool)
+        self._k_row = np.zeros(batch, dtype=np.int64)   # per-row sample counts (step_rows)
+
+    def row(self, r: int) -> ResidualDetector:
+        """An N = 1 detector whose state is row ``r`` of this one's (views): stepping it
+        alone, and :meth:`step_rows` with ``r`` among the rows, move the same numbers."""
+        if not 0 <= r < self.N:
+            raise IndexError(f"row {r} of a detector with {self.N} rows")
+        d = _RowDetector.__new__(_RowDetector)
+        d.__dict__.update(self.__dict__)
+        d._parent, d._r, d.N = self, r, 1
+        d._ring = self._ring[:, r:r + 1]
+        for name in ("_sum", "statistic", "alarm", "_above", "_below", "raised", "cleared"):
+            setattr(d, name, getattr(self, name)[r:r + 1])
+        d._tmp = np.zeros((1, self.sigma_inv.shape[0]))
+        d._q = np.zeros(1)
+        d._hysteresis = Hysteresis(self.threshold, self.clear_level, self.raise_hold,
+                                   self.clear_hold, 1)
+        d._row = np.zeros((1, 1), dtype=bool)
+        d._k = 0
+        return d
+
+    def step_rows(self, rows: NDArray[np.intp], e_y: FloatArray) -> FloatArray:
+        """Add one residual (B, p) to each of the detectors ``rows`` (distinct), each at its
+        own place in its window; the statistics of those rows (B,). The rule is the one-row
+        path of :meth:`step`, for many rows at once (its rows from :meth:`row`)."""
+        W = self.window
+        k = self._k_row[rows]
+        slot = k % W
+        q = (e_y * (e_y @ self.sigma_inv.T)).sum(axis=1)      # e^T (Sigma^-1 e), per row
+        self._sum[rows] += q - self._ring[slot, rows]
+        self._ring[slot, rows] = q
+        k += 1
+        self._k_row[rows] = k
+        full = slot == W - 1
+        if full.any():
+            # Re-sum once per window so that rounding in the running sum cannot drift.
+            rr = rows[full]
+            self._sum[rr] = self._ring[:, rr].sum(axis=0)
+        stat = self._sum[rows] / np.minimum(k, W)
+        self.statistic[rows] = stat
+        if self.threshold <= 0.0:
+            self.raised[rows] = False
+            self.cleared[rows] = False
+            return stat
+        above = np.where(stat > self.threshold, self._above[rows] + 1, 0)
+        below = np.where(stat < self.clear_level, self._below[rows] + 1, 0)
+        self._above[rows] = above
+        self._below[rows] = below
+        alarm = self.alarm[rows]
+        raised = ~alarm & (above >= self.raise_hold)
+        cleared = alarm & (below >= self.clear_hold)
+        self.raised[rows] = raised
+        self.cleared[rows] = cleared
+        self.alarm[rows] = alarm ^ (raised | cleared)
+        return stat
 
     def reset(self) -> None:
         self._ring[:] = 0.0
@@ -122,6 +177,21 @@ class ResidualDetector:
         np.logical_and(prev, ~self.alarm, out=self.cleared)
         return self.statistic
 
+
+
+class _RowDetector(ResidualDetector):
+    """:meth:`ResidualDetector.row`: its sample count lives in the batch's per-row array."""
+
+    _parent: ResidualDetector
+    _r: int
+
+    @property
+    def _k(self) -> int:
+        return int(self._parent._k_row[self._r])
+
+    @_k.setter
+    def _k(self, value: int) -> None:
+        self._parent._k_row[self._r] = value
 
 
 @dataclass(frozen=True, slots=True)

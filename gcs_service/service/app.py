@@ -44,7 +44,7 @@ from ftc_common.paths import (CONFIG_DIR_ENV, check_output_file, default_config,
 from gcs_service.core.channel import OUTPUT_NAMES
 from gcs_service.service.mavlink_adapter import GCS_COMPID, GCS_SYSID
 from gcs_service.service.protocol import (AlarmChanged, FramesReceived, GcsProtocol, GcsSettings,
-                                          SampleAnswered, StatusReport)
+                                          SampleAnswered, SamplesAnswered, StatusReport)
 
 log = logging.getLogger(__name__)
 
@@ -156,6 +156,12 @@ class Service:
             # as it comes, instead of after a sleep in the event loop.
             self.link.busy_poll(self._poll_s)
 
+    def handle_datagrams(self, batch: list[tuple[bytes, Address]]) -> None:
+        """Every datagram ready at one wake-up (the link drains the socket): one batched pass
+        of the protocol, then one flush."""
+        self.protocol.receive_datagrams(batch, time.monotonic())
+        self._flush()
+
     def _flush(self) -> None:
         """Record what came in, send what the protocol queued, then publish its events (the
         order of the recording: received frames before the correction that answers them)."""
@@ -169,6 +175,9 @@ class Service:
                 for ev in events:
                     if type(ev) is SampleAnswered:
                         clock.observe(round(ev.output.t_s * 1e6), wall_us)
+                    elif type(ev) is SamplesAnswered:
+                        for t_s in ev.t_s.tolist():
+                            clock.observe(round(t_s * 1e6), wall_us)
                 wall_us = clock.stamp(wall_us)
             for ev in events:
                 if type(ev) is FramesReceived:
@@ -182,6 +191,8 @@ class Service:
                 out = ev.output
                 bus.publish_u_add(ev.vehicle, out.t_s, out.u_add)
                 bus.publish_residual(ev.vehicle, out.t_s, out.e_y, out.statistic)
+            elif type(ev) is SamplesAnswered:
+                bus.publish_streams(ev.vehicles, ev.t_s, ev.u_add, ev.e_y, ev.statistic)
             elif type(ev) is AlarmChanged:
                 self._publish_alarm(ev.vehicle, ev.alarm.as_dict())
             elif type(ev) is StatusReport:
@@ -250,8 +261,11 @@ class Service:
     # ------------------------------------------------------------------ lifecycle
 
     async def run(self, stop: asyncio.Event, ready: Any = None) -> None:
+        # Every datagram ready at a wake-up is handled in one batched pass (handle_datagrams);
+        # busy polling serves one lockstep vehicle datagram by datagram instead.
         link = UdpLink(on_datagram=self.handle_datagram, local=self.opts.listen,
-                       peers=self.opts.vehicles)
+                       peers=self.opts.vehicles,
+                       on_datagrams=self.handle_datagrams if self._poll_s <= 0 else None)
         if self.opts.netem is not None:
             link.netem = Netem(self.opts.netem)
         async with link:

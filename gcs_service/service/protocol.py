@@ -54,7 +54,7 @@ from gcs_service.core.channel import (OUTPUT_NAMES, Y_ABS_MAX, AlarmEvent, StepO
                                       TelemetrySample, VehicleChannel)
 from gcs_service.core.ftc import FtcCore
 from gcs_service.core.control import ControlRefused, certified_gammas, check_gamma
-from gcs_service.core.detector import detector_for
+from gcs_service.core.detector import DetectorSamples, detector_for
 from gcs_service.service.mavlink_adapter import (GCS_COMPID, GCS_SYSID, NON_FINITE,
                                                  VEHICLE_COMPID, SampleAssembler,
                                                  encode_correction, encode_correction_values,
@@ -218,6 +218,8 @@ class GcsProtocol:
         # N = 1 core, with the same arithmetic as a core of its own.
         self._core = FtcCore(cfg.plant, gains, self.gamma, cfg.rates.dt_s, cfg.ftc.u_add_limit,
                              enabled=settings.enabled, batch=MAX_CHANNELS, y_abs_max=Y_ABS_MAX)
+        self._detector = DetectorSamples.of(self.detector, cfg.rates.dt_s,
+                                            cfg.plant.p).detector(MAX_CHANNELS)
         self.unknown_sysid_samples = 0
         """Samples of a sysid not pinned, from an address pinned to other sysids, dropped."""
         self._pinned_addrs = frozenset(settings.bindings.values())
@@ -320,12 +322,23 @@ class GcsProtocol:
             rows = np.array(b.rows, dtype=np.intp)
             rejected = core.step(np.array(t_us, dtype=float) * 1e-6, np.array(b.y),
                                  np.array(b.u), rows=rows).tolist()
+        stat_rows: list[float] | None = None
+        if B > 1:
+            ok = [j for j in range(B) if not rejected[j]]
+            if ok:
+                rows_ok = np.array([b.rows[j] for j in ok], dtype=np.intp)
+                n, p = self.cfg.plant.n, self.cfg.plant.p
+                stat_rows = [0.0] * B
+                for j, st in zip(ok, self._detector.step_rows(
+                        rows_ok, core._o[rows_ok, 2 * n:2 * n + p]).tolist()):
+                    stat_rows[j] = st
         names, good, stats = [], [], []
         for j, ch in enumerate(b.channels):
             if rejected[j]:
                 ch.rejected_by_core()
                 continue
-            events, stat = ch.stepped(t_us[j], np.array(b.y[j]), now)
+            events, stat = ch.stepped(t_us[j], np.array(b.y[j]), now,
+                                      None if stat_rows is None else stat_rows[j])
             sys_id = ch.sys_id
             self._out.append((encode_correction_values(self.codec_of(sys_id), sys_id, t_us[j],
                                                        ch.core.u_add[0].tolist()), b.addrs[j]))
@@ -588,7 +601,8 @@ class GcsProtocol:
                               self.cfg.rates.dt_s, self.cfg.ftc.u_add_limit, enabled=enabled,
                               telemetry_timeout_s=self.settings.telemetry_timeout_s,
                               y_abs_max=Y_ABS_MAX,
-                              core=None if row is None else self._core.row(row))
+                              core=None if row is None else self._core.row(row),
+                              detector_row=None if row is None else self._detector.row(row))
 
     def warm_up(self, samples: int = 3) -> None:
         """Take a few synthetic samples through throwaway codecs, assembler and channel.

@@ -251,3 +251,45 @@ def test_a_core_row_steps_the_same_alone_and_in_a_batch(cfg: VehicleConfig, synt
                          scale=float(np.abs(solo[r].memory).max()))
     assert rows[1].t_s == pytest.approx(39 * 0.004) and rows[3].t_s == pytest.approx(39 * 0.004)
     assert rows[1].Gamma[0, 0] == gamma[0] and rows[0].Gamma[0, 0] == 10.0
+
+
+@pytest.mark.parametrize("signed", [False, True])
+def test_one_vehicle_gets_the_same_bytes_from_the_batched_path(cfg: VehicleConfig,
+                                                               synth: GainSet,
+                                                               signed: bool) -> None:
+    """The service now drains its socket and calls ``receive_datagrams``: for one vehicle
+    that must send exactly what ``receive_datagram`` sends, byte for byte, sample after
+    sample (the same arithmetic: the row steps as an N = 1 core), signed or not."""
+    from ftc_common.mavlink.signing import SigningConfig
+
+    key = bytes(range(32))
+
+    def run(batched: bool) -> list[bytes]:
+        def sign(link: int) -> SigningConfig | None:
+            return SigningConfig(key=key, link_id=link) if signed else None
+
+        v = Vehicle(cfg, synth, VehicleSettings(lockstep=True, signing_required=signed))
+        vc = MavCodec(system_id=1, component_id=VEHICLE_COMPID, signing=sign(1),
+                      now_us=lambda: 1_800_000_000_000_000)
+        proto = GcsProtocol(cfg, synth, GcsSettings(vehicles=(ADDR[1],)),
+                            codec=MavCodec(system_id=GCS_SYSID, component_id=GCS_COMPID,
+                                           signing=sign(2),
+                                           now_us=lambda: 1_800_000_000_000_000))
+        sent = []
+        for k in range(300):
+            if k == 150:
+                _arm_fault(v)
+            data = b"".join(vc.encode_payloads(v.sample_payloads()))
+            if batched:
+                proto.receive_datagrams([(data, ADDR[1])], k * 0.004)
+            else:
+                proto.receive_datagram(data, ADDR[1], k * 0.004)
+            for out, _ in proto.datagrams_to_send():
+                sent.append(out)
+                for frame in vc.decode(out):
+                    v.handle(frame, v.t_s, ADDR[1])
+            v.advance()
+        return sent
+
+    one, batched = run(False), run(True)
+    assert len(one) == 300 and batched == one
