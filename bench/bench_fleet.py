@@ -40,9 +40,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench._machine import print_machine  # noqa: E402
-from ftc_common.mavlink.codec import MavCodec  # noqa: E402
-from ftc_common.mavlink.telemetry import telemetry_payloads  # noqa: E402
+from bench._machine import print_machine
+from ftc_common.mavlink.codec import MavCodec
+from ftc_common.mavlink.telemetry import telemetry_payloads
 
 CONFIG = str(ROOT / "config" / "vtol.toml")
 SYNTH = str(ROOT / "config" / "gains" / "synth.toml")
@@ -85,29 +85,55 @@ def encode_fleet(n: int, rate_hz: float, samples: int) -> list[list[bytes]]:
         for k in range(1, samples + 1):
             t = k * dt_us * 1e-6
             y = [0.01 * math.sin(t + i), 0.01 * math.cos(t), 0.001 * math.sin(3 * t)]
-            seq.append(b"".join(codec.encode_payloads(
-                telemetry_payloads(k * dt_us, y, [0.0, 0.0], [0.0, 0.0], 0.0))))
+            seq.append(
+                b"".join(
+                    codec.encode_payloads(
+                        telemetry_payloads(k * dt_us, y, [0.0, 0.0], [0.0, 0.0], 0.0)
+                    )
+                )
+            )
         out.append(seq)
     return out
 
 
-def start_service(ports: list[int], zenoh: bool, tmp: Path, name: str) -> subprocess.Popen[str]:
-    cmd = [sys.executable, "-m", "gcs_service.cli", "run", "--config", CONFIG, "--gains", SYNTH,
-           "--listen", "udpin://127.0.0.1:0"]
+def start_service(
+    ports: list[int], zenoh: bool, tmp: Path, name: str
+) -> subprocess.Popen[str]:
+    cmd = [
+        sys.executable,
+        "-m",
+        "gcs_service.cli",
+        "run",
+        "--config",
+        CONFIG,
+        "--gains",
+        SYNTH,
+        "--listen",
+        "udpin://127.0.0.1:0",
+    ]
     for i, port in enumerate(ports):
         cmd += ["--vehicle", f"{i + 1}=udpout://127.0.0.1:{port}"]
     if zenoh:
-        cmd += ["--zenoh-listen", "tcp/127.0.0.1:0", "--alarm-log", str(tmp / f"{name}.jsonl"),
-                "--name", name]
+        cmd += [
+            "--zenoh-listen",
+            "tcp/127.0.0.1:0",
+            "--alarm-log",
+            str(tmp / f"{name}.jsonl"),
+            "--name",
+            name,
+        ]
     else:
         cmd += ["--no-zenoh"]
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
-                            env=env)
+    return subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env
+    )
 
 
 def start_echo() -> subprocess.Popen[str]:
-    return subprocess.Popen([sys.executable, "-c", ECHO], stdout=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [sys.executable, "-c", ECHO], stdout=subprocess.PIPE, text=True
+    )
 
 
 def listening_port(proc: subprocess.Popen[str], echo: bool) -> int:
@@ -118,8 +144,14 @@ def listening_port(proc: subprocess.Popen[str], echo: bool) -> int:
     return int(line) if echo else int(json.loads(line)["port"])
 
 
-def drive(socks: list[socket.socket], target: tuple[str, int], data: list[list[bytes]],
-          rate_hz: float, pid: int, echo: bool) -> dict[str, Any]:
+def drive(
+    socks: list[socket.socket],
+    target: tuple[str, int],
+    data: list[list[bytes]],
+    rate_hz: float,
+    pid: int,
+    echo: bool,
+) -> dict[str, Any]:
     """Send every datagram on time, collect the answers; the figures of one run."""
     n, samples = len(socks), len(data[0])
     dt = 1.0 / rate_hz
@@ -137,7 +169,7 @@ def drive(socks: list[socket.socket], target: tuple[str, int], data: list[list[b
     cpu0 = cpu_s(pid)
     t0 = clock() + 0.05
     j, total = 0, len(order)
-    end = t0 + samples * dt + 0.25          # the last answers have 250 ms to come
+    end = t0 + samples * dt + 0.25  # the last answers have 250 ms to come
 
     def receive(timeout: float) -> None:
         for key, _ in sel.select(timeout):
@@ -154,7 +186,7 @@ def drive(socks: list[socket.socket], target: tuple[str, int], data: list[list[b
                     k = int.from_bytes(d[10:14], "little") * 1000 // dt_us - 1
                 else:
                     if d[7] != CORRECTION_ID or len(d) < 18:
-                        continue      # a heartbeat
+                        continue  # a heartbeat
                     k = int.from_bytes(d[10:18], "little") // dt_us - 1
                 if 0 <= k < samples and got_at[i, k] != got_at[i, k]:
                     got_at[i, k] = now
@@ -175,17 +207,27 @@ def drive(socks: list[socket.socket], target: tuple[str, int], data: list[list[b
     lat = np.where(np.isnan(lat), np.inf, lat)
     flat = lat.ravel()
     sel.close()
-    return {"vehicles": n, "rate_hz": rate_hz, "samples": int(flat.size),
-            "within_20ms": float(np.mean(flat <= DEADLINE_S)),
-            "answered": float(np.mean(np.isfinite(flat))),
-            "p50_ms": float(np.percentile(flat, 50) * 1e3),
-            "p99_ms": float(np.percentile(flat, 99) * 1e3),
-            "cpu_us_per_sample": cpu / flat.size * 1e6,
-            "cpu_share": cpu / (samples * dt)}
+    return {
+        "vehicles": n,
+        "rate_hz": rate_hz,
+        "samples": int(flat.size),
+        "within_20ms": float(np.mean(flat <= DEADLINE_S)),
+        "answered": float(np.mean(np.isfinite(flat))),
+        "p50_ms": float(np.percentile(flat, 50) * 1e3),
+        "p99_ms": float(np.percentile(flat, 99) * 1e3),
+        "cpu_us_per_sample": cpu / flat.size * 1e6,
+        "cpu_share": cpu / (samples * dt),
+    }
 
 
-def run_size(n: int, rate_hz: float, duration_s: float, zenoh_modes: list[bool], tmp: Path,
-             data: list[list[bytes]]) -> list[dict[str, Any]]:
+def run_size(
+    n: int,
+    rate_hz: float,
+    duration_s: float,
+    zenoh_modes: list[bool],
+    tmp: Path,
+    data: list[list[bytes]],
+) -> list[dict[str, Any]]:
     socks = []
     for _ in range(n):
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -195,25 +237,38 @@ def run_size(n: int, rate_hz: float, duration_s: float, zenoh_modes: list[bool],
     ports = [s.getsockname()[1] for s in socks]
     rows = []
     try:
-        for target in ["echo", *(("service zenoh" if z else "service") for z in zenoh_modes)]:
+        for target in [
+            "echo",
+            *(("service zenoh" if z else "service") for z in zenoh_modes),
+        ]:
             echo = target == "echo"
-            proc = start_echo() if echo else start_service(
-                ports, target.endswith("zenoh"), tmp, f"bench{n}-{int(rate_hz)}")
+            proc = (
+                start_echo()
+                if echo
+                else start_service(
+                    ports, target.endswith("zenoh"), tmp, f"bench{n}-{int(rate_hz)}"
+                )
+            )
             try:
                 port = listening_port(proc, echo)
                 if not echo:
-                    time.sleep(0.5)   # let its heartbeats and Zenoh session settle; not a sync
+                    time.sleep(
+                        0.5
+                    )  # let its heartbeats and Zenoh session settle; not a sync
                 row = drive(socks, ("127.0.0.1", port), data, rate_hz, proc.pid, echo)
             finally:
                 proc.terminate()
                 proc.wait(10)
             row["target"] = target
             rows.append(row)
-            print(f"  {target:14s} {n:4d} x {rate_hz:g} Hz: within 20 ms "
-                  f"{row['within_20ms'] * 100:7.3f} %, p50 {row['p50_ms']:7.2f} ms, "
-                  f"p99 {row['p99_ms']:8.2f} ms, CPU {row['cpu_us_per_sample']:6.1f} us/sample "
-                  f"({row['cpu_share'] * 100:5.1f} % of a core)", flush=True)
-            for s in socks:           # drain what is left of this run
+            print(
+                f"  {target:14s} {n:4d} x {rate_hz:g} Hz: within 20 ms "
+                f"{row['within_20ms'] * 100:7.3f} %, p50 {row['p50_ms']:7.2f} ms, "
+                f"p99 {row['p99_ms']:8.2f} ms, CPU {row['cpu_us_per_sample']:6.1f} us/sample "
+                f"({row['cpu_share'] * 100:5.1f} % of a core)",
+                flush=True,
+            )
+            for s in socks:  # drain what is left of this run
                 s.setblocking(False)
                 try:
                     while s.recv(2048):
@@ -235,7 +290,7 @@ def idle(seconds: float, tmp: Path, zenoh: bool) -> dict[str, float]:
         listening_port(proc, False)
         time.sleep(1.0)
         c0, t0 = cpu_s(proc.pid), time.monotonic()
-        time.sleep(seconds)       # measuring an idle process: nothing to wait on
+        time.sleep(seconds)  # measuring an idle process: nothing to wait on
         share_idle = (cpu_s(proc.pid) - c0) / (time.monotonic() - t0)
     finally:
         proc.terminate()
@@ -243,12 +298,16 @@ def idle(seconds: float, tmp: Path, zenoh: bool) -> dict[str, float]:
     data = encode_fleet(1, 250.0, int(seconds * 250))
     rows = run_size_one(s, data, tmp, zenoh)
     s.close()
-    return {"idle_share": share_idle, "one_vehicle_share": rows["cpu_share"],
-            "one_vehicle_within_20ms": rows["within_20ms"]}
+    return {
+        "idle_share": share_idle,
+        "one_vehicle_share": rows["cpu_share"],
+        "one_vehicle_within_20ms": rows["within_20ms"],
+    }
 
 
-def run_size_one(s: socket.socket, data: list[list[bytes]], tmp: Path, zenoh: bool
-                 ) -> dict[str, Any]:
+def run_size_one(
+    s: socket.socket, data: list[list[bytes]], tmp: Path, zenoh: bool
+) -> dict[str, Any]:
     proc = start_service([s.getsockname()[1]], zenoh, tmp, "benchone")
     try:
         port = listening_port(proc, False)
@@ -263,19 +322,31 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--sizes", default="1,10,20,40,60,80,100")
     p.add_argument("--rate", type=float, default=250.0)
-    p.add_argument("--duration", type=float, default=5.0, help="seconds of traffic per run")
+    p.add_argument(
+        "--duration", type=float, default=5.0, help="seconds of traffic per run"
+    )
     p.add_argument("--zenoh", choices=("both", "on", "off"), default="both")
-    p.add_argument("--idle", type=float, default=0.0,
-                   help="also measure the idle and one-vehicle CPU share over this many s")
+    p.add_argument(
+        "--idle",
+        type=float,
+        default=0.0,
+        help="also measure the idle and one-vehicle CPU share over this many s",
+    )
     p.add_argument("--json", type=Path, default=None)
     a = p.parse_args(argv)
     info = print_machine("pymavlink", "eclipse-zenoh")
-    print(f"load: {os.getloadavg()[0]:.2f} (1-min average) at {time.strftime('%H:%M:%S', time.gmtime())} UTC")
+    print(
+        f"load: {os.getloadavg()[0]:.2f} (1-min average) at {time.strftime('%H:%M:%S', time.gmtime())} UTC"
+    )
     modes = {"both": [False, True], "on": [True], "off": [False]}[a.zenoh]
     sizes = [int(x) for x in a.sizes.split(",")]
-    results: dict[str, Any] = {"machine": info, "rate_hz": a.rate, "duration_s": a.duration,
-                               "runs": [], "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ",
-                                                                       time.gmtime())}
+    results: dict[str, Any] = {
+        "machine": info,
+        "rate_hz": a.rate,
+        "duration_s": a.duration,
+        "runs": [],
+        "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
     with tempfile.TemporaryDirectory() as tmpdir:
         tmp = Path(tmpdir)
         samples = int(a.duration * a.rate)
@@ -286,8 +357,10 @@ def main(argv: list[str] | None = None) -> int:
             for z in modes:
                 r = idle(a.idle, tmp, z)
                 results[f"idle{'_zenoh' if z else ''}"] = r
-                print(f"  idle ({'zenoh' if z else 'no zenoh'}): {r['idle_share'] * 100:.2f} % "
-                      f"of a core; one vehicle at 250 Hz: {r['one_vehicle_share'] * 100:.2f} %")
+                print(
+                    f"  idle ({'zenoh' if z else 'no zenoh'}): {r['idle_share'] * 100:.2f} % "
+                    f"of a core; one vehicle at 250 Hz: {r['one_vehicle_share'] * 100:.2f} %"
+                )
     results["load_after"] = os.getloadavg()[0]
     print(f"load: {results['load_after']:.2f} (1-min average) at the end")
     if a.json is not None:

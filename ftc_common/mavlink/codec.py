@@ -541,7 +541,7 @@ class MavCodec:
             plan = scanned[0]
             try:
                 m = plan.build(scanned, datagram, signed, bytearray(frame_raw))
-            except Exception:  # pymavlink: "Unable to instantiate ..." -> BAD_DATA
+            except Exception:  # noqa: BLE001 - pymavlink: "Unable to instantiate ..." -> BAD_DATA
                 self.counters.bad_data += 1
                 self.counters.accepted -= 1
                 continue

@@ -15,6 +15,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import zenoh
 
@@ -195,6 +196,25 @@ def test_streams_are_decimated_and_non_finite_becomes_null(bus: ZenohBus,
     assert docs[("ftc.u_add/1", 0.0)]["units"] == {"t_s": "s", "values": ["1", "1"]}
     residual = docs[("ftc.residual/1", 0.016)]
     assert residual["statistic"] == 4.5 and residual["channels"] == ["e_y0", "e_y1", "e_y2"]
+
+
+def test_a_batch_of_samples_is_published_per_vehicle_at_the_decimation(
+        bus: ZenohBus, peer: zenoh.Session) -> None:
+    """publish_streams (the batched hot path): rows of two vehicles, each vehicle decimated on
+    its own count, the same documents as publish_u_add and publish_residual."""
+    inbox = Inbox()
+    with peer.declare_subscriber("ftc/*/u_add", inbox):
+        assert bus.wait_for_subscriber("uav1", "u_add", TIMEOUT_S)
+        vehicles = ("uav1", "uav1", "uav1", "uav3")
+        t = np.array([0.004, 0.008, 0.012, 0.004])
+        u = np.array([[0.1, 0.2], [0.3, 0.4], [0.5, float("nan")], [0.7, 0.8]])
+        e = np.zeros((4, 3))
+        assert bus.publish_streams(vehicles, t, u, e, np.ones(4)) == 3   # 0.004, 0.012; uav3
+        samples = inbox.wait(3)
+    got = sorted((key, d["t_s"], d["values"]) for key, _, d in samples)
+    assert got == [("ftc/uav1/u_add", 0.004, [0.1, 0.2]), ("ftc/uav1/u_add", 0.012, [0.5, None]),
+                   ("ftc/uav3/u_add", 0.004, [0.7, 0.8])]
+    assert bus._last_t_s("uav1") == 0.012
 
 
 def test_gains_queryable_answers_concrete_and_wildcard(bus: ZenohBus,
