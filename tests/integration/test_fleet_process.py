@@ -216,3 +216,105 @@ def test_a_bad_fleet_is_one_line_and_exit_2(
     assert main(args) == 2
     err = capsys.readouterr().err
     assert err == f"sim-vehicle: error: {message}\n"
+
+
+def test_a_fleet_against_one_service_each_vehicle_answered_by_its_own_corrections(
+    tmp_path: Path,
+) -> None:
+    """``sim-vehicle --fleet 3 --lockstep`` and ``gcs-service run`` with each sysid pinned to
+    its vehicle's port, as processes: every sample of every vehicle is answered (the vehicles'
+    tlogs), and every correction a vehicle received names that vehicle."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from ftc_common.mavlink.tlog import read_tlog
+
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[2]))
+    fleet = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "sim_vehicle.cli",
+            "--fleet",
+            "3",
+            "--sysid",
+            "21",
+            "--listen",
+            "udpin://127.0.0.1:0",
+            "--lockstep",
+            "--hold",
+            "--duration",
+            "0.4",
+            "--exit-at-end",
+            "--tlog",
+            str(tmp_path / "v{sysid}.tlog"),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
+    service = None
+    try:
+        assert fleet.stdout is not None
+        ports = [v["port"] for v in json.loads(fleet.stdout.readline())["fleet"]]
+        service = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "gcs_service.cli",
+                "run",
+                "--listen",
+                "udpin://127.0.0.1:0",
+                "--no-zenoh",
+                *[
+                    a
+                    for i, p in enumerate(ports)
+                    for a in ("--vehicle", f"{21 + i}=udpout://127.0.0.1:{p}")
+                ],
+            ],
+            stdout=subprocess.PIPE,
+            text=True,
+            env=env,
+        )
+        assert service.stdout is not None
+        json.loads(
+            service.stdout.readline()
+        )  # listening: its heartbeats went out first
+        gcs = Gcs()
+        for i, port in enumerate(ports):
+            beat = mav.MAVLink_heartbeat_message(
+                mav.MAV_TYPE_GCS,
+                mav.MAV_AUTOPILOT_INVALID,
+                0,
+                0,
+                mav.MAV_STATE_ACTIVE,
+                3,
+            )
+            run = mav.MAVLink_param_set_message(
+                21 + i, 1, b"SIM_RUN", 1.0, mav.MAV_PARAM_TYPE_REAL32
+            )
+            gcs.sock.sendto(
+                gcs.codec.encode(beat) + gcs.codec.encode(run), ("127.0.0.1", port)
+            )
+        assert fleet.wait(4 * TIMEOUT_S) == 0
+        gcs.sock.close()
+    finally:
+        for proc in (fleet, service):
+            if proc is not None and proc.poll() is None:
+                proc.terminate()
+                proc.wait(TIMEOUT_S)
+    codec = MavCodec(system_id=200, component_id=1)
+    for i in range(3):
+        sysid = 21 + i
+        sent, answered = set(), set()
+        for _, raw in read_tlog(tmp_path / f"v{sysid}.tlog"):
+            for f in codec.decode(raw):
+                if f.name == "ACTUATOR_CONTROL_TARGET":
+                    sent.add(int(f.msg.time_usec))
+                elif f.name == "SET_ACTUATOR_CONTROL_TARGET":
+                    assert f.msg.target_system == sysid
+                    answered.add(int(f.msg.time_usec))
+        # Every sample answered; the last one's answer may come after the vehicle ended.
+        assert len(sent) == 101 and answered <= sent and sent - answered <= {END_US * 2}

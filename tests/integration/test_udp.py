@@ -320,3 +320,32 @@ def test_busy_poll_goes_on_inline_while_asked_and_not_when_nested() -> None:
     asyncio.run(main())
     assert got == [b"0", b"1", b"2", b"3", b"4"]
     assert nested == [0] * 5
+
+
+def test_on_datagrams_gets_every_datagram_ready_at_one_wake_up() -> None:
+    """Five datagrams queued on the socket before the event loop looks: one call with all
+    five, in order, from their sender; the single-datagram callback is not used."""
+    batches: list[list[tuple[bytes, tuple[str, int]]]] = []
+
+    async def main() -> None:
+        done = asyncio.Event()
+
+        def on_batch(batch: list[tuple[bytes, tuple[str, int]]]) -> None:
+            batches.append(batch)
+            if sum(map(len, batches)) >= 5:
+                done.set()
+
+        def single(data: bytes, addr: object) -> None:
+            raise AssertionError("on_datagram called with on_datagrams given")
+
+        async with UdpLink(on_datagram=single, on_datagrams=on_batch) as link:
+            port = link.local_address[1]
+            async with UdpLink(on_datagram=lambda d, a: None,
+                               peers=[("127.0.0.1", port)]) as sender:
+                for i in range(5):      # sent before this task yields: all queued at once
+                    sender.send(b"%d" % i)
+                await asyncio.wait_for(done.wait(), 5.0)
+                assert batches == [[(b"%d" % i, sender.local_address) for i in range(5)]]
+                assert link.counters.received == 5
+
+    asyncio.run(main())
