@@ -125,9 +125,10 @@ def start_service(
     else:
         cmd += ["--no-zenoh"]
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    return subprocess.Popen(
-        cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env
-    )
+    with open(tmp / f"{name}.stderr", "ab") as err:  # the service's log, kept for a look
+        return subprocess.Popen(
+            cmd, stdout=subprocess.PIPE, stderr=err, text=True, env=env
+        )
 
 
 def start_echo() -> subprocess.Popen[str]:

@@ -218,6 +218,8 @@ class GcsProtocol:
         # N = 1 core, with the same arithmetic as a core of its own.
         self._core = FtcCore(cfg.plant, gains, self.gamma, cfg.rates.dt_s, cfg.ftc.u_add_limit,
                              enabled=settings.enabled, batch=MAX_CHANNELS, y_abs_max=Y_ABS_MAX)
+        n, p = cfg.plant.n, cfg.plant.p
+        self._ey_cols = slice(2 * n, 2 * n + p)   # e_y in the core's output row
         self._detector = DetectorSamples.of(self.detector, cfg.rates.dt_s,
                                             cfg.plant.p).detector(MAX_CHANNELS)
         self.unknown_sysid_samples = 0
@@ -310,35 +312,35 @@ class GcsProtocol:
             return
         core = self._core
         t_us = b.t_us
+        ey = self._ey_cols
+        stat_rows: list[float | None]
         if B == 1:
-            # One vehicle: its row steps as an N = 1 core, exactly as a core of its own.
+            # One vehicle: its row steps as an N = 1 core (and detector), exactly as a core
+            # of its own.
             ch = b.channels[0]
             try:
                 ch.core.step(t_us[0] * 1e-6, np.array(b.y[0]), np.array(b.u[0]))
                 rejected = [False]
             except LinkError:
                 rejected = [True]
+            stat_rows = [None]
         else:
             rows = np.array(b.rows, dtype=np.intp)
-            rejected = core.step(np.array(t_us, dtype=float) * 1e-6, np.array(b.y),
-                                 np.array(b.u), rows=rows).tolist()
-        stat_rows: list[float] | None = None
-        if B > 1:
-            ok = [j for j in range(B) if not rejected[j]]
-            if ok:
-                rows_ok = np.array([b.rows[j] for j in ok], dtype=np.intp)
-                n, p = self.cfg.plant.n, self.cfg.plant.p
-                stat_rows = [0.0] * B
-                for j, st in zip(ok, self._detector.step_rows(
-                        rows_ok, core._o[rows_ok, 2 * n:2 * n + p]).tolist()):
-                    stat_rows[j] = st
+            mask = core.step(np.array(t_us, dtype=float) * 1e-6, np.array(b.y),
+                             np.array(b.u), rows=rows)
+            rejected = mask.tolist()
+            stat_rows = [None] * B
+            rows_ok = rows[~mask] if mask.any() else rows
+            if rows_ok.shape[0]:
+                stats_ok = self._detector.step_rows(rows_ok, core._o[rows_ok, ey]).tolist()
+                it = iter(stats_ok)
+                stat_rows = [None if r else next(it) for r in rejected]
         names, good, stats = [], [], []
         for j, ch in enumerate(b.channels):
             if rejected[j]:
                 ch.rejected_by_core()
                 continue
-            events, stat = ch.stepped(t_us[j], np.array(b.y[j]), now,
-                                      None if stat_rows is None else stat_rows[j])
+            events, stat = ch.stepped(t_us[j], b.y[j], now, stat_rows[j])
             sys_id = ch.sys_id
             self._out.append((encode_correction_values(self.codec_of(sys_id), sys_id, t_us[j],
                                                        ch.core.u_add[0].tolist()), b.addrs[j]))
@@ -346,14 +348,14 @@ class GcsProtocol:
             for ev in events:
                 self._events.append(AlarmChanged(name, ev))
             names.append(name)
-            good.append(j)
+            good.append(b.rows[j])
             stats.append(stat)
         if good:
-            rows = np.array([b.rows[j] for j in good], dtype=np.intp)
-            n, p = self.cfg.plant.n, self.cfg.plant.p
+            rows_g = np.array(good, dtype=np.intp)
             self._events.append(SamplesAnswered(
-                tuple(names), np.array([t_us[j] for j in good], dtype=float) * 1e-6,
-                core.u_add[rows], core._o[rows, 2 * n:2 * n + p], np.array(stats)))
+                tuple(names), np.array([t for t, r in zip(t_us, rejected) if not r],
+                                       dtype=float) * 1e-6,
+                core.u_add[rows_g], core._o[rows_g, ey], np.array(stats)))
         b.clear()
 
     def _decode(self, codec: MavCodec, data: bytes) -> list[Any]:
