@@ -125,7 +125,9 @@ def start_service(
     else:
         cmd += ["--no-zenoh"]
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    with open(tmp / f"{name}.stderr", "ab") as err:  # the service's log, kept for a look
+    with open(
+        tmp / f"{name}.stderr", "ab"
+    ) as err:  # the service's log, kept for a look
         return subprocess.Popen(
             cmd, stdout=subprocess.PIPE, stderr=err, text=True, env=env
         )
@@ -214,11 +216,22 @@ def drive(
         "samples": int(flat.size),
         "within_20ms": float(np.mean(flat <= DEADLINE_S)),
         "answered": float(np.mean(np.isfinite(flat))),
-        "p50_ms": float(np.percentile(flat, 50) * 1e3),
-        "p99_ms": float(np.percentile(flat, 99) * 1e3),
+        "p50_ms": _percentile_ms(flat, 50),
+        "p99_ms": _percentile_ms(flat, 99),
         "cpu_us_per_sample": cpu / flat.size * 1e6,
+        # A process that falls behind answers fewer samples than were sent: its cost per
+        # sample it did answer is this one.
+        "cpu_us_per_answered": cpu / max(1, int(np.isfinite(flat).sum())) * 1e6,
         "cpu_share": cpu / (samples * dt),
     }
+
+
+def _percentile_ms(latency_s: np.ndarray, q: float) -> float:
+    """The q-th percentile in ms, a sample never answered counting as infinitely late."""
+    ordered = np.sort(latency_s)
+    return float(
+        ordered[min(len(ordered) - 1, int(np.ceil(q / 100 * len(ordered))) - 1)] * 1e3
+    )
 
 
 def run_size(
@@ -265,7 +278,9 @@ def run_size(
             print(
                 f"  {target:14s} {n:4d} x {rate_hz:g} Hz: within 20 ms "
                 f"{row['within_20ms'] * 100:7.3f} %, p50 {row['p50_ms']:7.2f} ms, "
-                f"p99 {row['p99_ms']:8.2f} ms, CPU {row['cpu_us_per_sample']:6.1f} us/sample "
+                f"p99 {row['p99_ms']:8.2f} ms, answered {row['answered'] * 100:5.1f} %, CPU "
+                f"{row['cpu_us_per_sample']:6.1f} us per sample sent, "
+                f"{row['cpu_us_per_answered']:6.1f} per sample answered "
                 f"({row['cpu_share'] * 100:5.1f} % of a core)",
                 flush=True,
             )
