@@ -18,6 +18,8 @@
   and each datagram sent back: the floor that Python and UDP set), with the same figures.
 * ``--idle S``: the service's CPU share with a vehicle configured and none sending, and with
   one vehicle at 250 Hz, over S seconds each.
+* ``--in-memory``: the protocol alone, no sockets: its CPU per sample one datagram at a time
+  against one batched call per round, for each size.
 """
 
 from __future__ import annotations
@@ -334,6 +336,61 @@ def run_size_one(
         proc.wait(10)
 
 
+def in_memory(
+    sizes: list[int], rate_hz: float, rounds: int = 400, repeats: int = 8
+) -> list[dict[str, Any]]:
+    """The protocol alone, without sockets: process CPU per sample of ``receive_datagram``
+    (one datagram at a time) and ``receive_datagrams`` (one call per round of every
+    vehicle's sample), alternating, ``repeats`` runs of ``rounds`` rounds each."""
+    from ftc_common.config import load_vehicle_config
+    from ftc_common.model.gains import load_gains
+    from gcs_service.service.protocol import GcsProtocol, GcsSettings
+
+    cfg = load_vehicle_config(CONFIG)
+    gains = load_gains(SYNTH, cfg.plant)
+    out = []
+    for n in sizes:
+        data = encode_fleet(n, rate_hz, rounds * repeats)
+        addrs = [("127.0.0.1", 20000 + i) for i in range(n)]
+        settings = GcsSettings(
+            vehicles=tuple(addrs), bindings={i + 1: a for i, a in enumerate(addrs)}
+        )
+        protos = {
+            True: GcsProtocol(cfg, gains, settings),
+            False: GcsProtocol(cfg, gains, settings),
+        }
+        times: dict[bool, list[float]] = {True: [], False: []}
+        for r in range(repeats):
+            for batched, proto in protos.items():
+                c0 = time.process_time()
+                for k in range(r * rounds, (r + 1) * rounds):
+                    now = k / rate_hz
+                    if batched:
+                        proto.receive_datagrams(
+                            [(data[i][k], addrs[i]) for i in range(n)], now
+                        )
+                    else:
+                        for i in range(n):
+                            proto.receive_datagram(data[i][k], addrs[i], now)
+                    proto.datagrams_to_send()
+                    proto.events()
+                times[batched].append((time.process_time() - c0) / (rounds * n) * 1e6)
+        row = {
+            "vehicles": n,
+            "per_datagram_us": times[False],
+            "batched_us": times[True],
+        }
+        print(
+            f"  in memory {n:4d} vehicles: receive_datagram min "
+            f"{min(times[False]):6.1f} median {float(np.median(times[False])):6.1f} us, "
+            f"receive_datagrams min {min(times[True]):6.1f} median "
+            f"{float(np.median(times[True])):6.1f} us per sample",
+            flush=True,
+        )
+        out.append(row)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--sizes", default="1,10,20,40,60,80,100")
@@ -347,6 +404,12 @@ def main(argv: list[str] | None = None) -> int:
         type=float,
         default=0.0,
         help="also measure the idle and one-vehicle CPU share over this many s",
+    )
+    p.add_argument(
+        "--in-memory",
+        action="store_true",
+        help="only the protocol's CPU per sample without sockets, per datagram "
+        "against batched, for each size",
     )
     p.add_argument("--json", type=Path, default=None)
     a = p.parse_args(argv)
@@ -363,6 +426,11 @@ def main(argv: list[str] | None = None) -> int:
         "runs": [],
         "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
+    if a.in_memory:
+        results["in_memory"] = in_memory(sizes, a.rate)
+        if a.json is not None:
+            a.json.write_text(json.dumps(results, indent=1))
+        return 0
     with tempfile.TemporaryDirectory() as tmpdir:
         tmp = Path(tmpdir)
         samples = int(a.duration * a.rate)
