@@ -277,6 +277,9 @@ class UdpLink:
         If given, called instead of ``on_datagram`` with every datagram ready at one wake-up
         of the event loop, ``[(data, addr), ...]`` in arrival order (at most ``max_batch``):
         a service with many peers then does its per-wake-up work once, not per datagram.
+    recv_buffer_bytes : int or None
+        The socket's receive buffer (``SO_RCVBUF``, capped by the kernel's ``rmem_max``);
+        None keeps the system's default.
     local : (str, int)
         Address to bind; port 0 lets the OS pick (see :attr:`local_address`).
     peers : iterable of (str, int)
@@ -313,7 +316,9 @@ class UdpLink:
         sock: socket.socket | None = None,
         on_datagrams: Callable[[list[tuple[bytes, Address]]], None] | None = None,
         max_batch: int = 256,
+        recv_buffer_bytes: int | None = None,
     ) -> None:
+        self._rcvbuf = recv_buffer_bytes
         self._on_datagram = on_datagram
         self._on_datagrams = on_datagrams
         self._max_batch = max_batch
@@ -364,6 +369,9 @@ class UdpLink:
                 except OSError:
                     sock.close()
                     raise
+            if self._rcvbuf is not None:
+                # Room for a stall of the event loop (the kernel caps it at rmem_max).
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, self._rcvbuf)
             transport, _ = await loop.create_datagram_endpoint(lambda: _Protocol(self), sock=sock)
         except OSError as exc:
             raise LinkError(f"cannot bind UDP {self._local[0]}:{self._local[1]}: {exc.strerror or exc}") from None

@@ -48,6 +48,11 @@ from gcs_service.service.protocol import (AlarmChanged, FramesReceived, GcsProto
 
 log = logging.getLogger(__name__)
 
+RECV_BUFFER_BYTES = 4 << 20
+"""The service socket's receive buffer: a fleet's telemetry queued while the event loop was
+held up (e.g. 40 vehicles at 250 Hz for about half a second) is not dropped by the kernel,
+which would turn a short stall into gaps the channels must bridge."""
+
 MAX_FRAMES_PER_DATAGRAM = 16
 """Frames of one datagram the service looks at, at most (the vehicle sends three)."""
 
@@ -265,7 +270,8 @@ class Service:
         # busy polling serves one lockstep vehicle datagram by datagram instead.
         link = UdpLink(on_datagram=self.handle_datagram, local=self.opts.listen,
                        peers=self.opts.vehicles,
-                       on_datagrams=self.handle_datagrams if self._poll_s <= 0 else None)
+                       on_datagrams=self.handle_datagrams if self._poll_s <= 0 else None,
+                       recv_buffer_bytes=RECV_BUFFER_BYTES)
         if self.opts.netem is not None:
             link.netem = Netem(self.opts.netem)
         async with link:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import socket
 
 import pytest
 
@@ -349,3 +350,18 @@ def test_on_datagrams_gets_every_datagram_ready_at_one_wake_up() -> None:
                 assert link.counters.received == 5
 
     asyncio.run(main())
+
+
+def test_a_receive_buffer_asked_for_is_set_up_to_the_kernels_cap() -> None:
+    from pathlib import Path
+
+    cap = int(Path("/proc/sys/net/core/rmem_max").read_text())
+    want = 1 << 20
+
+    async def main() -> int:
+        async with UdpLink(on_datagram=lambda d, a: None, recv_buffer_bytes=want) as link:
+            assert link._sock is not None
+            return int(link._sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
+
+    got = asyncio.run(main())
+    assert got >= min(want, cap)    # Linux reports twice what was set (its bookkeeping)
