@@ -48,6 +48,18 @@ from ftc_common.mavlink.telemetry import telemetry_payloads
 
 CONFIG = str(ROOT / "config" / "vtol.toml")
 SYNTH = str(ROOT / "config" / "gains" / "synth.toml")
+# The service must run at the telemetry's rate: 50 Hz samples against the 250 Hz
+# configuration would each be a gap of four intervals to bridge.
+RATE_FILES = {
+    250.0: (CONFIG, SYNTH),
+    50.0: (
+        str(ROOT / "config" / "vtol_50hz.toml"),
+        str(ROOT / "config" / "gains" / "discrete_50hz.toml"),
+    ),
+}
+RATE = {
+    "hz": 250.0
+}  # the rate of the runs being made (main sets it), for start_service
 DEADLINE_S = 0.020  # SIM_WDOG_MS: later than this, the vehicle would not apply it
 CORRECTION_ID = 139  # SET_ACTUATOR_CONTROL_TARGET
 TICKS = os.sysconf("SC_CLK_TCK")
@@ -107,9 +119,9 @@ def start_service(
         "gcs_service.cli",
         "run",
         "--config",
-        CONFIG,
+        RATE_FILES[RATE["hz"]][0],
         "--gains",
-        SYNTH,
+        RATE_FILES[RATE["hz"]][1],
         "--listen",
         "udpin://127.0.0.1:0",
     ]
@@ -301,6 +313,7 @@ def run_size(
 
 def idle(seconds: float, tmp: Path, zenoh: bool) -> dict[str, float]:
     """CPU share of a service with a vehicle configured and silent, then with one at 250 Hz."""
+    RATE["hz"] = 250.0  # the one vehicle is a 250 Hz one
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s.bind(("127.0.0.1", 0))
     proc = start_service([s.getsockname()[1]], zenoh, tmp, "benchidle")
@@ -419,6 +432,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     modes = {"both": [False, True], "on": [True], "off": [False]}[a.zenoh]
     sizes = [int(x) for x in a.sizes.split(",")]
+    if a.rate not in RATE_FILES:
+        p.error(
+            f"--rate: {a.rate:g} Hz has no configuration here; one of "
+            f"{', '.join(f'{r:g}' for r in RATE_FILES)}"
+        )
+    RATE["hz"] = a.rate
     results: dict[str, Any] = {
         "machine": info,
         "rate_hz": a.rate,
