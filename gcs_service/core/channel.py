@@ -47,14 +47,16 @@ from ftc_common.model.gains import GainSet
 
 from gcs_service.core.control import ControlRefused, certified_gammas, check_gamma
 from gcs_service.core.delay_schedule import delay_margins
-from gcs_service.core.detector import DetectorSamples
-from gcs_service.core.ftc import FtcCore
+from gcs_service.core.detector import DetectorSamples, ResidualDetector
+from gcs_service.core.ftc import FtcCore, gamma_matrix
 from gcs_service.core.link_estimate import LinkEstimate
 from gcs_service.core.predictor import DelayPredictor, predictor_model
 
 FloatArray = NDArray[np.float64]
 
 OUTPUT_NAMES = ("Vh", "Vv", "theta")
+Y_ABS_MAX = 1e3
+"""A sample value beyond this magnitude is rejected (the channel's default)."""
 
 WATCHDOG_NEAR = 0.8
 """A measured delay at or above this fraction of the vehicle's SIM_WDOG_MS raises the link alarm."""
@@ -162,21 +164,30 @@ class VehicleChannel:
     def __init__(self, sys_id: int, plant: Plant, gains: GainSet, detector: DetectorSettings,
                  gamma: FloatArray, dt_s: float, u_add_limit: FloatArray, *, enabled: bool = True,
                  telemetry_timeout_s: float = 0.5, max_gap: int = 25, warmup_s: float = 2.0,
-                 warmup_max_s: float = 10.0, y_abs_max: float = 1e3,
+                 warmup_max_s: float = 10.0, y_abs_max: float = Y_ABS_MAX,
                  max_jump_s: float | None = None, jump_confirm: int = 3,
                  rates: Rates | None = None, predictor: bool = True,
-                 gamma_schedule: bool = False) -> None:
+                 gamma_schedule: bool = False, core: FtcCore | None = None,
+                 detector_row: ResidualDetector | None = None) -> None:
         self.sys_id = sys_id
         self.dt_s = dt_s
         self.gain_set = gains.name
         self.certified_gammas = certified_gammas(gains.certificate, plant.m)
         self.acknowledged: set[str] = set()
         """Kinds of the raised alarms an operator has acknowledged."""
-        self.core = FtcCore(plant, gains, gamma, dt_s, u_add_limit, enabled=enabled,
-                            y_abs_max=y_abs_max)
+        if core is None:
+            core = FtcCore(plant, gains, gamma, dt_s, u_add_limit, enabled=enabled,
+                           y_abs_max=y_abs_max)
+        else:
+            # A row of a fleet's batch core (FtcCore.row), built with the fleet's defaults.
+            if not np.array_equal(core.Gamma, gamma_matrix(gamma, plant.m)):
+                core.set_gamma(gamma)
+            core.enabled = enabled
+        self.core = core
         samples = DetectorSamples.of(detector, dt_s, plant.p)
         self.threshold = detector.threshold
-        self.detector = samples.detector()
+        # A fleet passes a row of its batch detector (ResidualDetector.row), of these settings.
+        self.detector = samples.detector() if detector_row is None else detector_row
         self._sig = samples.sigma_inv
         self.telemetry_timeout_s = telemetry_timeout_s
         self.max_gap = max_gap
@@ -216,6 +227,9 @@ class VehicleChannel:
         self.watchdog_alarm: str | None = None
         self._stale_seen = 0
         self._watched: tuple[int | None, int, float | None] = (None, 0, None)
+        self.u_sent: FloatArray = self.core.u_add[0]
+        """The correction of the last step (:meth:`stepped`): the core's u_add, or the
+        predictor's when it predicts over the measured delay."""
 
     def _reset(self, sample: TelemetrySample) -> None:
         self.core.t_s = None
@@ -249,7 +263,6 @@ class VehicleChannel:
 
     def on_sample(self, sample: TelemetrySample, now_s: float) -> StepOutcome | None:
         """Step the core with one sample; None when the sample is rejected."""
-        events: list[AlarmEvent] = []
         t_s = sample.t_us * 1e-6
         moved = False
         if self.link_up and self._last_t_us is not None:
@@ -289,9 +302,46 @@ class VehicleChannel:
         except LinkError:
             self.counters.rejected["non_finite_or_range"] += 1
             return None
-        self._last_t_us = sample.t_us
+        events, stat = self.stepped(sample.t_us, sample.y, now_s, gap=gap,
+                                    age_ms=sample.age_ms, rejected=sample.rejected,
+                                    stale=sample.stale)
+        u = self.u_sent
+        corr = Correction(self.sys_id, sample.t_us, tuple(u.tolist()))
+        return StepOutcome(corr, tuple(events), t_s, u, self.core.e_y[0], stat)
+
+    def plain(self, t_us: int) -> bool:
+        """Whether a sample at ``t_us`` (µs) would be one ordinary step of the core: the link
+        is up and the sample continues its stream (after the last one, within the jump bound,
+        no interval missing). A fleet's hot path steps such samples of many vehicles in one
+        batched core call and then calls :meth:`stepped`; any other sample goes through
+        :meth:`on_sample`, which decides exactly as for a plain one."""
+        last = self._last_t_us
+        if not self.link_up or last is None:
+            return False
+        d_us = t_us - last
+        if d_us <= 0 or d_us > self._jump_us:
+            return False
+        return round(d_us * 1e-6 / self.dt_s) <= min(1, self.max_gap)
+
+    def rejected_by_core(self) -> None:
+        """Count a plain sample the batched core step rejected (non-finite or out of range)."""
+        self.counters.rejected["non_finite_or_range"] += 1
+
+    def stepped(self, t_us: int, y: FloatArray, now_s: float, statistic: float | None = None,
+                *, gap: int = 1, age_ms: float = -1.0, rejected: int = 0, stale: int = 0
+                ) -> tuple[list[AlarmEvent], float]:
+        """The core has stepped with the sample at ``t_us`` (alone, or in a fleet's batch):
+        link state, detector, warm-up, alarms, the link estimate (the vehicle's report on its
+        corrections: ``age_ms``, ``rejected``, ``stale``; ``gap`` intervals since the last
+        sample) with its schedule and alarms, and the predictor; returns the alarm events and
+        the statistic. The correction to send, answering ``t_us``, is then :attr:`u_sent`.
+        ``statistic``: the detector was stepped already (a fleet's batched detector step),
+        with this result."""
+        events: list[AlarmEvent] = []
+        t_s = t_us * 1e-6
+        self._last_t_us = t_us
         self._far_t_us, self._far_n = None, 0
-        self._last_y[:] = sample.y
+        self._last_y[:] = y
         self.last_rx_s = now_s
         self.counters.samples += 1
         if not self.link_up:
@@ -300,7 +350,7 @@ class VehicleChannel:
                 self.link_alarm = False
                 self.acknowledged.discard("link")
                 events.append(AlarmEvent("clear", "link", t_s, None, self.telemetry_timeout_s))
-        stat = float(self.detector.step(self.core.e_y)[0])
+        stat = float(self.detector.step(self.core.e_y)[0]) if statistic is None else statistic
         e_y = self.core.e_y[0]
         if self._warm and self._started_t_s is not None:
             age = t_s - self._started_t_s
@@ -323,26 +373,26 @@ class VehicleChannel:
             self.acknowledged.discard("fault")
             events.append(AlarmEvent("clear", "fault", t_s, stat, self.threshold))
         link = self.link
-        link.on_sample(sample.t_us, gap, sample.age_ms, sample.rejected, sample.stale)
-        watch = (link.delay_max_samples, sample.stale, self.watchdog_ms)
+        link.on_sample(t_us, gap, age_ms, rejected, stale)
+        watch = (link.delay_max_samples, stale, self.watchdog_ms)
         if watch != self._watched:
             # Only a change of the delay's maximum, of the stale count or of the watchdog
             # can change the schedule or an alarm: the same state costs one comparison.
             self._watched = watch
-            events += self._watch_link(t_s, sample.stale)
+            events += self._watch_link(t_s, stale)
         u = self.core.u_add[0]
         d = self.link.delay_samples
         if d and self.predictor is not None and self.core.enabled:
             if not self._predicting:
                 self.predictor.reset()
                 self._predicting = True
-            u = self.predictor.step(sample.t_us, u, d)
+            u = self.predictor.step(t_us, u, d)
         else:
             self._predicting = False
         self.link.on_sent(True)
-        corr = Correction(self.sys_id, sample.t_us, tuple(u.tolist()))
+        self.u_sent = u
         self.counters.corrections += 1
-        return StepOutcome(corr, tuple(events), t_s, u, e_y, stat)
+        return events, stat
 
     def _watch_link(self, t_s: float, stale: int) -> list[AlarmEvent]:
         """Schedule Gamma for the measured delay, hold the channel in monitor-only beyond the

@@ -47,7 +47,8 @@ from gcs_service.core.ownership import OwnershipSettings
 from gcs_service.service.mavlink_adapter import GCS_COMPID, GCS_SYSID
 from gcs_service.bus.documents import fault_doc
 from gcs_service.service.protocol import (AlarmChanged, FaultStateReported, FramesReceived,
-                                          GcsProtocol, GcsSettings, SampleAnswered, StatusReport)
+                                          GcsProtocol, GcsSettings, SampleAnswered,
+                                          SamplesAnswered, StatusReport)
 from gcs_service.service.standby_adapter import StandbyAdapter
 
 log = logging.getLogger(__name__)
@@ -55,6 +56,11 @@ log = logging.getLogger(__name__)
 DEFAULT_LISTEN_PORT = 14540
 """The service's default MAVLink port: where PX4's SITL sends to an offboard program (MAVSDK's
 default), leaving 14550 to QGroundControl and MAVProxy (``gcs-service sitl --out``)."""
+
+RECV_BUFFER_BYTES = 4 << 20
+"""The service socket's receive buffer: a fleet's telemetry queued while the event loop was
+held up (e.g. 40 vehicles at 250 Hz for about half a second) is not dropped by the kernel,
+which would turn a short stall into gaps the channels must bridge."""
 
 MAX_FRAMES_PER_DATAGRAM = 16
 """Frames of one datagram the service looks at, at most (the vehicle sends three)."""
@@ -192,6 +198,12 @@ class Service:
             # as it comes, instead of after a sleep in the event loop.
             self.link.busy_poll(self._poll_s)
 
+    def handle_datagrams(self, batch: list[tuple[bytes, Address]]) -> None:
+        """Every datagram ready at one wake-up (the link drains the socket): one batched pass
+        of the protocol, then one flush."""
+        self.protocol.receive_datagrams(batch, time.monotonic())
+        self._flush()
+
     def _flush(self) -> None:
         """Record what came in, send what the protocol queued, then publish its events (the
         order of the recording: received frames before the correction that answers them)."""
@@ -205,6 +217,9 @@ class Service:
                 for ev in events:
                     if type(ev) is SampleAnswered:
                         clock.observe(round(ev.output.t_s * 1e6), wall_us)
+                    elif type(ev) is SamplesAnswered:
+                        for t_s in ev.t_s.tolist():
+                            clock.observe(round(t_s * 1e6), wall_us)
                 wall_us = clock.stamp(wall_us)
             for ev in events:
                 if type(ev) is FramesReceived:
@@ -227,6 +242,11 @@ class Service:
                 s = ev.sample
                 if s is not None:
                     bus.publish_sample(ev.vehicle, out.t_s, s.y, r, s.u_mean, s.u_add_applied)
+            elif type(ev) is SamplesAnswered:
+                bus.publish_streams(ev.vehicles, ev.t_s, ev.u_add, ev.e_y, ev.statistic)
+                for j, vehicle in enumerate(ev.vehicles):
+                    bus.publish_sample(vehicle, float(ev.t_s[j]), ev.y[j], r, ev.u_mean[j],
+                                       ev.u_add_applied[j])
             elif type(ev) is AlarmChanged:
                 self._publish_alarm(ev.vehicle, ev.alarm.as_dict())
             elif type(ev) is StatusReport:
@@ -300,8 +320,12 @@ class Service:
     # ------------------------------------------------------------------ lifecycle
 
     async def run(self, stop: asyncio.Event, ready: Any = None) -> None:
+        # Every datagram ready at a wake-up is handled in one batched pass (handle_datagrams);
+        # busy polling serves one lockstep vehicle datagram by datagram instead.
         link = UdpLink(on_datagram=self.handle_datagram, local=self.opts.listen,
-                       peers=self.opts.vehicles)
+                       peers=self.opts.vehicles,
+                       on_datagrams=self.handle_datagrams if self._poll_s <= 0 else None,
+                       recv_buffer_bytes=RECV_BUFFER_BYTES)
         if self.opts.netem is not None:
             link.netem = Netem(self.opts.netem)
         async with link:

@@ -30,6 +30,7 @@ from gcs_service.core.ownership import (
     Release,
 )
 from gcs_service.service.standby import HotStandby
+from gcs_service.service.protocol import SamplesAnswered
 
 __all__ = ["StandbyAdapter"]
 
@@ -79,6 +80,19 @@ class StandbyAdapter:
         hs = self.hs
         kept = []
         for ev in events:
+            if type(ev) is SamplesAnswered:    # a batch: the rows of the vehicles it owns
+                for vehicle in ev.vehicles:
+                    if not hs.knows(vehicle):
+                        self.do(hs.meet(vehicle, time.monotonic()))
+                rows = [j for j, vehicle in enumerate(ev.vehicles) if hs.publishes(vehicle)]
+                if len(rows) == len(ev.vehicles):
+                    kept.append(ev)
+                elif rows:
+                    kept.append(SamplesAnswered(
+                        tuple(ev.vehicles[j] for j in rows), ev.t_s[rows], ev.u_add[rows],
+                        ev.e_y[rows], ev.statistic[rows], ev.y[rows], ev.u_mean[rows],
+                        ev.u_add_applied[rows]))
+                continue
             vehicle = getattr(ev, "vehicle", None)
             if vehicle is None:
                 continue

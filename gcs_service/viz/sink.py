@@ -16,9 +16,21 @@ from gcs_service.service.protocol import (
     FaultStateReported,
     FramesReceived,
     SampleAnswered,
+    SamplesAnswered,
     StatusReport,
 )
 from gcs_service.viz.channels import MAVLINK_RX, MAVLINK_TX, DocumentStream
+
+
+class _Row:
+    """One row of a :class:`SamplesAnswered` as a sample and an outcome (the fields
+    :meth:`DocumentStream.on_sample` reads)."""
+
+    __slots__ = ("e_y", "statistic", "u_add", "u_add_applied", "u_mean", "y")
+
+    def __init__(self, ev: SamplesAnswered, j: int) -> None:
+        self.y, self.u_mean, self.u_add_applied = ev.y[j], ev.u_mean[j], ev.u_add_applied[j]
+        self.u_add, self.e_y, self.statistic = ev.u_add[j], ev.e_y[j], float(ev.statistic[j])
 
 
 class ServiceSink:
@@ -34,10 +46,16 @@ class ServiceSink:
         for ev in events:
             if type(ev) is SampleAnswered:
                 stream.t_ns = max(stream.t_ns, round(ev.output.t_s * 1e9))
+            elif type(ev) is SamplesAnswered and len(ev.t_s):
+                stream.t_ns = max(stream.t_ns, round(float(ev.t_s.max()) * 1e9))
         for ev in events:
             kind = type(ev)
             if kind is SampleAnswered:
                 stream.on_sample(ev.vehicle, ev.output.t_s, ev.sample, ev.output)
+            elif kind is SamplesAnswered:
+                for j, vehicle in enumerate(ev.vehicles):
+                    row = _Row(ev, j)
+                    stream.on_sample(vehicle, float(ev.t_s[j]), row, row)
             elif kind is FramesReceived:
                 stream.on_frames(MAVLINK_RX, ev.frames)
             elif kind is AlarmChanged:
