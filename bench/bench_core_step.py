@@ -165,6 +165,28 @@ def main(argv: list[str] | None = None) -> int:
             assert ch.counters.corrections == count, "the bench lost samples"
         return run
 
+    from gcs_service.service.protocol import GcsProtocol, GcsSettings
+
+    vaddr = ("127.0.0.1", 14555)
+
+    def protocol_path(datagrams: list[bytes], signing: SigningConfig | None,
+                      fast: bool = True) -> Callable[[int], None]:
+        """The service's own per-sample path: ``GcsProtocol.receive_datagrams`` (the raw decode
+        and the batched step, or with ``fast=False`` pymavlink's parser and the message path)
+        and ``datagrams_to_send``, one sample per wake-up, as a single vehicle is served."""
+        def run(count: int) -> None:
+            codec = MavCodec(system_id=GCS_SYSID, component_id=GCS_COMPID, signing=signing,
+                             now_us=lambda: T0_US, fast=fast)
+            proto = GcsProtocol(cfg, gains, GcsSettings(vehicles=(vaddr,), gamma=(10.0, 10.0)),
+                                codec=codec)
+            sent = 0
+            for k in range(count):
+                proto.receive_datagrams([(datagrams[k], vaddr)], k * dt)
+                sent += len(proto.datagrams_to_send())
+                proto.events()
+            assert sent == count, "the bench lost samples"
+        return run
+
     # The pymavlink path frames the same bytes (checked here, unsigned and signed).
     for sg in (None, SigningConfig(key=KEY)):
         a = MavCodec(system_id=GCS_SYSID, component_id=GCS_COMPID, signing=sg, now_us=lambda: T0_US)
@@ -177,7 +199,9 @@ def main(argv: list[str] | None = None) -> int:
                                     ("core", "detector", "channel", "service_unsigned", "service_signed",
                                      "pymavlink_unsigned", "pymavlink_signed",
                                      "decode_only_unsigned", "decode_only_signed",
-                                     "encode_only_unsigned", "encode_only_signed")}
+                                     "encode_only_unsigned", "encode_only_signed",
+                                     "protocol_unsigned", "protocol_signed",
+                                     "protocol_pymavlink_unsigned", "protocol_pymavlink_signed")}
     timed: dict[str, float] = {}
     for run in range(args.runs):
         rows["core"].append(_per_call_us(core_step, n))
@@ -195,6 +219,10 @@ def main(argv: list[str] | None = None) -> int:
                 service_path(dgs, cfg_sg, fast=True, fast_encode=False), n))
             rows[f"encode_only_{sg}"].append(_per_call_us(
                 service_path(dgs, cfg_sg, fast=False, fast_encode=True), n))
+        for sg, dgs, cfg_sg in (("unsigned", plain, None), ("signed", signed, SigningConfig(key=KEY))):
+            rows[f"protocol_{sg}"].append(_per_call_us(protocol_path(dgs, cfg_sg), n))
+            rows[f"protocol_pymavlink_{sg}"].append(_per_call_us(
+                protocol_path(dgs, cfg_sg, fast=False), n))
         print(f"run {run + 1}/{args.runs} done", file=sys.stderr)
     med = {k: statistics.median(v) for k, v in rows.items()}
     labels = {
@@ -209,6 +237,10 @@ def main(argv: list[str] | None = None) -> int:
         "decode_only_signed": "fast decoder, pymavlink encoder, signed",
         "encode_only_unsigned": "pymavlink decoder, fast encoder, unsigned",
         "encode_only_signed": "pymavlink decoder, fast encoder, signed",
+        "protocol_unsigned": "GcsProtocol.receive_datagrams + datagrams_to_send, unsigned",
+        "protocol_signed": "the same, signed",
+        "protocol_pymavlink_unsigned": "the same with pymavlink's parser, unsigned",
+        "protocol_pymavlink_signed": "the same with pymavlink's parser, signed",
     }
     print(f"\nper-sample cost, median of {args.runs} runs x {n} samples (CPU µs)")
     for k, label in labels.items():
@@ -227,11 +259,16 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  its decoder alone saves {parts['decode_unsigned']:.2f}x / {parts['decode_signed']:.2f}x, "
           f"its encoder alone {parts['encode_unsigned']:.2f}x / {parts['encode_signed']:.2f}x "
           f"(unsigned / signed)")
+    proto_ratio = {sg: med[f"protocol_pymavlink_{sg}"] / med[f"protocol_{sg}"]
+                   for sg in ("unsigned", "signed")}
+    print(f"  on the service's protocol path the fast decoding saves "
+          f"{proto_ratio['unsigned']:.2f}x unsigned, {proto_ratio['signed']:.2f}x signed")
     if args.json:
         args.json.write_text(json.dumps({"machine": machine, "runs": args.runs, "samples": n,
                                          "median_us": med, "all_us": rows,
                                          "signing_overhead_us": overhead,
                                          "fast_path_ratio": ratios, "fast_part_ratio": parts,
+                                         "protocol_ratio": proto_ratio,
                                          "pymavlink_crc": crc_impl},
                                         indent=2))
     return 0

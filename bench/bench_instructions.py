@@ -21,7 +21,11 @@ Variants (the same work as ``bench/bench_core_step.py``):
 * ``path_<codec>_<signing>``: decode the telemetry datagram + assemble + ``on_sample`` +
   encode the correction, with ``<codec>`` one of ``fast`` (the fast path), ``pymavlink``
   (pymavlink alone), ``decode`` (fast decoder, pymavlink encoder), ``encode`` (pymavlink
-  decoder, fast encoder), and ``<signing>`` ``unsigned`` or ``signed``.
+  decoder, fast encoder), and ``<signing>`` ``unsigned`` or ``signed``;
+* ``protocol_<codec>_<signing>``: the service's own per-sample path, one datagram per wake-up
+  through ``GcsProtocol.receive_datagrams`` and ``datagrams_to_send`` (the raw decode and
+  the batched step with the fast path; pymavlink's parser and the message path without),
+  on trees that have it.
 
 ``--tree`` may name several checkouts (worktrees of other commits) to compare them on the same
 counts; their module layout before and after the layer restructure are both understood. A
@@ -47,7 +51,9 @@ T0_US = 1_700_000_000_000_000
 VARIANTS = ("core", "channel", "lockstep",
             "path_fast_unsigned", "path_pymavlink_unsigned", "path_decode_unsigned",
             "path_encode_unsigned",
-            "path_fast_signed", "path_pymavlink_signed", "path_decode_signed", "path_encode_signed")
+            "path_fast_signed", "path_pymavlink_signed", "path_decode_signed", "path_encode_signed",
+            "protocol_fast_unsigned", "protocol_pymavlink_unsigned",
+            "protocol_fast_signed", "protocol_pymavlink_signed")
 _COLLECTED = re.compile(r"Collected\s*:\s*(\d+)")
 
 
@@ -149,12 +155,30 @@ def _child(tree: Path, variant: str, count: int, prepare: int) -> int:
             ch.on_sample(samples[k], k * dt)
         return 0
 
-    _, codec_kind, signing_kind = variant.split("_")
+    kind, codec_kind, signing_kind = variant.split("_")
     signing = SigningConfig(key=KEY) if signing_kind == "signed" else None
     veh = MavCodec(system_id=1, component_id=adapter.VEHICLE_COMPID, signing=signing,
                    now_us=lambda: T0_US)
     datagrams = [b"".join(veh.encode(msg) for msg in names["telemetry_messages"](
         (k + 1) * dt_us, ys[k + 1], us[k + 1], (0.0, 0.0), qs[k + 1])) for k in range(prepare)]
+    if kind == "protocol":
+        try:
+            from gcs_service.service.protocol import GcsProtocol, GcsSettings
+            GcsProtocol.receive_datagrams  # noqa: B018
+        except (ImportError, AttributeError):
+            return 3
+        vaddr = ("127.0.0.1", 14555)
+        codec = MavCodec(system_id=adapter.GCS_SYSID, component_id=adapter.GCS_COMPID,
+                         signing=signing, now_us=lambda: T0_US, fast=codec_kind == "fast")
+        proto = GcsProtocol(cfg, gains, GcsSettings(vehicles=(vaddr,), gamma=(10.0, 10.0)),
+                            codec=codec)
+        sent = 0
+        _settle()
+        for k in range(count):
+            proto.receive_datagrams([(datagrams[k], vaddr)], k * dt)
+            sent += len(proto.datagrams_to_send())
+            proto.events()
+        return 0 if sent == count else 1
     fast_decode = codec_kind in ("fast", "decode")
     fast_encode = codec_kind in ("fast", "encode")
 
