@@ -145,8 +145,11 @@ class Side:
             s = by_addr[to]
             v = self.vehicles[s]
             for frame in self.codecs[s].decode(data):
-                assert frame.name == "SET_ACTUATOR_CONTROL_TARGET"
                 assert frame.msg.target_system == s  # never another vehicle's
+                if frame.name == "PARAM_REQUEST_READ":
+                    assert frame.msg.param_id == "SIM_WDOG_MS"   # the service reads it
+                    continue
+                assert frame.name == "SET_ACTUATOR_CONTROL_TARGET"
                 self.corrections[s].append(
                     (int(frame.msg.time_usec), *map(float, frame.msg.controls[:2]))
                 )
