@@ -348,31 +348,40 @@ def tradeoff_curve(campaign: Campaign, records: Mapping[str, dict[str, Any]], ou
         if path.exists():
             with np.load(path) as z:
                 traces.append((r, z["t_s"], z["statistic"]))
+    per_run = [(spec[r["scenario"]].scenario, t, stat, r["scores"]["fault_free_s"])
+               for r, t, stat in traces]
     curve = []
     for scale in scales:
         h = det.threshold * scale
-        delays, outcomes, fa, free_s = [], [], 0, 0.0
-        for r, t, stat in traces:
-            scen = spec[r["scenario"]].scenario
-            events = alarm_times(stat, t, h, det.clear_ratio, holds.raise_hold,
-                                 holds.clear_hold, campaign.warmup_s)
-            # The same rules as the live scores (scoring.detections), so that the 1x point
-            # of the curve agrees with the summary table.
-            found, false = detections(scen, events, grace_s=campaign.detection_grace_s,
-                                      settle_s=campaign.settle_s, warmup_s=campaign.warmup_s)
-            outcomes += [detection_outcome(d) for d in found]
-            delays += [d for d in found if detection_outcome(d) == "delay"]
-            fa += len(false)
-            free_s += r["scores"]["fault_free_s"]
-        n_faults = sum(len(spec[r["scenario"]].scenario.faults) for r, _, _ in traces)
-        curve.append({"threshold_scale": scale, "threshold": h, "runs_replayed": len(traces),
-                      "faults": n_faults, "detected": len(outcomes) - outcomes.count("missed"),
-                      "detected_at_onset": outcomes.count("at_onset"),
-                      "missed": outcomes.count("missed"),
-                      "delay_median_s": statistics.median(delays) if delays else None,
-                      "false_alarms": fa, "fault_free_h": free_s / 3600,
-                      "false_alarm_rate_per_h": fa / (free_s / 3600) if free_s else 0.0})
+        curve.append(curve_point(campaign, scale, h, [
+            (scen, alarm_times(stat, t, h, det.clear_ratio, holds.raise_hold, holds.clear_hold,
+                               campaign.warmup_s), free_s)
+            for scen, t, stat, free_s in per_run]))
     return curve
+
+
+def curve_point(campaign: Campaign, scale: float, h: float,
+                runs: Sequence[tuple[Any, Sequence[tuple[str, float]], float]]
+                ) -> dict[str, Any]:
+    """One point of the trade-off curve: the runs' (scenario, fault-alarm events at h,
+    fault-free seconds) scored by the rules of the live scores (``scoring.detections``), so
+    that the k = 1 point agrees with the summary table."""
+    delays, outcomes, fa, free_s = [], [], 0, 0.0
+    for scen, events, free in runs:
+        found, false = detections(scen, events, grace_s=campaign.detection_grace_s,
+                                  settle_s=campaign.settle_s, warmup_s=campaign.warmup_s)
+        outcomes += [detection_outcome(d) for d in found]
+        delays += [d for d in found if detection_outcome(d) == "delay"]
+        fa += len(false)
+        free_s += free
+    n_faults = sum(len(scen.faults) for scen, _, _ in runs)
+    return {"threshold_scale": scale, "threshold": h, "runs_replayed": len(runs),
+            "faults": n_faults, "detected": len(outcomes) - outcomes.count("missed"),
+            "detected_at_onset": outcomes.count("at_onset"),
+            "missed": outcomes.count("missed"),
+            "delay_median_s": statistics.median(delays) if delays else None,
+            "false_alarms": fa, "fault_free_h": free_s / 3600,
+            "false_alarm_rate_per_h": fa / (free_s / 3600) if free_s else 0.0}
 
 
 def write_report(campaign: Campaign, records: Mapping[str, dict[str, Any]], out: Path,
@@ -393,7 +402,9 @@ def write_report(campaign: Campaign, records: Mapping[str, dict[str, Any]], out:
              f", run wall time (sum): {sum(r['wall_s'] for r in records.values()):.0f} s",
              f"* machine: {_machine()}"]
     for inv in invocations:
-        lines.append(f"* an invocation with --jobs {inv['jobs']} ran {inv['runs']} runs in "
+        how = (f"--engine {inv['engine']}" if inv.get("engine") else
+               f"--jobs {inv['jobs']}")
+        lines.append(f"* an invocation with {how} ran {inv['runs']} runs in "
                      f"{inv['wall_s']:.1f} s of wall time")
     lines += ["", "Definitions: docs/campaigns.md (delays are from onset to the first fault "
               "alarm raised by the service, as logged durably; a fault whose onset finds a "
