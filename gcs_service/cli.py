@@ -18,6 +18,7 @@ from ftc_common import paths
 from ftc_common.cli_support import (HelpFormatter, add_common_options, add_verbosity,
                                     configure_logging, log_level)
 from ftc_common.errors import ConfigError, FtcError
+from ftc_common.lifetime import die_with_parent
 
 PROG = "gcs-service"
 
@@ -274,6 +275,7 @@ def _cmd_monitor(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    die_with_parent()
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["monitor"]:
         # The monitor owns its whole argument list (argparse would claim its --help).

@@ -19,6 +19,7 @@ from typing import Sequence
 from ftc_common import paths
 from ftc_common.cli_support import HelpFormatter, add_common_options, configure_logging, log_level
 from ftc_common.errors import ConfigError, FtcError
+from ftc_common.lifetime import die_with_parent
 
 from .process import ProcessOptions, run
 
@@ -124,6 +125,7 @@ def _interrupt(signum: int, frame: object) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Console-script entry point; returns the exit status."""
+    die_with_parent()
     try:
         paths.check_config_dir()
     except ConfigError as exc:

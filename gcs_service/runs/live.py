@@ -40,6 +40,7 @@ from numpy.typing import NDArray
 from ftc_common.cpus import usable_cpus
 from ftc_common.config import Scenario
 from ftc_common.errors import ConfigError
+from ftc_common.lifetime import child_environment
 from ftc_common.mavlink.tlog import frame_ids, read_tlog
 
 from gcs_service.runs.injection import injections_for
@@ -178,13 +179,15 @@ def _pin(pids: Sequence[int], cpus: Sequence[int]) -> bool:
     return True
 
 
-async def _spawn(cmd: list[str], log_path: Path, pass_fds: tuple[int, ...] = ()
-                 ) -> asyncio.subprocess.Process:
+async def _spawn(cmd: list[str], log_path: Path, pass_fds: tuple[int, ...] = (),
+                 bound: bool = False) -> asyncio.subprocess.Process:
+    """``bound``: the program dies with this process (:mod:`ftc_common.lifetime`), as the
+    two programs of a run do, so that a killed campaign worker leaves none behind."""
     err = open(log_path, "wb")  # noqa: SIM115 - closed when the process ends
     try:
         return await asyncio.create_subprocess_exec(
             *cmd, stdout=asyncio.subprocess.PIPE, stderr=err, pass_fds=pass_fds,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+            env=(child_environment if bound else dict)({**os.environ, "PYTHONUNBUFFERED": "1"}))
     finally:
         err.close()
 
@@ -317,7 +320,8 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
     if spec.netem:
         veh_cmd += ["--netem", f"{spec.netem},seed=1"]
     try:
-        vehicle = await _spawn(veh_cmd, out / "vehicle.log", pass_fds=(vsock.fileno(),))
+        vehicle = await _spawn(veh_cmd, out / "vehicle.log", pass_fds=(vsock.fileno(),),
+                               bound=True)
     finally:
         vsock.close()                     # the vehicle holds its own copy
     service = None
@@ -331,7 +335,7 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
         svc_cmd += ["--no-ftc"] if spec.gamma is None else ["--gamma", f"{spec.gamma:g}"]
         if spec.netem:
             svc_cmd += ["--netem", f"{spec.netem},seed=2"]
-        service = await _spawn(svc_cmd, out / "service.log")
+        service = await _spawn(svc_cmd, out / "service.log", bound=True)
         vinfo = await _listening(vehicle, veh_cmd, out / "vehicle.log", 30.0)
         if int(vinfo["port"]) != vport:
             raise InjectionError(f"sim_vehicle.cli listens on port {vinfo['port']}, "
