@@ -23,7 +23,7 @@ import time
 import traceback
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Collection, Iterable
 
 import numpy as np
 
@@ -196,13 +196,18 @@ def jobs_for(campaign: Campaign, out: Path, done: Iterable[str],
 
 
 def run_campaign(campaign: Campaign, out: Path, jobs: int = 1, console: Any = None,
-                 limit: int | None = None, cpus: str | int | tuple[int, ...] | None = None
+                 limit: int | None = None, cpus: str | int | tuple[int, ...] | None = None,
+                 *, select: Collection[str] | None = None, engine: str = "local",
+                 address: str | None = None, run_cpus: int = 1
                  ) -> dict[str, dict[str, Any]]:
     """Run what is not yet in DIR/results.jsonl; return every record (old and new).
 
     ``cpus`` places each run's lockstep pair (:attr:`LiveSpec.cpus`): with ``"auto"`` and one
     job, as ``demo`` does; with several jobs, each pool worker takes a CPU of its own for
     both processes of its runs (two busy-polling CPUs per run would oversubscribe them).
+    ``select``: only these run ids (a screened campaign's live subset). ``engine="ray"`` runs
+    each run as a Ray task reserving ``run_cpus`` CPUs (:mod:`~gcs_service.campaigns.engines`;
+    ``address``: the cluster's, None starts a local one); ``jobs`` is then unused.
     """
     import multiprocessing
 
@@ -219,17 +224,31 @@ def run_campaign(campaign: Campaign, out: Path, jobs: int = 1, console: Any = No
         per_worker: tuple[int, ...] = ()
         if placed is not None and jobs > 1 and cpus == "auto":
             per_worker = usable_cpus()
+        if engine == "ray":
+            # Placed on the task's node, on CPUs no other run there holds.
+            placed, per_worker = (None, ()) if cpus == "none" or placed is None else (
+                "slot", ())
         todo = jobs_for(campaign, out, log.records, "worker" if per_worker else placed)
+        wanted = [run_id(s, g) for s, g in campaign.runs()]
+        if select is not None:
+            chosen = set(select)
+            todo = [j for j in todo if j.run in chosen]
+            wanted = [rid for rid in wanted if rid in chosen]
         if limit is not None:
             todo = todo[:limit]
-        total = len(campaign.runs())
-        if len(log.records):
-            console.print(f"resuming: {len(log.records)} of {total} runs already recorded")
+        total = len(wanted)
+        done = sum(1 for rid in wanted if rid in log.records)
+        if done:
+            console.print(f"resuming: {done} of {total} runs already recorded")
         with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                       TimeElapsedColumn(), TimeRemainingColumn(), console=console) as bar:
-            task = bar.add_task(f"campaign {campaign.name}", total=total,
-                                completed=len(log.records))
-            if jobs <= 1:
+            task = bar.add_task(f"campaign {campaign.name}", total=total, completed=done)
+            if engine == "ray":
+                from gcs_service.campaigns.engines import run_on_ray
+
+                run_on_ray(todo, lambda rec: _record(log, rec, bar, task, console),
+                           address=address, run_cpus=run_cpus)
+            elif jobs <= 1:
                 for job in todo:
                     _record(log, run_job(job), bar, task, console)
             else:
@@ -279,6 +298,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--limit", type=int, default=None,
                    help="run at most this many of the remaining runs, then report "
                         "(default: all)")
+    p.add_argument("--screen", action="store_true",
+                   help="screen every run offline with the batch engine first, then run live "
+                        "only the scenarios near a decision boundary and a stratified sample "
+                        "(the file's [screen] table; docs/campaigns.md)")
+    p.add_argument("--engine", choices=("local", "ray"), default="local",
+                   help="local: a pool of --jobs processes (default); ray: one Ray task per "
+                        "run (the [cluster] extra)")
+    p.add_argument("--address", default=None, metavar="ADDR",
+                   help="--engine ray: the Ray cluster to join (default: start a local one)")
+    p.add_argument("--run-cpus", type=int, choices=(1, 2), default=1,
+                   help="--engine ray: CPUs each run's task reserves: 1, vehicle and service "
+                        "sharing one; 2, one each, busy-polling (default: 1)")
 
 
 def command(args: argparse.Namespace) -> int:
@@ -291,26 +322,43 @@ def command(args: argparse.Namespace) -> int:
         raise ConfigError(f"--jobs {args.jobs}: expected an integer >= 1")
     lockstep_cpus(args.cpus)                # a bad --cpus is refused before anything starts
     check_output_dir(args.out, "--out")     # as is an --out that cannot be a directory
+    if args.engine == "ray":
+        from gcs_service.campaigns.engines import ray_module
+
+        ray_module()                        # as is an engine that is not installed
+    elif args.address is not None:
+        raise ConfigError("--address: only with --engine ray")
     campaign = load_campaign(locate(args.file))
     console = Console()
     out = Path(args.out)
+    if args.screen:
+        from gcs_service.campaigns.screen_cli import screened_command
+
+        return screened_command(args, campaign, console)
     console.print(f"campaign '{campaign.name}': {len(campaign.scenarios)} scenarios, "
                   f"{len(campaign.runs())} runs, {args.jobs} job(s)")
     before = len(_read_jsonl(out / RESULTS))
     t0 = time.monotonic()
-    records = run_campaign(campaign, out, args.jobs, console, args.limit, args.cpus)
+    records = run_campaign(campaign, out, args.jobs, console, args.limit, args.cpus,
+                           engine=args.engine, address=args.address, run_cpus=args.run_cpus)
     wall = time.monotonic() - t0
-    # Every invocation that ran something is kept, so that a report rewritten by a resumed
-    # (or an all-done) invocation still gives the wall time the runs took.
-    invocations = out / INVOCATIONS
-    ran = len(records) - before
-    if ran > 0:
-        with open(invocations, "a", encoding="utf-8") as fh:
-            fh.write(json.dumps({"jobs": args.jobs, "runs": ran, "wall_s": wall}) + "\n")
-            fh.flush()
-            os.fsync(fh.fileno())
-    report = write_report(campaign, records, out, console, invocations=_read_jsonl(invocations),
-                          jobs=args.jobs)
+    note_invocation(out, args, len(records) - before, wall)
+    report = write_report(campaign, records, out, console,
+                          invocations=_read_jsonl(out / INVOCATIONS), jobs=args.jobs)
     console.print(f"wrote {report} and {out / RESULTS}")
     failed = sum(1 for r in records.values() if r["status"] != "ok")
     return 1 if failed else 0
+
+
+def note_invocation(out: Path, args: argparse.Namespace, ran: int, wall_s: float) -> None:
+    """Keep every invocation that ran something, so that a report rewritten by a resumed (or
+    an all-done) invocation still gives the wall time the runs took."""
+    if ran <= 0:
+        return
+    doc: dict[str, Any] = {"jobs": args.jobs, "runs": ran, "wall_s": wall_s}
+    if args.engine != "local":
+        doc["engine"] = args.engine
+    with open(out / INVOCATIONS, "a", encoding="utf-8") as fh:
+        fh.write(json.dumps(doc) + "\n")
+        fh.flush()
+        os.fsync(fh.fileno())

@@ -2,7 +2,8 @@
 
 The contracts forbid the numerical core, gain design, the plant model and the vehicle's core
 any networking or process module, keep the vehicle and the ground station independent, and
-keep the offline simulator and gain design out of the live service. A second check proves the
+keep the offline simulator and gain design out of the live service, and Ray out of everything
+but the Ray campaign engine. A second check proves the
 linter sees the real import graph: a contract that the code is known to break is reported
 broken.
 """
@@ -27,7 +28,7 @@ def lint(config: Path) -> tuple[int, str]:
 def test_every_layer_contract_is_kept() -> None:
     code, text = lint(ROOT / "pyproject.toml")
     assert code == 0, text
-    assert "5 kept, 0 broken" in text, text
+    assert "6 kept, 0 broken" in text, text
 
 
 def test_a_broken_contract_is_reported(tmp_path: Path) -> None:

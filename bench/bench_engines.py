@@ -1,0 +1,138 @@
+"""Campaign engines compared: live runs per minute with the local pool and with Ray.
+
+    python bench/bench_engines.py [--repeats 2] [--campaign config/campaigns/sweep.toml]
+                                  [--limit 12] [--nodes 1,2] [--json PATH]
+
+Each repeat runs the real command into a fresh directory (nothing resumed), alternately:
+
+* ``local``: ``gcs-service campaign FILE --jobs 2`` (the pool, each worker's runs pinned to a
+  CPU of its own, ``--cpus auto``);
+* ``ray``: ``--engine ray --run-cpus 1`` with a local Ray the command starts and stops
+  (two tasks at a time on two CPUs, each pinned to a free CPU of the node);
+* ``ray-N`` for each N of ``--nodes``: a Ray cluster of N nodes on this machine, started
+  here (``ray start --head`` and N - 1 ``ray start --address``, each ``--num-cpus 1``), the
+  command joining it with ``--address`` and ``--run-cpus 1`` (vehicle and service sharing
+  one CPU).
+
+The figure is the median over repeats of runs per minute of wall time, start-up (Ray's
+included) and report writing included; the records of every configuration are compared
+apart from timings (lockstep is deterministic).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _machine import print_machine
+
+TIMINGS = ("wall_s", "finished_unix_s", "cpus")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _ray(*args: str) -> None:
+    subprocess.run([str(Path(sys.executable).with_name("ray")), *args], check=True,
+                   stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                   stderr=subprocess.DEVNULL)
+
+
+def _cluster(nodes: int) -> str:
+    port = _free_port()
+    _ray("start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(port),
+         "--num-cpus", "1", "--include-dashboard", "false", "--disable-usage-stats")
+    address = f"127.0.0.1:{port}"
+    for _ in range(nodes - 1):
+        _ray("start", "--address", address, "--node-ip-address", "127.0.0.1",
+             "--num-cpus", "1", "--disable-usage-stats")
+    return address
+
+
+def _once(campaign: Path, limit: int, extra: list[str]) -> tuple[float, list[dict[str, Any]]]:
+    out = Path(tempfile.mkdtemp(prefix="bench_engines_"))
+    try:
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "gcs_service.cli", "campaign", str(campaign),
+                        "--out", str(out), "--limit", str(limit), *extra], cwd=ROOT,
+                       check=True, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+        wall = time.perf_counter() - t0
+        recs = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
+        bad = [r["run"] for r in recs if r["status"] != "ok"]
+        if bad:
+            raise SystemExit(f"bench_engines: runs failed in {out}: {bad}")
+        return wall, recs
+    finally:
+        shutil.rmtree(out, ignore_errors=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--campaign", type=Path, default=ROOT / "config" / "campaigns" / "sweep.toml")
+    ap.add_argument("--limit", type=int, default=12, help="live runs per invocation")
+    ap.add_argument("--nodes", default="", help="Ray cluster sizes to measure, e.g. 1,2")
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args(argv)
+    machine = print_machine("ray", "pymavlink", "eclipse-zenoh")
+    configs: dict[str, list[str]] = {"local": ["--jobs", "2"],
+                                     "ray": ["--engine", "ray", "--run-cpus", "1"]}
+    nodes = [int(n) for n in args.nodes.split(",") if n]
+    walls: dict[str, list[float]] = {name: [] for name in configs}
+    walls.update({f"ray-{n}": [] for n in nodes})
+    results: dict[str, list[dict[str, Any]]] = {}
+    for rep in range(args.repeats):
+        for name, extra in configs.items():
+            wall, recs = _once(args.campaign, args.limit, extra)
+            walls[name].append(wall)
+            results[name] = recs
+            print(f"repeat {rep + 1}/{args.repeats}, {name}: {len(recs)} runs in {wall:.1f} s",
+                  flush=True)
+        for n in nodes:
+            address = _cluster(n)
+            try:
+                wall, recs = _once(args.campaign, args.limit,
+                                   ["--engine", "ray", "--address", address, "--run-cpus", "1"])
+            finally:
+                _ray("stop", "--force")
+            walls[f"ray-{n}"].append(wall)
+            results[f"ray-{n}"] = recs
+            print(f"repeat {rep + 1}/{args.repeats}, ray-{n} (nodes of 1 CPU): {len(recs)} runs "
+                  f"in {wall:.1f} s", flush=True)
+
+    def untimed(recs: list[dict[str, Any]]) -> dict[str, Any]:
+        return {r["run"]: {k: v for k, v in r.items() if k not in TIMINGS} for r in recs}
+
+    ref = untimed(results["local"])
+    same = {name: untimed(recs) == ref for name, recs in results.items()}
+    rate = {name: 60.0 * args.limit / statistics.median(w) for name, w in walls.items()}
+    print("\n| engine | runs per minute (median) | records equal to local's |\n|---|---|---|")
+    for name in walls:
+        print(f"| {name} | {rate[name]:.1f} | {same[name]} |")
+    print(f"\nray / local: {rate['ray'] / rate['local']:.3f}")
+    if len(nodes) >= 2:
+        print(f"ray-{nodes[-1]} / ray-{nodes[0]}: {rate[f'ray-{nodes[-1]}'] / rate[f'ray-{nodes[0]}']:.3f}")
+    if args.json:
+        args.json.write_text(json.dumps({"machine": machine, "walls_s": walls,
+                                         "runs_per_min": rate, "same_records": same,
+                                         "limit": args.limit}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
