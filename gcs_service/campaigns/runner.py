@@ -289,7 +289,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("file", metavar="FILE",
                    help="campaign file (TOML, docs/campaigns.md), whose paths are relative to "
                         "it; or the name of one in the configuration set: smoke, paper, "
-                        "sweep, montecarlo")
+                        "sweep, montecarlo, montecarlo_10k")
     p.add_argument("--out", required=True, help="output directory (resumable)")
     p.add_argument("--jobs", type=int, default=1, help="runs in parallel (processes)")
     p.add_argument("--cpus", default="auto", metavar="auto|none|N|V,S",

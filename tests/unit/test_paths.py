@@ -43,7 +43,7 @@ def test_the_environment_names_another_configuration_directory(
 def test_the_shipped_campaigns_load_from_any_directory(tmp_path: Path,
                                                        monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.chdir(tmp_path)
-    for name in ("smoke", "paper", "sweep", "montecarlo"):
+    for name in ("smoke", "paper", "sweep", "montecarlo", "montecarlo_10k"):
         c = load_campaign(CONFIG_DIR / "campaigns" / f"{name}.toml")
         assert c.config_path == str(VTOL)
         assert c.gains_path == str(CONFIG_DIR / "gains" / "synth.toml")
