@@ -785,6 +785,7 @@ def _simulate_part(spec: BatchSpec, scenarios: Sequence[Scenario],
     rs, D, common_names = maps.rs, maps.D, maps.common_names
     n_com = maps.n_com
     W_rec, W_com, map_id = maps.W_rec, maps.W_com, maps.id
+    stacked: list[FloatArray] = []
     O = 2 * p + m                                      # reported rows [y, e_y, u_mean]
 
     lim = np.asarray(u_add_limit, float).reshape(m, 1)
@@ -900,8 +901,11 @@ def _simulate_part(spec: BatchSpec, scenarios: Sequence[Scenario],
         ids = np.empty((nc, B), dtype=np.intp)
         for val in np.unique(f3_blk):
             ids[f3_blk == val] = map_id(float(val))
-        W_step[1:nc + 1, :, :, :D - 1] = np.stack(W_rec)[ids]         # (nc, B, O+S, D-1)
-        W_step[1:nc + 1, :, :, D - 1] = np.einsum("ibok,ik->ibo", np.stack(W_com)[ids],
+        if len(stacked) != 2 or len(stacked[0]) != len(W_rec):
+            # Stacked once (maps.build made every map before the first step), not per block.
+            stacked[:] = [np.stack(W_rec), np.stack(W_com)]
+        W_step[1:nc + 1, :, :, :D - 1] = stacked[0][ids]              # (nc, B, O+S, D-1)
+        W_step[1:nc + 1, :, :, D - 1] = np.einsum("ibok,ik->ibo", stacked[1][ids],
                                                   common_in[1:nc + 1])
         return np.all(ids == ids[:, :1], axis=1)                      # (nc,)
 
