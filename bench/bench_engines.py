@@ -23,7 +23,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
+import signal
 import socket
 import statistics
 import subprocess
@@ -40,6 +42,10 @@ from _machine import print_machine
 
 TIMINGS = ("wall_s", "finished_unix_s", "cpus")
 
+#: The benchmark's own throw-away cluster (this machine, started and stopped here) runs without
+#: Ray's token authentication, which its nodes and the command would otherwise have to share.
+CLUSTER_ENV = {**os.environ, "RAY_AUTH_MODE": "disabled"}
+
 
 def _free_port() -> int:
     with socket.socket() as s:
@@ -47,30 +53,65 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _ray(*args: str) -> None:
-    subprocess.run([str(Path(sys.executable).with_name("ray")), *args], check=True,
-                   stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                   stderr=subprocess.DEVNULL)
+def _ray_node(*args: str) -> subprocess.Popen[bytes]:
+    """``ray start ARGS --block`` in a session of its own: the node lives as long as it."""
+    return subprocess.Popen([str(Path(sys.executable).with_name("ray")), "start", *args,
+                             "--block", "--disable-usage-stats"], stdin=subprocess.DEVNULL,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True, env=CLUSTER_ENV)
 
 
-def _cluster(nodes: int) -> str:
+def _wait_for_cpus(address: str, cpus: int, timeout_s: float = 120.0) -> None:
+    code = ("import ray, sys, time\n"
+            f"ray.init(address={address!r}, log_to_driver=False)\n"
+            f"end = time.monotonic() + {timeout_s}\n"
+            f"while ray.cluster_resources().get('CPU', 0) < {cpus}:\n"
+            "    if time.monotonic() > end: sys.exit('the cluster did not come up')\n"
+            "    time.sleep(0.5)\n")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=timeout_s + 60,
+                   env=CLUSTER_ENV)
+
+
+def _cluster(nodes: int) -> tuple[str, list[subprocess.Popen[bytes]]]:
+    """A head and ``nodes`` - 1 workers on this machine, one CPU each; stop with _stop."""
     port = _free_port()
-    _ray("start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(port),
-         "--num-cpus", "1", "--include-dashboard", "false", "--disable-usage-stats")
     address = f"127.0.0.1:{port}"
-    for _ in range(nodes - 1):
-        _ray("start", "--address", address, "--node-ip-address", "127.0.0.1",
-             "--num-cpus", "1", "--disable-usage-stats")
-    return address
+    procs = [_ray_node("--head", "--node-ip-address", "127.0.0.1", "--port", str(port),
+                       "--num-cpus", "1", "--include-dashboard", "false")]
+    try:
+        _wait_for_cpus(address, 1)
+        for _ in range(nodes - 1):
+            procs.append(_ray_node("--address", address, "--node-ip-address", "127.0.0.1",
+                                   "--num-cpus", "1"))
+        _wait_for_cpus(address, nodes)
+    except BaseException:
+        _stop(procs)
+        raise
+    return address, procs
 
 
-def _once(campaign: Path, limit: int, extra: list[str]) -> tuple[float, list[dict[str, Any]]]:
+def _stop(procs: list[subprocess.Popen[bytes]]) -> None:
+    """Stop the nodes this benchmark started, workers first (their sessions, by id)."""
+    for proc in reversed(procs):
+        try:
+            os.killpg(proc.pid, signal.SIGTERM)
+            proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+        except ProcessLookupError:
+            pass
+
+
+def _once(campaign: Path, limit: int, extra: list[str]
+          ) -> tuple[float, list[dict[str, Any]]]:
     out = Path(tempfile.mkdtemp(prefix="bench_engines_"))
     try:
         t0 = time.perf_counter()
         subprocess.run([sys.executable, "-m", "gcs_service.cli", "campaign", str(campaign),
                         "--out", str(out), "--limit", str(limit), *extra], cwd=ROOT,
-                       check=True, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+                       check=True, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                       env=CLUSTER_ENV if "--address" in extra else None)
         wall = time.perf_counter() - t0
         recs = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
         bad = [r["run"] for r in recs if r["status"] != "ok"]
@@ -104,12 +145,12 @@ def main(argv: list[str] | None = None) -> int:
             print(f"repeat {rep + 1}/{args.repeats}, {name}: {len(recs)} runs in {wall:.1f} s",
                   flush=True)
         for n in nodes:
-            address = _cluster(n)
+            address, procs = _cluster(n)
             try:
                 wall, recs = _once(args.campaign, args.limit,
                                    ["--engine", "ray", "--address", address, "--run-cpus", "1"])
             finally:
-                _ray("stop", "--force")
+                _stop(procs)
             walls[f"ray-{n}"].append(wall)
             results[f"ray-{n}"] = recs
             print(f"repeat {rep + 1}/{args.repeats}, ray-{n} (nodes of 1 CPU): {len(recs)} runs "
