@@ -103,7 +103,8 @@ def run_on_ray(jobs: Sequence[Any], record: Callable[[dict[str, Any]], None], *,
     started = False
     if not ray.is_initialized():
         if address is None:
-            ray.init(num_cpus=len(usable_cpus()), include_dashboard=False,
+            # "local": a new instance, even where RAY_ADDRESS or a `ray start` names another.
+            ray.init(address="local", num_cpus=len(usable_cpus()), include_dashboard=False,
                      log_to_driver=False, configure_logging=False)
         else:
             ray.init(address=address, log_to_driver=False, configure_logging=False)
