@@ -52,7 +52,8 @@ class Job:
     warmup_s: float
     cpus: int | str | tuple[int, ...] | None = None
     """Where the run's lockstep pair runs (:attr:`LiveSpec.cpus`); ``"worker"``: on the CPU
-    this pool worker was given at start-up."""
+    this pool worker was given at start-up; ``"slot"``: on CPUs of its node that no other run
+    holds (the Ray engine, :func:`gcs_service.campaigns.engines.take_cpus`)."""
 
 
 _WORKER_CPU: int | None = None
