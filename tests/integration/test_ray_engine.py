@@ -91,7 +91,7 @@ def _ray_for_the_module():
 def local_ray(_ray_for_the_module):
     """A local Ray in this process for the engine to use (two CPUs), started once."""
     if not ray.is_initialized():
-        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+        ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
     ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
 
 
