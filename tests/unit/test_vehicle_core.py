@@ -700,16 +700,20 @@ def test_any_well_formed_message_keeps_the_invariants(config: Any, gains: Any,
     """Whatever arrives (NaN, inf, huge times, junk names), handle() never raises, every
     parameter stays valid, and the applied correction stays within its limits."""
     v = Vehicle(config, gains, VehicleSettings())
+    # The u_add applied over an interval obeys the limit in force when the interval was
+    # stepped; a PARAM_SET may lower the limit afterwards, for the intervals to come.
+    limit = v.guard.limit.copy()
     for msg, step in script:
         frame = Frame(msg=msg, msg_id=msg.get_msgId(), name=msg.get_type(), sys_id=254, comp_id=190,
                       signed=False, link_id=None, raw=b"")
         for reply in v.handle(frame, v.t_s):
             assert reply.get_type() in ("PARAM_VALUE", "STATUSTEXT", "COMMAND_ACK")
         if step and v.stepping:
+            limit = v.guard.limit.copy()
             v.advance()
         for d in v.params.defs:
             assert d.check(v.params[d.name]) is None
-        assert np.all(np.abs(v.applied) <= v.guard.limit + 1e-12)
+        assert np.all(np.abs(v.applied) <= limit + 1e-12)
         assert np.all(np.isfinite(v.dynamics.x))
 
 
