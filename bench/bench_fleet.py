@@ -353,10 +353,13 @@ def in_memory(
     sizes: list[int], rate_hz: float, rounds: int = 400, repeats: int = 8
 ) -> list[dict[str, Any]]:
     """The protocol alone, without sockets: process CPU per sample of ``receive_datagram``
-    (one datagram at a time) and ``receive_datagrams`` (one call per round of every
-    vehicle's sample), alternating, ``repeats`` runs of ``rounds`` rounds each."""
+    (one datagram at a time), ``receive_datagrams`` (one call per round of every vehicle's
+    sample), and ``receive_datagrams`` with pymavlink's parser (``MavCodec(fast=False)``: no
+    raw decode, so no batch either), alternating, ``repeats`` runs of ``rounds`` rounds each."""
     from ftc_common.config import load_vehicle_config
+    from ftc_common.mavlink.codec import MavCodec as Codec
     from ftc_common.model.gains import load_gains
+    from gcs_service.service.mavlink_adapter import GCS_COMPID
     from gcs_service.service.protocol import GcsProtocol, GcsSettings
 
     cfg = load_vehicle_config(CONFIG)
@@ -368,11 +371,13 @@ def in_memory(
         settings = GcsSettings(
             vehicles=tuple(addrs), bindings={i + 1: a for i, a in enumerate(addrs)}
         )
-        protos = {
+        protos: dict[Any, GcsProtocol] = {
             True: GcsProtocol(cfg, gains, settings),
             False: GcsProtocol(cfg, gains, settings),
+            "pymavlink": GcsProtocol(cfg, gains, settings, codec=Codec(
+                system_id=settings.sys_id, component_id=GCS_COMPID, fast=False)),
         }
-        times: dict[bool, list[float]] = {True: [], False: []}
+        times: dict[Any, list[float]] = {True: [], False: [], "pymavlink": []}
         for r in range(repeats):
             for batched, proto in protos.items():
                 c0 = time.process_time()
@@ -392,12 +397,15 @@ def in_memory(
             "vehicles": n,
             "per_datagram_us": times[False],
             "batched_us": times[True],
+            "pymavlink_us": times["pymavlink"],
         }
+        med = {k: float(np.median(v)) for k, v in times.items()}
         print(
             f"  in memory {n:4d} vehicles: receive_datagram min "
-            f"{min(times[False]):6.1f} median {float(np.median(times[False])):6.1f} us, "
+            f"{min(times[False]):6.1f} median {med[False]:6.1f} us, "
             f"receive_datagrams min {min(times[True]):6.1f} median "
-            f"{float(np.median(times[True])):6.1f} us per sample",
+            f"{med[True]:6.1f} us, with pymavlink's parser median {med['pymavlink']:6.1f} us "
+            f"per sample: the fast path saves {med['pymavlink'] / med[True]:.2f}x",
             flush=True,
         )
         out.append(row)
