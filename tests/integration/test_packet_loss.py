@@ -322,16 +322,18 @@ def test_compensation_survives_loss(runs: dict[str, Run]) -> None:
     (about a third of the samples end in an accepted correction), which at 5.1 rad/s adds a
     phase lag of ~0.2 rad on a 0.05 component, i.e. ~0.01.
 
-    At worst <= 0.1 (20 %) here: above a zero delay the service's state predictor adds to the
-    fault estimate the correction of the displacement a late correction left
-    (docs/mathematics.md), so single values leave -f by design when the host delays a
-    correction (in memory, on the same link without host stalls, the worst is 0.016:
-    ``tests/unit/test_lossy_link.py`` holds the 0.05).
+    Here the worst single value is not held to a bound, only the 99th percentile (<= 0.05):
+    above a zero delay the service's state predictor adds to the fault estimate the
+    correction of the displacement a late correction left (docs/mathematics.md), so single
+    values leave -f by design when the host delays a correction, and how far depends on the
+    host's load (0.115 seen on a loaded CI host). On the same link without host stalls, in
+    memory and deterministic, ``tests/unit/test_lossy_link.py`` holds the worst to 0.05.
     """
     for name, run in runs.items():
         sel = run.t >= FAULT[2] + 2.0
         err = np.abs(run.u_applied[sel, FAULT[0]] + FAULT[1])
-        assert err.mean() <= 0.025 and err.max() <= 0.1, (name, err.mean(), err.max())
+        p99 = float(np.percentile(err, 99))
+        assert err.mean() <= 0.025 and p99 <= 0.05, (name, err.mean(), p99, err.max())
         assert np.abs(run.u_applied[sel, 1 - FAULT[0]]).max() < 0.05, name
 
 

@@ -135,8 +135,12 @@ def test_export_writes_one_csv_per_channel(
 ) -> None:
     run = demo / "runs" / "synth_gamma_1"
     assert cli.main(["export", str(run), "--csv", str(tmp_path / "csv")]) == 0
-    assert "wrote 10 CSV files" in capsys.readouterr().out
     counts = channel_counts(run / "run.mcap")
+    # The status channel exists only if the run outlasted the service's 1 s timer, which a
+    # lockstep run on a fast host need not: every other channel is always there.
+    assert {f"/vehicle1/{k}" for k in ("output", "error", "u_add", "u_applied", "residual",
+                                       "fault")} | {"/mavlink/rx", "/mavlink/tx"} <= set(counts)
+    assert f"wrote {len(counts)} CSV files" in capsys.readouterr().out
     files = {p.name: p for p in (tmp_path / "csv").glob("*.csv")}
     assert set(files) == {t.strip("/").replace("/", "_") + ".csv" for t in counts}
     for topic, n in counts.items():
