@@ -339,9 +339,14 @@ def test_compensation_survives_loss(runs: dict[str, Run]) -> None:
 
 def test_rms_error_in_the_fault_window_is_within_a_factor_of_the_lossless_run(
         runs: dict[str, Run], cfg: Any, synth: Any) -> None:
-    """Factor 2.5: measured ~1.6 here (bench/bench_loss.py gives the paper scenario's figures).
-    The excess comes from the onset transient: the first corrections after t = 4 s reach the
-    vehicle ~40 ms later and a third as often, so the fault acts uncompensated a little longer.
+    """Factor 4: measured 1.28 here on an idle host (1.64 with ``--no-predictor``), but 2.59
+    once in a CI run, where host stalls delayed corrections beyond what the link does; a
+    verdict of this real-time test must not hang on the host's load, and without
+    compensation the ratio is about 40, so 4 still tells compensation from none
+    (bench/bench_loss.py gives the paper scenario's figures; ``tests/unit/test_lossy_link.py``
+    checks the same link deterministically, in memory). The excess comes from the onset
+    transient: the first corrections after t = 4 s reach the vehicle ~40 ms later and a third
+    as often, so the fault acts uncompensated a little longer.
 
     The lossless reference is the in-memory run of the same scenario
     (``tests/unit/test_lossy_link.py``): on an idle loopback a correction reaches the vehicle
@@ -349,7 +354,7 @@ def test_rms_error_in_the_fault_window_is_within_a_factor_of_the_lossless_run(
     lossless = run_link(cfg, synth, None, None)
     rms = lambda run, t0: float(np.sqrt(np.mean((R[None] - run.y[run.t >= t0]) ** 2)))
     lossy = runs["lossy"].rms(FAULT[2], DURATION_S)
-    assert lossy <= 2.5 * rms(lossless, FAULT[2]), (lossy, rms(lossless, FAULT[2]))
+    assert lossy <= 4.0 * rms(lossless, FAULT[2]), (lossy, rms(lossless, FAULT[2]))
     # And with the fault compensated, the late window is as good as without loss (+50 %).
     assert runs["lossy"].rms(8.0, DURATION_S) <= 1.5 * rms(lossless, 8.0)
 
