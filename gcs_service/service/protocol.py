@@ -300,8 +300,7 @@ class GcsProtocol:
             if addr not in self.vehicles:
                 self.foreign_datagrams += 1
                 continue
-            codec = own.get(data[5], self.codec) if own and len(data) > 5 and data[0] == 0xFD \
-                else self.codec
+            codec = self._codec_for(data)
             raw = None if self.assembler.pending else codec.decode_raw(data)
             if raw is None:
                 self._flush_batch(batch, now)
@@ -324,12 +323,9 @@ class GcsProtocol:
             assert not isinstance(tel, int)
             self.assembler.counters.samples += 1
             sys_id, t_us = tel[0], tel[1]
-            if not self._admit_sysid(sys_id, addr, now):
-                continue                  # bound to another address, or unknown there
-            ch = self._channel(sys_id)
+            ch = self._channel_for(sys_id, addr, now)
             if ch is None:
                 continue
-            self.address_of[sys_id] = addr
             if sys_id in batch.sysids:
                 self._flush_batch(batch, now)   # its earlier sample steps first
             if ch.plain(t_us):
@@ -401,6 +397,25 @@ class GcsProtocol:
                 np.array([b.applied[j] for j in good])))
         b.clear()
 
+    def _codec_for(self, data: bytes) -> MavCodec:
+        """The codec that verifies a datagram: chosen by the sysid of its first frame (a
+        vehicle sends its own frames only); frames of other sysids must then verify with it
+        too (:meth:`_decode`)."""
+        own = self.vehicle_codecs
+        if own and len(data) > 5 and data[0] == 0xFD:
+            return own.get(data[5], self.codec)
+        return self.codec
+
+    def _channel_for(self, sys_id: int, addr: Address, now: float) -> VehicleChannel | None:
+        """The channel a sample of ``sys_id`` from ``addr`` goes to, or None if it may not be
+        used (:meth:`_admit_sysid`); the sysid's address is then ``addr``."""
+        if not self._admit_sysid(sys_id, addr, now):
+            return None                   # bound to another address, or unknown there
+        ch = self._channel(sys_id)
+        if ch is not None:
+            self.address_of[sys_id] = addr
+        return ch
+
     def _decode(self, codec: MavCodec, data: bytes) -> list[Any]:
         frames = codec.decode(data)
         own = self.vehicle_codecs
@@ -441,14 +456,9 @@ class GcsProtocol:
                                                            state))
         self._param_values(frames, addr)
         for sample in self.assembler.feed_datagram(frames, addr):
-            sys_id = sample.sys_id
-            if not self._admit_sysid(sys_id, addr, now):
-                continue                  # bound to another address, or unknown there
-            ch = self._channel(sys_id)
-            if ch is None:
-                continue
-            self.address_of[sys_id] = addr
-            self._answer(ch, sample, addr, now)
+            ch = self._channel_for(sample.sys_id, addr, now)
+            if ch is not None:
+                self._answer(ch, sample, addr, now)
 
     def _answer(self, ch: VehicleChannel, sample: TelemetrySample, addr: Address,
                 now: float) -> None:
@@ -469,19 +479,8 @@ class GcsProtocol:
         if addr not in self.vehicles:
             self.foreign_datagrams += 1
             return
-        own = self.vehicle_codecs
-        if own:
-            # The key is chosen by the sysid of the datagram's first frame (a vehicle sends
-            # its own frames only); frames of other sysids must then verify with it too.
-            codec = own.get(data[5], self.codec) if len(data) > 5 and data[0] == 0xFD \
-                else self.codec
-            frames = codec.decode(data)
-            kept = [f for f in frames if own.get(f.sys_id, self.codec) is codec]
-            self.wrong_key_frames += len(frames) - len(kept)
-            frames = kept
-        else:
-            frames = self.codec.decode(data)
-        self._receive_frames(frames, addr, now)
+        codec = self._codec_for(data)
+        self._receive_frames(self._decode(codec, data), addr, now)
 
     def handle_timer(self, now: float) -> None:
         """Once a second: a heartbeat to every vehicle, link supervision, a status per vehicle."""
