@@ -121,11 +121,11 @@ class LiveResult:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-def vehicle_command(config: str, gains: str, *args: str) -> list[str]:
-    """``sim-vehicle`` run by this interpreter, on a port the OS picks, holding until SIM_RUN;
-    ``args`` are further options."""
+def vehicle_command(config: str, gains: str, *args: str, hold: bool = True) -> list[str]:
+    """``sim-vehicle`` run by this interpreter, on a port the OS picks, holding until SIM_RUN
+    (unless ``hold`` is False); ``args`` are further options."""
     return [sys.executable, "-m", "sim_vehicle.cli", "--config", config, "--gains", gains,
-            "--listen", "udpin://127.0.0.1:0", "--hold", *args]
+            "--listen", "udpin://127.0.0.1:0", *(["--hold"] if hold else []), *args]
 
 
 def service_command(config: str, gains: str, vehicle_ports: Iterable[int], *args: str

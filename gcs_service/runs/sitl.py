@@ -39,7 +39,7 @@ from typing import Any
 from ftc_common.errors import ConfigError
 from ftc_common.io.endpoint import peer_addresses, print_listening
 from ftc_common.paths import CONFIG_DIR_ENV, default_config, default_synth_gains
-from gcs_service.runs.live import _listening
+from gcs_service.runs.live import _listening, service_command, vehicle_command
 
 Address = tuple[str, int]
 DEFAULT_OUT = "udp:127.0.0.1:14550"
@@ -298,21 +298,8 @@ async def run_async(opts: SitlOptions, stop: asyncio.Event | None = None) -> int
         vehicles = []
         for sysid, fwd in enumerate(forwarders, start=1):
             port = transport_port(transports[sysid - 1])
-            cmd = [
-                sys.executable,
-                "-m",
-                "sim_vehicle.cli",
-                "--config",
-                opts.config,
-                "--gains",
-                opts.gains,
-                "--listen",
-                "udpin://127.0.0.1:0",
-                "--sysid",
-                str(sysid),
-                "--peer",
-                f"udpout://127.0.0.1:{port}",
-            ]
+            cmd = vehicle_command(opts.config, opts.gains, "--sysid", str(sysid), "--peer",
+                                  f"udpout://127.0.0.1:{port}", hold=False)
             cmd += (
                 ["--scenario", "--exit-at-end"]
                 if opts.scenario
@@ -329,21 +316,10 @@ async def run_async(opts: SitlOptions, stop: asyncio.Event | None = None) -> int
                     "forward_port": port,
                 }
             )
-        svc_cmd = [
-            sys.executable,
-            "-m",
-            "gcs_service.cli",
-            "run",
-            "--config",
-            opts.config,
-            "--gains",
-            opts.gains,
-            "--listen",
-            "udpin://127.0.0.1:0",
-        ]
-        for v in vehicles:
-            svc_cmd += ["--vehicle", f"{v['sysid']}=udpout://127.0.0.1:{v['port']}"]
-        svc_cmd += list(opts.service_args)
+        # Each sysid pinned to its vehicle's address, rather than learned.
+        pinned = [arg for v in vehicles
+                  for arg in ("--vehicle", f"{v['sysid']}=udpout://127.0.0.1:{v['port']}")]
+        svc_cmd = service_command(opts.config, opts.gains, (), *pinned, *opts.service_args)
         service = await session.start(svc_cmd)
         sinfo = await _listening(service, svc_cmd, Path(os.devnull), START_TIMEOUT_S)
         line: dict[str, Any] = {
