@@ -106,17 +106,21 @@ class FoxgloveClient:
             if b0 & 0x80:
                 return first_op or op, data
 
+    def _keep_op(self, data: bytes) -> dict[str, Any]:
+        """A JSON op: kept in :attr:`ops`, an advertisement's channels in :attr:`channels`."""
+        doc: dict[str, Any] = json.loads(data)
+        self.ops.append(doc)
+        if doc.get("op") == "advertise":
+            for ch in doc["channels"]:
+                self.channels[int(ch["id"])] = ch
+        return doc
+
     def next_op(self) -> dict[str, Any]:
         """The next JSON op (binary messages before it are returned by :meth:`next_message`)."""
         while True:
             op, data = self.recv()
             if op == 0x1:
-                doc = json.loads(data)
-                self.ops.append(doc)
-                if doc.get("op") == "advertise":
-                    for ch in doc["channels"]:
-                        self.channels[int(ch["id"])] = ch
-                return doc
+                return self._keep_op(data)
 
     def wait_for_channels(self, topics: set[str]) -> dict[str, dict[str, Any]]:
         while not topics <= {ch["topic"] for ch in self.channels.values()}:
@@ -150,8 +154,4 @@ class FoxgloveClient:
                 sid, t_ns = struct.unpack_from("<IQ", data, 1)
                 return sid, t_ns, data[13:]
             if op == 0x1:
-                doc = json.loads(data)
-                self.ops.append(doc)
-                if doc.get("op") == "advertise":
-                    for ch in doc["channels"]:
-                        self.channels[int(ch["id"])] = ch
+                self._keep_op(data)
