@@ -70,3 +70,13 @@ def telemetry_at_rest(codec: Any, k: int) -> bytes:
     """One telemetry datagram for sample k (t = 4 ms k) as the vehicle sends it, at rest."""
     zeros = np.zeros(2)
     return b"".join(telemetry_frames(codec, 4000 * k, np.zeros(3), zeros, zeros))
+
+
+def process_gone(pid: int) -> bool:
+    """Whether process ``pid`` has ended: no such process, or only its zombie left (Linux
+    ``/proc``; ``os.kill(pid, 0)`` would still find a zombie)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return True
+    return state in ("Z", "X")

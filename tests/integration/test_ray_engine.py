@@ -23,6 +23,7 @@ from gcs_service.campaigns import runner
 from gcs_service.campaigns.engines import run_on_ray
 from gcs_service.campaigns.runner import jobs_for, run_campaign, run_job
 from gcs_service.campaigns.spec import load_campaign
+from support import process_gone
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG = ROOT / "config" / "vtol.toml"
@@ -124,14 +125,6 @@ def killed_once(job: Any) -> dict[str, Any]:
     raise AssertionError("not reached")
 
 
-def _gone(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except (OSError, IndexError):
-        return True
-    return state in ("Z", "X")
-
-
 @pytest.mark.usefixtures("local_ray")
 def test_a_killed_task_is_retried_and_recorded_once_and_its_processes_die(tmp_path: Path
                                                                           ) -> None:
@@ -153,10 +146,10 @@ def test_a_killed_task_is_retried_and_recorded_once_and_its_processes_die(tmp_pa
     assert len(pids) == 6                       # 3 killed attempts, a vehicle and a service each
     deadline = threading.Event()
     for _ in range(500):                        # SIGKILL is delivered at once; reaping may lag
-        if all(_gone(p) for p in pids):
+        if all(process_gone(p) for p in pids):
             break
         deadline.wait(0.02)
-    assert all(_gone(p) for p in pids), [p for p in pids if not _gone(p)]
+    assert all(process_gone(p) for p in pids), [p for p in pids if not process_gone(p)]
 
 
 @pytest.mark.usefixtures("local_ray")

@@ -17,6 +17,7 @@ from ftc_common import lifetime
 from ftc_common.errors import ConfigError
 from gcs_service import cli
 from gcs_service.campaigns import engines
+from support import process_gone
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -109,16 +110,8 @@ def test_a_bound_program_dies_with_its_parent(tmp_path: Path) -> None:
     child = int(pid_s)
     wait = threading.Event()
     for _ in range(500):                      # SIGKILL is delivered at once; reaping may lag
-        if _gone(child):
+        if process_gone(child):
             break
         wait.wait(0.02)
-    assert _gone(child), f"the bound child {child} outlived its parent"
+    assert process_gone(child), f"the bound child {child} outlived its parent"
     assert lifetime.PARENT_ENV not in os.environ
-
-
-def _gone(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except (OSError, IndexError):
-        return True
-    return state in ("Z", "X")
