@@ -347,6 +347,10 @@ class Service:
                     tg.create_task(self._ticker(stop))
                     await stop.wait()
             finally:
+                # The final status, before the link closes: a run shorter than the status
+                # period still ends its recording and its Zenoh stream with one.
+                self.protocol.report_status(time.monotonic())
+                self._flush()
                 if self.standby is not None:
                     self.standby.detach()
                 self.link = None

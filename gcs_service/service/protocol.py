@@ -487,11 +487,18 @@ class GcsProtocol:
         self.bindings.release_stale(now)
         self._out.extend(self._heartbeats())
         self._out.extend(self._watchdog_reads())
+        for sys_id, ch in self.channels.items():
+            for ev in ch.on_tick(now):
+                self._events.append(AlarmChanged(self.vehicle_name(sys_id), ev))
+        self.report_status(now)
+
+    def report_status(self, now: float) -> None:
+        """A :class:`StatusReport` per vehicle heard from: once a second from
+        :meth:`handle_timer`, and once more when the service stops, so that every recording
+        and subscriber ends with each vehicle's final counters however short the run."""
         drops = self.drop_counts()
         for sys_id, ch in self.channels.items():
             name = self.vehicle_name(sys_id)
-            for ev in ch.on_tick(now):
-                self._events.append(AlarmChanged(name, ev))
             st = ch.status()
             st.update({"t_s": ch.last_t_s or 0.0, "uptime_s": now - self.started,
                        "mavlink_drops": drops,

@@ -151,6 +151,24 @@ def test_the_signed_protocol_acts_on_no_unsigned_forged_or_foreign_telemetry(
     assert h.step() == 1
 
 
+def test_a_final_status_needs_no_timer_and_sends_nothing(
+    cfg: VehicleConfig, synth: GainSet
+) -> None:
+    """The status the service reports when it stops: the counters so far, for every vehicle,
+    with no heartbeat, no parameter read and no link verdict of its own."""
+    h = Harness(cfg, synth, signed=False)
+    for _ in range(7):
+        h.step()
+    proto = h.proto
+    proto.datagrams_to_send()
+    proto.events()
+    proto.report_status(h.t[-1] + 0.01)
+    assert proto.datagrams_to_send() == []
+    events = proto.events()
+    assert [type(e) for e in events] == [StatusReport]
+    assert events[0].document["samples"] == 7 and events[0].document["link_up"] is True
+
+
 def test_link_supervision_runs_on_the_protocol_timer(cfg: VehicleConfig, synth: GainSet) -> None:
     h = Harness(cfg, synth, signed=False)
     for _ in range(50):
