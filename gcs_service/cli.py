@@ -181,6 +181,10 @@ def _check_calibration_size(cfg: object, runs: int | None, duration_s: float | N
                           f"in {cfg.source}")  # type: ignore[attr-defined]
 
 
+CONFIG_SUFFIXES = (".toml", ".json5", ".json")
+"""What ``init`` copies: the configuration, Zenoh's and the Foxglove layout."""
+
+
 def _cmd_init(args: argparse.Namespace) -> int:
     import shutil
 
@@ -191,7 +195,7 @@ def _cmd_init(args: argparse.Namespace) -> int:
     if dest.resolve() == src.resolve():
         raise ConfigError(f"init {dest}: is the configuration set itself; choose a new directory")
     files = sorted(f.relative_to(src) for f in src.rglob("*")
-                   if f.is_file() and f.suffix in (".toml", ".json5"))
+                   if f.is_file() and f.suffix in CONFIG_SUFFIXES)
     if not files:
         raise ConfigError(f"{src}: no configuration files found; reinstall ftc-gcs")
     clash = [f for f in files if (dest / f).exists()]
@@ -204,7 +208,7 @@ def _cmd_init(args: argparse.Namespace) -> int:
         shutil.copyfile(src / f, dest / f)
     where = dest.resolve()
     print(f"wrote {len(files)} files into {dest}: {paths.VEHICLE_FILE}, gains/, campaigns/, "
-          "zenoh/")
+          "zenoh/, foxglove/, autopilots/")
     print(f"use them by default:  export {paths.CONFIG_DIR_ENV}={where}")
     print(f"or name them:         --config {where / paths.VEHICLE_FILE} "
           f"--gains {where / paths.SYNTH_GAINS}")

@@ -23,7 +23,7 @@ import re
 import signal
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -122,6 +122,9 @@ class Service:
 
     def __init__(self, opts: ServiceOptions, cfg: VehicleConfig, gains: GainSet,
                  bus: Any = None) -> None:
+    telemetry_map: Any = None
+    """A real autopilot's :class:`~gcs_service.service.telemetry_map.TelemetryMap`
+    (``--telemetry-map``): monitor only."""
         self.opts, self.cfg, self.gains, self.bus = opts, cfg, gains, bus
         signing = None
         if opts.key_file is not None:
@@ -138,7 +141,7 @@ class Service:
             GcsSettings(vehicles=opts.vehicles, gamma=opts.gamma, enabled=opts.enabled,
                         telemetry_timeout_s=opts.telemetry_timeout_s, sys_id=opts.sys_id,
                         vehicle_names=opts.vehicle_names, bindings=dict(opts.bindings),
-                        predictor=opts.predictor),
+                        predictor=opts.predictor, telemetry=opts.telemetry_map),
             codec=codec(signing), vehicle_codecs=own, now=time.monotonic())
         self.link: UdpLink | None = None
         self._tlog: TlogWriter | None = None
@@ -401,6 +404,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="record the run as MCAP: every document of every vehicle and the raw "
                         "MAVLink frames, in the vehicle's time (default: none; needs the [viz] "
                         "extra)")
+    p.add_argument("--telemetry-map", type=Path, default=None, metavar="FILE",
+                   help="the vehicle is a real autopilot: read y and the applied input from "
+                        "its standard messages as FILE maps them (e.g. "
+                        "config/autopilots/ardupilot.toml; docs/mavlink.md §12); monitor "
+                        "only, no correction is sent (default: none, the simulated "
+                        "vehicle's contract)")
     p.add_argument("--foxglove", nargs="?", const="127.0.0.1:8765", default=None,
                    metavar="HOST:PORT",
                    help="serve the live view to Foxglove over its WebSocket protocol (default "
@@ -670,3 +679,10 @@ def command(args: argparse.Namespace) -> int:
         raise ConfigError(f"--gamma {args.gamma!r}: expected 1 or {cfg.plant.m} values (one "
                           f"per input), got {len(opts.gamma)}")
     return run(opts, cfg, gains)
+    if args.telemetry_map is not None:
+        from gcs_service.service.telemetry_map import load_telemetry_map
+
+        mapping = load_telemetry_map(args.telemetry_map, cfg.plant.p, cfg.plant.m)
+        opts = replace(opts, telemetry_map=mapping, enabled=False)
+        print(f"gcs-service: {mapping.autopilot} telemetry from {args.telemetry_map}: "
+              "monitor only, no correction is sent", file=sys.stderr, flush=True)

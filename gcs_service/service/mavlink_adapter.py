@@ -80,9 +80,13 @@ class SampleAssembler:
         del self._pending[key]
         return self._complete(frame.sys_id, *(parts[k] for k in _PARTS))
 
-    def feed_datagram(self, frames: list[Frame], source: Any = None) -> list[TelemetrySample]:
+    def feed_datagram(self, frames: list[Frame], source: Any = None,
+                      now: float = 0.0) -> list[TelemetrySample]:
         """:meth:`feed` for each frame of one datagram from ``source``; the samples completed,
         in order.
+
+        ``now`` (the local receive time) is not used: the three frames of a sample carry
+        one time of their own (it is :class:`MappedAssembler`'s freshness clock).
 
         The datagram of one sample (ATTITUDE, LOCAL_POSITION_NED, ACTUATOR_CONTROL_TARGET of
         one vehicle and one time, as the vehicle sends them) is assembled at once when

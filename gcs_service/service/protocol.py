@@ -58,6 +58,7 @@ from gcs_service.core.ftc import FtcCore
 from gcs_service.core.control import ControlRefused, certified_gammas, check_gamma
 from gcs_service.core.detector import DetectorSamples, detector_for
 from gcs_service.service.mavlink_adapter import (GCS_COMPID, GCS_SYSID, NON_FINITE,
+from gcs_service.service.telemetry_map import MappedAssembler, interval_request
                                                  VEHICLE_COMPID, SampleAssembler,
                                                  encode_correction, encode_correction_values,
                                                  encode_heartbeat, raw_telemetry)
@@ -87,6 +88,11 @@ class GcsSettings:
     predictor: bool = True
     """Predict corrections over the measured loop delay (docs/mathematics.md)."""
 
+    telemetry: Any = None
+    """A :class:`~gcs_service.service.telemetry_map.TelemetryMap`: the vehicle is a real
+    autopilot, its samples are read from its standard messages, and the service is monitor
+    only (no correction is sent, none can be turned on); None: the simulated vehicle's
+    contract (docs/mavlink.md §3)."""
 
 @dataclass(frozen=True, slots=True)
 class SampleAnswered:
@@ -225,7 +231,12 @@ class GcsProtocol:
         self.bindings = SysidBindings(settings.bindings, settings.telemetry_timeout_s)
         self.wrong_key_frames = 0
         """Frames claiming a sysid that has its own key, not verified with it."""
-        self.assembler = SampleAssembler()
+        self.mapped = settings.telemetry
+        """The real autopilot's telemetry map (monitor only), or None."""
+        self.assembler: Any = (SampleAssembler() if self.mapped is None
+                               else MappedAssembler(self.mapped))
+        self._last_tick: float | None = None
+        self._model: PredictorModel | None = None
         self.channels: dict[int, VehicleChannel] = {}
         self.address_of: dict[int, Address] = {}
         self.vehicles = frozenset(settings.vehicles)
@@ -251,7 +262,8 @@ class GcsProtocol:
         # ready together step in one product (receive_datagrams); alone, a row steps as an
         # N = 1 core, with the same arithmetic as a core of its own.
         self._core = FtcCore(cfg.plant, gains, self.gamma, cfg.rates.dt_s, cfg.ftc.u_add_limit,
-                             enabled=settings.enabled, batch=MAX_CHANNELS, y_abs_max=Y_ABS_MAX)
+                             enabled=settings.enabled and self.mapped is None,
+                             batch=MAX_CHANNELS, y_abs_max=Y_ABS_MAX)
         n, p = cfg.plant.n, cfg.plant.p
         self._ey_cols = slice(2 * n, 2 * n + p)   # e_y in the core's output row
         self._detector = DetectorSamples.of(self.detector, cfg.rates.dt_s,
@@ -455,7 +467,7 @@ class GcsProtocol:
                     self._events.append(FaultStateReported(self.vehicle_name(frame.sys_id),
                                                            state))
         self._param_values(frames, addr)
-        for sample in self.assembler.feed_datagram(frames, addr):
+        for sample in self.assembler.feed_datagram(frames, addr, now):
             ch = self._channel_for(sample.sys_id, addr, now)
             if ch is not None:
                 self._answer(ch, sample, addr, now)
@@ -467,7 +479,8 @@ class GcsProtocol:
             return
         sys_id = sample.sys_id
         gate = self.may_correct
-        if out.correction is not None and (gate is None or gate(sys_id)):
+        if out.correction is not None and (gate is None or gate(sys_id)) and \
+                self.mapped is None:
             self._out.append((encode_correction(self.codec_of(sys_id), out.correction), addr))
         name = self.vehicle_name(sys_id)
         for ev in out.events:
@@ -486,7 +499,10 @@ class GcsProtocol:
         """Once a second: a heartbeat to every vehicle, link supervision, a status per vehicle."""
         self.bindings.release_stale(now)
         self._out.extend(self._heartbeats())
-        self._out.extend(self._watchdog_reads())
+        if self.mapped is None:
+            self._out.extend(self._watchdog_reads())
+        else:
+            self._out.extend(self._stream_requests(now))
         for sys_id, ch in self.channels.items():
             for ev in ch.on_tick(now):
                 self._events.append(AlarmChanged(self.vehicle_name(sys_id), ev))
@@ -533,6 +549,28 @@ class GcsProtocol:
         return out
 
     def _param_values(self, frames: Sequence[Any], addr: Address) -> None:
+    def _stream_requests(self, now: float) -> list[tuple[bytes, Address | None]]:
+        """A real autopilot: MAV_CMD_SET_MESSAGE_INTERVAL at the gain set's rate for every
+        mapped message that arrived from a vehicle's address at under 80 % of that rate
+        since the last tick (none yet included), one frame per datagram. An autopilot that
+        honours the request stops being asked; one that cannot (a rate above its own) is
+        asked again each tick, at one datagram per message per second."""
+        last, self._last_tick = self._last_tick, now
+        received = self.assembler.take_received()
+        if last is None or now - last <= 0.0:
+            return []
+        rate = 1.0 / self.cfg.rates.dt_s
+        want = 0.8 * rate * (now - last)
+        mapping = self.mapped
+        out: list[tuple[bytes, Address | None]] = []
+        for (sys_id, addr), counts in sorted(received.items(), key=lambda kv: kv[0][0]):
+            codec = self.codec_of(sys_id)
+            for name, msg_id in zip(mapping.messages, mapping.message_ids()):
+                if counts.get(name, 0) < want:
+                    out.append((interval_request(codec, sys_id, mapping.component, msg_id,
+                                                 rate), addr))
+        return out
+
         """SIM_WDOG_MS in a PARAM_VALUE (our read's answer, or the broadcast echo of anyone's
         PARAM_SET) from a vehicle's bound address: its channel's watchdog."""
         for frame in frames:
@@ -577,6 +615,10 @@ class GcsProtocol:
     def set_ftc_enabled(self, vehicle: str, enabled: bool) -> ControlOutcome:
         """Turn one vehicle's correction on or off (off: zero corrections from now on)."""
         return self._control(vehicle, "ftc", lambda ch: ch.set_ftc_enabled(enabled),
+        if enabled and self.mapped is not None:
+            return self._outcome(vehicle, "ftc", self._channel_named(vehicle),
+                                 f"ftc: {self.mapped.autopilot} (--telemetry-map) takes no "
+                                 "corrections; the service is monitor only")
                              lambda: self._pend(vehicle, "enabled", _bool(enabled)))
 
     def set_gamma(self, vehicle: str, gamma: Sequence[float] | float) -> ControlOutcome:
@@ -678,7 +720,8 @@ class GcsProtocol:
         pending = self._pending.pop(name, {})
         gamma = pending.get("gamma")
         ch = self._make_channel(sys_id, self.gamma if gamma is None else np.asarray(gamma),
-                                pending.get("enabled", self.settings.enabled),
+                                pending.get("enabled", self.settings.enabled)
+                                and self.mapped is None,
                                 row=len(self.channels))
         if gamma is not None:
             ch.gamma_schedule = False          # the operator's Gamma holds whatever the delay

@@ -18,7 +18,7 @@ from gcs_service.campaigns.spec import load_campaign
 from support import CONFIG_DIR, ROOT, VTOL
 
 SHIPPED = sorted(p.relative_to(CONFIG_DIR) for p in CONFIG_DIR.rglob("*")
-                 if p.is_file() and p.suffix in (".toml", ".json5"))
+                 if p.is_file() and p.suffix in cli.CONFIG_SUFFIXES)
 
 
 def test_the_shipped_set_of_a_checkout_is_its_config_directory() -> None:
@@ -105,6 +105,7 @@ def test_init_writes_an_editable_copy_and_overwrites_nothing(
     assert f"{paths.CONFIG_DIR_ENV}={dest.resolve()}" in out and "--config" in out
     copied = sorted(p.relative_to(dest) for p in dest.rglob("*") if p.is_file())
     assert copied == SHIPPED and Path("zenoh/client.toml") in copied
+    assert Path("foxglove/ftc.json") in copied and Path("autopilots/ardupilot.toml") in copied
     for rel in SHIPPED:
         assert (dest / rel).read_bytes() == (CONFIG_DIR / rel).read_bytes()
     (dest / "vtol.toml").write_text("# edited\n")
