@@ -343,6 +343,14 @@ class UdpLink:
         self._closed: asyncio.Future[None] | None = None
         self.counters = LinkCounters()
         self._busy_polling = False
+        self.coalesce_s = 0.0
+        """With ``on_datagrams``: after a wake-up, leave the socket unread for this long (s),
+        then deliver in one batch the datagram that woke it and every one that came
+        meanwhile; 0 (the default): deliver what is ready at once. Many peers whose datagrams
+        arrive one by one then cost one wake-up and one batch per window instead of one per
+        datagram, at the price of at most this much added latency."""
+        self._held: list[tuple[bytes, Address]] | None = None
+        self._held_timer: asyncio.TimerHandle | None = None
         self.netem: Netem | None = None
         """Optional emulation of a bad network on the send path (tests and benchmarks)."""
 
@@ -425,7 +433,11 @@ class UdpLink:
         return n
 
     async def close(self) -> None:
-        """Close the socket and wait until asyncio has released it."""
+        """Deliver what a coalescing window holds, close the socket and wait until asyncio
+        has released it."""
+        if self._held_timer is not None:
+            self._held_timer.cancel()
+            self._release()
         transport, self._transport = self._transport, None
         if transport is None:
             return
@@ -592,15 +604,14 @@ class UdpLink:
 
     # -- protocol callbacks ----------------------------------------------------------------
 
-    def _drain(self, data: bytes, addr: Address) -> list[tuple[bytes, Address]]:
-        """The datagram the event loop delivered and every other one ready on the socket now
-        (at most ``max_batch`` in all), without waiting."""
-        batch = [(data, addr)]
+    def _drain(self, batch: list[tuple[bytes, Address]]) -> list[tuple[bytes, Address]]:
+        """``batch`` (what the event loop delivered) and every other datagram ready on the
+        socket now (at most ``max_batch`` in all), without waiting."""
         sock = self._sock
         if sock is None:
             return batch
         recvfrom = sock.recvfrom
-        for _ in range(self._max_batch - 1):
+        for _ in range(self._max_batch - len(batch)):
             try:
                 data, a = recvfrom(_MAX_DATAGRAM)
             except (BlockingIOError, InterruptedError):
@@ -613,15 +624,17 @@ class UdpLink:
 
     def _deliver(self, data: bytes, addr: Address) -> None:
         if self._on_datagrams is not None:
-            batch = self._drain(data, addr)
-            self.counters.received += len(batch)
-            try:
-                self._on_datagrams(batch)
-            except Exception:
-                self.counters.callback_errors += 1
-                n = self.counters.callback_errors
-                if n <= _LOG_FIRST_ERRORS or n % _LOG_EVERY == 0:
-                    logger.exception("UdpLink: on_datagrams raised (%d so far)", n)
+            transport = self._transport
+            if self.coalesce_s > 0.0 and transport is not None and not self._busy_polling:
+                if self._held is not None:      # read in the wake-up that paused reading
+                    self._held.append((data, addr))
+                    return
+                self._held = [(data, addr)]
+                transport.pause_reading()
+                self._held_timer = asyncio.get_running_loop().call_later(
+                    self.coalesce_s, self._release)
+                return
+            self._deliver_batch(self._drain([(data, addr)]))
             return
         self.counters.received += 1
         try:
@@ -632,6 +645,28 @@ class UdpLink:
             n = self.counters.callback_errors
             if n <= _LOG_FIRST_ERRORS or n % _LOG_EVERY == 0:
                 logger.exception("UdpLink: on_datagram raised (%d so far) for a datagram from %s:%d", n, *addr)
+
+    def _release(self) -> None:
+        """The end of a coalescing window: read again, and deliver what the window held."""
+        held, self._held, self._held_timer = self._held, None, None
+        if held is None:
+            return
+        transport = self._transport
+        if transport is not None and not transport.is_closing():
+            transport.resume_reading()
+            held = self._drain(held)
+        self._deliver_batch(held)
+
+    def _deliver_batch(self, batch: list[tuple[bytes, Address]]) -> None:
+        assert self._on_datagrams is not None
+        self.counters.received += len(batch)
+        try:
+            self._on_datagrams(batch)
+        except Exception:
+            self.counters.callback_errors += 1
+            n = self.counters.callback_errors
+            if n <= _LOG_FIRST_ERRORS or n % _LOG_EVERY == 0:
+                logger.exception("UdpLink: on_datagrams raised (%d so far)", n)
 
     def _socket_error(self, exc: Exception) -> None:
         self.counters.socket_errors += 1

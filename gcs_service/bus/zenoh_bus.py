@@ -412,6 +412,13 @@ class ZenohBus:
             self._vehicles[vehicle] = entry
             return entry
 
+    def declare_vehicles(self, vehicles: Sequence[str]) -> None:
+        """Declare the publishers of vehicles known in advance (a configured fleet) now,
+        rather than at each one's first sample: a fleet whose vehicles all start within one
+        interval would otherwise wait for every declaration at once."""
+        for vehicle in vehicles:
+            self._vehicle(vehicle)
+
     @staticmethod
     def _stream_head(kind: str, vehicle: str, ch: StreamChannels, extra: dict[str, str]) -> str:
         head = {"schema": f"ftc.{kind}/1", "vehicle": vehicle, "channels": list(ch.names),

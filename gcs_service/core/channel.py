@@ -50,7 +50,7 @@ from gcs_service.core.delay_schedule import delay_margins
 from gcs_service.core.detector import DetectorSamples, ResidualDetector
 from gcs_service.core.ftc import FtcCore, gamma_matrix
 from gcs_service.core.link_estimate import LinkEstimate
-from gcs_service.core.predictor import DelayPredictor, predictor_model
+from gcs_service.core.predictor import DelayPredictor, PredictorModel, predictor_model
 
 FloatArray = NDArray[np.float64]
 
@@ -168,7 +168,8 @@ class VehicleChannel:
                  max_jump_s: float | None = None, jump_confirm: int = 3,
                  rates: Rates | None = None, predictor: bool = True,
                  gamma_schedule: bool = False, core: FtcCore | None = None,
-                 detector_row: ResidualDetector | None = None) -> None:
+                 detector_row: ResidualDetector | None = None,
+                 model: PredictorModel | None = None) -> None:
         self.sys_id = sys_id
         self.dt_s = dt_s
         self.gain_set = gains.name
@@ -212,9 +213,10 @@ class VehicleChannel:
         self._far_n = 0                       # how many in a row continue one another
         # The link as it is: delay estimate, predictor, certified schedule, link alarms.
         self.link = LinkEstimate(dt_s, window=max(1, round(1.0 / dt_s)))
-        self.predictor = (DelayPredictor(predictor_model(plant, gains, rates), dt_s,
-                                         u_add_limit) if predictor and rates is not None
-                          else None)
+        if predictor and rates is not None and model is None:
+            model = predictor_model(plant, gains, rates)
+        self.predictor = (DelayPredictor(model, dt_s, u_add_limit)
+                          if predictor and model is not None else None)
         self._predicting = False
         self.margins = delay_margins(gains.certificate, self.certified_gammas, dt_s)
         self.gamma_schedule = gamma_schedule

@@ -58,6 +58,10 @@ DEFAULT_LISTEN_PORT = 14540
 default), leaving 14550 to QGroundControl and MAVProxy (``gcs-service sitl --out``)."""
 
 RECV_BUFFER_BYTES = 4 << 20
+DEFAULT_BATCH_WINDOW_US = 1000.0
+"""``--batch-window-us``: a fleet's datagrams, which arrive one by one as the vehicles'
+phases are spread over the interval, are served about ten at a time at 10 000 samples/s
+(docs/performance.md, "A fleet on one service"); one vehicle is served at once."""
 """The service socket's receive buffer: a fleet's telemetry queued while the event loop was
 held up (e.g. 40 vehicles at 250 Hz for about half a second) is not dropped by the kernel,
 which would turn a short stall into gaps the channels must bridge."""
@@ -98,6 +102,10 @@ class ServiceOptions:
     """After a datagram, poll the socket for the next one for up to this long (µs) before
     sleeping in the event loop; 0 = off. For a service with a CPU to itself, serving a
     lockstep vehicle that answers within microseconds."""
+    batch_window_us: float = 0.0
+    """While two or more vehicles are heard, let datagrams gather this long (µs) after a
+    wake-up and serve them in one batch (:attr:`UdpLink.coalesce_s`); 0: off. The command
+    line's default is :data:`DEFAULT_BATCH_WINDOW_US`."""
     operator_control: bool = True
     """Answer operator requests on ``<prefix>/<vehicle>/control/*`` (who may: the ACL)."""
     bindings: dict[int, Address] = field(default_factory=dict)
@@ -114,6 +122,9 @@ class ServiceOptions:
     foxglove: tuple[str, int] | None = None
     """Serve the Foxglove WebSocket protocol there (``--foxglove``; the ``[viz]`` extra)."""
     foxglove_decimation: int = 5
+    telemetry_map: Any = None
+    """A real autopilot's :class:`~gcs_service.service.telemetry_map.TelemetryMap`
+    (``--telemetry-map``): monitor only."""
 
 
 class Service:
@@ -122,9 +133,6 @@ class Service:
 
     def __init__(self, opts: ServiceOptions, cfg: VehicleConfig, gains: GainSet,
                  bus: Any = None) -> None:
-    telemetry_map: Any = None
-    """A real autopilot's :class:`~gcs_service.service.telemetry_map.TelemetryMap`
-    (``--telemetry-map``): monitor only."""
         self.opts, self.cfg, self.gains, self.bus = opts, cfg, gains, bus
         signing = None
         if opts.key_file is not None:
@@ -316,9 +324,14 @@ class Service:
     # ------------------------------------------------------------------ timers
 
     def tick(self) -> None:
-        """Once a second: heartbeat to every vehicle, link supervision, status."""
+        """Once a second: heartbeat to every vehicle, link supervision, status; and whether
+        datagrams gather before they are served (two vehicles heard or more)."""
         self.protocol.handle_timer(time.monotonic())
         self._flush()
+        link = self.link
+        if link is not None and self._poll_s <= 0:
+            heard = sum(1 for ch in list(self.protocol.channels.values()) if ch.link_up)
+            link.coalesce_s = self.opts.batch_window_us * 1e-6 if heard >= 2 else 0.0
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -391,6 +404,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "turns the certified delay schedule off (default: ftc.gamma of the "
                         "configuration, the largest the schedule may choose)")
     p.add_argument("--no-ftc", action="store_true", help="monitor only: corrections are zero")
+    p.add_argument("--telemetry-map", type=Path, default=None, metavar="FILE",
+                   help="the vehicle is a real autopilot: read y and the applied input from "
+                        "its standard messages as FILE maps them (e.g. "
+                        "config/autopilots/ardupilot.toml; docs/mavlink.md §12); monitor "
+                        "only, no correction is sent (default: none, the simulated "
+                        "vehicle's contract)")
     p.add_argument("--no-predictor", action="store_true",
                    help="send the law's correction as it is, without predicting it over the "
                         "measured loop delay (docs/mathematics.md)")
@@ -404,12 +423,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="record the run as MCAP: every document of every vehicle and the raw "
                         "MAVLink frames, in the vehicle's time (default: none; needs the [viz] "
                         "extra)")
-    p.add_argument("--telemetry-map", type=Path, default=None, metavar="FILE",
-                   help="the vehicle is a real autopilot: read y and the applied input from "
-                        "its standard messages as FILE maps them (e.g. "
-                        "config/autopilots/ardupilot.toml; docs/mavlink.md §12); monitor "
-                        "only, no correction is sent (default: none, the simulated "
-                        "vehicle's contract)")
     p.add_argument("--foxglove", nargs="?", const="127.0.0.1:8765", default=None,
                    metavar="HOST:PORT",
                    help="serve the live view to Foxglove over its WebSocket protocol (default "
@@ -458,6 +471,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="after each datagram, poll for the next one for up to US microseconds "
                         "before sleeping (0: off); for a service with a CPU to itself "
                         "serving a lockstep vehicle")
+    p.add_argument("--batch-window-us", type=float, default=DEFAULT_BATCH_WINDOW_US,
+                   metavar="US",
+                   help="while two or more vehicles are heard: after a wake-up, let datagrams "
+                        "gather for US microseconds and serve them in one batch (at most US "
+                        f"of added latency; default {DEFAULT_BATCH_WINDOW_US:g}; 0: off)")
     p.add_argument("--netem", default=None, metavar="SPEC",
                    help="emulate a bad link on what the service sends, e.g. "
                         "loss=0.1,delay=20ms,jitter=10ms,seed=1 (default: none)")
@@ -545,6 +563,8 @@ def options_from_args(args: argparse.Namespace) -> ServiceOptions:
     vehicles, pinned = vehicle_endpoints(args.vehicle)
     keys = vehicle_keys(args.vehicle_key)
     busy_poll_budget_s(args.busy_poll_us)
+    if not (np.isfinite(args.batch_window_us) and 0 <= args.batch_window_us <= 100_000):
+        raise ConfigError(f"--batch-window-us {args.batch_window_us:g}: expected 0..100000")
     if not _NAME.fullmatch(args.name):
         raise ConfigError(f"--name {args.name!r}: expected letters, digits, '_', '.' or '-'")
     alarm_log = args.alarm_log
@@ -586,7 +606,8 @@ def options_from_args(args: argparse.Namespace) -> ServiceOptions:
         zenoh=None if args.no_zenoh else zenoh_config_from_args(args),
         alarm_log=alarm_log, service_name=args.name,
         netem=None if args.netem is None else NetemSpec.parse(args.netem),
-        busy_poll_us=args.busy_poll_us, operator_control=not args.no_operator_control)
+        busy_poll_us=args.busy_poll_us, batch_window_us=args.batch_window_us,
+        operator_control=not args.no_operator_control)
 
 
 def run(opts: ServiceOptions, cfg: VehicleConfig, gains: GainSet) -> int:
@@ -618,6 +639,9 @@ def run(opts: ServiceOptions, cfg: VehicleConfig, gains: GainSet) -> int:
                 residual_channels=StreamChannels(OUTPUT_NAMES, ("m/s", "m/s", "rad")),
                 control_handler=service.submit_control if opts.operator_control else None))
             service.bus = bus
+            # The vehicles pinned to their address are known: their publishers are ready
+            # before their first sample.
+            bus.declare_vehicles([service.protocol.vehicle_name(s) for s in sorted(opts.bindings)])
             if service.standby is not None:
                 # A group member takes over the stream from its owner, not from its own log:
                 # the takeover alarms replace the restart ones (docs/zenoh.md, "Hot standby").
@@ -675,10 +699,6 @@ def command(args: argparse.Namespace) -> int:
     opts = options_from_args(args)
     cfg = load_vehicle_config(args.config)
     gains = load_gains(args.gains, cfg.plant)
-    if opts.gamma is not None and len(opts.gamma) not in (1, cfg.plant.m):
-        raise ConfigError(f"--gamma {args.gamma!r}: expected 1 or {cfg.plant.m} values (one "
-                          f"per input), got {len(opts.gamma)}")
-    return run(opts, cfg, gains)
     if args.telemetry_map is not None:
         from gcs_service.service.telemetry_map import load_telemetry_map
 
@@ -686,3 +706,7 @@ def command(args: argparse.Namespace) -> int:
         opts = replace(opts, telemetry_map=mapping, enabled=False)
         print(f"gcs-service: {mapping.autopilot} telemetry from {args.telemetry_map}: "
               "monitor only, no correction is sent", file=sys.stderr, flush=True)
+    if opts.gamma is not None and len(opts.gamma) not in (1, cfg.plant.m):
+        raise ConfigError(f"--gamma {args.gamma!r}: expected 1 or {cfg.plant.m} values (one "
+                          f"per input), got {len(opts.gamma)}")
+    return run(opts, cfg, gains)

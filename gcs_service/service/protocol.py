@@ -55,10 +55,11 @@ from gcs_service.core.binding import SysidBindings
 from gcs_service.core.channel import (OUTPUT_NAMES, Y_ABS_MAX, AlarmEvent, StepOutcome,
                                       TelemetrySample, VehicleChannel)
 from gcs_service.core.ftc import FtcCore
+from gcs_service.core.predictor import PredictorModel, predictor_model
 from gcs_service.core.control import ControlRefused, certified_gammas, check_gamma
 from gcs_service.core.detector import DetectorSamples, detector_for
-from gcs_service.service.mavlink_adapter import (GCS_COMPID, GCS_SYSID, NON_FINITE,
 from gcs_service.service.telemetry_map import MappedAssembler, interval_request
+from gcs_service.service.mavlink_adapter import (GCS_COMPID, GCS_SYSID, NON_FINITE,
                                                  VEHICLE_COMPID, SampleAssembler,
                                                  encode_correction, encode_correction_values,
                                                  encode_heartbeat, raw_telemetry)
@@ -87,12 +88,12 @@ class GcsSettings:
     """Sysids pinned to their configured address (each among ``vehicles``)."""
     predictor: bool = True
     """Predict corrections over the measured loop delay (docs/mathematics.md)."""
-
     telemetry: Any = None
     """A :class:`~gcs_service.service.telemetry_map.TelemetryMap`: the vehicle is a real
     autopilot, its samples are read from its standard messages, and the service is monitor
     only (no correction is sent, none can be turned on); None: the simulated vehicle's
     contract (docs/mavlink.md §3)."""
+
 
 @dataclass(frozen=True, slots=True)
 class SampleAnswered:
@@ -548,7 +549,6 @@ class GcsProtocol:
                     sys_id, VEHICLE_COMPID, _WDOG.encode(), -1)), addr))
         return out
 
-    def _param_values(self, frames: Sequence[Any], addr: Address) -> None:
     def _stream_requests(self, now: float) -> list[tuple[bytes, Address | None]]:
         """A real autopilot: MAV_CMD_SET_MESSAGE_INTERVAL at the gain set's rate for every
         mapped message that arrived from a vehicle's address at under 80 % of that rate
@@ -571,6 +571,7 @@ class GcsProtocol:
                                                  rate), addr))
         return out
 
+    def _param_values(self, frames: Sequence[Any], addr: Address) -> None:
         """SIM_WDOG_MS in a PARAM_VALUE (our read's answer, or the broadcast echo of anyone's
         PARAM_SET) from a vehicle's bound address: its channel's watchdog."""
         for frame in frames:
@@ -614,11 +615,11 @@ class GcsProtocol:
 
     def set_ftc_enabled(self, vehicle: str, enabled: bool) -> ControlOutcome:
         """Turn one vehicle's correction on or off (off: zero corrections from now on)."""
-        return self._control(vehicle, "ftc", lambda ch: ch.set_ftc_enabled(enabled),
         if enabled and self.mapped is not None:
             return self._outcome(vehicle, "ftc", self._channel_named(vehicle),
                                  f"ftc: {self.mapped.autopilot} (--telemetry-map) takes no "
                                  "corrections; the service is monitor only")
+        return self._control(vehicle, "ftc", lambda ch: ch.set_ftc_enabled(enabled),
                              lambda: self._pend(vehicle, "enabled", _bool(enabled)))
 
     def set_gamma(self, vehicle: str, gamma: Sequence[float] | float) -> ControlOutcome:
@@ -739,7 +740,17 @@ class GcsProtocol:
                               gamma_schedule=self.settings.gamma is None,
                               y_abs_max=Y_ABS_MAX,
                               core=None if row is None else self._core.row(row),
-                              detector_row=None if row is None else self._detector.row(row))
+                              detector_row=None if row is None else self._detector.row(row),
+                              model=self._predictor_model())
+
+    def _predictor_model(self) -> PredictorModel | None:
+        """The predictor's model, one for every vehicle (it depends on the configuration
+        and the gain set only): solved at the first vehicle, not at each."""
+        if not self.settings.predictor:
+            return None
+        if self._model is None:
+            self._model = predictor_model(self.cfg.plant, self.gains, self.cfg.rates)
+        return self._model
 
     def warm_up(self, samples: int = 3) -> None:
         """Take a few synthetic samples through throwaway codecs, assembler and channel.

@@ -352,6 +352,53 @@ def test_on_datagrams_gets_every_datagram_ready_at_one_wake_up() -> None:
     asyncio.run(main())
 
 
+def test_a_coalescing_window_serves_what_came_during_it_in_one_batch() -> None:
+    """With ``coalesce_s``: the datagram that wakes the link is held and the socket left
+    unread; what comes meanwhile waits in the kernel; the window's end delivers all of it in
+    one batch, in order, and reading resumes; a window open at close is delivered, not lost.
+    The window's timer is run by hand here (its length is an hour), so nothing waits on the
+    clock."""
+    batches: list[list[bytes]] = []
+
+    async def turns(n: int = 20) -> None:
+        for _ in range(n):
+            await asyncio.sleep(0)
+
+    async def main() -> None:
+        def on_batch(batch: list[tuple[bytes, tuple[str, int]]]) -> None:
+            batches.append([d for d, _ in batch])
+
+        async with UdpLink(on_datagram=lambda d, a: None, on_datagrams=on_batch) as link:
+            link.coalesce_s = 3600.0
+            port = link.local_address[1]
+            async with UdpLink(on_datagram=lambda d, a: None,
+                               peers=[("127.0.0.1", port)]) as sender:
+                sender.send(b"0")
+                for _ in range(1000):              # the wake-up that opens the window
+                    if link._held is not None:
+                        break
+                    await asyncio.sleep(0)
+                assert link._held == [(b"0", sender.local_address)] and batches == []
+                for i in range(1, 5):
+                    sender.send(b"%d" % i)
+                await turns()
+                assert batches == [] and link._held == [(b"0", sender.local_address)]
+                assert link._held_timer is not None
+                link._held_timer.cancel()
+                link._release()                    # the window's end
+                assert batches == [[b"0", b"1", b"2", b"3", b"4"]]
+                assert link.counters.received == 5 and link._held is None
+                sender.send(b"5")                  # reading resumed: a new window opens
+                for _ in range(1000):
+                    if link._held is not None:
+                        break
+                    await asyncio.sleep(0)
+                assert link._held == [(b"5", sender.local_address)]
+        assert batches[-1] == [b"5"]               # delivered at close
+
+    asyncio.run(main())
+
+
 def test_a_receive_buffer_asked_for_is_set_up_to_the_kernels_cap() -> None:
     from pathlib import Path
 
