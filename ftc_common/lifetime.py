@@ -30,11 +30,23 @@ def child_environment(env: dict[str, str] | None = None) -> dict[str, str]:
 def die_with_parent() -> bool:
     """Honour ``FTC_PARENT_PID`` (see the module docstring); True if the request was made."""
     want = os.environ.pop(PARENT_ENV, None)
-    if not want or not sys.platform.startswith("linux"):
+    if not want:
         return False
     try:
         parent = int(want)
     except ValueError:
+        return False
+    return die_with(parent)
+
+
+def die_with(parent: int) -> bool:
+    """Ask the kernel to SIGKILL this process when ``parent`` (its parent now) ends, and
+    exit at once if it has ended already; True if the request was made (Linux only).
+
+    For worker processes a pool starts (``initializer=die_with, initargs=(os.getpid(),)``):
+    a campaign killed with SIGTERM or SIGKILL runs no clean-up, and its idle workers would
+    otherwise wait on their queue for ever."""
+    if not sys.platform.startswith("linux"):
         return False
     import ctypes
 

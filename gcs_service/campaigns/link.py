@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
@@ -38,6 +39,7 @@ import numpy as np
 
 from ftc_common.config import load_vehicle_config, read_toml
 from ftc_common.errors import ConfigError, FtcError
+from ftc_common.lifetime import die_with
 from ftc_common.model.discrete import reference
 from ftc_common.model.gains import load_gains
 from ftc_common.paths import resolve_in_file
@@ -161,7 +163,8 @@ def run_link_campaign(camp: LinkCampaign, out: Path, workers: int = 2,
                     meta.append({"rate_hz": rate, "kind": "run", "round_trip_ms": rtt,
                                  "delay_samples": d, "loss": loss, "predictor": p})
     results: list[dict[str, Any]] = [{}] * len(jobs)
-    with ProcessPoolExecutor(max_workers=max(1, workers)) as pool:
+    with ProcessPoolExecutor(max_workers=max(1, workers), initializer=die_with,
+                             initargs=(os.getpid(),)) as pool:
         for i, res in enumerate(pool.map(_one, jobs)):
             results[i] = res
             if progress is not None:

@@ -28,6 +28,7 @@ from typing import Any, Collection, Iterable
 import numpy as np
 
 from ftc_common.errors import ConfigError, FtcError
+from ftc_common.lifetime import die_with
 from ftc_common.model.discrete import reference
 from ftc_common.paths import check_output_dir
 
@@ -59,10 +60,15 @@ class Job:
 _WORKER_CPU: int | None = None
 
 
-def _init_worker(counter: Any, cpus: tuple[int, ...]) -> None:
-    """Pool worker start-up: take the next of ``cpus``, so that concurrent runs' lockstep
-    pairs are pinned to different CPUs (round robin when there are more jobs than CPUs)."""
+def _init_worker(parent: int | None, counter: Any, cpus: tuple[int, ...]) -> None:
+    """Pool worker start-up: die with the campaign (``parent``; None: not bound), and take
+    the next of ``cpus``, so that concurrent runs' lockstep pairs are pinned to different
+    CPUs (round robin when there are more jobs than CPUs)."""
     global _WORKER_CPU
+    if parent is not None:
+        die_with(parent)
+    if not cpus:
+        return
     with counter.get_lock():
         slot = counter.value
         counter.value += 1
@@ -256,10 +262,8 @@ def run_campaign(campaign: Campaign, out: Path, jobs: int = 1, console: Any = No
                 # Spawned, not forked: a caller that has used Zenoh (or any library with
                 # threads) holds locks that a forked child would inherit locked, and hang on.
                 ctx = multiprocessing.get_context("spawn")
-                init: dict[str, Any] = {}
-                if per_worker:
-                    init = {"initializer": _init_worker,
-                            "initargs": (ctx.Value("i", 0), per_worker)}
+                init: dict[str, Any] = {"initializer": _init_worker, "initargs": (
+                    os.getpid(), ctx.Value("i", 0), per_worker)}
                 with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, **init) as pool:
                     futures = [pool.submit(run_job, j) for j in todo]
                     try:

@@ -83,7 +83,7 @@ def test_campaign_workers_take_cpus_round_robin() -> None:
     counter = multiprocessing.Value("i", 0)
     taken = []
     for _ in range(5):
-        campaign._init_worker(counter, (3, 1, 0))
+        campaign._init_worker(None, counter, (3, 1, 0))
         taken.append(campaign._WORKER_CPU)
     assert taken == [3, 1, 0, 3, 1]
 

@@ -115,3 +115,39 @@ def test_a_bound_program_dies_with_its_parent(tmp_path: Path) -> None:
         wait.wait(0.02)
     assert process_gone(child), f"the bound child {child} outlived its parent"
     assert lifetime.PARENT_ENV not in os.environ
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="prctl is Linux's")
+def test_a_killed_campaign_s_pool_workers_die_with_it(tmp_path: Path) -> None:
+    """The local engine's pool, as `gcs-service campaign --jobs 2` makes it (spawned
+    workers, the runner's initializer): SIGKILL of the campaign process, which runs no
+    clean-up, leaves no idle worker waiting on its queue."""
+    campaign = textwrap.dedent("""
+        import concurrent.futures as cf, multiprocessing, os, sys
+        from gcs_service.campaigns import runner
+        if __name__ == "__main__":
+            ctx = multiprocessing.get_context("spawn")
+            pool = cf.ProcessPoolExecutor(max_workers=2, mp_context=ctx,
+                                          initializer=runner._init_worker,
+                                          initargs=(os.getpid(), None, ()))
+            pids = {pool.submit(os.getpid).result() for _ in range(8)}
+            print(*sorted(pids), flush=True)
+            sys.stdin.read()
+    """)
+    script = tmp_path / "campaign.py"
+    script.write_text(campaign)
+    proc = subprocess.Popen([sys.executable, str(script)], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, text=True, cwd=ROOT,
+                            env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert proc.stdout is not None
+    workers = [int(p) for p in proc.stdout.readline().split()]
+    assert workers and proc.pid not in workers
+    assert not any(process_gone(w) for w in workers)      # alive while the campaign is
+    proc.kill()
+    proc.wait(timeout=30)
+    wait = threading.Event()
+    for _ in range(500):                      # SIGKILL is delivered at once; reaping may lag
+        if all(process_gone(w) for w in workers):
+            break
+        wait.wait(0.02)
+    assert all(process_gone(w) for w in workers), f"workers {workers} outlived the campaign"
