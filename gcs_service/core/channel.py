@@ -35,6 +35,7 @@ Invariants
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -60,6 +61,10 @@ Y_ABS_MAX = 1e3
 
 WATCHDOG_NEAR = 0.8
 """A measured delay at or above this fraction of the vehicle's SIM_WDOG_MS raises the link alarm."""
+WATCHDOG_HOLD_S = 1.0
+"""The watchdog's link alarm clears only after this long (vehicle time) with the delay below
+:data:`WATCHDOG_NEAR` and no new stale correction: a delay jittering about the bound, or
+one stale correction now and then, raises it once instead of at every crossing."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -227,6 +232,7 @@ class VehicleChannel:
         self.watchdog_ms: float | None = None
         """The vehicle's SIM_WDOG_MS as last read from it, None until then."""
         self.watchdog_alarm: str | None = None
+        self._near_t_s = -math.inf            # when the delay was last near the watchdog
         self._stale_seen = 0
         self._watched: tuple[int | None, int, float | None] = (None, 0, None)
         self.u_sent: FloatArray = self.core.u_add[0]
@@ -428,6 +434,8 @@ class VehicleChannel:
             delay_ms = None if dmax is None else dmax * self.dt_s * 1e3
             newly_stale = stale > self._stale_seen
             near = (delay_ms is not None and delay_ms >= WATCHDOG_NEAR * wdog) or newly_stale
+            if near:
+                self._near_t_s = t_s
             if near and self.watchdog_alarm is None:
                 shown = "unknown" if delay_ms is None else f"{delay_ms:.0f} ms"
                 what = "; the vehicle reports stale corrections" if newly_stale else ""
@@ -438,7 +446,8 @@ class VehicleChannel:
                                          None if delay_ms is None else delay_ms / 1e3,
                                          wdog / 1e3, reason="delay_near_watchdog",
                                          detail=self.watchdog_alarm))
-            elif not near and self.watchdog_alarm is not None and delay_ms is not None:
+            elif (not near and self.watchdog_alarm is not None and delay_ms is not None
+                  and t_s - self._near_t_s >= WATCHDOG_HOLD_S):
                 self.watchdog_alarm = None
                 self.acknowledged.discard("link")
                 events.append(AlarmEvent("clear", "link", t_s, delay_ms / 1e3, wdog / 1e3,

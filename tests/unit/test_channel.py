@@ -741,3 +741,43 @@ def test_without_a_telemetry_timeout_no_sample_is_far() -> None:
     s = pair.sample()
     assert ch.on_sample(at(s, s.t_us + FAR_US), pair.t_s) is not None
     assert ch.counters.resets == 2 and ch.counters.rejected["time_jump"] == 0
+
+
+def test_the_watchdog_alarm_clears_once_after_a_second_below_the_bound() -> None:
+    """The delay watch against the vehicle's SIM_WDOG_MS (100 ms): a delay of 60 ms with one
+    stale correction now and then, then delays jittering across 80 ms, raise the link alarm
+    once, not at every crossing; it clears one second (WATCHDOG_HOLD_S) after the last
+    approach, with the delay and the bound in the event."""
+    from gcs_service.core.channel import WATCHDOG_HOLD_S
+
+    ch = new_channel()
+    ch.watchdog_ms = 100.0
+    events = []
+    stale = 0
+    k = 0
+
+    def step(age_ms: float, stale_now: int) -> None:
+        nonlocal k
+        ch.link.on_sample(t_us_of(k), 1, age_ms, stale_now, stale_now)
+        events.extend(ch._watch_link(k * DT, stale_now))
+        k += 1
+
+    for j in range(250):                       # 60 ms, a stale correction every 50 samples
+        stale += j % 50 == 0
+        step(60.0, stale)
+    for j in range(250):                       # 76 to 84 ms: across 0.8 x 100 ms
+        step(76.0 + 8.0 * (j % 2), stale)
+    assert [(e.event, e.reason) for e in events] == [("raise", "delay_near_watchdog")]
+    # Well below: the window's largest delay falls under 80 ms once the window has passed,
+    # and the alarm clears a hold after that.
+    while len(events) == 1 and k < 2000:
+        step(20.0, stale)
+    clear = events[-1]
+    assert (clear.event, clear.kind, clear.reason) == ("clear", "link", "delay_near_watchdog")
+    last_near = 499 * DT
+    assert clear.t_s - last_near >= WATCHDOG_HOLD_S
+    # The hold, plus the estimate's memory: its window and the block being filled.
+    memory_s = ch.link.window * (1 + 1 / ch.link.BLOCKS) * DT
+    assert clear.t_s - last_near <= WATCHDOG_HOLD_S + memory_s + DT
+    assert clear.threshold == 0.1 and clear.statistic is not None and clear.statistic < 0.08
+    assert ch.watchdog_alarm is None
