@@ -140,9 +140,8 @@ def _first_line(exc: BaseException) -> str:
 def _failed(job: Any, reason: str) -> dict[str, Any]:
     import time
 
-    from gcs_service.campaigns.spec import as_mapping
+    from gcs_service.campaigns.spec import Run, record_base
 
-    return {"run": job.run, "scenario": job.scenario.name,
-            "variant": "none" if job.gamma is None else f"gamma_{job.gamma:g}",
-            "gamma": job.gamma, "spec": dict(as_mapping(job.scenario)), "status": "failed",
-            "reason": reason, "wall_s": 0.0, "finished_unix_s": time.time()}
+    base = record_base(Run(job.scenario, job.gamma, job.link, job.predictor))
+    return {**base, "status": "failed", "reason": reason, "wall_s": 0.0,
+            "finished_unix_s": time.time()}

@@ -54,6 +54,17 @@ def detection_outcome(delay_s: float | None) -> str:
     return "at_onset" if delay_s <= 0.0 else "delay"
 
 
+def link_name(record: Mapping[str, Any]) -> str | None:
+    """The link setting a record ran on; None in a campaign without a link dimension."""
+    link = record.get("link")
+    return None if link is None else str(link["name"])
+
+
+def _baseline_key(record: Mapping[str, Any]) -> tuple[str, str | None]:
+    """An FTC run is compared with the no-FTC run of its scenario on its own link."""
+    return record["scenario"], link_name(record)
+
+
 def summarize(records: Mapping[str, dict[str, Any]]) -> list[dict[str, Any]]:
     """One row per variant: detection, false alarms, tracking error, effort, recovery.
 
@@ -63,7 +74,7 @@ def summarize(records: Mapping[str, dict[str, Any]]) -> list[dict[str, Any]]:
     by_var: dict[str, list[dict[str, Any]]] = {}
     for r in records.values():
         by_var.setdefault(r["variant"], []).append(r)
-    none = {r["scenario"]: r for r in by_var.get("none", []) if r["status"] == "ok"}
+    none = {_baseline_key(r): r for r in by_var.get("none", []) if r["status"] == "ok"}
     rows = []
     for var in sorted(by_var, key=lambda v: (v != "none", v)):
         recs = by_var[var]
@@ -75,7 +86,7 @@ def summarize(records: Mapping[str, dict[str, Any]]) -> list[dict[str, Any]]:
         fa = sum(r["scores"]["false_alarms"] for r in ok)
         ratios = []
         for r in ok:
-            base = none.get(r["scenario"])
+            base = none.get(_baseline_key(r))
             if base is None or var == "none":
                 continue
             for f, fb in zip(r["scores"]["faults"], base["scores"]["faults"]):
@@ -103,6 +114,47 @@ def summarize(records: Mapping[str, dict[str, Any]]) -> list[dict[str, Any]]:
     return rows
 
 
+def summarize_links(records: Mapping[str, dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per link setting and variant (:func:`summarize`'s, with the link's name and
+    what the service measured of it): empty unless the records have more than one link
+    setting."""
+    by_link: dict[str, dict[str, dict[str, Any]]] = {}
+    for rid, r in records.items():
+        name = link_name(r)
+        if name is not None:
+            by_link.setdefault(name, {})[rid] = r
+    if len(by_link) < 2:
+        return []
+    rows = []
+    for name, recs in by_link.items():
+        measured = [r["link_measured"]["delay_ms"] for r in recs.values()
+                    if r["status"] == "ok" and r.get("link_measured")
+                    and r["link_measured"].get("delay_ms") is not None]
+        setting = next(iter(recs.values()))["link"]
+        for row in summarize(recs):
+            rows.append({"link": name, "corr_delay_n": setting["corr_delay_n"],
+                         "netem": setting["netem"], "wdog_ms": setting.get("wdog_ms"),
+                         "measured_delay_ms_median": statistics.median(measured)
+                         if measured else None, **row})
+    return rows
+
+
+_LINK_COLUMNS = [("link", "link", "s"), ("variant", "variant", "s"), ("runs", "runs", "d"),
+                 ("failed", "failed", "d"),
+                 ("measured_delay_ms_median", "measured delay p50 (ms)", ".1f"),
+                 ("missed", "missed", "d"), ("delay_median_s", "delay p50 (s)", ".3f"),
+                 ("false_alarms", "false alarms", "d"),
+                 ("rms_fault_windows_mean", "RMS in windows", ".4f"),
+                 ("rms_ratio_vs_no_ftc_median", "RMS / no-FTC (p50)", ".3f")]
+
+
+def _link_setting(row: Mapping[str, Any]) -> str:
+    parts = ([f"SIM_CORR_DELAY_N = {row['corr_delay_n']}"] if row["corr_delay_n"] else []) + (
+        [f"netem {row['netem']} (real time)"] if row["netem"] else []) + (
+        [f"SIM_WDOG_MS = {row['wdog_ms']:g}"] if row["wdog_ms"] is not None else [])
+    return ", ".join(parts) or "ideal"
+
+
 _COLUMNS = [("variant", "variant", "s"), ("runs", "runs", "d"), ("failed", "failed", "d"),
             ("detected", "detected", "d"), ("detected_at_onset", "of them at onset", "d"),
             ("missed", "missed", "d"),
@@ -128,10 +180,11 @@ def print_summary(rows: list[dict[str, Any]], title: str, console: Any) -> None:
     console.print(table)
 
 
-def _markdown_table(rows: list[dict[str, Any]]) -> str:
-    head = "| " + " | ".join(h for _, h, _ in _COLUMNS) + " |"
-    sep = "|" + "|".join("---" for _ in _COLUMNS) + "|"
-    body = ["| " + " | ".join(_fmt(r[k], f) for k, _, f in _COLUMNS) + " |" for r in rows]
+def _markdown_table(rows: list[dict[str, Any]],
+                    columns: Sequence[tuple[str, str, str]] = _COLUMNS) -> str:
+    head = "| " + " | ".join(h for _, h, _ in columns) + " |"
+    sep = "|" + "|".join("---" for _ in columns) + "|"
+    body = ["| " + " | ".join(_fmt(r[k], f) for k, _, f in columns) + " |" for r in rows]
     return "\n".join([head, sep, *body])
 
 
@@ -195,13 +248,13 @@ def figure_delay_vs_size(campaign: Campaign, records: Mapping[str, dict[str, Any
 
 def _rms_ratios(records: Mapping[str, dict[str, Any]]) -> dict[float, list[float]]:
     """Per Γ, RMS of e in each fault window with FTC over the same window without FTC."""
-    none = {r["scenario"]: r for r in records.values()
+    none = {_baseline_key(r): r for r in records.values()
             if r["variant"] == "none" and r["status"] == "ok"}
     by_gamma: dict[float, list[float]] = {}
     for r in records.values():
         if r["status"] != "ok" or r["variant"] == "none":
             continue
-        base = none.get(r["scenario"])
+        base = none.get(_baseline_key(r))
         if base is None:
             continue
         for f, fb in zip(r["scores"]["faults"], base["scores"]["faults"]):
@@ -389,6 +442,7 @@ def write_report(campaign: Campaign, records: Mapping[str, dict[str, Any]], out:
                  ) -> Path:
     rows = summarize(records)
     print_summary(rows, f"Campaign {campaign.name}", console)
+    link_rows = summarize_links(records)
     plots = _plots(campaign, records, out)
     ok = [r for r in records.values() if r["status"] == "ok"]
     failed = [r for r in records.values() if r["status"] != "ok"]
@@ -412,20 +466,32 @@ def write_report(campaign: Campaign, records: Mapping[str, dict[str, Any]], out:
               "delay percentiles are over the other detections; false alarms are raises "
               "outside every fault window extended by the settle time).", "",
               "## Summary", "", _markdown_table(rows), ""]
+    if link_rows:
+        settings = {r["link"]: _link_setting(r) for r in link_rows}
+        lines += ["## Per link setting", "",
+                  ("Each link setting's runs apart; an FTC run's RMS ratio is to the no-FTC "
+                   "run of its scenario on the same link. Measured delay: the service's "
+                   "estimate in its last status of the run. Settings: "
+                   + "; ".join(f"{k}: {v}" for k, v in settings.items()) + "."), "",
+                  _markdown_table(link_rows, _LINK_COLUMNS), ""]
     for png, caption in plots:
         svg = png.removesuffix(".png") + ".svg"
         lines += [f"![{png}]({png})", "", f"{caption} (SVG: [{svg}]({svg}))", ""]
     if len(campaign.scenarios) <= 60:
-        lines += ["## Runs", "", "| run | faults | detected (delay s) | false alarms | "
-                  "RMS per window | peak abs u_add | recovery (s) |", "|---|---|---|---|---|---|---|"]
+        linked = any(link_name(r) is not None for r in records.values())
+        head = "| run | link | " if linked else "| run | "
+        lines += ["## Runs", "", head + "faults | detected (delay s) | false alarms | "
+                  "RMS per window | peak abs u_add | recovery (s) |",
+                  "|---|---|---|---|---|---|---|" + ("---|" if linked else "")]
         for rid in sorted(records):
             r = records[rid]
+            where = f"| {rid} | {link_name(r) or '-'} | " if linked else f"| {rid} | "
             if r["status"] != "ok":
-                lines.append(f"| {rid} | failed: {r['reason']} | | | | | |")
+                lines.append(f"{where}failed: {r['reason']} | | | | | |")
                 continue
             s = r["scores"]
             lines.append(
-                f"| {rid} | {'; '.join(r['spec']['faults']) or 'none'} | "
+                f"{where}{'; '.join(r['spec']['faults']) or 'none'} | "
                 + ", ".join(f"{f['name']}: {_delay_cell(f['delay_s'])}" for f in s["faults"])
                 + f" | {s['false_alarms']} | "
                 + ", ".join(_fmt(f["rms_error"], ".4f") for f in s["faults"])
@@ -437,4 +503,6 @@ def write_report(campaign: Campaign, records: Mapping[str, dict[str, Any]], out:
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")
     (out / "summary.json").write_text(json.dumps(rows, indent=2))
+    if link_rows:
+        (out / "summary_links.json").write_text(json.dumps(link_rows, indent=2))
     return path

@@ -2,8 +2,9 @@
 
 ``gcs-service campaign FILE --out DIR [--jobs N]``
 
-* Each run (a scenario with one Gamma, or without FTC) gets its own vehicle and service
-  processes in lockstep on ports the OS picks (:func:`gcs_service.runs.live.run_live`), its own
+* Each run (a scenario with one Gamma, or without FTC; on one link setting and with or without
+  the predictor when the file has those dimensions) gets its own vehicle and service
+  processes in lockstep (in real time on a ``netem`` link) on ports the OS picks (:func:`gcs_service.runs.live.run_live`), its own
   ``.tlog`` recordings and the JSONL of the alarms received on Zenoh.
 * Each finished run is appended to ``DIR/results.jsonl`` (written, flushed, fsync'd). Running
   the same command on the same DIR resumes: finished runs are skipped, an interrupted one is
@@ -32,8 +33,8 @@ from ftc_common.lifetime import die_with
 from ftc_common.model.discrete import reference
 from ftc_common.paths import check_output_dir
 
-from gcs_service.campaigns.spec import (Campaign, CampaignScenario, as_mapping, fault_free_seconds,
-                                        load_campaign, locate, run_id)
+from gcs_service.campaigns.spec import (Campaign, CampaignScenario, LinkSetting, Run, as_mapping,
+                                        fault_free_seconds, load_campaign, locate, record_base)
 
 RESULTS = "results.jsonl"
 INVOCATIONS = "invocations.jsonl"
@@ -55,6 +56,10 @@ class Job:
     """Where the run's lockstep pair runs (:attr:`LiveSpec.cpus`); ``"worker"``: on the CPU
     this pool worker was given at start-up; ``"slot"``: on CPUs of its node that no other run
     holds (the Ray engine, :func:`gcs_service.campaigns.engines.take_cpus`)."""
+    link: LinkSetting | None = None
+    """The run's link setting; None: the campaign has no link dimension."""
+    predictor: bool = True
+    """False: the service runs with ``--no-predictor``."""
 
 
 _WORKER_CPU: int | None = None
@@ -84,15 +89,18 @@ def run_job(job: Job) -> dict[str, Any]:
     from gcs_service.campaigns.scoring import score_run
 
     t0 = time.time()
-    base = {"run": job.run, "scenario": job.scenario.name,
-            "variant": "none" if job.gamma is None else f"gamma_{job.gamma:g}",
-            "gamma": job.gamma, "spec": dict(as_mapping(job.scenario))}
+    base = record_base(Run(job.scenario, job.gamma, job.link, job.predictor))
+    link = job.link
     try:
         spec = LiveSpec(config=job.config_path, gains=job.gains_path,
                         scenario=job.scenario.scenario, out_dir=job.out_dir, gamma=job.gamma,
                         sensor_noise=job.scenario.noise_std, seed=job.scenario.seed,
                         disturbance_scale=job.scenario.disturbance_scale,
-                        cpus=_WORKER_CPU if job.cpus == "worker" else job.cpus)
+                        cpus=_WORKER_CPU if job.cpus == "worker" else job.cpus,
+                        realtime=link is not None and link.realtime,
+                        netem=None if link is None else link.netem,
+                        params=() if link is None else link.params,
+                        predictor=job.predictor)
         res = run_live(spec)
         cfg = load_vehicle_config(job.config_path)
         r = reference(cfg.plant, cfg.scenario.u_ref)
@@ -106,7 +114,8 @@ def run_job(job: Job) -> dict[str, Any]:
         np.savez_compressed(Path(job.out_dir) / "trace.npz", t_s=res.t_s, y=res.y,
                             u_add=res.u_add, u_mean=res.u_mean, statistic=stat)
         status = "ok" if res.samples == expected else "failed"
-        return {**base, "status": status,
+        measured = {} if link is None else {"link_measured": measured_link(Path(job.out_dir))}
+        return {**base, **measured, "status": status,
                 "reason": None if status == "ok" else
                 f"{res.samples} samples recorded, {expected} expected",
                 "scores": scores, "samples": res.samples, "wall_s": time.time() - t0,
@@ -121,6 +130,28 @@ def run_job(job: Job) -> dict[str, Any]:
                 "reason": f"{type(exc).__name__}: {exc}",
                 "traceback": traceback.format_exc(limit=5), "wall_s": time.time() - t0,
                 "finished_unix_s": time.time()}
+
+
+#: What the service measured of the link, from the last status of its recording.
+MEASURED_LINK = ("delay_samples", "delay_ms", "delay_max_ms", "jitter_ms", "loss_down",
+                 "loss_up", "vehicle_stale", "predicting", "delay_margin_ms")
+
+
+def measured_link(out_dir: Path) -> dict[str, Any] | None:
+    """The link figures of the last ``ftc.status/1`` the service recorded in the run's
+    ``run.mcap`` (:data:`MEASURED_LINK`); None without a recording (no ``[viz]`` extra)."""
+    from gcs_service.runs.live import RECORDING
+    from gcs_service.viz import available
+
+    path = out_dir / RECORDING
+    if not available("mcap") or not path.exists():
+        return None
+    from gcs_service.viz.record import read_documents
+
+    status = read_documents(path, topics=("/vehicle1/status",)).get("/vehicle1/status", [])
+    if not status:
+        return None
+    return {k: status[-1].get(k) for k in MEASURED_LINK}
 
 
 def _read_jsonl(path: Path) -> list[dict[str, Any]]:
@@ -161,7 +192,11 @@ class ResultLog:
 
 
 def _fingerprint(campaign: Campaign) -> str:
-    doc = [as_mapping(s) | {"gammas": list(s.gammas)} for s in campaign.scenarios]
+    # The link keys only when there are any: a file without them keeps its fingerprint.
+    doc = [as_mapping(s) | {"gammas": list(s.gammas)}
+           | ({"links": [x.as_mapping() for x in s.links]} if s.links else {})
+           | ({"predictors": list(s.predictors)} if s.predictors != (True,) else {})
+           for s in campaign.scenarios]
     blob = json.dumps({"config": campaign.config_path, "gains": campaign.gains_path,
                        "scenarios": doc}, sort_keys=True).encode()
     return hashlib.sha256(blob).hexdigest()[:16]
@@ -191,14 +226,16 @@ def jobs_for(campaign: Campaign, out: Path, done: Iterable[str],
              cpus: int | str | tuple[int, ...] | None = None) -> list[Job]:
     skip = set(done)
     jobs = []
-    for scen, gamma in campaign.runs():
-        rid = run_id(scen, gamma)
+    for run in campaign.runs():
+        rid = run.id
         if rid in skip:
             continue
-        jobs.append(Job(run=rid, scenario=scen, gamma=gamma, config_path=campaign.config_path,
+        jobs.append(Job(run=rid, scenario=run.scenario, gamma=run.gamma,
+                        config_path=campaign.config_path,
                         gains_path=campaign.gains_path, out_dir=str(out / "runs" / rid),
                         tolerance=campaign.tolerance, grace_s=campaign.detection_grace_s,
-                        settle_s=campaign.settle_s, warmup_s=campaign.warmup_s, cpus=cpus))
+                        settle_s=campaign.settle_s, warmup_s=campaign.warmup_s, cpus=cpus,
+                        link=run.link, predictor=run.predictor))
     return jobs
 
 
@@ -236,7 +273,7 @@ def run_campaign(campaign: Campaign, out: Path, jobs: int = 1, console: Any = No
             placed, per_worker = (None, ()) if cpus == "none" or placed is None else (
                 "slot", ())
         todo = jobs_for(campaign, out, log.records, "worker" if per_worker else placed)
-        wanted = [run_id(s, g) for s, g in campaign.runs()]
+        wanted = [run.id for run in campaign.runs()]
         if select is not None:
             chosen = set(select)
             todo = [j for j in todo if j.run in chosen]

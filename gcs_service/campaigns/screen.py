@@ -2,7 +2,8 @@
 
 ``gcs-service campaign FILE --out DIR --screen``
 
-* Every run of every scenario without a link dimension is simulated by the batch engine
+* Every run on the ideal link (a campaign without a link dimension, or a link setting without
+  delay and netem) is simulated by the batch engine
   (:func:`gcs_service.sim.simulate.simulate`, vectorized, no sockets), grouped by duration,
   Γ and disturbance scale, a bounded number of scenarios at a time. Its alarms come from the
   detector's own hysteresis (:class:`gcs_service.core.detector.Hysteresis`), run over all
@@ -10,7 +11,9 @@
   held equal to the live detector by a property test), with the replay's rule: the samples
   after ``warmup_s``, as for the trade-off of a live campaign. Each run is then scored by the
   live runs' own :func:`~gcs_service.campaigns.scoring.score_run`.
-* Scenarios with a link dimension always run live: the batch engine has no link model.
+* Runs on any other link always run live and are never screened: the batch engine has no
+  link model. A run with the predictor off on the ideal link is screened as with it on
+  (without delay the predictor changes nothing, ``tests/unit/test_link_in_the_loop.py``).
 * Then a stratified sample, plus every scenario near a decision boundary (a missed detection,
   a false alarm, or among the worst RMS errors), runs live (:func:`select_live`), and the
   report compares screened and live scores on them (:func:`agreement`).
@@ -38,9 +41,9 @@ from ftc_common.config import TableReader, read_toml
 from gcs_service.campaigns.spec import (
     Campaign,
     CampaignScenario,
-    as_mapping,
+    Run,
     fault_free_seconds,
-    run_id,
+    record_base,
 )
 from gcs_service.core.detector import Hysteresis
 
@@ -90,9 +93,9 @@ def screen_settings(campaign: Campaign) -> ScreenSettings:
 
 
 def has_link(scenario: CampaignScenario) -> bool:
-    """Whether a scenario has a link dimension (loss, delay, jitter, rate): the batch engine
-    has no link model, so such a scenario always runs live."""
-    return any(getattr(scenario, name, None) for name in ("link", "netem"))
+    """Whether a scenario has a run on a link other than the ideal one (a delay or a netem
+    shim): the batch engine has no link model, so those runs always run live."""
+    return any(not link.ideal for link in scenario.links)
 
 
 # ---------------------------------------------------------------------- vectorized hysteresis
@@ -154,7 +157,7 @@ class Screened:
     curve: list[dict[str, Any]]
     threshold: float
     live_only: list[str]
-    """Scenarios not screened (link dimension): they run live."""
+    """Run ids not screened (on a link other than the ideal one): they run live."""
     wall_s: float
     samples: int
     """Scenario-samples simulated."""
@@ -170,7 +173,7 @@ def _batch_scenario(cs: CampaignScenario) -> Any:
 def screen_campaign(campaign: Campaign, settings: ScreenSettings,
                     progress: Callable[[int], None] | None = None,
                     workers: int | None = None) -> Screened:
-    """Simulate and score every run of the campaign's scenarios without a link dimension.
+    """Simulate and score every run of the campaign on the ideal link (:attr:`Run.has_link`).
 
     ``progress(n)`` is called after each batch with the runs it scored."""
     from ftc_common.model.discrete import reference
@@ -187,20 +190,24 @@ def screen_campaign(campaign: Campaign, settings: ScreenSettings,
     holds = DetectorSamples.of(det, cfg.rates.dt_s, cfg.plant.p)
     r = reference(cfg.plant, cfg.scenario.u_ref)
     scales = SCALES if det.threshold > 0 else (1.0,)
-    groups: dict[tuple[float, float | None, float], list[CampaignScenario]] = {}
+    # Per group, each scenario once, with its runs that this one simulation stands for.
+    groups: dict[tuple[float, float | None, float], dict[str, tuple[CampaignScenario, list[Run]]]
+                 ] = {}
     live_only = []
-    for cs in campaign.scenarios:
-        if has_link(cs):
-            live_only.append(cs.name)
+    for run in campaign.runs():
+        if run.has_link:
+            live_only.append(run.id)
             continue
-        for g in cs.gammas:
-            groups.setdefault((cs.scenario.duration_s, g, cs.disturbance_scale), []).append(cs)
+        cs = run.scenario
+        key = (cs.scenario.duration_s, run.gamma, cs.disturbance_scale)
+        groups.setdefault(key, {}).setdefault(cs.name, (cs, []))[1].append(run)
     records: dict[str, dict[str, Any]] = {}
     traded: list[tuple[Any, list[list[tuple[str, float]]], float]] = []
     samples = 0
-    for (_, gamma, _), members in sorted(groups.items(), key=lambda kv: repr(kv[0])):
+    for (_, gamma, _), by_name in sorted(groups.items(), key=lambda kv: repr(kv[0])):
+        members = list(by_name.values())
         for b0 in range(0, len(members), settings.batch):
-            part = members[b0:b0 + settings.batch]
+            part = [cs for cs, _ in members[b0:b0 + settings.batch]]
             res = simulate(cfg.plant, gains, cfg.rates, [_batch_scenario(cs) for cs in part],
                            cfg.ftc, gamma=gamma, enabled=gamma is not None, detector=det,
                            record=METRIC_FIELDS, workers=workers)
@@ -219,16 +226,15 @@ def screen_campaign(campaign: Campaign, settings: ScreenSettings,
                                    grace_s=campaign.detection_grace_s,
                                    settle_s=campaign.settle_s, warmup_s=campaign.warmup_s,
                                    fault_free_s=free_s)
-                rid = run_id(cs, gamma)
-                records[rid] = {"run": rid, "scenario": cs.name,
-                                "variant": "none" if gamma is None else f"gamma_{gamma:g}",
-                                "gamma": gamma, "spec": dict(as_mapping(cs)), "status": "ok",
-                                "reason": None, "engine": "screen", "scores": scores,
-                                "samples": int(res.t_s.size), "wall_s": 0.0}
-                if gamma is not None:
-                    traded.append((cs.scenario, events[n], free_s))
+                runs = by_name[cs.name][1]
+                for run in runs:
+                    records[run.id] = {**record_base(run), "status": "ok", "reason": None,
+                                       "engine": "screen", "scores": scores,
+                                       "samples": int(res.t_s.size), "wall_s": 0.0}
+                    if gamma is not None:
+                        traded.append((cs.scenario, events[n], free_s))
             if progress is not None:
-                progress(len(part))
+                progress(sum(len(by_name[cs.name][1]) for cs in part))
     curve = []
     if det.threshold > 0:
         for i, k in enumerate(scales):
@@ -256,6 +262,8 @@ class Selection:
     """In campaign order."""
     reasons: dict[str, tuple[str, ...]]
     """Why each runs live: link, missed, false_alarm, worst_rms, sample."""
+    link_runs: tuple[str, ...] = ()
+    """Runs on a link other than the ideal one (never screened): live whatever the rest."""
 
 
 def _ftc(records: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -263,16 +271,19 @@ def _ftc(records: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def select_live(campaign: Campaign, screened: Screened, settings: ScreenSettings) -> Selection:
-    """Every link scenario, every near-boundary one (a missed detection or a false alarm in
-    any screened run, or among the ``worst_rms`` largest fault-window RMS errors of the FTC
-    runs), then a stratified sample of the others up to ``settings.live`` in all.
+    """Every run on a link other than the ideal one (``link_runs``; a scenario with no other
+    run is selected for ``link``), every near-boundary scenario (a missed detection or a false
+    alarm in any screened run, or among the ``worst_rms`` largest fault-window RMS errors of
+    the FTC runs), then a stratified sample of the others up to ``settings.live`` in all.
 
     Strata are (Γ variants, fault kinds) of a scenario; each gets a share of the sample in
     proportion to its size (largest remainders), drawn with ``settings.seed``."""
     by_scen: dict[str, list[dict[str, Any]]] = {}
     for rec in screened.records.values():
         by_scen.setdefault(rec["scenario"], []).append(rec)
-    reasons: dict[str, list[str]] = {name: ["link"] for name in screened.live_only}
+    unscreened = {cs.name for cs in campaign.scenarios if cs.name not in by_scen}
+    reasons: dict[str, list[str]] = {cs.name: ["link"] for cs in campaign.scenarios
+                                     if cs.name in unscreened and has_link(cs)}
     for name, recs in by_scen.items():
         if any(rec["scores"]["missed"] for rec in recs):
             reasons.setdefault(name, []).append("missed")
@@ -309,7 +320,8 @@ def select_live(campaign: Campaign, screened: Screened, settings: ScreenSettings
             for i in sorted(rng.choice(len(strata[k]), size=n, replace=False).tolist()):
                 reasons[strata[k][i]] = ["sample"]
     order = [cs.name for cs in campaign.scenarios if cs.name in reasons]
-    return Selection(tuple(order), {n: tuple(reasons[n]) for n in order})
+    return Selection(tuple(order), {n: tuple(reasons[n]) for n in order},
+                     tuple(screened.live_only))
 
 
 def agreement(screened: Mapping[str, dict[str, Any]], live: Mapping[str, dict[str, Any]],
@@ -346,7 +358,9 @@ def agreement(screened: Mapping[str, dict[str, Any]], live: Mapping[str, dict[st
 
 
 def live_runs(campaign: Campaign, selection: Selection) -> set[str]:
-    """The run ids of the selected scenarios, every variant."""
+    """The run ids of the selected scenarios, every variant, and every run on a link other
+    than the ideal one."""
     chosen = set(selection.scenarios)
-    return {run_id(s, g) for s, g in campaign.runs() if s.name in chosen}
+    return {run.id for run in campaign.runs() if run.scenario.name in chosen
+            } | set(selection.link_runs)
 

@@ -41,7 +41,7 @@ def screened_command(args: argparse.Namespace, campaign: Campaign, console: Any)
     settings = screen_settings(campaign)
     out = Path(args.out)
     prepare(campaign, out).close()          # refuses a DIR holding another campaign
-    n_runs = sum(len(s.gammas) for s in campaign.scenarios)
+    n_runs = sum(1 for run in campaign.runs() if not run.has_link)
     console.print(f"campaign '{campaign.name}': {len(campaign.scenarios)} scenarios, "
                   f"{n_runs} runs to screen")
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),

@@ -112,7 +112,8 @@ def write_screen_report(campaign: Campaign, screened: Screened, selection: Selec
              f"({screened.samples / 1e6:.1f} million scenario-samples), every one scored"),
              (f"* screening (batch engine, vectorized hysteresis and threshold trade-off, "
              f"scoring): {screened.wall_s:.1f} s of wall time in this invocation"),
-             f"* scenarios not screened (link dimension, live only): {len(screened.live_only)}",
+             (f"* runs not screened (on a link other than the ideal one, live only): "
+              f"{len(screened.live_only)}"),
              f"* scenarios selected to run live: {n_sel} ("
              + ", ".join(f"{k}: {v}" for k, v in sorted(why.items())) + "); live runs "
              f"recorded: {len(live)} ({len(live) - len(failed)} ok, {len(failed)} failed)",

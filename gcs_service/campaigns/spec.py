@@ -8,6 +8,10 @@ See ``docs/campaigns.md`` for the format. Invariants:
 * Expansion is deterministic: the same file gives the same scenarios, names and seeds.
 * The ``config`` and ``gains`` paths are relative to the campaign file
   (:func:`ftc_common.paths.resolve_in_file`); left out, they are the configuration set's.
+* A campaign without ``link`` or ``predictor`` keys has the run ids (``scenario/variant``)
+  and the fingerprint it had before those keys existed, so that its results still resume.
+  With a link dimension a run id is ``scenario/link/variant``; a run with the predictor
+  off has the variant ``gamma_<G>_no_predictor``.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
@@ -30,6 +35,48 @@ from gcs_service.runs.injection import injections_for
 
 
 @dataclass(frozen=True)
+class LinkSetting:
+    """One point of a campaign's link dimension (``link = [{name = ..., ...}]``).
+
+    ``corr_delay_n`` holds every correction that many samples on the vehicle
+    (SIM_CORR_DELAY_N): a round trip of that many intervals, deterministic in lockstep.
+    ``netem`` puts the seeded loss/delay/jitter shim on both processes' send paths
+    (:attr:`gcs_service.runs.live.LiveSpec.netem`), which runs against the clock.
+    ``wdog_ms`` sets the vehicle's correction watchdog (SIM_WDOG_MS; None keeps its default
+    of 5 intervals, which refuses as stale every correction delayed by 5 or more)."""
+
+    name: str
+    corr_delay_n: int = 0
+    netem: str | None = None
+    wdog_ms: float | None = None
+
+    @property
+    def ideal(self) -> bool:
+        """No delay, no shim, the vehicle's own watchdog: the batch engine can stand in for
+        the live run."""
+        return self.corr_delay_n == 0 and self.netem is None and self.wdog_ms is None
+
+    @property
+    def realtime(self) -> bool:
+        return self.netem is not None
+
+    @property
+    def params(self) -> tuple[tuple[str, float], ...]:
+        """The vehicle parameters the run sets: SIM_CORR_DELAY_N when delayed, SIM_WDOG_MS
+        when given."""
+        out: tuple[tuple[str, float], ...] = ()
+        if self.corr_delay_n:
+            out += (("SIM_CORR_DELAY_N", float(self.corr_delay_n)),)
+        if self.wdog_ms is not None:
+            out += (("SIM_WDOG_MS", float(self.wdog_ms)),)
+        return out
+
+    def as_mapping(self) -> dict[str, Any]:
+        return {"name": self.name, "corr_delay_n": self.corr_delay_n, "netem": self.netem,
+                "wdog_ms": self.wdog_ms, "realtime": self.realtime}
+
+
+@dataclass(frozen=True)
 class CampaignScenario:
     name: str
     scenario: Scenario
@@ -38,6 +85,34 @@ class CampaignScenario:
     noise_std: tuple[float, float, float]
     seed: int
     disturbance_scale: float
+    links: tuple[LinkSetting, ...] = ()
+    """The link dimension; empty: none (every run on the ideal link, ids without a link)."""
+    predictors: tuple[bool, ...] = (True,)
+    """Predictor settings of the FTC runs (False: the service's ``--no-predictor``)."""
+
+
+@dataclass(frozen=True)
+class Run:
+    """One run of a campaign: a scenario, its Γ (None: no FTC), link and predictor."""
+
+    scenario: CampaignScenario
+    gamma: float | None
+    link: LinkSetting | None = None
+    """None: the campaign has no link dimension."""
+    predictor: bool = True
+
+    @property
+    def id(self) -> str:
+        return run_id(self.scenario, self.gamma, self.link, self.predictor)
+
+    @property
+    def variant(self) -> str:
+        return variant_name(self.gamma, self.predictor)
+
+    @property
+    def has_link(self) -> bool:
+        """On a link other than the ideal one: it always runs live (no batch link model)."""
+        return self.link is not None and not self.link.ideal
 
 
 @dataclass(frozen=True)
@@ -56,12 +131,82 @@ class Campaign:
     """After a fault ends, raises within this long are not counted as false alarms."""
     warmup_s: float
 
-    def runs(self) -> list[tuple[CampaignScenario, float | None]]:
-        return [(s, g) for s in self.scenarios for g in s.gammas]
+    def runs(self) -> list[Run]:
+        """Every run, in order: scenario, link, Γ, predictor (the no-FTC run once per link:
+        without corrections the predictor changes nothing)."""
+        out = []
+        for s in self.scenarios:
+            for link in s.links or (None,):
+                for g in s.gammas:
+                    for pred in (True,) if g is None else s.predictors:
+                        out.append(Run(s, g, link, pred))
+        return out
 
 
-def run_id(scenario: CampaignScenario, gamma: float | None) -> str:
-    return f"{scenario.name}/{'none' if gamma is None else f'gamma_{gamma:g}'}"
+def variant_name(gamma: float | None, predictor: bool = True) -> str:
+    if gamma is None:
+        return "none"
+    return f"gamma_{gamma:g}" + ("" if predictor else "_no_predictor")
+
+
+def run_id(scenario: CampaignScenario, gamma: float | None, link: LinkSetting | None = None,
+           predictor: bool = True) -> str:
+    """``scenario/variant``, or ``scenario/link/variant`` with a link dimension."""
+    where = "" if link is None else f"{link.name}/"
+    return f"{scenario.name}/{where}{variant_name(gamma, predictor)}"
+
+
+_LINK_KEYS = ("name", "corr_delay_n", "netem", "wdog_ms")
+_LINK_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
+
+
+def _links(r: TableReader, default: tuple[LinkSetting, ...]) -> tuple[LinkSetting, ...]:
+    """The ``link`` array of tables of ``r`` (``default`` without one)."""
+    from ftc_common.io.netem import NetemSpec
+
+    if not r.has("link"):
+        return default
+    entries = r.tables("link")
+    if not entries:
+        raise r.fail("link", "a non-empty array of link tables, e.g. [{name = \"ideal\"}]")
+    out: list[LinkSetting] = []
+    for e in entries:
+        extra = sorted(set(e.data) - set(_LINK_KEYS))
+        if extra:
+            raise e.fail(extra[0], f"no such key (a link has {', '.join(_LINK_KEYS)})")
+        name = e.string("name")
+        if not _LINK_NAME.fullmatch(name) or name == "none" or name.startswith("gamma_"):
+            raise e.fail("name", "letters, digits, '_', '.' or '-' (part of the run id; "
+                         f"not 'none' or 'gamma_*'), got '{name}'")
+        if any(x.name == name for x in out):
+            raise e.fail("name", f"a unique link name, '{name}' is used twice")
+        n = e.integer("corr_delay_n", 0, lo=0, hi=2500)
+        netem = e.string("netem") if e.has("netem") else None
+        if netem is not None:
+            if "seed" in netem:
+                raise e.fail("netem", "loss=P,delay=MS,jitter=MS without seed= (the vehicle "
+                             "uses seed 1, the service seed 2)")
+            try:
+                NetemSpec.parse(netem)
+            except ConfigError as exc:
+                raise e.fail("netem", f"a valid --netem spec ({exc})") from None
+            if n:
+                raise e.fail("corr_delay_n", "0 with netem (a netem link runs in real time; "
+                             "SIM_CORR_DELAY_N is the lockstep delay)")
+        wdog = e.number("wdog_ms", lo=1.0, hi=10000.0) if e.has("wdog_ms") else None
+        out.append(LinkSetting(name=name, corr_delay_n=n, netem=netem, wdog_ms=wdog))
+    return tuple(out)
+
+
+def _predictors(r: TableReader, default: tuple[bool, ...]) -> tuple[bool, ...]:
+    """``predictor``: true, false, or a list of them (each one a variant of the FTC runs)."""
+    if not r.has("predictor"):
+        return default
+    v = r.data["predictor"]
+    vals = v if isinstance(v, list) else [v]
+    if not vals or not all(isinstance(x, bool) for x in vals) or len(set(vals)) != len(vals):
+        raise r.fail("predictor", "true, false or a list of distinct ones, e.g. [true, false]")
+    return tuple(vals)
 
 
 def _gammas(r: TableReader, default: tuple[float | None, ...]) -> tuple[float | None, ...]:
@@ -128,7 +273,7 @@ def _random_scenarios(r: TableReader, base: Scenario, m: int, defaults: dict[str
 
 
 def _grid_scenarios(r: TableReader) -> list[dict[str, Any]]:
-    keys = [k for k, v in r.data.items() if isinstance(v, list) and k != "gamma"]
+    keys = [k for k, v in r.data.items() if isinstance(v, list) and k not in _VARIANT_KEYS]
     fixed = {k: v for k, v in r.data.items() if k not in keys and k != "name"}
     pattern = r.string("name", "grid_" + "_".join("{%s}" % k for k in keys))
     out = []
@@ -140,10 +285,15 @@ def _grid_scenarios(r: TableReader) -> list[dict[str, Any]]:
         except (KeyError, IndexError, ValueError):
             raise r.fail("name", "a pattern using only the grid's list keys, e.g. "
                          "'sweep_{actuator}_{magnitude}'") from None
-        fault.pop("gamma", None)
-        out.append({"name": name, "faults": [fault], **({"gamma": r.data["gamma"]}
-                                                      if "gamma" in r.data else {})})
+        for k in _VARIANT_KEYS:
+            fault.pop(k, None)
+        out.append({"name": name, "faults": [fault],
+                    **{k: r.data[k] for k in _VARIANT_KEYS if k in r.data}})
     return out
+
+
+#: Keys of a [grid] that give each of its scenarios' variants, not a grid dimension.
+_VARIANT_KEYS = ("gamma", "link", "predictor")
 
 
 def locate(name: str | Path) -> Path:
@@ -173,6 +323,8 @@ def load_campaign(path: str | Path) -> Campaign:
     base = dataclasses.replace(cfg.scenario, duration_s=duration, faults=())
     defaults = {"gamma": _gammas(c, (None, 10.0)),
                 "compare_no_ftc": c.boolean("compare_no_ftc", True)}
+    links0 = _links(c, ())
+    preds0 = _predictors(c, (True,))
     noise0 = c.vector("noise_std", 3, default=[0.0, 0.0, 0.0], lo=0.0)
     seed0 = c.integer("seed", 1, lo=0)
     dist0 = c.number("disturbance_scale", 1.0, lo=0.0, hi=100.0)
@@ -214,7 +366,8 @@ def load_campaign(path: str | Path) -> Campaign:
             name=name, scenario=scen, gammas=_gammas(r, defaults["gamma"]),
             noise_std=(float(noise[0]), float(noise[1]), float(noise[2])),
             seed=r.integer("seed", seed0 + i, lo=0),
-            disturbance_scale=r.number("disturbance_scale", dist0, lo=0.0, hi=100.0)))
+            disturbance_scale=r.number("disturbance_scale", dist0, lo=0.0, hi=100.0),
+            links=_links(r, links0), predictors=_predictors(r, preds0)))
     return Campaign(
         name=c.string("name", Path(path).stem), source=source, config_path=cfg_path,
         gains_path=gains_path, config=cfg, scenarios=tuple(scenarios),
@@ -245,3 +398,14 @@ def as_mapping(c: CampaignScenario) -> Mapping[str, Any]:
             "faults": [describe(f) for f in c.scenario.faults],
             "noise_std": list(c.noise_std), "seed": c.seed,
             "disturbance_scale": c.disturbance_scale}
+
+
+def record_base(run: Run) -> dict[str, Any]:
+    """The fields every record of ``run`` starts with, live or screened: its id, scenario,
+    variant, Γ, spec, predictor and (with a link dimension) its link setting."""
+    doc = {"run": run.id, "scenario": run.scenario.name,
+           "variant": variant_name(run.gamma, run.predictor), "gamma": run.gamma,
+           "spec": dict(as_mapping(run.scenario)), "predictor": run.predictor}
+    if run.link is not None:
+        doc["link"] = run.link.as_mapping()
+    return doc

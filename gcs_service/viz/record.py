@@ -17,7 +17,7 @@ Invariants
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import IO, Any, Self
 
@@ -116,11 +116,17 @@ class McapRecorder:
 # -- reading -----------------------------------------------------------------------------------
 
 
-def iter_messages(path: str | Path) -> Iterator[tuple[str, str, int, bytes]]:
-    """(topic, message encoding, log_time ns, data) of every message, in log-time order."""
+def iter_messages(
+    path: str | Path, topics: Sequence[str] | None = None
+) -> Iterator[tuple[str, str, int, bytes]]:
+    """(topic, message encoding, log_time ns, data) of every message (of ``topics`` only,
+    when given), in log-time order."""
     with open(path, "rb") as fh:
         reader = make_reader(fh)
-        for _schema, channel, message in reader.iter_messages(log_time_order=True):
+        wanted = None if topics is None else list(topics)
+        for _schema, channel, message in reader.iter_messages(
+            topics=wanted, log_time_order=True
+        ):
             yield (
                 channel.topic,
                 channel.message_encoding,
@@ -129,10 +135,13 @@ def iter_messages(path: str | Path) -> Iterator[tuple[str, str, int, bytes]]:
             )
 
 
-def read_documents(path: str | Path) -> dict[str, list[dict[str, Any]]]:
-    """Every JSON document of a recording, by topic, in log-time order."""
+def read_documents(
+    path: str | Path, topics: Sequence[str] | None = None
+) -> dict[str, list[dict[str, Any]]]:
+    """Every JSON document of a recording (of ``topics`` only, when given), by topic, in
+    log-time order."""
     out: dict[str, list[dict[str, Any]]] = {}
-    for name, encoding, _t, data in iter_messages(path):
+    for name, encoding, _t, data in iter_messages(path, topics):
         if encoding == "json":
             out.setdefault(name, []).append(json.loads(data))
     return out

@@ -23,7 +23,7 @@ from gcs_service.campaigns.screen import (
     screen_settings,
     select_live,
 )
-from gcs_service.campaigns.spec import CampaignScenario, load_campaign
+from gcs_service.campaigns.spec import LinkSetting, load_campaign
 from gcs_service.core.detector import ResidualDetector
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -104,8 +104,9 @@ def test_screened_alarms_are_the_batch_engines_and_scores_are_complete(tmp_path:
 
     camp = dataclasses.replace(load_campaign(write(tmp_path, RANDOM)), warmup_s=0.0)
     scr = screen_campaign(camp, ScreenSettings(batch=7))
-    assert set(scr.records) == {f"{s.name}/{'none' if g is None else f'gamma_{g:g}'}"
-                                for s, g in camp.runs()}
+    assert set(scr.records) == {
+        f"{r.scenario.name}/{'none' if r.gamma is None else f'gamma_{r.gamma:g}'}"
+        for r in camp.runs()}
     assert all(r["status"] == "ok" and len(r["scores"]["faults"]) ==
                len(r["spec"]["faults"]) for r in scr.records.values())
     cfg = camp.config
@@ -139,18 +140,13 @@ def test_screened_alarms_are_the_batch_engines_and_scores_are_complete(tmp_path:
 def test_selection_takes_every_boundary_and_link_scenario_then_a_stratified_sample(
         tmp_path: Path) -> None:
     camp = load_campaign(write(tmp_path, RANDOM))
-
-    @dataclasses.dataclass(frozen=True)
-    class Linked(CampaignScenario):
-        link: str = "delay=50ms"
-
-    linked = Linked(**{f.name: getattr(camp.scenarios[0], f.name)
-                       for f in dataclasses.fields(CampaignScenario)})
+    linked = dataclasses.replace(camp.scenarios[0],
+                                 links=(LinkSetting("lossy", netem="delay=50ms"),))
     assert has_link(linked) and not has_link(camp.scenarios[0])
     camp = dataclasses.replace(camp, scenarios=(linked,) + camp.scenarios[1:])
     cfg = ScreenSettings(live=10, seed=3, worst_rms=2)
     scr = screen_campaign(camp, cfg)
-    assert scr.live_only == [linked.name] and not any(
+    assert scr.live_only == [r.id for r in camp.runs() if r.scenario is linked] and not any(
         r["scenario"] == linked.name for r in scr.records.values())
     # Make two scenarios boundary cases: a missed detection, a false alarm.
     names = [s.name for s in camp.scenarios[1:]]
@@ -164,8 +160,8 @@ def test_selection_takes_every_boundary_and_link_scenario_then_a_stratified_samp
     sampled = [n for n, r in sel.reasons.items() if r == ("sample",)]
     assert len(sampled) == 10 - sum(r != ("sample",) for r in sel.reasons.values())
     assert select_live(camp, scr, cfg) == sel                   # seeded
-    assert live_runs(camp, sel) == {f"{s.name}/{'none' if g is None else f'gamma_{g:g}'}"
-                                    for s, g in camp.runs() if s.name in sel.scenarios}
+    assert live_runs(camp, sel) == {r.id for r in camp.runs()
+                                    if r.scenario.name in sel.scenarios}
     # Fewer live slots than boundary scenarios: every boundary scenario still runs live.
     few = select_live(camp, scr, dataclasses.replace(cfg, live=1))
     assert {linked.name, names[3], names[5]} <= set(few.scenarios)
