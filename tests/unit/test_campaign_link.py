@@ -285,3 +285,54 @@ faults = [{ name = "fl", kind = "bias", actuator = 0, offset = 0.3, t0_s = 2.0 }
     assert (
         live - delayed == {r.id for r in runs if r.scenario.name in boundary} - delayed
     )
+
+
+def _record(link: str, variant: str, rms: float) -> dict:
+    return {
+        "run": f"s/{link}/{variant}",
+        "scenario": "s",
+        "variant": variant,
+        "gamma": None if variant == "none" else 10.0,
+        "status": "ok",
+        "link": {
+            "name": link,
+            "corr_delay_n": 25 if link == "late" else 0,
+            "netem": None,
+            "wdog_ms": None,
+            "realtime": False,
+        },
+        "link_measured": {"delay_ms": 100.0 if link == "late" else 0.0},
+        "scores": {
+            "faults": [{"delay_s": 0.05, "rms_error": rms, "recovery_s": None}],
+            "fault_free_s": 1.0,
+            "false_alarms": 0,
+            "peak_abs_u_add": [0.1, 0.5],
+        },
+    }
+
+
+def test_an_ftc_run_is_compared_with_the_no_ftc_run_on_its_own_link() -> None:
+    """Per link, the RMS ratio is to the no-FTC run of the same scenario on the same link;
+    over all links, the median of those ratios."""
+    from gcs_service.campaigns.report import summarize, summarize_links
+
+    recs = [
+        _record("ideal", "none", 0.4),
+        _record("ideal", "gamma_10", 0.02),
+        _record("late", "none", 0.5),
+        _record("late", "gamma_10", 0.1),
+    ]
+    records = {r["run"]: r for r in recs}
+    rows = {(r["link"], r["variant"]): r for r in summarize_links(records)}
+    assert rows[("ideal", "gamma_10")]["rms_ratio_vs_no_ftc_median"] == pytest.approx(
+        0.05
+    )
+    assert rows[("late", "gamma_10")]["rms_ratio_vs_no_ftc_median"] == pytest.approx(
+        0.2
+    )
+    assert rows[("late", "none")]["measured_delay_ms_median"] == 100.0
+    assert rows[("ideal", "gamma_10")]["corr_delay_n"] == 0
+    overall = {r["variant"]: r for r in summarize(records)}
+    assert overall["gamma_10"]["rms_ratio_vs_no_ftc_median"] == pytest.approx(0.125)
+    # One link setting only: no per-link summary.
+    assert summarize_links({k: v for k, v in records.items() if "/ideal/" in k}) == []
