@@ -22,6 +22,21 @@ VTOL = CONFIG_DIR / "vtol.toml"
 GAINS_DIR = CONFIG_DIR / "gains"
 
 
+def inject_bias(vehicle: Any, actuator: int, offset: float, t0_s: float) -> None:
+    """Arm a bias of ``offset`` on ``actuator`` (0: delta_c) from ``t0_s`` on a vehicle core
+    (``sim_vehicle.core.vehicle.Vehicle``), through its parameters and MAV_CMD_INJECT_FAILURE
+    as a GCS would; both must be accepted."""
+    p = vehicle.params
+    for name, value in ((f"FLT{actuator + 1}_TYPE", 1.0),
+                        (f"FLT{actuator + 1}_OFFSET", offset),
+                        (f"FLT{actuator + 1}_START", t0_s)):
+        assert p.set(name, value) is None
+    result, text = vehicle.inject_failure(mavlink2.FAILURE_UNIT_SYSTEM_SERVO,
+                                          mavlink2.FAILURE_TYPE_WRONG, actuator + 1,
+                                          now_s=vehicle.t_s)
+    assert result == mavlink2.MAV_RESULT_ACCEPTED, text
+
+
 def f32(x: float) -> float:
     """``x`` rounded to float32, as a MAVLink float field carries it."""
     return float(np.float32(x))

@@ -29,7 +29,7 @@ from gcs_service.service.protocol import (AlarmChanged, ControlOutcome, FramesRe
                                           GcsProtocol, GcsSettings, SampleAnswered,
                                           StatusReport)
 from sim_vehicle.core.vehicle import Vehicle, VehicleSettings
-from support import telemetry_at_rest, telemetry_frames
+from support import inject_bias, telemetry_at_rest, telemetry_frames
 
 VEHICLE = ("127.0.0.1", 14560)
 KEY = bytes(range(32))
@@ -95,15 +95,7 @@ class Harness:
         return answered
 
     def inject_bias(self, actuator: int, offset: float, t0_s: float) -> None:
-        p = self.vehicle.params
-        for name, value in ((f"FLT{actuator + 1}_TYPE", 1.0),
-                            (f"FLT{actuator + 1}_OFFSET", offset),
-                            (f"FLT{actuator + 1}_START", t0_s)):
-            assert p.set(name, value) is None
-        result, text = self.vehicle.inject_failure(mav.FAILURE_UNIT_SYSTEM_SERVO,
-                                                   mav.FAILURE_TYPE_WRONG, actuator + 1,
-                                                   now_s=self.vehicle.t_s)
-        assert result == mav.MAV_RESULT_ACCEPTED, text
+        inject_bias(self.vehicle, actuator, offset, t0_s)
 
 
 @pytest.mark.parametrize("signed", [True, False])

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mav  # type: ignore[import-untyped]
-from tolerance import assert_close
+from support import inject_bias
 
 from ftc_common.config import VehicleConfig, load_vehicle_config
 from ftc_common.errors import ConfigError
@@ -61,15 +61,7 @@ class ArduPilotLike:
         self.exact: list[tuple[int, np.ndarray, np.ndarray]] = []
 
     def inject_bias(self, actuator: int, offset: float, t0_s: float) -> None:
-        p = self.vehicle.params
-        for name, value in ((f"FLT{actuator + 1}_TYPE", 1.0),
-                            (f"FLT{actuator + 1}_OFFSET", offset),
-                            (f"FLT{actuator + 1}_START", t0_s)):
-            assert p.set(name, value) is None
-        result, text = self.vehicle.inject_failure(mav.FAILURE_UNIT_SYSTEM_SERVO,
-                                                   mav.FAILURE_TYPE_WRONG, actuator + 1,
-                                                   now_s=self.vehicle.t_s)
-        assert result == mav.MAV_RESULT_ACCEPTED, text
+        inject_bias(self.vehicle, actuator, offset, t0_s)
 
     def step(self, *, servo: bool = True) -> tuple[bytes, list[bytes]]:
         """The simulated vehicle's datagram of this sample, and the same sample as an
