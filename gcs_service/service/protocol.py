@@ -236,6 +236,8 @@ class GcsProtocol:
         """The real autopilot's telemetry map (monitor only), or None."""
         self.assembler: Any = (SampleAssembler() if self.mapped is None
                                else MappedAssembler(self.mapped))
+        self._enabled = settings.enabled and self.mapped is None
+        """Whether a vehicle's corrections start on (a real autopilot's never do)."""
         self._last_tick: float | None = None
         self._model: PredictorModel | None = None
         self.channels: dict[int, VehicleChannel] = {}
@@ -263,8 +265,7 @@ class GcsProtocol:
         # ready together step in one product (receive_datagrams); alone, a row steps as an
         # N = 1 core, with the same arithmetic as a core of its own.
         self._core = FtcCore(cfg.plant, gains, self.gamma, cfg.rates.dt_s, cfg.ftc.u_add_limit,
-                             enabled=settings.enabled and self.mapped is None,
-                             batch=MAX_CHANNELS, y_abs_max=Y_ABS_MAX)
+                             enabled=self._enabled, batch=MAX_CHANNELS, y_abs_max=Y_ABS_MAX)
         n, p = cfg.plant.n, cfg.plant.p
         self._ey_cols = slice(2 * n, 2 * n + p)   # e_y in the core's output row
         self._detector = DetectorSamples.of(self.detector, cfg.rates.dt_s,
@@ -662,7 +663,7 @@ class GcsProtocol:
         gamma = pending.get("gamma", tuple(self.gamma.tolist()))
         known = vehicle in self._pending or reason is None
         return ControlOutcome(vehicle, action, reason is None, reason,
-                              pending.get("enabled", self.settings.enabled), tuple(gamma),
+                              pending.get("enabled", self._enabled), tuple(gamma),
                               acknowledged, known, None)
 
     def _pend(self, vehicle: str, key: str, value: Any) -> None:
@@ -721,8 +722,7 @@ class GcsProtocol:
         pending = self._pending.pop(name, {})
         gamma = pending.get("gamma")
         ch = self._make_channel(sys_id, self.gamma if gamma is None else np.asarray(gamma),
-                                pending.get("enabled", self.settings.enabled)
-                                and self.mapped is None,
+                                pending.get("enabled", self._enabled),
                                 row=len(self.channels))
         if gamma is not None:
             ch.gamma_schedule = False          # the operator's Gamma holds whatever the delay
