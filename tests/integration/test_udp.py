@@ -364,6 +364,13 @@ def test_a_coalescing_window_serves_what_came_during_it_in_one_batch() -> None:
         for _ in range(n):
             await asyncio.sleep(0)
 
+    async def window_opened(link: UdpLink) -> None:
+        """Yield to the event loop until the wake-up that opens a window has run."""
+        for _ in range(1000):
+            if link._held is not None:
+                return
+            await asyncio.sleep(0)
+
     async def main() -> None:
         def on_batch(batch: list[tuple[bytes, tuple[str, int]]]) -> None:
             batches.append([d for d, _ in batch])
@@ -374,10 +381,7 @@ def test_a_coalescing_window_serves_what_came_during_it_in_one_batch() -> None:
             async with UdpLink(on_datagram=lambda d, a: None,
                                peers=[("127.0.0.1", port)]) as sender:
                 sender.send(b"0")
-                for _ in range(1000):              # the wake-up that opens the window
-                    if link._held is not None:
-                        break
-                    await asyncio.sleep(0)
+                await window_opened(link)
                 assert link._held == [(b"0", sender.local_address)] and batches == []
                 for i in range(1, 5):
                     sender.send(b"%d" % i)
@@ -389,10 +393,7 @@ def test_a_coalescing_window_serves_what_came_during_it_in_one_batch() -> None:
                 assert batches == [[b"0", b"1", b"2", b"3", b"4"]]
                 assert link.counters.received == 5 and link._held is None
                 sender.send(b"5")                  # reading resumed: a new window opens
-                for _ in range(1000):
-                    if link._held is not None:
-                        break
-                    await asyncio.sleep(0)
+                await window_opened(link)
                 assert link._held == [(b"5", sender.local_address)]
         assert batches[-1] == [b"5"]               # delivered at close
 
