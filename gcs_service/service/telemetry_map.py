@@ -36,7 +36,6 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from ftc_common.config import TableReader, read_toml
-from ftc_common.errors import ConfigError
 from ftc_common.mavlink.codec import Frame
 
 from gcs_service.core.channel import TelemetrySample
@@ -89,16 +88,6 @@ class TelemetryMap:
 
     def message_ids(self) -> tuple[int, ...]:
         return tuple(getattr(mavlink2, f"MAVLINK_MSG_ID_{n}") for n in self.messages)
-
-    def as_dict(self) -> dict[str, Any]:
-        def entry(v: MappedValue) -> dict[str, Any]:
-            f = v.field if v.index is None else f"{v.field}[{v.index}]"
-            return {"name": v.name, "message": v.message, "field": f, "scale": v.scale,
-                    "offset": v.offset}
-
-        return {"source": self.source, "autopilot": self.autopilot, "clock": self.clock,
-                "max_age_ms": self.max_age_ms, "component": self.component,
-                "y": [entry(v) for v in self.y], "u": [entry(v) for v in self.u]}
 
 
 def _message_class(r: TableReader, key: str) -> tuple[str, Any]:
