@@ -104,11 +104,21 @@ def test_every_document_of_a_live_run_keeps_the_contract(tmp_path: Path) -> None
         tap = Tap(sinfo["zenoh"])
         keys: queue.Queue[str] = queue.Queue()
         states: list[MonitorState] = []
+        subscribed = threading.Event()
+
+        def on_state(state: MonitorState) -> None:
+            states.append(state)
+            if state.services:
+                subscribed.set()
         monitor_cfg = ZenohConfig(listen=(), connect=tuple(sinfo["zenoh"]))
         monitor = threading.Thread(target=run_monitor, args=(monitor_cfg,), kwargs={
             "duration_s": 4 * TIMEOUT_S, "console": Console(file=io.StringIO(), width=240),
-            "keys": keys, "on_state": states.append}, daemon=True)
+            "keys": keys, "on_state": on_state}, daemon=True)
         monitor.start()
+        # The monitor has subscribed once it has the service's liveliness token (its history
+        # comes after its subscribers are declared): only then may the run start, or a fast
+        # lockstep run can end before the monitor sees any residual.
+        assert await asyncio.to_thread(subscribed.wait, TIMEOUT_S), "the monitor never connected"
         answers: dict[str, list[tuple[bool, str, Any]]] = {}
         try:
             # Before the vehicle is heard from: a certified Gamma waits for its first sample,
