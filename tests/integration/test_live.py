@@ -187,7 +187,8 @@ def test_service_killed_vehicle_stays_nominal_and_restart_resumes(cfg, tmp_path)
                 svc.kill()
                 await svc.wait()
                 t_killed = await _wait_sample_time(cli, 0.0, 5.0)
-                await _wait_sample_time(cli, t_killed + 3.0, 60.0)
+                # Every sample before t_launch was stepped before the second service existed.
+                t_launch = await _wait_sample_time(cli, t_killed + 3.0, 60.0)
                 svc2, _ = await _service(tmp_path, [port], "svc2")
                 t_restart = await _wait_sample_time(cli, 0.0, 5.0)
                 await asyncio.wait_for(vehicle.wait(), 120.0)
@@ -195,9 +196,9 @@ def test_service_killed_vehicle_stays_nominal_and_restart_resumes(cfg, tmp_path)
         finally:
             await stop_process(vehicle)
         t, y, _u, u_applied = read_vehicle_tlog(tmp_path / "vehicle1.tlog")
-        return t, y, u_applied, np.array([t_killed, t_restart])
+        return t, y, u_applied, np.array([t_launch, t_restart])
 
-    t, y, u_applied, (t_killed, t_restart) = asyncio.run(scenario())
+    t, y, u_applied, (t_launch, t_restart) = asyncio.run(scenario())
     assert t[-1] == pytest.approx(20.0)
     # With a 2 ms lockstep timeout, a service stalled by a loaded host leaves some samples
     # unanswered (the vehicle steps on, and its watchdog trips after 20 ms). Compensation is
@@ -207,13 +208,17 @@ def test_service_killed_vehicle_stays_nominal_and_restart_resumes(cfg, tmp_path)
     k_us = np.round(t * 1e6).astype(np.int64)
     fed = np.array([all(int(k - j * 4000) in answered for j in range(6)) for k in k_us])
     # At least 0.2 s of fed samples on each side to judge (a second is there on an idle host).
-    before = (t > 3.0) & (t < t_killed) & fed
+    # The kill and the relaunch are placed from the vehicle's own log, not from when the test
+    # client happened to read a frame: the last correction of the first service, and the
+    # last sample stepped before the second one was started.
+    svc1_last = max(k for k in answered if k < t_launch * 1e6) * 1e-6
+    before = (t > 3.0) & (t <= svc1_last) & fed
     assert before.sum() >= 50
     # Compensating: u_add within 0.1 of -0.5 on at least 90 % of the judged samples (a stall
     # of the service beyond its telemetry timeout resets its observer, whose warm-up sends
     # zeros that the vehicle applies; that is the loaded host, not the loop).
     assert np.mean(np.abs(u_applied[before, 1] + 0.5) < 0.1) >= 0.9   # before the kill
-    orphan = (t > t_killed + 0.1) & (t < t_restart)
+    orphan = (t > svc1_last + 0.1) & (t < t_launch)
     assert orphan.sum() > 250                                  # ran on without a service
     assert np.all(u_applied[orphan] == 0.0)                    # watchdog: nominal autopilot
     assert np.all(np.isfinite(y)) and np.abs(y).max() < 10.0   # and stable
