@@ -80,6 +80,13 @@ class Run:
     status: dict[str, Any]
     alarms: list[tuple[str, str, float]]
     netem: dict[str, int] = field(default_factory=dict)
+    accepted_at_s: list[float] = field(default_factory=list)
+    """The simulated time at which each correction the vehicle accepted was judged."""
+
+    def longest_gap_s(self, t0_s: float, t1_s: float) -> float:
+        """The longest stretch of [t0_s, t1_s] with no accepted correction."""
+        at = [t0_s] + [a for a in self.accepted_at_s if t0_s < a < t1_s] + [t1_s]
+        return float(np.diff(at).max())
 
     def rms(self, cfg: VehicleConfig, t0: float, t1: float) -> float:
         r = reference(cfg.plant, cfg.scenario.u_ref)
@@ -102,6 +109,7 @@ def run_link(cfg: VehicleConfig, gains: GainSet, spec_v: NetemSpec | None,
     got = {"n": 0, "reordered": 0, "max": -1}
     before = {"received": 0, "stale": 0, "accepted": 0}
     wdog_raised = [False]
+    accepted_at: list[float] = []
 
     def send(net: Netem | None, deliver: Callable[[], None]) -> None:
         if net is None:
@@ -118,7 +126,10 @@ def run_link(cfg: VehicleConfig, gains: GainSet, spec_v: NetemSpec | None,
                 got["max"] = max(got["max"], t_us)
                 drops = dict(v.guard.drops)
                 accepted = v.guard.accepted
-            v.handle(frame, max(v.t_s, loop.now), VEHICLE)
+            now = max(v.t_s, loop.now)
+            v.handle(frame, now, VEHICLE)
+            if frame.name == "SET_ACTUATOR_CONTROL_TARGET" and v.guard.accepted > accepted:
+                accepted_at.append(now)
             if frame.name == "SET_ACTUATOR_CONTROL_TARGET" and not wdog_raised[0]:
                 before["received"] += 1
                 before["stale"] += v.guard.drops["stale"] - drops["stale"]
@@ -181,7 +192,7 @@ def run_link(cfg: VehicleConfig, gains: GainSet, spec_v: NetemSpec | None,
     return Run(t=np.array(ts), y=np.array(ys), u_applied=np.array(us),
                vehicle_drops={k: n for k, n in v.drop_counts().items() if n},
                corrections_received=got["n"], reordered=got["reordered"], before_wdog=before,
-               status=status, alarms=alarms,
+               status=status, alarms=alarms, accepted_at_s=accepted_at,
                netem={f"{side}_{k}": getattr(n, k) for side, n in (("vehicle", net_v),
                                                                  ("service", net_s))
                       if n is not None for k in ("dropped", "delayed")})

@@ -51,6 +51,8 @@ from gcs_service.bus.zenoh_config import ZenohConfig
 from link_sim import (DURATION_S, FAULT, LOSSY, SERVICE_SEED,  # the scenario, defined once
                       VEHICLE_SEED, WDOG_AT_S, WDOG_MS, run_link)
 
+STALL_S = 0.1
+"""No accepted correction for this long is a host stall; the link alone makes under 50 ms."""
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG = str(ROOT / "config" / "vtol.toml")
 SYNTH = str(ROOT / "config" / "gains" / "synth.toml")
@@ -147,6 +149,14 @@ class GuardReplay:
     before_wdog: dict[str, int]
     """Corrections received before SIM_WDOG_MS was set: received, stale, accepted."""
     reports: list[tuple[int, dict[str, int]]]
+    accepted_at_us: list[int] = field(default_factory=list)
+    """The vehicle's simulated time at which each accepted correction was judged."""
+
+    def longest_gap_s(self, t0_s: float, t1_s: float) -> float:
+        """The longest stretch of simulated time in [t0_s, t1_s] with no accepted correction."""
+        at = np.array([t0_s * 1e6] + [a for a in self.accepted_at_us if t0_s * 1e6 < a < t1_s * 1e6]
+                      + [t1_s * 1e6])
+        return float(np.diff(at).max()) * 1e-6
 
 
 def _frames(tlog: Path) -> Iterator[tuple[int, Any]]:
@@ -182,6 +192,7 @@ def replay_guard(tlog: Path) -> GuardReplay:
     counts = {"out_of_order": 0, "stale": 0}
     before = {"received": 0, "stale": 0, "accepted": 0}
     reports: list[tuple[int, dict[str, int]]] = []
+    accepted_at: list[int] = []
     for t_us, m in frames:
         kind, src = m.get_type(), m.get_srcSystem()
         if kind == "ACTUATOR_CONTROL_TARGET" and src == 1:
@@ -206,11 +217,12 @@ def replay_guard(tlog: Path) -> GuardReplay:
                 before["stale"] += early
             else:
                 last_accepted = t
+                accepted_at.append(now_us)
                 before["accepted"] += early
         elif kind == "STATUSTEXT" and src == 1 and m.text.startswith("drops:"):
             reports.append((newest_sent, {k: int(v) for k, v in
                                           (item.split("=") for item in m.text.split()[1:])}))
-    return GuardReplay(n, reordered, wdog_at, counts, before, reports)
+    return GuardReplay(n, reordered, wdog_at, counts, before, reports, accepted_at)
 
 
 async def run_realtime(tmp: Path, vehicle_netem: str | None, service_netem: str | None) -> Run:
@@ -284,15 +296,34 @@ async def run_realtime(tmp: Path, vehicle_netem: str | None, service_netem: str 
     return Run(t=t, y=y, u_applied=u_applied, drop_reports=g.reports, wdog_set_at_us=g.wdog_at_us,
                corrections=g.corrections, reordered=g.reordered, replicated=g.counts,
                status=status, extra={"alarms": alarms, "before_wdog": g.before_wdog,
-                                     "vehicle_log": (tmp / "vehicle.log").read_text()})
+                                     "vehicle_log": (tmp / "vehicle.log").read_text(),
+                                     "stall_s": g.longest_gap_s(FAULT[2], FAULT[2] + 2.0)})
 
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Run]:
+    """The lossy run, once more (at most twice) if the host stalled the loop at the fault's onset.
+
+    The seeded link loses 10 % of frames and delays each by at most 30 ms, so the longest
+    stretch without an accepted correction it makes is a few lost frames in a row: 37 ms in the
+    two seconds after the onset on this seeded link in memory, held under 50 ms by
+    ``tests/unit/test_lossy_link.py`` (under 50 ms on 14 other seed pairs too). A stretch of STALL_S or more in
+    the two seconds after the onset is the host (a process not scheduled), not the link, and
+    the compensation verdicts below would measure it. Such a run is reported and repeated; every
+    verdict is then passed on a run the link alone shaped, and fails if none was."""
     tmp = tmp_path_factory.mktemp("loss")
-    lossy = asyncio.run(run_realtime(tmp / "lossy", f"{LOSSY},seed={VEHICLE_SEED}",
-                                     f"{LOSSY},seed={SERVICE_SEED}"))
+    for attempt in range(3):
+        lossy = asyncio.run(run_realtime(tmp / f"lossy{attempt}", f"{LOSSY},seed={VEHICLE_SEED}",
+                                         f"{LOSSY},seed={SERVICE_SEED}"))
+        if lossy.extra["stall_s"] < STALL_S:
+            break
+        print(f"lossy run {attempt}: no accepted correction for {lossy.extra['stall_s']:.3f} s "
+              f"after the onset (host stall); repeating")
     return {"lossy": lossy}
+
+
+def test_no_host_stall_at_the_onset(runs: dict[str, Run]) -> None:
+    assert runs["lossy"].extra["stall_s"] < STALL_S, runs["lossy"].extra["stall_s"]
 
 
 def test_the_whole_scenario_ran_in_real_time(runs: dict[str, Run]) -> None:

@@ -51,6 +51,13 @@ def test_the_same_seeds_give_the_same_run(cfg: VehicleConfig, synth: GainSet,
     assert again.vehicle_drops == first.vehicle_drops and again.alarms == first.alarms
 
 
+def test_the_link_alone_leaves_no_long_stretch_without_a_correction(runs: dict[str, Run]) -> None:
+    """What ``tests/integration/test_packet_loss.py`` takes for a host stall (0.1 s without an
+    accepted correction after the onset) is twice what this link makes in memory (37 ms)."""
+    assert runs["lossy"].longest_gap_s(FAULT[2], FAULT[2] + 2.0) < 0.05
+    assert runs["lossless"].longest_gap_s(FAULT[2], FAULT[2] + 2.0) <= 0.0041   # every sample
+
+
 def test_loop_stays_stable_and_bounded_under_loss(runs: dict[str, Run]) -> None:
     for name, run in runs.items():
         assert np.all(np.isfinite(run.y)) and np.all(np.isfinite(run.u_applied)), name
