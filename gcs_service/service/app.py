@@ -19,9 +19,11 @@ import argparse
 import asyncio
 import gc
 import logging
+import queue
 import re
 import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -71,6 +73,36 @@ MAX_FRAMES_PER_DATAGRAM = 16
 
 _NAME = re.compile(r"[A-Za-z0-9_.-]+")   # one Zenoh key chunk, and a file name
 _SYSID_PREFIX = re.compile(r"\s*[^=:/]*=")  # "SYSID=" before a URL (a URL has no "=" first)
+
+
+class AlarmPublisher:
+    """Logs and publishes alarms on a thread of its own, in the order they were raised.
+
+    The alarm log acknowledges an alarm only once it is ``fsync``'d
+    (:mod:`gcs_service.bus.alarm_log`), and on a busy disk an fsync takes tens of
+    milliseconds: 76 ms was seen under ``bench/bench_fuzz.py``'s flood, long enough for the
+    vehicle to step nineteen samples uncorrected. Here the event loop only queues the alarm,
+    and the thread (which waits on the disk without the GIL) writes it, then publishes it: an
+    alarm seen on Zenoh is in the log first, as before.
+    """
+
+    def __init__(self, publish: Any) -> None:
+        self._publish = publish
+        self._queue: queue.SimpleQueue[tuple[str, dict[str, Any]] | None] = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._run, name="alarm-publisher", daemon=True)
+        self._thread.start()
+
+    def submit(self, vehicle: str, event: dict[str, Any]) -> None:
+        self._queue.put((vehicle, event))
+
+    def _run(self) -> None:
+        while (item := self._queue.get()) is not None:
+            self._publish(*item)
+
+    def close(self) -> None:
+        """Publish what is queued, then stop the thread."""
+        self._queue.put(None)
+        self._thread.join()
 
 
 @dataclass(frozen=True)
@@ -167,6 +199,8 @@ class Service:
         self.sinks: list[Any] = []
         """Recording and viewing (:mod:`gcs_service.viz.sink`): each gets every batch of
         events and the datagrams sent."""
+        self._alarms: AlarmPublisher | None = None
+        """While :meth:`run` runs: the thread that logs and publishes alarms."""
 
     # The protocol's state, as the service's (tests and the status document read these).
     codec = property(lambda self: self.protocol.codec)
@@ -266,10 +300,19 @@ class Service:
                 bus.publish_fault(ev.vehicle, fault_doc(ev.vehicle, ev.state))
 
     def _publish_alarm(self, name: str, event: dict[str, Any]) -> None:
+        """Log and publish an alarm: on the alarm thread while the service runs, else here."""
+        if self._alarms is not None:
+            self._alarms.submit(name, event)
+        else:
+            self._publish_alarm_now(name, event)
+
+    def _publish_alarm_now(self, name: str, event: dict[str, Any]) -> None:
         try:
             self.bus.publish_alarm(name, event)
         except OSError as exc:   # the log failed; the alarm itself went out
             log.error("alarm log write failed: %s", exc)
+        except Exception:        # noqa: BLE001 - an alarm that cannot go out must not stop the service
+            log.exception("alarm for %s not published", name)
 
     def _send(self, data: bytes, addr: Address | None = None) -> None:
         assert self.link is not None
@@ -347,6 +390,8 @@ class Service:
         async with link:
             self.link = link
             self._loop = asyncio.get_running_loop()
+            if self.bus is not None:
+                self._alarms = AlarmPublisher(self._publish_alarm_now)
             if self.standby is not None:
                 self.standby.attach(self._loop)
             self.protocol.vehicles = link.allowed_peers     # as the link resolved them
@@ -367,6 +412,10 @@ class Service:
                 # period still ends its recording and its Zenoh stream with one.
                 self.protocol.report_status(time.monotonic())
                 self._flush()
+                if self._alarms is not None:
+                    # Every alarm raised is logged and published before the service stops.
+                    self._alarms.close()
+                    self._alarms = None
                 if self.standby is not None:
                     self.standby.detach()
                 self.link = None
