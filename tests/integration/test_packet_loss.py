@@ -307,9 +307,9 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Run]:
     The seeded link loses 10 % of frames and delays each by at most 30 ms, so the longest
     stretch without an accepted correction it makes is a few lost frames in a row: 37 ms in the
     two seconds after the onset on this seeded link in memory, held under 50 ms by
-    ``tests/unit/test_lossy_link.py`` (under 50 ms on 14 other seed pairs too). A stretch of STALL_S or more in
-    the two seconds after the onset is the host (a process not scheduled), not the link, and
-    the compensation verdicts below would measure it. Such a run is reported and repeated; every
+    ``tests/unit/test_lossy_link.py`` (30 to 41 ms on 13 other seed pairs). A stretch of
+    STALL_S or more there is the host (a process not scheduled), not the link, and the
+    compensation verdicts below would measure it. Such a run is reported and repeated; every
     verdict is then passed on a run the link alone shaped, and fails if none was."""
     tmp = tmp_path_factory.mktemp("loss")
     for attempt in range(3):
