@@ -237,6 +237,11 @@ def drive(
         # sample it did answer is this one.
         "cpu_us_per_answered": cpu / max(1, int(np.isfinite(flat).sum())) * 1e6,
         "cpu_share": cpu / (samples * dt),
+        # Where in the run the late samples are: a start-up transient, or spread over it.
+        "by_second": [{"second": int(a * dt), "late": int(np.sum(lat[:, a:b] > DEADLINE_S)),
+                       "p99_ms": _percentile_ms(lat[:, a:b].ravel(), 99)}
+                      for a, b in ((a, min(samples, a + round(1 / dt)))
+                                   for a in range(0, samples, round(1 / dt)))],
     }
 
 
@@ -298,6 +303,10 @@ def run_size(
                 f"({row['cpu_share'] * 100:5.1f} % of a core)",
                 flush=True,
             )
+            if row["within_20ms"] < 1.0:
+                print("  " + " " * 14 + " by second of the run, late beyond 20 ms / p99 (ms): "
+                      + ", ".join(f"{b['late']} / {b['p99_ms']:.1f}" for b in row["by_second"]),
+                      flush=True)
             for s in socks:  # drain what is left of this run
                 s.setblocking(False)
                 try:
