@@ -91,6 +91,7 @@ class FtcCore:
         self._enabled = enabled
         self.y_abs_max = y_abs_max
         self.C = plant.C
+        self._C_pinv_T = np.linalg.pinv(self.C).T   # reset's least-squares x^ from y, once
         self._plant, self._gains = plant, gains
         self._sl = _layout(n, p, m)
         self._design(gamma)
@@ -218,7 +219,7 @@ class FtcCore:
         self.check(y, np.zeros((self.N, self.m)))
         ix, ide, iyp, ieyp, _, _ = self._sl
         if x_hat0 is None:
-            x_hat0 = y @ np.linalg.pinv(self.C).T
+            x_hat0 = y @ self._C_pinv_T
         self._s[:, ix] = x_hat0
         self._s[:, ide] = 0.0
         self._s[:, iyp] = y

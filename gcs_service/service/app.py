@@ -75,6 +75,10 @@ _NAME = re.compile(r"[A-Za-z0-9_.-]+")   # one Zenoh key chunk, and a file name
 _SYSID_PREFIX = re.compile(r"\s*[^=:/]*=")  # "SYSID=" before a URL (a URL has no "=" first)
 
 
+TIMER_PARTS = 10
+"""The once-a-second timer runs in this many slices of the vehicles, one every 100 ms."""
+
+
 class AlarmPublisher:
     """Logs and publishes alarms on a thread of its own, in the order they were raised.
 
@@ -366,10 +370,11 @@ class Service:
 
     # ------------------------------------------------------------------ timers
 
-    def tick(self) -> None:
-        """Once a second: heartbeat to every vehicle, link supervision, status; and whether
+    def tick(self, part: int = 0, parts: int = 1) -> None:
+        """Heartbeats, link supervision and status, once a second per vehicle: all of them,
+        or the ``part``-th of ``parts`` slices (:meth:`GcsProtocol.handle_timer`); and whether
         datagrams gather before they are served (two vehicles heard or more)."""
-        self.protocol.handle_timer(time.monotonic())
+        self.protocol.handle_timer(time.monotonic(), part, parts)
         self._flush()
         link = self.link
         if link is not None and self._poll_s <= 0:
@@ -422,12 +427,16 @@ class Service:
                 self._loop = None
 
     async def _ticker(self, stop: asyncio.Event) -> None:
-        """Tick once a second after the first (which :meth:`run` does itself)."""
+        """After the first tick (which :meth:`run` does itself, for every vehicle), the second
+        in TIMER_PARTS slices: every vehicle is still served once a second, and no turn of
+        the event loop serves more than a slice of the fleet."""
+        part = 0
         while not stop.is_set():
             try:
-                await asyncio.wait_for(stop.wait(), timeout=1.0)
+                await asyncio.wait_for(stop.wait(), timeout=1.0 / TIMER_PARTS)
             except TimeoutError:
-                self.tick()
+                self.tick(part, TIMER_PARTS)
+                part = (part + 1) % TIMER_PARTS
 
 
 # ---------------------------------------------------------------------- command line
@@ -675,6 +684,7 @@ def run(opts: ServiceOptions, cfg: VehicleConfig, gains: GainSet) -> int:
             alarm_log = stack.enter_context(_open_alarm_log(opts.alarm_log))
             print(f"gcs-service: alarm log {opts.alarm_log}", file=sys.stderr, flush=True)
         service.warm_up()
+        service.protocol.prepare_channels()
         # Everything allocated so far lives as long as the process: keep it out of the cyclic
         # collector, so that a full collection in the hot path has only the new objects to scan.
         gc.freeze()

@@ -253,6 +253,8 @@ class GcsProtocol:
         self.gamma = np.broadcast_to(np.asarray(g, float), (cfg.plant.m,)).copy()
         self.certified_gammas = certified_gammas(gains.certificate, cfg.plant.m)
         self._pending: dict[str, dict[str, Any]] = {}   # control for vehicles not heard yet
+        self._prepared: dict[int, VehicleChannel] = {}  # built before heard (prepare_channels)
+        self._rows = 0                                  # rows of the batched core taken
         self._confirmed_link_alarms: set[str] = set()   # names whose link alarm is still open
         self._out: list[tuple[bytes, Address | None]] = []
         self._events: list[Event] = []
@@ -452,8 +454,8 @@ class GcsProtocol:
     def _channel(self, sys_id: int) -> VehicleChannel | None:
         ch = self.channels.get(sys_id)
         if ch is None:
-            if len(self.channels) >= MAX_CHANNELS:     # cannot happen: sysids are 8 bits
-                return None
+            if sys_id not in self._prepared and self._rows >= MAX_CHANNELS:
+                return None                            # cannot happen: sysids are 8 bits
             ch = self.channels[sys_id] = self._new_channel(sys_id)
         return ch
 
@@ -497,25 +499,41 @@ class GcsProtocol:
         codec = self._codec_for(data)
         self._receive_frames(self._decode(codec, data), addr, now)
 
-    def handle_timer(self, now: float) -> None:
-        """Once a second: a heartbeat to every vehicle, link supervision, a status per vehicle."""
-        self.bindings.release_stale(now)
-        self._out.extend(self._heartbeats())
-        if self.mapped is None:
-            self._out.extend(self._watchdog_reads())
-        else:
-            self._out.extend(self._stream_requests(now))
-        for sys_id, ch in self.channels.items():
-            for ev in ch.on_tick(now):
-                self._events.append(AlarmChanged(self.vehicle_name(sys_id), ev))
-        self.report_status(now)
+    def handle_timer(self, now: float, part: int = 0, parts: int = 1) -> None:
+        """Once a second: a heartbeat to every vehicle, link supervision, a status per vehicle.
 
-    def report_status(self, now: float) -> None:
-        """A :class:`StatusReport` per vehicle heard from: once a second from
-        :meth:`handle_timer`, and once more when the service stops, so that every recording
-        and subscriber ends with each vehicle's final counters however short the run."""
+        With ``parts`` > 1 the second is served in that many calls, ``part`` = 0 .. parts - 1
+        in turn: each serves the vehicles whose system id is ``part`` modulo ``parts`` (and
+        the configured addresses of that rank), and part 0 also what is not per vehicle. So a
+        fleet's heartbeats, watchdog reads and status documents are spread over the second
+        instead of holding the event loop at once (100 vehicles in one call: 9 to 16 ms on
+        the machine of docs/performance.md, every sample arriving meanwhile waiting). Every vehicle is
+        still served once per cycle of ``parts`` calls."""
+        if not 0 <= part < parts:
+            raise ValueError(f"handle_timer: part {part} of {parts}")
+        first = part == 0
+        if first:
+            self.bindings.release_stale(now)
+        self._out.extend(self._heartbeats(part, parts))
+        if self.mapped is None:
+            self._out.extend(self._watchdog_reads(part, parts))
+        elif first:
+            self._out.extend(self._stream_requests(now))
+        for sys_id, ch in list(self.channels.items()):
+            if sys_id % parts == part:
+                for ev in ch.on_tick(now):
+                    self._events.append(AlarmChanged(self.vehicle_name(sys_id), ev))
+        self.report_status(now, part, parts)
+
+    def report_status(self, now: float, part: int = 0, parts: int = 1) -> None:
+        """A :class:`StatusReport` per vehicle heard from (of those whose system id is
+        ``part`` modulo ``parts``): once a second from :meth:`handle_timer`, and once more
+        for all when the service stops, so that every recording and subscriber ends with
+        each vehicle's final counters however short the run."""
         drops = self.drop_counts()
         for sys_id, ch in self.channels.items():
+            if sys_id % parts != part:
+                continue
             name = self.vehicle_name(sys_id)
             st = ch.status()
             st.update({"t_s": ch.last_t_s or 0.0, "uptime_s": now - self.started,
@@ -532,13 +550,17 @@ class GcsProtocol:
                        "gain_set": self.gains.name, "units": dict(STATUS_UNITS)})
             self._events.append(StatusReport(name, st))
 
-    def _watchdog_reads(self) -> list[tuple[bytes, Address | None]]:
+    def _watchdog_reads(self, part: int = 0, parts: int = 1) -> list[tuple[bytes, Address | None]]:
         """A PARAM_REQUEST_READ of SIM_WDOG_MS, in a datagram of its own (one frame per
-        datagram, as every recording expects), to each vehicle heard from whose value is due.
-        The service reads that safety limit and never writes it."""
+        datagram, as every recording expects), to each vehicle heard from whose value is due
+        (of those whose system id is ``part`` modulo ``parts``). The service reads that
+        safety limit and never writes it."""
         out: list[tuple[bytes, Address | None]] = []
-        self._ticks += 1
+        if part == 0:
+            self._ticks += 1
         for sys_id, ch in list(self.channels.items()):
+            if sys_id % parts != part:
+                continue
             addr = self.address_of.get(sys_id)
             # Read until known, then every WATCHDOG_REREAD ticks and every tick while its
             # alarm is raised: a PARAM_SET's broadcast echo may have been lost on the link.
@@ -592,17 +614,24 @@ class GcsProtocol:
                 total[k] = total.get(k, 0) + n
         return total
 
-    def _heartbeats(self) -> list[tuple[bytes, Address | None]]:
+    def _heartbeats(self, part: int = 0, parts: int = 1) -> list[tuple[bytes, Address | None]]:
         """One HEARTBEAT for every vehicle (None: all of them), signed with the key each
         verifies: the key of the sysid bound to its address; for an address not bound yet, the
         shared key and every key of a vehicle not bound yet (whichever vehicle is there finds
-        the one it can verify, and learns the service from it)."""
+        the one it can verify, and learns the service from it). With ``parts`` > 1: the
+        configured addresses of rank ``part`` modulo ``parts`` in sorted order, each sent to
+        its own address."""
         own = self.vehicle_codecs
         if not own:
-            return [(encode_heartbeat(self.codec), None)]
+            if parts == 1:
+                return [(encode_heartbeat(self.codec), None)]
+            beat = encode_heartbeat(self.codec)
+            return [(beat, a) for i, a in enumerate(sorted(self.vehicles)) if i % parts == part]
         unbound = [c for s, c in own.items() if self.bindings.address(s) is None]
         out: list[tuple[bytes, Address | None]] = []
-        for addr in sorted(self.vehicles):
+        for i, addr in enumerate(sorted(self.vehicles)):
+            if i % parts != part:
+                continue
             sysids = self.bindings.sysids_at(addr)
             codecs = [self.codec, *unbound] if not sysids else []
             for s in sysids:
@@ -717,13 +746,45 @@ class GcsProtocol:
 
     # ------------------------------------------------------------------ helpers
 
+    def prepare_channels(self) -> int:
+        """Build the channels of the vehicles pinned to their address (``bindings``) now,
+        before any is heard; returns how many were built.
+
+        A channel costs about 0.2 ms to build (observer rows, detector, link estimate,
+        predictor state). Built at its vehicle's first sample, a fleet that starts together
+        pays for all of them in one turn of the event loop: 100 vehicles held it for about
+        20 ms, and the samples that queued meanwhile were late for the next 0.15 s. A
+        prepared channel is taken at its vehicle's first sample, and only then counts as
+        heard (status, alarms); until then nothing of it is visible."""
+        built = 0
+        for sys_id in sorted(self.settings.bindings):
+            if sys_id not in self.channels and sys_id not in self._prepared:
+                self._prepared[sys_id] = self._make_channel(sys_id, self.gamma, self._enabled,
+                                                            row=self._take_row())
+                built += 1
+        return built
+
+    def _take_row(self) -> int:
+        """The next free row of the batched core and detector (rows are never given back)."""
+        row, self._rows = self._rows, self._rows + 1
+        return row
+
     def _new_channel(self, sys_id: int) -> VehicleChannel:
         name = self.vehicle_name(sys_id)
         pending = self._pending.pop(name, {})
         gamma = pending.get("gamma")
-        ch = self._make_channel(sys_id, self.gamma if gamma is None else np.asarray(gamma),
-                                pending.get("enabled", self._enabled),
-                                row=len(self.channels))
+        ch = self._prepared.pop(sys_id, None)
+        if ch is not None and ("gamma" in pending or "enabled" in pending):
+            # The operator chose for it before it was heard: built anew with that, on the
+            # prepared channel's row.
+            row = ch.core._r  # type: ignore[attr-defined]
+            ch = None
+        else:
+            row = None
+        if ch is None:
+            ch = self._make_channel(sys_id, self.gamma if gamma is None else np.asarray(gamma),
+                                    pending.get("enabled", self._enabled),
+                                    row=self._take_row() if row is None else row)
         if gamma is not None:
             ch.gamma_schedule = False          # the operator's Gamma holds whatever the delay
         if name in self._confirmed_link_alarms:

@@ -74,7 +74,8 @@ def _protocol(
 class Side:
     """The vehicles and their protocol(s): one for all (batched) or one each (alone)."""
 
-    def __init__(self, cfg: VehicleConfig, gains: GainSet, batched: bool) -> None:
+    def __init__(self, cfg: VehicleConfig, gains: GainSet, batched: bool,
+                 prepared: bool = False) -> None:
         self.batched = batched
         self.vehicles = {
             s: Vehicle(cfg, gains, VehicleSettings(sysid=s, lockstep=True))
@@ -85,6 +86,12 @@ class Side:
         }
         if batched:
             shared = _protocol(cfg, gains, SYSIDS)
+            if prepared:
+                # Built before any is heard; LOW_GAMMA's and NO_FTC's pending choices are
+                # then applied by building theirs anew at their first sample.
+                assert shared.prepare_channels() == len(SYSIDS)
+                assert shared.prepare_channels() == 0 and shared.channels == {}
+                self.prepared = dict(shared._prepared)
             self.protos = {s: shared for s in SYSIDS}
         else:
             self.protos = {s: _protocol(cfg, gains, (s,)) for s in SYSIDS}
@@ -171,14 +178,22 @@ class Side:
                     self.u_add[int(name.removeprefix("vehicle"))].append((t, *u, *e))
 
 
+@pytest.mark.parametrize("prepared", [False, True], ids=["built_when_heard", "prepared"])
 def test_each_vehicle_of_a_mixed_fleet_equals_itself_served_alone(
-    cfg: VehicleConfig, synth: GainSet
+    cfg: VehicleConfig, synth: GainSet, prepared: bool
 ) -> None:
-    fleet, alone = Side(cfg, synth, True), Side(cfg, synth, False)
+    """Also with the pinned vehicles' channels built before any is heard
+    (``prepare_channels``): the same numbers, counters and alarms."""
+    fleet, alone = Side(cfg, synth, True, prepared), Side(cfg, synth, False)
     for k in range(ROUNDS):
         fleet.round(k)
         alone.round(k)
     proto = fleet.protos[1]
+    if prepared:
+        assert proto._prepared == {}
+        for s in SYSIDS:          # the prepared channel itself, unless the operator chose
+            assert (proto.channels[s] is fleet.prepared[s]) == (s not in (LOW_GAMMA, NO_FTC))
+            assert proto.channels[s].core._r == fleet.prepared[s].core._r
     assert fleet.answered_events < alone.answered_events / 3  # one event per wake-up
     for s in SYSIDS:
         a, b = np.array(fleet.y[s]), np.array(alone.y[s])

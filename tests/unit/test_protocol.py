@@ -625,3 +625,44 @@ def test_vehicle_options_bind_and_key_by_sysid(tmp_path: Path) -> None:
         with pytest.raises(ConfigError) as err:
             vehicle_keys(bad)
         assert "\n" not in str(err.value)
+
+
+def test_the_timer_in_slices_serves_every_vehicle_once_a_cycle(cfg: VehicleConfig,
+                                                                synth: GainSet) -> None:
+    """``handle_timer(now, part, parts)``: over one cycle of ``parts`` calls every vehicle gets
+    one heartbeat, one watchdog read and one status, and no call serves more than its slice;
+    one call with the default serves them all, as before."""
+    from gcs_service.service.protocol import StatusReport
+
+    n, parts = 23, 10
+    addrs = [("127.0.0.1", 15000 + s) for s in range(1, n + 1)]
+    proto = GcsProtocol(cfg, synth, GcsSettings(vehicles=tuple(addrs), gamma=(10.0, 10.0)),
+                        codec=MavCodec(system_id=GCS_SYSID, component_id=GCS_COMPID))
+    for s, addr in enumerate(addrs, start=1):
+        proto.receive_datagram(telemetry_at_rest(MavCodec(system_id=s, component_id=VEHICLE_COMPID),
+                                                 0), addr, 0.0)
+    proto.datagrams_to_send(), proto.events()
+    reader = MavCodec(system_id=200, component_id=1)
+
+    def served(now: float, *args: int) -> tuple[list[tuple[str, Any]], list[str]]:
+        proto.handle_timer(now, *args)
+        sent = [(f.name, to) for data, to in proto.datagrams_to_send() for f in reader.decode(data)]
+        return sent, [e.vehicle for e in proto.events() if type(e) is StatusReport]
+
+    beats: list[Any] = []
+    reads: list[Any] = []
+    statuses: list[str] = []
+    for part in range(parts):
+        sent, st = served(1.0 + 0.1 * part, part, parts)
+        assert len(st) <= -(-n // parts)
+        assert {proto.vehicle_name(s) for s in range(1, n + 1) if s % parts == part} == set(st)
+        beats += [to for name, to in sent if name == "HEARTBEAT"]
+        reads += [to for name, to in sent if name == "PARAM_REQUEST_READ"]
+        statuses += st
+    assert sorted(beats) == sorted(addrs) and sorted(reads) == sorted(addrs)
+    assert sorted(statuses) == sorted(proto.vehicle_name(s) for s in range(1, n + 1))
+    sent, st = served(2.0)                       # all at once, as before
+    assert [to for name, to in sent if name == "HEARTBEAT"] == [None]
+    assert len(st) == n and len([1 for name, _ in sent if name == "PARAM_REQUEST_READ"]) == n
+    with pytest.raises(ValueError, match="part 10 of 10"):
+        proto.handle_timer(3.0, 10, 10)
