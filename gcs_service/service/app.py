@@ -76,7 +76,9 @@ _SYSID_PREFIX = re.compile(r"\s*[^=:/]*=")  # "SYSID=" before a URL (a URL has n
 
 
 TIMER_PARTS = 10
-"""The once-a-second timer runs in this many slices of the vehicles, one every 100 ms."""
+"""The once-a-second timer runs in at most this many slices of the vehicles (100 ms apart)."""
+VEHICLES_PER_SLICE = 10
+"""About this many vehicles per slice of the timer (100 vehicles: 10 slices)."""
 
 
 class AlarmPublisher:
@@ -428,15 +430,21 @@ class Service:
 
     async def _ticker(self, stop: asyncio.Event) -> None:
         """After the first tick (which :meth:`run` does itself, for every vehicle), the second
-        in TIMER_PARTS slices: every vehicle is still served once a second, and no turn of
-        the event loop serves more than a slice of the fleet."""
-        part = 0
+        in slices of about VEHICLES_PER_SLICE vehicles, at most TIMER_PARTS: every vehicle is
+        still served once a second, and no turn of the event loop serves more than a slice
+        of the fleet. With fewer than 2 × VEHICLES_PER_SLICE heard, one tick a second, as an
+        idle service's wake-ups cost more than the slices save (0.6 % of a core idle at
+        10 ticks a second, against 0.0 % at one)."""
+        part, parts = 0, 1
         while not stop.is_set():
+            if part == 0:          # the number of slices changes between cycles only
+                heard = len(self.protocol.channels)
+                parts = max(1, min(TIMER_PARTS, heard // VEHICLES_PER_SLICE))
             try:
-                await asyncio.wait_for(stop.wait(), timeout=1.0 / TIMER_PARTS)
+                await asyncio.wait_for(stop.wait(), timeout=1.0 / parts)
             except TimeoutError:
-                self.tick(part, TIMER_PARTS)
-                part = (part + 1) % TIMER_PARTS
+                self.tick(part, parts)
+                part = (part + 1) % parts
 
 
 # ---------------------------------------------------------------------- command line
