@@ -1,7 +1,7 @@
 """How many vehicles one service holds: a light load generator against ``gcs-service run``.
 
     python bench/bench_fleet.py [--sizes 1,10,20,40,60,80,100] [--rate 250] [--duration 5]
-                                [--zenoh both|on|off] [--json PATH] [--idle 5]
+                                [--zenoh both|on|off] [--json PATH] [--idle 5] [--repeats 3]
 
 * The generator is this process: one UDP socket per vehicle, every datagram (ATTITUDE,
   LOCAL_POSITION_NED, ACTUATOR_CONTROL_TARGET of one sample, MAVLink 2, sysid i) encoded
@@ -421,6 +421,28 @@ def in_memory(
     return out
 
 
+def medians(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The median of each figure over the repeats of every (size, target); printed too."""
+    keys = ("within_20ms", "p50_ms", "p99_ms", "cpu_us_per_sample", "cpu_share")
+    groups: dict[tuple[int, str], list[dict[str, Any]]] = {}
+    for r in runs:
+        groups.setdefault((r["vehicles"], r["target"]), []).append(r)
+    out = []
+    print(f"medians of {max(len(g) for g in groups.values())} runs:")
+    for (n, target), g in groups.items():
+        m = {k: float(np.median([r[k] for r in g])) for k in keys}
+        out.append({"vehicles": n, "target": target, "runs": len(g), **m})
+        each = ", ".join(f"{r['within_20ms'] * 100:.3f}" for r in g)
+        print(
+            f"  {target:14s} {n:4d} vehicles: within 20 ms {m['within_20ms'] * 100:7.3f} % "
+            f"(runs: {each}), p50 "
+            f"{m['p50_ms']:.2f} ms, p99 {m['p99_ms']:.2f} ms, CPU "
+            f"{m['cpu_us_per_sample']:.1f} us per sample",
+            flush=True,
+        )
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--sizes", default="1,10,20,40,60,80,100")
@@ -441,8 +463,17 @@ def main(argv: list[str] | None = None) -> int:
         help="only the protocol's CPU per sample without sockets, per datagram "
         "against batched, for each size",
     )
+    p.add_argument(
+        "--repeats",
+        type=int,
+        default=1,
+        help="run every size this many times (the echo and the service in turn each time) "
+        "and end with the median of each figure",
+    )
     p.add_argument("--json", type=Path, default=None)
     a = p.parse_args(argv)
+    if a.repeats < 1:
+        p.error(f"--repeats: expected at least 1, got {a.repeats}")
     info = print_machine("pymavlink", "eclipse-zenoh")
     print(
         f"load: {os.getloadavg()[0]:.2f} (1-min average) at {time.strftime('%H:%M:%S', time.gmtime())} UTC"
@@ -472,7 +503,10 @@ def main(argv: list[str] | None = None) -> int:
         samples = int(a.duration * a.rate)
         for n in sizes:
             data = encode_fleet(n, a.rate, samples)
-            results["runs"] += run_size(n, a.rate, a.duration, modes, tmp, data)
+            for _ in range(a.repeats):
+                results["runs"] += run_size(n, a.rate, a.duration, modes, tmp, data)
+        if a.repeats > 1:
+            results["medians"] = medians(results["runs"])
         if a.idle > 0:
             for z in modes:
                 r = idle(a.idle, tmp, z)
