@@ -19,7 +19,7 @@ from __future__ import annotations
 import heapq
 import itertools
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mav  # type: ignore[import-untyped]
@@ -85,13 +85,18 @@ class Run:
 
     def longest_gap_s(self, t0_s: float, t1_s: float) -> float:
         """The longest stretch of [t0_s, t1_s] with no accepted correction."""
-        at = [t0_s] + [a for a in self.accepted_at_s if t0_s < a < t1_s] + [t1_s]
-        return float(np.diff(at).max())
+        return longest_gap_s(self.accepted_at_s, t0_s, t1_s)
 
     def rms(self, cfg: VehicleConfig, t0: float, t1: float) -> float:
         r = reference(cfg.plant, cfg.scenario.u_ref)
         sel = (self.t >= t0) & (self.t <= t1)
         return float(np.sqrt(np.mean((r[None] - self.y[sel]) ** 2)))
+
+
+def longest_gap_s(times_s: Sequence[float], t0_s: float, t1_s: float) -> float:
+    """The longest stretch of [t0_s, t1_s] that none of ``times_s`` falls in (s)."""
+    at = [t0_s] + [a for a in times_s if t0_s < a < t1_s] + [t1_s]
+    return float(np.diff(at).max())
 
 
 def run_link(cfg: VehicleConfig, gains: GainSet, spec_v: NetemSpec | None,

@@ -49,7 +49,7 @@ from gcs_service.runs.live import start_process, stop_process, read_vehicle_tlog
 from gcs_service.runs.mavclient import InjectionError, MavClient
 from gcs_service.bus.zenoh_config import ZenohConfig
 from link_sim import (DURATION_S, FAULT, LOSSY, SERVICE_SEED,  # the scenario, defined once
-                      VEHICLE_SEED, WDOG_AT_S, WDOG_MS, run_link)
+                      VEHICLE_SEED, WDOG_AT_S, WDOG_MS, longest_gap_s, run_link)
 
 STALL_S = 0.1
 """No accepted correction for this long is a host stall; the link alone makes under 50 ms."""
@@ -154,9 +154,7 @@ class GuardReplay:
 
     def longest_gap_s(self, t0_s: float, t1_s: float) -> float:
         """The longest stretch of simulated time in [t0_s, t1_s] with no accepted correction."""
-        at = np.array([t0_s * 1e6] + [a for a in self.accepted_at_us if t0_s * 1e6 < a < t1_s * 1e6]
-                      + [t1_s * 1e6])
-        return float(np.diff(at).max()) * 1e-6
+        return longest_gap_s([a * 1e-6 for a in self.accepted_at_us], t0_s, t1_s)
 
 
 def _frames(tlog: Path) -> Iterator[tuple[int, Any]]:
