@@ -519,11 +519,15 @@ class GcsProtocol:
             self._out.extend(self._watchdog_reads(part, parts))
         elif first:
             self._out.extend(self._stream_requests(now))
-        for sys_id, ch in list(self.channels.items()):
-            if sys_id % parts == part:
-                for ev in ch.on_tick(now):
-                    self._events.append(AlarmChanged(self.vehicle_name(sys_id), ev))
+        for sys_id, ch in self._channel_slice(part, parts):
+            for ev in ch.on_tick(now):
+                self._events.append(AlarmChanged(self.vehicle_name(sys_id), ev))
         self.report_status(now, part, parts)
+
+    def _channel_slice(self, part: int, parts: int) -> list[tuple[int, VehicleChannel]]:
+        """The channels of the vehicles whose system id is ``part`` modulo ``parts`` (all of
+        them for one part), as a list: a copy, so that the table may change while it is served."""
+        return [(s, ch) for s, ch in self.channels.items() if s % parts == part]
 
     def report_status(self, now: float, part: int = 0, parts: int = 1) -> None:
         """A :class:`StatusReport` per vehicle heard from (of those whose system id is
@@ -531,9 +535,7 @@ class GcsProtocol:
         for all when the service stops, so that every recording and subscriber ends with
         each vehicle's final counters however short the run."""
         drops = self.drop_counts()
-        for sys_id, ch in self.channels.items():
-            if sys_id % parts != part:
-                continue
+        for sys_id, ch in self._channel_slice(part, parts):
             name = self.vehicle_name(sys_id)
             st = ch.status()
             st.update({"t_s": ch.last_t_s or 0.0, "uptime_s": now - self.started,
@@ -558,9 +560,7 @@ class GcsProtocol:
         out: list[tuple[bytes, Address | None]] = []
         if part == 0:
             self._ticks += 1
-        for sys_id, ch in list(self.channels.items()):
-            if sys_id % parts != part:
-                continue
+        for sys_id, ch in self._channel_slice(part, parts):
             addr = self.address_of.get(sys_id)
             # Read until known, then every WATCHDOG_REREAD ticks and every tick while its
             # alarm is raised: a PARAM_SET's broadcast echo may have been lost on the link.
@@ -774,17 +774,12 @@ class GcsProtocol:
         pending = self._pending.pop(name, {})
         gamma = pending.get("gamma")
         ch = self._prepared.pop(sys_id, None)
-        if ch is not None and ("gamma" in pending or "enabled" in pending):
-            # The operator chose for it before it was heard: built anew with that, on the
-            # prepared channel's row.
-            row = ch.core._r  # type: ignore[attr-defined]
-            ch = None
-        else:
-            row = None
-        if ch is None:
+        if ch is None or "gamma" in pending or "enabled" in pending:
+            # Not prepared, or the operator chose for it before it was heard: built now with
+            # that choice (on the prepared channel's row, if it had one).
+            row = self._take_row() if ch is None else ch.core._r  # type: ignore[attr-defined]
             ch = self._make_channel(sys_id, self.gamma if gamma is None else np.asarray(gamma),
-                                    pending.get("enabled", self._enabled),
-                                    row=self._take_row() if row is None else row)
+                                    pending.get("enabled", self._enabled), row=row)
         if gamma is not None:
             ch.gamma_schedule = False          # the operator's Gamma holds whatever the delay
         if name in self._confirmed_link_alarms:
