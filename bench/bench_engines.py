@@ -15,7 +15,8 @@ Each repeat runs the real command into a fresh directory (nothing resumed), alte
   one CPU).
 
 The figure is the median over repeats of runs per minute of wall time, start-up (Ray's
-included) and report writing included; the records of every configuration are compared
+included) and report writing included; every other repeat runs the configurations in the
+opposite order; the records of every configuration are compared
 apart from timings (lockstep is deterministic).
 """
 
@@ -137,24 +138,28 @@ def main(argv: list[str] | None = None) -> int:
     walls: dict[str, list[float]] = {name: [] for name in configs}
     walls.update({f"ray-{n}": [] for n in nodes})
     results: dict[str, list[dict[str, Any]]] = {}
+    steps: list[tuple[str, list[str] | int]] = [*configs.items(), *((f"ray-{n}", n)
+                                                                    for n in nodes)]
     for rep in range(args.repeats):
-        for name, extra in configs.items():
-            wall, recs = _once(args.campaign, args.limit, extra)
+        # Every other repeat in the opposite order, so that a host that speeds up or slows
+        # down over a repeat favours no configuration in the medians.
+        for name, how in (steps if rep % 2 == 0 else steps[::-1]):
+            if isinstance(how, list):
+                wall, recs = _once(args.campaign, args.limit, how)
+                label = name
+            else:
+                address, procs = _cluster(how)
+                try:
+                    wall, recs = _once(args.campaign, args.limit,
+                                       ["--engine", "ray", "--address", address,
+                                        "--run-cpus", "1"])
+                finally:
+                    _stop(procs)
+                label = f"{name} (nodes of 1 CPU)"
             walls[name].append(wall)
             results[name] = recs
-            print(f"repeat {rep + 1}/{args.repeats}, {name}: {len(recs)} runs in {wall:.1f} s",
+            print(f"repeat {rep + 1}/{args.repeats}, {label}: {len(recs)} runs in {wall:.1f} s",
                   flush=True)
-        for n in nodes:
-            address, procs = _cluster(n)
-            try:
-                wall, recs = _once(args.campaign, args.limit,
-                                   ["--engine", "ray", "--address", address, "--run-cpus", "1"])
-            finally:
-                _stop(procs)
-            walls[f"ray-{n}"].append(wall)
-            results[f"ray-{n}"] = recs
-            print(f"repeat {rep + 1}/{args.repeats}, ray-{n} (nodes of 1 CPU): {len(recs)} runs "
-                  f"in {wall:.1f} s", flush=True)
 
     def untimed(recs: list[dict[str, Any]]) -> dict[str, Any]:
         return {r["run"]: {k: v for k, v in r.items() if k not in TIMINGS} for r in recs}
