@@ -17,8 +17,9 @@ waiting for the other's datagram, and being woken on another CPU is what that wa
 (several times the work of a sample on virtual machines, ``docs/performance.md``). On two CPUs
 of their own, each busy-polls for the other's answer (``--busy-poll-us``), so neither sleeps
 and each keeps its caches warm; on one shared CPU, the hand-over is a wake-up on the same CPU.
-Their main threads are pinned once both are up, so start-up still runs in parallel, and the
-service's Zenoh threads stay free. Real-time runs are never pinned.
+They are pinned once both are up, so start-up still runs in parallel: on two CPUs their main
+threads (the service's Zenoh threads stay free), on one CPU every thread of both, so that a run
+placed on one CPU uses no other. Real-time runs are never pinned.
 """
 
 from __future__ import annotations
@@ -180,13 +181,33 @@ def lockstep_cpus(choice: int | str | Sequence[int] | None) -> tuple[int, ...] |
     return cpus
 
 
+def _threads(pid: int) -> list[int]:
+    """The thread ids of ``pid`` (its main thread's alone where /proc cannot list them)."""
+    try:
+        return sorted(int(t) for t in os.listdir(f"/proc/{pid}/task"))
+    except (OSError, ValueError):
+        return [pid]
+
+
 def _pin(pids: Sequence[int], cpus: Sequence[int]) -> bool:
-    """Pin the main thread of ``pids[i]`` to ``cpus[i]`` (to ``cpus[0]`` for every one if
-    there is only one); False (nothing raised) if one cannot be, e.g. because it has exited:
-    the run then shows why on its own."""
+    """Pin ``pids[i]`` to ``cpus[i]``; False (nothing raised) if one cannot be, e.g. because
+    it has exited: the run then shows why on its own.
+
+    On two CPUs only the main threads are pinned (each busy-polls its CPU; the service's Zenoh
+    threads stay free to run elsewhere). On one shared CPU every thread of both programs is,
+    so that a run placed on one CPU (a Ray task reserving one, a pool worker's slot) uses that
+    CPU and no other; threads started later inherit it from the thread that starts them."""
     try:
         for i, pid in enumerate(pids):
-            os.sched_setaffinity(pid, {cpus[i] if len(cpus) > 1 else cpus[0]})
+            if len(cpus) > 1:
+                os.sched_setaffinity(pid, {cpus[i]})
+                continue
+            os.sched_setaffinity(pid, {cpus[0]})
+            for tid in _threads(pid):
+                try:
+                    os.sched_setaffinity(tid, {cpus[0]})
+                except ProcessLookupError:
+                    pass                  # a thread that ended in the meantime
     except OSError:
         return False
     return True

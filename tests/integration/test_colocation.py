@@ -92,18 +92,22 @@ def test_campaign_workers_take_cpus_round_robin() -> None:
 def test_pinned_and_busy_polling_runs_step_exactly_as_an_unpinned_one(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """On one CPU, and (with two CPUs to use) on two busy-polling ones, the main threads are
-    where they were put while stepping, and the samples are those of an unpinned run, bit for
-    bit: lockstep does not depend on where or how fast the processes run."""
+    where they were put while stepping (on one CPU every thread of both programs is, the
+    service's Zenoh threads too), and the samples are those of an unpinned run, bit for bit:
+    lockstep does not depend on where or how fast the processes run."""
     cfg = load_vehicle_config(CONFIG)
     scen = dataclasses.replace(cfg.scenario, duration_s=2.0)
     allowed = sorted(os.sched_getaffinity(0), reverse=True)
     placements = [(allowed[0],)] + ([tuple(allowed[:2])] if len(allowed) > 1 else [])
     seen: list[list[set[int]]] = []
+    threads: list[tuple[int, set[int]]] = []     # (how many threads, where they may run)
     real_pin = live._pin
 
     def pin_and_look(pids, cpus):  # type: ignore[no-untyped-def]
         ok = real_pin(pids, cpus)
         seen.append([os.sched_getaffinity(pid) for pid in pids])
+        tids = [t for pid in pids for t in live._threads(pid)]
+        threads.append((len(tids), set().union(*(os.sched_getaffinity(t) for t in tids))))
         return ok
 
     monkeypatch.setattr(live, "_pin", pin_and_look)
@@ -123,6 +127,9 @@ def test_pinned_and_busy_polling_runs_step_exactly_as_an_unpinned_one(
         assert res.extra["cpus"] == list(cpus)
         assert res.extra["busy_poll_us"] == (BUSY_POLL_US if len(cpus) == 2 else 0.0)
         assert seen.pop() == ([{cpus[0]}, {cpus[1]}] if len(cpus) == 2 else [{cpus[0]}] * 2)
+        n_threads, where = threads.pop()
+        if len(cpus) == 1:
+            assert n_threads > 2 and where == {cpus[0]}   # the service runs Zenoh threads
         assert res.samples == free.samples
         # Equal corrections also mean that no sample was stepped past unanswered.
         for a, b in ((res.y, free.y), (res.u_add, free.u_add), (res.u_mean, free.u_mean)):
