@@ -199,11 +199,12 @@ def _pin(pids: Sequence[int], cpus: Sequence[int]) -> bool:
     CPU and no other; threads started later inherit it from the thread that starts them."""
     try:
         for i, pid in enumerate(pids):
+            os.sched_setaffinity(pid, {cpus[i] if len(cpus) > 1 else cpus[0]})
             if len(cpus) > 1:
-                os.sched_setaffinity(pid, {cpus[i]})
                 continue
-            os.sched_setaffinity(pid, {cpus[0]})
             for tid in _threads(pid):
+                if tid == pid:
+                    continue              # the main thread, pinned above
                 try:
                     os.sched_setaffinity(tid, {cpus[0]})
                 except ProcessLookupError:
