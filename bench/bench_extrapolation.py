@@ -1,0 +1,177 @@
+"""Why the state predictor holds the fault estimate: the extrapolating laws it was measured against.
+
+    python bench/bench_extrapolation.py
+
+The shipped predictor (``gcs_service.core.predictor``) holds the law's estimate u^_k over the
+delay. The alternatives measured here extrapolate it along its slope v_k = (u^_k - u^_{k-N}) / N,
+at most J intervals ahead (N = 10, J = 25: 40 ms and 100 ms at 250 Hz), either
+
+* in the correction alone: c_k = u^_k + min(d, J) v_k - K_c dx_{k+d|k}, or
+* in the correction and in the displacement's prediction, whose held estimate becomes
+  u^_k + min(j, J) v_k over interval j: dx_{k+d|k} loses R_d v_k,
+  R_d = sum_j min(j, J) Phi^{d-1-j} Gamma_u.
+
+A slope is taken only between two samples that each followed their predecessor (the sample
+after a telemetry gap carries the estimate of bridged samples), the last one otherwise.
+
+It prints (1) the paper scenario offline (``gcs_service.sim.delayed``, a constant delay of
+12, 25, 50 and 75 intervals, synthesized gains, Gamma = 10): the f1 / f2 / f3 RMS ratio to the
+run without delay for each law; (2) the loop in memory on the seeded netem model of
+``tests/link_sim.py`` at 50 +/- 5 ms each way (the protocol and the sans-I/O vehicle, a 0.5
+bias on delta_l at 4 s): the RMS error over the fault and the range of the applied correction
+in the half second after the onset; (3) the weight of the slope in the correction, min(d, J),
+against its weight through K_c in the displacement, the largest singular value of K_c R_d.
+"""
+
+from __future__ import annotations
+
+import sys
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
+
+from _machine import print_machine  # noqa: E402
+
+import gcs_service.core.channel as channel_mod  # noqa: E402
+import gcs_service.sim.delayed as delayed_mod  # noqa: E402
+from ftc_common.config import load_vehicle_config  # noqa: E402
+from ftc_common.io.netem import NetemSpec  # noqa: E402
+from ftc_common.model.discrete import reference  # noqa: E402
+from ftc_common.model.gains import load_gains  # noqa: E402
+from gcs_service.core.predictor import (DelayPredictor, PredictorModel,  # noqa: E402
+                                        predictor_model)
+
+N, J = 10, 25
+LAWS = ("held", "correction", "displacement")
+"""The shipped law, the slope in the correction alone, and in the displacement too."""
+
+
+def slope_weights(model: PredictorModel, d: int) -> tuple[np.ndarray, np.ndarray]:
+    """(R_d, K_c R_d) of the displacement form at delay d."""
+    R = np.zeros_like(model.Gu)
+    P = np.eye(model.n)
+    for i in range(d):                   # P = Phi^i: interval j = d-1-i from now
+        R += min(d - 1 - i, J) * (P @ model.Gu)
+        P = model.Phi @ P
+    return R, model.Kc @ R
+
+
+def extrapolating(law: str) -> type[DelayPredictor]:
+    """The shipped predictor, with the slope added where ``law`` says."""
+
+    class Extrapolating(DelayPredictor):
+        def __init__(self, model: PredictorModel, dt_s: float, u_add_limit: Any = None,
+                     max_delay: int = 2500) -> None:
+            # The sum is bounded, not its parts: the shipped predictor runs unbounded here.
+            super().__init__(model, dt_s, None, max_delay)
+            self._limit = None if u_add_limit is None else np.asarray(u_add_limit, float)
+            self._est = np.zeros((N + 1, model.m))
+            self._clean = np.zeros(N + 1, bool)
+            self._known = 0
+            self._v = np.zeros(model.m)
+            self._R: dict[int, np.ndarray] = {}
+
+        def reset(self) -> None:
+            super().reset()
+            self._known, self._clean[:], self._v = 0, False, np.zeros(self.model.m)
+
+        def step(self, t_us: int, u_hat: Any, d: int) -> np.ndarray:
+            prev = self._k
+            c = super().step(t_us, u_hat, d)
+            k, E = self._k, N + 1
+            assert k is not None
+            if prev is not None and k > prev:
+                for j in range(prev + 1, min(k, prev + E)):   # missing samples: held
+                    self._est[j % E] = self._est[prev % E]
+                self._known = min(self._known + (k - prev), E)
+            else:
+                self._known = 1
+            self._est[k % E] = u_hat
+            self._clean[k % E] = prev is not None and k == prev + 1
+            if self._known > N and self._clean[k % E] and self._clean[(k - N) % E]:
+                self._v = (np.asarray(u_hat, float) - self._est[(k - N) % E]) / N
+            d = max(0, min(int(d), self.max_delay))
+            if d:
+                c = c + min(d, J) * self._v
+                if law == "displacement":
+                    if d not in self._R:
+                        self._R[d] = slope_weights(self.model, d)[1]
+                    c = c + self._R[d] @ self._v
+            if self._limit is not None:
+                c = np.clip(c, -self._limit, self._limit)
+            self._ring[k % self._ring.shape[0]] = c           # the correction in flight
+            return c
+
+    return Extrapolating
+
+
+@contextmanager
+def law_in_force(law: str) -> Iterator[None]:
+    """The offline loop and the service's channels build the predictor of ``law``."""
+    cls = DelayPredictor if law == "held" else extrapolating(law)
+    modules = (delayed_mod, channel_mod)
+    saved = [getattr(m, "DelayPredictor") for m in modules]
+    for m in modules:
+        setattr(m, "DelayPredictor", cls)
+    try:
+        yield
+    finally:
+        for m, old in zip(modules, saved):
+            setattr(m, "DelayPredictor", old)
+
+
+def main() -> int:
+    from link_sim import DURATION_S, FAULT, SERVICE_SEED, VEHICLE_SEED, run_link
+
+    print_machine("pymavlink")
+    cfg = load_vehicle_config(ROOT / "config" / "vtol.toml")
+    gains = load_gains(ROOT / "config" / "gains" / "synth.toml", cfg.plant)
+    r = reference(cfg.plant, cfg.scenario.u_ref)
+    sc = cfg.scenario
+    windows = [(f.name, f.t0_s, min(f.t1_s, sc.duration_s)) for f in sc.faults]
+
+    def rms(t: np.ndarray, y: np.ndarray) -> dict[str, float]:
+        e = r[None] - y
+        return {n: float(np.sqrt(np.mean(e[(t >= a) & (t <= b)] ** 2))) for n, a, b in windows}
+
+    t, y0 = delayed_mod.run_delayed(cfg, gains, delay=0, predictor=False)
+    base = rms(t, y0)
+    print(f"\noffline, the paper scenario: f1 / f2 / f3 RMS ratio to the run without delay "
+          f"(N = {N}, J = {J})")
+    print(f"{'round trip':>12} " + " ".join(f"{law:>24}" for law in LAWS))
+    for d in (12, 25, 50, 75):
+        cells = []
+        for law in LAWS:
+            with law_in_force(law):
+                _, y = delayed_mod.run_delayed(cfg, gains, delay=d, predictor=True)
+            got = rms(t, y)
+            cells.append(" / ".join(f"{got[n] / base[n]:.3f}" for n, _, _ in windows))
+        print(f"{d * cfg.rates.dt_s * 1e3:9.0f} ms " + " ".join(f"{c:>24}" for c in cells))
+
+    spec = "loss=0,delay=50ms,jitter=5ms"
+    print(f"\nin memory, {spec} each way (tests/link_sim.py): RMS over the fault, and the "
+          f"applied correction on delta_l {FAULT[2]:g} to {FAULT[2] + 0.5:g} s")
+    for law in LAWS:
+        with law_in_force(law):
+            run = run_link(cfg, gains, NetemSpec.parse(f"{spec},seed={VEHICLE_SEED}"),
+                           NetemSpec.parse(f"{spec},seed={SERVICE_SEED}"))
+        sel = (run.t >= FAULT[2]) & (run.t < FAULT[2] + 0.5)
+        u = run.u_applied[sel, FAULT[0]]
+        print(f"  {law:>12}: RMS {run.rms(cfg, FAULT[2], DURATION_S):.4f}, applied "
+              f"{u.min():+.2f} to {u.max():+.2f} (fault {FAULT[1]:g})")
+
+    model = predictor_model(cfg.plant, gains, cfg.rates)
+    d = 24
+    print(f"\nthe slope's weight at d = {d}: {min(d, J)} in the correction, "
+          f"{np.linalg.svd(slope_weights(model, d)[1], compute_uv=False)[0]:.0f} through K_c "
+          f"in the displacement (largest singular value of K_c R_d)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
