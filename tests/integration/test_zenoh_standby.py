@@ -36,12 +36,17 @@ def test_tokens_and_a_late_standby_fills_the_seq_gap_from_the_history(tmp_path: 
         alarms: queue.Queue[dict[str, Any]] = queue.Queue()
         with ZenohBus.open(cfg_b, service_name="gcs-b", alarm_log=log_b) as b, \
                 StandbyLink(b, lambda *t: tokens.put(t), alarms.put) as link_b:
-            with StandbyLink(a, lambda *t: None, lambda d: None) as link_a:
+            seen_by_a: queue.Queue[tuple[str, str, str, bool]] = queue.Queue()
+            with StandbyLink(a, lambda *t: seen_by_a.put(t), lambda d: None) as link_a:
                 link_a.declare_candidate("uav1")
                 link_a.declare_owner("uav1")
                 assert _next(tokens, lambda t: t[2] == "gcs-a" and t[1] == "owner") == \
                     ("uav1", "owner", "gcs-a", True)
                 link_b.declare_candidate("uav1")
+                # gcs-b's declarations reach gcs-a in order: once its token is there, so is
+                # the alarm subscriber it declared before it, and seq 4 cannot pass it by.
+                assert _next(seen_by_a, lambda t: t[2] == "gcs-b") == \
+                    ("uav1", "candidate", "gcs-b", True)
                 a.publish_alarm("uav1", FAULT)                   # seq 4
                 doc = _next(alarms, lambda d: d["seq"] == 4)
                 assert b.mirror_alarm(doc) == 3                  # 1..3 missed: not recorded
