@@ -17,9 +17,10 @@ after a telemetry gap carries the estimate of bridged samples), the last one oth
 It prints (1) the paper scenario offline (``gcs_service.sim.delayed``, a constant delay of
 12, 25, 50 and 75 intervals, synthesized gains, Gamma = 10): the f1 / f2 / f3 RMS ratio to the
 run without delay for each law; (2) the loop in memory on the seeded netem model of
-``tests/link_sim.py`` at 50 +/- 5 ms each way (the protocol and the sans-I/O vehicle, a 0.5
-bias on delta_l at 4 s): the RMS error over the fault and the range of the applied correction
-in the half second after the onset; (3) the weight of the slope in the correction, min(d, J),
+``tests/link_sim.py`` on the lossy link of ``tests/unit/test_lossy_link.py`` (10 % loss,
+20 +/- 10 ms each way) and at 50 +/- 5 ms each way (the protocol and the sans-I/O vehicle, a
+0.5 bias on delta_l at 4 s): the RMS error over the fault, the range of the applied correction
+in the half second after the onset and the largest |u_add + f| from 2 s after it; (3) the weight of the slope in the correction, min(d, J),
 against its weight through K_c in the displacement, the largest singular value of K_c R_d.
 """
 
@@ -126,7 +127,7 @@ def law_in_force(law: str) -> Iterator[None]:
 
 
 def main() -> int:
-    from link_sim import DURATION_S, FAULT, SERVICE_SEED, VEHICLE_SEED, run_link
+    from link_sim import DURATION_S, FAULT, LOSSY, SERVICE_SEED, VEHICLE_SEED, run_link
 
     print_machine("pymavlink")
     cfg = load_vehicle_config(ROOT / "config" / "vtol.toml")
@@ -153,17 +154,24 @@ def main() -> int:
             cells.append(" / ".join(f"{got[n] / base[n]:.3f}" for n, _, _ in windows))
         print(f"{d * cfg.rates.dt_s * 1e3:9.0f} ms " + " ".join(f"{c:>24}" for c in cells))
 
-    spec = "loss=0,delay=50ms,jitter=5ms"
-    print(f"\nin memory, {spec} each way (tests/link_sim.py): RMS over the fault, and the "
-          f"applied correction on delta_l {FAULT[2]:g} to {FAULT[2] + 0.5:g} s")
-    for law in LAWS:
-        with law_in_force(law):
-            run = run_link(cfg, gains, NetemSpec.parse(f"{spec},seed={VEHICLE_SEED}"),
-                           NetemSpec.parse(f"{spec},seed={SERVICE_SEED}"))
-        sel = (run.t >= FAULT[2]) & (run.t < FAULT[2] + 0.5)
-        u = run.u_applied[sel, FAULT[0]]
-        print(f"  {law:>12}: RMS {run.rms(cfg, FAULT[2], DURATION_S):.4f}, applied "
-              f"{u.min():+.2f} to {u.max():+.2f} (fault {FAULT[1]:g})")
+    lossless = run_link(cfg, gains, None, None)
+    base_rms = lossless.rms(cfg, FAULT[2], DURATION_S)
+    print(f"\nin memory (tests/link_sim.py): RMS over the fault ({base_rms:.4f} lossless), the "
+          f"applied correction on delta_l {FAULT[2]:g} to {FAULT[2] + 0.5:g} s, and the largest "
+          f"|u_add + f| from {FAULT[2] + 2:g} s on")
+    for spec in (LOSSY, "loss=0,delay=50ms,jitter=5ms"):
+        print(f"  {spec} each way")
+        for law in LAWS:
+            with law_in_force(law):
+                run = run_link(cfg, gains, NetemSpec.parse(f"{spec},seed={VEHICLE_SEED}"),
+                               NetemSpec.parse(f"{spec},seed={SERVICE_SEED}"))
+            sel = (run.t >= FAULT[2]) & (run.t < FAULT[2] + 0.5)
+            u = run.u_applied[sel, FAULT[0]]
+            late = np.abs(run.u_applied[run.t >= FAULT[2] + 2.0, FAULT[0]] + FAULT[1]).max()
+            got = run.rms(cfg, FAULT[2], DURATION_S)
+            print(f"    {law:>12}: RMS {got:.4f} ({got / base_rms:.2f}x), applied "
+                  f"{u.min():+.2f} to {u.max():+.2f} (fault {FAULT[1]:g}), then |u_add + f| "
+                  f"<= {late:.4f}")
 
     model = predictor_model(cfg.plant, gains, cfg.rates)
     d = 24

@@ -25,6 +25,15 @@ everywhere except over the first round trip (twice the one-way delay) after each
 where it is the error of the run without compensation (also measured here): no information
 about the fault can have arrived and acted there. It is optimistic (after the blind interval
 the state is still displaced).
+
+``--in-memory [--seeds N]`` runs the same vehicle and service code (``sim_vehicle.core.vehicle``
+and ``GcsProtocol``) joined by the same seeded netem model on a simulated clock
+(``tests/link_sim.py``) instead of processes: deterministic and independent of the host, with
+the jitter and the loss that lockstep leaves out. Each setting runs with N seed pairs
+(vehicle 1 + 2i, service 2 + 2i; i = 0 is the real-time run's pair) and the table gives, per
+window, the median ratio over the seeds, its range, and how many seeds keep every window
+within the cap: one real-time run is one draw of the link's jitter, and this shows how wide
+the draws spread.
 """
 
 from __future__ import annotations
@@ -85,10 +94,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--wdog-ms", type=float, default=WDOG_MS)
     ap.add_argument("--lockstep", action="store_true",
                     help="lockstep with SIM_CORR_DELAY_N for the round trip, no netem")
+    ap.add_argument("--in-memory", action="store_true",
+                    help="the vehicle and service code on a simulated clock and link, no processes")
+    ap.add_argument("--seeds", type=int, default=10, help="seed pairs per setting (--in-memory)")
+    ap.add_argument("--workers", type=int, default=2, help="processes (--in-memory)")
     ap.add_argument("--out", type=Path, default=None, help="keep the runs here (default: a temp dir)")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
+    if args.in_memory and args.lockstep:
+        ap.error("--in-memory and --lockstep: choose one")
+    if args.seeds < 1:
+        ap.error(f"--seeds: expected >= 1, got {args.seeds}")
     machine = print_machine("pymavlink")
+    if args.in_memory:
+        return _in_memory(args, machine)
     cfg = load_vehicle_config(args.config)
     rate = cfg.rates.telemetry_rate_hz
     r = reference(cfg.plant, cfg.scenario.u_ref)
@@ -164,6 +183,87 @@ def main(argv: list[str] | None = None) -> int:
                                          "lockstep": args.lockstep,
                                          "config": args.config, "gains": args.gains,
                                          "wdog_ms": args.wdog_ms, "rows": rows}, indent=2))
+    return 0
+
+
+def _memory_run(job: tuple[str, str, str | None, int, bool, bool, float]
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """(t, e) of the paper scenario on the simulated link (``tests/link_sim.py``)."""
+    config, gains_path, setting, i, predictor, enabled, wdog_ms = job
+    sys.path.insert(0, str(ROOT / "tests"))
+    from link_sim import run_link
+
+    from ftc_common.model.gains import load_gains
+
+    cfg = load_vehicle_config(config)
+    gains = load_gains(gains_path, cfg.plant)
+    specs = (None, None) if setting is None else (
+        NetemSpec.parse(f"{setting},seed={1 + 2 * i}"), NetemSpec.parse(f"{setting},seed={2 + 2 * i}"))
+    run = run_link(cfg, gains, *specs, fault=None, duration_s=cfg.scenario.duration_s,
+                   wdog=(0.0, wdog_ms), gamma=None, predictor=predictor, enabled=enabled)
+    return run.t, reference(cfg.plant, cfg.scenario.u_ref)[None] - run.y
+
+
+def _in_memory(args: argparse.Namespace, machine: dict[str, object]) -> int:
+    from concurrent.futures import ProcessPoolExecutor
+
+    if not args.fixed_gamma and args.gamma != 10.0:
+        raise SystemExit("bench_loss: --in-memory runs the configuration's Gamma as scheduled; "
+                         "--gamma other than 10 needs the processes")
+    cfg = load_vehicle_config(args.config)
+    rate = cfg.rates.telemetry_rate_hz
+    windows = report.fault_windows(cfg.scenario)
+    names = [w[0] for w in windows]
+    onsets = [t0 for _, t0, _ in windows]
+    base_jobs = [(args.config, args.gains, None, 0, True, True, args.wdog_ms),
+                 (args.config, args.gains, None, 0, True, False, args.wdog_ms)]
+    rows: list[tuple[str, str, bool]] = []
+    for setting in args.settings:
+        rows.append((setting, setting, True))
+        if args.compare_predictor:
+            rows.append((setting + " (no predictor)", setting, False))
+    jobs = base_jobs + [(args.config, args.gains, setting, i, pred, True, args.wdog_ms)
+                        for _, setting, pred in rows for i in range(args.seeds)]
+    sys.stdout.flush()
+    with ProcessPoolExecutor(max_workers=max(1, args.workers)) as pool:
+        results = []
+        for n, res in enumerate(pool.map(_memory_run, jobs), 1):
+            results.append(res)
+            print(f"\r{n}/{len(jobs)} runs", end="", file=sys.stderr, flush=True)
+    print(file=sys.stderr)
+    (t_b, e_b), (t_o, e_o) = results[0], results[1]
+    base = _rms(t_b, e_b, windows)
+    print(f"\npaper scenario, in memory (simulated clock and link), {rate:g} Hz, "
+          f"{Path(args.gains).name}, Gamma {'fixed' if args.fixed_gamma else 'as scheduled from'} "
+          f"10, SIM_WDOG_MS = {args.wdog_ms:g}, {args.seeds} seed pairs per setting")
+    print("lossless RMS " + " / ".join(f"{base[k]:.5f}" for k in names) + " (" +
+          " / ".join(names) + ")")
+    head = "".join(f"{k + ' ratio (range)':>22}{'floor':>7}" for k in names)
+    print(f"{'setting':<44}{head}{'cap':>6}{'seeds within':>14}")
+    out_rows: dict[str, object] = {}
+    for r_i, (label, setting, pred) in enumerate(rows):
+        mine = results[2 + r_i * args.seeds: 2 + (r_i + 1) * args.seeds]
+        ratios = np.array([[_rms(t, e, windows)[k] / base[k] for k in names] for t, e in mine])
+        n = min(len(t_b), len(t_o))
+        floor_e = causal_floor(t_b[:n], e_b[:n], e_o[:n], onsets,
+                               2 * NetemSpec.parse(setting).delay_s)
+        floor = _rms(t_b[:n], floor_e, windows)
+        med = np.median(ratios, axis=0)
+        cells = "".join(f"{med[j]:>8.3f} ({ratios[:, j].min():.2f}-{ratios[:, j].max():.2f})"
+                        f"{floor[k] / base[k]:>7.2f}" for j, k in enumerate(names))
+        cap = CAPS.get((rate, setting)) if pred else None
+        within = None if cap is None else int((ratios.max(axis=1) <= cap).sum())
+        print(f"{label:<44}{cells}{'' if cap is None else f'{cap:g}':>6}"
+              f"{'' if within is None else f'{within} of {args.seeds}':>14}")
+        out_rows[label] = {"setting": setting, "predictor": pred, "cap": cap,
+                           "ratios_per_seed": ratios.tolist(), "median": med.tolist(),
+                           "floor_ratio": {k: floor[k] / base[k] for k in names},
+                           "seeds_within_cap": within}
+    if args.json:
+        args.json.write_text(json.dumps({"machine": machine, "in_memory": True,
+                                         "seeds": args.seeds, "config": args.config,
+                                         "gains": args.gains, "wdog_ms": args.wdog_ms,
+                                         "lossless_rms": base, "rows": out_rows}, indent=2))
     return 0
 
 

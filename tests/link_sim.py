@@ -100,12 +100,22 @@ def longest_gap_s(times_s: Sequence[float], t0_s: float, t1_s: float) -> float:
 
 
 def run_link(cfg: VehicleConfig, gains: GainSet, spec_v: NetemSpec | None,
-             spec_s: NetemSpec | None) -> Run:
-    """The scenario of ``test_packet_loss.py`` on the simulated link; ``None``: lossless."""
+             spec_s: NetemSpec | None, *, fault: tuple[int, float, float] | None = FAULT,
+             duration_s: float = DURATION_S, wdog: tuple[float, float] = (WDOG_AT_S, WDOG_MS),
+             gamma: tuple[float, ...] | None = (10.0, 10.0), predictor: bool = True,
+             enabled: bool = True) -> Run:
+    """The scenario of ``test_packet_loss.py`` on the simulated link; ``None``: lossless.
+
+    ``fault`` None arms the configuration's ``[[scenario.faults]]`` instead of the bias;
+    ``wdog`` = (t, ms): SIM_WDOG_MS is raised to ms at simulated time t (an operator's
+    PARAM_SET, not lost); ``gamma`` None: the configuration's Gamma and the certified schedule;
+    ``enabled`` False: the service monitors only (the run without compensation)."""
     loop = SimLoop()
-    v = Vehicle(cfg, gains, VehicleSettings(duration_s=DURATION_S))
+    v = Vehicle(cfg, gains, VehicleSettings(duration_s=duration_s,
+                                            scenario_faults=fault is None))
     vcodec = MavCodec(system_id=1, component_id=VEHICLE_COMPID)
-    proto = GcsProtocol(cfg, gains, GcsSettings(vehicles=(VEHICLE,), gamma=(10.0, 10.0)),
+    proto = GcsProtocol(cfg, gains, GcsSettings(vehicles=(VEHICLE,), gamma=gamma,
+                                                predictor=predictor, enabled=enabled),
                         codec=MavCodec(system_id=GCS_SYSID, component_id=GCS_COMPID))
     client = MavCodec(system_id=254, component_id=190)
     net_v = Netem(spec_v) if spec_v is not None else None
@@ -150,14 +160,16 @@ def run_link(cfg: VehicleConfig, gains: GainSet, spec_v: NetemSpec | None,
         flush_service()
 
     p = v.params
-    axis, value, t0 = FAULT
-    for name, val in ((f"FLT{axis + 1}_TYPE", 1.0), (f"FLT{axis + 1}_OFFSET", value),
-                      (f"FLT{axis + 1}_START", t0), (f"FLT{axis + 1}_STOP", -1.0)):
-        assert p.set(name, val) is None
-    result, text = v.inject_failure(mav.FAILURE_UNIT_SYSTEM_SERVO, mav.FAILURE_TYPE_WRONG,
-                                    axis + 1, now_s=0.0)
-    assert result == mav.MAV_RESULT_ACCEPTED, text
+    if fault is not None:
+        axis, value, t0 = fault
+        for name, val in ((f"FLT{axis + 1}_TYPE", 1.0), (f"FLT{axis + 1}_OFFSET", value),
+                          (f"FLT{axis + 1}_START", t0), (f"FLT{axis + 1}_STOP", -1.0)):
+            assert p.set(name, val) is None
+        result, text = v.inject_failure(mav.FAILURE_UNIT_SYSTEM_SERVO, mav.FAILURE_TYPE_WRONG,
+                                        axis + 1, now_s=0.0)
+        assert result == mav.MAV_RESULT_ACCEPTED, text
     assert p.set("SIM_RUN", 1.0) is None
+    wdog_at_s, wdog_ms = wdog
 
     ts, ys, us = [], [], []
     next_tick = 0.5                   # the service's 1 Hz timer, out of phase with samples
@@ -169,9 +181,9 @@ def run_link(cfg: VehicleConfig, gains: GainSet, spec_v: NetemSpec | None,
             flush_service()
             next_tick += 1.0
         loop.run_until(t_k)
-        if not wdog_raised[0] and t_k >= WDOG_AT_S:
+        if not wdog_raised[0] and t_k >= wdog_at_s:
             # The operator's PARAM_SET, as MavClient sends it (no loss: it is not under test).
-            msg = client.mav.param_set_encode(1, VEHICLE_COMPID, b"SIM_WDOG_MS", WDOG_MS,
+            msg = client.mav.param_set_encode(1, VEHICLE_COMPID, b"SIM_WDOG_MS", wdog_ms,
                                               mav.MAV_PARAM_TYPE_REAL32)
             [frame] = vcodec.decode(client.encode(msg))
             v.handle(frame, t_k, ("127.0.0.1", 40000))
