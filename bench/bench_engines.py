@@ -2,6 +2,7 @@
 
     python bench/bench_engines.py [--repeats 2] [--campaign config/campaigns/sweep.toml]
                                   [--limit 12] [--nodes 1,2] [--json PATH]
+    python bench/bench_engines.py --ray-overhead 5
 
 Each repeat runs the real command into a fresh directory (nothing resumed), alternately:
 
@@ -16,7 +17,9 @@ Each repeat runs the real command into a fresh directory (nothing resumed), alte
 
 The figure is the median over repeats of runs per minute of wall time, start-up (Ray's
 included) and report writing included; every other repeat runs the configurations in the
-opposite order; the records of every configuration are compared
+opposite order, and the Ray/local ratio is also given as the median over repeats of the
+ratio within one repeat (whose runs are adjacent in time, so that the host's drift over
+minutes cancels); the records of every configuration are compared
 apart from timings (lockstep is deterministic).
 """
 
@@ -123,6 +126,29 @@ def _once(campaign: Path, limit: int, extra: list[str]
         shutil.rmtree(out, ignore_errors=True)
 
 
+def _ray_overhead(times: int) -> int:
+    """What the engine's own local Ray costs a command: ``ray.init`` as the engine calls it,
+    and ``ray.shutdown``, each in a fresh process."""
+    code = ("import time, ray\n"
+            "from ftc_common.cpus import usable_cpus\n"
+            "t0 = time.perf_counter()\n"
+            "ray.init(address='local', num_cpus=len(usable_cpus()), include_dashboard=False,"
+            " log_to_driver=False, configure_logging=False)\n"
+            "t1 = time.perf_counter()\n"
+            "ray.shutdown()\n"
+            "print(t1 - t0, time.perf_counter() - t1)\n")
+    got = []
+    for _ in range(times):
+        out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
+                             text=True, cwd=ROOT, env=CLUSTER_ENV).stdout.split()
+        got.append((float(out[-2]), float(out[-1])))
+    init, stop = zip(*got)
+    print(f"local ray.init: median {statistics.median(init):.2f} s ({min(init):.2f} to "
+          f"{max(init):.2f}); ray.shutdown: median {statistics.median(stop):.2f} s "
+          f"({min(stop):.2f} to {max(stop):.2f}); {times} processes")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=2)
@@ -130,7 +156,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--limit", type=int, default=12, help="live runs per invocation")
     ap.add_argument("--nodes", default="", help="Ray cluster sizes to measure, e.g. 1,2")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--ray-overhead", type=int, default=0, metavar="N",
+                    help="only time a local ray.init and ray.shutdown, N times")
     args = ap.parse_args(argv)
+    if args.ray_overhead:
+        return _ray_overhead(args.ray_overhead)
     machine = print_machine("ray", "pymavlink", "eclipse-zenoh")
     configs: dict[str, list[str]] = {"local": ["--jobs", "2"],
                                      "ray": ["--engine", "ray", "--run-cpus", "1"]}
@@ -170,12 +200,19 @@ def main(argv: list[str] | None = None) -> int:
     print("\n| engine | runs per minute (median) | records equal to local's |\n|---|---|---|")
     for name in walls:
         print(f"| {name} | {rate[name]:.1f} | {same[name]} |")
-    print(f"\nray / local: {rate['ray'] / rate['local']:.3f}")
+    # The host's speed drifts over minutes; the runs of one repeat are adjacent in time, so
+    # the ratio within each repeat cancels what drifts slower than a repeat.
+    paired = {name: statistics.median(a / b for a, b in zip(walls["local"], w))
+              for name, w in walls.items()}
+    print(f"\nray / local: {rate['ray'] / rate['local']:.3f} (ratio of the medians); "
+          f"{paired['ray']:.3f} (median over repeats of the ratio within a repeat: "
+          + ", ".join(f"{a / b:.3f}" for a, b in zip(walls["local"], walls["ray"])) + ")")
     if len(nodes) >= 2:
         print(f"ray-{nodes[-1]} / ray-{nodes[0]}: {rate[f'ray-{nodes[-1]}'] / rate[f'ray-{nodes[0]}']:.3f}")
     if args.json:
         args.json.write_text(json.dumps({"machine": machine, "walls_s": walls,
-                                         "runs_per_min": rate, "same_records": same,
+                                         "runs_per_min": rate, "paired_vs_local": paired,
+                                         "same_records": same,
                                          "limit": args.limit}, indent=2))
     return 0
 
