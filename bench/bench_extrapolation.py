@@ -1,6 +1,6 @@
 """Why the state predictor holds the fault estimate: the extrapolating laws it was measured against.
 
-    python bench/bench_extrapolation.py
+    python bench/bench_extrapolation.py [--draws 10]
 
 The shipped predictor (``gcs_service.core.predictor``) holds the law's estimate u^_k over the
 delay. The alternatives measured here extrapolate it along its slope v_k = (u^_k - u^_{k-N}) / N,
@@ -21,7 +21,11 @@ run without delay for each law; (2) the loop in memory on the seeded netem model
 20 +/- 10 ms each way) and at 50 +/- 5 ms each way (the protocol and the sans-I/O vehicle, a
 0.5 bias on delta_l at 4 s): the RMS error over the fault, the range of the applied correction
 in the half second after the onset and the largest |u_add + f| from 2 s after it; (3) the weight of the slope in the correction, min(d, J),
-against its weight through K_c in the displacement, the largest singular value of K_c R_d.
+against its weight through K_c in the displacement, the largest singular value of K_c R_d;
+(4) offline, the held law run as if the delay were d + l intervals when it is d (a lead:
+the displacement's bookkeeping and its prediction both use d + l), l = 0, 1, 2, 5; (5) the
+paper scenario in memory (``bench/bench_loss.py --in-memory``) at 50 +/- 5 ms each way over
+``--draws`` seed pairs (default 10), for each law.
 """
 
 from __future__ import annotations
@@ -49,6 +53,8 @@ from gcs_service.core.predictor import (DelayPredictor, PredictorModel,  # noqa:
 
 N, J = 10, 25
 LAWS = ("held", "correction", "displacement")
+LEADS = (0, 1, 2, 5)
+"""Leads of the held law measured offline (0: the shipped predictor)."""
 """The shipped law, the slope in the correction alone, and in the displacement too."""
 
 
@@ -111,10 +117,25 @@ def extrapolating(law: str) -> type[DelayPredictor]:
     return Extrapolating
 
 
+def leading(lead: int) -> type[DelayPredictor]:
+    """The shipped predictor, told a delay ``lead`` intervals longer than the one measured."""
+
+    class Leading(DelayPredictor):
+        def __init__(self, model: PredictorModel, dt_s: float, u_add_limit: Any = None,
+                     max_delay: int = 2500) -> None:
+            super().__init__(model, dt_s, u_add_limit, max_delay + lead)
+
+        def step(self, t_us: int, u_hat: Any, d: int) -> np.ndarray:
+            return super().step(t_us, u_hat, d + lead if d else 0)
+
+    return Leading
+
+
 @contextmanager
 def law_in_force(law: str) -> Iterator[None]:
     """The offline loop and the service's channels build the predictor of ``law``."""
-    cls = DelayPredictor if law == "held" else extrapolating(law)
+    cls = (DelayPredictor if law in ("held", "lead0") else
+           leading(int(law[4:])) if law.startswith("lead") else extrapolating(law))
     modules = (delayed_mod, channel_mod)
     saved = [getattr(m, "DelayPredictor") for m in modules]
     for m in modules:
@@ -126,7 +147,13 @@ def law_in_force(law: str) -> Iterator[None]:
             setattr(m, "DelayPredictor", old)
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--draws", type=int, default=10,
+                    help="seed pairs of the in-memory paper scenario (0: skip it)")
+    draws = ap.parse_args(argv).draws
     from link_sim import DURATION_S, FAULT, LOSSY, SERVICE_SEED, VEHICLE_SEED, run_link
 
     print_machine("pymavlink")
@@ -149,6 +176,18 @@ def main() -> int:
         cells = []
         for law in LAWS:
             with law_in_force(law):
+                _, y = delayed_mod.run_delayed(cfg, gains, delay=d, predictor=True)
+            got = rms(t, y)
+            cells.append(" / ".join(f"{got[n] / base[n]:.3f}" for n, _, _ in windows))
+        print(f"{d * cfg.rates.dt_s * 1e3:9.0f} ms " + " ".join(f"{c:>24}" for c in cells))
+
+    print("\noffline, held, run as if the delay were d + l intervals when it is d (a lead): "
+          "f1 / f2 / f3 ratio")
+    print(f"{'round trip':>12} " + " ".join(f"{f'l = {lead}':>24}" for lead in LEADS))
+    for d in (25, 50):
+        cells = []
+        for lead in LEADS:
+            with law_in_force(f"lead{lead}"):
                 _, y = delayed_mod.run_delayed(cfg, gains, delay=d, predictor=True)
             got = rms(t, y)
             cells.append(" / ".join(f"{got[n] / base[n]:.3f}" for n, _, _ in windows))
@@ -178,6 +217,30 @@ def main() -> int:
     print(f"\nthe slope's weight at d = {d}: {min(d, J)} in the correction, "
           f"{np.linalg.svd(slope_weights(model, d)[1], compute_uv=False)[0]:.0f} through K_c "
           f"in the displacement (largest singular value of K_c R_d)")
+
+    if draws:
+        from concurrent.futures import ProcessPoolExecutor
+
+        from bench_loss import _memory_run
+
+        spec = "loss=0,delay=50ms,jitter=5ms"
+        print(f"\nthe paper scenario in memory (bench_loss.py --in-memory), {spec} each way, "
+              f"{draws} seed pairs: f1 / f2 / f3 ratio to the lossless run, median (range), "
+              f"and the draws whose every window is within the cap of 1.5")
+        job = (str(ROOT / "config" / "vtol.toml"), str(ROOT / "config" / "gains" / "synth.toml"))
+        t_b, e_b, _ = _memory_run((*job, None, 0, True, True, 1000.0))
+        e_base = np.sqrt([np.mean(e_b[(t_b >= a) & (t_b <= b)] ** 2) for _, a, b in windows])
+        for law in LAWS:
+            with law_in_force(law), ProcessPoolExecutor(max_workers=2) as pool:
+                runs = list(pool.map(_memory_run, [(*job, spec, i, True, True, 1000.0)
+                                                   for i in range(draws)]))
+            ratios = np.array([np.sqrt([np.mean(e[(t >= a) & (t <= b)] ** 2)
+                                        for _, a, b in windows]) / e_base for t, e, _ in runs])
+            med = np.median(ratios, axis=0)
+            print(f"  {law:>12}: " + " / ".join(
+                f"{med[j]:.3f} ({ratios[:, j].min():.2f}-{ratios[:, j].max():.2f})"
+                for j in range(len(windows)))
+                + f", {int((ratios.max(axis=1) <= 1.5).sum())} of {draws} within 1.5")
     return 0
 
 

@@ -33,7 +33,9 @@ the jitter and the loss that lockstep leaves out. Each setting runs with N seed 
 (vehicle 1 + 2i, service 2 + 2i; i = 0 is the real-time run's pair) and the table gives, per
 window, the median ratio over the seeds, its range, and how many seeds keep every window
 within the cap: one real-time run is one draw of the link's jitter, and this shows how wide
-the draws spread.
+the draws spread. The last column is the delay the service measured at the end of each run
+(its status document's ``delay_ms``, the median age of the applied corrections), median over
+the draws.
 """
 
 from __future__ import annotations
@@ -187,8 +189,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _memory_run(job: tuple[str, str, str | None, int, bool, bool, float]
-                ) -> tuple[np.ndarray, np.ndarray]:
-    """(t, e) of the paper scenario on the simulated link (``tests/link_sim.py``)."""
+                ) -> tuple[np.ndarray, np.ndarray, float | None]:
+    """(t, e, the delay the service last measured in ms) of the paper scenario on the
+    simulated link (``tests/link_sim.py``)."""
     config, gains_path, setting, i, predictor, enabled, wdog_ms = job
     sys.path.insert(0, str(ROOT / "tests"))
     from link_sim import run_link
@@ -201,7 +204,8 @@ def _memory_run(job: tuple[str, str, str | None, int, bool, bool, float]
         NetemSpec.parse(f"{setting},seed={1 + 2 * i}"), NetemSpec.parse(f"{setting},seed={2 + 2 * i}"))
     run = run_link(cfg, gains, *specs, fault=None, duration_s=cfg.scenario.duration_s,
                    wdog=(0.0, wdog_ms), gamma=None, predictor=predictor, enabled=enabled)
-    return run.t, reference(cfg.plant, cfg.scenario.u_ref)[None] - run.y
+    return (run.t, reference(cfg.plant, cfg.scenario.u_ref)[None] - run.y,
+            run.status.get("delay_ms"))
 
 
 def _in_memory(args: argparse.Namespace, machine: dict[str, object]) -> int:
@@ -231,7 +235,7 @@ def _in_memory(args: argparse.Namespace, machine: dict[str, object]) -> int:
             results.append(res)
             print(f"\r{n}/{len(jobs)} runs", end="", file=sys.stderr, flush=True)
     print(file=sys.stderr)
-    (t_b, e_b), (t_o, e_o) = results[0], results[1]
+    (t_b, e_b, _), (t_o, e_o, _) = results[0], results[1]
     base = _rms(t_b, e_b, windows)
     print(f"\npaper scenario, in memory (simulated clock and link), {rate:g} Hz, "
           f"{Path(args.gains).name}, Gamma {'fixed' if args.fixed_gamma else 'as scheduled from'} "
@@ -239,11 +243,14 @@ def _in_memory(args: argparse.Namespace, machine: dict[str, object]) -> int:
     print("lossless RMS " + " / ".join(f"{base[k]:.5f}" for k in names) + " (" +
           " / ".join(names) + ")")
     head = "".join(f"{k + ' ratio (range)':>22}{'floor':>7}" for k in names)
-    print(f"{'setting':<44}{head}{'cap':>6}{'seeds within':>14}")
+    print(f"{'setting':<48}{head}{'cap':>6}{'seeds within':>14}{'delay':>8}")
     out_rows: dict[str, object] = {}
     for r_i, (label, setting, pred) in enumerate(rows):
         mine = results[2 + r_i * args.seeds: 2 + (r_i + 1) * args.seeds]
-        ratios = np.array([[_rms(t, e, windows)[k] / base[k] for k in names] for t, e in mine])
+        ratios = np.array([[_rms(t, e, windows)[k] / base[k] for k in names]
+                           for t, e, _ in mine])
+        delays = [d for _, _, d in mine if d is not None]
+        delay = float(np.median(delays)) if delays else None
         n = min(len(t_b), len(t_o))
         floor_e = causal_floor(t_b[:n], e_b[:n], e_o[:n], onsets,
                                2 * NetemSpec.parse(setting).delay_s)
@@ -253,12 +260,13 @@ def _in_memory(args: argparse.Namespace, machine: dict[str, object]) -> int:
                         f"{floor[k] / base[k]:>7.2f}" for j, k in enumerate(names))
         cap = CAPS.get((rate, setting)) if pred else None
         within = None if cap is None else int((ratios.max(axis=1) <= cap).sum())
-        print(f"{label:<44}{cells}{'' if cap is None else f'{cap:g}':>6}"
-              f"{'' if within is None else f'{within} of {args.seeds}':>14}")
+        print(f"{label:<48}{cells}{'' if cap is None else f'{cap:g}':>6}"
+              f"{'' if within is None else f'{within} of {args.seeds}':>14}"
+              f"{'' if delay is None else f'{delay:.0f} ms':>8}")
         out_rows[label] = {"setting": setting, "predictor": pred, "cap": cap,
                            "ratios_per_seed": ratios.tolist(), "median": med.tolist(),
                            "floor_ratio": {k: floor[k] / base[k] for k in names},
-                           "seeds_within_cap": within}
+                           "seeds_within_cap": within, "delay_ms_median": delay}
     if args.json:
         args.json.write_text(json.dumps({"machine": machine, "in_memory": True,
                                          "seeds": args.seeds, "config": args.config,
