@@ -57,9 +57,10 @@ def test_without_netem_it_is_the_offline_lossless_run(
 def test_a_constant_delay_is_the_offline_delayed_loop(
         cfg: VehicleConfig, synth: GainSet, lossless: tuple[np.ndarray, np.ndarray],
         one_way_ms: int, intervals: int) -> None:
-    """A correction that arrives within (t_{k+d}, t_{k+d+1}) is in force over the interval
-    after t_{k+d+1}: a round trip of 98 ms is a delay of 24 intervals at 250 Hz, 102 ms one of
-    25 (100 ms itself sits on the boundary, and jitter splits it between the two)."""
+    """The vehicle steps an interval at its end with the correction accepted by then, so a
+    correction of sample k that arrives within (t_{k+d}, t_{k+d+1}) is in force over that
+    interval: a round trip of 98 ms is a delay of 24 intervals at 250 Hz, 102 ms one of 25
+    (100 ms itself sits on the boundary, and jitter splits it between the two)."""
     got = _in_memory(cfg, synth, f"loss=0,delay={one_way_ms}ms,jitter=0ms") / lossless[0]
     offline = _offline(cfg, synth, intervals) / lossless[1]
     np.testing.assert_allclose(got, offline, rtol=1e-3)
