@@ -21,6 +21,9 @@ opposite order, and the Ray/local ratio is also given as the median over repeats
 ratio within one repeat (whose runs are adjacent in time, so that the host's drift over
 minutes cancels); the records of every configuration are compared
 apart from timings (lockstep is deterministic).
+
+Ctrl-C stops the command being timed the way Ctrl-C stops a campaign (its runs, and a Ray it
+started, end with it) and the clusters started here, and leaves nothing running.
 """
 
 from __future__ import annotations
@@ -94,11 +97,12 @@ def _cluster(nodes: int) -> tuple[str, list[subprocess.Popen[bytes]]]:
     return address, procs
 
 
-def _stop(procs: list[subprocess.Popen[bytes]]) -> None:
-    """Stop the nodes this benchmark started, workers first (their sessions, by id)."""
+def _stop(procs: list[subprocess.Popen[bytes]], first: int = signal.SIGTERM) -> None:
+    """Stop the processes this benchmark started (nodes: workers first), each with its
+    session (by id): ``first``, then SIGKILL after 60 s."""
     for proc in reversed(procs):
         try:
-            os.killpg(proc.pid, signal.SIGTERM)
+            os.killpg(proc.pid, first)
             proc.wait(timeout=60)
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
@@ -111,12 +115,22 @@ def _once(campaign: Path, limit: int, extra: list[str]
           ) -> tuple[float, list[dict[str, Any]]]:
     out = Path(tempfile.mkdtemp(prefix="bench_engines_"))
     try:
+        cmd = [sys.executable, "-m", "gcs_service.cli", "campaign", str(campaign),
+               "--out", str(out), "--limit", str(limit), *extra]
         t0 = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "gcs_service.cli", "campaign", str(campaign),
-                        "--out", str(out), "--limit", str(limit), *extra], cwd=ROOT,
-                       check=True, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                       env=CLUSTER_ENV if "--address" in extra else None)
+        # In a session of its own, so that an interrupted benchmark stops the command and
+        # everything it started (its runs, its Ray) instead of leaving them running.
+        proc = subprocess.Popen(cmd, cwd=ROOT, stdin=subprocess.DEVNULL,
+                                stdout=subprocess.DEVNULL, start_new_session=True,
+                                env=CLUSTER_ENV if "--address" in extra else None)
+        try:
+            code = proc.wait()
+        except BaseException:
+            _stop([proc], first=signal.SIGINT)      # the campaign's own Ctrl-C path
+            raise
         wall = time.perf_counter() - t0
+        if code:
+            raise subprocess.CalledProcessError(code, cmd)
         recs = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
         bad = [r["run"] for r in recs if r["status"] != "ok"]
         if bad:
