@@ -53,6 +53,19 @@ from link_sim import (DURATION_S, FAULT, LOSSY, SERVICE_SEED,  # the scenario, d
 
 STALL_S = 0.1
 """No accepted correction for this long is a host stall; the link alone makes under 50 ms."""
+AGE_MAX_MS = 100.0
+"""A correction in force older than this is the host's doing: on this link alone the largest
+age the vehicle reports is 60 ms on the test's seeds and 60 to 84 ms on 19 other seed pairs
+(in memory, ``tests/link_sim.py``), where runs the host disturbed reported 196 to 264 ms."""
+
+
+def host_shaped(run: "Run") -> str | None:
+    """Why a real-time run was shaped by the host rather than the link, or None."""
+    if run.extra["stall_s"] >= STALL_S:
+        return f"no accepted correction for {run.extra['stall_s']:.3f} s after the onset"
+    if run.extra["max_age_ms"] > AGE_MAX_MS:
+        return f"a correction in force {run.extra['max_age_ms']:.0f} ms old"
+    return None
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG = str(ROOT / "config" / "vtol.toml")
 SYNTH = str(ROOT / "config" / "gains" / "synth.toml")
@@ -151,6 +164,9 @@ class GuardReplay:
     reports: list[tuple[int, dict[str, int]]]
     accepted_at_us: list[int] = field(default_factory=list)
     """The vehicle's simulated time at which each accepted correction was judged."""
+    max_age_ms: float = -1.0
+    """The largest age of the correction in force the vehicle reported (ACTUATOR_CONTROL_TARGET
+    controls[4]) after SIM_WDOG_MS was set; -1: none in force."""
 
     def longest_gap_s(self, t0_s: float, t1_s: float) -> float:
         """The longest stretch of simulated time in [t0_s, t1_s] with no accepted correction."""
@@ -191,10 +207,13 @@ def replay_guard(tlog: Path) -> GuardReplay:
     before = {"received": 0, "stale": 0, "accepted": 0}
     reports: list[tuple[int, dict[str, int]]] = []
     accepted_at: list[int] = []
+    max_age = -1.0
     for t_us, m in frames:
         kind, src = m.get_type(), m.get_srcSystem()
         if kind == "ACTUATOR_CONTROL_TARGET" and src == 1:
             newest_sent = int(m.time_usec)
+            if wdog_at >= 0 and m.controls[4] == m.controls[4]:      # NaN: none reported
+                max_age = max(max_age, float(m.controls[4]))
         elif kind == "PARAM_SET" and m.param_id == "SIM_WDOG_MS" and wdog_at < 0:
             # The first one changes the watchdog; a retry (its echo lost on the lossy link,
             # or late on a loaded host) arrives later and changes nothing.
@@ -220,7 +239,7 @@ def replay_guard(tlog: Path) -> GuardReplay:
         elif kind == "STATUSTEXT" and src == 1 and m.text.startswith("drops:"):
             reports.append((newest_sent, {k: int(v) for k, v in
                                           (item.split("=") for item in m.text.split()[1:])}))
-    return GuardReplay(n, reordered, wdog_at, counts, before, reports, accepted_at)
+    return GuardReplay(n, reordered, wdog_at, counts, before, reports, accepted_at, max_age)
 
 
 async def run_realtime(tmp: Path, vehicle_netem: str | None, service_netem: str | None) -> Run:
@@ -295,7 +314,8 @@ async def run_realtime(tmp: Path, vehicle_netem: str | None, service_netem: str 
                corrections=g.corrections, reordered=g.reordered, replicated=g.counts,
                status=status, extra={"alarms": alarms, "before_wdog": g.before_wdog,
                                      "vehicle_log": (tmp / "vehicle.log").read_text(),
-                                     "stall_s": g.longest_gap_s(FAULT[2], FAULT[2] + 2.0)})
+                                     "stall_s": g.longest_gap_s(FAULT[2], FAULT[2] + 2.0),
+                                     "max_age_ms": g.max_age_ms})
 
 
 @pytest.fixture(scope="module")
@@ -307,21 +327,25 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Run]:
     two seconds after the onset on this seeded link in memory, held under 50 ms by
     ``tests/unit/test_lossy_link.py`` (30 to 41 ms on 13 other seed pairs). A stretch of
     STALL_S or more there is the host (a process not scheduled), not the link, and the
-    compensation verdicts below would measure it. Such a run is reported and repeated; every
-    verdict is then passed on a run the link alone shaped, and fails if none was."""
+    compensation verdicts below would measure it; so is a correction in force older than
+    AGE_MAX_MS anywhere after the watchdog is raised (a host that held a process back before
+    the onset left the loop displaced there: two such runs of one CI invocation had
+    corrections at the ±3 limit). Such a run is reported and repeated; every verdict is then
+    passed on a run the link alone shaped, and fails if none was."""
     tmp = tmp_path_factory.mktemp("loss")
     for attempt in range(3):
         lossy = asyncio.run(run_realtime(tmp / f"lossy{attempt}", f"{LOSSY},seed={VEHICLE_SEED}",
                                          f"{LOSSY},seed={SERVICE_SEED}"))
-        if lossy.extra["stall_s"] < STALL_S:
+        why = host_shaped(lossy)
+        if why is None:
             break
-        print(f"lossy run {attempt}: no accepted correction for {lossy.extra['stall_s']:.3f} s "
-              f"after the onset (host stall); repeating")
+        print(f"lossy run {attempt}: {why} (the host, not the link); repeating")
     return {"lossy": lossy}
 
 
 def test_no_host_stall_at_the_onset(runs: dict[str, Run]) -> None:
     assert runs["lossy"].extra["stall_s"] < STALL_S, runs["lossy"].extra["stall_s"]
+    assert host_shaped(runs["lossy"]) is None, host_shaped(runs["lossy"])
 
 
 def test_the_whole_scenario_ran_in_real_time(runs: dict[str, Run]) -> None:
