@@ -150,10 +150,12 @@ class DelayPredictor:
             for j in range(prev + 1, min(k, prev + L)):
                 self._ring[j % L] = last
             if self._uhat_prev is not None:
-                # Deficit of the interval that just ended: the correction the delay put in
-                # force over it, against the estimate the loop without delay applied.
-                self.dx = mdl.Phi @ self.dx + mdl.Gu @ (self._ring[(k - 1 - d) % L] -
-                                                        self._uhat_prev)
+                # Deficit of each interval since the last sample: the correction the delay put
+                # in force over it, against the estimate the loop without delay applied (over
+                # a missing sample that loop, too, keeps the last one in force).
+                for j in range(max(prev + 1, k - L + 1), k + 1):
+                    self.dx = mdl.Phi @ self.dx + mdl.Gu @ (self._ring[(j - 1 - d) % L] -
+                                                            self._uhat_prev)
         u_hat = np.asarray(u_hat, float)
         x = self.dx
         if d:

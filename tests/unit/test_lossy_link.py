@@ -81,10 +81,13 @@ def test_compensation_survives_loss(runs: dict[str, Run]) -> None:
 def test_rms_error_in_the_fault_window_is_within_a_factor_of_the_lossless_run(
         cfg: VehicleConfig, runs: dict[str, Run]) -> None:
     """The same factors as the process test held (2.5 over the fault window, 1.5 once the
-    fault is compensated); the processes measured about 1.6 for the first."""
+    fault is compensated). The lossy run may do better than the lossless one: with a delay
+    the predictor removes the displacement after the onset at the rate of Phi - Gamma_u K_c,
+    the lossless loop at the autopilot's (docs/mathematics.md); here 0.0105 against 0.0135."""
     lossless = runs["lossless"].rms(cfg, FAULT[2], DURATION_S)
     lossy = runs["lossy"].rms(cfg, FAULT[2], DURATION_S)
-    assert lossless < lossy <= 2.5 * lossless, (lossy, lossless)
+    assert lossy <= 2.5 * lossless, (lossy, lossless)
+    assert abs(lossy - lossless) > 1e-3 * lossless       # the link did change the run
     assert (runs["lossy"].rms(cfg, 8.0, DURATION_S)
             <= 1.5 * runs["lossless"].rms(cfg, 8.0, DURATION_S))
 
@@ -143,3 +146,14 @@ def test_loss_raises_no_false_link_alarm_and_the_fault_is_still_detected(
         fault = [a for a in run.alarms if a[1] == "fault"]
         assert fault and fault[0][0] == "raise", (name, run.alarms)
         assert FAULT[2] < fault[0][2] < FAULT[2] + 0.2, (name, run.alarms)
+
+
+def test_a_draw_with_gaps_at_the_onset_keeps_the_correction_near_the_fault(
+        cfg: VehicleConfig, synth: GainSet) -> None:
+    """On this seed pair the link loses several samples in a row just after the onset. When
+    the predictor advanced its displacement over one interval per received sample, whatever
+    the gap, the correction on delta_l jumped between +2.3 and the -3 limit there for a fault
+    of 0.5; advanced over every missing interval it stays within 0.6."""
+    run = run_link(cfg, synth, lossy(128), lossy(129))
+    sel = (run.t >= FAULT[2]) & (run.t < FAULT[2] + 1.0)
+    assert np.abs(run.u_applied[sel]).max() <= 2 * FAULT[1], np.abs(run.u_applied[sel]).max()

@@ -120,3 +120,26 @@ def test_certify_prints_both_margins_with_their_plant_set(capsys: pytest.Capture
     for how in ("without", "with"):
         assert (f"correction delay margin {how} the predictor >= 8 ms (2 samples, the sweep's "
                 "limit), for the nominal plant and f3 in {0, 0.15, 0.3}") in out
+
+
+def test_a_gap_advances_the_displacement_over_every_missing_interval(cfg: VehicleConfig,
+                                                                     synth: GainSet) -> None:
+    """Missing samples: the vehicle keeps the last correction in force, and so would the loop
+    without delay (no correction arrives for a sample that was not received), so each missing
+    interval adds its deficit ring[j - 1 - d] - u^_prev, not only the last one."""
+    model = predictor_model(cfg.plant, synth, cfg.rates)
+    dt_us = round(cfg.rates.dt_s * 1e6)
+    d, gap = 3, 6
+    p = DelayPredictor(model, cfg.rates.dt_s)
+    u0, u1 = np.array([0.4, -0.2]), np.array([0.5, -0.1])
+    c0 = p.step(0, u0, d)
+    ring = {j: np.zeros(model.m) for j in range(-d - 1, 0)} | {0: c0}
+    ring |= {j: c0 for j in range(1, gap)}         # no correction sent: c0 stays in force
+    dx = np.zeros(model.n)
+    for j in range(1, gap + 1):
+        dx = model.Phi @ dx + model.Gu @ (ring[j - 1 - d] - u0)
+    p.step(gap * dt_us, u1, d)
+    assert_close(p.dx, dx, rel=1e-9, scale=magnitude(dx))
+    # The single-interval update this replaces would leave a displacement far from it.
+    one = model.Phi @ np.zeros(model.n) + model.Gu @ (ring[gap - 1 - d] - u0)
+    assert np.linalg.norm(one - dx) > 0.1 * np.linalg.norm(dx)
