@@ -144,10 +144,9 @@ def _ray_overhead(times: int) -> int:
     """What the engine's own local Ray costs a command: ``ray.init`` as the engine calls it,
     and ``ray.shutdown``, each in a fresh process."""
     code = ("import time, ray\n"
-            "from ftc_common.cpus import usable_cpus\n"
+            "from gcs_service.campaigns.engines import start_local_ray\n"
             "t0 = time.perf_counter()\n"
-            "ray.init(address='local', num_cpus=len(usable_cpus()), include_dashboard=False,"
-            " log_to_driver=False, configure_logging=False)\n"
+            "start_local_ray(ray)\n"
             "t1 = time.perf_counter()\n"
             "ray.shutdown()\n"
             "print(t1 - t0, time.perf_counter() - t1)\n")

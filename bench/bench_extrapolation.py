@@ -20,7 +20,8 @@ run without delay for each law; (2) the loop in memory on the seeded netem model
 ``tests/link_sim.py`` on the lossy link of ``tests/unit/test_lossy_link.py`` (10 % loss,
 20 +/- 10 ms each way) and at 50 +/- 5 ms each way (the protocol and the sans-I/O vehicle, a
 0.5 bias on delta_l at 4 s): the RMS error over the fault, the range of the applied correction
-in the half second after the onset and the largest |u_add + f| from 2 s after it; (3) the weight of the slope in the correction, min(d, J),
+in the half second after the onset and the largest |u_add + f| from 2 s after it; (3) the
+weight of the slope in the correction, min(d, J),
 against its weight through K_c in the displacement, the largest singular value of K_c R_d;
 (4) offline, the held law run as if the delay were d + l intervals when it is d (a lead:
 the displacement's bookkeeping and its prediction both use d + l), l = 0, 1, 2, 5; (5) the
@@ -221,21 +222,21 @@ def main(argv: list[str] | None = None) -> int:
     if draws:
         from concurrent.futures import ProcessPoolExecutor
 
-        from bench_loss import _memory_run
+        from bench_loss import _memory_run, _rms
 
         spec = "loss=0,delay=50ms,jitter=5ms"
         print(f"\nthe paper scenario in memory (bench_loss.py --in-memory), {spec} each way, "
               f"{draws} seed pairs: f1 / f2 / f3 ratio to the lossless run, median (range), "
               f"and the draws whose every window is within the cap of 1.5")
         job = (str(ROOT / "config" / "vtol.toml"), str(ROOT / "config" / "gains" / "synth.toml"))
-        t_b, e_b, _ = _memory_run((*job, None, 0, True, True, 1000.0))
-        e_base = np.sqrt([np.mean(e_b[(t_b >= a) & (t_b <= b)] ** 2) for _, a, b in windows])
+        t_b, e_b, _ = _memory_run((*job, None, 0, True, True, 1000.0, None))
+        e_base = _rms(t_b, e_b, windows)
         for law in LAWS:
             with law_in_force(law), ProcessPoolExecutor(max_workers=2) as pool:
-                runs = list(pool.map(_memory_run, [(*job, spec, i, True, True, 1000.0)
+                runs = list(pool.map(_memory_run, [(*job, spec, i, True, True, 1000.0, None)
                                                    for i in range(draws)]))
-            ratios = np.array([np.sqrt([np.mean(e[(t >= a) & (t <= b)] ** 2)
-                                        for _, a, b in windows]) / e_base for t, e, _ in runs])
+            ratios = np.array([[got[n] / e_base[n] for n, _, _ in windows]
+                               for got in (_rms(t, e, windows) for t, e, _ in runs)])
             med = np.median(ratios, axis=0)
             print(f"  {law:>12}: " + " / ".join(
                 f"{med[j]:.3f} ({ratios[:, j].min():.2f}-{ratios[:, j].max():.2f})"

@@ -188,12 +188,15 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _memory_run(job: tuple[str, str, str | None, int, bool, bool, float]
+def _memory_run(job: tuple[str, str, str | None, int, bool, bool, float,
+                           tuple[float, ...] | None]
                 ) -> tuple[np.ndarray, np.ndarray, float | None]:
     """(t, e, the delay the service last measured in ms) of the paper scenario on the
-    simulated link (``tests/link_sim.py``)."""
-    config, gains_path, setting, i, predictor, enabled, wdog_ms = job
-    sys.path.insert(0, str(ROOT / "tests"))
+    simulated link (``tests/link_sim.py``); the last item of ``job`` is the service's Gamma,
+    None for the configuration's and its certified schedule."""
+    config, gains_path, setting, i, predictor, enabled, wdog_ms, gamma = job
+    if str(ROOT / "tests") not in sys.path:
+        sys.path.insert(0, str(ROOT / "tests"))
     from link_sim import run_link
 
     from ftc_common.model.gains import load_gains
@@ -201,9 +204,10 @@ def _memory_run(job: tuple[str, str, str | None, int, bool, bool, float]
     cfg = load_vehicle_config(config)
     gains = load_gains(gains_path, cfg.plant)
     specs = (None, None) if setting is None else (
-        NetemSpec.parse(f"{setting},seed={1 + 2 * i}"), NetemSpec.parse(f"{setting},seed={2 + 2 * i}"))
+        NetemSpec.parse(f"{setting},seed={1 + 2 * i}"),
+        NetemSpec.parse(f"{setting},seed={2 + 2 * i}"))
     run = run_link(cfg, gains, *specs, fault=None, duration_s=cfg.scenario.duration_s,
-                   wdog=(0.0, wdog_ms), gamma=None, predictor=predictor, enabled=enabled)
+                   wdog=(0.0, wdog_ms), gamma=gamma, predictor=predictor, enabled=enabled)
     return (run.t, reference(cfg.plant, cfg.scenario.u_ref)[None] - run.y,
             run.status.get("delay_ms"))
 
@@ -211,22 +215,25 @@ def _memory_run(job: tuple[str, str, str | None, int, bool, bool, float]
 def _in_memory(args: argparse.Namespace, machine: dict[str, object]) -> int:
     from concurrent.futures import ProcessPoolExecutor
 
-    if not args.fixed_gamma and args.gamma != 10.0:
-        raise SystemExit("bench_loss: --in-memory runs the configuration's Gamma as scheduled; "
-                         "--gamma other than 10 needs the processes")
     cfg = load_vehicle_config(args.config)
+    if not args.fixed_gamma and not np.allclose(cfg.ftc.gamma, args.gamma):
+        # As with the processes, the schedule starts from the configuration's Gamma.
+        raise SystemExit(f"bench_loss: --gamma {args.gamma:g} without --fixed-gamma: the "
+                         f"schedule starts from the configuration's Gamma "
+                         f"{np.asarray(cfg.ftc.gamma).tolist()}")
+    gamma = (float(args.gamma),) * cfg.plant.m if args.fixed_gamma else None
     rate = cfg.rates.telemetry_rate_hz
     windows = report.fault_windows(cfg.scenario)
     names = [w[0] for w in windows]
     onsets = [t0 for _, t0, _ in windows]
-    base_jobs = [(args.config, args.gains, None, 0, True, True, args.wdog_ms),
-                 (args.config, args.gains, None, 0, True, False, args.wdog_ms)]
+    base_jobs = [(args.config, args.gains, None, 0, True, True, args.wdog_ms, gamma),
+                 (args.config, args.gains, None, 0, True, False, args.wdog_ms, gamma)]
     rows: list[tuple[str, str, bool]] = []
     for setting in args.settings:
         rows.append((setting, setting, True))
         if args.compare_predictor:
             rows.append((setting + " (no predictor)", setting, False))
-    jobs = base_jobs + [(args.config, args.gains, setting, i, pred, True, args.wdog_ms)
+    jobs = base_jobs + [(args.config, args.gains, setting, i, pred, True, args.wdog_ms, gamma)
                         for _, setting, pred in rows for i in range(args.seeds)]
     sys.stdout.flush()
     with ProcessPoolExecutor(max_workers=max(1, args.workers)) as pool:
@@ -239,22 +246,23 @@ def _in_memory(args: argparse.Namespace, machine: dict[str, object]) -> int:
     base = _rms(t_b, e_b, windows)
     print(f"\npaper scenario, in memory (simulated clock and link), {rate:g} Hz, "
           f"{Path(args.gains).name}, Gamma {'fixed' if args.fixed_gamma else 'as scheduled from'} "
-          f"10, SIM_WDOG_MS = {args.wdog_ms:g}, {args.seeds} seed pairs per setting")
+          f"{args.gamma:g}, SIM_WDOG_MS = {args.wdog_ms:g}, {args.seeds} seed pairs per setting")
     print("lossless RMS " + " / ".join(f"{base[k]:.5f}" for k in names) + " (" +
           " / ".join(names) + ")")
     head = "".join(f"{k + ' ratio (range)':>22}{'floor':>7}" for k in names)
     print(f"{'setting':<48}{head}{'cap':>6}{'seeds within':>14}{'delay':>8}")
     out_rows: dict[str, object] = {}
+    n = min(len(t_b), len(t_o))
+    floors = {setting: _rms(t_b[:n], causal_floor(t_b[:n], e_b[:n], e_o[:n], onsets,
+                                                   2 * NetemSpec.parse(setting).delay_s),
+                            windows) for setting in args.settings}
     for r_i, (label, setting, pred) in enumerate(rows):
         mine = results[2 + r_i * args.seeds: 2 + (r_i + 1) * args.seeds]
-        ratios = np.array([[_rms(t, e, windows)[k] / base[k] for k in names]
-                           for t, e, _ in mine])
+        per_run = [_rms(t, e, windows) for t, e, _ in mine]
+        ratios = np.array([[got[k] / base[k] for k in names] for got in per_run])
         delays = [d for _, _, d in mine if d is not None]
         delay = float(np.median(delays)) if delays else None
-        n = min(len(t_b), len(t_o))
-        floor_e = causal_floor(t_b[:n], e_b[:n], e_o[:n], onsets,
-                               2 * NetemSpec.parse(setting).delay_s)
-        floor = _rms(t_b[:n], floor_e, windows)
+        floor = floors[setting]
         med = np.median(ratios, axis=0)
         cells = "".join(f"{med[j]:>8.3f} ({ratios[:, j].min():.2f}-{ratios[:, j].max():.2f})"
                         f"{floor[k] / base[k]:>7.2f}" for j, k in enumerate(names))

@@ -82,6 +82,13 @@ def take_cpus(n: int, lock_dir: str | None = None) -> tuple[int, ...]:
     raise ConfigError(f"{n} free CPU(s) wanted for a run, {len(got)} free on this node")
 
 
+def start_local_ray(ray: Any) -> None:
+    """Start the local Ray of a command given no ``--address``: a new instance with this
+    machine's usable CPUs ("local": even where RAY_ADDRESS or a `ray start` names another)."""
+    ray.init(address="local", num_cpus=len(usable_cpus()), include_dashboard=False,
+             log_to_driver=False, configure_logging=False)
+
+
 def run_task(job: Any, run_cpus: int, fn: Callable[[Any], dict[str, Any]] | None = None
              ) -> dict[str, Any]:
     """The body of one Ray task: place the run, then ``fn(job)`` (default ``run_job``)."""
@@ -103,9 +110,7 @@ def run_on_ray(jobs: Sequence[Any], record: Callable[[dict[str, Any]], None], *,
     started = False
     if not ray.is_initialized():
         if address is None:
-            # "local": a new instance, even where RAY_ADDRESS or a `ray start` names another.
-            ray.init(address="local", num_cpus=len(usable_cpus()), include_dashboard=False,
-                     log_to_driver=False, configure_logging=False)
+            start_local_ray(ray)
         else:
             ray.init(address=address, log_to_driver=False, configure_logging=False)
         started = True
