@@ -38,6 +38,9 @@ DURATION_S = 12.0
 FAULT = (1, 0.5, 4.0)            # delta_l, bias 0.5, onset t = 4 s (until the end)
 WDOG_AT_S = 2.0                  # SIM_WDOG_MS raised from 20 ms to WDOG_MS here
 WDOG_MS = 150.0
+AGE_MAX_MS = 100.0
+"""The oldest correction in force the lossy link alone leaves (``test_lossy_link.py`` holds
+it); ``test_packet_loss.py`` takes an older one in a real-time run for the host's doing."""
 LOSSY = "loss=0.1,delay=20ms,jitter=10ms"   # the --netem of both programs, less the seed
 VEHICLE_SEED, SERVICE_SEED = 11, 12
 
@@ -82,6 +85,9 @@ class Run:
     netem: dict[str, int] = field(default_factory=dict)
     accepted_at_s: list[float] = field(default_factory=list)
     """The simulated time at which each correction the vehicle accepted was judged."""
+    age_ms: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """Per sample, the age of the correction in force the vehicle reports (controls[4];
+    negative: none)."""
 
     def longest_gap_s(self, t0_s: float, t1_s: float) -> float:
         """The longest stretch of [t0_s, t1_s] with no accepted correction."""
@@ -171,7 +177,7 @@ def run_link(cfg: VehicleConfig, gains: GainSet, spec_v: NetemSpec | None,
     assert p.set("SIM_RUN", 1.0) is None
     wdog_at_s, wdog_ms = wdog
 
-    ts, ys, us = [], [], []
+    ts, ys, us, ages = [], [], [], []
     next_tick = 0.5                   # the service's 1 Hz timer, out of phase with samples
     while True:
         t_k = v.t_s
@@ -191,6 +197,7 @@ def run_link(cfg: VehicleConfig, gains: GainSet, spec_v: NetemSpec | None,
         ts.append(t_k)
         ys.append(v.y.copy())
         us.append(v.applied.copy())
+        ages.append(v.applied_age_ms)
         data = b"".join(vcodec.encode_payloads(v.sample_payloads()))
         send(net_v, lambda data=data: to_service(data))
         if not v.stepping:
@@ -206,7 +213,7 @@ def run_link(cfg: VehicleConfig, gains: GainSet, spec_v: NetemSpec | None,
     status = [e.document for e in events if type(e) is StatusReport][-1]
     alarms = [(e.alarm.event, e.alarm.kind, e.alarm.t_s) for e in events
               if type(e) is AlarmChanged]
-    return Run(t=np.array(ts), y=np.array(ys), u_applied=np.array(us),
+    return Run(t=np.array(ts), y=np.array(ys), u_applied=np.array(us), age_ms=np.array(ages),
                vehicle_drops={k: n for k, n in v.drop_counts().items() if n},
                corrections_received=got["n"], reordered=got["reordered"], before_wdog=before,
                status=status, alarms=alarms, accepted_at_s=accepted_at,

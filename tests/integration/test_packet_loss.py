@@ -48,24 +48,12 @@ from ftc_common.mavlink.tlog import read_tlog
 from gcs_service.runs.live import start_process, stop_process, read_vehicle_tlog, service_command, vehicle_command
 from gcs_service.runs.mavclient import InjectionError, MavClient
 from gcs_service.bus.zenoh_config import ZenohConfig
-from link_sim import (DURATION_S, FAULT, LOSSY, SERVICE_SEED,  # the scenario, defined once
-                      VEHICLE_SEED, WDOG_AT_S, WDOG_MS, longest_gap_s, run_link)
+from link_sim import (AGE_MAX_MS, DURATION_S, FAULT, LOSSY,  # the scenario, defined once
+                      SERVICE_SEED, VEHICLE_SEED, WDOG_AT_S, WDOG_MS, longest_gap_s, run_link)
 
 STALL_S = 0.1
 """No accepted correction for this long is a host stall; the link alone makes under 50 ms."""
-AGE_MAX_MS = 100.0
-"""A correction in force older than this is the host's doing: on this link alone the largest
-age the vehicle reports is 60 ms on the test's seeds and 60 to 84 ms on 19 other seed pairs
-(in memory, ``tests/link_sim.py``), where runs the host disturbed reported 196 to 264 ms."""
 
-
-def host_shaped(run: "Run") -> str | None:
-    """Why a real-time run was shaped by the host rather than the link, or None."""
-    if run.extra["stall_s"] >= STALL_S:
-        return f"no accepted correction for {run.extra['stall_s']:.3f} s after the onset"
-    if run.extra["max_age_ms"] > AGE_MAX_MS:
-        return f"a correction in force {run.extra['max_age_ms']:.0f} ms old"
-    return None
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG = str(ROOT / "config" / "vtol.toml")
 SYNTH = str(ROOT / "config" / "gains" / "synth.toml")
@@ -317,6 +305,14 @@ async def run_realtime(tmp: Path, vehicle_netem: str | None, service_netem: str 
                                      "stall_s": g.longest_gap_s(FAULT[2], FAULT[2] + 2.0),
                                      "max_age_ms": g.max_age_ms})
 
+
+def host_shaped(run: Run) -> str | None:
+    """Why a real-time run was shaped by the host rather than the link, or None."""
+    if run.extra["stall_s"] >= STALL_S:
+        return f"no accepted correction for {run.extra['stall_s']:.3f} s after the onset"
+    if run.extra["max_age_ms"] > AGE_MAX_MS:
+        return f"a correction in force {run.extra['max_age_ms']:.0f} ms old"
+    return None
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Run]:

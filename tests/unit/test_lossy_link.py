@@ -20,8 +20,8 @@ import pytest
 
 from ftc_common.config import VehicleConfig
 from ftc_common.model.gains import GainSet
-from link_sim import (DURATION_S, FAULT, SERVICE_SEED, VEHICLE_SEED, WDOG_AT_S, Run, lossy,
-                      run_link)
+from link_sim import (AGE_MAX_MS, DURATION_S, FAULT, SERVICE_SEED, VEHICLE_SEED, WDOG_AT_S,
+                      Run, lossy, run_link)
 
 
 @pytest.fixture(scope="module")
@@ -157,3 +157,16 @@ def test_a_draw_with_gaps_at_the_onset_keeps_the_correction_near_the_fault(
     run = run_link(cfg, synth, lossy(128), lossy(129))
     sel = (run.t >= FAULT[2]) & (run.t < FAULT[2] + 1.0)
     assert np.abs(run.u_applied[sel]).max() <= 2 * FAULT[1], np.abs(run.u_applied[sel]).max()
+
+
+@pytest.mark.parametrize("seeds", [(VEHICLE_SEED, SERVICE_SEED), (128, 129)])
+def test_the_link_alone_keeps_corrections_in_force_younger_than_age_max(
+        cfg: VehicleConfig, synth: GainSet, runs: dict[str, Run],
+        seeds: tuple[int, int]) -> None:
+    """What ``tests/integration/test_packet_loss.py`` takes for the host's doing (a correction
+    in force older than AGE_MAX_MS after the watchdog is raised) this link does not make."""
+    run = (runs["lossy"] if seeds == (VEHICLE_SEED, SERVICE_SEED)
+           else run_link(cfg, synth, lossy(seeds[0]), lossy(seeds[1])))
+    after = run.age_ms[run.t > WDOG_AT_S + 0.5]
+    assert (after >= 0).any()                            # corrections are in force
+    assert after.max() <= AGE_MAX_MS, after.max()
