@@ -121,6 +121,7 @@ def run_job(job: Job) -> dict[str, Any]:
                 "scores": scores, "samples": res.samples, "wall_s": time.time() - t0,
                 "cpus": res.extra["cpus"],
                 "alarms_logged": len(logged), "alarms_zenoh": len(res.alarms),
+                "alarms_fetched": res.extra.get("alarms_fetched", 0),
                 "finished_unix_s": time.time()}
     except FtcError as exc:
         return {**base, "status": "failed", "reason": str(exc), "wall_s": time.time() - t0,

@@ -362,6 +362,7 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
         vsock.close()                     # the vehicle holds its own copy
     service = None
     alarms: list[dict[str, Any]] = []
+    fetched = 0
     try:
         svc_cmd = service_command(spec.config, spec.gains, [vport],
                                   "--zenoh-listen", "tcp/127.0.0.1:0", "--zenoh-adminspace",
@@ -432,6 +433,12 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
                 finally:
                     if not waiter.done():
                         waiter.cancel()
+                if sub is not None:
+                    from gcs_service.bus.alarm_log import alarms_only, replay_file
+
+                    logged = alarms_only(replay_file(out / "alarms_service.jsonl"))
+                    await asyncio.to_thread(sub.complete, logged)
+                    fetched = sub.fetched
         finally:
             if sub is not None:
                 sub.close()
@@ -446,6 +453,7 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
                       wall_s=time.monotonic() - t_start, samples=len(t),
                       extra={"client_telemetry": "1 Hz" if quiet else "every sample",
                              "cpus": None if cpus is None else list(cpus),
+                             "alarms_fetched": fetched,
                              "busy_poll_us": BUSY_POLL_US if poll else 0.0})
 
 
@@ -472,10 +480,23 @@ async def _quiet_link(cli: MavClient) -> bool:
     return True
 
 
+#: How long the end of a run waits for alarms still in flight on the live subscription before
+#: asking the service's history queryable for them.
+ALARM_SETTLE_S = 1.0
+
+
 class _AlarmSubscription:
-    """A plain Zenoh subscriber on the service's alarms, appending each to a JSONL file."""
+    """A plain Zenoh subscriber on the service's alarms, appending each to a JSONL file.
+
+    A subscriber sees only what is published after its declaration has reached the
+    publisher, and a run may end while an alarm is still in flight. :meth:`complete` closes
+    both gaps as any Zenoh client of the service does: the service's durable log and its
+    ``ftc/<vehicle>/alarm/history`` queryable guarantee that no alarm is lost
+    (:mod:`gcs_service.bus.zenoh_bus`)."""
 
     def __init__(self, endpoints: list[str], sink: list[dict[str, Any]], path: Path) -> None:
+        import threading
+
         import zenoh
 
         from gcs_service.bus.zenoh_config import ZenohConfig
@@ -484,15 +505,59 @@ class _AlarmSubscription:
         conf = ZenohConfig(listen=(), connect=tuple(endpoints)).to_zenoh_config()
         self._fh = open(path, "a", buffering=1)  # noqa: SIM115 - closed in close()
         self._sink = sink
+        self._seen: set[tuple[Any, Any]] = set()
+        self._lock = threading.Condition()
+        self.fetched = 0
+        """Alarms that came from the history queryable, not from the live subscription."""
         self.session = zenoh.open(conf)
         self.sub = self.session.declare_subscriber("ftc/*/alarm", self._on_sample)
 
     def _on_sample(self, sample: Any) -> None:
-        doc = json.loads(sample.payload.to_string())
-        self._sink.append(doc)
-        self._fh.write(json.dumps(doc) + "\n")
-        self._fh.flush()
-        os.fsync(self._fh.fileno())
+        self._add(json.loads(sample.payload.to_string()))
+
+    def _add(self, doc: dict[str, Any]) -> bool:
+        key = (doc.get("vehicle"), doc.get("seq"))
+        with self._lock:
+            if key in self._seen:
+                return False
+            self._seen.add(key)
+            self._sink.append(doc)
+            self._fh.write(json.dumps(doc) + "\n")
+            self._fh.flush()
+            os.fsync(self._fh.fileno())
+            self._lock.notify_all()
+        return True
+
+    def complete(self, logged: Iterable[dict[str, Any]], settle_s: float = ALARM_SETTLE_S,
+                 timeout_s: float = 5.0) -> int:
+        """Make the alarms received hold every alarm of ``logged`` (the service's log, while
+        the service still runs): wait up to ``settle_s`` for those in flight, then fetch the
+        rest from the service's history queryable. Returns how many were fetched; the
+        received alarms are then in ``(vehicle, seq)`` order."""
+        want = {(d.get("vehicle"), d.get("seq")) for d in logged}
+        with self._lock:
+            self._lock.wait_for(lambda: want <= self._seen, timeout=settle_s)
+            missing = want - self._seen
+        if not missing:
+            return 0
+        import zenoh
+
+        fetched = 0
+        for reply in self.session.get("ftc/*/alarm/history?since_seq=0", timeout=timeout_s,
+                                      consolidation=zenoh.ConsolidationMode.NONE):
+            if reply.ok is None:
+                continue
+            try:
+                docs = json.loads(reply.ok.payload.to_bytes()).get("alarms", [])
+            except (ValueError, AttributeError):
+                continue
+            for doc in docs if isinstance(docs, list) else ():
+                if isinstance(doc, dict) and (doc.get("vehicle"), doc.get("seq")) in missing:
+                    fetched += self._add(doc)
+        with self._lock:
+            self._sink.sort(key=lambda d: (str(d.get("vehicle")), int(d.get("seq") or 0)))
+        self.fetched += fetched
+        return fetched
 
     def close(self) -> None:
         self.sub.undeclare()

@@ -28,7 +28,9 @@ from support import process_gone
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG = ROOT / "config" / "vtol.toml"
 SYNTH = ROOT / "config" / "gains" / "synth.toml"
-TIMINGS = {"wall_s", "finished_unix_s", "cpus"}
+#: What depends on the host's timing: how many alarms the end of a run had to fetch from the
+#: service's history queryable, rather than receive live, is one of them.
+TIMINGS = {"wall_s", "finished_unix_s", "cpus", "alarms_fetched"}
 
 
 def write(tmp: Path, scenarios: str, duration_s: float = 4.0) -> Path:

@@ -610,3 +610,30 @@ def test_mutual_tls_admits_a_certified_client_and_refuses_a_stranger(tmp_path: P
         # A certificate the router's CA did not sign: the TLS handshake fails, no session.
         with pytest.raises(ZenohBusError, match="cannot open zenoh session"):
             ZenohBus.open(client(pki["stranger.pem"], pki["stranger.key"]))
+
+
+# -- a run's alarm subscription made complete from the history ----------------------------------
+
+def test_a_run_subscription_fetches_what_it_missed_once_each_in_order(bus: ZenohBus,
+                                                                       tmp_path: Path) -> None:
+    """The campaign's subscriber (gcs_service.runs.live): an alarm published before its
+    declaration reached the service is fetched from the history queryable; one received live
+    is not received twice; the alarms end in seq order, and the JSONL holds each once."""
+    from gcs_service.runs.live import _AlarmSubscription
+
+    before = bus.publish_alarm("uav1", FAULT)          # nobody subscribed yet: only logged
+    sink: list[dict[str, Any]] = []
+    sub = _AlarmSubscription(bus.local_endpoints(), sink, tmp_path / "received.jsonl")
+    try:
+        assert bus.wait_for_subscriber("uav1", "alarm", TIMEOUT_S)
+        live = bus.publish_alarm("uav1", {**FAULT, "event": "clear", "t_s": 13.0})
+        log = bus._alarm_log
+        assert log is not None
+        fetched = sub.complete(list(log.replay()))
+        assert fetched in (1, 2)                       # 2 only if the live one was late
+        assert sink == [before, live]
+        assert sub.complete(list(log.replay())) == 0   # nothing is missing any more
+    finally:
+        sub.close()
+    lines = (tmp_path / "received.jsonl").read_text().splitlines()
+    assert sorted(json.loads(x)["seq"] for x in lines) == [1, 2]
