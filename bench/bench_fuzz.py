@@ -3,6 +3,7 @@ requirement 4 and the telemetry-gap targets of docs/reliability.md §4-5.
 
     python bench/bench_fuzz.py [--count 1000000] [--rate 5000] [--max-seconds 900] [--seed 1]
                                [--allow-unsigned-read] [--sched idle|normal] [--nice 10]
+                               [--generate ahead|live]
                                [--progress-s 10] [--json PATH]
                                [--keep DIR]
 
@@ -25,6 +26,11 @@ structure-aware   valid frames of every message the vehicle or the service handl
                   of real frames, reflections of the target's own, MAVLink 1;
 random            random bytes (1 B to 64 KB, some starting with a frame magic), truncated
                   frames, datagrams of 2-20 frames, 64 KB packed with one request.
+
+By default (``--generate ahead``) every datagram of the flood is made after the probe and before
+the flood, so that the flood itself costs the fuzzer one ``sendto`` per datagram: the rate asked
+for is then reached whatever CPU the processes under test leave it. ``--generate live`` makes each
+as it is sent.
 
 Before the flood, one 64 KB datagram of PARAM_REQUEST_LIST goes to the vehicle from the fuzzer
 (a stranger) and one, signed, from the client (a peer): the amplification probe.
@@ -218,6 +224,7 @@ class Settings:
     progress_s: float
     nice: int = 10
     sched: str = "idle"
+    generate: str = "ahead"
     baseline_s: float = 3.0
     probe_s: float = 2.0
     cooldown_s: float = 2.0
@@ -291,6 +298,9 @@ async def run(tmp: Path, st: Settings) -> dict[str, Any]:
                 os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
             elif st.nice:
                 os.nice(st.nice)
+            stream: dict[str, list[bytes]] | None = None
+            if st.generate == "ahead":
+                stream = await _generate_ahead(gens, tails, targets, st)
             cpu0 = {"vehicle": cpu_s(vehicle.pid), "service": cpu_s(service.pid),
                     "bench": time.process_time()}
             times["flood"] = time.time()
@@ -305,14 +315,18 @@ async def run(tmp: Path, st: Settings) -> dict[str, Any]:
                     errors.append(f"--max-seconds {st.max_seconds:g} reached after {i} "
                                   f"datagrams per port")
                     break
-                if elapsed >= next_pool:
+                if elapsed >= next_pool and stream is None:
                     _refresh_pools(tails, targets)
                     next_pool = elapsed + 1.0
                 if elapsed >= next_progress:
                     _progress(i, st, elapsed, vehicle.pid, service.pid, rss)
                     next_progress = elapsed + st.progress_s
-                for name in ("vehicle", "service"):
-                    fuzzer.send(gens[name].next(), addr[name])
+                if stream is None:
+                    for name in ("vehicle", "service"):
+                        fuzzer.send(gens[name].next(), addr[name])
+                else:
+                    fuzzer.send(stream["vehicle"][i], addr["vehicle"])
+                    fuzzer.send(stream["service"][i], addr["service"])
                 i += 1
                 if period:
                     ahead = anchor + (i - i_anchor) * period - time.monotonic()
@@ -429,6 +443,36 @@ async def run(tmp: Path, st: Settings) -> dict[str, Any]:
     return result
 
 
+async def _generate_ahead(gens: dict[str, Generator], tails: dict[str, TlogTail],
+                          targets: dict[str, Target], st: Settings) -> dict[str, list[bytes]]:
+    """Every datagram of the flood, made before it (``--generate ahead``), so that the flood
+    costs the fuzzer a ``sendto`` per datagram and its pace does not depend on the CPU the
+    processes under test leave it. Made in slices, the event loop turning between them (the
+    client's heartbeats keep it a peer), the pools refreshed from the tlogs every second as
+    during a live flood: the replays and reflections are of frames the processes handled up
+    to the end of the generation, and the generated times are those of the generation, up to
+    its length before they are sent (printed)."""
+    out: dict[str, list[bytes]] = {"vehicle": [], "service": []}
+    t0 = time.monotonic()
+    next_pool = next_progress = 0.0
+    while len(out["vehicle"]) < st.count:
+        elapsed = time.monotonic() - t0
+        if elapsed >= next_pool:
+            _refresh_pools(tails, targets)
+            next_pool = elapsed + 1.0
+        if elapsed >= next_progress:
+            print(f"  generating: {len(out['vehicle']):>9}/{st.count} datagrams per port, "
+                  f"{elapsed:6.1f} s", flush=True)
+            next_progress = elapsed + st.progress_s
+        for _ in range(min(500, st.count - len(out["vehicle"]))):
+            out["vehicle"].append(gens["vehicle"].next())
+            out["service"].append(gens["service"].next())
+        await asyncio.sleep(0)
+    print(f"  generated {st.count} datagrams per port in {time.monotonic() - t0:.1f} s",
+          flush=True)
+    return out
+
+
 def _refresh_pools(tails: dict[str, TlogTail], targets: dict[str, Target]) -> None:
     """Fresh material from the tlogs: what each target processed (to replay to it) and what
     it sent itself (to reflect), and the vehicle's current sample time."""
@@ -540,6 +584,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--nice", type=int, default=10,
                     help="with --sched normal: niceness the fuzzer adds to itself for the "
                          "flood (default 10; 0: none)")
+    ap.add_argument("--generate", choices=("ahead", "live"), default="ahead",
+                    help="ahead (the default): make every datagram of the flood before it, so "
+                         "that the flood costs the fuzzer one sendto per datagram; live: make "
+                         "each as it is sent (the pace then depends on the CPU left to the "
+                         "fuzzer)")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--keep", type=Path, default=None, help="keep logs and tlogs in this dir")
     args = ap.parse_args(argv)
@@ -551,15 +600,15 @@ def main(argv: list[str] | None = None) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="bench_fuzz_")) if args.keep is None else args.keep
     tmp.mkdir(parents=True, exist_ok=True)
     st = Settings(args.count, args.rate, args.max_seconds, args.seed, args.allow_unsigned_read,
-                  args.progress_s, args.nice, args.sched)
+                  args.progress_s, args.nice, args.sched, args.generate)
     try:
         print(f"\nseed {args.seed}, --count {args.count} per port at --rate {args.rate:g}/s, "
-              f"--max-seconds {args.max_seconds:g}"
+              f"--max-seconds {args.max_seconds:g}, generated {args.generate}"
               + (", vehicle with --allow-unsigned-read" if args.allow_unsigned_read else ""),
               flush=True)
         t0 = time.perf_counter()
         res = asyncio.run(run(tmp, st))
-        res.update(seed=args.seed, count=args.count, rate=args.rate,
+        res.update(seed=args.seed, count=args.count, rate=args.rate, generate=args.generate,
                    allow_unsigned_read=args.allow_unsigned_read,
                    wall_s=time.perf_counter() - t0)
         print(f"\n{res['per_port']} datagrams per port in {res['flood_s']:.1f} s "
