@@ -36,6 +36,12 @@ within the cap: one real-time run is one draw of the link's jitter, and this sho
 the draws spread. The last column is the delay the service measured at the end of each run
 (its status document's ``delay_ms``, the median age of the applied corrections), median over
 the draws.
+
+In real time the table also gives, per run, the longest wall-clock gap between two samples the
+vehicle sent (``stall ms``: the vehicle sends every interval whatever the link does, so a gap
+well beyond it is the host holding the vehicle process) and the simulated seconds the service
+held monitor-only for a delay beyond the certified margin (``held s``, from its alarm log): a
+run the host disturbed says so in its own row.
 """
 
 from __future__ import annotations
@@ -81,6 +87,41 @@ def _rms(t: np.ndarray, e: np.ndarray, windows: list[tuple[str, float, float]]
         sel = (t >= t0) & (t <= t1)
         out[name] = float(np.sqrt(np.mean(e[sel] ** 2)))
     return out
+
+
+def vehicle_stall_ms(out_dir: Path, sysid: int = 1) -> float | None:
+    """The longest wall-clock gap between two samples the vehicle sent (its tlog, stamped
+    with the wall clock in real time), ms; None without two. The vehicle sends a sample every
+    interval whatever the link does, so a gap well beyond the interval is the host holding
+    the vehicle process, not the link."""
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    from ftc_common.mavlink.tlog import frame_ids, read_tlog
+
+    att = mavlink2.MAVLINK_MSG_ID_ATTITUDE
+    stamps = [t for t, frame in read_tlog(out_dir / "vehicle.tlog")
+              if frame_ids(frame) == (sysid, att)]
+    if len(stamps) < 2:
+        return None
+    return float(np.diff(np.asarray(stamps, dtype=float)).max() * 1e-3)
+
+
+def monitor_only_s(out_dir: Path) -> float:
+    """Simulated seconds the service held the vehicle in monitor-only for a delay beyond the
+    certified margin (its alarm log: delay_beyond_margin raise to clear; to the last alarm's
+    time if never cleared)."""
+    from gcs_service.bus.alarm_log import alarms_only, replay_file
+
+    held, since, last = 0.0, None, 0.0
+    for a in alarms_only(replay_file(out_dir / "alarms_service.jsonl")):
+        last = float(a.get("t_s", last))
+        if a.get("kind") != "link" or a.get("reason") != "delay_beyond_margin":
+            continue
+        if a.get("event") == "raise" and since is None:
+            since = last
+        elif a.get("event") == "clear" and since is not None:
+            held, since = held + last - since, None
+    return held + (last - since if since is not None else 0.0)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -142,9 +183,13 @@ def main(argv: list[str] | None = None) -> int:
         res = asyncio.run(run_live_async(spec))
         e = r[None] - res.y
         traces[label] = (res.t_s, e)
+        run_dir = Path(spec.out_dir)
         rows[label] = {"setting": netem, "predictor": predictor, "rms_error": _rms(res.t_s, e, windows),
                        "max_abs_y": float(np.abs(res.y).max()), "samples": res.samples,
-                       "wall_s": res.wall_s, "finite": bool(np.isfinite(res.y).all())}
+                       "wall_s": res.wall_s, "finite": bool(np.isfinite(res.y).all()),
+                       "vehicle_stall_ms": (vehicle_stall_ms(run_dir) if not args.lockstep
+                                            else None),
+                       "monitor_only_s": monitor_only_s(run_dir)}
         print(f"{label}: done ({res.samples} samples, {res.wall_s:.0f} s)", file=sys.stderr)
     t_b, e_b = traces["lossless"]
     t_o, e_o = traces["no FTC"]
@@ -162,7 +207,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\npaper scenario, {how}, {rate:g} Hz, {Path(args.gains).name}, Gamma {mode} "
           f"{args.gamma:g}, SIM_WDOG_MS = {args.wdog_ms:g}")
     head = "".join(f"{'RMS ' + k:>11}{'ratio':>7}{'floor':>7}{'/floor':>7}" for k in names)
-    print(f"{'setting':<44}{head}{'cap':>6}{'target':>9}{'max|y|':>9}")
+    print(f"{'setting':<44}{head}{'cap':>6}{'target':>9}{'max|y|':>9}{'stall ms':>10}"
+          f"{'held s':>8}")
     for label, row in rows.items():
         rms = row["rms_error"]
         fr = row.get("floor_ratio") or {}
@@ -177,8 +223,15 @@ def main(argv: list[str] | None = None) -> int:
         cap = CAPS.get((rate, str(row["setting"]))) if row["predictor"] else None
         verdict = "" if cap is None else ("MET" if max(ratios) <= cap else "NOT MET")
         row["cap"], row["target"] = cap, verdict or None
+        stall = row["vehicle_stall_ms"]
         print(f"{label:<44}{cells}{'' if cap is None else f'{cap:g}':>6}{verdict:>9}"
-              f"{row['max_abs_y']:>9.3f}")
+              f"{row['max_abs_y']:>9.3f}{'-' if stall is None else f'{stall:.0f}':>10}"
+              f"{row['monitor_only_s']:>8.2f}")
+    if not args.lockstep:
+        print(f"stall ms: the longest wall-clock gap between two samples the vehicle sent "
+              f"({1e3 / rate:g} ms apart on an undisturbed host; a gap far beyond it is the host "
+              f"holding the vehicle, whatever the link); held s: simulated seconds in "
+              f"monitor-only for a delay beyond the certified margin")
     if args.json:
         args.json.write_text(json.dumps({"machine": machine, "gamma": args.gamma,
                                          "scheduled": not args.fixed_gamma,
