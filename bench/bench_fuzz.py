@@ -27,10 +27,12 @@ structure-aware   valid frames of every message the vehicle or the service handl
 random            random bytes (1 B to 64 KB, some starting with a frame magic), truncated
                   frames, datagrams of 2-20 frames, 64 KB packed with one request.
 
-By default (``--generate ahead``) every datagram of the flood is made after the probe and before
-the flood, so that the flood itself costs the fuzzer one ``sendto`` per datagram: the rate asked
-for is then reached whatever CPU the processes under test leave it. ``--generate live`` makes each
-as it is sent.
+By default (``--generate ahead``) the datagrams of the flood are made after the probe and before
+the flood, so that the flood itself costs the fuzzer little more than a ``sendto`` per datagram:
+the rate asked for is then reached whatever CPU the processes under test leave it. Replays,
+reflections and the other datagrams made from frames the processes handled are still made as they
+are sent, so that they are as fresh as in a live flood. ``--generate live`` makes each as it is
+sent.
 
 Before the flood, one 64 KB datagram of PARAM_REQUEST_LIST goes to the vehicle from the fuzzer
 (a stranger) and one, signed, from the client (a peer): the amplification probe.
@@ -298,7 +300,7 @@ async def run(tmp: Path, st: Settings) -> dict[str, Any]:
                 os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
             elif st.nice:
                 os.nice(st.nice)
-            stream: dict[str, list[bytes]] | None = None
+            stream: dict[str, list[bytes | str]] | None = None
             if st.generate == "ahead":
                 stream = await _generate_ahead(gens, tails, targets, st)
             cpu0 = {"vehicle": cpu_s(vehicle.pid), "service": cpu_s(service.pid),
@@ -315,7 +317,7 @@ async def run(tmp: Path, st: Settings) -> dict[str, Any]:
                     errors.append(f"--max-seconds {st.max_seconds:g} reached after {i} "
                                   f"datagrams per port")
                     break
-                if elapsed >= next_pool and stream is None:
+                if elapsed >= next_pool:
                     _refresh_pools(tails, targets)
                     next_pool = elapsed + 1.0
                 if elapsed >= next_progress:
@@ -325,8 +327,10 @@ async def run(tmp: Path, st: Settings) -> dict[str, Any]:
                     for name in ("vehicle", "service"):
                         fuzzer.send(gens[name].next(), addr[name])
                 else:
-                    fuzzer.send(stream["vehicle"][i], addr["vehicle"])
-                    fuzzer.send(stream["service"][i], addr["service"])
+                    for name in ("vehicle", "service"):
+                        item = stream[name][i]
+                        fuzzer.send(item if isinstance(item, bytes) else gens[name].make(item),
+                                    addr[name])
                 i += 1
                 if period:
                     ahead = anchor + (i - i_anchor) * period - time.monotonic()
@@ -444,15 +448,18 @@ async def run(tmp: Path, st: Settings) -> dict[str, Any]:
 
 
 async def _generate_ahead(gens: dict[str, Generator], tails: dict[str, TlogTail],
-                          targets: dict[str, Target], st: Settings) -> dict[str, list[bytes]]:
-    """Every datagram of the flood, made before it (``--generate ahead``), so that the flood
-    costs the fuzzer a ``sendto`` per datagram and its pace does not depend on the CPU the
-    processes under test leave it. Made in slices, the event loop turning between them (the
-    client's heartbeats keep it a peer), the pools refreshed from the tlogs every second as
-    during a live flood: the replays and reflections are of frames the processes handled up
-    to the end of the generation, and the generated times are those of the generation, up to
-    its length before they are sent (printed)."""
-    out: dict[str, list[bytes]] = {"vehicle": [], "service": []}
+                          targets: dict[str, Target], st: Settings
+                          ) -> dict[str, list[bytes | str]]:
+    """The datagrams of the flood, made before it (``--generate ahead``), so that the flood
+    costs the fuzzer about a ``sendto`` per datagram and its pace does not depend on the CPU
+    the processes under test leave it. Those made from frames the processes handled
+    (replays, reflections, real frames mutated or lending their signature:
+    ``Generator.LIVE``, about a quarter) stay categories, made as they are sent from pools
+    refreshed every second, so that a replay is as fresh as in a live flood. Made in slices,
+    the event loop turning between them (the client's heartbeats keep it a peer). The times
+    the other frames claim (sample times, a forger's "now") are those of the generation, up
+    to its length (printed) before they are sent."""
+    out: dict[str, list[bytes | str]] = {"vehicle": [], "service": []}
     t0 = time.monotonic()
     next_pool = next_progress = 0.0
     while len(out["vehicle"]) < st.count:
@@ -465,8 +472,8 @@ async def _generate_ahead(gens: dict[str, Generator], tails: dict[str, TlogTail]
                   f"{elapsed:6.1f} s", flush=True)
             next_progress = elapsed + st.progress_s
         for _ in range(min(500, st.count - len(out["vehicle"]))):
-            out["vehicle"].append(gens["vehicle"].next())
-            out["service"].append(gens["service"].next())
+            out["vehicle"].append(gens["vehicle"].next_ahead())
+            out["service"].append(gens["service"].next_ahead())
         await asyncio.sleep(0)
     print(f"  generated {st.count} datagrams per port in {time.monotonic() - t0:.1f} s",
           flush=True)

@@ -297,8 +297,21 @@ class Generator:
             return f * (65000 // len(f))
         return self._frame()      # a pool still empty
 
+    #: The categories made from frames the processes handled lately (their tlogs' pools):
+    #: made minutes ahead of the flood, a replay would be judged a stale stream, not a replay.
+    LIVE = frozenset({"real_mutated", "replay", "reflected", "multi", "borrowed_sig"})
+
     def next(self) -> bytes:
+        return self.make(self.rng.choices(self._cats, self._weights)[0])
+
+    def next_ahead(self) -> bytes | str:
+        """The next datagram, or the name of its category when it is one of :data:`LIVE`, to
+        be made with :meth:`make` as it is sent."""
         cat = self.rng.choices(self._cats, self._weights)[0]
+        return cat if cat in self.LIVE else self.make(cat)
+
+    def make(self, cat: str) -> bytes:
+        """One datagram of category ``cat``, counted."""
         data = self.item(cat)
         self.sent[cat] += 1
         self.datagrams += 1

@@ -69,3 +69,31 @@ def test_gap_statistics_are_in_sample_intervals() -> None:
     stats = fuzz_audit.gap_stats(t, {"all": (0.0, 10.0), "none": (20.0, 30.0)})
     assert stats["all"]["max"] == pytest.approx(3.0) and stats["all"]["p50"] == pytest.approx(1.0)
     assert stats["none"] == {"n": 0}
+
+
+def test_a_flood_made_ahead_leaves_only_the_live_categories_for_the_send() -> None:
+    """``--generate ahead``: what is made ahead is bytes, what needs the processes' latest
+    frames (replays, reflections, ...) stays its category; made at once, the same seed gives
+    the same categories in the same order as a flood made live."""
+    def generator() -> bf.Generator:
+        target = bf.Target("vehicle", bf.VEHICLE_MESSAGES, ((254, 190), (200, 1)))
+        real = MavCodec(system_id=255, component_id=190,
+                        signing=bf.SigningConfig(key=bytes(range(32)), link_id=1))
+        for _ in range(20):
+            frame = real.encode(real.mav.heartbeat_encode(6, 8, 0, 0, 4))
+            target.replay.append(frame)
+            target.own.append(frame)
+        return bf.Generator(target, random.Random(11))
+
+    live, ahead = generator(), generator()
+    deferred: Counter[str] = Counter()
+    for _ in range(2000):
+        live.next()
+        item = ahead.next_ahead()
+        if isinstance(item, str):
+            deferred[item] += 1
+            assert item in bf.Generator.LIVE
+            assert isinstance(ahead.make(item), bytes)
+    assert ahead.sent == live.sent and ahead.datagrams == live.datagrams == 2000
+    assert set(deferred) == bf.Generator.LIVE
+    assert sum(deferred.values()) == sum(live.sent[c] for c in bf.Generator.LIVE)
