@@ -106,7 +106,8 @@ PROFILES = (("FLT1_TYPE", 1.0), ("FLT1_OFFSET", 0.5), ("FLT2_TYPE", 1.0), ("FLT2
 UADD_ACTED = 0.25                               # |u_add| beyond this: a bias or a forgery landed
 GAP_TARGETS = {"probe": (2.0, 2.0), "flood": (2.0, 5.0)}   # phase: (p99.9, max) in intervals
 GROWTH_TARGET_MB = 5.0
-MAX_BEHIND_S = 0.02        # the fuzzer never bursts more than this much of its schedule
+MAX_BEHIND_S = 0.02        # behind its schedule by more than this, the fuzzer counts it ...
+CATCH_UP = 1.25            # ... and catches up at no more than this many times the rate
 VEHICLE_IDS, SERVICE_IDS, CLIENT_IDS = (1, 1), (255, 190), (254, 190)
 VEHICLE_STREAM, SERVICE_STREAM, CLIENT_STREAM = (1, 1, 0), (255, 190, 1), (254, 190, 2)
 
@@ -308,8 +309,8 @@ async def run(tmp: Path, st: Settings) -> dict[str, Any]:
             times["flood"] = time.time()
             t0 = time.monotonic()
             period = 1.0 / st.rate if st.rate > 0 else 0.0
-            i = i_anchor = behind = 0
-            anchor = t0
+            i = behind = 0
+            catching: tuple[float, int] | None = None  # (time, count) when it fell behind
             next_pool = next_progress = 0.0
             while i < st.count:
                 elapsed = time.monotonic() - t0
@@ -333,14 +334,26 @@ async def run(tmp: Path, st: Settings) -> dict[str, Any]:
                                     addr[name])
                 i += 1
                 if period:
-                    ahead = anchor + (i - i_anchor) * period - time.monotonic()
+                    # The schedule is absolute (datagram i at t0 + i / rate), so the rate
+                    # asked for is the rate reached. Behind it (the fuzzer lacked CPU), the
+                    # backlog is caught up at no more than CATCH_UP times the rate, not in
+                    # one burst: the flood is never more intense than that.
+                    now = time.monotonic()
+                    ahead = t0 + i * period - now
+                    if ahead < -MAX_BEHIND_S and catching is None:
+                        catching = (now, i)
+                        behind += 1
+                    elif ahead >= 0.0:
+                        catching = None
+                    if catching is not None:
+                        pace = catching[0] + (i - catching[1]) * period / CATCH_UP - now
+                        if pace < -MAX_BEHIND_S:      # behind the catching-up pace too
+                            catching, pace = (now, i), 0.0
+                        ahead = max(ahead, pace)
                     if ahead > 0.001:
                         await asyncio.sleep(ahead)
-                    elif ahead < -MAX_BEHIND_S:
-                        # Behind (the fuzzer lacked CPU): go on at the rate from now rather
-                        # than burst through the backlog; the achieved rate says so.
-                        anchor, i_anchor = time.monotonic(), i
-                        behind += 1
+                    elif i % 64 == 0:
+                        await asyncio.sleep(0)
                 elif i % 64 == 0:
                     await asyncio.sleep(0)
             times["flood_end"] = time.time()
@@ -622,7 +635,7 @@ def main(argv: list[str] | None = None) -> int:
               f"({res['achieved_rate']:.0f}/s per port, the fuzzer using "
               f"{100 * res['bench_cpu_share_flood']:.0f} % of a core, "
               f"{res['fuzzer_fell_behind']} times more than {MAX_BEHIND_S * 1e3:.0f} ms behind "
-              f"its schedule); whole run {res['wall_s']:.1f} s; fault alarms raised "
+              f"its schedule, caught up at up to {CATCH_UP:g} x the rate); whole run {res['wall_s']:.1f} s; fault alarms raised "
               f"{res['fault_alarms']}\n")
         print_table(res)
         problems = check(res)
