@@ -89,23 +89,16 @@ def test_each_vehicle_has_its_port_and_sysid_and_a_fault_reaches_one(
     thread = threading.Thread(target=lambda: asyncio.run(fleet_main()), daemon=True)
     thread.start()
     gcs = Gcs()
+    heartbeat = mav.MAVLink_heartbeat_message(
+        mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE, 3
+    )
     try:
         assert got.wait(TIMEOUT_S)
         ports = [a[1] for a in ready[0]]
         assert len(set(ports)) == N and 0 not in ports
         sysids = [BASE_SYSID + i for i in range(N)]
         for port in ports:
-            gcs.send(
-                mav.MAVLink_heartbeat_message(
-                    mav.MAV_TYPE_GCS,
-                    mav.MAV_AUTOPILOT_INVALID,
-                    0,
-                    0,
-                    mav.MAV_STATE_ACTIVE,
-                    3,
-                ),
-                port,
-            )
+            gcs.send(heartbeat, port)
         # Arm a bias on the faulty vehicle only, through its own port, then start all.
         p, s = ports[FAULTY], sysids[FAULTY]
         _param_set(gcs, p, s, "FLT1_TYPE", 1.0)
@@ -145,6 +138,10 @@ def test_each_vehicle_has_its_port_and_sysid_and_a_fault_reaches_one(
                     if not started:  # the fault is armed: run every vehicle
                         started = True
                         for port_i, sysid_i in zip(ports, sysids):
+                            # A GCS heartbeats at 1 Hz, and a vehicle forgets a peer silent
+                            # for 5 s: a host that held this test that long before the start
+                            # must not leave a vehicle deaf to its SIM_RUN.
+                            gcs.send(heartbeat, port_i)
                             _param_set(gcs, port_i, sysid_i, "SIM_RUN", 1.0)
                 elif f.name == "ACTUATOR_CONTROL_TARGET":
                     t_us = int(f.msg.time_usec)
