@@ -33,6 +33,7 @@ import math
 import re
 import socket
 import threading
+import time
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -47,7 +48,8 @@ from gcs_service.bus.alarm_log import open_alarms as _open_alarms
 from gcs_service.bus.zenoh_config import ZenohConfig, zenoh_text
 
 __all__ = ["ControlRequest", "StreamChannels", "ZenohBus", "ZenohBusError", "ZenohConfig",
-           "connection_warning", "open_session", "session_locators"]
+           "connection_warning", "open_session", "query_alarm_history", "session_locators",
+           "wait_for_queryable"]
 
 log = logging.getLogger(__name__)
 
@@ -231,6 +233,51 @@ def session_locators(session: zenoh.Session, mode: str) -> list[str]:
         if reply.ok is not None:
             return list(json.loads(reply.ok.payload.to_bytes())["locators"])
     return []
+
+
+def wait_for_queryable(session: zenoh.Session, key_expr: str, timeout_s: float) -> bool:
+    """Block until ``session`` knows a queryable on ``key_expr`` (its own, or one a router
+    announced), or ``timeout_s`` (s); True if it does.
+
+    A session that has just connected, or whose router has just come back, learns of the
+    queryables beyond its router only after the transport is up: a ``get`` sent in that window
+    reaches nobody and ends with no reply. A querier's matching status says when it would not.
+    """
+    querier = session.declare_querier(key_expr)
+    matched = threading.Event()
+    listener = querier.declare_matching_listener(
+        lambda st: matched.set() if st.matching else None)
+    try:
+        status = querier.matching_status  # a MatchingStatus in 1.10.2; the stub says bool
+        return bool(getattr(status, "matching", status)) or matched.wait(timeout_s)
+    finally:
+        listener.undeclare()
+        querier.undeclare()
+
+
+def query_alarm_history(session: zenoh.Session, selector: str, timeout_s: float
+                        ) -> list[list[dict[str, Any]]]:
+    """Ask every history queryable on ``selector`` (``<prefix>/<vehicle or *>/alarm/history``,
+    with ``?since_seq=N`` if wanted); one list of alarm documents per well-formed reply.
+
+    Waits first (within ``timeout_s``) until a queryable is known, then asks with no
+    consolidation: every instance of a group answers on the same key, and Zenoh's default
+    would keep only one of their replies. A reply that is an error or not an
+    ``ftc.alarm_history/1`` document is left out."""
+    deadline = time.monotonic() + timeout_s
+    wait_for_queryable(session, selector.split("?", 1)[0], timeout_s)
+    out: list[list[dict[str, Any]]] = []
+    for reply in session.get(selector, timeout=max(0.1, deadline - time.monotonic()),
+                             consolidation=zenoh.ConsolidationMode.NONE):
+        if reply.ok is None:
+            continue
+        try:
+            alarms = json.loads(reply.ok.payload.to_bytes()).get("alarms", [])
+        except (ValueError, AttributeError):
+            continue
+        if isinstance(alarms, list):
+            out.append([a for a in alarms if isinstance(a, dict)])
+    return out
 
 
 def _num(x: float) -> str:
@@ -615,19 +662,8 @@ class ZenohBus:
 
         Every instance answers on the same key, and Zenoh's default consolidation would keep
         one of the replies, possibly this instance's own (empty) one: all are asked for."""
-        best: list[dict[str, Any]] = []
         selector = f"{self._prefix}/{vehicle}/alarm/history?since_seq={int(since_seq)}"
-        for reply in self.session.get(selector, timeout=timeout_s,
-                                      consolidation=zenoh.ConsolidationMode.NONE):
-            if reply.ok is None:
-                continue
-            try:
-                alarms = json.loads(reply.ok.payload.to_bytes()).get("alarms", [])
-            except (ValueError, AttributeError):
-                continue
-            if isinstance(alarms, list) and len(alarms) > len(best):
-                best = [a for a in alarms if isinstance(a, dict)]
-        return best
+        return max(query_alarm_history(self.session, selector, timeout_s), key=len, default=[])
 
     def raised_alarms(self, vehicle: str) -> set[str]:
         """The kinds of ``vehicle``'s alarms raised and not cleared, as recorded here

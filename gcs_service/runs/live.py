@@ -540,19 +540,13 @@ class _AlarmSubscription:
             missing = want - self._seen
         if not missing:
             return 0
-        import zenoh
+        from gcs_service.bus.zenoh_bus import query_alarm_history
 
         fetched = 0
-        for reply in self.session.get("ftc/*/alarm/history?since_seq=0", timeout=timeout_s,
-                                      consolidation=zenoh.ConsolidationMode.NONE):
-            if reply.ok is None:
-                continue
-            try:
-                docs = json.loads(reply.ok.payload.to_bytes()).get("alarms", [])
-            except (ValueError, AttributeError):
-                continue
-            for doc in docs if isinstance(docs, list) else ():
-                if isinstance(doc, dict) and (doc.get("vehicle"), doc.get("seq")) in missing:
+        for docs in query_alarm_history(self.session, "ftc/*/alarm/history?since_seq=0",
+                                        timeout_s):
+            for doc in docs:
+                if (doc.get("vehicle"), doc.get("seq")) in missing:
                     fetched += self._add(doc)
         with self._lock:
             self._sink.sort(key=lambda d: (str(d.get("vehicle")), int(d.get("seq") or 0)))

@@ -44,6 +44,7 @@ from ftc_common.io.udp import Address, UdpLink
 from gcs_service.runs.live import start_process, stop_process, read_vehicle_tlog
 from gcs_service.runs.mavclient import MavClient, _param_id
 from gcs_service.bus.zenoh_config import ZenohConfig
+from gcs_service.bus.zenoh_bus import wait_for_queryable
 from sim_vehicle.process import ProcessOptions, build_vehicle
 from support import f32
 
@@ -300,6 +301,8 @@ class ZenohTap:
         self._new.set()
 
     def query(self, selector: str) -> list[bytes]:
+        # A tap that has just connected learns of the service's queryables a moment later.
+        assert wait_for_queryable(self.session, selector.split("?", 1)[0], 5.0)
         out = []
         for reply in self.session.get(selector, timeout=5.0):
             ok = getattr(reply, "ok", None)

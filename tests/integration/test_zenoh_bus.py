@@ -22,7 +22,7 @@ import zenoh
 from ftc_common.errors import ConfigError
 from gcs_service.bus.alarm_log import AlarmLog
 from gcs_service.bus.zenoh_bus import (ControlRequest, ZenohBus, ZenohBusError, ZenohConfig,
-                                       session_locators)
+                                       query_alarm_history, session_locators, wait_for_queryable)
 
 TIMEOUT_S = 5.0
 GAINS = {"Kx": [[-1.0, 0.5, 0.0, 2.0], [0.1, -0.2, 0.3, 0.0]], "certificate": {"stable": True}}
@@ -71,6 +71,9 @@ def peer(bus: ZenohBus) -> Iterator[zenoh.Session]:
 
 
 def replies(session: zenoh.Session, selector: str) -> list[Any]:
+    """Every reply to ``selector``, once ``session`` knows a queryable for it (a session that
+    has just connected may not yet: its query would reach nobody)."""
+    wait_for_queryable(session, selector.split("?", 1)[0], TIMEOUT_S)
     out = []
     for reply in session.get(selector, timeout=TIMEOUT_S):
         if reply.ok is not None:
@@ -525,6 +528,23 @@ def test_router_loss_is_seen_and_alarms_stay_in_the_log(tmp_path: Path) -> None:
         listener.undeclare()
 
 
+def test_a_client_waits_for_the_history_queryable_before_it_asks(router: Router,
+                                                                 tmp_path: Path) -> None:
+    """Until the service's queryable is declared, a client knows of none and a history query
+    gets no reply; once it is, the wait returns at once and every instance's reply comes."""
+    with zenoh.open(router.client("viewer", "viewer-pw").to_zenoh_config()) as viewer:
+        assert not wait_for_queryable(viewer, "ftc/uav1/alarm/history", 0.3)
+        assert query_alarm_history(viewer, "ftc/*/alarm/history", 0.3) == []
+        with AlarmLog(tmp_path / "alarms.jsonl") as log, \
+                ZenohBus.open(router.client("gcs", "gcs-pw"), alarm_log=log) as bus:
+            sent = bus.publish_alarm("uav1", FAULT)
+            assert wait_for_queryable(viewer, "ftc/uav1/alarm/history", TIMEOUT_S)
+            assert query_alarm_history(viewer, "ftc/uav1/alarm/history?since_seq=0",
+                                       TIMEOUT_S) == [[sent]]
+            assert query_alarm_history(viewer, f"ftc/uav1/alarm/history?since_seq={sent['seq']}",
+                                       TIMEOUT_S) == [[]]
+
+
 def test_router_comes_back_and_the_missed_alarm_can_be_queried(tmp_path: Path) -> None:
     """The service's session outlives its router: it reconnects by itself when the router
     returns (on the port it had), and an alarm raised during the outage is in the history."""
@@ -553,6 +573,8 @@ def test_router_comes_back_and_the_missed_alarm_can_be_queried(tmp_path: Path) -
             assert wait_kind(zenoh.SampleKind.PUT, 1), "the service did not reconnect"
             assert bus.router_connected()
             with zenoh.open(back.client("viewer", "viewer-pw").to_zenoh_config()) as viewer:
+                # The service's queryable reaches the new router after its transport is up.
+                assert wait_for_queryable(viewer, "ftc/uav1/alarm/history", TIMEOUT_S * 4)
                 [(key, doc)] = replies(viewer, f"ftc/uav1/alarm/history?since_seq={before['seq']}")
             assert key == "ftc/uav1/alarm/history"
             assert doc["alarms"] == [missed]

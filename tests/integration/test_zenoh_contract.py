@@ -27,6 +27,7 @@ from rich.console import Console
 from gcs_service.bus.contract import SCHEMAS, missing_units, undeclared_fields, validate
 from gcs_service.bus.monitor import MonitorState, run_monitor
 from gcs_service.bus.zenoh_config import ZenohConfig
+from gcs_service.bus.zenoh_bus import wait_for_queryable
 from gcs_service.runs.live import service_command, start_process, stop_process, vehicle_command
 from gcs_service.runs.mavclient import MavClient
 
@@ -64,6 +65,8 @@ class Tap:
             return found[0]
 
     def ask(self, selector: str) -> list[tuple[bool, str, Any]]:
+        # A tap that has just connected learns of the service's queryables a moment later.
+        assert wait_for_queryable(self.session, selector.split("?", 1)[0], TIMEOUT_S)
         out = []
         for reply in self.session.get(selector, timeout=TIMEOUT_S):
             sample = reply.ok if reply.ok is not None else reply.err
