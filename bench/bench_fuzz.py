@@ -87,11 +87,12 @@ sys.path.insert(0, str(ROOT / "tests" / "integration"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _machine import print_machine  # noqa: E402
-from fuzz_audit import (TlogTail, applied_u_add_max, audit, gap_stats,  # noqa: E402
+from fuzz_audit import (DT_S, TlogTail, applied_u_add_max, audit, gap_stats,  # noqa: E402
                         ids_of, read_all)
 from fuzz_frames import (SERVICE_MESSAGES, VEHICLE_MESSAGES, Generator, Target,  # noqa: E402
                          now_us)
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+from support import HostCanary  # noqa: E402
 from test_signing_e2e import (SignedClient, make_key, parse_drops, start_service,  # noqa: E402
                               start_vehicle)
 
@@ -106,6 +107,7 @@ PROFILES = (("FLT1_TYPE", 1.0), ("FLT1_OFFSET", 0.5), ("FLT2_TYPE", 1.0), ("FLT2
 UADD_ACTED = 0.25                               # |u_add| beyond this: a bias or a forgery landed
 GAP_TARGETS = {"probe": (2.0, 2.0), "flood": (2.0, 5.0)}   # phase: (p99.9, max) in intervals
 GROWTH_TARGET_MB = 5.0
+HOST_HELD_S = 0.012        # the canary missed 3 of its 4 ms ticks: the host held it
 MAX_BEHIND_S = 0.02        # behind its schedule by more than this, the fuzzer counts it ...
 CATCH_UP = 1.25            # ... and catches up at no more than this many times the rate
 VEHICLE_IDS, SERVICE_IDS, CLIENT_IDS = (1, 1), (255, 190), (254, 190)
@@ -234,6 +236,11 @@ class Settings:
 
 
 async def run(tmp: Path, st: Settings) -> dict[str, Any]:
+    with HostCanary(tmp / "canary.txt") as canary:
+        return await _run(tmp, st, canary)
+
+
+async def _run(tmp: Path, st: Settings, canary: HostCanary) -> dict[str, Any]:
     rng = random.Random(st.seed)
     key, key_file = make_key(tmp, 5000 + st.seed)
     vtlog, stlog = tmp / "vehicle.tlog", tmp / "service.tlog"
@@ -399,6 +406,7 @@ async def run(tmp: Path, st: Settings) -> dict[str, Any]:
     v_sent = np.array([t * 1e-6 for t, r in vrec if ids_of(r) == (1, 1, att)])
     s_recv = np.array([t * 1e-6 for t, r in srec if ids_of(r) == (1, 1, att)])
     gaps = {"vehicle sent": gap_stats(v_sent, windows), "service received": gap_stats(s_recv, windows)}
+    host = host_stalls(canary, v_sent, windows)
     # With --allow-unsigned-read the vehicle's codec lets every unsigned frame through, and the
     # vehicle itself drops the unsigned writes: what it did is judged by the other checks.
     unsigned_ok = None if st.allow_unsigned_read else {"HEARTBEAT", "RADIO_STATUS"}
@@ -451,13 +459,35 @@ async def run(tmp: Path, st: Settings) -> dict[str, Any]:
         r["acted_upon_total"] = sum(r["acted_upon"].values())
     for key_, name in (("sim-vehicle (signed)", "vehicle"), ("gcs-service (signed)", "service")):
         rows[key_]["cpu_share_flood"] = cpu[name] / flood_s if flood_s > 0 else math.nan
-    result.update(rows=rows, gaps=gaps, flood_s=flood_s, per_port=i,
+    result.update(rows=rows, gaps=gaps, host=host, flood_s=flood_s, per_port=i,
                   bench_cpu_share_flood=cpu["bench"] / flood_s if flood_s > 0 else math.nan,
                   achieved_rate=i / flood_s if flood_s > 0 else math.nan,
                   fault_alarms=sum(1 for a in tap.alarms if a.get("kind") == "fault"
                                    and a.get("event") == "raise"),
                   send_errors=fuzzer.send_errors, fuzzer_fell_behind=behind, errors=errors)
     return result
+
+
+def host_stalls(canary: HostCanary, sent: np.ndarray,
+                windows: dict[str, tuple[float, float]]) -> dict[str, Any]:
+    """What the host did, from the canary process (``tests/support.py``): per window its
+    longest gap between ticks (ms), and each gap in the samples the vehicle sent beyond the
+    window's largest target (5 intervals in the flood, 2 in the probe) with the canary's
+    longest gap within it. ``held`` is true when the canary, too, was stopped for 12 ms or
+    more and for all of that gap but 2 intervals: the host held both, whatever the vehicle
+    did."""
+    ticks = canary.ticks()
+    longest = {name: 1e3 * canary.longest_gap_s(a, b, ticks) for name, (a, b) in windows.items()}
+    gaps = np.diff(sent) / DT_S
+    beyond = []
+    for phase, (_, worst) in GAP_TARGETS.items():
+        a, b = windows[phase]
+        for j in np.nonzero((sent[1:] >= a) & (sent[1:] < b) & (gaps > worst))[0]:
+            c = canary.longest_gap_s(sent[j], sent[j + 1], ticks)
+            beyond.append({"phase": phase, "t_s": round(float(sent[j + 1] - a), 3),
+                           "gap": round(float(gaps[j]), 2), "canary_ms": round(1e3 * c, 1),
+                           "held": bool(c >= max(HOST_HELD_S, (gaps[j] - 2) * DT_S))})
+    return {"canary_longest_ms": longest, "beyond_target": beyond}
 
 
 async def _generate_ahead(gens: dict[str, Generator], tails: dict[str, TlogTail],
@@ -566,6 +596,16 @@ def print_table(res: dict[str, Any]) -> None:
     line("", list(gaps))
     for phase in ("baseline", "probe", "flood", "cooldown"):
         line(f"  {phase}", [fmt_gap(g[phase]) for g in gaps.values()])
+    host = res["host"]
+    print("\nthe host (a canary process noting the clock every 4 ms): its longest gap, ms: "
+          + ", ".join(f"{k} {v:.1f}" for k, v in host["canary_longest_ms"].items()))
+    beyond = host["beyond_target"]
+    held = sum(b["held"] for b in beyond)
+    print(f"gaps the vehicle left beyond the phase's largest target: {len(beyond)}, of them "
+          f"{held} while the host held the canary too")
+    for b in beyond[:10]:
+        print(f"  {b['phase']} +{b['t_s']:.3f} s: {b['gap']:.2f} intervals; the canary's "
+              f"longest gap in it {b['canary_ms']:.1f} ms" + (" (the host)" if b["held"] else ""))
 
 
 def check(res: dict[str, Any]) -> list[str]:

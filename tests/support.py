@@ -1,5 +1,6 @@
-"""Helpers the tests share: float32 rounding, CRC repair for valid-CRC fuzzing, and telemetry
-datagrams built exactly as the vehicle sends them (docs/mavlink.md, section 3).
+"""Helpers the tests share: float32 rounding, CRC repair for valid-CRC fuzzing, telemetry
+datagrams built exactly as the vehicle sends them (docs/mavlink.md, section 3), and a canary
+process that tells a stall of the host from one of the process under test.
 
 Fixtures (the configuration, the gain sets) are in ``conftest.py``; this module holds plain
 functions, importable from any test directory (``tests/`` is on ``sys.path`` through its
@@ -9,6 +10,8 @@ functions, importable from any test directory (``tests/`` is on ``sys.path`` thr
 from __future__ import annotations
 
 import struct
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -95,3 +98,45 @@ def process_gone(pid: int) -> bool:
     except (OSError, IndexError):
         return True
     return state in ("Z", "X")
+
+
+_CANARY = """import sys, time
+with open(sys.argv[1], "w", buffering=1) as out:
+    while True:
+        out.write(f"{time.time()!r}\\n")
+        time.sleep(0.004)
+"""
+
+
+class HostCanary:
+    """A process of its own that notes the wall clock every 4 ms into ``path``, for as long
+    as the ``with`` block runs. Where it missed its own ticks at the moment a process under
+    test left a gap, the host held both, whatever that process did."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        self._proc: subprocess.Popen[bytes] | None = None
+
+    def __enter__(self) -> HostCanary:
+        self._proc = subprocess.Popen([sys.executable, "-c", _CANARY, str(self.path)])
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._proc is not None:
+            self._proc.kill()
+            self._proc.wait()
+
+    def ticks(self) -> np.ndarray:
+        """The wall-clock times (s) noted so far."""
+        text = self.path.read_text() if self.path.exists() else ""
+        whole = text[:text.rfind("\n") + 1]  # a line still being written is left out
+        return np.array([float(x) for x in whole.split()])
+
+    def longest_gap_s(self, t0: float, t1: float, ticks: np.ndarray | None = None) -> float:
+        """The longest time (s) within [t0, t1] without a tick, the ends counting as ticks;
+        NaN if the canary noted nothing around that span (it was not running then)."""
+        ticks = self.ticks() if ticks is None else ticks
+        if not len(ticks) or ticks[0] > t0 or ticks[-1] < t1:
+            return float("nan")
+        inner = np.concatenate(([t0], ticks[(ticks > t0) & (ticks < t1)], [t1]))
+        return float(np.diff(inner).max())

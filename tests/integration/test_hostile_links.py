@@ -13,13 +13,12 @@ Every wait is on a datagram, with a timeout; ports are chosen by the OS.
 from __future__ import annotations
 
 import asyncio
-import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2  # type: ignore[import-untyped]
+from support import HostCanary
 from test_signing_e2e import Endpoint, parse_drops, start_vehicle
 
 from ftc_common.mavlink.codec import Frame, MavCodec
@@ -65,23 +64,8 @@ def sample_send_times_s(tlog: Path) -> np.ndarray:
     return np.array([t * 1e-6 for t, raw in read_tlog(tlog) if frame_ids(raw) == (1, ATTITUDE)])
 
 
-#: A process of its own that notes the wall clock every 4 ms: when it missed its own ticks at
-#: the moment the vehicle left a gap, the host held both, whatever the vehicle did.
-CANARY = """import sys, time
-with open(sys.argv[1], "w", buffering=1) as out:
-    while True:
-        out.write(f"{time.time()!r}\\n")
-        time.sleep(0.004)
-"""
 HOST_STALL_S = 0.05
-
-
-def host_held(canary: Path, t0: float, t1: float) -> bool:
-    """Whether the canary missed ticks for HOST_STALL_S or more within [t0, t1]."""
-    ticks = np.array([float(x) for x in canary.read_text().split()])
-    ticks = ticks[(ticks >= t0 - HOST_STALL_S) & (ticks <= t1 + HOST_STALL_S)]
-    inner = np.concatenate(([t0], ticks[(ticks > t0) & (ticks < t1)], [t1]))
-    return bool(len(ticks) and np.diff(inner).max() >= HOST_STALL_S)
+"""A gap of the canary's own ticks this long means the host held it."""
 
 
 def test_a_packed_datagram_stalls_no_telemetry_and_reaches_only_the_budget(tmp_path: Path
@@ -98,7 +82,7 @@ def test_a_packed_datagram_stalls_no_telemetry_and_reaches_only_the_budget(tmp_p
 def _packed_datagram_run(tmp_path: Path) -> str | None:
     tmp_path.mkdir()
     tlog = tmp_path / "vehicle.tlog"
-    canary = tmp_path / "canary.txt"
+    canary = HostCanary(tmp_path / "canary.txt")
 
     async def scenario() -> tuple[list[Frame], int, dict[str, int]]:
         vehicle, port, _log = await start_vehicle(tmp_path, "vehicle", "--tlog", str(tlog))
@@ -127,12 +111,8 @@ def _packed_datagram_run(tmp_path: Path) -> str | None:
         finally:
             assert await stop_process(vehicle) == 0
 
-    watcher = subprocess.Popen([sys.executable, "-c", CANARY, str(canary)])
-    try:
+    with canary:
         frames, to_stranger, drops = asyncio.run(scenario())
-    finally:
-        watcher.kill()
-        watcher.wait()
     assert to_stranger == 0
     values = names(frames, "PARAM_VALUE")
     assert len(values) == 5 * N_PARAMS + 1             # 5 lists of the 16 looked at, the read
@@ -144,7 +124,7 @@ def _packed_datagram_run(tmp_path: Path) -> str | None:
     if gaps.max() < 25 * DT_S:
         return None
     i = int(gaps.argmax())
-    assert host_held(canary, t[i], t[i + 1]), (
+    assert canary.longest_gap_s(t[i], t[i + 1]) >= HOST_STALL_S, (
         f"a {gaps.max():.3f} s telemetry gap while the host ran another process on time")
     return f"{gaps.max():.3f} s gap at t = {t[i]:.3f}"
 

@@ -13,6 +13,7 @@ import sys
 from collections import Counter
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
@@ -97,3 +98,26 @@ def test_a_flood_made_ahead_leaves_only_the_live_categories_for_the_send() -> No
     assert ahead.sent == live.sent and ahead.datagrams == live.datagrams == 2000
     assert set(deferred) == bf.Generator.LIVE
     assert sum(deferred.values()) == sum(live.sent[c] for c in bf.Generator.LIVE)
+
+
+def test_a_gap_beyond_the_target_is_laid_to_the_host_only_where_the_canary_stopped_too(
+        tmp_path: Path) -> None:
+    """The canary's ticks (4 ms) stop for 84 ms around t = 5 s; the vehicle leaves a 64 ms gap
+    within that stop, and a 32 ms one at t = 7 s, when the canary ran on time."""
+    import bench_fuzz
+    from support import HostCanary
+
+    ticks = np.arange(0.0, 10.0, 0.004)
+    ticks = ticks[(ticks < 4.978) | (ticks >= 5.058)]
+    (tmp_path / "canary.txt").write_text("".join(f"{float(t)!r}\n" for t in ticks))
+    canary = HostCanary(tmp_path / "canary.txt")
+    sent = np.arange(1.0, 9.0, 0.004)
+    sent = sent[((sent < 4.99) | (sent > 5.05)) & ((sent < 6.99) | (sent > 7.02))]
+    got = bench_fuzz.host_stalls(canary, sent, {"probe": (1.0, 2.0), "flood": (2.0, 9.0)})
+    assert got["canary_longest_ms"]["probe"] == pytest.approx(4.0, rel=1e-3)
+    assert got["canary_longest_ms"]["flood"] == pytest.approx(84.0, rel=1e-3)
+    [host, own] = got["beyond_target"]
+    assert (host["phase"], host["held"], own["held"]) == ("flood", True, False)
+    assert host["gap"] == pytest.approx(16.0, abs=0.01) and host["canary_ms"] == pytest.approx(64.0, abs=0.1)
+    assert own["gap"] == pytest.approx(8.0, abs=0.01) and own["canary_ms"] == pytest.approx(4.0, abs=0.1)
+    assert math.isnan(canary.longest_gap_s(9.5, 11.0))      # after the canary's last tick
