@@ -7,6 +7,7 @@ Ports: every listener uses port 0 and the admin space, so zenoh reports the port
 
 from __future__ import annotations
 
+import io
 import json
 import shutil
 import subprocess
@@ -21,6 +22,7 @@ import zenoh
 
 from ftc_common.errors import ConfigError
 from gcs_service.bus.alarm_log import AlarmLog
+from gcs_service.bus.monitor import Command, send_command
 from gcs_service.bus.zenoh_bus import (ControlRequest, ZenohBus, ZenohBusError, ZenohConfig,
                                        query_alarm_history, session_locators, wait_for_queryable)
 
@@ -510,6 +512,35 @@ def test_the_acl_lets_the_operator_control_and_not_the_viewer(router: Router) ->
         [(key, doc)] = replies(operator, "ftc/uav1/control/ftc?enabled=false")
         assert key == "ftc/uav1/control/ftc" and doc["accepted"] is True
         assert [(r.vehicle, r.action, r.enabled) for r in requests] == [("uav1", "ftc", False)]
+
+
+def test_a_command_sent_as_the_service_comes_up_is_answered(router: Router) -> None:
+    """``gcs-service monitor --set-ftc`` connects and asks at once. When the service joins the
+    router after the command's session did (just restarted, say), the request waits for the
+    service's queryable instead of reaching nobody and reporting "no answer"."""
+    holder: list[ZenohBus] = []
+
+    def handler(req: ControlRequest) -> None:
+        holder[0].answer_control(req, {"accepted": True, "reason": None, "ftc_enabled": False})
+
+    joined = threading.Event()
+    listener = router.session.info.declare_transport_events_listener(
+        lambda ev: joined.set() if ev.kind == zenoh.SampleKind.PUT else None)
+    out, rc = io.StringIO(), []
+    command = threading.Thread(target=lambda: rc.append(send_command(
+        router.client("operator", "operator-pw"), Command("uav1", "ftc", {"enabled": "false"}),
+        timeout_s=TIMEOUT_S * 2, out=out)))
+    command.start()
+    try:
+        assert joined.wait(TIMEOUT_S), "the command's session never reached the router"
+        with ZenohBus.open(router.client("gcs", "gcs-pw"), control_handler=handler) as bus:
+            holder.append(bus)
+            command.join(TIMEOUT_S * 3)
+    finally:
+        command.join(TIMEOUT_S * 3)
+        listener.undeclare()
+    assert rc == [0]
+    assert json.loads(out.getvalue())["accepted"] is True
 
 
 def test_router_loss_is_seen_and_alarms_stay_in_the_log(tmp_path: Path) -> None:
