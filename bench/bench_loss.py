@@ -96,11 +96,9 @@ def vehicle_stall_ms(out_dir: Path, sysid: int = 1) -> float | None:
     the vehicle process, not the link."""
     from pymavlink.dialects.v20 import common as mavlink2
 
-    from ftc_common.mavlink.tlog import frame_ids, read_tlog
+    from ftc_common.mavlink.tlog import stamps_us
 
-    att = mavlink2.MAVLINK_MSG_ID_ATTITUDE
-    stamps = [t for t, frame in read_tlog(out_dir / "vehicle.tlog")
-              if frame_ids(frame) == (sysid, att)]
+    stamps = stamps_us(out_dir / "vehicle.tlog", sysid, mavlink2.MAVLINK_MSG_ID_ATTITUDE)
     if len(stamps) < 2:
         return None
     return float(np.diff(np.asarray(stamps, dtype=float)).max() * 1e-3)

@@ -29,7 +29,7 @@ from typing import BinaryIO
 
 from ftc_common.errors import LinkError
 
-__all__ = ["TLOG_CLOCKS", "SampleClock", "TlogWriter", "frame_length", "read_tlog"]
+__all__ = ["TLOG_CLOCKS", "SampleClock", "TlogWriter", "frame_length", "read_tlog", "stamps_us"]
 
 logger = logging.getLogger(__name__)
 
@@ -265,3 +265,11 @@ def read_tlog(path: str | os.PathLike[str]) -> Iterator[tuple[int, bytes]]:
                 return
             yield t_us, frame
             offset += _TS.size + n
+
+
+def stamps_us(path: str | os.PathLike[str], sys_id: int, msg_id: int) -> list[int]:
+    """The stamps (unix µs) of the records of ``path`` whose frame is MAVLink 2 message
+    ``msg_id`` from system ``sys_id``, in file order: e.g. when a vehicle sent each sample
+    (its ATTITUDE), in a tlog stamped with the wall clock."""
+    want = (sys_id, msg_id)
+    return [t for t, frame in read_tlog(path) if frame_ids(frame) == want]

@@ -22,7 +22,7 @@ from support import HostCanary
 from test_signing_e2e import Endpoint, parse_drops, start_vehicle
 
 from ftc_common.mavlink.codec import Frame, MavCodec
-from ftc_common.mavlink.tlog import frame_ids, read_tlog
+from ftc_common.mavlink.tlog import stamps_us
 from gcs_service.runs.live import stop_process
 
 DT_S = 0.004                                       # 250 Hz in config/vtol.toml
@@ -61,7 +61,7 @@ def names(frames: list[Frame], name: str) -> list[Frame]:
 
 def sample_send_times_s(tlog: Path) -> np.ndarray:
     """Wall-clock send times (s) of the vehicle's samples, from its own tlog."""
-    return np.array([t * 1e-6 for t, raw in read_tlog(tlog) if frame_ids(raw) == (1, ATTITUDE)])
+    return np.array(stamps_us(tlog, 1, ATTITUDE), dtype=float) * 1e-6
 
 
 HOST_STALL_S = 0.05

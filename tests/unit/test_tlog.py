@@ -15,7 +15,8 @@ from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 from ftc_common.errors import LinkError  # noqa: E402
 from ftc_common.mavlink.codec import MavCodec  # noqa: E402
 from ftc_common.mavlink.signing import SigningConfig  # noqa: E402
-from ftc_common.mavlink.tlog import TlogWriter, frame_ids, frame_length, read_tlog  # noqa: E402
+from ftc_common.mavlink.tlog import (TlogWriter, frame_ids, frame_length, read_tlog,  # noqa: E402
+                                     stamps_us)
 
 T0_US = 1_700_000_000_000_000
 
@@ -241,3 +242,16 @@ def test_sample_clock_stamps_in_simulated_time() -> None:
     assert c.stamp(T0_US + 12) == T0_US + 10 + 4_000
     c.observe(16_000, T0_US + 13)
     assert c.stamp(T0_US + 13) == T0_US + 10 + 8_000
+
+
+def test_stamps_of_one_message_from_one_system(tmp_path: Path) -> None:
+    path = tmp_path / "s.tlog"
+    records = write_session(path)                # ATTITUDE from system 1 is the second record
+    with TlogWriter(path) as w:                  # appended: another ATTITUDE, from system 2
+        other = MavCodec(system_id=2, component_id=1)
+        w.write(other.encode(other.mav.attitude_encode(10, 0, 0, 0, 0, 0, 0)), t_us=T0_US + 1)
+        w.write(records[1][1], t_us=T0_US + 2)
+    att = mavlink2.MAVLINK_MSG_ID_ATTITUDE
+    assert stamps_us(path, 1, att) == [records[1][0], T0_US + 2]
+    assert stamps_us(path, 2, att) == [T0_US + 1]
+    assert stamps_us(path, 1, mavlink2.MAVLINK_MSG_ID_RADIO_STATUS) == []
