@@ -107,7 +107,7 @@ PROFILES = (("FLT1_TYPE", 1.0), ("FLT1_OFFSET", 0.5), ("FLT2_TYPE", 1.0), ("FLT2
 UADD_ACTED = 0.25                               # |u_add| beyond this: a bias or a forgery landed
 GAP_TARGETS = {"probe": (2.0, 2.0), "flood": (2.0, 5.0)}   # phase: (p99.9, max) in intervals
 GROWTH_TARGET_MB = 5.0
-HOST_HELD_S = 0.012        # the canary missed 3 of its 4 ms ticks: the host held it
+HOST_HELD_S = 0.012        # a canary missed 3 of its 4 ms ticks: the host held its CPU
 MAX_BEHIND_S = 0.02        # behind its schedule by more than this, the fuzzer counts it ...
 CATCH_UP = 1.25            # ... and catches up at no more than this many times the rate
 VEHICLE_IDS, SERVICE_IDS, CLIENT_IDS = (1, 1), (255, 190), (254, 190)
@@ -470,12 +470,12 @@ async def _run(tmp: Path, st: Settings, canary: HostCanary) -> dict[str, Any]:
 
 def host_stalls(canary: HostCanary, sent: np.ndarray,
                 windows: dict[str, tuple[float, float]]) -> dict[str, Any]:
-    """What the host did, from the canary process (``tests/support.py``): per window its
-    longest gap between ticks (ms), and each gap in the samples the vehicle sent beyond the
-    window's largest target (5 intervals in the flood, 2 in the probe) with the canary's
-    longest gap within it. ``held`` is true when the canary, too, was stopped for 12 ms or
-    more and for all of that gap but 2 intervals: the host held both, whatever the vehicle
-    did."""
+    """What the host did, from the canaries (``tests/support.py``: one process pinned to each
+    CPU, noting the clock every 4 ms): per window the longest gap of any canary (ms), and each
+    gap in the samples the vehicle sent beyond the window's largest target (5 intervals in
+    the flood, 2 in the probe) with the longest canary gap within it. ``held`` is true when a
+    canary, too, was stopped for 12 ms or more and for all of that gap but 2 intervals: the
+    host held that CPU, and the vehicle, queued on it, may have waited for it."""
     ticks = canary.ticks()
     longest = {name: 1e3 * canary.longest_gap_s(a, b, ticks) for name, (a, b) in windows.items()}
     gaps = np.diff(sent) / DT_S
@@ -597,14 +597,15 @@ def print_table(res: dict[str, Any]) -> None:
     for phase in ("baseline", "probe", "flood", "cooldown"):
         line(f"  {phase}", [fmt_gap(g[phase]) for g in gaps.values()])
     host = res["host"]
-    print("\nthe host (a canary process noting the clock every 4 ms): its longest gap, ms: "
+    print("\nthe host (a canary process on each CPU noting the clock every 4 ms): the longest "
+          "gap, ms: "
           + ", ".join(f"{k} {v:.1f}" for k, v in host["canary_longest_ms"].items()))
     beyond = host["beyond_target"]
     held = sum(b["held"] for b in beyond)
     print(f"gaps the vehicle left beyond the phase's largest target: {len(beyond)}, of them "
-          f"{held} while the host held the canary too")
+          f"{held} while the host held a CPU's canary too")
     for b in beyond[:10]:
-        print(f"  {b['phase']} +{b['t_s']:.3f} s: {b['gap']:.2f} intervals; the canary's "
+        print(f"  {b['phase']} +{b['t_s']:.3f} s: {b['gap']:.2f} intervals; the canaries' "
               f"longest gap in it {b['canary_ms']:.1f} ms" + (" (the host)" if b["held"] else ""))
 
 

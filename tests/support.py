@@ -9,9 +9,11 @@ functions, importable from any test directory (``tests/`` is on ``sys.path`` thr
 
 from __future__ import annotations
 
+import os
 import struct
 import subprocess
 import sys
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -100,43 +102,66 @@ def process_gone(pid: int) -> bool:
     return state in ("Z", "X")
 
 
-_CANARY = """import sys, time
+_CANARY = """import os, sys, time
+os.sched_setaffinity(0, {int(sys.argv[2])})
 with open(sys.argv[1], "w", buffering=1) as out:
+    out.write(f"{time.time()!r}\\n")
+    print("pinned", flush=True)
     while True:
-        out.write(f"{time.time()!r}\\n")
         time.sleep(0.004)
+        out.write(f"{time.time()!r}\\n")
 """
 
 
 class HostCanary:
-    """A process of its own that notes the wall clock every 4 ms into ``path``, for as long
-    as the ``with`` block runs. Where it missed its own ticks at the moment a process under
-    test left a gap, the host held both, whatever that process did."""
+    """Processes of its own, one pinned to each CPU this process may use, that note the wall
+    clock every 4 ms (``<path stem>.cpu<N><suffix>``), for as long as the ``with`` block runs.
+    Where one missed its own ticks at the moment a process under test left a gap, the host
+    held that CPU, and the process under test may have been waiting for it: a CPU the host
+    holds keeps the tasks queued on it until the scheduler moves them, tens of ms later.
+    One canary alone sees only the stalls of the CPU it happens to run on."""
 
-    def __init__(self, path: Path) -> None:
-        self.path = Path(path)
-        self._proc: subprocess.Popen[bytes] | None = None
+    def __init__(self, path: Path, cpus: Iterable[int] | None = None) -> None:
+        path = Path(path)
+        chosen = sorted(os.sched_getaffinity(0) if cpus is None else cpus)
+        self.files = {c: path.with_name(f"{path.stem}.cpu{c}{path.suffix}") for c in chosen}
+        self._procs: list[subprocess.Popen[bytes]] = []
 
     def __enter__(self) -> HostCanary:
-        self._proc = subprocess.Popen([sys.executable, "-c", _CANARY, str(self.path)])
+        for cpu, file in self.files.items():
+            self._procs.append(subprocess.Popen([sys.executable, "-c", _CANARY, str(file),
+                                                 str(cpu)], stdout=subprocess.PIPE))
+        for proc in self._procs:       # each is pinned and has noted the clock once
+            assert proc.stdout is not None
+            if proc.stdout.readline() != b"pinned\n":
+                self.__exit__()
+                raise RuntimeError("a canary process did not start")
         return self
 
     def __exit__(self, *exc: object) -> None:
-        if self._proc is not None:
-            self._proc.kill()
-            self._proc.wait()
+        for proc in self._procs:
+            proc.kill()
+            proc.wait()
+            if proc.stdout is not None:
+                proc.stdout.close()
+        self._procs = []
 
-    def ticks(self) -> np.ndarray:
-        """The wall-clock times (s) noted so far."""
-        text = self.path.read_text() if self.path.exists() else ""
-        whole = text[:text.rfind("\n") + 1]  # a line still being written is left out
-        return np.array([float(x) for x in whole.split()])
+    def ticks(self) -> dict[int, np.ndarray]:
+        """Per CPU, the wall-clock times (s) noted so far."""
+        out = {}
+        for cpu, file in self.files.items():
+            text = file.read_text() if file.exists() else ""
+            whole = text[:text.rfind("\n") + 1]  # a line still being written is left out
+            out[cpu] = np.array([float(x) for x in whole.split()])
+        return out
 
-    def longest_gap_s(self, t0: float, t1: float, ticks: np.ndarray | None = None) -> float:
-        """The longest time (s) within [t0, t1] without a tick, the ends counting as ticks;
-        NaN if the canary noted nothing around that span (it was not running then)."""
-        ticks = self.ticks() if ticks is None else ticks
-        if not len(ticks) or ticks[0] > t0 or ticks[-1] < t1:
-            return float("nan")
-        inner = np.concatenate(([t0], ticks[(ticks > t0) & (ticks < t1)], [t1]))
-        return float(np.diff(inner).max())
+    def longest_gap_s(self, t0: float, t1: float,
+                      ticks: dict[int, np.ndarray] | None = None) -> float:
+        """The longest time (s) within [t0, t1] that a CPU's canary went without a tick, the
+        ends counting as ticks; NaN if no canary noted anything around that span."""
+        gaps = []
+        for t in (self.ticks() if ticks is None else ticks).values():
+            if len(t) and t[0] <= t0 and t[-1] >= t1:
+                inner = np.concatenate(([t0], t[(t > t0) & (t < t1)], [t1]))
+                gaps.append(float(np.diff(inner).max()))
+        return max(gaps) if gaps else float("nan")

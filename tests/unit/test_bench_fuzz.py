@@ -100,17 +100,19 @@ def test_a_flood_made_ahead_leaves_only_the_live_categories_for_the_send() -> No
     assert sum(deferred.values()) == sum(live.sent[c] for c in bf.Generator.LIVE)
 
 
-def test_a_gap_beyond_the_target_is_laid_to_the_host_only_where_the_canary_stopped_too(
+def test_a_gap_beyond_the_target_is_laid_to_the_host_only_where_a_canary_stopped_too(
         tmp_path: Path) -> None:
-    """The canary's ticks (4 ms) stop for 84 ms around t = 5 s; the vehicle leaves a 64 ms gap
-    within that stop, and a 32 ms one at t = 7 s, when the canary ran on time."""
+    """The canary of CPU 1 stops for 84 ms around t = 5 s (that of CPU 0 keeps its 4 ms
+    ticks); the vehicle leaves a 64 ms gap within that stop, and a 32 ms one at t = 7 s,
+    when both canaries ran on time."""
     import bench_fuzz
     from support import HostCanary
 
+    canary = HostCanary(tmp_path / "canary.txt", cpus=[0, 1])
     ticks = np.arange(0.0, 10.0, 0.004)
-    ticks = ticks[(ticks < 4.978) | (ticks >= 5.058)]
-    (tmp_path / "canary.txt").write_text("".join(f"{float(t)!r}\n" for t in ticks))
-    canary = HostCanary(tmp_path / "canary.txt")
+    held = ticks[(ticks < 4.978) | (ticks >= 5.058)]
+    for cpu, t in ((0, ticks), (1, held)):
+        canary.files[cpu].write_text("".join(f"{float(x)!r}\n" for x in t))
     sent = np.arange(1.0, 9.0, 0.004)
     sent = sent[((sent < 4.99) | (sent > 5.05)) & ((sent < 6.99) | (sent > 7.02))]
     got = bench_fuzz.host_stalls(canary, sent, {"probe": (1.0, 2.0), "flood": (2.0, 9.0)})
@@ -120,4 +122,18 @@ def test_a_gap_beyond_the_target_is_laid_to_the_host_only_where_the_canary_stopp
     assert (host["phase"], host["held"], own["held"]) == ("flood", True, False)
     assert host["gap"] == pytest.approx(16.0, abs=0.01) and host["canary_ms"] == pytest.approx(64.0, abs=0.1)
     assert own["gap"] == pytest.approx(8.0, abs=0.01) and own["canary_ms"] == pytest.approx(4.0, abs=0.1)
-    assert math.isnan(canary.longest_gap_s(9.5, 11.0))      # after the canary's last tick
+    assert math.isnan(canary.longest_gap_s(9.5, 11.0))      # after the canaries' last tick
+
+
+def test_the_canaries_run_one_on_each_cpu(tmp_path: Path) -> None:
+    """Each canary is pinned to its CPU once the block starts, and has noted the clock by
+    the time its process is gone."""
+    import os
+
+    from support import HostCanary
+
+    cpus = sorted(os.sched_getaffinity(0))
+    with HostCanary(tmp_path / "canary.txt") as canary:
+        assert sorted(canary.files) == cpus
+        assert [os.sched_getaffinity(p.pid) for p in canary._procs] == [{c} for c in cpus]
+    assert all(len(t) >= 1 for t in canary.ticks().values())
