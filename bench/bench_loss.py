@@ -39,7 +39,8 @@ the draws.
 
 In real time the table also gives, per run, the longest wall-clock gap between two samples the
 vehicle sent (``stall ms``: the vehicle sends every interval whatever the link does, so a gap
-well beyond it is the host holding the vehicle process) and the simulated seconds the service
+well beyond it is the host holding the vehicle process), the longest gap within it of a canary
+process pinned to each CPU (``canary ms``: as long as the stall, the host held that CPU) and the simulated seconds the service
 held monitor-only for a delay beyond the certified margin (``held s``, from its alarm log): a
 run the host disturbed says so in its own row.
 """
@@ -52,14 +53,17 @@ import json
 import sys
 import tempfile
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(ROOT / "tests"))
 
 from _machine import print_machine
+from support import HostCanary
 
 from ftc_common.config import load_vehicle_config
 from ftc_common.io.netem import NetemSpec
@@ -89,19 +93,41 @@ def _rms(t: np.ndarray, e: np.ndarray, windows: list[tuple[str, float, float]]
     return out
 
 
-def vehicle_stall_ms(out_dir: Path, sysid: int = 1) -> float | None:
+def vehicle_stall(out_dir: Path, sysid: int = 1) -> tuple[float, float, float] | None:
     """The longest wall-clock gap between two samples the vehicle sent (its tlog, stamped
-    with the wall clock in real time), ms; None without two. The vehicle sends a sample every
-    interval whatever the link does, so a gap well beyond the interval is the host holding
-    the vehicle process, not the link."""
+    with the wall clock in real time): (ms, its start, its end in unix s); None without two.
+    The vehicle sends a sample every interval whatever the link does, so a gap well beyond
+    the interval is the host holding the vehicle process, not the link."""
     from pymavlink.dialects.v20 import common as mavlink2
 
     from ftc_common.mavlink.tlog import stamps_us
 
-    stamps = stamps_us(out_dir / "vehicle.tlog", sysid, mavlink2.MAVLINK_MSG_ID_ATTITUDE)
+    stamps = np.asarray(stamps_us(out_dir / "vehicle.tlog", sysid,
+                                  mavlink2.MAVLINK_MSG_ID_ATTITUDE), dtype=float) * 1e-6
     if len(stamps) < 2:
         return None
-    return float(np.diff(np.asarray(stamps, dtype=float)).max() * 1e-3)
+    i = int(np.diff(stamps).argmax())
+    return float((stamps[i + 1] - stamps[i]) * 1e3), float(stamps[i]), float(stamps[i + 1])
+
+
+def host_held_ms(canary: Any, out_dir: Path, stall: tuple[float, float, float] | None
+                 ) -> tuple[float | None, float | None]:
+    """The canaries' longest gap (ms, a canary process pinned to each CPU noting the clock
+    every 4 ms, ``tests/support.py``) over the run (from the vehicle's first sample to its
+    last) and within the vehicle's longest gap; None where there is nothing to measure. A
+    canary stopped for as long as the vehicle's gap says that the host held a CPU then."""
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    from ftc_common.mavlink.tlog import stamps_us
+
+    stamps = stamps_us(out_dir / "vehicle.tlog", 1, mavlink2.MAVLINK_MSG_ID_ATTITUDE)
+    if len(stamps) < 2:
+        return None, None
+    ticks = canary.ticks()
+    run = canary.longest_gap_s(stamps[0] * 1e-6, stamps[-1] * 1e-6, ticks)
+    within = None if stall is None else canary.longest_gap_s(stall[1], stall[2], ticks)
+    return (None if not np.isfinite(run) else run * 1e3,
+            None if within is None or not np.isfinite(within) else within * 1e3)
 
 
 def monitor_only_s(out_dir: Path) -> float:
@@ -178,15 +204,20 @@ def main(argv: list[str] | None = None) -> int:
                         netem=None if args.lockstep else netem,
                         scheduled=not args.fixed_gamma, predictor=predictor, params=params,
                         timeout_s=cfg.scenario.duration_s + 120)
-        res = asyncio.run(run_live_async(spec))
+        run_dir = Path(spec.out_dir)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        with HostCanary(run_dir / "canary.txt") as canary:
+            res = asyncio.run(run_live_async(spec))
         e = r[None] - res.y
         traces[label] = (res.t_s, e)
-        run_dir = Path(spec.out_dir)
+        stall = vehicle_stall(run_dir) if not args.lockstep else None
+        canary_ms, canary_in_stall_ms = (host_held_ms(canary, run_dir, stall)
+                                         if not args.lockstep else (None, None))
         rows[label] = {"setting": netem, "predictor": predictor, "rms_error": _rms(res.t_s, e, windows),
                        "max_abs_y": float(np.abs(res.y).max()), "samples": res.samples,
                        "wall_s": res.wall_s, "finite": bool(np.isfinite(res.y).all()),
-                       "vehicle_stall_ms": (vehicle_stall_ms(run_dir) if not args.lockstep
-                                            else None),
+                       "vehicle_stall_ms": None if stall is None else stall[0],
+                       "canary_ms": canary_ms, "canary_in_stall_ms": canary_in_stall_ms,
                        "monitor_only_s": monitor_only_s(run_dir)}
         print(f"{label}: done ({res.samples} samples, {res.wall_s:.0f} s)", file=sys.stderr)
     t_b, e_b = traces["lossless"]
@@ -206,7 +237,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{args.gamma:g}, SIM_WDOG_MS = {args.wdog_ms:g}")
     head = "".join(f"{'RMS ' + k:>11}{'ratio':>7}{'floor':>7}{'/floor':>7}" for k in names)
     print(f"{'setting':<44}{head}{'cap':>6}{'target':>9}{'max|y|':>9}{'stall ms':>10}"
-          f"{'held s':>8}")
+          f"{'canary ms':>11}{'held s':>8}")
     for label, row in rows.items():
         rms = row["rms_error"]
         fr = row.get("floor_ratio") or {}
@@ -221,15 +252,18 @@ def main(argv: list[str] | None = None) -> int:
         cap = CAPS.get((rate, str(row["setting"]))) if row["predictor"] else None
         verdict = "" if cap is None else ("MET" if max(ratios) <= cap else "NOT MET")
         row["cap"], row["target"] = cap, verdict or None
-        stall = row["vehicle_stall_ms"]
+        stall, c_in = row["vehicle_stall_ms"], row["canary_in_stall_ms"]
         print(f"{label:<44}{cells}{'' if cap is None else f'{cap:g}':>6}{verdict:>9}"
               f"{row['max_abs_y']:>9.3f}{'-' if stall is None else f'{stall:.0f}':>10}"
+              f"{'-' if c_in is None else f'{c_in:.0f}':>11}"
               f"{row['monitor_only_s']:>8.2f}")
     if not args.lockstep:
         print(f"stall ms: the longest wall-clock gap between two samples the vehicle sent "
               f"({1e3 / rate:g} ms apart on an undisturbed host; a gap far beyond it is the host "
-              f"holding the vehicle, whatever the link); held s: simulated seconds in "
-              f"monitor-only for a delay beyond the certified margin")
+              f"holding the vehicle, whatever the link); canary ms: the longest gap of a "
+              f"canary process pinned to a CPU within that gap (as long as it: the host held "
+              f"that CPU); held s: simulated seconds in monitor-only for a delay beyond the "
+              f"certified margin")
     if args.json:
         args.json.write_text(json.dumps({"machine": machine, "gamma": args.gamma,
                                          "scheduled": not args.fixed_gamma,
