@@ -93,41 +93,36 @@ def _rms(t: np.ndarray, e: np.ndarray, windows: list[tuple[str, float, float]]
     return out
 
 
-def vehicle_stall(out_dir: Path, sysid: int = 1) -> tuple[float, float, float] | None:
-    """The longest wall-clock gap between two samples the vehicle sent (its tlog, stamped
-    with the wall clock in real time): (ms, its start, its end in unix s); None without two.
-    The vehicle sends a sample every interval whatever the link does, so a gap well beyond
-    the interval is the host holding the vehicle process, not the link."""
+STALL_KEYS = ("vehicle_stall_ms", "canary_ms", "canary_in_stall_ms")
+
+
+def stalls(out_dir: Path, canary: Any, sysid: int = 1) -> dict[str, float | None]:
+    """What held the run, from the vehicle's tlog (stamped with the wall clock in real time)
+    and the canaries (a process pinned to each CPU noting the clock every 4 ms,
+    ``tests/support.py``), in ms; None where there is nothing to measure:
+
+    ``vehicle_stall_ms``: the longest gap between two samples the vehicle sent. It sends one
+    every interval whatever the link does, so a gap well beyond the interval is the host
+    holding the vehicle process, not the link.
+    ``canary_ms``: the canaries' longest gap from the vehicle's first sample to its last.
+    ``canary_in_stall_ms``: their longest gap within the vehicle's longest one; as long as it,
+    the host held a CPU then."""
     from pymavlink.dialects.v20 import common as mavlink2
 
     from ftc_common.mavlink.tlog import stamps_us
 
-    stamps = np.asarray(stamps_us(out_dir / "vehicle.tlog", sysid,
-                                  mavlink2.MAVLINK_MSG_ID_ATTITUDE), dtype=float) * 1e-6
-    if len(stamps) < 2:
-        return None
-    i = int(np.diff(stamps).argmax())
-    return float((stamps[i + 1] - stamps[i]) * 1e3), float(stamps[i]), float(stamps[i + 1])
-
-
-def host_held_ms(canary: Any, out_dir: Path, stall: tuple[float, float, float] | None
-                 ) -> tuple[float | None, float | None]:
-    """The canaries' longest gap (ms, a canary process pinned to each CPU noting the clock
-    every 4 ms, ``tests/support.py``) over the run (from the vehicle's first sample to its
-    last) and within the vehicle's longest gap; None where there is nothing to measure. A
-    canary stopped for as long as the vehicle's gap says that the host held a CPU then."""
-    from pymavlink.dialects.v20 import common as mavlink2
-
-    from ftc_common.mavlink.tlog import stamps_us
-
-    stamps = stamps_us(out_dir / "vehicle.tlog", 1, mavlink2.MAVLINK_MSG_ID_ATTITUDE)
-    if len(stamps) < 2:
-        return None, None
+    out: dict[str, float | None] = dict.fromkeys(STALL_KEYS)
+    t = np.asarray(stamps_us(out_dir / "vehicle.tlog", sysid, mavlink2.MAVLINK_MSG_ID_ATTITUDE),
+                   dtype=float) * 1e-6
+    if len(t) < 2:
+        return out
+    i = int(np.diff(t).argmax())
     ticks = canary.ticks()
-    run = canary.longest_gap_s(stamps[0] * 1e-6, stamps[-1] * 1e-6, ticks)
-    within = None if stall is None else canary.longest_gap_s(stall[1], stall[2], ticks)
-    return (None if not np.isfinite(run) else run * 1e3,
-            None if within is None or not np.isfinite(within) else within * 1e3)
+    out["vehicle_stall_ms"] = float((t[i + 1] - t[i]) * 1e3)
+    for key, (t0, t1) in (("canary_ms", (t[0], t[-1])), ("canary_in_stall_ms", (t[i], t[i + 1]))):
+        gap = canary.longest_gap_s(float(t0), float(t1), ticks)
+        out[key] = float(gap * 1e3) if np.isfinite(gap) else None
+    return out
 
 
 def monitor_only_s(out_dir: Path) -> float:
@@ -210,14 +205,11 @@ def main(argv: list[str] | None = None) -> int:
             res = asyncio.run(run_live_async(spec))
         e = r[None] - res.y
         traces[label] = (res.t_s, e)
-        stall = vehicle_stall(run_dir) if not args.lockstep else None
-        canary_ms, canary_in_stall_ms = (host_held_ms(canary, run_dir, stall)
-                                         if not args.lockstep else (None, None))
         rows[label] = {"setting": netem, "predictor": predictor, "rms_error": _rms(res.t_s, e, windows),
                        "max_abs_y": float(np.abs(res.y).max()), "samples": res.samples,
                        "wall_s": res.wall_s, "finite": bool(np.isfinite(res.y).all()),
-                       "vehicle_stall_ms": None if stall is None else stall[0],
-                       "canary_ms": canary_ms, "canary_in_stall_ms": canary_in_stall_ms,
+                       **(stalls(run_dir, canary) if not args.lockstep else
+                          dict.fromkeys(STALL_KEYS)),
                        "monitor_only_s": monitor_only_s(run_dir)}
         print(f"{label}: done ({res.samples} samples, {res.wall_s:.0f} s)", file=sys.stderr)
     t_b, e_b = traces["lossless"]
