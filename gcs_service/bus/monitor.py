@@ -40,7 +40,7 @@ from rich.text import Text
 
 from ftc_common.errors import ConfigError
 from gcs_service.bus.zenoh_bus import (ZenohBusError, ZenohConfig, connection_warning,
-                                       open_session, wait_for_queryable)
+                                       get_when_served, open_session)
 from gcs_service.bus.zenoh_config import read_zenoh_table
 
 log = logging.getLogger(__name__)
@@ -639,11 +639,8 @@ def send_command(cfg: ZenohConfig, command: Command, *, timeout_s: float = 5.0,
             print(f"gcs-service monitor: warning: {warning}", file=sys.stderr)
         # Just connected, the session may not know the service's queryable yet; a request
         # sent before it does would reach nobody. Wait for it within the same timeout.
-        deadline = time.monotonic() + timeout_s
-        selector = command.selector(cfg.key_prefix)
-        wait_for_queryable(session, selector.split("?", 1)[0], timeout_s)
-        answers = [(r.ok, r.err) for r in session.get(
-            selector, timeout=max(0.1, deadline - time.monotonic()))]
+        answers = [(r.ok, r.err) for r in get_when_served(
+            session, command.selector(cfg.key_prefix), timeout_s)]
     for ok, err in answers:
         sample = ok if ok is not None else err
         doc = _decode(sample.payload.to_bytes())

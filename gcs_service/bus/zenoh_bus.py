@@ -48,8 +48,8 @@ from gcs_service.bus.alarm_log import open_alarms as _open_alarms
 from gcs_service.bus.zenoh_config import ZenohConfig, zenoh_text
 
 __all__ = ["ControlRequest", "StreamChannels", "ZenohBus", "ZenohBusError", "ZenohConfig",
-           "connection_warning", "open_session", "query_alarm_history", "session_locators",
-           "wait_for_queryable"]
+           "connection_warning", "get_when_served", "open_session", "query_alarm_history",
+           "session_locators", "wait_for_queryable"]
 
 log = logging.getLogger(__name__)
 
@@ -235,24 +235,41 @@ def session_locators(session: zenoh.Session, mode: str) -> list[str]:
     return []
 
 
-def wait_for_queryable(session: zenoh.Session, key_expr: str, timeout_s: float) -> bool:
-    """Block until ``session`` knows a queryable on ``key_expr`` (its own, or one a router
-    announced), or ``timeout_s`` (s); True if it does.
+def _wait_matched(entity: Any, timeout_s: float) -> bool:
+    """Block until a publisher's or querier's matching status is true, or ``timeout_s`` (s)."""
+    matched = threading.Event()
+    listener = entity.declare_matching_listener(lambda st: matched.set() if st.matching else None)
+    try:
+        status = entity.matching_status  # a MatchingStatus in 1.10.2; the stub says bool
+        return bool(getattr(status, "matching", status)) or matched.wait(timeout_s)
+    finally:
+        listener.undeclare()
+
+
+def wait_for_queryable(session: zenoh.Session, selector: str, timeout_s: float) -> bool:
+    """Block until ``session`` knows a queryable on ``selector``'s key expression (its own, or
+    one a router announced; parameters after ``?`` are ignored), or ``timeout_s`` (s); True if
+    it does.
 
     A session that has just connected, or whose router has just come back, learns of the
     queryables beyond its router only after the transport is up: a ``get`` sent in that window
     reaches nobody and ends with no reply. A querier's matching status says when it would not.
     """
-    querier = session.declare_querier(key_expr)
-    matched = threading.Event()
-    listener = querier.declare_matching_listener(
-        lambda st: matched.set() if st.matching else None)
+    querier = session.declare_querier(selector.split("?", 1)[0])
     try:
-        status = querier.matching_status  # a MatchingStatus in 1.10.2; the stub says bool
-        return bool(getattr(status, "matching", status)) or matched.wait(timeout_s)
+        return _wait_matched(querier, timeout_s)
     finally:
-        listener.undeclare()
         querier.undeclare()
+
+
+def get_when_served(session: zenoh.Session, selector: str, timeout_s: float,
+                    **options: Any) -> list[Any]:
+    """The replies to ``selector``, asked once a queryable for it is known
+    (:func:`wait_for_queryable`), the wait and the query within ``timeout_s`` together;
+    ``options`` go to ``Session.get``."""
+    deadline = time.monotonic() + timeout_s
+    wait_for_queryable(session, selector, timeout_s)
+    return list(session.get(selector, timeout=max(0.1, deadline - time.monotonic()), **options))
 
 
 def query_alarm_history(session: zenoh.Session, selector: str, timeout_s: float
@@ -264,11 +281,9 @@ def query_alarm_history(session: zenoh.Session, selector: str, timeout_s: float
     consolidation: every instance of a group answers on the same key, and Zenoh's default
     would keep only one of their replies. A reply that is an error or not an
     ``ftc.alarm_history/1`` document is left out."""
-    deadline = time.monotonic() + timeout_s
-    wait_for_queryable(session, selector.split("?", 1)[0], timeout_s)
     out: list[list[dict[str, Any]]] = []
-    for reply in session.get(selector, timeout=max(0.1, deadline - time.monotonic()),
-                             consolidation=zenoh.ConsolidationMode.NONE):
+    for reply in get_when_served(session, selector, timeout_s,
+                                 consolidation=zenoh.ConsolidationMode.NONE):
         if reply.ok is None:
             continue
         try:
@@ -749,15 +764,7 @@ class ZenohBus:
 
     def wait_for_subscriber(self, vehicle: str, kind: str, timeout_s: float) -> bool:
         """Block until ``<prefix>/<vehicle>/<kind>`` has a subscriber, or ``timeout_s`` (s)."""
-        pub = getattr(self._vehicle(vehicle), kind)
-        matched = threading.Event()
-        listener = pub.declare_matching_listener(lambda st: matched.set() if st.matching else None)
-        try:
-            # The stub says bool; 1.10.2 returns a MatchingStatus object.
-            status = pub.matching_status
-            return bool(getattr(status, "matching", status)) or matched.wait(timeout_s)
-        finally:
-            listener.undeclare()
+        return _wait_matched(getattr(self._vehicle(vehicle), kind), timeout_s)
 
     # -- queryables (run on zenoh's threads: never raise, always finalise the query) -------------
 

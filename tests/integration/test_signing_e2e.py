@@ -302,7 +302,7 @@ class ZenohTap:
 
     def query(self, selector: str) -> list[bytes]:
         # A tap that has just connected learns of the service's queryables a moment later.
-        assert wait_for_queryable(self.session, selector.split("?", 1)[0], 5.0)
+        assert wait_for_queryable(self.session, selector, 5.0)
         out = []
         for reply in self.session.get(selector, timeout=5.0):
             ok = getattr(reply, "ok", None)

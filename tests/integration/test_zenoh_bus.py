@@ -75,7 +75,7 @@ def peer(bus: ZenohBus) -> Iterator[zenoh.Session]:
 def replies(session: zenoh.Session, selector: str) -> list[Any]:
     """Every reply to ``selector``, once ``session`` knows a queryable for it (a session that
     has just connected may not yet: its query would reach nobody)."""
-    wait_for_queryable(session, selector.split("?", 1)[0], TIMEOUT_S)
+    wait_for_queryable(session, selector, TIMEOUT_S)
     out = []
     for reply in session.get(selector, timeout=TIMEOUT_S):
         if reply.ok is not None:

@@ -66,7 +66,7 @@ class Tap:
 
     def ask(self, selector: str) -> list[tuple[bool, str, Any]]:
         # A tap that has just connected learns of the service's queryables a moment later.
-        assert wait_for_queryable(self.session, selector.split("?", 1)[0], TIMEOUT_S)
+        assert wait_for_queryable(self.session, selector, TIMEOUT_S)
         out = []
         for reply in self.session.get(selector, timeout=TIMEOUT_S):
             sample = reply.ok if reply.ok is not None else reply.err
