@@ -109,19 +109,21 @@ def run_link(cfg: VehicleConfig, gains: GainSet, spec_v: NetemSpec | None,
              spec_s: NetemSpec | None, *, fault: tuple[int, float, float] | None = FAULT,
              duration_s: float = DURATION_S, wdog: tuple[float, float] = (WDOG_AT_S, WDOG_MS),
              gamma: tuple[float, ...] | None = (10.0, 10.0), predictor: bool = True,
-             enabled: bool = True) -> Run:
+             enabled: bool = True, reorder_hold_s: float | None = None) -> Run:
     """The scenario of ``test_packet_loss.py`` on the simulated link; ``None``: lossless.
 
     ``fault`` None arms the configuration's ``[[scenario.faults]]`` instead of the bias;
     ``wdog`` = (t, ms): SIM_WDOG_MS is raised to ms at simulated time t (an operator's
     PARAM_SET, not lost); ``gamma`` None: the configuration's Gamma and the certified schedule;
-    ``enabled`` False: the service monitors only (the run without compensation)."""
+    ``enabled`` False: the service monitors only (the run without compensation);
+    ``reorder_hold_s``: the service's hold for reordered samples (None: its default)."""
     loop = SimLoop()
     v = Vehicle(cfg, gains, VehicleSettings(duration_s=duration_s,
                                             scenario_faults=fault is None))
     vcodec = MavCodec(system_id=1, component_id=VEHICLE_COMPID)
+    hold = {} if reorder_hold_s is None else {"reorder_hold_s": reorder_hold_s}
     proto = GcsProtocol(cfg, gains, GcsSettings(vehicles=(VEHICLE,), gamma=gamma,
-                                                predictor=predictor, enabled=enabled),
+                                                predictor=predictor, enabled=enabled, **hold),
                         codec=MavCodec(system_id=GCS_SYSID, component_id=GCS_COMPID))
     client = MavCodec(system_id=254, component_id=190)
     net_v = Netem(spec_v) if spec_v is not None else None
@@ -161,9 +163,24 @@ def run_link(cfg: VehicleConfig, gains: GainSet, spec_v: NetemSpec | None,
             send(net_s, lambda data=data: to_vehicle(data))
         events.extend(proto.events())
 
+    armed: set[float] = set()
+
+    def hold_ended() -> None:
+        proto.release_due(loop.now)
+        flush_service()
+        arm()
+
+    def arm() -> None:
+        # The adapter's timer: wake at the end of the first hold (GcsProtocol.next_deadline).
+        when = proto.next_deadline()
+        if when is not None and when not in armed:
+            armed.add(when)
+            loop.call_later(max(0.0, when - loop.now), hold_ended)
+
     def to_service(data: bytes) -> None:
         proto.receive_datagram(data, VEHICLE, loop.now)
         flush_service()
+        arm()
 
     p = v.params
     if fault is not None:

@@ -331,6 +331,19 @@ class VehicleChannel:
             return False
         return round(d_us * 1e-6 / self.dt_s) <= min(1, self.max_gap)
 
+    def would_bridge(self, t_us: int) -> bool:
+        """Whether a sample at ``t_us`` (µs) would be stepped after bridging missing intervals:
+        the link is up, it continues the stream within the jump bound, and 2 to ``max_gap``
+        intervals after the last sample. The protocol may hold such a sample briefly for the
+        missing one, which a jittery link delivers after it (:mod:`~gcs_service.core.reorder`)."""
+        last = self._last_t_us
+        if not self.link_up or last is None:
+            return False
+        d_us = t_us - last
+        if d_us <= 0 or d_us > self._jump_us:
+            return False
+        return 2 <= round(d_us * 1e-6 / self.dt_s) <= self.max_gap
+
     def rejected_by_core(self) -> None:
         """Count a plain sample the batched core step rejected (non-finite or out of range)."""
         self.counters.rejected["non_finite_or_range"] += 1

@@ -19,6 +19,7 @@ import argparse
 import asyncio
 import gc
 import logging
+import math
 import queue
 import re
 import signal
@@ -46,6 +47,7 @@ from ftc_common.paths import (CONFIG_DIR_ENV, check_output_file, default_config,
 
 from gcs_service.core.channel import OUTPUT_NAMES
 from gcs_service.core.ownership import OwnershipSettings
+from gcs_service.core.reorder import HOLD_S
 from gcs_service.service.mavlink_adapter import GCS_COMPID, GCS_SYSID
 from gcs_service.bus.documents import fault_doc
 from gcs_service.service.protocol import (AlarmChanged, FaultStateReported, FramesReceived,
@@ -122,6 +124,9 @@ class ServiceOptions:
     enabled: bool = True
     """False: monitor only, corrections are zero."""
     telemetry_timeout_s: float = 0.5
+    reorder_hold_s: float = HOLD_S
+    """How long a sample that arrives ahead of a missing one waits for it
+    (``--reorder-hold-ms``; :mod:`~gcs_service.core.reorder`)."""
     key_file: Path | None = None
     tlog: Path | None = None
     tlog_clock: str = "wall"
@@ -187,7 +192,8 @@ class Service:
             GcsSettings(vehicles=opts.vehicles, gamma=opts.gamma, enabled=opts.enabled,
                         telemetry_timeout_s=opts.telemetry_timeout_s, sys_id=opts.sys_id,
                         vehicle_names=opts.vehicle_names, bindings=dict(opts.bindings),
-                        predictor=opts.predictor, telemetry=opts.telemetry_map),
+                        predictor=opts.predictor, telemetry=opts.telemetry_map,
+                        reorder_hold_s=opts.reorder_hold_s),
             codec=codec(signing), vehicle_codecs=own, now=time.monotonic())
         self.link: UdpLink | None = None
         self._tlog: TlogWriter | None = None
@@ -195,6 +201,8 @@ class Service:
         self.send_errors = 0
         self._poll_s = busy_poll_budget_s(opts.busy_poll_us)
         self._loop: asyncio.AbstractEventLoop | None = None
+        self._hold_timer: asyncio.TimerHandle | None = None
+        self._hold_at = math.inf
         self.standby: StandbyAdapter | None = None
         """Hot standby (``--hot-standby``): this instance's membership of its group."""
         if opts.hot_standby:
@@ -244,6 +252,8 @@ class Service:
     def handle_datagram(self, data: bytes, addr: Address) -> None:
         self.protocol.receive_datagram(data, addr, time.monotonic())
         self._flush()
+        if self.protocol.holding:
+            self._arm_hold_timer()
         if self._poll_s > 0 and self.link is not None:
             # Busy polling: the next datagram (a lockstep vehicle's next sample) is handled
             # as it comes, instead of after a sleep in the event loop.
@@ -254,6 +264,27 @@ class Service:
         of the protocol, then one flush."""
         self.protocol.receive_datagrams(batch, time.monotonic())
         self._flush()
+        if self.protocol.holding:
+            self._arm_hold_timer()
+
+    def _arm_hold_timer(self) -> None:
+        """Wake at the end of the first hold of a sample held for an earlier one
+        (:meth:`GcsProtocol.next_deadline`), unless a wake-up is due before it already."""
+        when = self.protocol.next_deadline()
+        loop = self._loop
+        if when is None or loop is None or when >= self._hold_at:
+            return
+        if self._hold_timer is not None:
+            self._hold_timer.cancel()
+        self._hold_at = when
+        self._hold_timer = loop.call_later(max(0.0, when - time.monotonic()), self._hold_ended)
+
+    def _hold_ended(self) -> None:
+        self._hold_timer, self._hold_at = None, math.inf
+        self.protocol.release_due(time.monotonic())
+        self._flush()
+        if self.protocol.holding:
+            self._arm_hold_timer()
 
     def _flush(self) -> None:
         """Record what came in, send what the protocol queued, then publish its events (the
@@ -481,6 +512,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "measured loop delay (docs/mathematics.md)")
     p.add_argument("--telemetry-timeout-ms", type=float, default=500.0, metavar="MS",
                    help="no telemetry for this long raises the link alarm")
+    p.add_argument("--reorder-hold-ms", type=float, default=HOLD_S * 1e3, metavar="MS",
+                   help="a sample that arrives ahead of a missing one waits this long for "
+                        "it, so that a sample the link reordered still steps in its place "
+                        f"(default {HOLD_S * 1e3:g}; 0: samples step as they come; "
+                        "docs/reliability.md)")
     p.add_argument("--key-file", type=Path, default=None, metavar="PATH",
                    help="MAVLink 2 signing key (default: none, unsigned)")
     p.add_argument("--tlog", type=Path, default=None, metavar="PATH",
@@ -642,6 +678,8 @@ def options_from_args(args: argparse.Namespace) -> ServiceOptions:
         check_output_file(args.tlog, "--tlog")
     if not 1 <= args.sysid <= 255:
         raise ConfigError(f"--sysid {args.sysid}: expected 1..255")
+    if not (np.isfinite(args.reorder_hold_ms) and 0 <= args.reorder_hold_ms <= 1000):
+        raise ConfigError(f"--reorder-hold-ms {args.reorder_hold_ms:g}: expected 0..1000")
     if args.hot_standby and args.no_zenoh:
         raise ConfigError("--hot-standby needs Zenoh (the group's tokens): drop --no-zenoh")
     if not (np.isfinite(args.discovery_ms) and 0 <= args.discovery_ms <= 60_000):
@@ -668,7 +706,7 @@ def options_from_args(args: argparse.Namespace) -> ServiceOptions:
         listen=listen, vehicles=tuple(vehicles), gamma=_parse_gamma(args.gamma),
         enabled=not args.no_ftc, predictor=not args.no_predictor,
         telemetry_timeout_s=args.telemetry_timeout_ms / 1000.0,
-        key_file=args.key_file, tlog=args.tlog, tlog_clock=args.tlog_clock,
+        reorder_hold_s=args.reorder_hold_ms / 1000.0, key_file=args.key_file, tlog=args.tlog, tlog_clock=args.tlog_clock,
         zenoh=None if args.no_zenoh else zenoh_config_from_args(args),
         alarm_log=alarm_log, service_name=args.name,
         netem=None if args.netem is None else NetemSpec.parse(args.netem),

@@ -56,6 +56,7 @@ from gcs_service.core.channel import (OUTPUT_NAMES, Y_ABS_MAX, AlarmEvent, StepO
                                       TelemetrySample, VehicleChannel)
 from gcs_service.core.ftc import FtcCore
 from gcs_service.core.predictor import PredictorModel, predictor_model
+from gcs_service.core.reorder import HOLD_S, ReorderBuffer
 from gcs_service.core.control import ControlRefused, certified_gammas, check_gamma
 from gcs_service.core.detector import DetectorSamples, detector_for
 from gcs_service.service.telemetry_map import MappedAssembler, interval_request
@@ -88,6 +89,10 @@ class GcsSettings:
     """Sysids pinned to their configured address (each among ``vehicles``)."""
     predictor: bool = True
     """Predict corrections over the measured loop delay (docs/mathematics.md)."""
+    reorder_hold_s: float = HOLD_S
+    """How long a sample that arrives ahead of a missing one waits for it (local clock, s),
+    so that a sample the link delivered late still steps in its place
+    (:mod:`~gcs_service.core.reorder`); 0: samples step as they come."""
     telemetry: Any = None
     """A :class:`~gcs_service.service.telemetry_map.TelemetryMap`: the vehicle is a real
     autopilot, its samples are read from its standard messages, and the service is monitor
@@ -173,7 +178,8 @@ STATUS_UNITS = {"uptime_s": "s", "threshold": "1", "samples": "1", "corrections"
                 "delay_max_ms": "ms", "jitter_ms": "ms", "applied_age_ms": "ms",
                 "loss_down": "1", "loss_up": "1", "vehicle_rejected": "1",
                 "vehicle_stale": "1", "delay_margin_ms": "ms", "watchdog_ms": "ms",
-                "unknown_sysid_samples": "1"}
+                "unknown_sysid_samples": "1", "samples_held": "1",
+                "samples_reordered": "1"}
 _WDOG = "SIM_WDOG_MS"
 WATCHDOG_REREAD = 10
 """Timer ticks (s) between reads of a vehicle's SIM_WDOG_MS once it is known."""
@@ -275,6 +281,14 @@ class GcsProtocol:
         self.unknown_sysid_samples = 0
         """Samples of a sysid not pinned, from an address pinned to other sysids, dropped."""
         self._pinned_addrs = frozenset(settings.bindings.values())
+        if settings.reorder_hold_s < 0 or settings.reorder_hold_s != settings.reorder_hold_s:
+            raise ValueError(f"reorder hold: expected >= 0 s, got {settings.reorder_hold_s!r}")
+        self._hold_s = settings.reorder_hold_s
+        self._reorder: dict[int, ReorderBuffer[tuple[TelemetrySample, Address]]] = {}
+        """Per sysid, the samples held for an earlier one (:meth:`_answer`); a buffer is kept
+        once made, for its counters."""
+        self._holding: set[int] = set()
+        """The sysids whose buffer holds a sample now."""
 
     # ------------------------------------------------------------------ what goes out
 
@@ -310,6 +324,8 @@ class GcsProtocol:
         else (a first sample, a gap, another message, a partial sample) takes the path of
         :meth:`receive_datagram`.
         """
+        if self._holding:
+            self.release_due(now)
         batch = _Batch()
         own = self.vehicle_codecs
         for data, addr in datagrams:
@@ -344,7 +360,7 @@ class GcsProtocol:
                 continue
             if sys_id in batch.sysids:
                 self._flush_batch(batch, now)   # its earlier sample steps first
-            if ch.plain(t_us):
+            if ch.plain(t_us) and sys_id not in self._holding:
                 batch.add(ch, addr, t_us, tel[2:5], tel[5:7], tel[7:9], tel[9:12])
                 continue
             self._answer(ch, TelemetrySample(sys_id, t_us, np.array(tel[2:5]),
@@ -478,6 +494,65 @@ class GcsProtocol:
 
     def _answer(self, ch: VehicleChannel, sample: TelemetrySample, addr: Address,
                 now: float) -> None:
+        """Step a sample through its channel and queue what answers it; or hold it, if it
+        arrived ahead of a missing one (:mod:`~gcs_service.core.reorder`), until that one comes
+        or the hold ends. Held samples of the vehicle that can step then follow, in order."""
+        sys_id, t_us = sample.sys_id, sample.t_us
+        if self._hold_s > 0 and self.mapped is None:
+            buf = self._reorder.get(sys_id)
+            if buf is not None and len(buf) and t_us < (buf.head_t_us or 0) and \
+                    (ch.plain(t_us) or ch.would_bridge(t_us)):
+                buf.recovered += 1            # late, and in time: it steps in its place
+            if ch.would_bridge(t_us):
+                if buf is None:
+                    buf = self._reorder[sys_id] = ReorderBuffer(self._hold_s)
+                if not buf.hold(t_us, (sample, addr), now):
+                    ch.counters.rejected["out_of_order"] += 1   # a time already held
+                    return
+                self._holding.add(sys_id)
+                self._release(ch, buf, now)   # over its limit, the earliest goes now
+                return
+            if buf is not None and len(buf):
+                self._step(ch, sample, addr, now)
+                self._release(ch, buf, now)
+                return
+        self._step(ch, sample, addr, now)
+
+    def _release(self, ch: VehicleChannel, buf: ReorderBuffer[tuple[TelemetrySample, Address]],
+                 now: float) -> None:
+        """Step the vehicle's held samples that no longer skip one, or whose hold is over."""
+        while len(buf):
+            head = buf.head_t_us
+            assert head is not None
+            if ch.would_bridge(head) and not buf.head_due(now):
+                break
+            sample, addr = buf.pop()
+            self._step(ch, sample, addr, now)
+        if not len(buf):
+            self._holding.discard(ch.sys_id)
+
+    def release_due(self, now: float) -> None:
+        """Step the held samples whose hold has ended at local time ``now`` (s), bridging what
+        is still missing before them. Every call that passes ``now`` does this first; an
+        adapter calls it at :meth:`next_deadline` when nothing else comes."""
+        for sys_id in sorted(self._holding):
+            ch = self.channels.get(sys_id)
+            buf = self._reorder[sys_id]
+            if ch is not None and buf.head_due(now):
+                self._release(ch, buf, now)
+
+    @property
+    def holding(self) -> bool:
+        """Whether a sample is held for an earlier one (:meth:`next_deadline` is then set)."""
+        return bool(self._holding)
+
+    def next_deadline(self) -> float | None:
+        """The local time (s) at which a held sample must step, None when none is held."""
+        ds = [d for s in self._holding if (d := self._reorder[s].deadline) is not None]
+        return min(ds) if ds else None
+
+    def _step(self, ch: VehicleChannel, sample: TelemetrySample, addr: Address,
+              now: float) -> None:
         out = ch.on_sample(sample, now)
         if out is None:
             return
@@ -493,6 +568,8 @@ class GcsProtocol:
 
     def receive_datagram(self, data: bytes, addr: Address, now: float) -> None:
         """One datagram from ``addr``, received at local time ``now`` (s)."""
+        if self._holding:
+            self.release_due(now)
         if addr not in self.vehicles:
             self.foreign_datagrams += 1
             return
@@ -511,6 +588,8 @@ class GcsProtocol:
         still served once per cycle of ``parts`` calls."""
         if not 0 <= part < parts:
             raise ValueError(f"handle_timer: part {part} of {parts}")
+        if self._holding:
+            self.release_due(now)
         first = part == 0
         if first:
             self.bindings.release_stale(now)
@@ -545,6 +624,9 @@ class GcsProtocol:
                        "wrong_address_samples": self.bindings.refused_total,
                        "wrong_key_frames": self.wrong_key_frames,
                        "unknown_sysid_samples": self.unknown_sysid_samples,
+                       "samples_held": 0 if (buf := self._reorder.get(sys_id)) is None
+                       else buf.held,
+                       "samples_reordered": 0 if buf is None else buf.recovered,
                        "incomplete_samples": self.assembler.counters.incomplete_dropped,
                        "non_finite_samples": self.assembler.counters.non_finite,
                        "signing": self.codec_of(sys_id).signing_active,

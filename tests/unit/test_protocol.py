@@ -24,6 +24,7 @@ from ftc_common.config import VehicleConfig
 from ftc_common.mavlink.codec import MavCodec
 from ftc_common.mavlink.signing import SigningConfig
 from ftc_common.model.gains import GainSet
+from gcs_service.core.reorder import HOLD_S
 from gcs_service.service.mavlink_adapter import GCS_COMPID, GCS_SYSID, VEHICLE_COMPID
 from gcs_service.service.protocol import (AlarmChanged, ControlOutcome, FramesReceived,
                                           GcsProtocol, GcsSettings, SampleAnswered,
@@ -331,6 +332,9 @@ def test_a_signed_protocol_counts_what_it_drops_in_its_status(cfg: VehicleConfig
 
     def send(data: bytes, addr: tuple[str, int], k: int) -> None:
         proto.receive_datagram(data, addr, 0.004 * k)
+        collect()
+
+    def collect() -> None:
         for out, to in proto.datagrams_to_send():
             assert to == VEHICLE
             for f in h.vcodec.decode(out):
@@ -349,7 +353,10 @@ def test_a_signed_protocol_counts_what_it_drops_in_its_status(cfg: VehicleConfig
     for k in range(17, 20):
         send(telemetry_at_rest(plain, k), stranger, k)    # 3 foreign
     send(kept[6], stranger, 20)                           # 1 foreign
-    send(telemetry_at_rest(signed, 20), VEHICLE, 20)      # answered
+    send(telemetry_at_rest(signed, 20), VEHICLE, 20)      # answered, after the hold
+    assert answered == [*range(10)]                       # held for the 10 missing
+    proto.release_due(0.004 * 20 + HOLD_S)
+    collect()
     assert answered == [*range(10), 20]
     proto.handle_timer(0.1)
     [status] = [e.document for e in proto.events() if type(e) is StatusReport]
