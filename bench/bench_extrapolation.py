@@ -229,11 +229,11 @@ def main(argv: list[str] | None = None) -> int:
               f"{draws} seed pairs: f1 / f2 / f3 ratio to the lossless run, median (range), "
               f"and the draws whose every window is within the cap of 1.5")
         job = (str(ROOT / "config" / "vtol.toml"), str(ROOT / "config" / "gains" / "synth.toml"))
-        t_b, e_b, _ = _memory_run((*job, None, 0, True, True, 1000.0, None))
+        t_b, e_b, _ = _memory_run((*job, None, 0, True, True, 1000.0, None, None))
         e_base = _rms(t_b, e_b, windows)
         for law in LAWS:
             with law_in_force(law), ProcessPoolExecutor(max_workers=2) as pool:
-                runs = list(pool.map(_memory_run, [(*job, spec, i, True, True, 1000.0, None)
+                runs = list(pool.map(_memory_run, [(*job, spec, i, True, True, 1000.0, None, None)
                                                    for i in range(draws)]))
             ratios = np.array([[got[n] / e_base[n] for n, _, _ in windows]
                                for got in (_rms(t, e, windows) for t, e, _ in runs)])

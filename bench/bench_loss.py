@@ -154,6 +154,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--compare-predictor", action="store_true",
                     help="run every setting also with --no-predictor")
     ap.add_argument("--wdog-ms", type=float, default=WDOG_MS)
+    ap.add_argument("--reorder-hold-ms", type=float, default=None, metavar="MS",
+                    help="the service's --reorder-hold-ms (default: its own; 0: samples "
+                         "step as they come)")
     ap.add_argument("--lockstep", action="store_true",
                     help="lockstep with SIM_CORR_DELAY_N for the round trip, no netem")
     ap.add_argument("--in-memory", action="store_true",
@@ -198,6 +201,7 @@ def main(argv: list[str] | None = None) -> int:
                         gamma=gamma, realtime=not args.lockstep,
                         netem=None if args.lockstep else netem,
                         scheduled=not args.fixed_gamma, predictor=predictor, params=params,
+                        reorder_hold_ms=args.reorder_hold_ms,
                         timeout_s=cfg.scenario.duration_s + 120)
         run_dir = Path(spec.out_dir)
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -226,7 +230,7 @@ def main(argv: list[str] | None = None) -> int:
     mode = "fixed" if args.fixed_gamma else "as scheduled from"
     how = "lockstep, SIM_CORR_DELAY_N = round trip" if args.lockstep else "real time"
     print(f"\npaper scenario, {how}, {rate:g} Hz, {Path(args.gains).name}, Gamma {mode} "
-          f"{args.gamma:g}, SIM_WDOG_MS = {args.wdog_ms:g}")
+          f"{args.gamma:g}, SIM_WDOG_MS = {args.wdog_ms:g}{_hold_text(args)}")
     head = "".join(f"{'RMS ' + k:>11}{'ratio':>7}{'floor':>7}{'/floor':>7}" for k in names)
     print(f"{'setting':<44}{head}{'cap':>6}{'target':>9}{'max|y|':>9}{'stall ms':>10}"
           f"{'canary ms':>11}{'held s':>8}")
@@ -261,17 +265,26 @@ def main(argv: list[str] | None = None) -> int:
                                          "scheduled": not args.fixed_gamma,
                                          "lockstep": args.lockstep,
                                          "config": args.config, "gains": args.gains,
-                                         "wdog_ms": args.wdog_ms, "rows": rows}, indent=2))
+                                         "wdog_ms": args.wdog_ms,
+                                         "reorder_hold_ms": args.reorder_hold_ms,
+                                         "rows": rows}, indent=2))
     return 0
 
 
+def _hold_text(args: argparse.Namespace) -> str:
+    """The heading's note of a reorder hold other than the service's default."""
+    h = args.reorder_hold_ms
+    return "" if h is None else f", reorder hold {h:g} ms"
+
+
 def _memory_run(job: tuple[str, str, str | None, int, bool, bool, float,
-                           tuple[float, ...] | None]
+                           tuple[float, ...] | None, float | None]
                 ) -> tuple[np.ndarray, np.ndarray, float | None]:
     """(t, e, the delay the service last measured in ms) of the paper scenario on the
-    simulated link (``tests/link_sim.py``); the last item of ``job`` is the service's Gamma,
-    None for the configuration's and its certified schedule."""
-    config, gains_path, setting, i, predictor, enabled, wdog_ms, gamma = job
+    simulated link (``tests/link_sim.py``); the last two items of ``job`` are the service's
+    Gamma (None for the configuration's and its certified schedule) and its reorder hold in
+    ms (None: its default)."""
+    config, gains_path, setting, i, predictor, enabled, wdog_ms, gamma, hold_ms = job
     if str(ROOT / "tests") not in sys.path:
         sys.path.insert(0, str(ROOT / "tests"))
     from link_sim import run_link
@@ -284,7 +297,8 @@ def _memory_run(job: tuple[str, str, str | None, int, bool, bool, float,
         NetemSpec.parse(f"{setting},seed={1 + 2 * i}"),
         NetemSpec.parse(f"{setting},seed={2 + 2 * i}"))
     run = run_link(cfg, gains, *specs, fault=None, duration_s=cfg.scenario.duration_s,
-                   wdog=(0.0, wdog_ms), gamma=gamma, predictor=predictor, enabled=enabled)
+                   wdog=(0.0, wdog_ms), gamma=gamma, predictor=predictor, enabled=enabled,
+                   reorder_hold_s=None if hold_ms is None else hold_ms / 1000.0)
     return (run.t, reference(cfg.plant, cfg.scenario.u_ref)[None] - run.y,
             run.status.get("delay_ms"))
 
@@ -303,15 +317,16 @@ def _in_memory(args: argparse.Namespace, machine: dict[str, object]) -> int:
     windows = report.fault_windows(cfg.scenario)
     names = [w[0] for w in windows]
     onsets = [t0 for _, t0, _ in windows]
-    base_jobs = [(args.config, args.gains, None, 0, True, True, args.wdog_ms, gamma),
-                 (args.config, args.gains, None, 0, True, False, args.wdog_ms, gamma)]
+    hold = args.reorder_hold_ms
+    base_jobs = [(args.config, args.gains, None, 0, True, True, args.wdog_ms, gamma, hold),
+                 (args.config, args.gains, None, 0, True, False, args.wdog_ms, gamma, hold)]
     rows: list[tuple[str, str, bool]] = []
     for setting in args.settings:
         rows.append((setting, setting, True))
         if args.compare_predictor:
             rows.append((setting + " (no predictor)", setting, False))
-    jobs = base_jobs + [(args.config, args.gains, setting, i, pred, True, args.wdog_ms, gamma)
-                        for _, setting, pred in rows for i in range(args.seeds)]
+    jobs = base_jobs + [(args.config, args.gains, setting, i, pred, True, args.wdog_ms, gamma,
+                         hold) for _, setting, pred in rows for i in range(args.seeds)]
     sys.stdout.flush()
     with ProcessPoolExecutor(max_workers=max(1, args.workers)) as pool:
         results = []
@@ -323,7 +338,8 @@ def _in_memory(args: argparse.Namespace, machine: dict[str, object]) -> int:
     base = _rms(t_b, e_b, windows)
     print(f"\npaper scenario, in memory (simulated clock and link), {rate:g} Hz, "
           f"{Path(args.gains).name}, Gamma {'fixed' if args.fixed_gamma else 'as scheduled from'} "
-          f"{args.gamma:g}, SIM_WDOG_MS = {args.wdog_ms:g}, {args.seeds} seed pairs per setting")
+          f"{args.gamma:g}, SIM_WDOG_MS = {args.wdog_ms:g}, {args.seeds} seed pairs per setting"
+          f"{_hold_text(args)}")
     print("lossless RMS " + " / ".join(f"{base[k]:.5f}" for k in names) + " (" +
           " / ".join(names) + ")")
     head = "".join(f"{k + ' ratio (range)':>22}{'floor':>7}" for k in names)
@@ -355,6 +371,7 @@ def _in_memory(args: argparse.Namespace, machine: dict[str, object]) -> int:
     if args.json:
         args.json.write_text(json.dumps({"machine": machine, "in_memory": True,
                                          "seeds": args.seeds, "config": args.config,
+                                         "reorder_hold_ms": args.reorder_hold_ms,
                                          "gains": args.gains, "wdog_ms": args.wdog_ms,
                                          "lossless_rms": base, "rows": out_rows}, indent=2))
     return 0

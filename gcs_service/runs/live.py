@@ -107,6 +107,8 @@ class LiveSpec:
     configuration's ftc.gamma down)."""
     predictor: bool = True
     """False: the service runs with ``--no-predictor``."""
+    reorder_hold_ms: float | None = None
+    """The service's ``--reorder-hold-ms``; None: its default."""
 
 
 @dataclass
@@ -382,6 +384,8 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
             svc_cmd += ["--gamma", f"{spec.gamma:g}"]
         if not spec.predictor:
             svc_cmd += ["--no-predictor"]
+        if spec.reorder_hold_ms is not None:
+            svc_cmd += ["--reorder-hold-ms", f"{spec.reorder_hold_ms:g}"]
         if spec.netem:
             svc_cmd += ["--netem", f"{spec.netem},seed=2"]
         service = await _spawn(svc_cmd, out / "service.log", bound=True)
