@@ -52,7 +52,7 @@ from gcs_service.service.mavlink_adapter import GCS_COMPID, GCS_SYSID
 from gcs_service.bus.documents import fault_doc
 from gcs_service.service.protocol import (AlarmChanged, FaultStateReported, FramesReceived,
                                           GcsProtocol, GcsSettings, SampleAnswered,
-                                          SamplesAnswered, StatusReport)
+                                          SamplesAnswered, StatusReport, fair_rounds)
 from gcs_service.service.standby_adapter import StandbyAdapter
 
 log = logging.getLogger(__name__)
@@ -260,10 +260,15 @@ class Service:
             self.link.busy_poll(self._poll_s)
 
     def handle_datagrams(self, batch: list[tuple[bytes, Address]]) -> None:
-        """Every datagram ready at one wake-up (the link drains the socket): one batched pass
-        of the protocol, then one flush."""
-        self.protocol.receive_datagrams(batch, time.monotonic())
-        self._flush()
+        """Every datagram ready at one wake-up (the link drains the socket), in fair rounds
+        (:func:`~gcs_service.service.protocol.fair_rounds`): a batched pass of the protocol
+        and a flush per round; one round when each address sent one datagram."""
+        rounds = fair_rounds(batch)
+        for part in rounds:
+            # Round by round (one datagram per address each), each answered before the next:
+            # a sender flooding its address cannot hold another's sample behind its backlog.
+            self.protocol.receive_datagrams(part, time.monotonic())
+            self._flush()
         if self.protocol.holding:
             self._arm_hold_timer()
 

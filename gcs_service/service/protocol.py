@@ -962,3 +962,36 @@ def _bool(value: Any) -> bool:
     if not isinstance(value, bool):
         raise ControlRefused(f"FTC on/off: expected true or false, got {value!r}")
     return value
+
+
+def fair_rounds(batch: Sequence[tuple[bytes, Address]]) -> list[list[tuple[bytes, Address]]]:
+    """The datagrams of one wake-up in rounds: round r holds the r-th datagram of every address
+    that sent more than r, in arrival order; once a round would hold a single address's
+    datagrams, the rest of them form the last round. Each address's datagrams keep their order.
+
+    A sender that floods one address (a configured one, a hostile peer) then delays another's
+    sample by at most one datagram of its own per round, not by its whole backlog: an adapter
+    that serves the rounds in turn and sends what each answered (``Service.handle_datagrams``)
+    answers every vehicle's first sample after the first round. With one datagram per address
+    (a fleet's usual wake-up) there is one round, the batch itself."""
+    if len(batch) < 2:
+        return [list(batch)]
+    queues: dict[Address, list[tuple[bytes, Address]]] = {}
+    for item in batch:
+        q = queues.get(item[1])
+        if q is None:
+            queues[item[1]] = [item]
+        else:
+            q.append(item)
+    if len(queues) == len(batch):
+        return [list(batch)]
+    rounds: list[list[tuple[bytes, Address]]] = []
+    live = list(queues.values())
+    r = 0
+    while len(live) > 1:
+        rounds.append([q[r] for q in live])
+        r += 1
+        live = [q for q in live if len(q) > r]
+    if live:
+        rounds.append(live[0][r:])
+    return rounds
