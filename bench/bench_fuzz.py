@@ -49,7 +49,8 @@ forged acted upon    frames its codec accepted (its tlog, re-verified here with 
                      or a forged correction would show); service: channels for a sysid but 1.
 telemetry gap        intervals between consecutive samples, sent (vehicle tlog) and received
                      (service tlog), in sample intervals (4 ms): p50, p99, p99.9, max, for the
-                     baseline, the probe, the flood and the cool-down.
+                     baseline, the probe, the flood and the cool-down; and how late the service
+                     recorded (had answered) each sample, in ms (its tlog stamp less the vehicle's).
 memory growth        resident set size (MB) at the end of the flood minus just before it.
 drops by reason      the vehicle's "drops:" report and the service's Zenoh status, read after a
                      stale-stream sentinel (a frame only the key holder can make, sent last).
@@ -88,7 +89,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _machine import print_machine  # noqa: E402
 from fuzz_audit import (DT_S, TlogTail, applied_u_add_max, audit, gap_stats,  # noqa: E402
-                        ids_of, read_all)
+                        ids_of, read_all, sample_latency)
 from fuzz_frames import (SERVICE_MESSAGES, VEHICLE_MESSAGES, Generator, Target,  # noqa: E402
                          now_us)
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
@@ -406,6 +407,7 @@ async def _run(tmp: Path, st: Settings, canary: HostCanary) -> dict[str, Any]:
     v_sent = np.array([t * 1e-6 for t, r in vrec if ids_of(r) == (1, 1, att)])
     s_recv = np.array([t * 1e-6 for t, r in srec if ids_of(r) == (1, 1, att)])
     gaps = {"vehicle sent": gap_stats(v_sent, windows), "service received": gap_stats(s_recv, windows)}
+    latency = sample_latency(vrec, srec, windows)
     host = host_stalls(canary, v_sent, windows)
     # With --allow-unsigned-read the vehicle's codec lets every unsigned frame through, and the
     # vehicle itself drops the unsigned writes: what it did is judged by the other checks.
@@ -459,7 +461,7 @@ async def _run(tmp: Path, st: Settings, canary: HostCanary) -> dict[str, Any]:
         r["acted_upon_total"] = sum(r["acted_upon"].values())
     for key_, name in (("sim-vehicle (signed)", "vehicle"), ("gcs-service (signed)", "service")):
         rows[key_]["cpu_share_flood"] = cpu[name] / flood_s if flood_s > 0 else math.nan
-    result.update(rows=rows, gaps=gaps, host=host, flood_s=flood_s, per_port=i,
+    result.update(rows=rows, gaps=gaps, latency=latency, host=host, flood_s=flood_s, per_port=i,
                   bench_cpu_share_flood=cpu["bench"] / flood_s if flood_s > 0 else math.nan,
                   achieved_rate=i / flood_s if flood_s > 0 else math.nan,
                   fault_alarms=sum(1 for a in tap.alarms if a.get("kind") == "fault"
@@ -596,6 +598,11 @@ def print_table(res: dict[str, Any]) -> None:
     line("", list(gaps))
     for phase in ("baseline", "probe", "flood", "cooldown"):
         line(f"  {phase}", [fmt_gap(g[phase]) for g in gaps.values()])
+    lat = res.get("latency")
+    if lat:
+        line("  latency, ms", ["", ""])
+        for phase in ("baseline", "probe", "flood", "cooldown"):
+            line(f"  {phase}", ["", fmt_gap(lat[phase])])
     host = res["host"]
     print("\nthe host (a canary process on each CPU noting the clock every 4 ms): the longest "
           "gap, ms: "

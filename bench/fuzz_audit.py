@@ -125,6 +125,37 @@ def applied_u_add_max(records: list[tuple[int, bytes]], t0_s: float, t1_s: float
     return worst
 
 
+def sample_latency(v_records: list[tuple[int, bytes]], s_records: list[tuple[int, bytes]],
+                   windows: dict[str, tuple[float, float]]) -> dict[str, dict[str, float]]:
+    """How late the service recorded each of the vehicle's samples, in ms: the service's tlog
+    stamp of an ATTITUDE frame minus the vehicle's stamp of the same frame (matched by its
+    time_boot_ms; both tlogs are stamped with the same host's wall clock), per window (by the
+    vehicle's stamp). The service records a sample's frames when it has answered the
+    datagrams read with it, so this is the time from send to answered."""
+    att = mavlink2.MAVLINK_MSG_ID_ATTITUDE
+
+    def stamps(records: list[tuple[int, bytes]]) -> dict[bytes, int]:
+        out: dict[bytes, int] = {}
+        for t_us, raw in records:
+            if ids_of(raw) == (1, 1, att):
+                out.setdefault(bytes(raw[10:14]), t_us)   # time_boot_ms, the first field
+        return out
+
+    sent, got = stamps(v_records), stamps(s_records)
+    pairs = np.array([(sent[k] * 1e-6, (t - sent[k]) * 1e-3) for k, t in got.items()
+                      if k in sent]).reshape(-1, 2)
+    out: dict[str, dict[str, float]] = {}
+    for name, (a, b) in windows.items():
+        lat = pairs[(pairs[:, 0] >= a) & (pairs[:, 0] < b), 1]
+        if len(lat) == 0:
+            out[name] = {"n": 0}
+            continue
+        out[name] = {"n": len(lat), "p50": float(np.percentile(lat, 50)),
+                     "p99": float(np.percentile(lat, 99)),
+                     "p99.9": float(np.percentile(lat, 99.9)), "max": float(lat.max())}
+    return out
+
+
 def gap_stats(times_s: np.ndarray, windows: dict[str, tuple[float, float]]
               ) -> dict[str, dict[str, float]]:
     """Gaps between consecutive sample times, in sample intervals, per window (a gap belongs

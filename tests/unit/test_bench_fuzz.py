@@ -72,6 +72,26 @@ def test_gap_statistics_are_in_sample_intervals() -> None:
     assert stats["none"] == {"n": 0}
 
 
+def test_sample_latency_matches_the_same_sample_in_both_tlogs() -> None:
+    """Latency is the service's stamp of an ATTITUDE less the vehicle's stamp of the same one
+    (by its time_boot_ms), in ms, per window of the vehicle's stamp; other frames and samples
+    the service never recorded are left out."""
+    codec = MavCodec(system_id=1, component_id=1)
+    other = MavCodec(system_id=2, component_id=1)
+
+    def att(ms: int, c: MavCodec = codec) -> bytes:
+        return c.encode(c.mav.attitude_encode(ms, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+
+    sent = [(1_000_000 + 4000 * k, att(4 * k)) for k in range(10)]
+    delays_ms = [0.5, 0.5, 9.0, 0.5, 0.5, 2.0, 0.5, 0.5, 0.5, 0.5]
+    got = [(t + round(d * 1000), raw) for (t, raw), d in zip(sent, delays_ms) if t != 1_012_000]
+    got.append((1_020_000, att(20, other)))          # another system's: not matched
+    lat = fuzz_audit.sample_latency(sent, got, {"first": (1.0, 1.0199), "rest": (1.0199, 2.0)})
+    assert lat["first"]["n"] == 4 and lat["first"]["max"] == pytest.approx(9.0)   # 3 not recorded
+    assert lat["rest"]["n"] == 5 and lat["rest"]["max"] == pytest.approx(2.0)
+    assert lat["rest"]["p50"] == pytest.approx(0.5)
+
+
 def test_a_flood_made_ahead_leaves_only_the_live_categories_for_the_send() -> None:
     """``--generate ahead``: what is made ahead is bytes, what needs the processes' latest
     frames (replays, reflections, ...) stays its category; made at once, the same seed gives
