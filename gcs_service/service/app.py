@@ -260,13 +260,16 @@ class Service:
             self.link.busy_poll(self._poll_s)
 
     def handle_datagrams(self, batch: list[tuple[bytes, Address]]) -> None:
-        """Every datagram ready at one wake-up (the link drains the socket), in fair rounds
-        (:func:`~gcs_service.service.protocol.fair_rounds`): a batched pass of the protocol
-        and a flush per round; one round when each address sent one datagram."""
-        rounds = fair_rounds(batch)
+        """Every datagram ready at one wake-up (the link drains the socket), in fair rounds with
+        the vehicles' addresses first (:func:`~gcs_service.service.protocol.fair_rounds`): a
+        batched pass of the protocol and a flush per round; one round when each address sent
+        one datagram."""
+        proto = self.protocol
+        rounds = fair_rounds(batch, set(proto.address_of.values()) if len(batch) > 1 else ())
         for part in rounds:
-            # Round by round (one datagram per address each), each answered before the next:
-            # a sender flooding its address cannot hold another's sample behind its backlog.
+            # The vehicles' addresses first, then round by round (one datagram per address
+            # each), each answered before the next: a sender flooding its address cannot hold
+            # a vehicle's sample behind its backlog.
             self.protocol.receive_datagrams(part, time.monotonic())
             self._flush()
         if self.protocol.holding:

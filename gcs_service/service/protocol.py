@@ -37,7 +37,7 @@ Invariants
 from __future__ import annotations
 
 import re
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Container, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -964,18 +964,30 @@ def _bool(value: Any) -> bool:
     return value
 
 
-def fair_rounds(batch: Sequence[tuple[bytes, Address]]) -> list[list[tuple[bytes, Address]]]:
+def fair_rounds(batch: Sequence[tuple[bytes, Address]],
+                first: Container[Address] = ()) -> list[list[tuple[bytes, Address]]]:
     """The datagrams of one wake-up in rounds: round r holds the r-th datagram of every address
     that sent more than r, in arrival order; once a round would hold a single address's
     datagrams, the rest of them form the last round. Each address's datagrams keep their order.
+    With ``first`` (the addresses vehicles' samples were accepted from), the datagrams of those
+    addresses come first, in rounds of their own, and the others' after them.
 
-    A sender that floods one address (a configured one, a hostile peer) then delays another's
-    sample by at most one datagram of its own per round, not by its whole backlog: an adapter
-    that serves the rounds in turn and sends what each answered (``Service.handle_datagrams``)
-    answers every vehicle's first sample after the first round. With one datagram per address
-    (a fleet's usual wake-up) there is one round, the batch itself."""
+    A sender that floods one address (a configured one, a hostile peer) then delays a
+    vehicle's sample by none of its datagrams, and another unknown address's by at most one
+    per round, not by its whole backlog: an adapter that serves the rounds in turn and sends
+    what each answered (``Service.handle_datagrams``) answers every vehicle's first sample
+    after the first round. With one datagram per address (a fleet's usual wake-up) there is
+    one round, the batch itself."""
     if len(batch) < 2:
         return [list(batch)]
+    if first:
+        mine = [item for item in batch if item[1] in first]
+        if 0 < len(mine) < len(batch):
+            return _rounds(mine) + _rounds([item for item in batch if item[1] not in first])
+    return _rounds(batch)
+
+
+def _rounds(batch: Sequence[tuple[bytes, Address]]) -> list[list[tuple[bytes, Address]]]:
     queues: dict[Address, list[tuple[bytes, Address]]] = {}
     for item in batch:
         q = queues.get(item[1])

@@ -33,6 +33,20 @@ def test_rounds_keep_each_address_in_order_and_lose_nothing(addrs: list[int]) ->
         assert len({addr for _, addr in r}) == len(r) > 1
 
 
+@given(st.lists(st.integers(0, 4), max_size=40), st.sets(st.integers(0, 4)))
+def test_the_first_addresses_come_first_and_nothing_is_lost(addrs: list[int],
+                                                            first: set[int]) -> None:
+    batch = [(bytes([i]), ("127.0.0.1", 40000 + a)) for i, a in enumerate(addrs)]
+    known = {("127.0.0.1", 40000 + a) for a in first}
+    flat = [item for r in fair_rounds(batch, known) for item in r]
+    assert sorted(flat) == sorted(batch)
+    n_known = sum(1 for _, addr in batch if addr in known)
+    assert all(addr in known for _, addr in flat[:n_known])
+    for a in set(addrs):
+        mine = [d for d, addr in flat if addr[1] == 40000 + a]
+        assert mine == [d for d, addr in batch if addr[1] == 40000 + a]
+
+
 def test_one_datagram_per_address_is_one_round() -> None:
     batch = [(b"x", ("127.0.0.1", 40000 + i)) for i in range(5)]
     assert fair_rounds(batch) == [batch]
@@ -42,7 +56,8 @@ def test_one_datagram_per_address_is_one_round() -> None:
 def test_a_flooded_address_does_not_delay_the_vehicle_s_correction(cfg: VehicleConfig,
                                                                    synth: GainSet) -> None:
     """One wake-up: 30 garbage datagrams from a configured address, then the vehicle's sample.
-    The correction is sent after at most one of them was decoded (before: after all 30)."""
+    The vehicle's address (it sent a sample before) comes first: the correction is sent before
+    any of them is decoded (before fair rounds: after all 30)."""
     from gcs_service.service.app import Service, ServiceOptions
 
     svc = Service(ServiceOptions(vehicles=(VEHICLE, FLOODER), gamma=(10.0, 10.0)), cfg, synth)
@@ -67,4 +82,4 @@ def test_a_flooded_address_does_not_delay_the_vehicle_s_correction(cfg: VehicleC
                 .replace(b"\xfe", b"\x00"), FLOODER) for _ in range(30)]
     svc.handle_datagrams([*garbage, (telemetry_at_rest(vcodec, 1), VEHICLE)])
     assert counters.bad_data == 30                       # every one was decoded, and dropped
-    assert decoded_at_send == [0, 1]                     # the sample's answer after the first
+    assert decoded_at_send == [0, 0]                     # the sample's answer before any
