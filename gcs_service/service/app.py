@@ -289,6 +289,8 @@ class Service:
 
     def _hold_ended(self) -> None:
         self._hold_timer, self._hold_at = None, math.inf
+        if self.link is None:
+            return                            # the service stopped: nothing more is sent
         self.protocol.release_due(time.monotonic())
         self._flush()
         if self.protocol.holding:
@@ -464,6 +466,9 @@ class Service:
                     self._alarms = None
                 if self.standby is not None:
                     self.standby.detach()
+                if self._hold_timer is not None:
+                    self._hold_timer.cancel()
+                    self._hold_timer, self._hold_at = None, math.inf
                 self.link = None
                 self._loop = None
 

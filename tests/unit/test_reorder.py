@@ -250,3 +250,42 @@ def test_the_service_steps_a_held_sample_on_its_timer(cfg: VehicleConfig, synth:
         assert answered() == [0, 1, 2, 3, 4, 6] and not svc.protocol.holding
 
     asyncio.run(main())
+
+
+def test_a_hold_that_ends_after_the_service_stopped_sends_nothing(
+        cfg: VehicleConfig, synth: GainSet, datagrams: list[bytes],
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A held sample's timer that fires once the link is closed (the service stopping) is a
+    no-op: no send on a closed link, no exception in the event loop."""
+    import time
+
+    import gcs_service.service.app as app_mod
+    from gcs_service.service.app import Service, ServiceOptions
+
+    svc = Service(ServiceOptions(vehicles=(VEHICLE,), gamma=(10.0, 10.0)), cfg, synth)
+    sent: list[bytes] = []
+
+    class Link:
+        allowed_peers = frozenset({VEHICLE})
+
+        def send(self, data: bytes, addr: object = None) -> int:
+            sent.append(data)
+            return 1
+
+    svc.link = Link()  # type: ignore[assignment]
+    for k in (0, 1, 2, 4):                                   # 3 is lost: 4 is held
+        svc.handle_datagram(datagrams[k], VEHICLE)
+    assert svc.protocol.holding
+    n = len(sent)
+    svc.link = None                                          # as run() leaves it at its end
+
+    class Later:                                             # the service's clock, 1 s on
+        @staticmethod
+        def monotonic() -> float:
+            return time.monotonic() + 1.0
+
+        time_ns = staticmethod(time.time_ns)
+
+    monkeypatch.setattr(app_mod, "time", Later)
+    svc._hold_ended()
+    assert len(sent) == n and svc.protocol.holding           # nothing stepped, nothing sent
