@@ -124,10 +124,11 @@ def test_results_identical_on_a_large_batch(cfg: VehicleConfig, gains: GainSet,
     columns): every trace is the same for 1, 2 and 3 processes, and comes back as ordinary
     writable arrays.
 
-    Bit-identity, not a tolerance, is the claim, and it holds on any CPU: parts start on
-    multiples of batch.TILE, so each column meets the same kernels on the same operands in one
-    process as in three (a threaded BLAS splits a product by rows and columns, never along the
-    sum), and its noise comes from its own seed."""
+    Parts start on multiples of batch.TILE and each scenario's noise comes from its own seed,
+    so the split changes no operand. It can change the BLAS's blocking of a product, and so
+    the order of a sum: with numpy 1.26's OpenBLAS on an AMD EPYC the traces of 2 processes
+    differ from one process's by up to 1.8e-11 relative (1.0e-14 absolute on outputs of
+    order 1). So floats are held to 1e-12 of each trace's scale, and the alarms exactly."""
     forks = Forks(monkeypatch)
     det = detector_for(cfg, gains)
     scen = noisy_batch(cfg, 1000, 0.6)
@@ -138,8 +139,13 @@ def test_results_identical_on_a_large_batch(cfg: VehicleConfig, gains: GainSet,
                        workers=workers)
         assert len(forks.workers) == workers - 1
         for name in FIELDS:
-            np.testing.assert_array_equal(getattr(par, name), getattr(one, name),
-                                          err_msg=f"{name}, workers={workers}")
+            got, want = getattr(par, name), getattr(one, name)
+            if want.dtype.kind == "f":
+                scale = max(1.0, float(np.abs(want).max()))
+                np.testing.assert_allclose(got, want, rtol=0.0, atol=1e-12 * scale,
+                                           err_msg=f"{name}, workers={workers}")
+            else:
+                np.testing.assert_array_equal(got, want, err_msg=f"{name}, workers={workers}")
         assert_reaped(forks.pids)
         forks.clear()
     for name in ("y", "u_add", "u_mean", "e_y", "statistic", "alarm"):
