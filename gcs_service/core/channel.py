@@ -323,26 +323,28 @@ class VehicleChannel:
         no interval missing). A fleet's hot path steps such samples of many vehicles in one
         batched core call and then calls :meth:`stepped`; any other sample goes through
         :meth:`on_sample`, which decides exactly as for a plain one."""
-        last = self._last_t_us
-        if not self.link_up or last is None:
-            return False
-        d_us = t_us - last
-        if d_us <= 0 or d_us > self._jump_us:
-            return False
-        return round(d_us * 1e-6 / self.dt_s) <= min(1, self.max_gap)
+        gap = self._intervals_after_last(t_us)
+        return gap is not None and gap <= min(1, self.max_gap)
 
     def would_bridge(self, t_us: int) -> bool:
         """Whether a sample at ``t_us`` (µs) would be stepped after bridging missing intervals:
         the link is up, it continues the stream within the jump bound, and 2 to ``max_gap``
         intervals after the last sample. The protocol may hold such a sample briefly for the
         missing one, which a jittery link delivers after it (:mod:`~gcs_service.core.reorder`)."""
+        gap = self._intervals_after_last(t_us)
+        return gap is not None and 2 <= gap <= self.max_gap
+
+    def _intervals_after_last(self, t_us: int) -> int | None:
+        """Telemetry intervals from the last sample to one at ``t_us`` (µs), if that sample
+        continues the stream (the link up, after the last sample, within the jump bound);
+        None otherwise."""
         last = self._last_t_us
         if not self.link_up or last is None:
-            return False
+            return None
         d_us = t_us - last
         if d_us <= 0 or d_us > self._jump_us:
-            return False
-        return 2 <= round(d_us * 1e-6 / self.dt_s) <= self.max_gap
+            return None
+        return round(d_us * 1e-6 / self.dt_s)
 
     def rejected_by_core(self) -> None:
         """Count a plain sample the batched core step rejected (non-finite or out of range)."""
