@@ -265,14 +265,13 @@ class Service:
         batched pass of the protocol and a flush per round; one round when each address sent
         one datagram."""
         proto = self.protocol
-        rounds = fair_rounds(batch, set(proto.address_of.values()) if len(batch) > 1 else ())
-        for part in rounds:
+        for part in fair_rounds(batch, proto.address_of.values()):
             # The vehicles' addresses first, then round by round (one datagram per address
             # each), each answered before the next: a sender flooding its address cannot hold
             # a vehicle's sample behind its backlog.
-            self.protocol.receive_datagrams(part, time.monotonic())
+            proto.receive_datagrams(part, time.monotonic())
             self._flush()
-        if self.protocol.holding:
+        if proto.holding:
             self._arm_hold_timer()
 
     def _arm_hold_timer(self) -> None:

@@ -37,7 +37,7 @@ Invariants
 from __future__ import annotations
 
 import re
-from collections.abc import Callable, Container, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -965,7 +965,7 @@ def _bool(value: Any) -> bool:
 
 
 def fair_rounds(batch: Sequence[tuple[bytes, Address]],
-                first: Container[Address] = ()) -> list[list[tuple[bytes, Address]]]:
+                first: Iterable[Address] = ()) -> list[list[tuple[bytes, Address]]]:
     """The datagrams of one wake-up in rounds: round r holds the r-th datagram of every address
     that sent more than r, in arrival order; once a round would hold a single address's
     datagrams, the rest of them form the last round. Each address's datagrams keep their order.
@@ -980,14 +980,6 @@ def fair_rounds(batch: Sequence[tuple[bytes, Address]],
     one round, the batch itself."""
     if len(batch) < 2:
         return [list(batch)]
-    if first:
-        mine = [item for item in batch if item[1] in first]
-        if 0 < len(mine) < len(batch):
-            return _rounds(mine) + _rounds([item for item in batch if item[1] not in first])
-    return _rounds(batch)
-
-
-def _rounds(batch: Sequence[tuple[bytes, Address]]) -> list[list[tuple[bytes, Address]]]:
     queues: dict[Address, list[tuple[bytes, Address]]] = {}
     for item in batch:
         q = queues.get(item[1])
@@ -995,10 +987,19 @@ def _rounds(batch: Sequence[tuple[bytes, Address]]) -> list[list[tuple[bytes, Ad
             queues[item[1]] = [item]
         else:
             q.append(item)
+    known = set(first)
+    if known:
+        mine = [q for a, q in queues.items() if a in known]
+        if 0 < len(mine) < len(queues):
+            return _rounds(mine) + _rounds([q for a, q in queues.items() if a not in known])
     if len(queues) == len(batch):
         return [list(batch)]
+    return _rounds(list(queues.values()))
+
+
+def _rounds(live: list[list[tuple[bytes, Address]]]) -> list[list[tuple[bytes, Address]]]:
+    """Rounds over per-address queues (in order of first arrival), as :func:`fair_rounds`."""
     rounds: list[list[tuple[bytes, Address]]] = []
-    live = list(queues.values())
     r = 0
     while len(live) > 1:
         rounds.append([q[r] for q in live])

@@ -207,15 +207,11 @@ def test_a_bad_hold_is_refused_with_one_line(cfg: VehicleConfig, synth: GainSet)
         options_from_args(p.parse_args(base + ["--reorder-hold-ms", "nan"]))
 
 
-def test_the_service_steps_a_held_sample_on_its_timer(cfg: VehicleConfig, synth: GainSet,
-                                                      datagrams: list[bytes]) -> None:
-    """The asyncio adapter: a sample held for a lost one is answered when its hold ends,
-    on the event loop's timer, with nothing else arriving."""
-    import asyncio
-
+def service_on_a_fake_link(cfg: VehicleConfig, gains: GainSet) -> tuple[Any, list[bytes]]:
+    """The asyncio service with a link that keeps what it is given to send, and that list."""
     from gcs_service.service.app import Service, ServiceOptions
 
-    svc = Service(ServiceOptions(vehicles=(VEHICLE,), gamma=(10.0, 10.0)), cfg, synth)
+    svc = Service(ServiceOptions(vehicles=(VEHICLE,), gamma=(10.0, 10.0)), cfg, gains)
     sent: list[bytes] = []
 
     class Link:
@@ -225,7 +221,17 @@ def test_the_service_steps_a_held_sample_on_its_timer(cfg: VehicleConfig, synth:
             sent.append(data)
             return 1
 
-    svc.link = Link()  # type: ignore[assignment]
+    svc.link = Link()
+    return svc, sent
+
+
+def test_the_service_steps_a_held_sample_on_its_timer(cfg: VehicleConfig, synth: GainSet,
+                                                      datagrams: list[bytes]) -> None:
+    """The asyncio adapter: a sample held for a lost one is answered when its hold ends,
+    on the event loop's timer, with nothing else arriving."""
+    import asyncio
+
+    svc, sent = service_on_a_fake_link(cfg, synth)
     rx = MavCodec(system_id=1, component_id=VEHICLE_COMPID)
 
     def answered() -> list[int]:
@@ -260,19 +266,8 @@ def test_a_hold_that_ends_after_the_service_stopped_sends_nothing(
     import time
 
     import gcs_service.service.app as app_mod
-    from gcs_service.service.app import Service, ServiceOptions
 
-    svc = Service(ServiceOptions(vehicles=(VEHICLE,), gamma=(10.0, 10.0)), cfg, synth)
-    sent: list[bytes] = []
-
-    class Link:
-        allowed_peers = frozenset({VEHICLE})
-
-        def send(self, data: bytes, addr: object = None) -> int:
-            sent.append(data)
-            return 1
-
-    svc.link = Link()  # type: ignore[assignment]
+    svc, sent = service_on_a_fake_link(cfg, synth)
     for k in (0, 1, 2, 4):                                   # 3 is lost: 4 is held
         svc.handle_datagram(datagrams[k], VEHICLE)
     assert svc.protocol.holding
