@@ -288,6 +288,9 @@ class FtcSettings:
     """|u_add_i| bound, input units."""
     u_add_rate_limit_per_s: FloatArray
     """Vehicle-side slew bound, input units per second."""
+    predictor_law: str = "slope"
+    """The service's state predictor law over a delayed link: "slope" (the fault estimate
+    extrapolated along its slope) or "held" (gcs_service.core.predictor)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -419,6 +422,7 @@ def _ftc(r: TableReader, m: int) -> FtcSettings:
         gamma=r.vector("gamma", m, default=[10.0] * m, lo=1.0),
         u_add_limit=r.vector("u_add_limit", m, default=[3.0] * m, lo=0.0),
         u_add_rate_limit_per_s=r.vector("u_add_rate_limit_per_s", m, default=[200.0] * m, lo=0.0),
+        predictor_law=r.string("predictor_law", "slope", choices=("slope", "held")),
     )
 
 

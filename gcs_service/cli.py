@@ -68,15 +68,17 @@ def _cmd_certify(args: argparse.Namespace) -> int:
             print(f"{path}: {'PASSED' if not failed else 'FAILED: ' + ', '.join(failed)}")
             for label, g in cert["gamma"].items():
                 print(f"  Gamma={label}: sampled-loop spectral radius {g['rho_sampled_loop']:.6f}")
-                for key, how in (("delay_margin", "without"),
-                                 ("delay_margin_predicted", "with")):
+                for key, how in (("delay_margin", "without the predictor"),
+                                 ("delay_margin_predicted", "with the predictor (slope law)"),
+                                 ("delay_margin_predicted_held",
+                                  "with the predictor (held law)")):
                     dm = g.get(key)
                     if dm is None:
                         continue
                     covered = ", ".join(f"{f:g}" for f in dm["f3_covered"])
                     held = (f"{dm['samples']} samples = {dm['ms']:.0f} ms" if dm["bounded"] else
                             f">= {dm['ms']:.0f} ms ({dm['samples']} samples, the sweep's limit)")
-                    print(f"    correction delay margin {how} the predictor {held}, for the "
+                    print(f"    correction delay margin {how} {held}, for the "
                           f"nominal plant and f3 in {{{covered}}}")
             for channel, g in cert.get("gain_to_error", {}).items():
                 bound = (f", certified bound {g['lmi_bound']:.4g}" if "lmi_bound" in g else "")
@@ -84,6 +86,11 @@ def _cmd_certify(args: argparse.Namespace) -> int:
                       f"DC {g['dc']:.4g}{bound}")
         status = status or (1 if failed else 0)
     return status
+
+
+MARGIN_KEYS = ("delay_margin", "delay_margin_predicted", "delay_margin_predicted_held")
+"""The margins a certificate stores per Gamma: without the predictor, with its slope law and
+with its held law (gcs_service.core.delay_schedule)."""
 
 
 def _store_delay_margins(path: str, gains: object, cert: dict[str, object]) -> None:
@@ -97,11 +104,10 @@ def _store_delay_margins(path: str, gains: object, cert: dict[str, object]) -> N
     stored = dict(gains.certificate or {})
     per_gamma = {k: dict(v) for k, v in dict(stored.get("gamma", {})).items()}
     for label, g in dict(cert["gamma"]).items():  # type: ignore[call-overload]
-        for key in ("delay_margin", "delay_margin_predicted"):
+        for key in MARGIN_KEYS:
             if key in g and label in per_gamma:
                 per_gamma[label][key] = g[key]
-    if not any(k in g for g in per_gamma.values()
-               for k in ("delay_margin", "delay_margin_predicted")):
+    if not any(k in g for g in per_gamma.values() for k in MARGIN_KEYS):
         print(f"  {path} stores no certificate per Gamma: no delay margins written")
         return
     stored["gamma"] = per_gamma

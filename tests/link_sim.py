@@ -109,21 +109,24 @@ def run_link(cfg: VehicleConfig, gains: GainSet, spec_v: NetemSpec | None,
              spec_s: NetemSpec | None, *, fault: tuple[int, float, float] | None = FAULT,
              duration_s: float = DURATION_S, wdog: tuple[float, float] = (WDOG_AT_S, WDOG_MS),
              gamma: tuple[float, ...] | None = (10.0, 10.0), predictor: bool = True,
-             enabled: bool = True, reorder_hold_s: float | None = None) -> Run:
+             enabled: bool = True, reorder_hold_s: float | None = None,
+             predictor_law: str | None = None) -> Run:
     """The scenario of ``test_packet_loss.py`` on the simulated link; ``None``: lossless.
 
     ``fault`` None arms the configuration's ``[[scenario.faults]]`` instead of the bias;
     ``wdog`` = (t, ms): SIM_WDOG_MS is raised to ms at simulated time t (an operator's
     PARAM_SET, not lost); ``gamma`` None: the configuration's Gamma and the certified schedule;
     ``enabled`` False: the service monitors only (the run without compensation);
-    ``reorder_hold_s``: the service's hold for reordered samples (None: its default)."""
+    ``reorder_hold_s``: the service's hold for reordered samples (None: its default);
+    ``predictor_law``: the service's predictor law (None: the configuration's)."""
     loop = SimLoop()
     v = Vehicle(cfg, gains, VehicleSettings(duration_s=duration_s,
                                             scenario_faults=fault is None))
     vcodec = MavCodec(system_id=1, component_id=VEHICLE_COMPID)
     hold = {} if reorder_hold_s is None else {"reorder_hold_s": reorder_hold_s}
     proto = GcsProtocol(cfg, gains, GcsSettings(vehicles=(VEHICLE,), gamma=gamma,
-                                                predictor=predictor, enabled=enabled, **hold),
+                                                predictor=predictor, enabled=enabled,
+                                                predictor_law=predictor_law, **hold),
                         codec=MavCodec(system_id=GCS_SYSID, component_id=GCS_COMPID))
     client = MavCodec(system_id=254, component_id=190)
     net_v = Netem(spec_v) if spec_v is not None else None

@@ -44,6 +44,7 @@ from ftc_common.model.discrete import reference
 from ftc_common.model.gains import load_gains
 from ftc_common.paths import resolve_in_file
 from gcs_service.sim.delayed import causal_floor, run_delayed
+from gcs_service.core.delay_schedule import predicted_margin
 
 __all__ = ["LinkCampaign", "load_link_campaign", "main", "run_link_campaign"]
 
@@ -125,7 +126,7 @@ def _rms(t: np.ndarray, e: np.ndarray, windows: list[tuple[str, float, float]]
 def _margin(gains: Any, rate_hz: float, gamma: float, predictor: bool) -> dict[str, Any] | None:
     label = "diag(" + ", ".join(f"{gamma:g}" for _ in range(2)) + ")"
     entry = ((gains.certificate or {}).get("gamma") or {}).get(label) or {}
-    dm = entry.get("delay_margin_predicted" if predictor else "delay_margin")
+    dm = predicted_margin(entry, "slope") if predictor else entry.get("delay_margin")
     cert_rate = (gains.certificate or {}).get("telemetry_rate_hz")
     if not isinstance(dm, dict) or cert_rate != rate_hz:
         return None

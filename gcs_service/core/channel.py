@@ -47,7 +47,7 @@ from ftc_common.errors import LinkError
 from ftc_common.model.gains import GainSet
 
 from gcs_service.core.control import ControlRefused, certified_gammas, check_gamma
-from gcs_service.core.delay_schedule import delay_margins
+from gcs_service.core.delay_schedule import certified_law, delay_margins
 from gcs_service.core.detector import DetectorSamples, ResidualDetector
 from gcs_service.core.ftc import FtcCore, gamma_matrix
 from gcs_service.core.link_estimate import LinkEstimate
@@ -219,11 +219,14 @@ class VehicleChannel:
         # The link as it is: delay estimate, predictor, certified schedule, link alarms.
         self.link = LinkEstimate(dt_s, window=max(1, round(1.0 / dt_s)))
         if predictor and rates is not None and model is None:
-            model = predictor_model(plant, gains, rates)
+            model = predictor_model(plant, gains, rates,
+                                    law=certified_law(gains.certificate, "slope"))
         self.predictor = (DelayPredictor(model, dt_s, u_add_limit)
                           if predictor and model is not None else None)
         self._predicting = False
-        self.margins = delay_margins(gains.certificate, self.certified_gammas, dt_s)
+        # The margins with the predictor are those of the law it runs.
+        self.margins = delay_margins(gains.certificate, self.certified_gammas, dt_s,
+                                     law=model.law if model is not None else "slope")
         self.gamma_schedule = gamma_schedule
         self._gamma_max = tuple(float(g) for g in np.diag(self.core.Gamma))
         self._ftc_wanted = enabled

@@ -2,10 +2,12 @@
 operator when none does. No I/O.
 
 The certificate of a gain set holds, per Gamma, the largest round-trip delay for which the
-sampled loop with the delayed correction is stable (``delay_margin``, and
-``delay_margin_predicted`` with the state predictor; ``gcs-service certify --write`` stores
-them). A margin that is not ``bounded`` held over the whole sweep: it is certified up to the
-sweep's limit and no further.
+sampled loop with the delayed correction is stable (``delay_margin``;
+``delay_margin_predicted`` with the state predictor's slope law, its ``law`` "slope"; and
+``delay_margin_predicted_held`` with the held law; ``gcs-service certify --write`` stores
+them). A certificate written before the slope law existed has ``delay_margin_predicted``
+without a ``law``: that one is the held law's. A margin that is not ``bounded`` held over the
+whole sweep: it is certified up to the sweep's limit and no further.
 
 Invariants
 ----------
@@ -14,6 +16,7 @@ Invariants
   and nothing beyond a margin is ever accepted.
 * The schedule picks, among the certified Gammas no larger (entry by entry) than the one
   configured, the largest whose margin covers the delay; None when there is none.
+* The margins with the predictor are those of the law it runs, never another law's.
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ from typing import Any
 
 from gcs_service.core.control import gamma_label
 
-__all__ = ["DelayMargins", "delay_margins"]
+__all__ = ["DelayMargins", "certified_law", "delay_margins", "predicted_margin"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -61,10 +64,35 @@ class DelayMargins:
                 f"{'with' if predictor else 'without'} the predictor")
 
 
+def predicted_margin(entry: Mapping[str, Any], law: str) -> Mapping[str, Any] | None:
+    """The stored margin with the predictor's ``law`` in one Gamma's entry of a
+    certificate, or None."""
+    dm = entry.get("delay_margin_predicted")
+    if law == "slope":
+        return dm if isinstance(dm, Mapping) and dm.get("law") == "slope" else None
+    held = entry.get("delay_margin_predicted_held")
+    if isinstance(held, Mapping):
+        return held
+    return dm if isinstance(dm, Mapping) and dm.get("law", "held") == "held" else None
+
+
+def certified_law(certificate: Mapping[str, Any] | None, wanted: str) -> str:
+    """The predictor law to run: ``wanted``, unless it is the slope law and the certificate
+    holds margins for the held law only (a certificate from before the slope law): then the
+    held one, for which it is certified."""
+    if wanted != "slope":
+        return wanted
+    entries = [e for e in ((certificate or {}).get("gamma") or {}).values()
+               if isinstance(e, Mapping)]
+    if any(predicted_margin(e, "slope") for e in entries):
+        return "slope"
+    return "held" if any(predicted_margin(e, "held") for e in entries) else "slope"
+
+
 def delay_margins(certificate: Mapping[str, Any] | None, certified: Sequence[tuple[float, ...]],
-                  dt_s: float) -> DelayMargins:
+                  dt_s: float, law: str = "slope") -> DelayMargins:
     """The stored margins of the ``certified`` Gammas (:func:`~gcs_service.core.control.
-    certified_gammas`), read from the certificate."""
+    certified_gammas`), read from the certificate; with the predictor, those of ``law``."""
     per_gamma = (certificate or {}).get("gamma") or {}
     rate = (certificate or {}).get("telemetry_rate_hz")
     # Margins count intervals of the rate they were certified at; at another rate they say
@@ -77,8 +105,8 @@ def delay_margins(certificate: Mapping[str, Any] | None, certified: Sequence[tup
         plain[g] = pred[g] = 0
         if not isinstance(entry, Mapping) or not same_rate:
             continue
-        for key, table in (("delay_margin", plain), ("delay_margin_predicted", pred)):
-            dm = entry.get(key)
+        for dm, table in ((entry.get("delay_margin"), plain),
+                          (predicted_margin(entry, law), pred)):
             if isinstance(dm, Mapping) and isinstance(dm.get("samples"), int) and \
                     dm["samples"] >= 0:
                 table[g] = int(dm["samples"])

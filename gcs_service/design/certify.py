@@ -35,7 +35,7 @@ from ftc_common.model.closed_loop import VehicleDynamics
 
 from gcs_service.design import synthesis as syn
 from gcs_service.core.ftc import FtcCore, gamma_matrix
-from gcs_service.core.predictor import PredictorModel, predictor_model
+from gcs_service.core.predictor import LAWS, PredictorModel, predictor_model
 
 FloatArray = NDArray[np.float64]
 
@@ -100,26 +100,30 @@ def predicted_loop_matrix(M0: FloatArray, m: int, delay: int, model: PredictorMo
     (:class:`~gcs_service.core.predictor.DelayPredictor`, without limits) for the moment they
     are applied. ``delay = 0`` gives ``M0`` (the predictor is not used without delay).
 
-    State [s, q_0 ... q_d, dx, u^_prev]: q_j the correction applied j intervals from now,
-    dx the predictor's displacement, u^_prev the law's correction of the previous sample.
-    One interval maps (docs/mathematics.md):
+    State [s, q_0 ... q_d, dx, h_0 ... h_{N-1}]: q_j the correction applied j intervals from
+    now, dx the predictor's displacement, h_i the law's correction of the sample i before the
+    coming one (N = 1 for the held law, the slope's window for the slope law). One interval
+    maps (docs/mathematics.md):
 
         s'  = A_s s + B_s q_0
         u^' = C_s s + D_s q_0                       (the law (39) at the new sample)
-        dx' = Phi dx + Gamma_u (q_0 - u^_prev)
-        q_j' = q_{j+1}  (j < d),   q_d' = u^' - K_c (Phi^d dx' + H_d [q_1 ... q_d] - S_d u^')
-        u^_prev' = u^'
+        dx' = Phi dx + Gamma_u (q_0 - h_0)
+        v'  = (u^' - h_{N-1}) / N                   (0 for the held law)
+        q_j' = q_{j+1}  (j < d),
+        q_d' = u^' - K_c (Phi^d dx' + H_d [q_1 ... q_d] - S_d u^') + W_d v'
+        h_0' = u^',  h_i' = h_{i-1}
     """
     if delay == 0:
         return M0.copy()
     k = M0.shape[0] - m
     n = model.n
+    N = model.slope[0] if model.slope is not None else 1
     As, Bs, Cs, Ds = M0[:k, :k], M0[:k, k:], M0[k:, :k], M0[k:, k:]
     Pd, H, S = model.horizon(delay)
     iq = k                                   # q_0 at iq, q_j at iq + j m
     ix = k + m * (delay + 1)
-    iu = ix + n
-    dim = iu + m
+    iu = ix + n                              # h_i at iu + i m
+    dim = iu + m * N
     M = np.zeros((dim, dim))
     M[:k, :k] = As
     M[:k, iq:iq + m] = Bs
@@ -135,10 +139,17 @@ def predicted_loop_matrix(M0: FloatArray, m: int, delay: int, model: PredictorMo
     X[:, iu:iu + m] = -model.Gu
     M[ix:ix + n] = X
     M[iu:iu + m] = U
-    # q_d' = u^' - K_c (Phi^d dx' + H_d [q_1..q_d] - S_d u^')
+    for i in range(1, N):
+        M[iu + i * m:iu + (i + 1) * m, iu + (i - 1) * m:iu + i * m] = np.eye(m)
+    # q_d' = u^' - K_c (Phi^d dx' + H_d [q_1..q_d] - S_d u^') + W_d v'
     pred = Pd @ X - S @ U
     pred[:, iq + m:iq + m * (delay + 1)] += H
-    M[iq + delay * m:iq + (delay + 1) * m] = U - model.Kc @ pred
+    row = U - model.Kc @ pred
+    if model.slope is not None:
+        V = U.copy()
+        V[:, iu + (N - 1) * m:iu + N * m] -= np.eye(m)
+        row = row + model.slope_weight(delay) @ (V / N)
+    M[iq + delay * m:iq + (delay + 1) * m] = row
     return M
 
 
@@ -148,7 +159,8 @@ def delay_margin(plant: Plant, gains: GainSet, rates: Rates, gamma: FloatArray, 
     """The largest correction delay d (telemetry intervals) such that the delayed loop is
     stable, rho(M(d')) < 1, for every d' <= d and every parameter fault in ``f3_values``;
     with ``predictor``, the loop whose corrections come from the state predictor
-    (:func:`predicted_loop_matrix`).
+    (:func:`predicted_loop_matrix`) with that model's law (stored as ``law``, and the slope
+    law's N and J).
 
     Swept from 0 to ``sweep_s`` (rounded down to intervals); ``bounded`` says whether an
     unstable delay was found inside the sweep. If not, the margin is at least the sweep.
@@ -176,6 +188,10 @@ def delay_margin(plant: Plant, gains: GainSet, rates: Rates, gamma: FloatArray, 
             "sweep_samples": top, "sweep_ms": top * h * 1e3,
             "f3_covered": [float(f) for f in f3_values],
             "predictor": predictor is not None,
+            **({} if predictor is None else {"law": predictor.law}),
+            **({} if predictor is None or predictor.slope is None else
+               {"slope_window_samples": predictor.slope[0],
+                "slope_horizon_samples": predictor.slope[1]}),
             "rho_at_margin": worst[margin] if margin >= 0 else None,
             "rho_first_unstable": worst[-1] if first_unstable is not None else None}
 
@@ -289,7 +305,7 @@ def certify(gains: GainSet, cfg: VehicleConfig, lmi_records: Sequence[syn.LmiRec
                 w["peak"] <= bound * (1 + 1e-6))
         cert["gain_to_error"] = gains_to_e
     per_gamma = {}
-    model: PredictorModel | None = None
+    models: dict[str, PredictorModel] | None = None
     for key, G in uniq.items():
         label = "diag(" + ", ".join(f"{g:g}" for g in key) + ")"
         filt = P.A - P.B @ (G - np.eye(m)) @ gains.K @ P.C
@@ -299,10 +315,14 @@ def certify(gains: GainSet, cfg: VehicleConfig, lmi_records: Sequence[syn.LmiRec
         if delay_sweep_s is not None and rho_loop < 1:
             per_gamma[label]["delay_margin"] = delay_margin(P, gains, rates, G,
                                                             sweep_s=delay_sweep_s)
-            if model is None:
-                model = predictor_model(P, gains, rates)
+            if models is None:
+                models = {law: predictor_model(P, gains, rates, law=law) for law in LAWS}
+            # The slope law (the service's default) under the key the service reads first;
+            # the held law beside it (docs/mathematics.md, "The margin with the predictor").
             per_gamma[label]["delay_margin_predicted"] = delay_margin(
-                P, gains, rates, G, sweep_s=delay_sweep_s, predictor=model)
+                P, gains, rates, G, sweep_s=delay_sweep_s, predictor=models["slope"])
+            per_gamma[label]["delay_margin_predicted_held"] = delay_margin(
+                P, gains, rates, G, sweep_s=delay_sweep_s, predictor=models["held"])
         checks[f"filter Gamma={label} Hurwitz"] = spectral_abscissa(filt) < 0
         checks[f"sampled loop Gamma={label} stable"] = rho_loop < 1
     cert["gamma"] = per_gamma

@@ -109,6 +109,8 @@ class LiveSpec:
     """False: the service runs with ``--no-predictor``."""
     reorder_hold_ms: float | None = None
     """The service's ``--reorder-hold-ms``; None: its default."""
+    predictor_law: str | None = None
+    """The service's ``--predictor-law``; None: its default."""
 
 
 @dataclass
@@ -384,6 +386,8 @@ async def run_live_async(spec: LiveSpec, progress: Callable[[float], None] | Non
             svc_cmd += ["--gamma", f"{spec.gamma:g}"]
         if not spec.predictor:
             svc_cmd += ["--no-predictor"]
+        if spec.predictor_law is not None:
+            svc_cmd += ["--predictor-law", spec.predictor_law]
         if spec.reorder_hold_ms is not None:
             svc_cmd += ["--reorder-hold-ms", f"{spec.reorder_hold_ms:g}"]
         if spec.netem:

@@ -48,6 +48,7 @@ from ftc_common.paths import (CONFIG_DIR_ENV, check_output_file, default_config,
 from gcs_service.core.channel import OUTPUT_NAMES
 from gcs_service.core.ownership import OwnershipSettings
 from gcs_service.core.reorder import HOLD_S
+from gcs_service.core.predictor import LAWS
 from gcs_service.service.mavlink_adapter import GCS_COMPID, GCS_SYSID
 from gcs_service.bus.documents import fault_doc
 from gcs_service.service.protocol import (AlarmChanged, FaultStateReported, FramesReceived,
@@ -121,6 +122,9 @@ class ServiceOptions:
     """Per-input Gamma; None uses the configuration's ftc.gamma, scheduled for the delay."""
     predictor: bool = True
     """Predict corrections over the measured loop delay (``--no-predictor``: off)."""
+    predictor_law: str | None = None
+    """The predictor's law, ``--predictor-law`` (:data:`~gcs_service.core.predictor.LAWS`);
+    None: the configuration's."""
     enabled: bool = True
     """False: monitor only, corrections are zero."""
     telemetry_timeout_s: float = 0.5
@@ -192,7 +196,8 @@ class Service:
             GcsSettings(vehicles=opts.vehicles, gamma=opts.gamma, enabled=opts.enabled,
                         telemetry_timeout_s=opts.telemetry_timeout_s, sys_id=opts.sys_id,
                         vehicle_names=opts.vehicle_names, bindings=dict(opts.bindings),
-                        predictor=opts.predictor, telemetry=opts.telemetry_map,
+                        predictor=opts.predictor, predictor_law=opts.predictor_law,
+                        telemetry=opts.telemetry_map,
                         reorder_hold_s=opts.reorder_hold_s),
             codec=codec(signing), vehicle_codecs=own, now=time.monotonic())
         self.link: UdpLink | None = None
@@ -522,6 +527,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-predictor", action="store_true",
                    help="send the law's correction as it is, without predicting it over the "
                         "measured loop delay (docs/mathematics.md)")
+    p.add_argument("--predictor-law", choices=LAWS, default=None,
+                   help="slope: extrapolate the fault estimate along its slope over the "
+                        "delay; held: hold it (default: the configuration's "
+                        "ftc.predictor_law; a gain set certified for the held law only runs "
+                        "the held one; docs/mathematics.md)")
     p.add_argument("--telemetry-timeout-ms", type=float, default=500.0, metavar="MS",
                    help="no telemetry for this long raises the link alarm")
     p.add_argument("--reorder-hold-ms", type=float, default=HOLD_S * 1e3, metavar="MS",
@@ -717,6 +727,7 @@ def options_from_args(args: argparse.Namespace) -> ServiceOptions:
         bindings=pinned, vehicle_keys=keys,
         listen=listen, vehicles=tuple(vehicles), gamma=_parse_gamma(args.gamma),
         enabled=not args.no_ftc, predictor=not args.no_predictor,
+        predictor_law=args.predictor_law,
         telemetry_timeout_s=args.telemetry_timeout_ms / 1000.0,
         reorder_hold_s=args.reorder_hold_ms / 1000.0, key_file=args.key_file, tlog=args.tlog, tlog_clock=args.tlog_clock,
         zenoh=None if args.no_zenoh else zenoh_config_from_args(args),

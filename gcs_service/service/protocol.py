@@ -56,6 +56,7 @@ from gcs_service.core.channel import (OUTPUT_NAMES, Y_ABS_MAX, AlarmEvent, StepO
                                       TelemetrySample, VehicleChannel)
 from gcs_service.core.ftc import FtcCore
 from gcs_service.core.predictor import PredictorModel, predictor_model
+from gcs_service.core.delay_schedule import certified_law
 from gcs_service.core.reorder import HOLD_S, ReorderBuffer
 from gcs_service.core.control import ControlRefused, certified_gammas, check_gamma
 from gcs_service.core.detector import DetectorSamples, detector_for
@@ -89,6 +90,11 @@ class GcsSettings:
     """Sysids pinned to their configured address (each among ``vehicles``)."""
     predictor: bool = True
     """Predict corrections over the measured loop delay (docs/mathematics.md)."""
+    predictor_law: str | None = None
+    """The predictor's law (:data:`~gcs_service.core.predictor.LAWS`): the fault estimate
+    extrapolated along its slope over the delay, or held; None: the configuration's
+    ``ftc.predictor_law``. A gain set whose certificate has margins for the held law only
+    runs the held one."""
     reorder_hold_s: float = HOLD_S
     """How long a sample that arrives ahead of a missing one waits for it (local clock, s),
     so that a sample the link delivered late still steps in its place
@@ -887,8 +893,17 @@ class GcsProtocol:
         if not self.settings.predictor:
             return None
         if self._model is None:
-            self._model = predictor_model(self.cfg.plant, self.gains, self.cfg.rates)
+            self._model = predictor_model(self.cfg.plant, self.gains, self.cfg.rates,
+                                          law=self.predictor_law)
         return self._model
+
+    @property
+    def predictor_law(self) -> str:
+        """The law the predictor runs: the configured one, or the held law when the gain set's
+        certificate has margins for that one only (:func:`~gcs_service.core.delay_schedule.
+        certified_law`)."""
+        return certified_law(self.gains.certificate,
+                             self.settings.predictor_law or self.cfg.ftc.predictor_law)
 
     def warm_up(self, samples: int = 3) -> None:
         """Take a few synthetic samples through throwaway codecs, assembler and channel.

@@ -42,9 +42,11 @@ __all__ = ["DelayedRuns", "causal_floor", "delayed_scenario", "run_delayed"]
 
 def run_delayed(cfg: VehicleConfig, gains: GainSet, *, delay: int, predictor: bool,
                 gamma: float = 10.0, enabled: bool = True, t_end_s: float | None = None,
-                loss_up: float = 0.0, seed: int = 0) -> tuple[FloatArray, FloatArray]:
+                loss_up: float = 0.0, seed: int = 0, law: str | None = None
+                ) -> tuple[FloatArray, FloatArray]:
     """(t (T,), y (T, p)) of the configuration's scenario with a correction delay of ``delay``
-    intervals; ``enabled`` False runs without compensation."""
+    intervals; ``enabled`` False runs without compensation; ``law`` the predictor's (None: the
+    configuration's ``ftc.predictor_law``)."""
     P, rates, sc = cfg.plant, cfg.rates, cfg.scenario
     dt = rates.dt_s
     T = round((sc.duration_s if t_end_s is None else t_end_s) / dt) + 1
@@ -52,7 +54,8 @@ def run_delayed(cfg: VehicleConfig, gains: GainSet, *, delay: int, predictor: bo
     veh = VehicleDynamics(P, gains.Kx, gains.Kr, r[None], rates, gains.autopilot, sc.x0[None])
     core = FtcCore(P, gains, gamma_matrix(gamma, P.m), dt, cfg.ftc.u_add_limit,
                    enabled=enabled)
-    pred = (DelayPredictor(predictor_model(P, gains, rates), dt, cfg.ftc.u_add_limit,
+    pred = (DelayPredictor(predictor_model(P, gains, rates,
+                                           law=law or cfg.ftc.predictor_law), dt, cfg.ftc.u_add_limit,
                            max_delay=max(delay, 1))
             if predictor and delay > 0 and enabled else None)
     sched = FaultSchedule([sc.faults], P.m)

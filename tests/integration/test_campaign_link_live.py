@@ -38,8 +38,8 @@ faults = [{{ name = "fl", kind = "bias", actuator = 1, offset = 0.5, t0_s = 2.0 
 def test_a_delayed_link_reaches_the_vehicle_and_the_records(tmp_path: Path) -> None:
     """Two lockstep runs of one scenario, on the ideal link and with every correction held
     10 samples (40 ms at 250 Hz) on the vehicle: the service's own estimate of the loop's
-    delay is 10 intervals on the delayed link and 0 on the ideal one, the tracking error
-    after the fault differs, and the report has the link in its run table and a per-link
+    delay is 10 intervals on the delayed link and 0 on the ideal one, the corrections
+    differ, and the report has the link in its run table and a per-link
     summary."""
     path = tmp_path / "link.toml"
     path.write_text(CAMPAIGN)
@@ -65,11 +65,15 @@ def test_a_delayed_link_reaches_the_vehicle_and_the_records(tmp_path: Path) -> N
     assert late["link_measured"]["delay_ms"] == 40.0
     assert late["link_measured"]["vehicle_stale"] == 0  # the 1 s watchdog let them in
     assert late["link_measured"]["predicting"] is True
-    # Both compensate the fault, the delayed loop less well (measured: 0.0220 against
-    # 0.0200; lockstep is deterministic, the margin is for another numpy or BLAS).
+    # Both compensate the fault. On the delayed link the predictor adds its correction of
+    # the displacement (peak |u_add| on the first input measured 0.188 against 0.052), and
+    # the error over the fault stays that of the ideal link (0.01997 against 0.02003).
+    # Lockstep is deterministic; the margins are for another numpy or BLAS.
     rms_ideal = ideal["scores"]["faults"][0]["rms_error"]
     rms_late = late["scores"]["faults"][0]["rms_error"]
-    assert rms_late > 1.05 * rms_ideal
+    assert abs(rms_late - rms_ideal) < 0.1 * rms_ideal
+    peak_ideal = ideal["scores"]["peak_abs_u_add"][0]
+    assert late["scores"]["peak_abs_u_add"][0] > 2.0 * peak_ideal
     # The same records come back from results.jsonl, and resuming runs nothing again.
     lines = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
     assert {x["run"]: x["link"]["name"] for x in lines} == {

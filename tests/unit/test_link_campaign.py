@@ -43,9 +43,11 @@ def test_a_small_campaign_reports_the_predictor_and_the_floor(tmp_path: Path) ->
     plain, pred = rows[(100.0, 0.0, False)], rows[(100.0, 0.0, True)]
     assert pred["ratio"]["f2"] < plain["ratio"]["f2"]
     assert plain["delay_samples"] == 25
-    # The floor is below what either reaches, and equal for both (it is the link's).
+    # The floor is the link's, equal for both, and below what the loop without the predictor
+    # reaches. The predictor's loop may go below it: its K_c feedback and its slope act after
+    # the blind interval, where the lossless loop has neither (docs/mathematics.md).
     assert pred["floor_ratio"] == plain["floor_ratio"]
-    assert 1.0 < pred["floor_ratio"]["f2"] < pred["ratio"]["f2"]
+    assert 1.0 < pred["floor_ratio"]["f2"] < plain["ratio"]["f2"]
     margin = report["rates"][0]["margin"][True]
     assert margin == {"ms": 300.0, "samples": 75, "bounded": False}
     assert (tmp_path / "out" / "link_ratio.png").stat().st_size > 0

@@ -25,7 +25,7 @@ from gcs_service.sim.delayed import delayed_scenario
 
 
 def stepped(cfg: VehicleConfig, gains: GainSet, gamma: float, delay: int, f3: float,
-            steps: int, seed: int = 3) -> tuple[np.ndarray, np.ndarray]:
+            steps: int, seed: int = 3, law: str = "held") -> tuple[np.ndarray, np.ndarray]:
     """Trajectory of [x, core memory] from a random state, r = f = w = 0, no limits; and the
     same state's initial vector in the layout of ``predicted_loop_matrix``."""
     P, rates = cfg.plant, cfg.rates
@@ -37,16 +37,23 @@ def stepped(cfg: VehicleConfig, gains: GainSet, gamma: float, delay: int, f3: fl
     mem0 = rng.standard_normal(core.memory.shape[1])
     core.memory[:] = mem0
     core.t_s = 0.0
-    model = predictor_model(P, gains, rates)
+    model = predictor_model(P, gains, rates, law=law)
     pred = DelayPredictor(model, rates.dt_s, None, max_delay=delay)
     # Corrections in flight at the start: q_0 .. q_d, the last one "computed from sample 0".
     q0 = rng.standard_normal((delay + 1, P.m))
     queue = deque(q0)
     dx0 = rng.standard_normal(P.n)
-    uprev0 = rng.standard_normal(P.m)
+    # The law's estimates of the last N samples, h_i of sample -i (N = 1 held).
+    N = model.slope[0] if model.slope else 1
+    hist = rng.standard_normal((N, P.m))
     pred.dx[:] = dx0
-    pred._uhat_prev = uprev0.copy()
+    pred._uhat_prev = hist[0].copy()
     pred._k = 0
+    E = pred._est.shape[0]
+    for i in range(min(N, E)):
+        pred._est[(-i) % E] = hist[i]
+    pred._clean[:] = True
+    pred._known = E
     dt_us = round(rates.dt_s * 1e6)
     for j in range(delay + 1):                  # q_j was sent for sample j - d
         pred._ring[(j - delay) % pred._ring.shape[0]] = q0[j]
@@ -58,19 +65,22 @@ def stepped(cfg: VehicleConfig, gains: GainSet, gamma: float, delay: int, f3: fl
         u_hat = core.step((k + 1) * rates.dt_s, veh.output(), veh.u_mean)[0].copy()
         queue.append(pred.step((k + 1) * dt_us, u_hat, delay))
         traj[k] = np.concatenate([veh.x[0], core.memory[0]])
-    z0 = np.concatenate([x0, mem0, q0.ravel(), dx0, uprev0])
+    z0 = np.concatenate([x0, mem0, q0.ravel(), dx0, hist.ravel()])
     return traj, z0
 
 
-@pytest.mark.parametrize("delay,f3", [(1, 0.0), (6, 0.3)])
+@pytest.mark.parametrize("law", ["held", "slope"])
+@pytest.mark.parametrize("delay,f3", [(1, 0.0), (6, 0.3), (30, 0.15)])
 def test_the_certificate_matrix_is_the_stepped_loop(cfg: VehicleConfig, synth: GainSet,
-                                                    delay: int, f3: float) -> None:
+                                                    delay: int, f3: float, law: str) -> None:
+    """Both laws; with the slope law the delays straddle its horizon J = 25 (the weight
+    min(d, J) saturates past it)."""
     G = gamma_matrix(10.0, cfg.plant.m)
     M0 = sampled_loop_matrix(cfg.plant, synth, cfg.rates, G, f3)
-    model = predictor_model(cfg.plant, synth, cfg.rates)
+    model = predictor_model(cfg.plant, synth, cfg.rates, law=law)
     M = predicted_loop_matrix(M0, cfg.plant.m, delay, model)
     steps = 40
-    traj, z = stepped(cfg, synth, 10.0, delay, f3, steps)
+    traj, z = stepped(cfg, synth, 10.0, delay, f3, steps, law=law)
     k = traj.shape[1]
     want = np.empty_like(traj)
     for i in range(steps):
@@ -117,8 +127,9 @@ def test_certify_prints_both_margins_with_their_plant_set(capsys: pytest.Capture
     assert main(["certify", "--config", str(VTOL), "--gains", str(GAINS_DIR / "synth.toml"),
                  "--delay-sweep-ms", "8"]) == 0
     out = capsys.readouterr().out
-    for how in ("without", "with"):
-        assert (f"correction delay margin {how} the predictor >= 8 ms (2 samples, the sweep's "
+    for how in ("without the predictor", "with the predictor (slope law)",
+                "with the predictor (held law)"):
+        assert (f"correction delay margin {how} >= 8 ms (2 samples, the sweep's "
                 "limit), for the nominal plant and f3 in {0, 0.15, 0.3}") in out
 
 
