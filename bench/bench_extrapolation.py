@@ -1,32 +1,32 @@
-"""Why the state predictor holds the fault estimate: the extrapolating laws it was measured against.
+"""The state predictor's laws against each other: the estimate held, or extrapolated along its slope.
 
     python bench/bench_extrapolation.py [--draws 10]
 
-The shipped predictor (``gcs_service.core.predictor``) holds the law's estimate u^_k over the
-delay. The alternatives measured here extrapolate it along its slope v_k = (u^_k - u^_{k-N}) / N,
-at most J intervals ahead (N = 10, J = 25: 40 ms and 100 ms at 250 Hz), either
+The shipped predictor (``gcs_service.core.predictor``, law "slope") extrapolates the law's
+estimate u^_k along its slope v_k = (u^_k - u^_{k-N}) / N, at most J intervals ahead (N = 10,
+J = 25: 40 ms and 100 ms at 250 Hz), in the correction and in the displacement's prediction:
+c_k = u^_k + min(d, J) v_k - K_c (dx_{k+d|k} - R_d v_k), R_d = sum_j min(j, J)
+Phi^{d-1-j} Gamma_u. It is measured here against
 
-* in the correction alone: c_k = u^_k + min(d, J) v_k - K_c dx_{k+d|k}, or
-* in the correction and in the displacement's prediction, whose held estimate becomes
-  u^_k + min(j, J) v_k over interval j: dx_{k+d|k} loses R_d v_k,
-  R_d = sum_j min(j, J) Phi^{d-1-j} Gamma_u.
+* the held law (``--predictor-law held``): v = 0, the estimate held over the delay;
+* the slope in the correction alone: c_k = u^_k + min(d, J) v_k - K_c dx_{k+d|k}.
 
 A slope is taken only between two samples that each followed their predecessor (the sample
 after a telemetry gap carries the estimate of bridged samples), the last one otherwise.
 
 It prints (1) the paper scenario offline (``gcs_service.sim.delayed``, a constant delay of
 12, 25, 50 and 75 intervals, synthesized gains, Gamma = 10): the f1 / f2 / f3 RMS ratio to the
-run without delay for each law; (2) the loop in memory on the seeded netem model of
+run without delay for each law; (2) offline, the held law run as if the delay were d + l
+intervals when it is d (a lead: the displacement's bookkeeping and its prediction both use
+d + l), l = 0, 1, 2, 5; (3) the loop in memory on the seeded netem model of
 ``tests/link_sim.py`` on the lossy link of ``tests/unit/test_lossy_link.py`` (10 % loss,
 20 +/- 10 ms each way) and at 50 +/- 5 ms each way (the protocol and the sans-I/O vehicle, a
 0.5 bias on delta_l at 4 s): the RMS error over the fault, the range of the applied correction
-in the half second after the onset and the largest |u_add + f| from 2 s after it; (3) the
-weight of the slope in the correction, min(d, J),
-against its weight through K_c in the displacement, the largest singular value of K_c R_d;
-(4) offline, the held law run as if the delay were d + l intervals when it is d (a lead:
-the displacement's bookkeeping and its prediction both use d + l), l = 0, 1, 2, 5; (5) the
-paper scenario in memory (``bench/bench_loss.py --in-memory``) at 50 +/- 5 ms each way over
-``--draws`` seed pairs (default 10), for each law.
+in the half second after the onset and the largest |u_add + f| from 2 s after it; (4) the
+weight of the slope in the correction, min(d, J), against its weight through K_c in the
+displacement, the largest singular value of K_c R_d; (5) the paper scenario in memory
+(``bench/bench_loss.py --in-memory``) at 50 +/- 5 ms each way over ``--draws`` seed pairs
+(default 10), for each law.
 """
 
 from __future__ import annotations
@@ -52,74 +52,31 @@ from ftc_common.model.gains import load_gains  # noqa: E402
 from gcs_service.core.predictor import (DelayPredictor, PredictorModel,  # noqa: E402
                                         predictor_model)
 
-N, J = 10, 25
 LAWS = ("held", "correction", "displacement")
+"""The held law, the slope in the correction alone, and in the displacement too (shipped)."""
 LEADS = (0, 1, 2, 5)
-"""Leads of the held law measured offline (0: the shipped predictor)."""
-"""The shipped law, the slope in the correction alone, and in the displacement too."""
+"""Leads of the held law measured offline."""
 
 
-def slope_weights(model: PredictorModel, d: int) -> tuple[np.ndarray, np.ndarray]:
-    """(R_d, K_c R_d) of the displacement form at delay d."""
-    R = np.zeros_like(model.Gu)
-    P = np.eye(model.n)
-    for i in range(d):                   # P = Phi^i: interval j = d-1-i from now
-        R += min(d - 1 - i, J) * (P @ model.Gu)
-        P = model.Phi @ P
-    return R, model.Kc @ R
+class CorrectionOnly(PredictorModel):
+    """The slope law's model with the slope in the correction alone: W_d = min(d, J) I."""
+
+    def slope_weight(self, d: int) -> np.ndarray:
+        assert self.slope is not None
+        return min(d, self.slope[1]) * np.eye(self.m)
 
 
-def extrapolating(law: str) -> type[DelayPredictor]:
-    """The shipped predictor, with the slope added where ``law`` says."""
+class CorrectionPredictor(DelayPredictor):
+    """The shipped predictor on a slope model whose slope enters the correction alone."""
 
-    class Extrapolating(DelayPredictor):
-        def __init__(self, model: PredictorModel, dt_s: float, u_add_limit: Any = None,
-                     max_delay: int = 2500) -> None:
-            # The sum is bounded, not its parts: the shipped predictor runs unbounded here.
-            super().__init__(model, dt_s, None, max_delay)
-            self._limit = None if u_add_limit is None else np.asarray(u_add_limit, float)
-            self._est = np.zeros((N + 1, model.m))
-            self._clean = np.zeros(N + 1, bool)
-            self._known = 0
-            self._v = np.zeros(model.m)
-            self._R: dict[int, np.ndarray] = {}
-
-        def reset(self) -> None:
-            super().reset()
-            self._known, self._clean[:], self._v = 0, False, np.zeros(self.model.m)
-
-        def step(self, t_us: int, u_hat: Any, d: int) -> np.ndarray:
-            prev = self._k
-            c = super().step(t_us, u_hat, d)
-            k, E = self._k, N + 1
-            assert k is not None
-            if prev is not None and k > prev:
-                for j in range(prev + 1, min(k, prev + E)):   # missing samples: held
-                    self._est[j % E] = self._est[prev % E]
-                self._known = min(self._known + (k - prev), E)
-            else:
-                self._known = 1
-            self._est[k % E] = u_hat
-            self._clean[k % E] = prev is not None and k == prev + 1
-            if self._known > N and self._clean[k % E] and self._clean[(k - N) % E]:
-                self._v = (np.asarray(u_hat, float) - self._est[(k - N) % E]) / N
-            d = max(0, min(int(d), self.max_delay))
-            if d:
-                c = c + min(d, J) * self._v
-                if law == "displacement":
-                    if d not in self._R:
-                        self._R[d] = slope_weights(self.model, d)[1]
-                    c = c + self._R[d] @ self._v
-            if self._limit is not None:
-                c = np.clip(c, -self._limit, self._limit)
-            self._ring[k % self._ring.shape[0]] = c           # the correction in flight
-            return c
-
-    return Extrapolating
+    def __init__(self, model: PredictorModel, dt_s: float, u_add_limit: Any = None,
+                 max_delay: int = 2500) -> None:
+        super().__init__(CorrectionOnly(model.Phi, model.Gu, model.Kc, model.slope), dt_s,
+                         u_add_limit, max_delay)
 
 
 def leading(lead: int) -> type[DelayPredictor]:
-    """The shipped predictor, told a delay ``lead`` intervals longer than the one measured."""
+    """The predictor, told a delay ``lead`` intervals longer than the one measured."""
 
     class Leading(DelayPredictor):
         def __init__(self, model: PredictorModel, dt_s: float, u_add_limit: Any = None,
@@ -133,16 +90,17 @@ def leading(lead: int) -> type[DelayPredictor]:
 
 
 @contextmanager
-def law_in_force(law: str) -> Iterator[None]:
-    """The offline loop and the service's channels build the predictor of ``law``."""
-    cls = (DelayPredictor if law in ("held", "lead0") else
-           leading(int(law[4:])) if law.startswith("lead") else extrapolating(law))
+def law_in_force(law: str) -> Iterator[str]:
+    """The offline loop and the service's channels build the predictor of ``law``; yields the
+    predictor law (``--predictor-law``) its model is built with."""
+    cls = (CorrectionPredictor if law == "correction" else
+           leading(int(law[4:])) if law.startswith("lead") else DelayPredictor)
     modules = (delayed_mod, channel_mod)
     saved = [getattr(m, "DelayPredictor") for m in modules]
     for m in modules:
         setattr(m, "DelayPredictor", cls)
     try:
-        yield
+        yield "held" if law == "held" or law.startswith("lead") else "slope"
     finally:
         for m, old in zip(modules, saved):
             setattr(m, "DelayPredictor", old)
@@ -168,6 +126,7 @@ def main(argv: list[str] | None = None) -> int:
         e = r[None] - y
         return {n: float(np.sqrt(np.mean(e[(t >= a) & (t <= b)] ** 2))) for n, a, b in windows}
 
+    N, J = predictor_model(cfg.plant, gains, cfg.rates).slope or (0, 0)
     t, y0 = delayed_mod.run_delayed(cfg, gains, delay=0, predictor=False)
     base = rms(t, y0)
     print(f"\noffline, the paper scenario: f1 / f2 / f3 RMS ratio to the run without delay "
@@ -176,8 +135,8 @@ def main(argv: list[str] | None = None) -> int:
     for d in (12, 25, 50, 75):
         cells = []
         for law in LAWS:
-            with law_in_force(law):
-                _, y = delayed_mod.run_delayed(cfg, gains, delay=d, predictor=True)
+            with law_in_force(law) as mlaw:
+                _, y = delayed_mod.run_delayed(cfg, gains, delay=d, predictor=True, law=mlaw)
             got = rms(t, y)
             cells.append(" / ".join(f"{got[n] / base[n]:.3f}" for n, _, _ in windows))
         print(f"{d * cfg.rates.dt_s * 1e3:9.0f} ms " + " ".join(f"{c:>24}" for c in cells))
@@ -188,8 +147,8 @@ def main(argv: list[str] | None = None) -> int:
     for d in (25, 50):
         cells = []
         for lead in LEADS:
-            with law_in_force(f"lead{lead}"):
-                _, y = delayed_mod.run_delayed(cfg, gains, delay=d, predictor=True)
+            with law_in_force(f"lead{lead}") as mlaw:
+                _, y = delayed_mod.run_delayed(cfg, gains, delay=d, predictor=True, law=mlaw)
             got = rms(t, y)
             cells.append(" / ".join(f"{got[n] / base[n]:.3f}" for n, _, _ in windows))
         print(f"{d * cfg.rates.dt_s * 1e3:9.0f} ms " + " ".join(f"{c:>24}" for c in cells))
@@ -202,9 +161,10 @@ def main(argv: list[str] | None = None) -> int:
     for spec in (LOSSY, "loss=0,delay=50ms,jitter=5ms"):
         print(f"  {spec} each way")
         for law in LAWS:
-            with law_in_force(law):
+            with law_in_force(law) as mlaw:
                 run = run_link(cfg, gains, NetemSpec.parse(f"{spec},seed={VEHICLE_SEED}"),
-                               NetemSpec.parse(f"{spec},seed={SERVICE_SEED}"))
+                               NetemSpec.parse(f"{spec},seed={SERVICE_SEED}"),
+                               predictor_law=mlaw)
             sel = (run.t >= FAULT[2]) & (run.t < FAULT[2] + 0.5)
             u = run.u_applied[sel, FAULT[0]]
             late = np.abs(run.u_applied[run.t >= FAULT[2] + 2.0, FAULT[0]] + FAULT[1]).max()
@@ -215,8 +175,9 @@ def main(argv: list[str] | None = None) -> int:
 
     model = predictor_model(cfg.plant, gains, cfg.rates)
     d = 24
+    kcr = model.slope_weight(d) - min(d, J) * np.eye(model.m)
     print(f"\nthe slope's weight at d = {d}: {min(d, J)} in the correction, "
-          f"{np.linalg.svd(slope_weights(model, d)[1], compute_uv=False)[0]:.0f} through K_c "
+          f"{np.linalg.svd(kcr, compute_uv=False)[0]:.0f} through K_c "
           f"in the displacement (largest singular value of K_c R_d)")
 
     if draws:
@@ -229,12 +190,12 @@ def main(argv: list[str] | None = None) -> int:
               f"{draws} seed pairs: f1 / f2 / f3 ratio to the lossless run, median (range), "
               f"and the draws whose every window is within the cap of 1.5")
         job = (str(ROOT / "config" / "vtol.toml"), str(ROOT / "config" / "gains" / "synth.toml"))
-        t_b, e_b, _ = _memory_run((*job, None, 0, True, True, 1000.0, None, None))
+        t_b, e_b, _ = _memory_run((*job, None, 0, True, True, 1000.0, None, None, None))
         e_base = _rms(t_b, e_b, windows)
         for law in LAWS:
-            with law_in_force(law), ProcessPoolExecutor(max_workers=2) as pool:
-                runs = list(pool.map(_memory_run, [(*job, spec, i, True, True, 1000.0, None, None)
-                                                   for i in range(draws)]))
+            with law_in_force(law) as mlaw, ProcessPoolExecutor(max_workers=2) as pool:
+                runs = list(pool.map(_memory_run, [(*job, spec, i, True, True, 1000.0, None,
+                                                    None, mlaw) for i in range(draws)]))
             ratios = np.array([[got[n] / e_base[n] for n, _, _ in windows]
                                for got in (_rms(t, e, windows) for t, e, _ in runs)])
             med = np.median(ratios, axis=0)

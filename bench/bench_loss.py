@@ -157,6 +157,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reorder-hold-ms", type=float, default=None, metavar="MS",
                     help="the service's --reorder-hold-ms (default: its own; 0: samples "
                          "step as they come)")
+    ap.add_argument("--predictor-law", choices=("slope", "held"), default=None,
+                    help="the service's --predictor-law (default: its own, slope)")
     ap.add_argument("--lockstep", action="store_true",
                     help="lockstep with SIM_CORR_DELAY_N for the round trip, no netem")
     ap.add_argument("--in-memory", action="store_true",
@@ -201,7 +203,7 @@ def main(argv: list[str] | None = None) -> int:
                         gamma=gamma, realtime=not args.lockstep,
                         netem=None if args.lockstep else netem,
                         scheduled=not args.fixed_gamma, predictor=predictor, params=params,
-                        reorder_hold_ms=args.reorder_hold_ms,
+                        reorder_hold_ms=args.reorder_hold_ms, predictor_law=args.predictor_law,
                         timeout_s=cfg.scenario.duration_s + 120)
         run_dir = Path(spec.out_dir)
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -272,19 +274,21 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _hold_text(args: argparse.Namespace) -> str:
-    """The heading's note of a reorder hold other than the service's default."""
-    h = args.reorder_hold_ms
-    return "" if h is None else f", reorder hold {h:g} ms"
+    """The heading's note of a reorder hold or a predictor law other than the service's
+    default."""
+    h, law = args.reorder_hold_ms, args.predictor_law
+    return (("" if h is None else f", reorder hold {h:g} ms") +
+            ("" if law is None else f", predictor law {law}"))
 
 
 def _memory_run(job: tuple[str, str, str | None, int, bool, bool, float,
-                           tuple[float, ...] | None, float | None]
+                           tuple[float, ...] | None, float | None, str | None]
                 ) -> tuple[np.ndarray, np.ndarray, float | None]:
     """(t, e, the delay the service last measured in ms) of the paper scenario on the
-    simulated link (``tests/link_sim.py``); the last two items of ``job`` are the service's
-    Gamma (None for the configuration's and its certified schedule) and its reorder hold in
-    ms (None: its default)."""
-    config, gains_path, setting, i, predictor, enabled, wdog_ms, gamma, hold_ms = job
+    simulated link (``tests/link_sim.py``); the last three items of ``job`` are the service's
+    Gamma (None for the configuration's and its certified schedule), its reorder hold in
+    ms and its predictor law (None: its defaults)."""
+    config, gains_path, setting, i, predictor, enabled, wdog_ms, gamma, hold_ms, law = job
     if str(ROOT / "tests") not in sys.path:
         sys.path.insert(0, str(ROOT / "tests"))
     from link_sim import run_link
@@ -298,7 +302,8 @@ def _memory_run(job: tuple[str, str, str | None, int, bool, bool, float,
         NetemSpec.parse(f"{setting},seed={2 + 2 * i}"))
     run = run_link(cfg, gains, *specs, fault=None, duration_s=cfg.scenario.duration_s,
                    wdog=(0.0, wdog_ms), gamma=gamma, predictor=predictor, enabled=enabled,
-                   reorder_hold_s=None if hold_ms is None else hold_ms / 1000.0)
+                   reorder_hold_s=None if hold_ms is None else hold_ms / 1000.0,
+                   **({} if law is None else {"predictor_law": law}))
     return (run.t, reference(cfg.plant, cfg.scenario.u_ref)[None] - run.y,
             run.status.get("delay_ms"))
 
@@ -318,15 +323,16 @@ def _in_memory(args: argparse.Namespace, machine: dict[str, object]) -> int:
     names = [w[0] for w in windows]
     onsets = [t0 for _, t0, _ in windows]
     hold = args.reorder_hold_ms
-    base_jobs = [(args.config, args.gains, None, 0, True, True, args.wdog_ms, gamma, hold),
-                 (args.config, args.gains, None, 0, True, False, args.wdog_ms, gamma, hold)]
+    law = args.predictor_law
+    base_jobs = [(args.config, args.gains, None, 0, True, True, args.wdog_ms, gamma, hold, law),
+                 (args.config, args.gains, None, 0, True, False, args.wdog_ms, gamma, hold, law)]
     rows: list[tuple[str, str, bool]] = []
     for setting in args.settings:
         rows.append((setting, setting, True))
         if args.compare_predictor:
             rows.append((setting + " (no predictor)", setting, False))
     jobs = base_jobs + [(args.config, args.gains, setting, i, pred, True, args.wdog_ms, gamma,
-                         hold) for _, setting, pred in rows for i in range(args.seeds)]
+                         hold, law) for _, setting, pred in rows for i in range(args.seeds)]
     sys.stdout.flush()
     with ProcessPoolExecutor(max_workers=max(1, args.workers)) as pool:
         results = []
