@@ -51,7 +51,8 @@ from gcs_service.core.delay_schedule import certified_law, delay_margins
 from gcs_service.core.detector import DetectorSamples, ResidualDetector
 from gcs_service.core.ftc import FtcCore, gamma_matrix
 from gcs_service.core.link_estimate import LinkEstimate
-from gcs_service.core.predictor import DelayPredictor, PredictorModel, predictor_model
+from gcs_service.core.predictor import (NONE_IN_FORCE, DelayPredictor, PredictorModel,
+                                        predictor_model)
 
 FloatArray = NDArray[np.float64]
 
@@ -412,13 +413,22 @@ class VehicleChannel:
             if not self._predicting:
                 self.predictor.reset()
                 self._predicting = True
-            u = self.predictor.step(t_us, u, d)
+            u = self.predictor.step(t_us, u, d, self._in_force(t_us, age_ms))
         else:
             self._predicting = False
         self.link.on_sent(True)
         self.u_sent = u
         self.counters.corrections += 1
         return events, stat
+
+    def _in_force(self, t_us: int, age_ms: float) -> int | None:
+        """The index of the sample whose correction the vehicle reports in force over the
+        interval that ended at ``t_us`` (docs/mavlink.md §3: the age, at the interval's start,
+        of the sample it answers), NONE_IN_FORCE for none, None when not reported."""
+        if age_ms >= 0.0:
+            dt_us = self.predictor.dt_us if self.predictor is not None else 1
+            return round((t_us - dt_us - round(age_ms * 1e3)) / dt_us)
+        return NONE_IN_FORCE if age_ms == -1.0 else None   # -1: none in force; NaN: unknown
 
     def _watch_link(self, t_s: float, stale: int) -> list[AlarmEvent]:
         """Schedule Gamma for the measured delay, hold the channel in monitor-only beyond the

@@ -13,10 +13,13 @@ in short:
 
       dx_{k+1} = Phi dx_k + Gamma_u (c_{k-d} - u^_k),
 
-  c_{k-d} being the correction the delay puts in force over (t_k, t_k+1]. The model's own
-  corrections are used, not the vehicle's report of what it applied: with jitter the report
-  is a random pick among the last few corrections, and feeding it back through the high gain
-  K_c makes the corrections chatter (measured on a 20 +/- 10 ms link).
+  c_{k-d} being the correction the delay puts in force over (t_k, t_k+1]. Where the vehicle
+  reports which correction was in force over the interval that ended at the sample (the age
+  of the applied correction, ACTUATOR_CONTROL_TARGET controls[4], gives the sample it
+  answers), that one is used instead: the service's own copy of it, not the value the vehicle
+  reports. On a jittery link a correction comes into force an interval early or late, or
+  not at all (overtaken); the constant delay d would leave that in the plant and out of dx,
+  and nothing but the autopilot would remove it.
 * Predicted over the corrections in flight, with the fault estimate held,
 
       dx_{k+d|k} = Phi^d dx_k + sum_{j<d} Phi^{d-1-j} Gamma_u (c_{k-d+j} - u^_k),
@@ -60,7 +63,7 @@ from ftc_common.model.gains import GainSet
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["DelayPredictor", "LAWS", "PredictorModel", "predictor_model",
+__all__ = ["DelayPredictor", "LAWS", "NONE_IN_FORCE", "PredictorModel", "predictor_model",
            "slope_intervals"]
 
 Q_Y = 1e3
@@ -68,6 +71,9 @@ Q_Y = 1e3
 R_U = 1.0
 """Default weight on the extra correction (per input unit squared)."""
 
+
+NONE_IN_FORCE = -1
+"""``DelayPredictor.step``'s ``in_force`` when the vehicle reports no correction in force."""
 
 LAWS = ("slope", "held")
 """The predictor's laws: the estimate extrapolated along its slope (default), or held."""
@@ -180,6 +186,7 @@ class DelayPredictor:
         self._lo = None if u_add_limit is None else -np.asarray(u_add_limit, float)
         self._hi = None if u_add_limit is None else np.asarray(u_add_limit, float)
         self._ring = np.zeros((self.max_delay + 1, m))   # sent correction by sample index
+        self._zero = np.zeros(m)
         self.dx = np.zeros(model.n)
         self._uhat_prev: FloatArray | None = None
         self._k: int | None = None                       # index of the last sample
@@ -219,11 +226,16 @@ class DelayPredictor:
         if self._known == E and self._clean[k % E] and self._clean[(k - N) % E]:
             self.v = (u_hat - self._est[(k - N) % E]) / N
 
-    def step(self, t_us: int, u_hat: FloatArray, d: int) -> FloatArray:
+    def step(self, t_us: int, u_hat: FloatArray, d: int, in_force: int | None = None
+             ) -> FloatArray:
         """The correction to send for the sample at ``t_us``.
 
         ``u_hat`` is the law's (39) correction from this sample, ``d`` the delay in intervals
-        with which the correction will be applied.
+        with which the correction will be applied. ``in_force`` is the index (sample time over
+        the interval) of the sample whose correction the vehicle reports in force over the
+        interval that ended at ``t_us``, :data:`NONE_IN_FORCE` when it reports none (the
+        vehicle holds zero then), None when it says nothing (or names a sample this predictor
+        no longer holds): then the delay ``d`` places it.
         """
         mdl = self.model
         L = self._ring.shape[0]
@@ -236,12 +248,21 @@ class DelayPredictor:
             for j in range(prev + 1, min(k, prev + L)):
                 self._ring[j % L] = last
             if self._uhat_prev is not None:
-                # Deficit of each interval since the last sample: the correction the delay put
-                # in force over it, against the estimate the loop without delay applied (over
-                # a missing sample that loop, too, keeps the last one in force).
+                # Deficit of each interval since the last sample: the correction in force over
+                # it (the vehicle's report for the last one, else where the delay put it),
+                # against the estimate the loop without delay applied (over a missing sample
+                # that loop, too, keeps the last one in force).
+                last_in: FloatArray | None = None
+                if in_force == NONE_IN_FORCE:
+                    last_in = self._zero
+                elif in_force is not None and k - L < in_force < k:
+                    last_in = self._ring[in_force % L]
                 for j in range(max(prev + 1, k - L + 1), k + 1):
-                    self.dx = mdl.Phi @ self.dx + mdl.Gu @ (self._ring[(j - 1 - d) % L] -
-                                                            self._uhat_prev)
+                    if j == k and last_in is not None:
+                        c_in = last_in
+                    else:
+                        c_in = self._ring[(j - 1 - d) % L]
+                    self.dx = mdl.Phi @ self.dx + mdl.Gu @ (c_in - self._uhat_prev)
         u_hat = np.asarray(u_hat, float)
         self._track(prev, k, u_hat)
         x = self.dx

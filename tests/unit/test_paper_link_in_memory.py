@@ -73,3 +73,22 @@ def test_seeds_draw_different_links_and_each_repeats(cfg: VehicleConfig,
     a, b = _in_memory(cfg, synth, spec, seed=1), _in_memory(cfg, synth, spec, seed=3)
     assert not np.allclose(a, b, rtol=1e-3)
     np.testing.assert_array_equal(_in_memory(cfg, synth, spec, seed=1), a)
+
+
+def test_the_vehicle_s_report_places_the_corrections_the_jitter_moved(
+        cfg: VehicleConfig, synth: GainSet, lossless: tuple[np.ndarray, np.ndarray],
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The worst draw of 10 at 50 +/- 5 ms each way without the report (seed pair 19/20,
+    ``bench_loss.py --in-memory --seeds 10``): the first corrections after the f2 onset came
+    into force later than the measured delay puts them, the predictor's displacement did not
+    see it, and the autopilot alone removed what it left. Placed by the vehicle's report
+    (controls[4]) the f2 window is within its cap of 1.5 (measured 1.443); ignoring the
+    report, it is not (1.620)."""
+    from gcs_service.core.channel import VehicleChannel
+
+    spec = "loss=0,delay=50ms,jitter=5ms"
+    placed = _in_memory(cfg, synth, spec, seed=19)[0] / lossless[0][0]
+    monkeypatch.setattr(VehicleChannel, "_in_force", lambda self, t_us, age_ms: None)
+    assumed = _in_memory(cfg, synth, spec, seed=19)[0] / lossless[0][0]
+    assert placed < 1.5 < assumed, (placed, assumed)
+    assert placed < 0.93 * assumed

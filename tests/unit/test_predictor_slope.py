@@ -176,3 +176,38 @@ def test_the_service_runs_the_law_its_gain_set_is_certified_for(cfg: VehicleConf
         for label, entry in synth.certificate["gamma"].items()}}
     old = dataclasses.replace(synth, certificate=cert)
     assert GcsProtocol(cfg, old, GcsSettings()).predictor_law == "held"
+
+
+def test_the_reported_correction_in_force_drives_the_displacement(cfg: VehicleConfig,
+                                                                  synth: GainSet) -> None:
+    """The deficit of the interval that ended at the sample is that of the correction the
+    vehicle reports in force over it (the service's copy, by the sample it answers), not
+    the one the delay d puts there; NONE_IN_FORCE is zero, and an index the ring no longer
+    holds (or a newer one than the last) falls back to d."""
+    from gcs_service.core.predictor import NONE_IN_FORCE
+
+    model = predictor_model(cfg.plant, synth, cfg.rates, law="held")
+    dt_us = round(cfg.rates.dt_s * 1e6)
+    d = 3
+    rng = np.random.default_rng(5)
+    u = rng.standard_normal((12, model.m))
+
+    def run(last: int | None) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+        """(dx before the sample at 10, dx after it, the corrections sent for 0 .. 9)."""
+        p = DelayPredictor(model, cfg.rates.dt_s, max_delay=8)
+        sent = [p.step(k * dt_us, u[k], d) for k in range(10)]
+        before = p.dx.copy()
+        p.step(10 * dt_us, u[10], d, last)
+        return before, p.dx, sent
+
+    before, placed_by_d, sent = run(None)
+    for in_force, c in ((8, None), (5, None), (NONE_IN_FORCE, np.zeros(model.m))):
+        b, got, sent = run(in_force)
+        c_in = sent[in_force] if c is None else c
+        want = model.Phi @ b + model.Gu @ (c_in - u[9])
+        assert_close(got, want, rel=1e-12, scale=magnitude(want))
+    # The delay's placement: sample 10 - 1 - d = 6; the same when the report is unusable.
+    want = model.Phi @ before + model.Gu @ (sent[6] - u[9])
+    assert_close(placed_by_d, want, rel=1e-12, scale=magnitude(want))
+    for unusable in (10, 11, 1):              # not older than the sample; out of the ring
+        np.testing.assert_array_equal(run(unusable)[1], placed_by_d)
