@@ -44,7 +44,7 @@ from ftc_common.model.discrete import reference
 from ftc_common.model.gains import load_gains
 from ftc_common.paths import resolve_in_file
 from gcs_service.sim.delayed import causal_floor, run_delayed
-from gcs_service.core.delay_schedule import predicted_margin
+from gcs_service.core.delay_schedule import certified_law, predicted_margin
 
 __all__ = ["LinkCampaign", "load_link_campaign", "main", "run_link_campaign"]
 
@@ -113,7 +113,8 @@ def _one(job: Job) -> dict[str, Any]:
     cfg = load_vehicle_config(config)
     gains = load_gains(gains_path, cfg.plant)
     t, y = run_delayed(cfg, gains, delay=d, predictor=pred, gamma=gamma, enabled=enabled,
-                       loss_up=loss, seed=seed, t_end_s=end)
+                       loss_up=loss, seed=seed, t_end_s=end,
+                       law=certified_law(gains.certificate, cfg.ftc.predictor_law))
     r = reference(cfg.plant, cfg.scenario.u_ref)
     return {"t": t, "e": r[None] - y}
 
@@ -123,10 +124,13 @@ def _rms(t: np.ndarray, e: np.ndarray, windows: list[tuple[str, float, float]]
     return {n: float(np.sqrt(np.mean(e[(t >= a) & (t <= b)] ** 2))) for n, a, b in windows}
 
 
-def _margin(gains: Any, rate_hz: float, gamma: float, predictor: bool) -> dict[str, Any] | None:
+def _margin(gains: Any, rate_hz: float, gamma: float, predictor: bool, law: str
+            ) -> dict[str, Any] | None:
+    """The certified margin of ``gamma`` at ``rate_hz``, with the predictor's ``law`` when
+    ``predictor``; None when the certificate stores none at that rate."""
     label = "diag(" + ", ".join(f"{gamma:g}" for _ in range(2)) + ")"
     entry = ((gains.certificate or {}).get("gamma") or {}).get(label) or {}
-    dm = predicted_margin(entry, "slope") if predictor else entry.get("delay_margin")
+    dm = predicted_margin(entry, law) if predictor else entry.get("delay_margin")
     cert_rate = (gains.certificate or {}).get("telemetry_rate_hz")
     if not isinstance(dm, dict) or cert_rate != rate_hz:
         return None
@@ -147,10 +151,13 @@ def run_link_campaign(camp: LinkCampaign, out: Path, workers: int = 2,
         rate = cfg.rates.telemetry_rate_hz
         dt_ms = 1e3 / rate
         stop = cfg.scenario.duration_s if end is None else min(end, cfg.scenario.duration_s)
+        law = certified_law(gains.certificate, cfg.ftc.predictor_law)
         per_rate.append({"rate_hz": rate, "config": rp.config, "gains": rp.gains,
+                         "predictor_law": law,
                          "windows": [(f.name, f.t0_s, min(f.t1_s, stop))
                                      for f in cfg.scenario.faults if f.t0_s < stop],
-                         "margin": {p: _margin(gains, rate, camp.gamma, p) for p in (False, True)}})
+                         "margin": {p: _margin(gains, rate, camp.gamma, p, law)
+                                    for p in (False, True)}})
         jobs.append((rp.config, rp.gains, 0, False, 0.0, camp.gamma, False, camp.seed, end))
         meta.append({"rate_hz": rate, "kind": "no FTC"})
         for rtt in camp.round_trip_ms:
@@ -236,7 +243,9 @@ def _plot(report: dict[str, Any], out: Path) -> None:
         ax.set_yscale("log")
         ax.set_xlabel("round trip [ms]")
         ax.set_ylabel("RMS ratio to the run without delay, worst window [1]")
-        ax.set_title(f"{rate:g} Hz, Gamma = {report['gamma']:g}")
+        law = info.get("predictor_law")
+        ax.set_title(f"{rate:g} Hz, Gamma = {report['gamma']:g}"
+                     + (f", predictor law {law}" if law else ""))
         ax.legend(fontsize=7)
     save(fig, out / "link_ratio")
 
