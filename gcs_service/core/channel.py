@@ -571,6 +571,8 @@ class VehicleChannel:
                 "warming_up": self._warm, "ftc_enabled": self.ftc_enabled,
                 "gamma": list(self.gamma), "acknowledged": sorted(self.acknowledged),
                 **self.link.as_dict(), "predictor": self.predictor is not None,
+                "predictor_law": (self.predictor.model.law if self.predictor is not None
+                                  else None),
                 "predicting": self._predicting, "gamma_schedule": self.gamma_schedule,
                 "delay_margin_ms": self.margins.margin(self.gamma, self.predictor is not None)
                 * self.dt_s * 1e3,
