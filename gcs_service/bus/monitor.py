@@ -214,8 +214,9 @@ def _apply_status(view: VehicleView, doc: Mapping[str, Any]) -> VehicleView:
 
 
 def _delay_text(doc: Mapping[str, Any]) -> str | None:
-    """"100 ms ±1.2 (max 104, margin 300) pred, loss 1%/0%, refused 3 (stale 0)": the loop
-    delay of a status document, None when it reports none."""
+    """"100 ms ±1.2 (max 104, margin 300) pred slope, loss 1%/0%, refused 3 (stale 0)": the
+    loop delay of a status document (with the predictor's law when it names one), None when it
+    reports none."""
     if "delay_ms" not in doc:
         return None
     delay, jitter, dmax = (_number(doc.get(k)) for k in ("delay_ms", "jitter_ms", "delay_max_ms"))
@@ -224,7 +225,8 @@ def _delay_text(doc: Mapping[str, Any]) -> str | None:
     if dmax is not None:
         text += f" (max {dmax:.0f}, margin {_fmt(margin)})"
     if doc.get("predicting") is True:
-        text += " pred"
+        law = doc.get("predictor_law")
+        text += f" pred {law}" if law in ("slope", "held") else " pred"
     down, up = _number(doc.get("loss_down")), _number(doc.get("loss_up"))
     if down is not None or up is not None:
         text += (f", loss {'-' if down is None else f'{down:.0%}'}"

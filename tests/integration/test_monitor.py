@@ -348,3 +348,8 @@ def test_the_link_delay_and_its_alarm_are_shown() -> None:
     assert "monitor only" in out.getvalue() and "margin 300" in out.getvalue()
     cleared = {**alarm(2, "clear", kind="link"), "reason": "delay_beyond_margin"}
     assert apply_event(s, "ftc/uav1/alarm", cleared).vehicles["uav1"].link == "ok"
+    # The predictor's law, where the status names it.
+    s = apply_event(s, "ftc/uav1/status", status(
+        delay_ms=100.0, jitter_ms=1.5, delay_max_ms=104.0, delay_margin_ms=300.0,
+        predicting=True, predictor_law="held"))
+    assert s.vehicles["uav1"].delay == "100 ms ±1.5 (max 104, margin 300) pred held"
