@@ -68,6 +68,7 @@ from support import HostCanary
 from ftc_common.config import load_vehicle_config
 from ftc_common.io.netem import NetemSpec
 from ftc_common.model.discrete import reference
+from gcs_service.core.predictor import LAWS
 from gcs_service.paper import figures as report
 from gcs_service.runs.live import LiveSpec, run_live_async
 from gcs_service.sim.delayed import causal_floor
@@ -157,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reorder-hold-ms", type=float, default=None, metavar="MS",
                     help="the service's --reorder-hold-ms (default: its own; 0: samples "
                          "step as they come)")
-    ap.add_argument("--predictor-law", choices=("slope", "held"), default=None,
+    ap.add_argument("--predictor-law", choices=LAWS, default=None,
                     help="the service's --predictor-law (default: its own, slope)")
     ap.add_argument("--lockstep", action="store_true",
                     help="lockstep with SIM_CORR_DELAY_N for the round trip, no netem")

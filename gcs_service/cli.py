@@ -68,10 +68,7 @@ def _cmd_certify(args: argparse.Namespace) -> int:
             print(f"{path}: {'PASSED' if not failed else 'FAILED: ' + ', '.join(failed)}")
             for label, g in cert["gamma"].items():
                 print(f"  Gamma={label}: sampled-loop spectral radius {g['rho_sampled_loop']:.6f}")
-                for key, how in (("delay_margin", "without the predictor"),
-                                 ("delay_margin_predicted", "with the predictor (slope law)"),
-                                 ("delay_margin_predicted_held",
-                                  "with the predictor (held law)")):
+                for key, how in MARGINS:
                     dm = g.get(key)
                     if dm is None:
                         continue
@@ -88,9 +85,12 @@ def _cmd_certify(args: argparse.Namespace) -> int:
     return status
 
 
-MARGIN_KEYS = ("delay_margin", "delay_margin_predicted", "delay_margin_predicted_held")
-"""The margins a certificate stores per Gamma: without the predictor, with its slope law and
-with its held law (gcs_service.core.delay_schedule)."""
+MARGINS = (("delay_margin", "without the predictor"),
+           ("delay_margin_predicted", "with the predictor (slope law)"),
+           ("delay_margin_predicted_held", "with the predictor (held law)"))
+"""The margins a certificate stores per Gamma, and how ``certify`` names them
+(gcs_service.core.delay_schedule)."""
+MARGIN_KEYS = tuple(key for key, _ in MARGINS)
 
 
 def _store_delay_margins(path: str, gains: object, cert: dict[str, object]) -> None:

@@ -413,7 +413,7 @@ class VehicleChannel:
             if not self._predicting:
                 self.predictor.reset()
                 self._predicting = True
-            u = self.predictor.step(t_us, u, d, self._in_force(t_us, age_ms))
+            u = self.predictor.step(t_us, u, d, self._in_force(age_ms))
         else:
             self._predicting = False
         self.link.on_sent(True)
@@ -421,13 +421,14 @@ class VehicleChannel:
         self.counters.corrections += 1
         return events, stat
 
-    def _in_force(self, t_us: int, age_ms: float) -> int | None:
-        """The index of the sample whose correction the vehicle reports in force over the
-        interval that ended at ``t_us`` (docs/mavlink.md §3: the age, at the interval's start,
-        of the sample it answers), NONE_IN_FORCE for none, None when not reported."""
-        if age_ms >= 0.0:
-            dt_us = self.predictor.dt_us if self.predictor is not None else 1
-            return round((t_us - dt_us - round(age_ms * 1e3)) / dt_us)
+    def _in_force(self, age_ms: float) -> int | None:
+        """For the predictor: the index of the sample whose correction the vehicle reports in
+        force over the interval that ended at the last sample (the link estimate's
+        ``in_force_us``), NONE_IN_FORCE for none, None when not reported."""
+        at = self.link.in_force_us
+        if at is not None:
+            assert self.predictor is not None
+            return round(at / self.predictor.dt_us)
         return NONE_IN_FORCE if age_ms == -1.0 else None   # -1: none in force; NaN: unknown
 
     def _watch_link(self, t_s: float, stale: int) -> list[AlarmEvent]:

@@ -73,6 +73,9 @@ class LinkEstimate:
         self._max_done = -1                        # largest age in the finished blocks
         self._median: int | None = None
         self._answered_us: int | None = None        # sample time of the correction in force
+        self.in_force_us: int | None = None
+        """The sample time (µs) the correction in force over the interval that ended at the
+        last sample answers, None when the vehicle reported none (or no age)."""
         self.last_age_ms: float | None = None
         """The age reported with the last sample (ms), None when none was in force."""
         self.rejected = 0
@@ -107,11 +110,13 @@ class LinkEstimate:
             # The interval before t_us started one interval earlier; the correction in force
             # answers the sample that much older.
             answered = t_us - self._dt_us - round(age_ms * 1e3)
+            self.in_force_us = answered
             if answered != self._answered_us:
                 b.new += 1
                 self._answered_us = answered
         else:
             self.last_age_ms = None
+            self.in_force_us = None
 
     def on_sent(self, sent: bool) -> None:
         """Whether a correction was sent for the sample just taken."""

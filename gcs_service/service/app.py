@@ -752,7 +752,7 @@ def run(opts: ServiceOptions, cfg: VehicleConfig, gains: GainSet) -> int:
             # Before any work: a log another service holds is refused in one line.
             alarm_log = stack.enter_context(_open_alarm_log(opts.alarm_log))
             print(f"gcs-service: alarm log {opts.alarm_log}", file=sys.stderr, flush=True)
-        notice = law_notice(opts, cfg, gains, service.protocol)
+        notice = law_notice(service.protocol)
         if notice is not None:
             print(f"gcs-service: {notice}", file=sys.stderr, flush=True)
         service.warm_up()
@@ -826,16 +826,15 @@ def _open_alarm_log(path: Path) -> Any:
         raise ConfigError(f"--alarm-log {path}: cannot open: {exc.strerror}") from None
 
 
-def law_notice(opts: ServiceOptions, cfg: VehicleConfig, gains: GainSet,
-               protocol: GcsProtocol) -> str | None:
-    """The line that says the predictor runs another law than the one configured (a gain set
+def law_notice(protocol: GcsProtocol) -> str | None:
+    """The line that says the predictor runs another law than the one asked for (a gain set
     certified for the held law only), or None."""
-    wanted = opts.predictor_law or cfg.ftc.predictor_law
-    if not opts.predictor or protocol.predictor_law == wanted:
+    wanted = protocol.configured_predictor_law
+    if not protocol.settings.predictor or protocol.predictor_law == wanted:
         return None
-    return (f"gain set {gains.name} is certified for the {protocol.predictor_law} predictor "
-            f"law only, so the predictor runs it, not the {wanted} law (`gcs-service certify "
-            f"--gains FILE --write` stores the margins of both)")
+    return (f"gain set {protocol.gains.name} is certified for the {protocol.predictor_law} "
+            f"predictor law only, so the predictor runs it, not the {wanted} law "
+            f"(`gcs-service certify --gains FILE --write` stores the margins of both)")
 
 
 def command(args: argparse.Namespace) -> int:

@@ -902,8 +902,12 @@ class GcsProtocol:
         """The law the predictor runs: the configured one, or the held law when the gain set's
         certificate has margins for that one only (:func:`~gcs_service.core.delay_schedule.
         certified_law`)."""
-        return certified_law(self.gains.certificate,
-                             self.settings.predictor_law or self.cfg.ftc.predictor_law)
+        return certified_law(self.gains.certificate, self.configured_predictor_law)
+
+    @property
+    def configured_predictor_law(self) -> str:
+        """The law asked for: the settings' ``predictor_law``, else the configuration's."""
+        return self.settings.predictor_law or self.cfg.ftc.predictor_law
 
     def warm_up(self, samples: int = 3) -> None:
         """Take a few synthetic samples through throwaway codecs, assembler and channel.

@@ -88,7 +88,7 @@ def test_the_vehicle_s_report_places_the_corrections_the_jitter_moved(
 
     spec = "loss=0,delay=50ms,jitter=5ms"
     placed = _in_memory(cfg, synth, spec, seed=19)[0] / lossless[0][0]
-    monkeypatch.setattr(VehicleChannel, "_in_force", lambda self, t_us, age_ms: None)
+    monkeypatch.setattr(VehicleChannel, "_in_force", lambda self, age_ms: None)
     assumed = _in_memory(cfg, synth, spec, seed=19)[0] / lossless[0][0]
     assert placed < 1.5 < assumed, (placed, assumed)
     assert placed < 0.93 * assumed

@@ -215,20 +215,20 @@ def test_the_reported_correction_in_force_drives_the_displacement(cfg: VehicleCo
 
 def test_the_service_says_when_it_runs_another_law_than_the_configured_one(
         cfg: VehicleConfig, synth: GainSet) -> None:
-    from gcs_service.service.app import ServiceOptions, law_notice
+    from gcs_service.service.app import law_notice
     from gcs_service.service.protocol import GcsProtocol, GcsSettings
 
     proto = GcsProtocol(cfg, synth, GcsSettings())
-    assert law_notice(ServiceOptions(), cfg, synth, proto) is None
+    assert law_notice(proto) is None
     cert = {**synth.certificate, "gamma": {
         label: {"delay_margin_predicted": {**entry["delay_margin_predicted_held"], "law": "held"}}
         for label, entry in synth.certificate["gamma"].items()}}
     held_only = dataclasses.replace(synth, certificate=cert)
     proto = GcsProtocol(cfg, held_only, GcsSettings())
-    line = law_notice(ServiceOptions(), cfg, held_only, proto)
+    line = law_notice(proto)
     assert line is not None and "\n" not in line
     assert "certified for the held predictor law only" in line and "not the slope law" in line
-    assert law_notice(ServiceOptions(predictor=False), cfg, held_only, proto) is None
+    assert law_notice(GcsProtocol(cfg, held_only, GcsSettings(predictor=False))) is None
     # The channel's status names the law it runs.
     ch = proto._make_channel(1, cfg.ftc.gamma, True)
     assert ch.status()["predictor_law"] == "held"
