@@ -21,6 +21,7 @@ import logging
 import os
 import string
 import tempfile
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -86,6 +87,12 @@ class SigningConfig:
     timestamp_file : Path or None
         Where the local signing timestamp is persisted; ``None`` keeps it in memory only (then a
         restart with a clock that runs behind may reuse timestamps, so set it in deployments).
+    save_in_background : bool
+        Write the once-a-minute saves on a thread of their own instead of in the call that
+        falls due (a live link's encode or decode): the write's ``fsync`` (1.4 to 2.2 ms on
+        the 2-core VM of docs/performance.md, far more on a busy disk) then never holds a
+        sample. The first save (at start) and the last (:meth:`SigningState.close`) stay in
+        the caller, so that a start that cannot write, or a final save that fails, is seen.
     """
 
     key: bytes = field(repr=False)
@@ -93,6 +100,7 @@ class SigningConfig:
     sign_outgoing: bool = True
     require_signed: bool = True
     timestamp_file: Path | None = None
+    save_in_background: bool = False
 
     def __post_init__(self) -> None:
         # Messages name lengths and types only: the key must never reach a log or a traceback.
@@ -113,12 +121,14 @@ def signing_for_key_file(key_file: str | os.PathLike[str], *, link_id: int, time
     The key is read with :func:`load_key_file`; the signing timestamp persists beside it in
     ``<key file>.<timestamp_suffix>`` (the vehicle's ``.ts``, the ground station's
     ``.gcs.ts``, so that two processes sharing a key never share a timestamp file), unless
-    ``timestamp_file`` names another.
+    ``timestamp_file`` names another. A live process's periodic saves are written in the
+    background (:attr:`SigningConfig.save_in_background`).
     """
     path = Path(key_file)
     ts = timestamp_file or path.with_name(f"{path.name}.{timestamp_suffix}")
     return SigningConfig(key=load_key_file(path), link_id=link_id, sign_outgoing=True,
-                         require_signed=require_signed, timestamp_file=ts)
+                         require_signed=require_signed, timestamp_file=ts,
+                         save_in_background=True)
 
 
 def load_key_file(path: str | os.PathLike[str]) -> bytes:
@@ -199,8 +209,10 @@ class SigningState:
         self._timestamp = min(start, _MAX_TS)
         self._last_save_us: int | None = None
         self.save_failures = 0
+        self._io = threading.Lock()      # one write at a time, the caller's or the writer's
+        self._writer = _Writer(self) if config.save_in_background and self._path else None
         # Persist at once so that a crash in the first minute still restarts later than now.
-        self.maybe_save(now_us)
+        self.save(now_us)
 
     def _load(self) -> int | None:
         if self._path is None:
@@ -251,20 +263,39 @@ class SigningState:
             return False
         if self._last_save_us is not None and 0 <= now_us - self._last_save_us < SAVE_INTERVAL_US:
             return False
+        if self._writer is not None:
+            # Handed to the writer thread: the next is due a minute from now, whether this
+            # write succeeds or not (a failure is logged and counted there).
+            self._last_save_us = now_us
+            self._writer.wake()
+            return True
         return self.save(now_us)
 
     def save(self, now_us: int) -> bool:
-        """Write the timestamp atomically; log and count a failure instead of raising."""
+        """Write the timestamp atomically, now, in the caller; log and count a failure
+        instead of raising."""
         if self._path is None:
             return False
-        try:
-            _atomic_write_text(self._path, f"{self._timestamp}\n")
-        except OSError as exc:
-            self.save_failures += 1
-            logger.warning("%s: cannot save signing timestamp (%s)", self._path, exc.strerror or type(exc).__name__)
+        if not self._write():
             return False
         self._last_save_us = now_us
         return True
+
+    def _write(self) -> bool:
+        """Write the latest timestamp; True on success. It is read under the lock, and it
+        never decreases: of two writes, the caller's and the writer's, the later never holds
+        an older value."""
+        assert self._path is not None
+        with self._io:
+            value = self._timestamp
+            try:
+                _atomic_write_text(self._path, f"{value}\n")
+            except OSError as exc:
+                self.save_failures += 1
+                logger.warning("%s: cannot save signing timestamp (%s)", self._path,
+                               exc.strerror or type(exc).__name__)
+                return False
+            return True
 
     def close(self, now_us: int) -> None:
         """Save one last time; a failure here is an error the operator must see.
@@ -274,8 +305,55 @@ class SigningState:
         SigningError
             If the final save fails, because the next start may then reuse timestamps.
         """
+        if self._writer is not None:
+            self._writer.stop()              # a write under way ends before the last one
         if self._path is not None and not self.save(now_us):
             raise SigningError(f"{self._path}: final save of the signing timestamp failed")
+
+
+class _Writer:
+    """The thread that writes a :class:`SigningState`'s periodic saves: woken once a minute,
+    it writes the state's latest timestamp (a wake-up while a write is under way makes one
+    more write, never a queue). Started at the first wake-up; a daemon thread, so a process
+    that ends without :meth:`SigningState.close` is not held up by it (its saved value is
+    then at most a minute old, as with a crash)."""
+
+    def __init__(self, state: SigningState) -> None:
+        self._state = state
+        self._cond = threading.Condition()
+        self._due = False
+        self._stopped = False
+        self._thread: threading.Thread | None = None
+
+    def wake(self) -> None:
+        with self._cond:
+            if self._stopped:
+                return
+            self._due = True
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._run, name="signing-timestamp",
+                                                daemon=True)
+                self._thread.start()
+            self._cond.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not (self._due or self._stopped):
+                    self._cond.wait()
+                if not self._due:
+                    return
+                self._due = False
+            self._state._write()
+
+    def stop(self) -> None:
+        """Let a write that is due or under way finish, and end the thread."""
+        with self._cond:
+            self._stopped = True
+            self._cond.notify()
+            thread = self._thread
+        if thread is not None:
+            thread.join()
 
 
 def _atomic_write_text(path: Path, text: str) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import threading
 from pathlib import Path
 
 import pytest
@@ -213,3 +214,69 @@ def test_a_key_file_gives_each_process_its_own_timestamp_file(tmp_path: Path) ->
     other = signing_for_key_file(key_file, link_id=0, timestamp_suffix="ts",
                                  timestamp_file=tmp_path / "elsewhere.ts")
     assert other.timestamp_file == tmp_path / "elsewhere.ts"
+
+
+# -- the periodic save, off the link's thread --------------------------------------------------
+
+def _blocking_writes(monkeypatch: pytest.MonkeyPatch) -> tuple[list[str], threading.Event]:
+    """Record the thread of every timestamp write and hold each until ``release`` is set."""
+    import ftc_common.mavlink.signing as signing_mod
+    threads: list[str] = []
+    release = threading.Event()
+    real = signing_mod._atomic_write_text
+
+    def write(path: Path, text: str) -> None:
+        threads.append(threading.current_thread().name)
+        if threading.current_thread() is not threading.main_thread():
+            assert release.wait(10.0), "the test never released the write"
+        real(path, text)
+
+    monkeypatch.setattr(signing_mod, "_atomic_write_text", write)
+    return threads, release
+
+
+def test_a_background_save_never_holds_the_link(tmp_path: Path,
+                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    threads, release = _blocking_writes(monkeypatch)
+    ts_file = tmp_path / "signing.ts"
+    clock = FakeClock()
+    cfg = SigningConfig(key=KEY, timestamp_file=ts_file, save_in_background=True)
+    codec = MavCodec(system_id=1, component_id=1, signing=cfg, now_us=clock)
+    assert threads == ["MainThread"]          # the first save is the caller's: a start sees it
+    at_start = int(ts_file.read_text())
+    clock.t_us += MINUTE_US + 1
+    heartbeat(codec)                          # falls due: handed over, not written here
+    assert ts_file.read_text() == f"{at_start}\n"
+    assert threads[1:] in ([], ["signing-timestamp"])   # the writer may have started it
+    clock.t_us += 1000
+    heartbeat(codec)                          # the link goes on while the write is held
+    release.set()
+    codec.close()                             # waits for the writer, then saves itself
+    assert threads == ["MainThread", "signing-timestamp", "MainThread"]
+    assert int(ts_file.read_text()) == codec.signing_timestamp > at_start
+    assert [p.name for p in tmp_path.iterdir()] == ["signing.ts"]
+
+
+def test_a_failed_background_save_is_counted_and_retried_a_minute_later(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    ts_dir = tmp_path / "gone"
+    ts_dir.mkdir()
+    state = SigningState(SigningConfig(key=KEY, timestamp_file=ts_dir / "ts",
+                                       save_in_background=True), T0_US)
+    (ts_dir / "ts").unlink()
+    ts_dir.rmdir()
+    assert state.maybe_save(T0_US + 2 * MINUTE_US) is True       # handed to the writer
+    assert state.maybe_save(T0_US + 2 * MINUTE_US + 1) is False  # not again within the minute
+    with pytest.raises(SigningError):
+        state.close(T0_US + 3 * MINUTE_US)                       # the writer ends first
+    assert state.save_failures == 2                              # its write, then the last
+    assert "cannot save signing timestamp" in caplog.text
+
+
+def test_key_file_processes_save_in_the_background(tmp_path: Path) -> None:
+    from ftc_common.mavlink.signing import signing_for_key_file
+    key_file = tmp_path / "k.key"
+    key_file.write_text(KEY.hex())
+    key_file.chmod(0o600)
+    assert signing_for_key_file(key_file, link_id=0, timestamp_suffix="ts").save_in_background
+    assert not SigningConfig(key=KEY).save_in_background
