@@ -44,6 +44,7 @@ from ftc_common.model.discrete import reference
 from ftc_common.model.gains import load_gains
 from ftc_common.paths import resolve_in_file
 from gcs_service.sim.delayed import causal_floor, run_delayed
+from gcs_service.core.control import gamma_label
 from gcs_service.core.delay_schedule import certified_law, predicted_margin
 
 __all__ = ["LinkCampaign", "load_link_campaign", "main", "run_link_campaign"]
@@ -128,7 +129,7 @@ def _margin(gains: Any, rate_hz: float, gamma: float, predictor: bool, law: str
             ) -> dict[str, Any] | None:
     """The certified margin of ``gamma`` at ``rate_hz``, with the predictor's ``law`` when
     ``predictor``; None when the certificate stores none at that rate."""
-    label = "diag(" + ", ".join(f"{gamma:g}" for _ in range(2)) + ")"
+    label = gamma_label((gamma,) * gains.K.shape[0])     # Gamma = gamma I, one per input
     entry = ((gains.certificate or {}).get("gamma") or {}).get(label) or {}
     dm = predicted_margin(entry, law) if predictor else entry.get("delay_margin")
     cert_rate = (gains.certificate or {}).get("telemetry_rate_hz")

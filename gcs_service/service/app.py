@@ -752,9 +752,9 @@ def run(opts: ServiceOptions, cfg: VehicleConfig, gains: GainSet) -> int:
             # Before any work: a log another service holds is refused in one line.
             alarm_log = stack.enter_context(_open_alarm_log(opts.alarm_log))
             print(f"gcs-service: alarm log {opts.alarm_log}", file=sys.stderr, flush=True)
-        notice = law_notice(service.protocol)
-        if notice is not None:
-            print(f"gcs-service: {notice}", file=sys.stderr, flush=True)
+        for notice in (law_notice(service.protocol), reorder_notice(service.protocol)):
+            if notice is not None:
+                print(f"gcs-service: {notice}", file=sys.stderr, flush=True)
         service.warm_up()
         service.protocol.prepare_channels()
         # Everything allocated so far lives as long as the process: keep it out of the cyclic
@@ -835,6 +835,18 @@ def law_notice(protocol: GcsProtocol) -> str | None:
     return (f"gain set {protocol.gains.name} is certified for the {protocol.predictor_law} "
             f"predictor law only, so the predictor runs it, not the {wanted} law "
             f"(`gcs-service certify --gains FILE --write` stores the margins of both)")
+
+
+def reorder_notice(protocol: GcsProtocol) -> str | None:
+    """The line that warns of the slope law without the reorder hold, or None: on a link that
+    reorders samples, the slope law carries the step of every bridged interval into the
+    correction (docs/mathematics.md, "The estimate extrapolated along its slope")."""
+    if not protocol.settings.predictor or protocol.predictor_law != "slope" or \
+            protocol.settings.reorder_hold_s > 0:
+        return None
+    return ("the slope predictor law runs without the reorder hold (--reorder-hold-ms 0): "
+            "on a link that reorders samples it amplifies every bridged interval; keep the "
+            "hold, or run --predictor-law held")
 
 
 def command(args: argparse.Namespace) -> int:

@@ -232,3 +232,19 @@ def test_the_service_says_when_it_runs_another_law_than_the_configured_one(
     # The channel's status names the law it runs.
     ch = proto._make_channel(1, cfg.ftc.gamma, True)
     assert ch.status()["predictor_law"] == "held"
+
+
+def test_the_service_warns_of_the_slope_law_without_the_reorder_hold(
+        cfg: VehicleConfig, synth: GainSet) -> None:
+    from gcs_service.service.app import reorder_notice
+    from gcs_service.service.protocol import GcsProtocol, GcsSettings
+
+    assert reorder_notice(GcsProtocol(cfg, synth, GcsSettings())) is None   # the default hold
+    proto = GcsProtocol(cfg, synth, GcsSettings(reorder_hold_s=0.0))
+    assert proto.predictor_law == "slope"
+    line = reorder_notice(proto)
+    assert line is not None and "\n" not in line and "--reorder-hold-ms 0" in line
+    held = GcsProtocol(cfg, synth, GcsSettings(reorder_hold_s=0.0, predictor_law="held"))
+    assert reorder_notice(held) is None
+    off = GcsProtocol(cfg, synth, GcsSettings(reorder_hold_s=0.0, predictor=False))
+    assert reorder_notice(off) is None
