@@ -57,6 +57,8 @@ RATE_FILES = {
         str(ROOT / "config" / "gains" / "discrete_50hz.toml"),
     ),
 }
+SERVICE_ARGS: list[str] = []
+"""Further arguments of every ``gcs-service run`` started (``--batch-window-us``)."""
 RATE = {
     "hz": 250.0
 }  # the rate of the runs being made (main sets it), for start_service
@@ -127,6 +129,8 @@ def start_service(
     ]
     for i, port in enumerate(ports):
         cmd += ["--vehicle", f"{i + 1}=udpout://127.0.0.1:{port}"]
+    if SERVICE_ARGS:
+        cmd += SERVICE_ARGS
     if zenoh:
         cmd += [
             "--zenoh-listen",
@@ -470,8 +474,17 @@ def main(argv: list[str] | None = None) -> int:
         help="run every size this many times (the echo and the service in turn each time) "
         "and end with the median of each figure",
     )
+    p.add_argument(
+        "--batch-window-us",
+        type=float,
+        default=None,
+        metavar="US",
+        help="the service's --batch-window-us (default: the service's own default)",
+    )
     p.add_argument("--json", type=Path, default=None)
     a = p.parse_args(argv)
+    if a.batch_window_us is not None:
+        SERVICE_ARGS[:] = ["--batch-window-us", f"{a.batch_window_us:g}"]
     if a.repeats < 1:
         p.error(f"--repeats: expected at least 1, got {a.repeats}")
     info = print_machine("pymavlink", "eclipse-zenoh")
@@ -492,6 +505,7 @@ def main(argv: list[str] | None = None) -> int:
         "duration_s": a.duration,
         "runs": [],
         "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "service_args": list(SERVICE_ARGS),
     }
     if a.in_memory:
         results["in_memory"] = in_memory(sizes, a.rate)

@@ -24,6 +24,7 @@ from __future__ import annotations
 import asyncio
 import ipaddress
 import logging
+import math
 import socket
 import time
 from collections.abc import Callable, Iterable, Sequence
@@ -344,12 +345,16 @@ class UdpLink:
         self.counters = LinkCounters()
         self._busy_polling = False
         self.coalesce_s = 0.0
-        """With ``on_datagrams``: after a wake-up, leave the socket unread for this long (s),
-        then deliver in one batch the datagram that woke it and every one that came
-        meanwhile; 0 (the default): deliver what is ready at once. Many peers whose datagrams
-        arrive one by one then cost one wake-up and one batch per window instead of one per
-        datagram, at the price of at most this much added latency."""
+        """With ``on_datagrams``: begin batches at least this long (s) apart. A wake-up that
+        comes sooner after the last batch began leaves the socket unread until then, and
+        delivers in one batch the datagram that woke it and every one that came meanwhile;
+        one that comes later (the first after a quiet spell, or datagrams that queued while a
+        long batch was served) is served at once. 0 (the default): deliver what is ready at
+        once. Many peers whose datagrams arrive one by one then cost one wake-up and one
+        batch per window instead of one per datagram, at the price of at most this much
+        added latency, never a window on top of the time the last batch took."""
         self._held: list[tuple[bytes, Address]] | None = None
+        self._batch_at = -math.inf        # when the last batch began (the event loop's clock)
         self._held_timer: asyncio.TimerHandle | None = None
         self.netem: Netem | None = None
         """Optional emulation of a bad network on the send path (tests and benchmarks)."""
@@ -629,11 +634,17 @@ class UdpLink:
                 if self._held is not None:      # read in the wake-up that paused reading
                     self._held.append((data, addr))
                     return
-                self._held = [(data, addr)]
-                transport.pause_reading()
-                self._held_timer = asyncio.get_running_loop().call_later(
-                    self.coalesce_s, self._release)
-                return
+                loop = asyncio.get_running_loop()
+                wait = self._batch_at + self.coalesce_s - loop.time()
+                if wait > 0.0:
+                    # The window is counted from the last batch's beginning, not from this
+                    # wake-up: a datagram that queued while that batch was served waits for
+                    # what is left of it only.
+                    self._held = [(data, addr)]
+                    transport.pause_reading()
+                    self._held_timer = loop.call_later(wait, self._release)
+                    return
+                self._batch_at = loop.time()
             self._deliver_batch(self._drain([(data, addr)]))
             return
         self.counters.received += 1
@@ -653,6 +664,7 @@ class UdpLink:
             return
         transport = self._transport
         if transport is not None and not transport.is_closing():
+            self._batch_at = asyncio.get_running_loop().time()
             transport.resume_reading()
             held = self._drain(held)
         self._deliver_batch(held)

@@ -65,8 +65,9 @@ default), leaving 14550 to QGroundControl and MAVProxy (``gcs-service sitl --out
 RECV_BUFFER_BYTES = 4 << 20
 DEFAULT_BATCH_WINDOW_US = 1000.0
 """``--batch-window-us``: a fleet's datagrams, which arrive one by one as the vehicles'
-phases are spread over the interval, are served about ten at a time at 10 000 samples/s
-(docs/performance.md, "A fleet on one service"); one vehicle is served at once."""
+phases are spread over the interval, are served about ten at a time at 10 000 samples/s, in
+batches that begin at least a window apart (docs/performance.md, "A fleet on one service");
+one vehicle is served at once."""
 """The service socket's receive buffer: a fleet's telemetry queued while the event loop was
 held up (e.g. 40 vehicles at 250 Hz for about half a second) is not dropped by the kernel,
 which would turn a short stall into gaps the channels must bridge."""
@@ -150,9 +151,11 @@ class ServiceOptions:
     sleeping in the event loop; 0 = off. For a service with a CPU to itself, serving a
     lockstep vehicle that answers within microseconds."""
     batch_window_us: float = 0.0
-    """While two or more vehicles are heard, let datagrams gather this long (µs) after a
-    wake-up and serve them in one batch (:attr:`UdpLink.coalesce_s`); 0: off. The command
-    line's default is :data:`DEFAULT_BATCH_WINDOW_US`."""
+    """While two or more vehicles are heard, begin batches at least this long (µs) apart: a
+    datagram that comes sooner after the last batch began waits for the rest of the window
+    with those that come meanwhile, and is served with them in one batch
+    (:attr:`UdpLink.coalesce_s`); 0: off. The command line's default is
+    :data:`DEFAULT_BATCH_WINDOW_US`."""
     operator_control: bool = True
     """Answer operator requests on ``<prefix>/<vehicle>/control/*`` (who may: the ACL)."""
     bindings: dict[int, Address] = field(default_factory=dict)
@@ -597,9 +600,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "serving a lockstep vehicle")
     p.add_argument("--batch-window-us", type=float, default=DEFAULT_BATCH_WINDOW_US,
                    metavar="US",
-                   help="while two or more vehicles are heard: after a wake-up, let datagrams "
-                        "gather for US microseconds and serve them in one batch (at most US "
-                        f"of added latency; default {DEFAULT_BATCH_WINDOW_US:g}; 0: off)")
+                   help="while two or more vehicles are heard: begin batches at least US "
+                        "microseconds apart, serving what came meanwhile in one batch (at "
+                        f"most US of added latency; default {DEFAULT_BATCH_WINDOW_US:g}; "
+                        "0: off)")
     p.add_argument("--netem", default=None, metavar="SPEC",
                    help="emulate a bad link on what the service sends, e.g. "
                         "loss=0.1,delay=20ms,jitter=10ms,seed=1 (default: none)")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import socket
+from typing import Any
 
 import pytest
 
@@ -353,23 +354,26 @@ def test_on_datagrams_gets_every_datagram_ready_at_one_wake_up() -> None:
 
 
 def test_a_coalescing_window_serves_what_came_during_it_in_one_batch() -> None:
-    """With ``coalesce_s``: the datagram that wakes the link is held and the socket left
-    unread; what comes meanwhile waits in the kernel; the window's end delivers all of it in
-    one batch, in order, and reading resumes; a window open at close is delivered, not lost.
-    The window's timer is run by hand here (its length is an hour), so nothing waits on the
-    clock."""
+    """With ``coalesce_s``: batches begin at least a window apart. The first datagram is served
+    at once; one that wakes the link within the window is held and the socket left unread;
+    what comes meanwhile waits in the kernel; the window's end delivers all of it in one
+    batch, in order, and reading resumes; a wake-up after the window (here: the last batch's
+    beginning moved an hour back) is served at once, with what queued meanwhile; a window
+    open at close is delivered, not lost. The window's timer is run by hand (its length is an
+    hour), so nothing waits on the clock."""
     batches: list[list[bytes]] = []
 
     async def turns(n: int = 20) -> None:
         for _ in range(n):
             await asyncio.sleep(0)
 
-    async def window_opened(link: UdpLink) -> None:
-        """Yield to the event loop until the wake-up that opens a window has run."""
+    async def until(done: Any) -> None:
+        """Yield to the event loop until ``done()`` holds (the wake-up has run)."""
         for _ in range(1000):
-            if link._held is not None:
+            if done():
                 return
             await asyncio.sleep(0)
+        raise AssertionError("the link never woke")
 
     async def main() -> None:
         def on_batch(batch: list[tuple[bytes, tuple[str, int]]]) -> None:
@@ -380,22 +384,34 @@ def test_a_coalescing_window_serves_what_came_during_it_in_one_batch() -> None:
             port = link.local_address[1]
             async with UdpLink(on_datagram=lambda d, a: None,
                                peers=[("127.0.0.1", port)]) as sender:
-                sender.send(b"0")
-                await window_opened(link)
-                assert link._held == [(b"0", sender.local_address)] and batches == []
-                for i in range(1, 5):
+                sender.send(b"0")                  # no batch yet: served at once
+                await until(lambda: batches)
+                assert batches == [[b"0"]] and link._held is None
+                sender.send(b"1")                  # within the window: held
+                await until(lambda: link._held is not None)
+                assert link._held == [(b"1", sender.local_address)]
+                for i in range(2, 5):
                     sender.send(b"%d" % i)
                 await turns()
-                assert batches == [] and link._held == [(b"0", sender.local_address)]
+                assert batches == [[b"0"]] and link._held == [(b"1", sender.local_address)]
                 assert link._held_timer is not None
                 link._held_timer.cancel()
                 link._release()                    # the window's end
-                assert batches == [[b"0", b"1", b"2", b"3", b"4"]]
+                assert batches == [[b"0"], [b"1", b"2", b"3", b"4"]]
                 assert link.counters.received == 5 and link._held is None
-                sender.send(b"5")                  # reading resumed: a new window opens
-                await window_opened(link)
-                assert link._held == [(b"5", sender.local_address)]
-        assert batches[-1] == [b"5"]               # delivered at close
+                link._batch_at -= 7200.0           # as if that batch began two hours ago
+                sender.send(b"5")
+                sender.send(b"6")
+                await until(lambda: len(batches) == 3)
+                assert batches[2][0] == b"5" and link._held is None   # served at once
+                if batches[2] == [b"5"]:           # "6" came after the wake-up's drain:
+                    await until(lambda: link._held is not None)     # it opens a window
+                    assert link._held == [(b"6", sender.local_address)]
+                else:
+                    assert batches[2] == [b"5", b"6"]
+                    sender.send(b"6")
+                    await until(lambda: link._held is not None)
+        assert batches[-1] == [b"6"]               # delivered at close
 
     asyncio.run(main())
 
