@@ -629,7 +629,8 @@ async def serve(opts: ProcessOptions, *, announce: Callable[[Address], None] | N
         def announce(addr: Address) -> None:
             print_listening(sys.stdout, addr, sysid=opts.sysid)
 
-    tlog = TlogWriter(opts.tlog) if opts.tlog is not None else None
+    # The recording is written on a thread of its own: a slow write never holds a sample.
+    tlog = TlogWriter(opts.tlog, background=True) if opts.tlog is not None else None
     loop = asyncio.get_running_loop()
     with MavCodec(system_id=opts.sysid, component_id=vehicle.settings.compid, signing=signing,
                   max_frames=RequestLimits().max_frames_per_datagram) as codec:

@@ -22,6 +22,7 @@ from __future__ import annotations
 import logging
 import os
 import struct
+import threading
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from types import TracebackType
@@ -110,6 +111,11 @@ def frame_length(header: bytes) -> int:
     raise LinkError(f"MAVLink header too short: {len(header)} bytes")
 
 
+MAX_BEHIND_BYTES = 16 << 20
+"""How far a background :class:`TlogWriter`'s thread may fall behind before records are
+dropped (16 MB: over four minutes of one vehicle's recording at 250 Hz)."""
+
+
 class TlogWriter:
     """Append raw MAVLink frames to a ``.tlog`` file.
 
@@ -124,6 +130,14 @@ class TlogWriter:
         the last flush (default 0.1 s), and on close. A process killed outright loses at most
         that much of its recording; 0 flushes every record. The timestamps are the caller's,
         so the writer reads no clock.
+    background : bool
+        Write on a thread of its own: records are kept in memory between flushes, and each
+        flush hands them to the writer thread, so that the caller (a live link's event loop)
+        never waits for the file system (a ``write`` into the page cache can take
+        milliseconds while the file is under writeback). A write that fails there is raised
+        as :class:`LinkError` by the next :meth:`write_many` or by :meth:`close`; if the
+        thread falls :data:`MAX_BEHIND_BYTES` behind, records are dropped, and counted in
+        ``dropped``, with the same error.
 
     Raises
     ------
@@ -132,13 +146,23 @@ class TlogWriter:
     """
 
     def __init__(self, path: str | os.PathLike[str], *, fsync: bool = False,
-                 flush_interval_us: int = 100_000) -> None:
+                 flush_interval_us: int = 100_000, background: bool = False) -> None:
         self.path = Path(path)
         self._fsync = fsync
         self._flush_interval_us = flush_interval_us
         self._flushed_us: int | None = None
         self._f: BinaryIO | None = None
         self.records = 0
+        self.dropped = 0
+        """Records lost because the writer thread was too far behind (background only)."""
+        self._background = background
+        self._pending: list[bytes] = []         # records since the last hand-over
+        self._cond = threading.Condition()
+        self._queue: list[bytes] = []           # handed over, not yet written
+        self._behind = 0                        # bytes in _queue and being written
+        self._error: str | None = None          # the writer thread's first unreported failure
+        self._stopping = False
+        self._thread: threading.Thread | None = None
 
     def open(self) -> None:
         """Open the file for appending (done by ``with``)."""
@@ -148,6 +172,10 @@ class TlogWriter:
             self._f = open(self.path, "ab")  # noqa: SIM115 - lifetime managed by close()
         except OSError as exc:
             raise LinkError(f"{self.path}: cannot open tlog for appending ({exc.strerror or exc})") from None
+        if self._background:
+            self._stopping = False
+            self._thread = threading.Thread(target=self._run, name="tlog-writer", daemon=True)
+            self._thread.start()
 
     def write(self, frame: bytes, *, t_us: int) -> None:
         """Append one record.
@@ -185,9 +213,17 @@ class TlogWriter:
             parts.append(ts + frame)
         if not parts:
             return
+        due = self._flushed_us is None or abs(t_us - self._flushed_us) >= self._flush_interval_us
+        if self._background:
+            self._pending.extend(parts)
+            self.records += len(parts)
+            if due:
+                self._flushed_us = t_us
+                self._hand_over()
+            return
         try:
             self._f.write(b"".join(parts))
-            if self._flushed_us is None or abs(t_us - self._flushed_us) >= self._flush_interval_us:
+            if due:
                 self._flush()
                 self._flushed_us = t_us
         except OSError as exc:
@@ -200,15 +236,77 @@ class TlogWriter:
         if self._fsync:
             os.fsync(self._f.fileno())
 
-    def close(self) -> None:
-        """Flush and close the file; further writes raise."""
-        f = self._f
-        if f is not None:
+    # -- the writer thread (background) ----------------------------------------------------
+
+    def _hand_over(self) -> None:
+        """Give the records since the last hand-over to the writer thread; raise what it
+        failed with since the last call, or if it is too far behind (those records dropped)."""
+        chunk = b"".join(self._pending)
+        n = len(self._pending)
+        self._pending.clear()
+        with self._cond:
+            error, self._error = self._error, None
+            if self._behind + len(chunk) > MAX_BEHIND_BYTES:
+                self.dropped += n
+                error = error or (f"the writer is {self._behind >> 20} MB behind; "
+                                  f"{n} records dropped")
+            elif chunk:
+                self._queue.append(chunk)
+                self._behind += len(chunk)
+                self._cond.notify()
+        if error is not None:
+            raise LinkError(f"{self.path}: tlog write failed ({error})")
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not self._queue and not self._stopping:
+                    self._cond.wait()
+                if not self._queue:
+                    return
+                chunks, self._queue = self._queue, []
+            size = sum(len(c) for c in chunks)
+            error = None
             try:
+                f = self._f                      # close() joins this thread before it clears it
+                assert f is not None
+                f.write(b"".join(chunks))
                 self._flush()
-            finally:
-                self._f = None
-                f.close()
+            except OSError as exc:
+                error = str(exc.strerror or exc)
+            with self._cond:
+                self._error = self._error or error
+                self._behind -= size
+                self._cond.notify_all()          # for whoever waits for the queue to drain
+
+    def close(self) -> None:
+        """Flush and close the file (the writer thread's records first); further writes
+        raise. A failure of the writer thread not yet reported is raised here."""
+        f = self._f
+        if f is None:
+            return
+        error: str | None = None
+        try:
+            if self._thread is not None:
+                try:
+                    self._hand_over()
+                except LinkError as exc:
+                    error = str(exc)
+                with self._cond:
+                    self._stopping = True
+                    self._cond.notify()
+                self._thread.join()
+                self._thread = None
+                error = error or (f"{self.path}: tlog write failed ({self._error})"
+                                  if self._error else None)
+                self._error = None
+            else:
+                self._flush()
+        finally:
+            self._f = None
+            f.close()
+        if error is not None:
+            raise LinkError(error)
 
     def __enter__(self) -> TlogWriter:
         self.open()

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from ftc_common.config import VehicleConfig, load_vehicle_config
-from ftc_common.errors import ConfigError
+from ftc_common.errors import ConfigError, LinkError
 from ftc_common.model.discrete import reference
 from ftc_common.model.gains import GainSet, load_gains
 from ftc_common.mavlink.codec import MavCodec
@@ -207,6 +207,8 @@ class Service:
         self._tlog: TlogWriter | None = None
         self._sample_clock = SampleClock() if opts.tlog_clock == "sim" else None
         self.send_errors = 0
+        self.tlog_errors = 0
+        """Recording failures (``--tlog``); the loop goes on without them."""
         self._poll_s = busy_poll_budget_s(opts.busy_poll_us)
         self._loop: asyncio.AbstractEventLoop | None = None
         self._hold_timer: asyncio.TimerHandle | None = None
@@ -322,7 +324,7 @@ class Service:
                 wall_us = clock.stamp(wall_us)
             for ev in events:
                 if type(ev) is FramesReceived:
-                    tlog.write_many(ev.frames, t_us=wall_us)
+                    self._record(tlog, ev.frames, wall_us)
         sent = proto.datagrams_to_send()
         for data, addr in sent:
             self._send(data, addr)
@@ -379,7 +381,18 @@ class Service:
         if self.tlog is not None:
             wall_us = time.time_ns() // 1000
             clock = self._sample_clock
-            self.tlog.write(data, t_us=wall_us if clock is None else clock.stamp(wall_us))
+            self._record(self.tlog, (data,), wall_us if clock is None else clock.stamp(wall_us))
+
+    def _record(self, tlog: TlogWriter, frames: Any, t_us: int) -> None:
+        """Record frames; a recording that fails (a full disk) is counted and logged, and
+        never stops the corrections."""
+        try:
+            tlog.write_many(frames, t_us=t_us)
+        except LinkError as exc:
+            self.tlog_errors += 1
+            n = self.tlog_errors
+            if n == 1 or n % 1000 == 0:
+                log.error("%s (%d recording failures so far)", exc, n)
 
     # ------------------------------------------------------------------ operator control
 
@@ -787,7 +800,8 @@ def run(opts: ServiceOptions, cfg: VehicleConfig, gains: GainSet) -> int:
             else:
                 service.resume_alarms()
         if opts.tlog is not None:
-            service.tlog = stack.enter_context(TlogWriter(opts.tlog))
+            # Written on a thread of its own: a slow write never holds a sample.
+            service.tlog = stack.enter_context(TlogWriter(opts.tlog, background=True))
         viz_info: dict[str, Any] = {}
         if opts.record is not None or opts.foxglove is not None:
             from gcs_service.viz.attach import attach

@@ -6,6 +6,8 @@ import os
 
 os.environ["MAVLINK20"] = "1"  # before mavutil is imported (trap P1); tests only
 
+import threading  # noqa: E402
+
 from pathlib import Path  # noqa: E402
 
 import pytest  # noqa: E402
@@ -255,3 +257,89 @@ def test_stamps_of_one_message_from_one_system(tmp_path: Path) -> None:
     assert stamps_us(path, 1, att) == [records[1][0], T0_US + 2]
     assert stamps_us(path, 2, att) == [T0_US + 1]
     assert stamps_us(path, 1, mavlink2.MAVLINK_MSG_ID_RADIO_STATUS) == []
+
+
+# -- written on a thread of its own (background=True) -------------------------------------------
+
+class _HeldFile:
+    """A file whose writes wait for ``release`` (the writer thread's), recording who wrote."""
+
+    def __init__(self, f: object, release: "threading.Event") -> None:
+        self._f, self._release, self.writers = f, release, []
+
+    def write(self, data: bytes) -> int:
+        self.writers.append(threading.current_thread().name)
+        assert self._release.wait(10.0), "the test never released the write"
+        return self._f.write(data)  # type: ignore[attr-defined]
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self._f, name)
+
+
+def test_a_background_tlog_is_the_same_file_and_never_holds_the_caller(tmp_path: Path) -> None:
+    records = [(T0_US + 60_000 * i, f) for i, f in enumerate(session_frames() * 4)]
+    release = threading.Event()
+    w = TlogWriter(tmp_path / "bg.tlog", background=True)
+    w.open()
+    held = _HeldFile(w._f, release)
+    w._f = held  # type: ignore[assignment]
+    for t_us, frame in records:      # flushes fall due every 100 ms of stamps: handed over
+        w.write(frame, t_us=t_us)    # returns although the writer's write is held
+    assert w.records == len(records)
+    assert (tmp_path / "bg.tlog").stat().st_size == 0
+    release.set()
+    w.close()
+    assert set(held.writers) == {"tlog-writer"}
+    write_path = tmp_path / "fg.tlog"
+    with TlogWriter(write_path) as fg:
+        for t_us, frame in records:
+            fg.write(frame, t_us=t_us)
+    assert (tmp_path / "bg.tlog").read_bytes() == write_path.read_bytes()
+    assert list(read_tlog(tmp_path / "bg.tlog")) == records
+
+
+def test_a_background_tlog_failure_is_raised_by_the_next_write_and_by_close(
+        tmp_path: Path) -> None:
+    frame = session_frames()[0]
+
+    class Failing:
+        def write(self, data: bytes) -> int:
+            raise OSError(28, "No space left on device")
+
+        def flush(self) -> None:
+            pass
+
+        def close(self) -> None:
+            pass
+
+    w = TlogWriter(tmp_path / "full.tlog", background=True, flush_interval_us=0)
+    w.open()
+    w._f.close()  # type: ignore[union-attr]
+    w._f = Failing()  # type: ignore[assignment]
+    w.write(frame, t_us=T0_US)                         # handed over; fails on the thread
+    with w._cond:                                      # until the thread has tried it
+        assert w._cond.wait_for(lambda: w._error is not None, timeout=10.0)
+    with pytest.raises(LinkError, match="No space left on device"):
+        w.write(frame, t_us=T0_US + 1)
+    w.write(frame, t_us=T0_US + 2)                     # reported once; this one fails too
+    with pytest.raises(LinkError, match="No space left on device"):
+        w.close()
+
+
+def test_a_background_tlog_drops_records_when_far_behind(tmp_path: Path,
+                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    import ftc_common.mavlink.tlog as tlog_mod
+    monkeypatch.setattr(tlog_mod, "MAX_BEHIND_BYTES", 100)
+    release = threading.Event()
+    frame = session_frames()[1]
+    w = TlogWriter(tmp_path / "slow.tlog", background=True, flush_interval_us=0)
+    w.open()
+    w._f = _HeldFile(w._f, release)  # type: ignore[assignment]
+    w.write(frame, t_us=T0_US)                         # taken by the thread, held there
+    with pytest.raises(LinkError, match="records dropped"):
+        for i in range(1, 10):
+            w.write(frame, t_us=T0_US + i)
+    assert w.dropped >= 1
+    release.set()
+    w.close()
+    assert len(list(read_tlog(tmp_path / "slow.tlog"))) == w.records - w.dropped
