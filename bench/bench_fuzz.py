@@ -279,6 +279,17 @@ async def _run(tmp: Path, st: Settings, canary: HostCanary) -> dict[str, Any]:
             expected = {_param_id(f.msg): float(f.msg.param_value) for f in await cli.param_list()}
             await wait_for(lambda: tap.status.get("vehicle1", {}).get("samples", 0) > 250, 30.0,
                            "the service to correct the vehicle")
+            # On one machine with the processes under test, this process stands for senders
+            # elsewhere: the fuzzer, and the client whose 64 KB request the probe sends (its
+            # replies are received and verified here). It takes the CPU they leave, from the
+            # baseline on, so that every phase is measured alike. SCHED_IDLE says exactly that
+            # (it runs only on a CPU nobody else wants, and a waking process preempts it at
+            # once); "normal" with --nice only weighs it down, so it still delays them on a
+            # busy CPU.
+            if st.sched == "idle":
+                os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+            elif st.nice:
+                os.nice(st.nice)
             # -- baseline ------------------------------------------------------------------
             times["baseline"] = time.time()
             await asyncio.sleep(st.baseline_s)
@@ -301,14 +312,6 @@ async def _run(tmp: Path, st: Settings, canary: HostCanary) -> dict[str, Any]:
             tails = {"vehicle": TlogTail(vtlog), "service": TlogTail(stlog)}
             rss["vehicle"].append((time.time(), rss_mb(vehicle.pid)))
             rss["service"].append((time.time(), rss_mb(service.pid)))
-            # On one machine with the processes under test, the fuzzer stands for a sender
-            # elsewhere: it takes the CPU they leave. SCHED_IDLE says exactly that (it runs
-            # only on a CPU nobody else wants, and a waking process preempts it at once);
-            # "normal" with --nice only weighs it down, so it still delays them on a busy CPU.
-            if st.sched == "idle":
-                os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-            elif st.nice:
-                os.nice(st.nice)
             stream: dict[str, list[bytes | str]] | None = None
             if st.generate == "ahead":
                 stream = await _generate_ahead(gens, tails, targets, st)
