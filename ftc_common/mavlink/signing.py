@@ -25,6 +25,7 @@ import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ftc_common.cpus import lower_this_thread
 from ftc_common.errors import ConfigError, SigningError
 
 __all__ = [
@@ -337,6 +338,7 @@ class _Writer:
             self._cond.notify()
 
     def _run(self) -> None:
+        lower_this_thread()          # the link's thread comes first when CPUs are short
         while True:
             with self._cond:
                 while not (self._due or self._stopped):

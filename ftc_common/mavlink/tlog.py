@@ -28,6 +28,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import BinaryIO
 
+from ftc_common.cpus import lower_this_thread
 from ftc_common.errors import LinkError
 
 __all__ = ["TLOG_CLOCKS", "SampleClock", "TlogWriter", "frame_length", "read_tlog", "stamps_us"]
@@ -258,6 +259,7 @@ class TlogWriter:
             raise LinkError(f"{self.path}: tlog write failed ({error})")
 
     def _run(self) -> None:
+        lower_this_thread()          # the link's thread comes first when CPUs are short
         while True:
             with self._cond:
                 while not self._queue and not self._stopping:
