@@ -1,11 +1,12 @@
 """The CPUs this process may run on: the one reading of the affinity mask that the batch
-simulator's worker count and the live runner's CPU placement both use; and the priority of a
-bookkeeping thread."""
+simulator's worker count and the live runner's CPU placement both use; and the bookkeeping
+thread (a recording's or a timestamp's writer) that runs below the event loop's."""
 
 from __future__ import annotations
 
 import os
 import threading
+from collections.abc import Callable
 
 BACKGROUND_NICE = 10
 """How much lower a bookkeeping thread (a recording's or a timestamp's writer) runs than the
@@ -42,3 +43,64 @@ def lower_this_thread(increment: int = BACKGROUND_NICE) -> bool:
     except (AttributeError, OSError):
         return False
     return True
+
+
+class BackgroundWorker:
+    """A daemon thread that calls ``work()`` whenever it is woken, below the priority of the
+    thread that wakes it (:func:`lower_this_thread`), so that a caller serving samples hands
+    slow I/O over and goes on. A wake-up while ``work`` runs makes one more call, never a
+    queue: ``work`` takes whatever is due when it runs. The thread starts at the first
+    wake-up; a process that ends without :meth:`stop` is not held up by it.
+
+    Parameters
+    ----------
+    work : callable
+        Called on the worker's thread; an exception it raises ends the thread (``work``
+        catches and records its own failures).
+    name : str
+        The thread's name.
+    """
+
+    def __init__(self, work: Callable[[], object], name: str) -> None:
+        self._work = work
+        self._name = name
+        self._cond = threading.Condition()
+        self._due = False
+        self._stopped = False
+        self._thread: threading.Thread | None = None
+
+    @property
+    def native_id(self) -> int | None:
+        """The thread's native id once started (None before the first wake-up)."""
+        return self._thread.native_id if self._thread is not None else None
+
+    def wake(self) -> None:
+        """Have ``work`` called soon, on the worker's thread (nothing after :meth:`stop`)."""
+        with self._cond:
+            if self._stopped:
+                return
+            self._due = True
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._run, name=self._name, daemon=True)
+                self._thread.start()
+            self._cond.notify()
+
+    def _run(self) -> None:
+        lower_this_thread()          # the waking thread comes first when CPUs are short
+        while True:
+            with self._cond:
+                while not (self._due or self._stopped):
+                    self._cond.wait()
+                if not self._due:
+                    return
+                self._due = False
+            self._work()
+
+    def stop(self) -> None:
+        """Let a call that is due or under way finish, and end the thread."""
+        with self._cond:
+            self._stopped = True
+            self._cond.notify()
+            thread = self._thread
+        if thread is not None:
+            thread.join()

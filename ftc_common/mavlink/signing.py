@@ -25,7 +25,7 @@ import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ftc_common.cpus import lower_this_thread
+from ftc_common.cpus import BackgroundWorker
 from ftc_common.errors import ConfigError, SigningError
 
 __all__ = [
@@ -211,7 +211,9 @@ class SigningState:
         self._last_save_us: int | None = None
         self.save_failures = 0
         self._io = threading.Lock()      # one write at a time, the caller's or the writer's
-        self._writer = _Writer(self) if config.save_in_background and self._path else None
+        # The periodic saves' thread (save_in_background); it writes the latest timestamp.
+        self._writer = (BackgroundWorker(self._write, "signing-timestamp")
+                        if config.save_in_background and self._path else None)
         # Persist at once so that a crash in the first minute still restarts later than now.
         self.save(now_us)
 
@@ -310,52 +312,6 @@ class SigningState:
             self._writer.stop()              # a write under way ends before the last one
         if self._path is not None and not self.save(now_us):
             raise SigningError(f"{self._path}: final save of the signing timestamp failed")
-
-
-class _Writer:
-    """The thread that writes a :class:`SigningState`'s periodic saves: woken once a minute,
-    it writes the state's latest timestamp (a wake-up while a write is under way makes one
-    more write, never a queue). Started at the first wake-up; a daemon thread, so a process
-    that ends without :meth:`SigningState.close` is not held up by it (its saved value is
-    then at most a minute old, as with a crash)."""
-
-    def __init__(self, state: SigningState) -> None:
-        self._state = state
-        self._cond = threading.Condition()
-        self._due = False
-        self._stopped = False
-        self._thread: threading.Thread | None = None
-
-    def wake(self) -> None:
-        with self._cond:
-            if self._stopped:
-                return
-            self._due = True
-            if self._thread is None:
-                self._thread = threading.Thread(target=self._run, name="signing-timestamp",
-                                                daemon=True)
-                self._thread.start()
-            self._cond.notify()
-
-    def _run(self) -> None:
-        lower_this_thread()          # the link's thread comes first when CPUs are short
-        while True:
-            with self._cond:
-                while not (self._due or self._stopped):
-                    self._cond.wait()
-                if not self._due:
-                    return
-                self._due = False
-            self._state._write()
-
-    def stop(self) -> None:
-        """Let a write that is due or under way finish, and end the thread."""
-        with self._cond:
-            self._stopped = True
-            self._cond.notify()
-            thread = self._thread
-        if thread is not None:
-            thread.join()
 
 
 def _atomic_write_text(path: Path, text: str) -> None:

@@ -28,7 +28,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import BinaryIO
 
-from ftc_common.cpus import lower_this_thread
+from ftc_common.cpus import BackgroundWorker
 from ftc_common.errors import LinkError
 
 __all__ = ["TLOG_CLOCKS", "SampleClock", "TlogWriter", "frame_length", "read_tlog", "stamps_us"]
@@ -162,8 +162,7 @@ class TlogWriter:
         self._queue: list[bytes] = []           # handed over, not yet written
         self._behind = 0                        # bytes in _queue and being written
         self._error: str | None = None          # the writer thread's first unreported failure
-        self._stopping = False
-        self._thread: threading.Thread | None = None
+        self._worker: BackgroundWorker | None = None
 
     def open(self) -> None:
         """Open the file for appending (done by ``with``)."""
@@ -174,9 +173,7 @@ class TlogWriter:
         except OSError as exc:
             raise LinkError(f"{self.path}: cannot open tlog for appending ({exc.strerror or exc})") from None
         if self._background:
-            self._stopping = False
-            self._thread = threading.Thread(target=self._run, name="tlog-writer", daemon=True)
-            self._thread.start()
+            self._worker = BackgroundWorker(self._write_queued, "tlog-writer")
 
     def write(self, frame: bytes, *, t_us: int) -> None:
         """Append one record.
@@ -254,32 +251,30 @@ class TlogWriter:
             elif chunk:
                 self._queue.append(chunk)
                 self._behind += len(chunk)
-                self._cond.notify()
+        if chunk and self._worker is not None:
+            self._worker.wake()
         if error is not None:
             raise LinkError(f"{self.path}: tlog write failed ({error})")
 
-    def _run(self) -> None:
-        lower_this_thread()          # the link's thread comes first when CPUs are short
-        while True:
-            with self._cond:
-                while not self._queue and not self._stopping:
-                    self._cond.wait()
-                if not self._queue:
-                    return
-                chunks, self._queue = self._queue, []
-            size = sum(len(c) for c in chunks)
-            error = None
-            try:
-                f = self._f                      # close() joins this thread before it clears it
-                assert f is not None
-                f.write(b"".join(chunks))
-                self._flush()
-            except OSError as exc:
-                error = str(exc.strerror or exc)
-            with self._cond:
-                self._error = self._error or error
-                self._behind -= size
-                self._cond.notify_all()          # for whoever waits for the queue to drain
+    def _write_queued(self) -> None:
+        """On the writer thread: write and flush what was handed over."""
+        with self._cond:
+            chunks, self._queue = self._queue, []
+        if not chunks:
+            return
+        size = sum(len(c) for c in chunks)
+        error = None
+        try:
+            f = self._f                          # close() stops this thread before it clears it
+            assert f is not None
+            f.write(b"".join(chunks))
+            self._flush()
+        except OSError as exc:
+            error = str(exc.strerror or exc)
+        with self._cond:
+            self._error = self._error or error
+            self._behind -= size
+            self._cond.notify_all()              # for whoever waits for the queue to drain
 
     def close(self) -> None:
         """Flush and close the file (the writer thread's records first); further writes
@@ -289,16 +284,13 @@ class TlogWriter:
             return
         error: str | None = None
         try:
-            if self._thread is not None:
+            if self._worker is not None:
                 try:
                     self._hand_over()
                 except LinkError as exc:
                     error = str(exc)
-                with self._cond:
-                    self._stopping = True
-                    self._cond.notify()
-                self._thread.join()
-                self._thread = None
+                self._worker.stop()
+                self._worker = None
                 error = error or (f"{self.path}: tlog write failed ({self._error})"
                                   if self._error else None)
                 self._error = None

@@ -1,4 +1,5 @@
-"""A bookkeeping thread runs below the event loop's (ftc_common.cpus.lower_this_thread)."""
+"""A bookkeeping thread runs below the event loop's (ftc_common.cpus.lower_this_thread,
+BackgroundWorker)."""
 
 from __future__ import annotations
 
@@ -48,6 +49,6 @@ def test_the_tlog_writer_thread_runs_below_its_caller(tmp_path: Path) -> None:
     w.write(frame, t_us=1)             # handed over: the thread lowers itself, then writes it
     with w._cond:
         assert w._cond.wait_for(lambda: w._behind == 0 and not w._queue, timeout=10.0)
-    assert w._thread is not None and w._thread.native_id is not None
-    assert _nice_of(w._thread.native_id) == min(19, main + BACKGROUND_NICE)
+    assert w._worker is not None and w._worker.native_id is not None
+    assert _nice_of(w._worker.native_id) == min(19, main + BACKGROUND_NICE)
     w.close()
