@@ -129,8 +129,7 @@ def start_service(
     ]
     for i, port in enumerate(ports):
         cmd += ["--vehicle", f"{i + 1}=udpout://127.0.0.1:{port}"]
-    if SERVICE_ARGS:
-        cmd += SERVICE_ARGS
+    cmd += SERVICE_ARGS
     if zenoh:
         cmd += [
             "--zenoh-listen",

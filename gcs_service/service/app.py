@@ -26,6 +26,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -383,7 +384,7 @@ class Service:
             clock = self._sample_clock
             self._record(self.tlog, (data,), wall_us if clock is None else clock.stamp(wall_us))
 
-    def _record(self, tlog: TlogWriter, frames: Any, t_us: int) -> None:
+    def _record(self, tlog: TlogWriter, frames: Sequence[bytes], t_us: int) -> None:
         """Record frames; a recording that fails (a full disk) is counted and logged, and
         never stops the corrections."""
         try:
