@@ -90,9 +90,9 @@ class SigningConfig:
         restart with a clock that runs behind may reuse timestamps, so set it in deployments).
     save_in_background : bool
         Write the once-a-minute saves on a thread of their own instead of in the call that
-        falls due (a live link's encode or decode): the write's ``fsync`` (1.4 to 2.2 ms on
-        the 2-core VM of docs/performance.md, far more on a busy disk) then never holds a
-        sample. The first save (at start) and the last (:meth:`SigningState.close`) stay in
+        falls due (a live link's encode or decode): the write's ``fsync`` (1.4 ms median on
+        the 2-core VM of docs/performance.md, ``bench/bench_signing_save.py``; far more on a
+        busy disk) then never holds a sample. The first save (at start) and the last (:meth:`SigningState.close`) stay in
         the caller, so that a start that cannot write, or a final save that fails, is seen.
     """
 
